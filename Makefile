@@ -1,0 +1,39 @@
+# Two commands do all the set-up on a fresh machine: `make demo` and `make test`.
+# Both create .venv if it is missing. torch==2.13.0 is installed first, on its own:
+# a plain "torch" requirement with nothing installed would pull a multi-GB CUDA build.
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.kix-installed
+TORCH_VERSION ?= 2.13.0
+
+.PHONY: setup test lint format demo clean
+
+setup: $(STAMP)
+
+$(PY):
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet "torch==$(TORCH_VERSION)"
+
+$(STAMP): $(PY) pyproject.toml registry/pyproject.toml skills/pyproject.toml
+	$(PY) -m pip install --quiet -e ./registry -e ./skills -e ".[dev]"
+	touch $(STAMP)
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+
+format: $(STAMP)
+	$(VENV)/bin/ruff format .
+	$(VENV)/bin/ruff check --fix .
+
+# pytest exits 5 when it collects no tests, so an empty suite fails here too.
+test: lint
+	$(VENV)/bin/pytest
+
+demo: $(STAMP)
+	$(VENV)/bin/kix envs
+	$(VENV)/bin/kix plan --task all --episodes 5
+
+clean:
+	rm -rf $(VENV) .pytest_cache .ruff_cache

@@ -1,0 +1,110 @@
+"""Gymnasium IDs for the kix tasks and the short names the CLI accepts.
+
+Registration uses string entry points, so it imports neither minigrid nor the task
+classes until an environment is actually made.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import gymnasium as gym
+
+
+class UnknownEnvError(ValueError):
+    """An --env or --task value that names no environment."""
+
+
+@dataclass(frozen=True)
+class EnvSpec:
+    name: str
+    id: str
+    task: int | None
+    description: str
+    entry_point: str
+
+    def as_dict(self) -> dict[str, object]:
+        data = asdict(self)
+        del data["entry_point"]
+        return data
+
+
+ENVS: tuple[EnvSpec, ...] = (
+    EnvSpec(
+        "full",
+        "KIX/ObstructedMaze-Full-Task0-v0",
+        0,
+        "Task 0 (training): MiniGrid-ObstructedMaze-Full-v1, blue ball in a corner room",
+        "kix_cli.envs.tasks:ObstructedMazeTask0",
+    ),
+    EnvSpec(
+        "task1",
+        "KIX/ObstructedMaze-Full-Task1-v0",
+        1,
+        "Task 1 (no context in training): the blue ball is hidden inside a box",
+        "kix_cli.envs.tasks:HiddenGoalTask",
+    ),
+    EnvSpec(
+        "task2",
+        "KIX/ObstructedMaze-Full-Task2-v0",
+        2,
+        "Task 2 (different context): central doors locked, their keys loose in the centre",
+        "kix_cli.envs.tasks:LockedCenterTask",
+    ),
+    EnvSpec(
+        "task3",
+        "KIX/ObstructedMaze-Full-Task3-v0",
+        3,
+        "Task 3 (dynamic change): the ball moves to a neighbouring room once, on first entry",
+        "kix_cli.envs.tasks:MovingGoalTask",
+    ),
+    EnvSpec(
+        "1dlhb",
+        "KIX/ObstructedMaze-1Dlhb-v0",
+        None,
+        "Transfer: MiniGrid-ObstructedMaze-1Dlhb-v0, two rooms, locked blocked door, key in box",
+        "minigrid.envs:ObstructedMaze_1Dlhb",
+    ),
+)
+
+_ALIASES = {"task0": "full", "transfer": "1dlhb"}
+
+
+def register_envs() -> None:
+    """Register every kix environment with gymnasium (idempotent)."""
+    for spec in ENVS:
+        if spec.id not in gym.registry:
+            gym.register(id=spec.id, entry_point=spec.entry_point)
+
+
+def task_spec(task: int) -> EnvSpec:
+    """The spec of task 0..3."""
+    for spec in ENVS:
+        if spec.task == task:
+            return spec
+    raise UnknownEnvError(f"task {task} does not exist; tasks are 0, 1, 2 and 3")
+
+
+def resolve_env(name: str) -> str:
+    """Map a CLI --env value (short name, kix ID or any gymnasium ID) to a gymnasium ID."""
+    key = name.strip().lower()
+    key = _ALIASES.get(key, key)
+    for spec in ENVS:
+        if key in (spec.name, spec.id.lower()):
+            return spec.id
+    if name not in gym.registry:
+        import minigrid  # noqa: F401  (registers the MiniGrid-* IDs)
+    if name in gym.registry:
+        return name
+    names = ", ".join(spec.name for spec in ENVS)
+    raise UnknownEnvError(
+        f"unknown environment {name!r}: use one of {names} or a registered gymnasium ID"
+    )
+
+
+def make_env(env: str | int, **kwargs: object) -> gym.Env:
+    """Make an environment from a task number, short name or gymnasium ID."""
+    import minigrid  # noqa: F401  (registers the MiniGrid-* IDs)
+
+    env_id = task_spec(env).id if isinstance(env, int) else resolve_env(env)
+    return gym.make(env_id, **kwargs)
