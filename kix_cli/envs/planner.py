@@ -22,10 +22,13 @@ effect, so it solves the dynamic task too.
 from __future__ import annotations
 
 import heapq
+import itertools
+import random
 from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
+import numpy as np
 from minigrid.core.actions import Actions
 from minigrid.core.constants import DIR_TO_VEC
 from minigrid.core.world_object import Box, Door, Key, WorldObj
@@ -78,6 +81,15 @@ class PrivilegedPlanner:
         self._watch: tuple[object, Pos | None] | None = None
         self._committed: list[Door] = []
         self._committed_for: tuple[Pos, bool] | None = None
+        # Cells obstructions were cleared from: nothing is set down there again, which
+        # rules out carrying two objects back and forth between two routes.
+        self._cleared: set[Pos] = set()
+        # States seen at interaction boundaries. Seeing one again means the greedy plan
+        # is going round in a circle; from then on drop spots are picked at random
+        # (from the planner's own seeded generator), which breaks the circle.
+        self._seen_states: set[bytes] = set()
+        self._rng = random.Random(0)
+        self._randomise_drops = False
 
     # ------------------------------------------------------------------ agent API
     def reset(self) -> None:
@@ -87,18 +99,36 @@ class PrivilegedPlanner:
         self._watch = None
         self._committed.clear()
         self._committed_for = None
+        self._cleared.clear()
+        self._seen_states.clear()
+        self._rng.seed(0)
+        self._randomise_drops = False
 
     def act(self) -> int:
         """The next low-level action."""
         if self._plan and self._must_replan():
             self._plan.clear()
         if not self._plan:
+            self._note_state()
             interaction = self._next_interaction()
             self.interactions.append(interaction)
             self._plan.extend(interaction.actions)
         action = self._plan.popleft()
         self._expected = self._predict(action)
         return action
+
+    def _note_state(self) -> None:
+        carried = self.env.carrying
+        key = b"".join(
+            [
+                self._grid.encode().tobytes(),
+                np.asarray(self._agent_pose(), dtype=np.int64).tobytes(),
+                np.asarray(carried.encode() if carried else (0, 0, 0), dtype=np.int64).tobytes(),
+            ]
+        )
+        if key in self._seen_states:
+            self._randomise_drops = True
+        self._seen_states.add(key)
 
     # --------------------------------------------------------------- state access
     @property
@@ -154,7 +184,9 @@ class PrivilegedPlanner:
         if self._expected is not None:
             pos, d, carrying = self._expected
             x, y, cur_d = self._agent_pose()
-            if pos is not None and ((x, y) != pos or cur_d != d or self.env.carrying is not carrying):
+            if pos is not None and (
+                (x, y) != pos or cur_d != d or self.env.carrying is not carrying
+            ):
                 return True
         if self._watch is not None:
             obj, where = self._watch
@@ -323,6 +355,7 @@ class PrivilegedPlanner:
                 if back is None:
                     continue
                 tail += [*back, Actions.pickup]
+            self._cleared.add(pos)
             return actions + tail
         return None
 
@@ -447,7 +480,8 @@ class PrivilegedPlanner:
     ) -> Iterator[tuple[list[int], Pos]]:
         """(moves, cell) for putting down what is carried, nearest first.
 
-        First cells off the route and not beside a doorway, then any free cell.
+        Best are cells off the route, not beside a doorway and not cleared before;
+        then any cell off the route; then any free cell.
         """
         width = self._grid.width
         door_side = {
@@ -459,13 +493,26 @@ class PrivilegedPlanner:
 
         def good_drop(pose: Pose) -> bool:
             front = _front(pose)
-            return self._free(front, changes) and front not in avoid and front not in door_side
+            return (
+                self._free(front, changes)
+                and front not in avoid
+                and front not in door_side
+                and front not in self._cleared
+            )
+
+        def off_route(pose: Pose) -> bool:
+            front = _front(pose)
+            return self._free(front, changes) and front not in avoid
 
         def any_drop(pose: Pose) -> bool:
             return self._free(_front(pose), changes)
 
-        for goal in (good_drop, any_drop):
-            for actions, pose in self._pose_search(start, goal, changes):
+        for goal in (good_drop, off_route, any_drop):
+            options = self._pose_search(start, goal, changes)
+            if self._randomise_drops:
+                options = list(itertools.islice(options, 64))
+                self._rng.shuffle(options)
+            for actions, pose in options:
                 yield actions, _front(pose)
 
     def _drop_moves(

@@ -99,8 +99,8 @@ class LockedCenterTask(ObstructedMazeTask0):
 class MovingGoalTask(ObstructedMazeTask0):
     """Task 3, dynamic change: the goal moves once.
 
-    The first time the agent steps into the interior of the room holding the blue
-    ball, the ball moves to a random free cell of a neighbouring room (one joined to
+    The first time the agent steps into the room holding the blue ball (its interior
+    or one of its doorways), the ball moves to a random free cell of a neighbouring room (one joined to
     it by a door). It never moves again in that episode. The step on which it moves
     reports ``info["goal_moved"] = True`` and its observation already shows the
     new layout.
@@ -119,15 +119,22 @@ class MovingGoalTask(ObstructedMazeTask0):
     def step(self, action: int) -> tuple[Any, float, bool, bool, dict[str, Any]]:
         obs, reward, terminated, truncated, info = super().step(action)
         info["goal_moved"] = False
-        if (
-            self.goal_move is None
-            and not terminated
-            and interior_room(self, self.agent_pos) is self.goal_room
-        ):
+        if self.goal_move is None and not terminated and self.in_goal_room(self.agent_pos):
             self._move_goal()
             info["goal_moved"] = True
             obs = self.gen_obs()
         return obs, reward, terminated, truncated, info
+
+    def in_goal_room(self, pos: tuple[int, int]) -> bool:
+        """Whether ``pos`` is inside the goal's room or in one of its doorways.
+
+        Doorways count: otherwise the ball could be picked up from the threshold
+        before the agent had "entered" and the goal would never move.
+        """
+        x, y = int(pos[0]), int(pos[1])
+        room = self.goal_room
+        doorways = [p for p, d in zip(room.door_pos, room.doors) if d is not None]
+        return interior_room(self, (x, y)) is room or (x, y) in doorways
 
     def _move_goal(self) -> None:
         old = locate(self, self.obj)

@@ -1,0 +1,201 @@
+"""The ``kix`` command line.
+
+The app is built by :func:`build_app`; nothing heavy (torch, minigrid) is imported
+until a command runs, so ``kix --help`` stays fast. Errors a user can cause end with
+one line on stderr and a non-zero exit code; ``--debug`` shows the traceback.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from typing import Annotated
+
+import typer
+
+EXIT_USAGE = 2  # bad input, unknown names, and commands that do not exist yet
+
+
+class KixError(Exception):
+    """An error a user can fix; printed as one line."""
+
+    def __init__(self, message: str, exit_code: int = 1) -> None:
+        super().__init__(message)
+        self.exit_code = exit_code
+
+
+def _stderr():
+    from rich.console import Console
+
+    return Console(stderr=True)
+
+
+def _not_yet(command: str) -> None:
+    raise KixError(f"`kix {command}` is not yet implemented in this version of kix", EXIT_USAGE)
+
+
+def _parse_tasks(task: str) -> list[int]:
+    if task.strip().lower() == "all":
+        return [0, 1, 2, 3]
+    try:
+        value = int(task)
+    except ValueError:
+        raise KixError(f"--task must be 0, 1, 2, 3 or all, got {task!r}", EXIT_USAGE) from None
+    if value not in (0, 1, 2, 3):
+        raise KixError(f"--task must be 0, 1, 2, 3 or all, got {value}", EXIT_USAGE)
+    return [value]
+
+
+def build_app() -> typer.Typer:
+    app = typer.Typer(
+        name="kix",
+        help="KIX: knowledge-centric metacognitive agents for MiniGrid ObstructedMaze.",
+        no_args_is_help=True,
+        add_completion=False,
+        pretty_exceptions_enable=False,
+    )
+
+    @app.callback()
+    def main_options(
+        debug: Annotated[
+            bool, typer.Option("--debug", help="Show full tracebacks on errors.")
+        ] = False,
+    ) -> None:
+        _State.debug = debug
+
+    @app.command()
+    def envs(
+        as_json: Annotated[bool, typer.Option("--json", help="Print a JSON list.")] = False,
+    ) -> None:
+        """List the environments: tasks 0-3 and the transfer env."""
+        from kix_cli.envs.catalog import ENVS
+
+        if as_json:
+            print(json.dumps([spec.as_dict() for spec in ENVS], indent=2))
+            return
+        from rich.console import Console
+        from rich.table import Table
+
+        table = Table(title="kix environments")
+        for column in ("name", "task", "gymnasium id", "description"):
+            table.add_column(column)
+        for spec in ENVS:
+            task = "-" if spec.task is None else str(spec.task)
+            table.add_row(spec.name, task, spec.id, spec.description)
+        Console().print(table)
+
+    @app.command()
+    def plan(
+        task: Annotated[str, typer.Option("--task", help="Task 0, 1, 2, 3 or all.")] = "all",
+        env: Annotated[
+            str | None,
+            typer.Option("--env", help="Instead of --task: full, 1dlhb or a gymnasium ID."),
+        ] = None,
+        episodes: Annotated[int, typer.Option("--episodes", min=1)] = 5,
+        seed: Annotated[int, typer.Option("--seed", help="Seed of the first episode.")] = 0,
+        as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
+    ) -> None:
+        """Run the privileged planner (full-state upper bound) and report steps and returns."""
+        from kix_cli.envs.catalog import make_env, resolve_env, task_spec
+        from kix_cli.envs.planner import PlannerError, run_planner_episode
+
+        targets = [resolve_env(env)] if env else [task_spec(t).id for t in _parse_tasks(task)]
+        results = []
+        for env_id in targets:
+            environment = make_env(env_id)
+            for offset in range(episodes):
+                try:
+                    ep = run_planner_episode(environment, seed + offset)
+                except PlannerError as err:
+                    raise KixError(
+                        f"planner failed on {env_id} seed {seed + offset}: {err}"
+                    ) from err
+                results.append({"env": env_id, **ep.__dict__})
+        if as_json:
+            print(json.dumps(results, indent=2))
+            return
+        from rich.console import Console
+        from rich.table import Table
+
+        table = Table(title="privileged planner")
+        for column in ("env", "seed", "success", "steps", "return", "interactions"):
+            table.add_column(column)
+        for r in results:
+            table.add_row(
+                r["env"],
+                str(r["seed"]),
+                "yes" if r["success"] else "no",
+                str(r["steps"]),
+                f"{r['episode_return']:.4f}",
+                " ".join(r["interactions"]),
+            )
+        Console().print(table)
+
+    @app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+    def train() -> None:
+        """Train a KIX-A, KIX-R or BASE agent (not yet implemented)."""
+        _not_yet("train")
+
+    @app.command(
+        name="eval", context_settings={"allow_extra_args": True, "ignore_unknown_options": True}
+    )
+    def evaluate() -> None:
+        """Evaluate checkpoints on a task (not yet implemented)."""
+        _not_yet("eval")
+
+    @app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+    def transfer() -> None:
+        """Reuse trained skills on a new environment (not yet implemented)."""
+        _not_yet("transfer")
+
+    @app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+    def skills() -> None:
+        """List, show and export interaction skills (not yet implemented)."""
+        _not_yet("skills")
+
+    @app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+    def bench() -> None:
+        """Measure environment and training throughput (not yet implemented)."""
+        _not_yet("bench")
+
+    return app
+
+
+class _State:
+    debug = False
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Console entry point: run the app, turning user errors into one line."""
+    from kix_cli.envs.catalog import UnknownEnvError
+
+    app = build_app()
+    try:
+        # Standalone mode: typer reports its own usage errors (exit code 2).
+        app(args=argv)
+    except KixError as err:
+        _report(err, err.exit_code)
+    except UnknownEnvError as err:
+        _report(err, EXIT_USAGE)
+    except KeyboardInterrupt:
+        _stderr().print("interrupted", style="yellow")
+        sys.exit(130)
+    except Exception as err:
+        _report(err, 1, unexpected=True)
+
+
+def _report(err: Exception, code: int, unexpected: bool = False) -> None:
+    if _State.debug:
+        import traceback
+
+        traceback.print_exception(err)
+    prefix = "internal error" if unexpected else "error"
+    hint = " (run with --debug for the traceback)" if unexpected and not _State.debug else ""
+    from rich.text import Text
+
+    _stderr().print(Text.assemble((f"{prefix}: ", "bold red"), f"{err}{hint}"), highlight=False)
+    sys.exit(code)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,304 @@
+"""The knowledge level: instance graph G_I = Φ(X) and type graph G_K = Ψ(G_I).
+
+Φ reads only the agent's partial view ``X``: the 7x7 egocentric encoding, the
+identities of the objects it shows (:class:`~kix_cli.knowledge.view.ObjectViewWrapper`)
+and what the agent carries. Nodes are the agent (always node 0), the carried object
+(node 1, if any) and every visible door, key, ball and box, in order of identity.
+Walls are not objects.
+
+Relations, each its own edge type:
+
+``visible``    agent -> each visible object (not the carried one)
+``adjacent``   between the agent and visible objects whose egocentric positions are
+               one step apart (Manhattan distance 1); both directions
+``carrying``   agent -> carried object
+``activated``  agent -> a candidate object, added by the recommender
+
+Ψ keeps the structure and replaces each node's attributes with abstract type
+information only (type, colour and state one-hots: no identity, no position). Edge
+attributes are one-hot relation types.
+
+Graphs are plain numpy. :func:`collate` and :func:`activation_batch` stack many small
+graphs with index offsets in a few vectorised operations, instead of building one
+``torch_geometric.data.Data`` per graph and calling ``Batch.from_data_list``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING, Any, NamedTuple
+
+import numpy as np
+from minigrid.core.constants import IDX_TO_COLOR, IDX_TO_OBJECT, STATE_TO_IDX
+
+from kix_cli.knowledge.view import AGENT_VIEW_POS, OBJECT_TYPE_IDS
+
+if TYPE_CHECKING:
+    import torch
+
+NODE_TYPES: tuple[str, ...] = ("agent", "door", "key", "ball", "box")
+COLORS: tuple[str, ...] = tuple(IDX_TO_COLOR[i] for i in range(len(IDX_TO_COLOR)))
+STATES: tuple[str, ...] = ("none", "open", "closed", "locked")
+RELATIONS: tuple[str, ...] = ("visible", "adjacent", "carrying", "activated")
+
+VISIBLE, ADJACENT, CARRYING, ACTIVATED = range(len(RELATIONS))
+NO_COLOR = -1
+TYPE_FEATURES = len(NODE_TYPES) + len(COLORS) + len(STATES)
+INSTANCE_FEATURES = TYPE_FEATURES + 2  # + egocentric (right, forward), scaled to [-1, 1]
+
+_MINIGRID_STATE_TO_KIX = {STATE_TO_IDX[s]: STATES.index(s) for s in ("open", "closed", "locked")}
+_TYPE_OF_MINIGRID = {i: NODE_TYPES.index(IDX_TO_OBJECT[i]) for i in OBJECT_TYPE_IDS}
+_DOOR = NODE_TYPES.index("door")
+
+
+@dataclass(frozen=True)
+class InstanceGraph:
+    """G_I: object instances of one partial view and their relations."""
+
+    ids: np.ndarray  # (N,) object identities; the agent is 0
+    types: np.ndarray  # (N,) index into NODE_TYPES
+    colors: np.ndarray  # (N,) index into COLORS, NO_COLOR for the agent
+    states: np.ndarray  # (N,) index into STATES
+    positions: np.ndarray  # (N, 2) egocentric (right, forward); the agent is (0, 0)
+    edge_index: np.ndarray  # (2, E) int64, source row then target row
+    edge_type: np.ndarray  # (E,) index into RELATIONS
+    carried: int | None  # node index of the carried object, if any
+
+    @property
+    def num_nodes(self) -> int:
+        return int(self.ids.shape[0])
+
+    @property
+    def candidates(self) -> np.ndarray:
+        """Node indices the recommender may activate: every object node."""
+        return np.arange(1, self.num_nodes, dtype=np.int64)
+
+    @property
+    def edge_attr(self) -> np.ndarray:
+        return np.eye(len(RELATIONS), dtype=np.float32)[self.edge_type]
+
+    @property
+    def x(self) -> np.ndarray:
+        """Instance node features: the type features plus egocentric position."""
+        scale = np.array([AGENT_VIEW_POS[0], AGENT_VIEW_POS[1]], dtype=np.float32)
+        return np.concatenate([_type_features(self), self.positions / scale], axis=1)
+
+    def node(self, index: int) -> dict[str, Any]:
+        """Readable attributes of one node (for tests, rendering and debugging)."""
+        color = int(self.colors[index])
+        return {
+            "id": int(self.ids[index]),
+            "type": NODE_TYPES[self.types[index]],
+            "color": None if color == NO_COLOR else COLORS[color],
+            "state": STATES[self.states[index]],
+            "position": (int(self.positions[index, 0]), int(self.positions[index, 1])),
+        }
+
+    def edges(self) -> set[tuple[str, int, int]]:
+        """The edges as (relation, source, target) triples."""
+        return {
+            (RELATIONS[t], int(s), int(d)) for (s, d), t in zip(self.edge_index.T, self.edge_type)
+        }
+
+    def with_activation(self, node: int) -> InstanceGraph:
+        """A copy with the ``activated`` relation agent -> ``node`` added."""
+        if not 0 < node < self.num_nodes:
+            raise ValueError(f"node {node} is not an object node of this graph")
+        edge_index = np.concatenate([self.edge_index, [[0], [node]]], axis=1)
+        edge_type = np.concatenate([self.edge_type, [ACTIVATED]])
+        return replace(self, edge_index=edge_index, edge_type=edge_type)
+
+
+@dataclass(frozen=True)
+class TypeGraph:
+    """G_K: the same structure, abstract type features only."""
+
+    x: np.ndarray  # (N, TYPE_FEATURES) float32
+    edge_index: np.ndarray  # (2, E) int64
+    edge_attr: np.ndarray  # (E, len(RELATIONS)) float32 one-hots
+
+    @property
+    def num_nodes(self) -> int:
+        return int(self.x.shape[0])
+
+    def with_activation(self, node: int) -> TypeGraph:
+        if not 0 < node < self.num_nodes:
+            raise ValueError(f"node {node} is not an object node of this graph")
+        edge_index = np.concatenate([self.edge_index, [[0], [node]]], axis=1)
+        edge_attr = np.concatenate([self.edge_attr, _ACTIVATED_ATTR], axis=0)
+        return TypeGraph(self.x, edge_index, edge_attr)
+
+
+_ACTIVATED_ATTR = np.eye(len(RELATIONS), dtype=np.float32)[[ACTIVATED]]
+
+
+def _type_features(graph: InstanceGraph) -> np.ndarray:
+    n = graph.num_nodes
+    x = np.zeros((n, TYPE_FEATURES), dtype=np.float32)
+    rows = np.arange(n)
+    x[rows, graph.types] = 1.0
+    has_color = graph.colors != NO_COLOR
+    x[rows[has_color], len(NODE_TYPES) + graph.colors[has_color]] = 1.0
+    x[rows, len(NODE_TYPES) + len(COLORS) + graph.states] = 1.0
+    return x
+
+
+def phi(obs: Mapping[str, Any]) -> InstanceGraph:
+    """Φ: the instance graph of one observation (needs ``object_ids``, ``carried_id``)."""
+    if "object_ids" not in obs:
+        raise KeyError(
+            "observation has no 'object_ids': wrap the environment in "
+            "kix_cli.knowledge.ObjectViewWrapper so objects carry identities"
+        )
+    image = np.asarray(obs["image"])
+    object_ids = np.asarray(obs["object_ids"])
+    visible = np.isin(image[:, :, 0], list(OBJECT_TYPE_IDS))
+    visible[AGENT_VIEW_POS] = False
+    ci, cj = np.nonzero(visible)
+    order = np.argsort(object_ids[ci, cj], kind="stable")
+    ci, cj = ci[order], cj[order]
+
+    cells = [(AGENT_VIEW_POS[0], AGENT_VIEW_POS[1])]  # placeholder for the agent
+    ids = [0]
+    carried_node = None
+    carried_id = int(obs.get("carried_id", 0))
+    if carried_id:
+        cells.append(AGENT_VIEW_POS)
+        ids.append(carried_id)
+        carried_node = 1
+    first_visible = len(cells)
+    cells.extend(zip(ci.tolist(), cj.tolist()))
+    ids.extend(object_ids[ci, cj].tolist())
+
+    cells_arr = np.array(cells, dtype=np.int64)
+    encoded = image[cells_arr[:, 0], cells_arr[:, 1]].astype(np.int64)
+    n = len(cells)
+    types = np.zeros(n, dtype=np.int64)
+    colors = np.full(n, NO_COLOR, dtype=np.int64)
+    states = np.zeros(n, dtype=np.int64)
+    for k in range(1, n):
+        types[k] = _TYPE_OF_MINIGRID[int(encoded[k, 0])]
+        colors[k] = encoded[k, 1]
+        if types[k] == _DOOR:
+            states[k] = _MINIGRID_STATE_TO_KIX[int(encoded[k, 2])]
+    positions = np.stack(
+        [cells_arr[:, 0] - AGENT_VIEW_POS[0], AGENT_VIEW_POS[1] - cells_arr[:, 1]], axis=1
+    )
+    if carried_node is not None:
+        positions[carried_node] = 0
+
+    sources: list[int] = []
+    targets: list[int] = []
+    relation: list[int] = []
+    visible_nodes = list(range(first_visible, n))
+    for node in visible_nodes:
+        sources.append(0)
+        targets.append(node)
+        relation.append(VISIBLE)
+    if carried_node is not None:
+        sources.append(0)
+        targets.append(carried_node)
+        relation.append(CARRYING)
+    placed = [0, *visible_nodes]  # nodes that occupy a cell of the view
+    pos = positions[placed]
+    dist = np.abs(pos[:, None, :] - pos[None, :, :]).sum(axis=2)
+    a, b = np.nonzero(dist == 1)
+    for s, d in zip(a.tolist(), b.tolist()):
+        sources.append(placed[s])
+        targets.append(placed[d])
+        relation.append(ADJACENT)
+
+    return InstanceGraph(
+        ids=np.asarray(ids, dtype=np.int64),
+        types=types,
+        colors=colors,
+        states=states,
+        positions=positions.astype(np.int64),
+        edge_index=np.array([sources, targets], dtype=np.int64).reshape(2, -1),
+        edge_type=np.asarray(relation, dtype=np.int64),
+        carried=carried_node,
+    )
+
+
+def psi(graph: InstanceGraph) -> TypeGraph:
+    """Ψ: the type graph of an instance graph (a fixed mapping, as in the paper)."""
+    return TypeGraph(_type_features(graph), graph.edge_index.copy(), graph.edge_attr)
+
+
+class TorchGraphBatch(NamedTuple):
+    x: torch.Tensor
+    edge_index: torch.Tensor
+    edge_attr: torch.Tensor
+    batch: torch.Tensor
+
+
+@dataclass(frozen=True)
+class GraphBatch:
+    """Many graphs as one disjoint graph, in torch-geometric's layout."""
+
+    x: np.ndarray
+    edge_index: np.ndarray
+    edge_attr: np.ndarray
+    batch: np.ndarray  # (sum N,) graph index of each node
+    num_graphs: int
+
+    def to_torch(self, device: str | torch.device = "cpu") -> TorchGraphBatch:
+        import torch
+
+        return TorchGraphBatch(
+            torch.from_numpy(self.x).to(device),
+            torch.from_numpy(self.edge_index).to(device),
+            torch.from_numpy(self.edge_attr).to(device),
+            torch.from_numpy(self.batch).to(device),
+        )
+
+
+def collate(graphs: Sequence[TypeGraph]) -> GraphBatch:
+    """Stack graphs with node-index offsets: one concatenate per field."""
+    if not graphs:
+        raise ValueError("cannot collate an empty list of graphs")
+    nodes = np.fromiter((g.num_nodes for g in graphs), dtype=np.int64, count=len(graphs))
+    edges = np.fromiter((g.edge_index.shape[1] for g in graphs), dtype=np.int64, count=len(graphs))
+    offsets = np.cumsum(nodes) - nodes
+    edge_index = np.concatenate([g.edge_index for g in graphs], axis=1)
+    edge_index = edge_index + np.repeat(offsets, edges)[None, :]
+    return GraphBatch(
+        x=np.concatenate([g.x for g in graphs], axis=0),
+        edge_index=edge_index,
+        edge_attr=np.concatenate([g.edge_attr for g in graphs], axis=0),
+        batch=np.repeat(np.arange(len(graphs), dtype=np.int64), nodes),
+        num_graphs=len(graphs),
+    )
+
+
+def activation_batch(graph: TypeGraph, candidates: Sequence[int] | np.ndarray) -> GraphBatch:
+    """One copy of ``graph`` per candidate, each with agent -> candidate ``activated``.
+
+    This is what the recommender scores in one forward pass: copy k is
+    ``graph.with_activation(candidates[k])``, built without a Python loop.
+    """
+    candidates = np.asarray(candidates, dtype=np.int64)
+    k, n, e = len(candidates), graph.num_nodes, graph.edge_index.shape[1]
+    if k == 0:
+        raise ValueError("no candidate objects to activate")
+    if np.any((candidates <= 0) | (candidates >= n)):
+        raise ValueError(f"candidates must be object nodes 1..{n - 1}, got {candidates.tolist()}")
+    offsets = np.arange(k, dtype=np.int64) * n
+    base = graph.edge_index[:, None, :] + offsets[None, :, None]  # (2, k, e)
+    activated = np.stack([offsets, offsets + candidates])[:, :, None]  # (2, k, 1)
+    edge_index = np.concatenate([base, activated], axis=2).reshape(2, k * (e + 1))
+    attr = np.concatenate(
+        [
+            np.broadcast_to(graph.edge_attr, (k, e, graph.edge_attr.shape[1])),
+            np.broadcast_to(_ACTIVATED_ATTR, (k, 1, _ACTIVATED_ATTR.shape[1])),
+        ],
+        axis=1,
+    ).reshape(k * (e + 1), -1)
+    return GraphBatch(
+        x=np.tile(graph.x, (k, 1)),
+        edge_index=edge_index,
+        edge_attr=np.ascontiguousarray(attr),
+        batch=np.repeat(np.arange(k, dtype=np.int64), n),
+        num_graphs=k,
+    )
