@@ -100,10 +100,10 @@ class MovingGoalTask(ObstructedMazeTask0):
     """Task 3, dynamic change: the goal moves once.
 
     The first time the agent steps into the room holding the blue ball (its interior
-    or one of its doorways), the ball moves to a random free cell of a neighbouring room (one joined to
-    it by a door). It never moves again in that episode. The step on which it moves
-    reports ``info["goal_moved"] = True`` and its observation already shows the
-    new layout.
+    or one of its doorways), the ball moves to a random free cell of a neighbouring
+    room (one joined to it by a door). It never moves again in that episode. The step
+    on which it moves reports ``info["goal_moved"] = True`` and its observation
+    already shows the new layout.
     """
 
     task_id = 3
