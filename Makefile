@@ -31,9 +31,12 @@ format: $(STAMP)
 test: lint
 	$(VENV)/bin/pytest
 
+# Until bundled checkpoints exist, the demo is the best real thing there is: the
+# environments, and the privileged planner solving every task and the transfer env.
 demo: $(STAMP)
 	$(VENV)/bin/kix envs
-	$(VENV)/bin/kix plan --task all --episodes 5
+	$(VENV)/bin/kix plan --task all --episodes 5 --details
+	$(VENV)/bin/kix plan --env 1dlhb --episodes 5
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache

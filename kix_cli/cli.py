@@ -46,6 +46,37 @@ def _parse_tasks(task: str) -> list[int]:
     return [value]
 
 
+def _progress():
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
+
+    return Progress(
+        "[progress.description]{task.description}",
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=_stderr(),
+        transient=True,
+    )
+
+
+def _short_name(env_id: str) -> str:
+    from kix_cli.envs.catalog import ENVS
+
+    return next((spec.name for spec in ENVS if spec.id == env_id), env_id)
+
+
+def _plan_summary(env_id: str, runs: list[dict]) -> dict:
+    steps = [r["steps"] for r in runs]
+    return {
+        "env": env_id,
+        "episodes": len(runs),
+        "solved": sum(r["success"] for r in runs),
+        "mean_steps": sum(steps) / len(steps),
+        "max_steps": max(steps),
+        "mean_return": sum(r["episode_return"] for r in runs) / len(runs),
+    }
+
+
 def build_app() -> typer.Typer:
     app = typer.Typer(
         name="kix",
@@ -91,45 +122,69 @@ def build_app() -> typer.Typer:
             str | None,
             typer.Option("--env", help="Instead of --task: full, 1dlhb or a gymnasium ID."),
         ] = None,
-        episodes: Annotated[int, typer.Option("--episodes", min=1)] = 5,
+        episodes: Annotated[int, typer.Option("--episodes", min=1, help="Per env.")] = 5,
         seed: Annotated[int, typer.Option("--seed", help="Seed of the first episode.")] = 0,
-        as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
+        details: Annotated[
+            bool, typer.Option("--details", help="Also list every episode.")
+        ] = False,
+        as_json: Annotated[bool, typer.Option("--json", help="Print JSON on stdout.")] = False,
     ) -> None:
-        """Run the privileged planner (full-state upper bound) and report steps and returns."""
+        """Run the privileged planner (full-state upper bound): steps and returns per env."""
         from kix_cli.envs.catalog import make_env, resolve_env, task_spec
         from kix_cli.envs.planner import PlannerError, run_planner_episode
 
         targets = [resolve_env(env)] if env else [task_spec(t).id for t in _parse_tasks(task)]
-        results = []
-        for env_id in targets:
-            environment = make_env(env_id)
-            for offset in range(episodes):
-                try:
-                    ep = run_planner_episode(environment, seed + offset)
-                except PlannerError as err:
-                    raise KixError(
-                        f"planner failed on {env_id} seed {seed + offset}: {err}"
-                    ) from err
-                results.append({"env": env_id, **ep.__dict__})
+        rows: list[dict] = []
+        summary: list[dict] = []
+        progress = _progress()
+        with progress:
+            for env_id in targets:
+                environment = make_env(env_id)
+                bar = progress.add_task(env_id, total=episodes)
+                runs = []
+                for s in range(seed, seed + episodes):
+                    try:
+                        ep = run_planner_episode(environment, s)
+                    except PlannerError as err:
+                        raise KixError(f"planner failed on {env_id} seed {s}: {err}") from err
+                    runs.append({"env": env_id, **ep.__dict__})
+                    progress.advance(bar)
+                rows.extend(runs)
+                summary.append(_plan_summary(env_id, runs))
         if as_json:
-            print(json.dumps(results, indent=2))
+            print(json.dumps({"summary": summary, "episodes": rows}, indent=2))
             return
         from rich.console import Console
         from rich.table import Table
 
-        table = Table(title="privileged planner")
-        for column in ("env", "seed", "success", "steps", "return", "interactions"):
-            table.add_column(column)
-        for r in results:
+        console = Console()
+        table = Table(title=f"privileged planner, seeds {seed}..{seed + episodes - 1}")
+        for column in ("env", "episodes", "solved", "mean steps", "max steps", "mean return"):
+            table.add_column(column, justify="left" if column == "env" else "right")
+        for r in summary:
             table.add_row(
-                r["env"],
-                str(r["seed"]),
-                "yes" if r["success"] else "no",
-                str(r["steps"]),
-                f"{r['episode_return']:.4f}",
-                " ".join(r["interactions"]),
+                _short_name(r["env"]),
+                str(r["episodes"]),
+                f"{r['solved']}/{r['episodes']}",
+                f"{r['mean_steps']:.1f}",
+                str(r["max_steps"]),
+                f"{r['mean_return']:.4f}",
             )
-        Console().print(table)
+        console.print(table)
+        if details:
+            episodes_table = Table(title="episodes")
+            for column in ("env", "seed", "solved", "steps", "return", "interactions"):
+                episodes_table.add_column(column)
+            for r in rows:
+                episodes_table.add_row(
+                    _short_name(r["env"]),
+                    str(r["seed"]),
+                    "yes" if r["success"] else "no",
+                    str(r["steps"]),
+                    f"{r['episode_return']:.4f}",
+                    " ".join(r["interactions"]),
+                )
+            console.print(episodes_table)
 
     @app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
     def train() -> None:

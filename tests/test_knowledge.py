@@ -207,6 +207,7 @@ def test_activation_batch_equals_one_activated_copy_per_candidate():
         assert fast.num_graphs == len(candidates)
         for name in ("x", "edge_attr", "batch"):
             assert np.array_equal(getattr(fast, name), getattr(slow, name)), name
+
         # Edge order may differ; the sets of (source, target, relation) must not.
         def triples(b):
             rel = b.edge_attr.argmax(axis=1)

@@ -1,0 +1,90 @@
+"""The command line: help, errors and exit codes, envs and the planner."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+
+def kix(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "kix_cli", *args], capture_output=True, text=True, timeout=300
+    )
+
+
+def test_help_lists_every_command():
+    result = kix("--help")
+    assert result.returncode == 0
+    for command in ("train", "eval", "transfer", "skills", "envs", "bench", "plan"):
+        assert command in result.stdout
+
+
+def test_building_the_app_imports_neither_torch_nor_minigrid():
+    code = (
+        "import sys; import kix_cli.cli as c; c.build_app(); "
+        "print(sorted(m for m in ('torch', 'minigrid', 'torch_geometric') if m in sys.modules))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
+
+
+@pytest.mark.parametrize("command", ["train", "eval", "transfer", "bench"])
+def test_unimplemented_commands_say_so_and_exit_2(command):
+    result = kix(command)
+    assert result.returncode == 2
+    assert "not yet implemented" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
+
+
+def test_envs_json_lists_tasks_and_transfer_env():
+    result = kix("envs", "--json")
+    assert result.returncode == 0
+    envs = json.loads(result.stdout)
+    assert [e["task"] for e in envs] == [0, 1, 2, 3, None]
+    for entry in envs:
+        assert set(entry) == {"name", "id", "task", "description"}
+    assert {e["name"] for e in envs} >= {"full", "1dlhb"}
+
+
+def test_envs_table():
+    result = kix("envs")
+    assert result.returncode == 0
+    assert "ObstructedMaze-1Dlhb" in result.stdout
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (("plan", "--task", "7"), "--task must be 0, 1, 2, 3 or all"),
+        (("plan", "--env", "no-such-env"), "unknown environment 'no-such-env'"),
+    ],
+)
+def test_bad_input_is_one_line_and_exit_2(args, message):
+    result = kix(*args)
+    assert result.returncode == 2
+    assert message in result.stderr
+    assert "Traceback" not in result.stderr
+
+
+def test_unknown_option_is_a_usage_error():
+    result = kix("plan", "--bogus")
+    assert result.returncode == 2
+    assert "No such option" in result.stderr
+
+
+def test_plan_json_reports_steps_and_returns():
+    result = kix("plan", "--task", "1", "--episodes", "2", "--seed", "5", "--json")
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout)
+    episodes = report["episodes"]
+    assert [e["seed"] for e in episodes] == [5, 6]
+    (summary,) = report["summary"]
+    assert summary["solved"] == 2 and summary["episodes"] == 2
+    assert summary["max_steps"] == max(e["steps"] for e in episodes)
+    for e in episodes:
+        assert e["success"] is True and e["env"] == "KIX/ObstructedMaze-Full-Task1-v0"
+        assert 0 < e["episode_return"] < 1 and e["steps"] > 0
+        assert "reveal" in e["interactions"]  # the ball is in a box in Task 1
