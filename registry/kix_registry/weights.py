@@ -1,0 +1,451 @@
+"""The skill weights file: one safetensors file per skill and agent variant.
+
+All metadata values are strings (safetensors allows nothing else), under namespaced
+keys; structured values are JSON strings:
+
+==========================  =========================================================
+``kix.format_version``      :data:`FORMAT_VERSION`; other versions are refused
+``kix.skill``               the skill name, e.g. ``open``
+``kix.skill_version``       the skill's version when the weights were saved
+``kix.variant``             ``kix-a`` or ``kix-r``
+``kix.arch``                architecture name, e.g. ``kix-cnn``
+``kix.config``              JSON: the completed architecture config
+``kix.obs_spec``            JSON: the observation the network expects
+``kix.trained_on``          what it was trained on (env ids), free text
+``kix.frames``              training frames, a decimal integer
+``kix.created``             ISO-8601 UTC creation time
+``kix.sha256``              sha256 over all tensors (see :func:`tensor_sha256`)
+``kix.tensor_sha256``       JSON: per-tensor sha256, so a mismatch names its tensor
+``kix.versions``            JSON: library versions that wrote the file
+==========================  =========================================================
+
+Reading validates the file structure itself before handing it to safetensors, so a
+truncated file and a corrupt one give different errors. Loading reads the metadata
+first, builds the network from it, then loads the tensors with ``strict=True``. Writes
+are atomic (temporary file in the same folder, fsync, ``os.replace``). Nothing is ever
+pickled or passed to ``torch.load``.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import json
+import os
+import tempfile
+from collections.abc import Mapping
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from kix_registry.policy import ArchitectureError, Builder, PolicySpec
+
+FORMAT_VERSION = "1"
+PREFIX = "kix."
+_MAX_HEADER = 100 * 1024 * 1024  # safetensors' own limit
+_REQUIRED = (
+    "format_version",
+    "skill",
+    "skill_version",
+    "variant",
+    "arch",
+    "config",
+    "obs_spec",
+    "trained_on",
+    "frames",
+    "created",
+    "sha256",
+)
+
+
+class WeightsError(ValueError):
+    """Any problem with a skill weights file; the message is one line."""
+
+
+class WeightsNotFoundError(WeightsError):
+    """The weights file does not exist."""
+
+
+class CorruptWeightsError(WeightsError):
+    """Not a readable safetensors file, or its kix metadata is missing or malformed."""
+
+
+class TruncatedWeightsError(WeightsError):
+    """The file is shorter than its own header says."""
+
+
+class FormatVersionError(WeightsError):
+    """Written in a kix weights format this version cannot read."""
+
+
+class SkillMismatchError(WeightsError):
+    """The file holds weights for another skill or agent variant."""
+
+
+class ChecksumError(WeightsError):
+    """The tensor data do not match the recorded sha256."""
+
+
+class TensorMismatchError(WeightsError):
+    """A tensor is missing, unexpected or of the wrong dtype for the network."""
+
+
+class ShapeMismatchError(TensorMismatchError):
+    """A tensor's shape differs from what the network built from the metadata expects."""
+
+
+@dataclass(frozen=True)
+class WeightsMetadata:
+    """The kix metadata of one weights file."""
+
+    skill: str
+    skill_version: str
+    variant: str
+    arch: str
+    config: dict[str, Any]
+    obs_spec: dict[str, Any]
+    trained_on: str = ""
+    frames: int = 0
+    created: str = ""
+    sha256: str = ""
+    tensor_sha256: dict[str, str] = field(default_factory=dict)
+    versions: dict[str, str] = field(default_factory=dict)
+    format_version: str = FORMAT_VERSION
+
+    @property
+    def spec(self) -> PolicySpec:
+        return PolicySpec(self.arch, self.config)
+
+    def to_strings(self) -> dict[str, str]:
+        """The safetensors ``__metadata__`` mapping."""
+        values = {
+            "format_version": self.format_version,
+            "skill": self.skill,
+            "skill_version": self.skill_version,
+            "variant": self.variant,
+            "arch": self.arch,
+            "config": json.dumps(self.config, sort_keys=True),
+            "obs_spec": json.dumps(self.obs_spec, sort_keys=True),
+            "trained_on": self.trained_on,
+            "frames": str(int(self.frames)),
+            "created": self.created,
+            "sha256": self.sha256,
+            "tensor_sha256": json.dumps(self.tensor_sha256, sort_keys=True),
+            "versions": json.dumps(self.versions, sort_keys=True),
+        }
+        return {PREFIX + key: value for key, value in values.items()}
+
+    @classmethod
+    def from_strings(cls, raw: Mapping[str, str] | None, where: str) -> WeightsMetadata:
+        """Parse ``__metadata__``; ``where`` labels error messages."""
+        raw = dict(raw or {})
+        # The version comes first: another format may well lack keys this one requires.
+        version = raw.get(PREFIX + "format_version")
+        if version is not None and version != FORMAT_VERSION:
+            raise FormatVersionError(
+                f"{where}: weights format version {version!r}, this kix reads {FORMAT_VERSION!r}"
+            )
+        missing = [PREFIX + key for key in _REQUIRED if PREFIX + key not in raw]
+        if missing:
+            raise CorruptWeightsError(f"{where}: not a kix weights file (missing {missing[0]})")
+
+        def parsed(key: str, kind: type) -> Any:
+            try:
+                value = json.loads(raw.get(PREFIX + key, "{}"))
+            except ValueError:
+                value = None
+            if not isinstance(value, kind):
+                raise CorruptWeightsError(f"{where}: {PREFIX}{key} is not a JSON {kind.__name__}")
+            return value
+
+        try:
+            frames = int(raw[PREFIX + "frames"])
+        except ValueError:
+            raise CorruptWeightsError(f"{where}: {PREFIX}frames is not an integer") from None
+        return cls(
+            skill=raw[PREFIX + "skill"],
+            skill_version=raw[PREFIX + "skill_version"],
+            variant=raw[PREFIX + "variant"],
+            arch=raw[PREFIX + "arch"],
+            config=parsed("config", dict),
+            obs_spec=parsed("obs_spec", dict),
+            trained_on=raw[PREFIX + "trained_on"],
+            frames=frames,
+            created=raw[PREFIX + "created"],
+            sha256=raw[PREFIX + "sha256"],
+            tensor_sha256=parsed("tensor_sha256", dict),
+            versions=parsed("versions", dict),
+            format_version=version,
+        )
+
+
+@dataclass(frozen=True)
+class LoadedWeights:
+    """A network rebuilt from a weights file, and that file's metadata."""
+
+    module: Any
+    metadata: WeightsMetadata
+    path: Path
+
+
+def _label(path: Path, skill: str | None = None, variant: str | None = None) -> str:
+    who = f"skill {skill!r}" + (f" ({variant})" if variant else "") if skill else "weights"
+    return f"{who} [{path}]"
+
+
+def _tensor_bytes(tensor: Any) -> bytes:
+    flat = tensor.detach().cpu().contiguous().reshape(-1)
+    import torch
+
+    return flat.view(dtype=torch.uint8).numpy().tobytes()
+
+
+def tensor_sha256(tensors: Mapping[str, Any]) -> tuple[str, dict[str, str]]:
+    """(overall, per-tensor) sha256 of torch tensors, independent of dict order.
+
+    Overall: sha256 over, for each name in sorted order, ``name``, dtype, shape and the
+    raw little-endian bytes, separated by NUL bytes. Per tensor: sha256 of its bytes.
+    """
+    overall = hashlib.sha256()
+    per_tensor: dict[str, str] = {}
+    for name in sorted(tensors):
+        tensor = tensors[name]
+        data = _tensor_bytes(tensor)
+        per_tensor[name] = hashlib.sha256(data).hexdigest()
+        for part in (
+            name,
+            str(tensor.dtype).removeprefix("torch."),
+            json.dumps(list(tensor.shape)),
+        ):
+            overall.update(part.encode() + b"\0")
+        overall.update(data)
+    return overall.hexdigest(), per_tensor
+
+
+def library_versions() -> dict[str, str]:
+    """Versions of the libraries that write weights files."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    versions = {}
+    for dist in ("kix-registry", "torch", "safetensors"):
+        try:
+            versions[dist] = version(dist)
+        except PackageNotFoundError:
+            continue
+    return versions
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` so that readers see the old file or the new one, never half."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            handle.write(data)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    try:  # persist the rename itself; not possible on every platform
+        dir_fd = os.open(path.parent, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(dir_fd)
+    except OSError:
+        pass
+    finally:
+        os.close(dir_fd)
+
+
+def write_weights(
+    path: str | Path, tensors: Mapping[str, Any], metadata: WeightsMetadata
+) -> WeightsMetadata:
+    """Write ``tensors`` with ``metadata`` (checksums recomputed); returns what was written."""
+    from safetensors.torch import save
+
+    tensors = {name: t.detach().cpu().contiguous() for name, t in tensors.items()}
+    overall, per_tensor = tensor_sha256(tensors)
+    metadata = replace(metadata, sha256=overall, tensor_sha256=per_tensor)
+    atomic_write_bytes(Path(path), save(tensors, metadata=metadata.to_strings()))
+    return metadata
+
+
+def save_weights(
+    path: str | Path,
+    module_or_state: Any,
+    *,
+    skill: str,
+    skill_version: str,
+    variant: str,
+    spec: PolicySpec | None = None,
+    trained_on: str = "",
+    frames: int = 0,
+    created: str | None = None,
+) -> WeightsMetadata:
+    """Save a skill network (or its ``state_dict``) with complete kix metadata."""
+    spec = spec or PolicySpec()
+    state = (
+        module_or_state.state_dict() if hasattr(module_or_state, "state_dict") else module_or_state
+    )
+    metadata = WeightsMetadata(
+        skill=skill,
+        skill_version=skill_version,
+        variant=variant,
+        arch=spec.arch,
+        config=spec.resolved_config(),
+        obs_spec=spec.obs_spec(),
+        trained_on=trained_on,
+        frames=int(frames),
+        created=created or _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        versions=library_versions(),
+    )
+    return write_weights(path, state, metadata)
+
+
+def _read_header(path: Path) -> tuple[dict[str, str] | None, dict[str, Any]]:
+    """Parse and check the safetensors header: (``__metadata__``, tensor entries)."""
+    where = _label(path)
+    if not path.is_file():
+        raise WeightsNotFoundError(f"{where}: no such weights file")
+    size = path.stat().st_size
+    with open(path, "rb") as handle:
+        head = handle.read(8)
+        if len(head) < 8:
+            raise TruncatedWeightsError(f"{where}: file is {size} bytes, shorter than a header")
+        length = int.from_bytes(head, "little")
+        if length > _MAX_HEADER:
+            raise CorruptWeightsError(f"{where}: not a safetensors file (header length {length})")
+        if 8 + length > size:
+            raise TruncatedWeightsError(
+                f"{where}: header needs {length} bytes, file has {size - 8} after the length"
+            )
+        raw = handle.read(length)
+    try:
+        header = json.loads(raw.decode("utf-8"))
+    except (UnicodeDecodeError, ValueError):
+        raise CorruptWeightsError(f"{where}: not a safetensors file (header is not JSON)") from None
+    if not isinstance(header, dict):
+        raise CorruptWeightsError(f"{where}: not a safetensors file (header is not an object)")
+    metadata = header.pop("__metadata__", None)
+    if metadata is not None and not isinstance(metadata, dict):
+        raise CorruptWeightsError(f"{where}: __metadata__ is not an object")
+    meta = {k: v for k, v in (metadata or {}).items() if isinstance(v, str)}
+    where = _label(path, meta.get(PREFIX + "skill"), meta.get(PREFIX + "variant"))
+    data_size = size - 8 - length
+    for name, entry in header.items():
+        try:
+            start, end = (int(v) for v in entry["data_offsets"])
+        except (KeyError, TypeError, ValueError):
+            raise CorruptWeightsError(
+                f"{where}: tensor {name!r} has no valid data_offsets"
+            ) from None
+        if end > data_size:
+            raise TruncatedWeightsError(
+                f"{where}: tensor {name!r} ends at byte {end}, the data section has {data_size}"
+            )
+    return metadata, header
+
+
+def read_metadata(path: str | Path, *, skill: str | None = None) -> WeightsMetadata:
+    """The kix metadata of a weights file, checked but without importing torch.
+
+    With ``skill`` set, a file for another skill raises :class:`SkillMismatchError`.
+    """
+    path = Path(path)
+    raw, _ = _read_header(path)
+    where = _label(path, (raw or {}).get(PREFIX + "skill"), (raw or {}).get(PREFIX + "variant"))
+    metadata = WeightsMetadata.from_strings(raw, where)
+    if skill is not None and metadata.skill != skill:
+        raise SkillMismatchError(
+            f"{where}: holds weights for skill {metadata.skill!r}, not {skill!r}"
+        )
+    return metadata
+
+
+def load_weights(
+    path: str | Path,
+    *,
+    skill: str | None = None,
+    variant: str | None = None,
+    architectures: Mapping[str, Builder] | None = None,
+) -> LoadedWeights:
+    """Rebuild a skill network from a weights file: metadata, then build, then strict load."""
+    from safetensors import SafetensorError, safe_open
+
+    path = Path(path)
+    _read_header(path)  # structure first: truncated and corrupt files get their own errors
+    try:
+        with safe_open(str(path), framework="pt") as handle:
+            raw = handle.metadata()
+            where = _label(
+                path, (raw or {}).get(PREFIX + "skill"), (raw or {}).get(PREFIX + "variant")
+            )
+            metadata = WeightsMetadata.from_strings(raw, where)
+            tensors = {name: handle.get_tensor(name) for name in handle.keys()}  # noqa: SIM118
+    except SafetensorError as error:
+        message = str(error).splitlines()[0] if str(error) else type(error).__name__
+        raise CorruptWeightsError(f"{_label(path, skill, variant)}: {message}") from None
+    if skill is not None and metadata.skill != skill:
+        raise SkillMismatchError(
+            f"{where}: holds weights for skill {metadata.skill!r}, not {skill!r}"
+        )
+    if variant is not None and metadata.variant != variant:
+        raise SkillMismatchError(
+            f"{where}: holds {metadata.variant!r} weights, not {variant!r} ones"
+        )
+
+    overall, per_tensor = tensor_sha256(tensors)
+    if overall != metadata.sha256:
+        bad = sorted(n for n in per_tensor if metadata.tensor_sha256.get(n) != per_tensor[n])
+        which = f"tensor {bad[0]!r}" if bad else "the tensor set"
+        raise ChecksumError(f"{where}: {which} does not match the recorded kix.sha256")
+
+    try:
+        module = metadata.spec.build(architectures)
+    except ArchitectureError as error:
+        raise CorruptWeightsError(f"{where}: {error}") from None
+    expected = module.state_dict()
+    for name, tensor in expected.items():
+        if name not in tensors:
+            raise TensorMismatchError(f"{where}: tensor {name!r} is missing for {metadata.arch}")
+        found = tensors[name]
+        if tuple(found.shape) != tuple(tensor.shape):
+            raise ShapeMismatchError(
+                f"{where}: tensor {name!r} has shape {list(found.shape)}, "
+                f"{metadata.arch} with this config expects {list(tensor.shape)}"
+            )
+        if found.dtype != tensor.dtype:
+            raise TensorMismatchError(
+                f"{where}: tensor {name!r} is {found.dtype}, {metadata.arch} expects {tensor.dtype}"
+            )
+    unexpected = sorted(set(tensors) - set(expected))
+    if unexpected:
+        raise TensorMismatchError(
+            f"{where}: unexpected tensor {unexpected[0]!r} for {metadata.arch}"
+        )
+    module.load_state_dict(tensors, strict=True)
+    return LoadedWeights(module=module, metadata=metadata, path=path)
+
+
+def resave(
+    source: str | Path,
+    destination: str | Path,
+    tensors: Mapping[str, Any] | None = None,
+    **changes: Any,
+) -> WeightsMetadata:
+    """Copy a weights file, carrying its metadata over (safetensors would drop it).
+
+    ``tensors`` replaces the weights (the checksums are recomputed); ``changes``
+    updates metadata fields, e.g. ``frames=`` after more training.
+    """
+    from safetensors.torch import load_file
+
+    metadata = read_metadata(source)
+    if tensors is None:
+        load_weights(source)  # verify before copying, so a bad file is never propagated
+        tensors = load_file(str(source))
+    return write_weights(destination, tensors, replace(metadata, **changes))

@@ -1,0 +1,1 @@
+"""Helpers that put fake plugin distributions on ``sys.path`` for discovery tests."""
