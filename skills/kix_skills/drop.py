@@ -1,0 +1,29 @@
+"""``drop``: put the carried target down in the cell in front."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+from kix_registry import InteractionState, Skill, hookimpl
+
+
+class Drop(Skill):
+    name = "drop"
+    description = "Put the carried object down in the empty cell in front of the agent."
+    applies_to = ("key", "ball", "box")
+    step_budget = 8
+    order = 60
+
+    def succeeded(self, before: InteractionState, after: InteractionState, target: Any) -> bool:
+        if before.carrying is None or after.carrying is not None:
+            return False
+        if before.target_carried:
+            # The target is the carried object: it must be the very object now in front.
+            return after.target_in_front
+        return after.front == before.carrying
+
+
+@hookimpl
+def register_skills(register: Callable[[Skill], None]) -> None:
+    register(Drop())

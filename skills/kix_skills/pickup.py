@@ -1,0 +1,24 @@
+"""``pickup``: pick the target up."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+from kix_registry import InteractionState, Skill, hookimpl
+
+
+class Pickup(Skill):
+    name = "pickup"
+    description = "Pick up the target object so the agent carries it."
+    applies_to = ("key", "ball", "box")
+    step_budget = 8
+    order = 50
+
+    def succeeded(self, before: InteractionState, after: InteractionState, target: Any) -> bool:
+        return after.target_carried
+
+
+@hookimpl
+def register_skills(register: Callable[[Skill], None]) -> None:
+    register(Pickup())
