@@ -7,7 +7,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.kix-installed
 TORCH_VERSION ?= 2.13.0
 
-.PHONY: setup test lint format demo clean
+.PHONY: setup test test-slow lint format demo clean
 
 setup: $(STAMP)
 
@@ -33,6 +33,10 @@ test: lint
 
 # Until bundled checkpoints exist, the demo is the best real thing there is: the
 # environments, and the privileged planner solving every task and the transfer env.
+# Long tests (marked slow) are deselected by default.
+test-slow: $(STAMP)
+	$(VENV)/bin/pytest -m slow
+
 demo: $(STAMP)
 	$(VENV)/bin/kix envs
 	$(VENV)/bin/kix plan --task all --episodes 5 --details
