@@ -31,12 +31,12 @@ format: $(STAMP)
 test: lint
 	$(VENV)/bin/pytest
 
-# Until bundled checkpoints exist, the demo is the best real thing there is: the
-# environments, and the privileged planner solving every task and the transfer env.
 # Long tests (marked slow) are deselected by default.
 test-slow: $(STAMP)
 	$(VENV)/bin/pytest -m slow
 
+# Until bundled checkpoints exist, the demo is the best real thing there is: the
+# environments, and the privileged planner solving every task and the transfer env.
 demo: $(STAMP)
 	$(VENV)/bin/kix envs
 	$(VENV)/bin/kix plan --task all --episodes 5 --details
