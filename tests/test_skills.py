@@ -203,3 +203,131 @@ def test_builtin_contracts():
         # No trained weights are shipped yet, and none are pretended.
         for variant in skill.variants:
             assert skill.weights(variant).source == "untrained"
+
+
+# --- kix skills (the sub-app, tested on its own) ---------------------------------------------
+
+import json  # noqa: E402
+
+import pytest  # noqa: E402
+from typer.testing import CliRunner  # noqa: E402
+
+from kix_cli.cli import KixError  # noqa: E402
+from kix_cli.skills_cli import build_skills_app  # noqa: E402
+
+BUILTINS = ["reach", "open", "open-with-key", "reveal", "pickup", "drop"]
+
+
+@pytest.fixture
+def run(monkeypatch):
+    monkeypatch.setenv("KIX_PLUGINS", "kix-skills")
+    monkeypatch.delenv("KIX_SKILL_WEIGHTS", raising=False)
+    runner = CliRunner()
+
+    def invoke(*args: str):
+        return runner.invoke(build_skills_app(), list(args))
+
+    return invoke
+
+
+def test_cli_list_json_shows_the_six_builtins_untrained(run):
+    result = run("list", "--json")
+    assert result.exit_code == 0, result.output
+    rows = json.loads(result.stdout)
+    assert [r["name"] for r in rows] == BUILTINS
+    for row in rows:
+        assert set(row) == {"name", "version", "distribution", "applies_to", "weights"}
+        assert row["distribution"] == "kix-skills"
+        assert row["weights"] == {"source": "untrained", "trained_on": None, "frames": None}
+    assert rows[1]["applies_to"] == ["door"]
+
+
+def test_cli_list_table(run):
+    result = run("list")
+    assert result.exit_code == 0
+    for name in BUILTINS:
+        assert name in result.stdout
+    assert "untrained" in result.stdout and "kix-skills" in result.stdout
+
+
+def test_cli_show(run):
+    result = run("show", "open-with-key", "--json")
+    details = json.loads(result.stdout)
+    assert details["applies_to"] == ["door"] and details["variants"] == ["kix-a", "kix-r"]
+    assert details["step_budget"]["kix-a"] > details["step_budget"]["kix-r"]
+    assert details["policy"]["config"]["channels"] == [16, 32, 64]
+    assert details["weights"]["kix-r"]["source"] == "untrained"
+    assert "Open a locked target door" in run("show", "open-with-key").stdout
+
+
+def test_cli_unknown_skill_and_bad_variant_are_user_errors(run):
+    result = run("show", "fly")
+    assert isinstance(result.exception, KixError) and result.exception.exit_code == 2
+    assert "unknown skill 'fly'" in str(result.exception)
+    assert isinstance(run("list", "--variant", "kix-z").exception, KixError)
+
+
+def _checkpoint(tmp_path):
+    from kix_registry import PolicySpec
+    from kix_registry.weights import save_weights
+
+    ckpt = tmp_path / "run" / "skills"
+    ckpt.mkdir(parents=True)
+    for name in ("open", "pickup"):
+        save_weights(
+            ckpt / f"{name}.kix-r.safetensors",
+            PolicySpec().build(),
+            skill=name,
+            skill_version="0.1.0",
+            variant="kix-r",
+            trained_on="MiniGrid-ObstructedMaze-2Dlh-v0",
+            frames=4096,
+        )
+    return ckpt.parent
+
+
+def test_cli_export_then_serve_weights_from_a_path(run, tmp_path, monkeypatch):
+    ckpt = _checkpoint(tmp_path)
+    out = tmp_path / "exported"
+    result = run("export", str(ckpt), "--out", str(out), "--skill", "open", "--json")
+    assert result.exit_code == 0, result.output
+    (written,) = json.loads(result.stdout)
+    assert written["skill"] == "open" and (out / "open.kix-r.safetensors").is_file()
+    assert not (out / "pickup.kix-r.safetensors").exists()
+
+    monkeypatch.setenv("KIX_SKILL_WEIGHTS", str(out))
+    rows = {r["name"]: r for r in json.loads(run("list", "--json").stdout)}
+    assert rows["open"]["weights"] == {
+        "source": "path",
+        "trained_on": "MiniGrid-ObstructedMaze-2Dlh-v0",
+        "frames": 4096,
+    }
+    assert rows["pickup"]["weights"]["source"] == "untrained"
+    shown = json.loads(run("show", "open", "--json").stdout)
+    assert shown["weights"]["kix-r"]["metadata"]["kix.frames"] == "4096"
+
+
+def test_cli_import_into_a_checkpoint(run, tmp_path):
+    ckpt = _checkpoint(tmp_path)
+    other = tmp_path / "other-run"
+    other.mkdir()
+    result = run("import", str(ckpt), "--into", str(other), "--variant", "kix-r")
+    assert result.exit_code == 0, result.output
+    assert sorted(p.name for p in (other / "skills").iterdir()) == [
+        "open.kix-r.safetensors",
+        "pickup.kix-r.safetensors",
+    ]
+
+
+def test_cli_export_refuses_a_corrupt_file(run, tmp_path):
+    ckpt = _checkpoint(tmp_path)
+    path = ckpt / "skills" / "open.kix-r.safetensors"
+    data = bytearray(path.read_bytes())
+    data[-1] ^= 0xFF
+    path.write_bytes(bytes(data))
+    result = run("export", str(ckpt), "--out", str(tmp_path / "out"))
+    assert isinstance(result.exception, KixError) and result.exception.exit_code == 1
+    assert "skill 'open'" in str(result.exception) and "sha256" in str(result.exception)
+    assert not (tmp_path / "out" / "open.kix-r.safetensors").exists()
+    missing = run("export", str(tmp_path / "nowhere"), "--out", str(tmp_path / "out"))
+    assert isinstance(missing.exception, KixError) and missing.exception.exit_code == 2
