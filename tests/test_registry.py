@@ -55,7 +55,7 @@ def skills_plugin(*skills: Skill) -> SimpleNamespace:
 
 
 def test_builtins_are_discovered_through_entry_points():
-    registry = discover(only=[])
+    registry = discover(only=["kix-skills"])
     assert [e.skill.name for e in registry] == BUILTINS
     assert {e.distribution for e in registry} == {"kix-skills"}
     assert {e.plugin for e in registry} == set(BUILTINS)  # one plugin per skill
@@ -63,7 +63,7 @@ def test_builtins_are_discovered_through_entry_points():
 
 
 def test_interaction_sets_of_the_two_variants():
-    registry = discover(only=[])
+    registry = discover(only=["kix-skills"])
     assert registry.interaction_names("kix-r") == BUILTINS
     assert registry.interaction_names("kix-a") == BUILTINS[1:]  # kix-a reaches inside each
     assert interaction_names("kix-r", registry) == BUILTINS
@@ -83,7 +83,7 @@ def test_kix_plugins_limits_by_entry_point_or_distribution(monkeypatch):
 
 def test_unknown_skill_lists_the_installed_ones():
     with pytest.raises(UnknownSkillError, match="unknown skill 'fly'.*reach, open"):
-        discover(only=[]).get("fly")
+        discover(only=["kix-skills"]).get("fly")
 
 
 def test_plugin_that_fails_to_import_is_reported_and_skipped(tmp_path):
@@ -259,7 +259,7 @@ def test_hook_register_architectures():
 
 def test_listing_skills_does_not_import_torch():
     code = (
-        "import sys; from kix_registry.manager import discover; r = discover(only=[]);"
+        "import sys; from kix_registry.manager import discover; r = discover(only=['kix-skills']);"
         "[e.skill.weights(v) for e in r for v in e.skill.variants];"
         "assert 'torch' not in sys.modules, 'torch imported'"
     )
