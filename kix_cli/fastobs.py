@@ -1,0 +1,395 @@
+"""A fast, bit-identical replacement for minigrid's observation and for Φ/Ψ.
+
+MiniGrid spends almost all of a step in ``gen_obs``: it builds a 7x7 ``Grid`` of
+Python objects (``slice``), rotates it object by object (``rotate_left``), sweeps it
+for visibility (``process_vis``) and encodes it cell by cell (``encode``).
+:class:`FastObservationWrapper` keeps the full grid's encoding as a numpy array padded
+with walls, so one fancy-index gathers the rotated 7x7 window for any pose, and
+computes ``process_vis`` with a table over one row of the view at a time. It also
+adds ``object_ids``/``carried_id`` exactly as
+:class:`~kix_cli.knowledge.view.ObjectViewWrapper` does, in the same pass.
+
+:func:`fast_phi` and :func:`fast_graphs` build the same :class:`InstanceGraph` and
+:class:`TypeGraph` as :func:`~kix_cli.knowledge.graphs.phi` and ``psi``, from plain
+Python lists instead of many tiny numpy operations.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from minigrid.core.constants import COLOR_TO_IDX, DIR_TO_VEC, OBJECT_TO_IDX, STATE_TO_IDX
+
+from kix_cli.knowledge.graphs import (
+    ADJACENT,
+    CARRYING,
+    COLORS,
+    NO_COLOR,
+    NODE_TYPES,
+    RELATIONS,
+    STATES,
+    TYPE_FEATURES,
+    VISIBLE,
+    InstanceGraph,
+    TypeGraph,
+)
+from kix_cli.knowledge.view import AGENT_VIEW_POS, OBJECT_TYPE_IDS, VIEW_SIZE, ObjectIdentities
+
+PAD = VIEW_SIZE - 1  # enough wall padding for any 7x7 window around an in-grid agent
+_WALL = (OBJECT_TO_IDX["wall"], COLOR_TO_IDX["grey"], 0)
+_EMPTY = (OBJECT_TO_IDX["empty"], 0, 0)
+_DOOR_IDX = OBJECT_TO_IDX["door"]
+
+
+# ---------------------------------------------------------------- visibility table
+def _row_sweep(mask: int, opaque: int) -> tuple[int, int]:
+    """One row of ``Grid.process_vis``: (final mask of the row, cells it opens above).
+
+    Bit ``i`` is view column ``i``. This is minigrid's loop body verbatim (left-to-right
+    sweep, then right-to-left sweep on the updated mask), so its diagonal leaks are
+    reproduced too.
+    """
+    row = [(mask >> i) & 1 for i in range(VIEW_SIZE)]
+    up = [0] * VIEW_SIZE
+    for i in range(VIEW_SIZE - 1):
+        if row[i] and not (opaque >> i) & 1:
+            row[i + 1] = 1
+            up[i + 1] = 1
+            up[i] = 1
+    for i in reversed(range(1, VIEW_SIZE)):
+        if row[i] and not (opaque >> i) & 1:
+            row[i - 1] = 1
+            up[i - 1] = 1
+            up[i] = 1
+    return (
+        sum(b << i for i, b in enumerate(row)),
+        sum(b << i for i, b in enumerate(up)),
+    )
+
+
+def _build_vis_table() -> list[tuple[int, int]]:
+    n = 1 << VIEW_SIZE
+    return [_row_sweep(m, o) for m in range(n) for o in range(n)]
+
+
+_VIS_TABLE = _build_vis_table()  # index (mask << 7) | opaque
+# Bit i of a row mask -> boolean column i.
+_BITS_TO_ROW = ((np.arange(1 << VIEW_SIZE)[:, None] >> np.arange(VIEW_SIZE)) & 1).astype(bool)
+_COLUMN_WEIGHTS = (1 << np.arange(VIEW_SIZE, dtype=np.int64))[:, None]  # (7, 1): view column i
+
+
+def visibility(opaque: np.ndarray) -> np.ndarray:
+    """``Grid.process_vis`` for a 7x7 view given which cells block sight.
+
+    ``opaque[i, j]`` (column, row) is True for cells that do not ``see_behind()``.
+    Returns the (7, 7) bool mask, indexed like minigrid's.
+    """
+    row_bits = (opaque.astype(np.int64) * _COLUMN_WEIGHTS).sum(axis=0).tolist()
+    rows = [0] * VIEW_SIZE
+    mask = 1 << AGENT_VIEW_POS[0]
+    for j in range(VIEW_SIZE - 1, -1, -1):
+        final, up = _VIS_TABLE[(mask << VIEW_SIZE) | row_bits[j]]
+        rows[j] = final
+        mask = up
+    # rows[j] gives view row j; minigrid's mask is indexed [column, row].
+    return _BITS_TO_ROW[rows].T
+
+
+# ------------------------------------------------------------------ view geometry
+def _view_offsets(padded_height: int) -> np.ndarray:
+    """(4, 7, 7) flat offsets, relative to the agent's cell, of each view cell.
+
+    Reproduces ``get_view_exts`` + ``slice`` + ``(dir + 1) x rotate_left``: view cell
+    (i, j) lies ``6 - j`` cells ahead of the agent and ``i - 3`` cells to its right.
+    """
+    i, j = np.meshgrid(np.arange(VIEW_SIZE), np.arange(VIEW_SIZE), indexing="ij")
+    forward = AGENT_VIEW_POS[1] - j
+    right = i - AGENT_VIEW_POS[0]
+    out = np.empty((4, VIEW_SIZE, VIEW_SIZE), dtype=np.intp)
+    for d in range(4):
+        fx, fy = (int(v) for v in DIR_TO_VEC[d])
+        rx, ry = -fy, fx
+        dx = forward * fx + right * rx
+        dy = forward * fy + right * ry
+        out[d] = dx * padded_height + dy
+    return out
+
+
+def _encode(cell: Any) -> tuple[int, int, int]:
+    return _EMPTY if cell is None else cell.encode()
+
+
+def _opaque(cell: Any) -> bool:
+    return cell is not None and not cell.see_behind()
+
+
+def _placeholder_obs(env: Any) -> dict[str, Any]:
+    """Stands in for ``gen_obs()`` inside the wrapped ``step``/``reset``.
+
+    Its image is never used (the wrapper computes the real observation afterwards);
+    it only has to satisfy gymnasium's passive checker on the first call, which also
+    wants a fresh array each time.
+    """
+    image = np.zeros((VIEW_SIZE, VIEW_SIZE, 3), dtype=np.uint8)
+    return {"image": image, "direction": env.agent_dir, "mission": env.mission}
+
+
+_IS_OBJECT_TYPE = np.zeros(256, dtype=bool)
+_IS_OBJECT_TYPE[list(OBJECT_TYPE_IDS)] = True
+# Actions that can change the cell in front of the agent (pickup, drop, toggle).
+_CHANGING_ACTIONS = frozenset({3, 4, 5})
+
+
+class FastObservationWrapper(gym.Wrapper):
+    """``ObjectViewWrapper``'s observations without calling minigrid's ``gen_obs``.
+
+    The observation dict has the same keys and values: ``image`` (bit-identical to
+    ``gen_obs()["image"]``), ``direction``, ``mission``, ``object_ids``, ``carried_id``.
+
+    Keeping the cached grid encoding in sync: a step changes the grid only in the
+    cell in front of the agent, and only through pickup, drop or toggle (a door's
+    state, a box replaced by its contents), so that one cell is re-encoded after
+    those actions. Anything else that rewrites the grid must call :meth:`resync`;
+    the wrapper does so itself after ``reset`` and when a step reports
+    ``info["goal_moved"]`` (Task 3 moves the ball between rooms).
+    """
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        base = env.unwrapped
+        if getattr(base, "agent_view_size", VIEW_SIZE) != VIEW_SIZE:
+            raise ValueError(f"only agent_view_size={VIEW_SIZE} is supported")
+        self.identities = ObjectIdentities()
+        spaces = dict(env.observation_space.spaces)
+        spaces["object_ids"] = gym.spaces.Box(0, 2**31 - 1, (VIEW_SIZE, VIEW_SIZE), np.int32)
+        spaces["carried_id"] = gym.spaces.Box(0, 2**31 - 1, (), np.int32)
+        self.observation_space = gym.spaces.Dict(spaces)
+        self._base = base
+        self._grid: Any = None
+
+    # ---------------------------------------------------------------- gym API
+    def reset(self, **kwargs: Any) -> tuple[dict[str, Any], dict[str, Any]]:
+        with _NoGenObs(self._base):
+            _, info = self.env.reset(**kwargs)
+        self.identities.reset()
+        self.resync()
+        return self.observation(), info
+
+    def step(self, action: int) -> tuple[dict[str, Any], float, bool, bool, dict[str, Any]]:
+        base = self._base
+        # minigrid's step ends with ``obs = self.gen_obs()`` (and MovingGoalTask calls
+        # it again after moving the goal). Those observations are thrown away, so
+        # gen_obs is swapped for a placeholder while the inner step runs; the real
+        # observation is computed below from the synced arrays.
+        with _NoGenObs(base):
+            _, reward, terminated, truncated, info = self.env.step(action)
+        if base.grid is not self._grid or info.get("goal_moved"):
+            self.resync()
+        elif action in _CHANGING_ACTIONS:
+            fx, fy = base.front_pos
+            self._update_cell(int(fx), int(fy))
+        return self.observation(), reward, terminated, truncated, info
+
+    # ------------------------------------------------------------ grid cache
+    def resync(self) -> None:
+        """Re-encode the whole grid (after reset or any change outside the front cell)."""
+        grid = self._base.grid
+        w, h = grid.width, grid.height
+        self._grid = grid
+        self._height = h + 2 * PAD
+        enc = np.empty((w + 2 * PAD, h + 2 * PAD, 3), dtype=np.uint8)
+        enc[...] = _WALL
+        opaque = np.ones((w + 2 * PAD, h + 2 * PAD), dtype=bool)
+        objs = np.full((w + 2 * PAD, h + 2 * PAD), None, dtype=object)
+        cells = grid.grid
+        for y in range(h):
+            for x in range(w):
+                cell = cells[y * w + x]
+                enc[x + PAD, y + PAD] = _encode(cell)
+                opaque[x + PAD, y + PAD] = _opaque(cell)
+                objs[x + PAD, y + PAD] = cell
+        self._enc = enc.reshape(-1, 3)
+        self._opaque = opaque.reshape(-1)
+        self._objs = objs.reshape(-1)
+        self._offsets = _view_offsets(self._height)
+
+    def _update_cell(self, x: int, y: int) -> None:
+        grid = self._grid
+        if not (0 <= x < grid.width and 0 <= y < grid.height):
+            return
+        cell = grid.grid[y * grid.width + x]
+        k = (x + PAD) * self._height + (y + PAD)
+        self._enc[k] = _encode(cell)
+        self._opaque[k] = _opaque(cell)
+        self._objs[k] = cell
+
+    # ---------------------------------------------------------- observation
+    def observation(self) -> dict[str, Any]:  # type: ignore[override]
+        """The observation for the current state (the grid cache must be in sync)."""
+        base = self._base
+        ax, ay = base.agent_pos
+        index = self._offsets[base.agent_dir] + ((int(ax) + PAD) * self._height + int(ay) + PAD)
+        image = self._enc[index]  # (7, 7, 3), a fresh array
+        if base.see_through_walls:
+            mask = None
+        else:
+            mask = visibility(self._opaque[index])
+            image[~mask] = 0
+        carried = base.carrying
+        image[AGENT_VIEW_POS] = _EMPTY if carried is None else carried.encode()
+
+        ids = np.zeros((VIEW_SIZE, VIEW_SIZE), dtype=np.int32)
+        is_object = _IS_OBJECT_TYPE[image[:, :, 0]]
+        is_object[AGENT_VIEW_POS] = False
+        ci, cj = np.nonzero(is_object)
+        if len(ci):
+            identities = self.identities
+            objs = self._objs[index[ci, cj]].tolist()
+            ids[ci, cj] = [identities(o) for o in objs]
+        carried_id = self.identities(carried) if carried is not None else 0
+        return {
+            "image": image,
+            "direction": base.agent_dir,
+            "mission": base.mission,
+            "object_ids": ids,
+            "carried_id": np.int32(carried_id),
+        }
+
+
+class _NoGenObs:
+    """Context manager: ``env.gen_obs`` returns a placeholder while active."""
+
+    __slots__ = ("env",)
+
+    def __init__(self, env: Any) -> None:
+        self.env = env
+
+    def __enter__(self) -> None:
+        env = self.env
+        env.gen_obs = lambda: _placeholder_obs(env)
+
+    def __exit__(self, *exc: object) -> None:
+        del self.env.gen_obs
+
+
+# ------------------------------------------------------------------- Φ and Ψ
+_TYPE_OF = {i: NODE_TYPES.index(name) for name, i in OBJECT_TO_IDX.items() if i in OBJECT_TYPE_IDS}
+_STATE_OF_DOOR = {STATE_TO_IDX[s]: STATES.index(s) for s in ("open", "closed", "locked")}
+_AX, _AY = AGENT_VIEW_POS
+
+
+def _node_attrs(t: int, c: int, s: int) -> tuple[int, int, int]:
+    """(type, colour, state) of an encoded object cell, as phi computes them."""
+    return _TYPE_OF[t], c, (_STATE_OF_DOOR[s] if t == _DOOR_IDX else 0)
+
+
+def fast_phi(obs: Mapping[str, Any]) -> InstanceGraph:
+    """Φ, identical to :func:`kix_cli.knowledge.graphs.phi` (same arrays, same order)."""
+    if "object_ids" not in obs:
+        raise KeyError(
+            "observation has no 'object_ids': wrap the environment in "
+            "kix_cli.knowledge.ObjectViewWrapper so objects carry identities"
+        )
+    image = np.asarray(obs["image"])
+    object_ids = np.asarray(obs["object_ids"])
+    is_object = _IS_OBJECT_TYPE[image[:, :, 0]]
+    is_object[AGENT_VIEW_POS] = False
+    ci, cj = np.nonzero(is_object)
+    ci_l, cj_l = ci.tolist(), cj.tolist()
+    enc = image[ci, cj].tolist()
+    vid = object_ids[ci, cj].tolist()
+    # phi orders visible objects by identity (a stable sort).
+    order = sorted(range(len(vid)), key=vid.__getitem__)
+
+    ids = [0]
+    types = [0]
+    colors = [NO_COLOR]
+    states = [0]
+    positions = [(0, 0)]
+    carried_node = None
+    carried_id = int(obs.get("carried_id", 0))
+    if carried_id:
+        t, c, s = (int(v) for v in image[_AX, _AY])
+        ids.append(carried_id)
+        nt, nc, ns = _node_attrs(t, c, s)
+        types.append(nt)
+        colors.append(nc)
+        states.append(ns)
+        positions.append((0, 0))
+        carried_node = 1
+    first_visible = len(ids)
+    placed_pos = [(0, 0)]
+    for k in order:
+        t, c, s = enc[k]
+        nt, nc, ns = _node_attrs(t, c, s)
+        ids.append(vid[k])
+        types.append(nt)
+        colors.append(nc)
+        states.append(ns)
+        p = (ci_l[k] - _AX, _AY - cj_l[k])
+        positions.append(p)
+        placed_pos.append(p)
+    n = len(ids)
+
+    sources = [0] * (n - first_visible)
+    targets = list(range(first_visible, n))
+    relation = [VISIBLE] * (n - first_visible)
+    if carried_node is not None:
+        sources.append(0)
+        targets.append(carried_node)
+        relation.append(CARRYING)
+    placed = [0, *range(first_visible, n)]
+    where = {p: k for k, p in enumerate(placed_pos)}
+    for s_k, (px, py) in enumerate(placed_pos):
+        near = [
+            where[q] for q in ((px + 1, py), (px - 1, py), (px, py + 1), (px, py - 1)) if q in where
+        ]
+        near.sort()
+        for d_k in near:
+            sources.append(placed[s_k])
+            targets.append(placed[d_k])
+            relation.append(ADJACENT)
+
+    return InstanceGraph(
+        ids=np.array(ids, dtype=np.int64),
+        types=np.array(types, dtype=np.int64),
+        colors=np.array(colors, dtype=np.int64),
+        states=np.array(states, dtype=np.int64),
+        positions=np.array(positions, dtype=np.int64).reshape(n, 2),
+        edge_index=np.array([sources, targets], dtype=np.int64).reshape(2, -1),
+        edge_type=np.array(relation, dtype=np.int64),
+        carried=carried_node,
+    )
+
+
+_EYE_RELATIONS = np.eye(len(RELATIONS), dtype=np.float32)
+_STATE_BASE = len(NODE_TYPES) + len(COLORS)
+
+
+def fast_psi(graph: InstanceGraph) -> TypeGraph:
+    """Ψ, identical to :func:`kix_cli.knowledge.graphs.psi`."""
+    x = np.zeros((graph.num_nodes, TYPE_FEATURES), dtype=np.float32)
+    rows = np.arange(graph.num_nodes)
+    x[rows, graph.types] = 1.0
+    colored = graph.colors != NO_COLOR
+    x[rows[colored], len(NODE_TYPES) + graph.colors[colored]] = 1.0
+    x[rows, _STATE_BASE + graph.states] = 1.0
+    return TypeGraph(x, graph.edge_index.copy(), _EYE_RELATIONS[graph.edge_type])
+
+
+def fast_graphs(obs: Mapping[str, Any]) -> tuple[InstanceGraph, TypeGraph]:
+    """``(phi(obs), psi(phi(obs)))``, identical to the reference, in one call."""
+    graph = fast_phi(obs)
+    return graph, fast_psi(graph)
+
+
+__all__ = [
+    "FastObservationWrapper",
+    "fast_graphs",
+    "fast_phi",
+    "fast_psi",
+    "visibility",
+]
