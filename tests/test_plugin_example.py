@@ -100,3 +100,43 @@ def test_the_example_imports_nothing_from_kix_itself():
         line.split()[1] for line in source.splitlines() if line.startswith(("from ", "import "))
     }
     assert imports <= {"__future__", "collections.abc", "typing", "kix_registry"}
+
+
+def test_cli_warns_about_a_broken_plugin_and_lists_the_rest(tmp_path, monkeypatch):
+    monkeypatch.setenv("KIX_PLUGINS", "kix-skills,kix-skill-broken")
+    write_dist(
+        tmp_path,
+        "kix-skill-broken",
+        {"broken": "kix_broken_cli_plugin"},
+        {"kix_broken_cli_plugin.py": "raise RuntimeError('half-written plugin')\n"},
+    )
+    with on_sys_path(tmp_path):
+        result = CliRunner().invoke(build_skills_app(), ["list", "--json"])
+    assert result.exit_code == 0
+    assert [row["name"] for row in json.loads(result.stdout)] == BUILTINS
+    assert "kix-skill-broken" in result.stderr and "half-written plugin" in result.stderr
+
+
+def test_cli_duplicate_skill_is_a_one_line_user_error(tmp_path, monkeypatch):
+    from kix_cli.cli import KixError
+
+    monkeypatch.setenv("KIX_PLUGINS", "kix-skills,kix-skill-pickup2")
+    write_dist(
+        tmp_path,
+        "kix-skill-pickup2",
+        {"pickup2": "kix_pickup2_plugin"},
+        {
+            "kix_pickup2_plugin.py": (
+                "from kix_registry import hookimpl\n"
+                "from kix_skills.pickup import Pickup\n"
+                "@hookimpl\n"
+                "def register_skills(register):\n"
+                "    register(Pickup())\n"
+            )
+        },
+    )
+    with on_sys_path(tmp_path):
+        result = CliRunner().invoke(build_skills_app(), ["list"])
+    assert isinstance(result.exception, KixError) and result.exception.exit_code == 1
+    message = str(result.exception)
+    assert "\n" not in message and "kix-skills" in message and "kix-skill-pickup2" in message
