@@ -16,7 +16,6 @@ import sys
 from pathlib import Path
 
 import pytest
-import tomllib
 from kix_registry.hookspecs import ENTRY_POINT_GROUP
 from kix_registry.manager import discover, interaction_names
 from typer.testing import CliRunner
@@ -29,8 +28,23 @@ EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "kix-skill-unblock"
 BUILTINS = ["reach", "open", "open-with-key", "reveal", "pickup", "drop"]
 
 
+def example_project() -> dict:
+    """The example's ``[project]`` table (tomllib is 3.11+; 3.10 gets a narrow parse)."""
+    text = (EXAMPLE / "pyproject.toml").read_text()
+    try:
+        import tomllib
+    except ImportError:
+        import re
+
+        fields = dict(re.findall(r'^(name|version) = "([^"]+)"', text, re.M))
+        section = text.split(f'[project.entry-points."{ENTRY_POINT_GROUP}"]')[1].split("[")[0]
+        points = dict(re.findall(r'^([\w-]+) = "([^"]+)"', section, re.M))
+        return {**fields, "entry-points": {ENTRY_POINT_GROUP: points}}
+    return tomllib.loads(text)["project"]
+
+
 def install_example(root: Path) -> Path:
-    project = tomllib.loads((EXAMPLE / "pyproject.toml").read_text())["project"]
+    project = example_project()
     shutil.copytree(EXAMPLE / "kix_skill_unblock", root / "kix_skill_unblock")
     write_dist(
         root,

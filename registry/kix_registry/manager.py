@@ -56,7 +56,8 @@ class PluginProblem:
 
     plugin: str
     distribution: str
-    kind: str  # import-error, bad-hook, unknown-hook, hook-error, invalid-skill
+    # import-error, bad-hook, unknown-hook, hook-error, invalid-skill, invalid-architecture
+    kind: str
     message: str
 
     def __str__(self) -> str:
@@ -224,7 +225,7 @@ class _Discovery:
 
     def _collect_architecture(self, plugin: str, dist: str, *args: Any) -> None:
         if len(args) != 2 or not isinstance(args[0], str) or not callable(args[1]):
-            self.problem(plugin, dist, "invalid-skill", "register() takes (name, builder)")
+            self.problem(plugin, dist, "invalid-architecture", "register() takes (name, builder)")
             return
         name, builder = args
         existing = self.registry.architectures.get(name)
