@@ -36,7 +36,7 @@ from kix_cli.knowledge.graphs import (
     InstanceGraph,
     TypeGraph,
 )
-from kix_cli.knowledge.view import AGENT_VIEW_POS, OBJECT_TYPE_IDS, VIEW_SIZE, ObjectIdentities
+from kix_cli.knowledge.view import AGENT_VIEW_POS, OBJECT_TYPE_IDS, VIEW_SIZE
 
 PAD = VIEW_SIZE - 1  # enough wall padding for any 7x7 window around an in-grid agent
 _WALL = (OBJECT_TO_IDX["wall"], COLOR_TO_IDX["grey"], 0)
@@ -149,12 +149,21 @@ class FastObservationWrapper(gym.Wrapper):
     The observation dict has the same keys and values: ``image`` (bit-identical to
     ``gen_obs()["image"]``), ``direction``, ``mission``, ``object_ids``, ``carried_id``.
 
-    Keeping the cached grid encoding in sync: a step changes the grid only in the
-    cell in front of the agent, and only through pickup, drop or toggle (a door's
-    state, a box replaced by its contents), so that one cell is re-encoded after
-    those actions. Anything else that rewrites the grid must call :meth:`resync`;
-    the wrapper does so itself after ``reset`` and when a step reports
-    ``info["goal_moved"]`` (Task 3 moves the ball between rooms).
+    State kept per episode, all as flat numpy arrays over the grid padded with walls
+    (plus one all-zero slot that invisible view cells read from):
+
+    * the encoding and opacity of every cell;
+    * which object sits in each cell (a per-episode object number) and the identity
+      each object number has been given (-1 until first seen);
+    * per agent pose, the 49 view cells' flat indices with invisible ones redirected to
+      the zero slot. Visibility depends only on the pose and on which cells are
+      opaque, so this is valid until a door opens or closes, which clears it.
+
+    Keeping it in sync: a step changes the grid only in the cell in front of the agent,
+    and only through pickup, drop or toggle (a door's state, a box replaced by its
+    contents), so that one cell is re-read after those actions. Anything else that
+    rewrites the grid must call :meth:`resync`; the wrapper does so itself after
+    ``reset`` and when a step reports ``info["goal_moved"]`` (Task 3 moves the ball).
     """
 
     def __init__(self, env: gym.Env) -> None:
@@ -162,30 +171,38 @@ class FastObservationWrapper(gym.Wrapper):
         base = env.unwrapped
         if getattr(base, "agent_view_size", VIEW_SIZE) != VIEW_SIZE:
             raise ValueError(f"only agent_view_size={VIEW_SIZE} is supported")
-        self.identities = ObjectIdentities()
         spaces = dict(env.observation_space.spaces)
         spaces["object_ids"] = gym.spaces.Box(0, 2**31 - 1, (VIEW_SIZE, VIEW_SIZE), np.int32)
         spaces["carried_id"] = gym.spaces.Box(0, 2**31 - 1, (), np.int32)
         self.observation_space = gym.spaces.Dict(spaces)
         self._base = base
         self._grid: Any = None
+        self._forget_objects()
+        self._placeholder = lambda: _placeholder_obs(base)
 
     # ---------------------------------------------------------------- gym API
     def reset(self, **kwargs: Any) -> tuple[dict[str, Any], dict[str, Any]]:
-        with _NoGenObs(self._base):
+        base = self._base
+        base.gen_obs = self._placeholder  # see step()
+        try:
             _, info = self.env.reset(**kwargs)
-        self.identities.reset()
+        finally:
+            del base.gen_obs
+        self._forget_objects()
         self.resync()
         return self.observation(), info
 
     def step(self, action: int) -> tuple[dict[str, Any], float, bool, bool, dict[str, Any]]:
         base = self._base
         # minigrid's step ends with ``obs = self.gen_obs()`` (and MovingGoalTask calls
-        # it again after moving the goal). Those observations are thrown away, so
-        # gen_obs is swapped for a placeholder while the inner step runs; the real
-        # observation is computed below from the synced arrays.
-        with _NoGenObs(base):
+        # it again after moving the goal). Those observations are thrown away, so an
+        # instance attribute shadows gen_obs with a cheap placeholder while the inner
+        # step runs; the real observation is computed below from the synced arrays.
+        base.gen_obs = self._placeholder
+        try:
             _, reward, terminated, truncated, info = self.env.step(action)
+        finally:
+            del base.gen_obs
         if base.grid is not self._grid or info.get("goal_moved"):
             self.resync()
         elif action in _CHANGING_ACTIONS:
@@ -194,27 +211,66 @@ class FastObservationWrapper(gym.Wrapper):
         return self.observation(), reward, terminated, truncated, info
 
     # ------------------------------------------------------------ grid cache
+    def _forget_objects(self) -> None:
+        """A new episode: identities restart from 1."""
+        self._numbers: dict[int, int] = {}  # id(object) -> object number
+        self._objects: list[Any] = [None]  # object number -> object (keeps id() unique)
+        self._ident = np.full(64, -1, dtype=np.int32)  # object number -> identity
+        self._ident[0] = 0
+        self._next_identity = 1
+
     def resync(self) -> None:
-        """Re-encode the whole grid (after reset or any change outside the front cell)."""
-        grid = self._base.grid
+        """Re-read the whole grid (after reset or any change outside the front cell).
+
+        Identities given so far in the episode are kept.
+        """
+        base = self._base
+        grid = base.grid
         w, h = grid.width, grid.height
         self._grid = grid
-        self._height = h + 2 * PAD
-        enc = np.empty((w + 2 * PAD, h + 2 * PAD, 3), dtype=np.uint8)
-        enc[...] = _WALL
-        opaque = np.ones((w + 2 * PAD, h + 2 * PAD), dtype=bool)
-        objs = np.full((w + 2 * PAD, h + 2 * PAD), None, dtype=object)
+        self._height = hp = h + 2 * PAD
+        size = (w + 2 * PAD) * hp
+        self._zero = size  # the extra slot invisible cells read
+        enc = np.empty((size + 1, 3), dtype=np.uint8)
+        enc[:size] = _WALL
+        enc[size] = 0
+        opaque = np.ones(size + 1, dtype=bool)
+        self._objcode = np.zeros(size + 1, dtype=np.intp)
+        self._enc, self._opaque = enc, opaque
         cells = grid.grid
         for y in range(h):
             for x in range(w):
                 cell = cells[y * w + x]
-                enc[x + PAD, y + PAD] = _encode(cell)
-                opaque[x + PAD, y + PAD] = _opaque(cell)
-                objs[x + PAD, y + PAD] = cell
-        self._enc = enc.reshape(-1, 3)
-        self._opaque = opaque.reshape(-1)
-        self._objs = objs.reshape(-1)
-        self._offsets = _view_offsets(self._height)
+                k = (x + PAD) * hp + y + PAD
+                enc[k] = _encode(cell)
+                opaque[k] = _opaque(cell)
+                self._objcode[k] = self._number(cell)
+        self._offsets = _view_offsets(hp)
+        self._views: dict[tuple[int, int, int], np.ndarray] = {}
+
+    def _number(self, cell: Any) -> int:
+        """The object number of ``cell`` (0 for cells that are not view objects)."""
+        if cell is None or OBJECT_TO_IDX[cell.type] not in OBJECT_TYPE_IDS:
+            return 0
+        number = self._numbers.get(id(cell))
+        if number is None:
+            number = len(self._objects)
+            self._numbers[id(cell)] = number
+            self._objects.append(cell)
+            if number >= len(self._ident):
+                grown = np.full(2 * len(self._ident), -1, dtype=np.int32)
+                grown[: len(self._ident)] = self._ident
+                self._ident = grown
+        return number
+
+    def _identity(self, number: int) -> int:
+        """The identity of object ``number``, given now if it is seen for the first time."""
+        identity = int(self._ident[number])
+        if identity < 0:
+            identity = self._next_identity
+            self._next_identity += 1
+            self._ident[number] = identity
+        return identity
 
     def _update_cell(self, x: int, y: int) -> None:
         grid = self._grid
@@ -223,56 +279,48 @@ class FastObservationWrapper(gym.Wrapper):
         cell = grid.grid[y * grid.width + x]
         k = (x + PAD) * self._height + (y + PAD)
         self._enc[k] = _encode(cell)
-        self._opaque[k] = _opaque(cell)
-        self._objs[k] = cell
+        self._objcode[k] = self._number(cell)
+        opaque = _opaque(cell)
+        if opaque != self._opaque[k]:
+            self._opaque[k] = opaque
+            self._views.clear()
+
+    def _view(self, x: int, y: int, d: int) -> np.ndarray:
+        """Flat indices of the 7x7 view; invisible cells and the agent's cell read zeros."""
+        index = self._offsets[d] + ((x + PAD) * self._height + y + PAD)
+        if not self._base.see_through_walls:
+            index[~visibility(self._opaque[index])] = self._zero
+        index[AGENT_VIEW_POS] = self._zero
+        self._views[(x, y, d)] = index
+        return index
 
     # ---------------------------------------------------------- observation
     def observation(self) -> dict[str, Any]:  # type: ignore[override]
         """The observation for the current state (the grid cache must be in sync)."""
         base = self._base
-        ax, ay = base.agent_pos
-        index = self._offsets[base.agent_dir] + ((int(ax) + PAD) * self._height + int(ay) + PAD)
+        x, y = base.agent_pos
+        x, y, d = int(x), int(y), base.agent_dir
+        index = self._views.get((x, y, d))
+        if index is None:
+            index = self._view(x, y, d)
         image = self._enc[index]  # (7, 7, 3), a fresh array
-        if base.see_through_walls:
-            mask = None
-        else:
-            mask = visibility(self._opaque[index])
-            image[~mask] = 0
         carried = base.carrying
         image[AGENT_VIEW_POS] = _EMPTY if carried is None else carried.encode()
-
-        ids = np.zeros((VIEW_SIZE, VIEW_SIZE), dtype=np.int32)
-        is_object = _IS_OBJECT_TYPE[image[:, :, 0]]
-        is_object[AGENT_VIEW_POS] = False
-        ci, cj = np.nonzero(is_object)
-        if len(ci):
-            identities = self.identities
-            objs = self._objs[index[ci, cj]].tolist()
-            ids[ci, cj] = [identities(o) for o in objs]
-        carried_id = self.identities(carried) if carried is not None else 0
+        numbers = self._objcode[index]
+        ids = self._ident[numbers]
+        if ids.min() < 0:
+            # First sight of some objects: identities in np.nonzero order, as
+            # ObjectViewWrapper gives them.
+            for i, j in zip(*np.nonzero(ids < 0)):
+                ids[i, j] = self._identity(int(numbers[i, j]))
+        carried_id = self._identity(self._number(carried)) if carried is not None else 0
         return {
             "image": image,
-            "direction": base.agent_dir,
+            "direction": d,
             "mission": base.mission,
             "object_ids": ids,
             "carried_id": np.int32(carried_id),
         }
-
-
-class _NoGenObs:
-    """Context manager: ``env.gen_obs`` returns a placeholder while active."""
-
-    __slots__ = ("env",)
-
-    def __init__(self, env: Any) -> None:
-        self.env = env
-
-    def __enter__(self) -> None:
-        env = self.env
-        env.gen_obs = lambda: _placeholder_obs(env)
-
-    def __exit__(self, *exc: object) -> None:
-        del self.env.gen_obs
 
 
 # ------------------------------------------------------------------- Φ and Ψ
