@@ -203,10 +203,9 @@ def build_app() -> typer.Typer:
         """Reuse trained skills on a new environment (not yet implemented)."""
         _not_yet("transfer")
 
-    @app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
-    def skills() -> None:
-        """List, show and export interaction skills (not yet implemented)."""
-        _not_yet("skills")
+    from kix_cli.skills_cli import build_skills_app
+
+    app.add_typer(build_skills_app(), name="skills")
 
     @app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
     def bench() -> None:
@@ -248,7 +247,10 @@ def _report(err: Exception, code: int, unexpected: bool = False) -> None:
     hint = " (run with --debug for the traceback)" if unexpected and not _State.debug else ""
     from rich.text import Text
 
-    _stderr().print(Text.assemble((f"{prefix}: ", "bold red"), f"{err}{hint}"), highlight=False)
+    # soft_wrap: the message stays one line however narrow the terminal.
+    _stderr().print(
+        Text.assemble((f"{prefix}: ", "bold red"), f"{err}{hint}"), highlight=False, soft_wrap=True
+    )
     sys.exit(code)
 
 

@@ -88,3 +88,17 @@ def test_plan_json_reports_steps_and_returns():
         assert e["success"] is True and e["env"] == "KIX/ObstructedMaze-Full-Task1-v0"
         assert 0 < e["episode_return"] < 1 and e["steps"] > 0
         assert "reveal" in e["interactions"]  # the ball is in a box in Task 1
+
+
+def test_skills_list_through_the_kix_command():
+    result = kix("skills", "list", "--json")
+    assert result.returncode == 0, result.stderr
+    names = [s["name"] for s in json.loads(result.stdout)]
+    assert names[:6] == ["reach", "open", "open-with-key", "reveal", "pickup", "drop"]
+
+
+def test_unknown_skill_is_one_line_and_exit_2():
+    result = kix("skills", "show", "no-such-skill")
+    assert result.returncode == 2
+    assert result.stderr.strip().startswith("error: unknown skill 'no-such-skill'")
+    assert len(result.stderr.strip().splitlines()) == 1
