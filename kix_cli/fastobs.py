@@ -327,94 +327,125 @@ class FastObservationWrapper(gym.Wrapper):
 _TYPE_OF = {i: NODE_TYPES.index(name) for name, i in OBJECT_TO_IDX.items() if i in OBJECT_TYPE_IDS}
 _STATE_OF_DOOR = {STATE_TO_IDX[s]: STATES.index(s) for s in ("open", "closed", "locked")}
 _AX, _AY = AGENT_VIEW_POS
+_AGENT_CELL = _AX * VIEW_SIZE + _AY  # flat index of the agent's view cell
+_STATE_BASE = len(NODE_TYPES) + len(COLORS)
+_EYE_RELATIONS = np.eye(len(RELATIONS), dtype=np.float32)
 
 
-def _node_attrs(t: int, c: int, s: int) -> tuple[int, int, int]:
-    """(type, colour, state) of an encoded object cell, as phi computes them."""
-    return _TYPE_OF[t], c, (_STATE_OF_DOOR[s] if t == _DOOR_IDX else 0)
+def _type_row(node_type: int, color: int, state: int) -> np.ndarray:
+    row = np.zeros(TYPE_FEATURES, dtype=np.float32)
+    row[node_type] = 1.0
+    if color != NO_COLOR:
+        row[len(NODE_TYPES) + color] = 1.0
+    row[_STATE_BASE + state] = 1.0
+    return row
 
 
-def fast_phi(obs: Mapping[str, Any]) -> InstanceGraph:
-    """Φ, identical to :func:`kix_cli.knowledge.graphs.phi` (same arrays, same order)."""
+# Every encoded object cell (type, colour, state) -> (node type, colour, state, row of
+# _TYPE_ROWS), as phi and psi compute them; row 0 is the agent.
+_NODE_OF: dict[tuple[int, int, int], tuple[int, int, int, int]] = {}
+_rows = [_type_row(0, NO_COLOR, 0)]
+for _t in sorted(OBJECT_TYPE_IDS):
+    for _c in range(len(COLORS)):
+        for _s in range(3):
+            if _t == _DOOR_IDX:
+                _attrs = (_TYPE_OF[_t], _c, _STATE_OF_DOOR[_s])
+            else:
+                _attrs = (_TYPE_OF[_t], _c, 0)
+            _NODE_OF[(_t, _c, _s)] = (*_attrs, len(_rows))
+            _rows.append(_type_row(*_attrs))
+_TYPE_ROWS = np.stack(_rows)
+del _rows
+
+
+def _node_of(t: int, c: int, s: int) -> tuple[int, int, int, int]:
+    node = _NODE_OF.get((t, c, s))
+    if node is None:  # an encoding minigrid never produces here; phi would fail too
+        raise KeyError(f"no node attributes for encoded object cell {(t, c, s)}")
+    return node
+
+
+def _graphs(obs: Mapping[str, Any], with_types: bool) -> tuple[InstanceGraph, TypeGraph | None]:
     if "object_ids" not in obs:
         raise KeyError(
             "observation has no 'object_ids': wrap the environment in "
             "kix_cli.knowledge.ObjectViewWrapper so objects carry identities"
         )
-    image = np.asarray(obs["image"])
-    object_ids = np.asarray(obs["object_ids"])
-    is_object = _IS_OBJECT_TYPE[image[:, :, 0]]
-    is_object[AGENT_VIEW_POS] = False
-    ci, cj = np.nonzero(is_object)
-    ci_l, cj_l = ci.tolist(), cj.tolist()
-    enc = image[ci, cj].tolist()
-    vid = object_ids[ci, cj].tolist()
-    # phi orders visible objects by identity (a stable sort).
-    order = sorted(range(len(vid)), key=vid.__getitem__)
+    image = np.asarray(obs["image"]).reshape(VIEW_SIZE * VIEW_SIZE, 3)
+    cells = np.flatnonzero(_IS_OBJECT_TYPE[image[:, 0]]).tolist()
+    if _AGENT_CELL in cells:  # that cell shows what the agent carries
+        cells.remove(_AGENT_CELL)
+    vids = np.asarray(obs["object_ids"]).reshape(-1)[cells].tolist()
+    encs = image[cells].tolist()
+    # phi orders visible objects by identity (a stable sort over np.nonzero order).
+    visible = sorted(zip(vids, range(len(cells)), cells, encs))
 
-    ids = [0]
-    types = [0]
-    colors = [NO_COLOR]
-    states = [0]
+    ids, types, colors, states, rows = [0], [0], [NO_COLOR], [0], [0]
     positions = [(0, 0)]
     carried_node = None
     carried_id = int(obs.get("carried_id", 0))
     if carried_id:
-        t, c, s = (int(v) for v in image[_AX, _AY])
+        t, c, s, row = _node_of(*image[_AGENT_CELL].tolist())
         ids.append(carried_id)
-        nt, nc, ns = _node_attrs(t, c, s)
-        types.append(nt)
-        colors.append(nc)
-        states.append(ns)
+        types.append(t)
+        colors.append(c)
+        states.append(s)
+        rows.append(row)
         positions.append((0, 0))
         carried_node = 1
-    first_visible = len(ids)
-    placed_pos = [(0, 0)]
-    for k in order:
-        t, c, s = enc[k]
-        nt, nc, ns = _node_attrs(t, c, s)
-        ids.append(vid[k])
-        types.append(nt)
-        colors.append(nc)
-        states.append(ns)
-        p = (ci_l[k] - _AX, _AY - cj_l[k])
-        positions.append(p)
-        placed_pos.append(p)
+    first = len(ids)
+    for vid, _, cell, enc in visible:
+        t, c, s, row = _node_of(*enc)
+        ids.append(vid)
+        types.append(t)
+        colors.append(c)
+        states.append(s)
+        rows.append(row)
+        positions.append((cell // VIEW_SIZE - _AX, _AY - cell % VIEW_SIZE))
     n = len(ids)
 
-    sources = [0] * (n - first_visible)
-    targets = list(range(first_visible, n))
-    relation = [VISIBLE] * (n - first_visible)
+    sources = [0] * (n - first)
+    targets = list(range(first, n))
+    relation = [VISIBLE] * (n - first)
     if carried_node is not None:
         sources.append(0)
         targets.append(carried_node)
         relation.append(CARRYING)
-    placed = [0, *range(first_visible, n)]
-    where = {p: k for k, p in enumerate(placed_pos)}
-    for s_k, (px, py) in enumerate(placed_pos):
+    # Adjacency among the agent and the visible objects, in phi's (source, target)
+    # row-major order over [agent, *visible].
+    placed = [0, *range(first, n)]
+    where = {positions[node]: node for node in placed}
+    for node in placed:
+        px, py = positions[node]
         near = [
             where[q] for q in ((px + 1, py), (px - 1, py), (px, py + 1), (px, py - 1)) if q in where
         ]
         near.sort()
-        for d_k in near:
-            sources.append(placed[s_k])
-            targets.append(placed[d_k])
+        for other in near:
+            sources.append(node)
+            targets.append(other)
             relation.append(ADJACENT)
 
-    return InstanceGraph(
-        ids=np.array(ids, dtype=np.int64),
-        types=np.array(types, dtype=np.int64),
-        colors=np.array(colors, dtype=np.int64),
-        states=np.array(states, dtype=np.int64),
-        positions=np.array(positions, dtype=np.int64).reshape(n, 2),
-        edge_index=np.array([sources, targets], dtype=np.int64).reshape(2, -1),
-        edge_type=np.array(relation, dtype=np.int64),
+    attrs = np.array([ids, types, colors, states], dtype=np.int64)
+    edges = np.array([sources, targets, relation], dtype=np.int64).reshape(3, -1)
+    graph = InstanceGraph(
+        ids=attrs[0],
+        types=attrs[1],
+        colors=attrs[2],
+        states=attrs[3],
+        positions=np.array(positions, dtype=np.int64),
+        edge_index=edges[:2],
+        edge_type=edges[2],
         carried=carried_node,
     )
+    if not with_types:
+        return graph, None
+    return graph, TypeGraph(_TYPE_ROWS[rows], edges[:2].copy(), _EYE_RELATIONS[relation])
 
 
-_EYE_RELATIONS = np.eye(len(RELATIONS), dtype=np.float32)
-_STATE_BASE = len(NODE_TYPES) + len(COLORS)
+def fast_phi(obs: Mapping[str, Any]) -> InstanceGraph:
+    """Φ, identical to :func:`kix_cli.knowledge.graphs.phi` (same arrays, same order)."""
+    return _graphs(obs, with_types=False)[0]
 
 
 def fast_psi(graph: InstanceGraph) -> TypeGraph:
@@ -429,13 +460,63 @@ def fast_psi(graph: InstanceGraph) -> TypeGraph:
 
 
 def fast_graphs(obs: Mapping[str, Any]) -> tuple[InstanceGraph, TypeGraph]:
-    """``(phi(obs), psi(phi(obs)))``, identical to the reference, in one call."""
-    graph = fast_phi(obs)
-    return graph, fast_psi(graph)
+    """``(phi(obs), psi(phi(obs)))``, identical to the reference, built in one pass."""
+    graph, types = _graphs(obs, with_types=True)
+    assert types is not None
+    return graph, types
+
+
+class GraphCache:
+    """:func:`fast_graphs` memoised on the observation's content.
+
+    Φ and Ψ are pure functions of ``image``, ``object_ids`` and ``carried_id``, and an
+    agent sees the same view again whenever it turns back or waits, so repeated views
+    are looked up instead of rebuilt. Cached graphs are shared between calls: their
+    arrays are made read-only, so a caller cannot corrupt later results (the graph
+    operations that add edges or batch graphs copy anyway). When ``max_entries`` is
+    reached the cache starts over, which bounds its memory (a few KiB per entry).
+    """
+
+    def __init__(self, max_entries: int = 20_000) -> None:
+        self.max_entries = max_entries
+        self._graphs: dict[bytes, tuple[InstanceGraph, TypeGraph]] = {}
+        self.hits = 0
+        self.misses = 0
+
+    def __call__(self, obs: Mapping[str, Any]) -> tuple[InstanceGraph, TypeGraph]:
+        key = (
+            np.asarray(obs["image"]).tobytes()
+            + np.asarray(obs["object_ids"], dtype=np.int32).tobytes()
+            + int(obs.get("carried_id", 0)).to_bytes(4, "little")
+        )
+        found = self._graphs.get(key)
+        if found is not None:
+            self.hits += 1
+            return found
+        self.misses += 1
+        graph, types = fast_graphs(obs)
+        for array in (
+            graph.ids,
+            graph.types,
+            graph.colors,
+            graph.states,
+            graph.positions,
+            graph.edge_index,
+            graph.edge_type,
+            types.x,
+            types.edge_index,
+            types.edge_attr,
+        ):
+            array.flags.writeable = False
+        if len(self._graphs) >= self.max_entries:
+            self._graphs.clear()
+        self._graphs[key] = (graph, types)
+        return graph, types
 
 
 __all__ = [
     "FastObservationWrapper",
+    "GraphCache",
     "fast_graphs",
     "fast_phi",
     "fast_psi",

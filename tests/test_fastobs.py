@@ -10,7 +10,13 @@ from minigrid.core.world_object import Ball, Box, Door, Key, Wall
 from kix_cli.envs import make_env
 from kix_cli.envs.planner import PlannerError, PrivilegedPlanner
 from kix_cli.envs.tasks import locate
-from kix_cli.fastobs import FastObservationWrapper, fast_graphs, fast_phi, visibility
+from kix_cli.fastobs import (
+    FastObservationWrapper,
+    GraphCache,
+    fast_graphs,
+    fast_phi,
+    visibility,
+)
 from kix_cli.knowledge import ObjectViewWrapper, phi, psi
 
 TASKS = [0, 1, 2, 3, "1dlhb"]
@@ -38,10 +44,19 @@ def _assert_arrays_equal(a: np.ndarray, b: np.ndarray, what: str) -> None:
     assert np.array_equal(a, b), f"{what}: {a} != {b}"
 
 
-def assert_same_graphs(ref_obs: dict, fast_obs: dict, where: str = "") -> None:
+def assert_same_graphs(
+    ref_obs: dict, fast_obs: dict, where: str = "", cache: GraphCache | None = None
+) -> None:
     g_ref = phi(ref_obs)
     k_ref = psi(g_ref)
-    g, k = fast_graphs(fast_obs)
+    _assert_graphs_equal(fast_graphs(fast_obs), (g_ref, k_ref), where)
+    assert fast_phi(fast_obs).edges() == g_ref.edges(), where
+    if cache is not None:
+        _assert_graphs_equal(cache(fast_obs), (g_ref, k_ref), f"cached {where}")
+
+
+def _assert_graphs_equal(fast, ref, where: str) -> None:
+    (g, k), (g_ref, k_ref) = fast, ref
     for field in ("ids", "types", "colors", "states", "positions", "edge_index", "edge_type"):
         _assert_arrays_equal(getattr(g, field), getattr(g_ref, field), f"phi.{field} {where}")
     assert g.carried == g_ref.carried, where
@@ -56,6 +71,7 @@ def _drive(task, seeds, budget: int, policy: str, episode_cap: int, rng_seed: in
     fast = FastObservationWrapper(make_env(task))
     rng = np.random.default_rng(rng_seed)
     stats = {"steps": 0, "episodes": 0, "goal_moved": 0, "toggles": 0, "carrying": 0}
+    cache = GraphCache(max_entries=500)  # small, so that it also starts over
     for seed in seeds:
         if stats["steps"] >= budget:
             break
@@ -79,13 +95,14 @@ def _drive(task, seeds, budget: int, policy: str, episode_cap: int, rng_seed: in
             where = f"task {task} seed {seed} step {t} action {action}"
             assert (r_fast, term_fast, trunc_fast, i_fast) == (r_ref, term_ref, trunc_ref, i_ref)
             assert_same_obs(o_ref, o_fast, where)
-            assert_same_graphs(o_ref, o_fast, where)
+            assert_same_graphs(o_ref, o_fast, where, cache)
             stats["steps"] += 1
             stats["goal_moved"] += bool(i_ref.get("goal_moved"))
             stats["toggles"] += action == TOGGLE
             stats["carrying"] += bool(o_ref["carried_id"])
             if term_ref or trunc_ref or stats["steps"] >= budget:
                 break
+    stats["cache_hits"] = cache.hits
     return stats
 
 
@@ -97,6 +114,7 @@ def _property(task, steps: int) -> None:
     planned = _drive(task, range(1000, 11_000), third, "planner", episode_cap=2000)
     mixed = _drive(task, range(2000, 12_000), third, "mixed", episode_cap=400, rng_seed=1)
     total = random["steps"] + planned["steps"] + mixed["steps"]
+    assert random["cache_hits"] > 0
     assert total >= steps
     # The trajectories did exercise what changes the grid.
     assert planned["carrying"] > 0 and random["toggles"] > 0
@@ -308,3 +326,19 @@ def test_fast_wrapper_does_not_call_gen_obs_while_stepping():
 def test_fast_phi_rejects_observations_without_identities():
     with pytest.raises(KeyError):
         fast_phi({"image": np.zeros((7, 7, 3), dtype=np.uint8)})
+
+
+def test_cached_graphs_are_shared_read_only():
+    fast = FastObservationWrapper(make_env(0))
+    obs, _ = fast.reset(seed=0)
+    cache = GraphCache()
+    first = cache(obs)
+    again = cache(fast.observation())
+    assert again[0] is first[0] and (cache.hits, cache.misses) == (1, 1)
+    with pytest.raises(ValueError):
+        first[0].positions[0, 0] = 5
+    with pytest.raises(ValueError):
+        first[1].x[0, 0] = 5.0
+    # Operations that extend graphs copy, so they still work on cached ones.
+    if first[0].num_nodes > 1:
+        assert first[1].with_activation(1).edge_index.shape[1] == first[1].edge_index.shape[1] + 1

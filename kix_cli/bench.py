@@ -1,0 +1,132 @@
+"""Throughput measurements for ``kix bench``.
+
+All measurements step ``MiniGrid-ObstructedMaze-Full-v1`` in this process with the same
+seeded stream of random actions, resetting when an episode ends:
+
+``raw_minigrid_sps``   minigrid alone (``gymnasium.make``, observations from ``gen_obs``)
+``kix_env_sps``        kix's environment path: the fast observation with object ids
+                       plus Φ and Ψ, memoised on the view (``GraphCache``)
+``kix_env_uncached_sps`` the same with Φ and Ψ built for every step (``fast_graphs``)
+``reference_env_sps``  the reference path: ``ObjectViewWrapper`` plus ``psi(phi(obs))``
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+ENV_ID = "MiniGrid-ObstructedMaze-Full-v1"
+_CHECK_EVERY = 64  # steps between clock reads
+
+
+def _make_raw() -> gym.Env:
+    import minigrid  # noqa: F401  (registers the MiniGrid-* IDs)
+
+    return gym.make(ENV_ID)
+
+
+def _actions(env: gym.Env, n: int, seed: int) -> list[int]:
+    return np.random.default_rng(seed).integers(env.action_space.n, size=n).tolist()
+
+
+def measure_sps(
+    env: gym.Env,
+    seconds: float,
+    on_obs: Callable[[Any], object] | None = None,
+    seed: int = 0,
+) -> float:
+    """Steps per second of ``env`` under random actions for about ``seconds``.
+
+    ``on_obs`` is applied to every observation (reset ones included), as a learner
+    would; the clock runs only while stepping, after a first reset.
+    """
+    actions = _actions(env, 1 << 16, seed)
+    mask = len(actions) - 1
+    episode = 0
+    obs, _ = env.reset(seed=seed)
+    if on_obs is not None:
+        on_obs(obs)
+    steps = 0
+    start = time.perf_counter()
+    deadline = start + seconds
+    while True:
+        for _ in range(_CHECK_EVERY):
+            obs, _r, terminated, truncated, _info = env.step(actions[steps & mask])
+            steps += 1
+            if terminated or truncated:
+                episode += 1
+                obs, _ = env.reset(seed=seed + episode)
+            if on_obs is not None:
+                on_obs(obs)
+        now = time.perf_counter()
+        if now >= deadline:
+            return steps / (now - start)
+
+
+def raw_minigrid_sps(seconds: float, seed: int = 0) -> float:
+    """(a) minigrid stepping alone, single process."""
+    return measure_sps(_make_raw(), seconds, seed=seed)
+
+
+def kix_env_sps(seconds: float, seed: int = 0, cached: bool = True) -> tuple[float, float]:
+    """(b) the fast observation path plus the graph build (Φ, Ψ).
+
+    Returns (steps/s, fraction of graphs found in the cache; 0 when not ``cached``).
+    """
+    from kix_cli.fastobs import FastObservationWrapper, GraphCache, fast_graphs
+
+    env = FastObservationWrapper(_make_raw())
+    if not cached:
+        return measure_sps(env, seconds, fast_graphs, seed), 0.0
+    cache = GraphCache()
+    sps = measure_sps(env, seconds, cache, seed)
+    return sps, cache.hits / max(1, cache.hits + cache.misses)
+
+
+def reference_env_sps(seconds: float, seed: int = 0) -> float:
+    """The reference path: minigrid's observation with identities plus ``psi(phi(obs))``."""
+    from kix_cli.knowledge import ObjectViewWrapper, phi, psi
+
+    return measure_sps(ObjectViewWrapper(_make_raw()), seconds, lambda o: psi(phi(o)), seed)
+
+
+def run_bench(seconds: float = 6.0) -> dict[str, Any]:
+    """Run all measurements within about ``seconds`` in total (split evenly).
+
+    End-to-end training frames/s are not measured here.
+    """
+    if seconds <= 0:
+        raise ValueError("seconds must be positive")
+    share = seconds / 4
+    raw = raw_minigrid_sps(share)
+    kix, hit_rate = kix_env_sps(share)
+    uncached, _ = kix_env_sps(share, cached=False)
+    reference = reference_env_sps(share)
+    return {
+        "env_id": ENV_ID,
+        "seconds": seconds,
+        "raw_minigrid_sps": raw,
+        "kix_env_sps": kix,
+        "kix_env_uncached_sps": uncached,
+        "reference_env_sps": reference,
+        "graph_cache_hit_rate": hit_rate,
+        "ratios": {
+            "kix_env_vs_raw": kix / raw,
+            "kix_env_uncached_vs_raw": uncached / raw,
+            "reference_env_vs_raw": reference / raw,
+        },
+    }
+
+
+__all__ = [
+    "ENV_ID",
+    "kix_env_sps",
+    "measure_sps",
+    "raw_minigrid_sps",
+    "reference_env_sps",
+    "run_bench",
+]

@@ -1,0 +1,36 @@
+"""run_bench with a tiny budget: every measurement is present and positive (no speed asserts)."""
+
+from __future__ import annotations
+
+import math
+
+from kix_cli.bench import ENV_ID, measure_sps, run_bench
+
+
+def test_run_bench_reports_every_measurement():
+    result = run_bench(seconds=0.4)
+    assert result["env_id"] == ENV_ID
+    for key in ("raw_minigrid_sps", "kix_env_sps", "kix_env_uncached_sps", "reference_env_sps"):
+        assert math.isfinite(result[key]) and result[key] > 0, key
+    assert 0 <= result["graph_cache_hit_rate"] <= 1
+    ratios = result["ratios"]
+    assert set(ratios) == {"kix_env_vs_raw", "kix_env_uncached_vs_raw", "reference_env_vs_raw"}
+    assert math.isclose(
+        ratios["kix_env_vs_raw"], result["kix_env_sps"] / result["raw_minigrid_sps"]
+    )
+
+
+def test_measure_sps_applies_the_callback_to_every_observation():
+    from kix_cli.bench import _make_raw
+
+    seen = []
+    sps = measure_sps(_make_raw(), 0.05, seen.append)
+    assert sps > 0 and len(seen) > 64  # the first reset plus at least one batch of steps
+    assert all("image" in obs for obs in seen)
+
+
+def test_run_bench_rejects_a_non_positive_budget():
+    import pytest
+
+    with pytest.raises(ValueError):
+        run_bench(0)
