@@ -207,10 +207,45 @@ def build_app() -> typer.Typer:
 
     app.add_typer(build_skills_app(), name="skills")
 
-    @app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
-    def bench() -> None:
-        """Measure environment and training throughput (not yet implemented)."""
-        _not_yet("bench")
+    @app.command()
+    def bench(
+        seconds: Annotated[
+            float, typer.Option("--seconds", min=1.0, help="Total measuring time, split evenly.")
+        ] = 20.0,
+        as_json: Annotated[bool, typer.Option("--json", help="Print JSON on stdout.")] = False,
+    ) -> None:
+        """Measure environment throughput against raw minigrid, in one run.
+
+        End-to-end training frames/s are reported as null until `kix train` exists.
+        """
+        from kix_cli.bench import run_bench
+
+        with _stderr().status(f"measuring for about {seconds:.0f} s"):
+            result = run_bench(seconds)
+        result["train_fps"] = None  # needs `kix train`, which is not implemented yet
+        if as_json:
+            print(json.dumps(result, indent=2))
+            return
+        from rich.console import Console
+        from rich.table import Table
+
+        raw = result["raw_minigrid_sps"]
+        table = Table(title=f"kix bench on {result['env_id']}, random actions, one process")
+        for column in ("path", "steps/s", "vs raw minigrid"):
+            table.add_column(column, justify="left" if column == "path" else "right")
+        rows = [
+            ("raw minigrid step (reference)", raw),
+            ("kix env path: fast obs + cached Φ/Ψ", result["kix_env_sps"]),
+            ("kix env path: fast obs + uncached Φ/Ψ", result["kix_env_uncached_sps"]),
+            ("minigrid obs + ObjectViewWrapper + Φ/Ψ", result["reference_env_sps"]),
+        ]
+        for name, sps in rows:
+            table.add_row(name, f"{sps:,.0f}", f"{sps / raw:.2f}x")
+        Console().print(table)
+        _stderr().print(
+            f"graph cache hit rate {result['graph_cache_hit_rate']:.0%}; "
+            "training frames/s: not measured (`kix train` is not implemented yet)"
+        )
 
     return app
 

@@ -31,7 +31,7 @@ def test_building_the_app_imports_neither_torch_nor_minigrid():
     assert out.stdout.strip() == "[]"
 
 
-@pytest.mark.parametrize("command", ["train", "eval", "transfer", "bench"])
+@pytest.mark.parametrize("command", ["train", "eval", "transfer"])
 def test_unimplemented_commands_say_so_and_exit_2(command):
     result = kix(command)
     assert result.returncode == 2
@@ -102,3 +102,14 @@ def test_unknown_skill_is_one_line_and_exit_2():
     assert result.returncode == 2
     assert result.stderr.strip().startswith("error: unknown skill 'no-such-skill'")
     assert len(result.stderr.strip().splitlines()) == 1
+
+
+def test_bench_json_has_the_measurements_and_their_ratios():
+    result = kix("bench", "--seconds", "1", "--json")
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout)
+    assert report["raw_minigrid_sps"] > 0 and report["kix_env_sps"] > 0
+    assert report["ratios"]["kix_env_vs_raw"] == pytest.approx(
+        report["kix_env_sps"] / report["raw_minigrid_sps"], rel=1e-6
+    )
+    assert report["train_fps"] is None  # no trainer yet
