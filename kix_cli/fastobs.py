@@ -272,6 +272,18 @@ class FastObservationWrapper(gym.Wrapper):
             self._ident[number] = identity
         return identity
 
+    def identity_of(self, obj: Any) -> int:
+        """The identity ``obj`` has been given this episode (0 if never seen)."""
+        number = self._numbers.get(id(obj))
+        return 0 if number is None else max(int(self._ident[number]), 0)
+
+    def object_of(self, identity: int) -> Any:
+        """The MiniGrid object behind an identity of this episode, or ``None``."""
+        if identity <= 0:
+            return None
+        found = np.flatnonzero(self._ident[: len(self._objects)] == identity)
+        return self._objects[int(found[0])] if found.size else None
+
     def _update_cell(self, x: int, y: int) -> None:
         grid = self._grid
         if not (0 <= x < grid.width and 0 <= y < grid.height):

@@ -342,3 +342,24 @@ def test_cached_graphs_are_shared_read_only():
     # Operations that extend graphs copy, so they still work on cached ones.
     if first[0].num_nodes > 1:
         assert first[1].with_activation(1).edge_index.shape[1] == first[1].edge_index.shape[1] + 1
+
+
+def test_identity_lookup_matches_reference_wrapper() -> None:
+    """identity_of/object_of agree between the fast and the reference wrapper."""
+    from kix_cli.envs.catalog import make_env
+    from kix_cli.fastobs import FastObservationWrapper
+    from kix_cli.knowledge import ObjectViewWrapper
+
+    fast = FastObservationWrapper(make_env(0))
+    ref = ObjectViewWrapper(make_env(0))
+    obs, _ = fast.reset(seed=3)
+    ref.reset(seed=3)
+    ids = [int(i) for i in np.unique(obs["object_ids"]) if i]
+    assert ids
+    for identity in ids:
+        obj = fast.object_of(identity)
+        assert obj is not None and fast.identity_of(obj) == identity
+        twin = ref.object_of(identity)
+        assert (twin.type, twin.color, twin.cur_pos) == (obj.type, obj.color, obj.cur_pos)
+        assert ref.identity_of(twin) == identity
+    assert fast.object_of(999) is None and ref.object_of(999) is None

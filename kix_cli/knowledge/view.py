@@ -44,6 +44,18 @@ class ObjectIdentities:
     def reset(self) -> None:
         self._ids.clear()
 
+    def known(self, obj: object) -> int:
+        """The identity given to ``obj`` so far, 0 if it has not been seen."""
+        entry = self._ids.get(id(obj))
+        return 0 if entry is None else entry[1]
+
+    def object_of(self, identity: int) -> object | None:
+        """The object that was given ``identity`` (``None`` if none was)."""
+        for obj, ident in self._ids.values():
+            if ident == identity:
+                return obj
+        return None
+
     def __call__(self, obj: object) -> int:
         entry = self._ids.get(id(obj))
         if entry is None:
@@ -74,6 +86,14 @@ class ObjectViewWrapper(gym.Wrapper):
     def step(self, action: int) -> tuple[dict[str, Any], float, bool, bool, dict[str, Any]]:
         obs, reward, terminated, truncated, info = self.env.step(action)
         return self._add_ids(obs), reward, terminated, truncated, info
+
+    def identity_of(self, obj: object) -> int:
+        """The identity ``obj`` has been given this episode (0 if never seen)."""
+        return self.identities.known(obj)
+
+    def object_of(self, identity: int) -> Any:
+        """The MiniGrid object behind an identity of this episode, or ``None``."""
+        return self.identities.object_of(identity)
 
     def _add_ids(self, obs: dict[str, Any]) -> dict[str, Any]:
         base = self.env.unwrapped
