@@ -25,6 +25,7 @@ from kix_registry.policy import PolicySpec
 from kix_registry.state import OBJECT_TYPES, InteractionState
 
 VARIANTS: tuple[str, ...] = ("kix-a", "kix-r")
+CARRIED_RULES: tuple[str, ...] = ("no", "only", "any")
 WeightsSource = Literal["bundled", "path", "untrained"]
 # Folders (os.pathsep-separated) searched for exported weights before bundled ones.
 WEIGHTS_PATH_ENV = "KIX_SKILL_WEIGHTS"
@@ -67,6 +68,10 @@ class Skill(ABC):
     reach_budget: ClassVar[int] = 64
     #: Agent variants that use this skill.
     variants: ClassVar[tuple[str, ...]] = VARIANTS
+    #: Whether the target may be the carried object: "no" (only objects in the grid),
+    #: "only" (only the carried object, like ``drop``) or "any". The recommender masks
+    #: interactions whose target rule a candidate breaks.
+    carried: ClassVar[str] = "no"
     #: Sort key of the interaction set (then the name); a stable action index.
     order: ClassVar[int] = 100
     #: The network that acts for the skill.
@@ -138,6 +143,8 @@ def check_skill(skill: Any) -> None:
         )
     if not skill.variants or not set(skill.variants) <= set(VARIANTS):
         raise SkillContractError(f"{label}: variants must be drawn from {VARIANTS}")
+    if skill.carried not in CARRIED_RULES:
+        raise SkillContractError(f"{label}: carried must be one of {CARRIED_RULES}")
     if int(skill.step_budget) <= 0 or int(skill.reach_budget) < 0:
         raise SkillContractError(f"{label}: step budgets must be positive")
     if not isinstance(skill.policy, PolicySpec):

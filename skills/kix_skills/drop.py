@@ -13,6 +13,7 @@ class Drop(Skill):
     description = "Put the carried object down in the empty cell in front of the agent."
     applies_to = ("key", "ball", "box")
     step_budget = 8
+    carried = "only"
     order = 60
 
     def succeeded(self, before: InteractionState, after: InteractionState, target: Any) -> bool:

@@ -16,7 +16,8 @@ class Pickup(Skill):
     order = 50
 
     def succeeded(self, before: InteractionState, after: InteractionState, target: Any) -> bool:
-        return after.target_carried
+        # Newly carried: holding it already is not a pickup (and must earn no reward).
+        return after.target_carried and not before.target_carried
 
 
 @hookimpl

@@ -1,0 +1,1 @@
+"""Execution level: skills acting with low-level actions on their target object."""

@@ -1,0 +1,310 @@
+"""Run KIX agents in many environments at once: recognise, recommend, execute.
+
+:class:`KixRunner` steps N environments in lockstep. An environment is either
+*deciding* (the meta level must recommend) or *executing* an :class:`Attempt`: the
+recommended interaction carried out by skill policies. Every tick:
+
+1. deciding environments build G_I and G_K (the fast path and a graph cache) and
+   get one recommendation each from one batched forward pass of the meta-policy;
+2. every executing environment takes one low-level action; environments running
+   the same skill share one forward pass of that skill's CNN.
+
+An attempt is a list of phases: in KIX-R ``reach`` then the interaction (reach is
+skipped when the target is already in front or is carried), in KIX-A the interaction
+alone with the larger budget. A phase ends when its skill's success predicate holds,
+its failure test fires (target gone, budget spent) or the episode ends; a failed
+phase ends the attempt. The status then goes back to the meta level as its reward:
+``interaction_reward`` for a successful interaction (by default only the first time
+that object and interaction succeed in an episode, so picking a key up and dropping
+it again cannot farm reward; ``reward_repeats=True`` is the paper's rule) plus
+``1 + r`` when the environment's goal is reached, r being the environment's return.
+
+Exploration: when no visible object has an applicable interaction, the environment
+takes one uniformly random action among turn left, turn right and forward, and
+decides again on the next tick. These steps count as frames but are not meta
+decisions.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from kix_registry import InteractionState, Skill
+from kix_registry.policy import encode_observation
+
+from kix_cli.fastobs import GraphCache
+from kix_cli.interaction.recommender import Decision, Recommender
+
+_EXPLORE_ACTIONS = (0, 1, 2)  # MiniGrid: left, right, forward
+
+
+@dataclass
+class Segment:
+    """One skill phase's low-level experience (for the skill's PPO)."""
+
+    skill: str
+    record: bool = False  # keep the low-level experience (the skill is learning)
+    obs: list[np.ndarray] = field(default_factory=list)
+    actions: list[int] = field(default_factory=list)
+    logprobs: list[float] = field(default_factory=list)
+    values: list[float] = field(default_factory=list)
+    rewards: list[float] = field(default_factory=list)
+    success: bool = False
+
+
+@dataclass
+class Attempt:
+    """A recommended interaction being executed."""
+
+    decision: Decision
+    target: Any  # the MiniGrid WorldObj
+    phases: list[str]  # skill names in order
+    phase: int = 0
+    steps: int = 0  # steps of the current phase
+    total_steps: int = 0
+    before: InteractionState | None = None
+    segment: Segment = field(default_factory=lambda: Segment(""))
+
+
+@dataclass
+class MetaTransition:
+    """One completed recommendation and what it earned at the meta level."""
+
+    decision: Decision
+    reward: float
+    done: bool  # the episode ended during the attempt
+    success: bool
+    interaction: str
+    steps: int
+
+
+@dataclass
+class EpisodeRecord:
+    """Statistics of one finished episode."""
+
+    env_return: float
+    success: bool
+    length: int
+    meta_return: float
+    interactions: int
+
+
+@dataclass
+class TickResult:
+    """What one tick produced: finished transitions, segments and episodes."""
+
+    transitions: list[tuple[int, MetaTransition]] = field(default_factory=list)
+    segments: list[Segment] = field(default_factory=list)
+    episodes: list[EpisodeRecord] = field(default_factory=list)
+    frames: int = 0
+
+
+class KixRunner:
+    """N environments driven by a recommender and a set of skill policies."""
+
+    def __init__(
+        self,
+        envs: Sequence[Any],
+        recommender: Recommender,
+        skills: dict[str, Skill],
+        policies: dict[str, torch.nn.Module],
+        variant: str,
+        seed: int,
+        interaction_reward: float = 0.1,
+        reward_repeats: bool = False,
+        record_segments: Callable[[str], bool] = lambda name: False,
+        greedy: bool = False,
+    ) -> None:
+        if variant not in ("kix-a", "kix-r"):
+            raise ValueError(f"unknown KIX variant {variant!r}")
+        if variant == "kix-r" and "reach" not in policies:
+            raise ValueError("kix-r needs a 'reach' skill")
+        self.envs = list(envs)
+        self.recommender = recommender
+        self.skills = skills
+        self.policies = policies
+        self.variant = variant
+        self.interactions = recommender.policy.config.interactions
+        self.interaction_reward = interaction_reward
+        self.reward_repeats = reward_repeats
+        self.record_segments = record_segments
+        self.greedy = greedy
+        self.generator = torch.Generator().manual_seed(seed)
+        self.rng = np.random.default_rng(seed)
+        self.cache = GraphCache()
+        n = len(self.envs)
+        self.obs: list[dict[str, Any]] = [env.reset(seed=seed + i)[0] for i, env in enumerate(envs)]
+        self.attempts: list[Attempt | None] = [None] * n
+        self._episode_return = np.zeros(n)
+        self._meta_return = np.zeros(n)
+        self._length = np.zeros(n, dtype=np.int64)
+        self._interactions = np.zeros(n, dtype=np.int64)
+        self._succeeded: list[set[tuple[int, str]]] = [set() for _ in range(n)]
+        # Per-skill counters over the whole run: attempts and successes.
+        self.skill_attempts: dict[str, int] = {name: 0 for name in policies}
+        self.skill_successes: dict[str, int] = {name: 0 for name in policies}
+
+    # ------------------------------------------------------------------ ticks
+    def tick(self) -> TickResult:
+        """One recommendation round for deciding environments, one step for the rest."""
+        result = TickResult()
+        deciding = [i for i, a in enumerate(self.attempts) if a is None]
+        if deciding:
+            graphs = [self.cache(self.obs[i]) for i in deciding]
+            decisions = self.recommender.recommend(graphs, self.generator, greedy=self.greedy)
+            for i, decision in zip(deciding, decisions):
+                if decision is None:
+                    action = int(self.rng.choice(_EXPLORE_ACTIONS))
+                    self._step(i, action, result)
+                else:
+                    self._start(i, decision)
+        just_decided = set(deciding)
+        executing = [
+            i for i, a in enumerate(self.attempts) if a is not None and i not in just_decided
+        ]
+        by_skill: dict[str, list[int]] = {}
+        for i in executing:
+            attempt = self.attempts[i]
+            by_skill.setdefault(attempt.phases[attempt.phase], []).append(i)
+        for name, indices in by_skill.items():
+            obs4 = np.stack([self._skill_obs(i) for i in indices])
+            with torch.no_grad():
+                logits, values = self.policies[name](torch.from_numpy(obs4))
+                if self.greedy:
+                    actions = logits.argmax(-1)
+                else:
+                    actions = torch.multinomial(logits.softmax(-1), 1, generator=self.generator)
+                    actions = actions.squeeze(-1)
+                logprobs = torch.log_softmax(logits, -1).gather(1, actions[:, None]).squeeze(1)
+            for row, i in enumerate(indices):
+                attempt = self.attempts[i]
+                segment = attempt.segment
+                if segment.record:
+                    segment.obs.append(obs4[row])
+                    segment.actions.append(int(actions[row]))
+                    segment.logprobs.append(float(logprobs[row]))
+                    segment.values.append(float(values[row]))
+                self._execute(i, int(actions[row]), result)
+        return result
+
+    def _skill_obs(self, i: int) -> np.ndarray:
+        obs = self.obs[i]
+        return encode_observation(
+            obs["image"], obs["object_ids"], self.attempts[i].decision.target_id
+        )
+
+    def _start(self, i: int, decision: Decision) -> None:
+        env = self.envs[i]
+        target = env.object_of(decision.target_id)
+        interaction = self.interactions[decision.interaction]
+        phases = [interaction]
+        if self.variant == "kix-r":
+            state = InteractionState.from_env(env, target)
+            if not (state.target_in_front or state.target_carried):
+                phases.insert(0, "reach")
+        attempt = Attempt(decision=decision, target=target, phases=phases)
+        self.attempts[i] = attempt
+        self._begin_phase(i)
+
+    def _begin_phase(self, i: int) -> None:
+        attempt = self.attempts[i]
+        name = attempt.phases[attempt.phase]
+        attempt.before = InteractionState.from_env(self.envs[i], attempt.target)
+        attempt.steps = 0
+        attempt.segment = Segment(name, record=self.record_segments(name))
+        self.skill_attempts[name] += 1
+
+    # ---------------------------------------------------------------- stepping
+    def _step(
+        self, i: int, action: int, result: TickResult
+    ) -> tuple[float, bool, bool, dict[str, Any]]:
+        obs, reward, terminated, truncated, info = self.envs[i].step(action)
+        self.obs[i] = obs
+        self._episode_return[i] += reward
+        self._length[i] += 1
+        result.frames += 1
+        if (terminated or truncated) and self.attempts[i] is None:
+            self._end_episode(i, bool(terminated and reward > 0), result)
+        return reward, terminated, truncated, info
+
+    def _execute(self, i: int, action: int, result: TickResult) -> None:
+        attempt = self.attempts[i]
+        env = self.envs[i]
+        name = attempt.phases[attempt.phase]
+        skill = self.skills[name]
+        reward, terminated, truncated, _ = self._step(i, action, result)
+        attempt.steps += 1
+        attempt.total_steps += 1
+        after = InteractionState.from_env(env, attempt.target, previous=attempt.before)
+        succeeded = skill.succeeded(attempt.before, after, attempt.target)
+        ended = terminated or truncated
+        failed = not succeeded and (
+            ended
+            or skill.failed(
+                attempt.before, after, attempt.target, attempt.steps, self._budget(name)
+            )
+        )
+        segment = attempt.segment
+        if segment.record:
+            segment.rewards.append(1.0 if succeeded else 0.0)
+        if not (succeeded or failed):
+            return
+        segment.success = succeeded
+        result.segments.append(segment)
+        if succeeded:
+            self.skill_successes[name] += 1
+        if succeeded and attempt.phase + 1 < len(attempt.phases) and not ended:
+            attempt.phase += 1
+            self._begin_phase(i)
+            return
+        # The attempt is over: hand its status to the meta level.
+        interaction = attempt.phases[-1]
+        success = succeeded and attempt.phase == len(attempt.phases) - 1
+        meta_reward = 0.0
+        if success:
+            key = (attempt.decision.target_id, interaction)
+            if self.reward_repeats or key not in self._succeeded[i]:
+                meta_reward += self.interaction_reward
+            self._succeeded[i].add(key)
+        goal = bool(terminated and reward > 0)
+        if goal:
+            meta_reward += 1.0 + float(reward)
+        self._meta_return[i] += meta_reward
+        self._interactions[i] += 1
+        result.transitions.append(
+            (
+                i,
+                MetaTransition(
+                    attempt.decision, meta_reward, ended, success, interaction, attempt.total_steps
+                ),
+            )
+        )
+        self.attempts[i] = None
+        if ended:
+            self._end_episode(i, goal, result)
+
+    def _budget(self, name: str) -> int:
+        skill = self.skills[name]
+        return skill.budget(self.variant) if name != "reach" else skill.step_budget
+
+    def _end_episode(self, i: int, success: bool, result: TickResult) -> None:
+        result.episodes.append(
+            EpisodeRecord(
+                env_return=float(self._episode_return[i]),
+                success=success,
+                length=int(self._length[i]),
+                meta_return=float(self._meta_return[i]),
+                interactions=int(self._interactions[i]),
+            )
+        )
+        self._episode_return[i] = 0.0
+        self._meta_return[i] = 0.0
+        self._length[i] = 0
+        self._interactions[i] = 0
+        self._succeeded[i].clear()
+        self.obs[i], _ = self.envs[i].reset()
+        self.attempts[i] = None

@@ -1,0 +1,1 @@
+"""Interaction level: the recommender Upsilon that proposes (object, interaction)."""

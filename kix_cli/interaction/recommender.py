@@ -1,0 +1,194 @@
+"""The recommender Upsilon: which visible object to activate, and for which interaction.
+
+For every candidate object of the instance graph G_I it adds the ``activated``
+relation agent -> object to the type graph G_K, and scores all candidates of all
+environments in one batched forward pass of the meta-policy. The critic's value of
+each activated graph is the value of activating that object; the object is sampled
+from a softmax over those values (divided by ``temperature``), and the interaction
+from that object's actor distribution, masked to the skills that apply to it.
+
+The PPO ratio uses the joint probability p(object) * p(interaction | object). The
+state value the meta level bootstraps from is the expected activation value
+sum_k p(k) V_k; the value loss trains the chosen object's V_k towards the return.
+
+Masking: an interaction applies to a candidate when the object's type is in the
+skill's ``applies_to`` and the candidate respects the skill's ``carried`` rule
+(``drop`` targets only the carried object, the other built-ins only objects in the
+grid). A candidate to which nothing applies is never chosen. With no candidate at
+all, :meth:`Recommender.recommend` returns ``None`` for that environment and the
+caller explores (see :mod:`kix_cli.execution.runner`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from kix_cli.knowledge.graphs import NODE_TYPES, InstanceGraph, TypeGraph, activation_batch
+from kix_cli.knowledge.metapolicy import MetaPolicy
+
+_NEG = -1e9
+
+
+@dataclass(frozen=True)
+class Decision:
+    """One recommendation, with what PPO needs to re-evaluate it later."""
+
+    type_graph: TypeGraph
+    candidates: np.ndarray  # (K,) node indices of the candidates
+    mask: np.ndarray  # (K, P) bool: which interactions apply to each candidate
+    choice: int  # index into candidates
+    interaction: int  # index into the interaction types
+    logprob: float  # log p(object) + log p(interaction | object) when sampled
+    value: float  # sum_k p(k) V_k: the state value
+    target_node: int  # the chosen node of G_I
+    target_id: int  # the chosen object's identity
+
+
+class Recommender:
+    """Scores activated type graphs with a :class:`MetaPolicy` and samples decisions."""
+
+    def __init__(
+        self,
+        policy: MetaPolicy,
+        applies_to: Sequence[Sequence[str]],
+        carried_rules: Sequence[str],
+        temperature: float = 1.0,
+    ) -> None:
+        if len(applies_to) != len(policy.config.interactions):
+            raise ValueError("one applies_to entry per interaction type is needed")
+        self.policy = policy
+        self.temperature = float(temperature)
+        n_types = len(NODE_TYPES)
+        # (node type, interaction) -> applicable by type; carried rules per interaction.
+        self._by_type = np.zeros((n_types, len(applies_to)), dtype=bool)
+        for p, types in enumerate(applies_to):
+            for t in types:
+                self._by_type[NODE_TYPES.index(t), p] = True
+        rules = np.asarray(carried_rules)
+        self._carried_ok = np.isin(rules, ("only", "any"))
+        self._grid_ok = np.isin(rules, ("no", "any"))
+
+    def mask(self, graph: InstanceGraph) -> np.ndarray:
+        """(K, P) applicability of each interaction to each candidate of ``graph``."""
+        candidates = graph.candidates
+        mask = self._by_type[graph.types[candidates]].copy()
+        carried = candidates == (graph.carried if graph.carried is not None else -1)
+        mask[carried] &= self._carried_ok
+        mask[~carried] &= self._grid_ok
+        return mask
+
+    def _scores(
+        self, graphs: Sequence[TypeGraph], candidates: Sequence[np.ndarray]
+    ) -> tuple[torch.Tensor, torch.Tensor, list[int]]:
+        """Logits (sum K, P) and values (sum K,) of every activated graph, in one pass."""
+        batches = [activation_batch(g, c) for g, c in zip(graphs, candidates)]
+        x = np.concatenate([b.x for b in batches])
+        sizes = [b.num_graphs for b in batches]
+        node_counts = [b.x.shape[0] for b in batches]
+        node_offsets = np.cumsum([0, *node_counts[:-1]])
+        graph_offsets = np.cumsum([0, *sizes[:-1]])
+        edge_index = np.concatenate([b.edge_index + o for b, o in zip(batches, node_offsets)], 1)
+        edge_attr = np.concatenate([b.edge_attr for b in batches])
+        batch = np.concatenate([b.batch + o for b, o in zip(batches, graph_offsets)])
+        logits, values = self.policy(
+            torch.from_numpy(x),
+            torch.from_numpy(edge_index),
+            torch.from_numpy(edge_attr),
+            torch.from_numpy(batch),
+            int(sum(sizes)),
+        )
+        return logits, values, sizes
+
+    def _distributions(
+        self, logits: torch.Tensor, values: torch.Tensor, mask: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Log p(object) (K,) and log p(interaction | object) (K, P) for one decision."""
+        usable = mask.any(dim=1)
+        object_logits = torch.where(
+            usable, values / self.temperature, torch.full_like(values, _NEG)
+        )
+        log_object = torch.log_softmax(object_logits, dim=0)
+        masked = torch.where(mask, logits, torch.full_like(logits, _NEG))
+        log_interaction = torch.log_softmax(masked, dim=1)
+        return log_object, log_interaction
+
+    @torch.no_grad()
+    def recommend(
+        self,
+        graphs: Sequence[tuple[InstanceGraph, TypeGraph]],
+        generator: torch.Generator,
+        greedy: bool = False,
+    ) -> list[Decision | None]:
+        """One decision per environment (``None`` where no candidate applies)."""
+        masks = [self.mask(g) for g, _ in graphs]
+        active = [i for i, m in enumerate(masks) if m.size and m.any()]
+        decisions: list[Decision | None] = [None] * len(graphs)
+        if not active:
+            return decisions
+        logits, values, sizes = self._scores(
+            [graphs[i][1] for i in active], [graphs[i][0].candidates for i in active]
+        )
+        start = 0
+        for i, size in zip(active, sizes):
+            instance, types = graphs[i]
+            mask = torch.from_numpy(masks[i])
+            log_object, log_interaction = self._distributions(
+                logits[start : start + size], values[start : start + size], mask
+            )
+            object_probs = log_object.exp()
+            state_value = float((object_probs * values[start : start + size]).sum())
+            if greedy:
+                k = int(object_probs.argmax())
+                p = int(log_interaction[k].argmax())
+            else:
+                k = int(torch.multinomial(object_probs, 1, generator=generator))
+                p = int(torch.multinomial(log_interaction[k].exp(), 1, generator=generator))
+            node = int(instance.candidates[k])
+            decisions[i] = Decision(
+                type_graph=types,
+                candidates=instance.candidates,
+                mask=masks[i],
+                choice=k,
+                interaction=p,
+                logprob=float(log_object[k] + log_interaction[k, p]),
+                value=state_value,
+                target_node=node,
+                target_id=int(instance.ids[node]),
+            )
+            start += size
+        return decisions
+
+    def evaluate(
+        self, decisions: Sequence[Decision]
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(logprob, entropy, chosen V_k, state value) of each decision, with gradients."""
+        logits, values, sizes = self._scores(
+            [d.type_graph for d in decisions], [d.candidates for d in decisions]
+        )
+        logprobs, entropies, chosen, state = [], [], [], []
+        start = 0
+        for d, size in zip(decisions, sizes):
+            v = values[start : start + size]
+            log_object, log_interaction = self._distributions(
+                logits[start : start + size], v, torch.from_numpy(d.mask)
+            )
+            p_object = log_object.exp()
+            p_interaction = log_interaction.exp()
+            logprobs.append(log_object[d.choice] + log_interaction[d.choice, d.interaction])
+            # Joint entropy: H(object) + E_object[H(interaction | object)].
+            h_object = -(p_object * log_object).sum()
+            h_interaction = -(p_interaction * log_interaction).sum(dim=1)
+            entropies.append(h_object + (p_object * h_interaction).sum())
+            chosen.append(v[d.choice])
+            state.append((p_object.detach() * v).sum())
+            start += size
+        return (
+            torch.stack(logprobs),
+            torch.stack(entropies),
+            torch.stack(chosen),
+            torch.stack(state),
+        )

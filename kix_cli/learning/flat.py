@@ -1,0 +1,171 @@
+"""PPO on plain image observations: BASE on a task, and skill pretraining on scenes.
+
+Both are "one CNN actor-critic, N environments, fixed-length rollouts": the
+environments return (C, 7, 7) float32 observations and take MiniGrid's discrete
+actions. :class:`FlatPPO` collects ``rollout_steps`` steps from every environment with
+one batched forward pass per step, then runs the shared PPO update.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torch import nn
+
+from kix_cli.learning.ppo import PPOConfig, compute_gae, ppo_update
+
+
+class ImageObservation(gym.ObservationWrapper):
+    """BASE's input: MiniGrid's 7x7x3 encoding as a (3, 7, 7) float32 array."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self.observation_space = gym.spaces.Box(0, 255, (3, 7, 7), np.float32)
+
+    def observation(self, observation: dict[str, Any]) -> np.ndarray:
+        return np.ascontiguousarray(observation["image"].transpose(2, 0, 1), dtype=np.float32)
+
+
+class EpisodeStats:
+    """Running statistics of the most recent finished episodes."""
+
+    def __init__(self, window: int = 200) -> None:
+        self.returns: deque[float] = deque(maxlen=window)
+        self.successes: deque[float] = deque(maxlen=window)
+        self.lengths: deque[int] = deque(maxlen=window)
+        self.episodes = 0
+
+    def add(self, episode_return: float, success: bool, length: int) -> None:
+        self.returns.append(episode_return)
+        self.successes.append(float(success))
+        self.lengths.append(length)
+        self.episodes += 1
+
+    def summary(self) -> dict[str, float]:
+        if not self.returns:
+            return {"success_rate": float("nan"), "mean_return": float("nan"), "mean_length": 0.0}
+        return {
+            "success_rate": float(np.mean(self.successes)),
+            "mean_return": float(np.mean(self.returns)),
+            "mean_length": float(np.mean(self.lengths)),
+        }
+
+
+class FlatPPO:
+    """A CNN actor-critic trained with PPO on a list of environments."""
+
+    def __init__(
+        self,
+        envs: list[gym.Env],
+        policy: nn.Module,
+        config: PPOConfig,
+        rollout_steps: int,
+        seed: int,
+        optimizer: torch.optim.Optimizer | None = None,
+    ) -> None:
+        self.envs = envs
+        self.policy = policy
+        self.config = config
+        self.rollout_steps = rollout_steps
+        self.optimizer = optimizer or torch.optim.Adam(policy.parameters(), lr=config.lr, eps=1e-5)
+        self.generator = torch.Generator().manual_seed(seed)
+        self.stats = EpisodeStats()
+        self.frames = 0
+        self.updates = 0
+        obs = [env.reset(seed=seed + i)[0] for i, env in enumerate(envs)]
+        self._obs = np.stack(obs)
+        self._episode_return = np.zeros(len(envs), dtype=np.float64)
+        self._episode_length = np.zeros(len(envs), dtype=np.int64)
+
+    def _success(self, info: dict[str, Any], reward: float, terminated: bool) -> bool:
+        if "success" in info:
+            return bool(info["success"])
+        return bool(terminated and reward > 0)  # MiniGrid rewards only reaching the goal
+
+    def collect(self) -> dict[str, torch.Tensor]:
+        """One rollout of ``rollout_steps`` steps from every environment."""
+        steps, n = self.rollout_steps, len(self.envs)
+        obs_buf = np.zeros((steps, n, *self._obs.shape[1:]), dtype=np.float32)
+        actions = np.zeros((steps, n), dtype=np.int64)
+        logprobs = np.zeros((steps, n), dtype=np.float32)
+        values = np.zeros((steps, n), dtype=np.float32)
+        rewards = np.zeros((steps, n), dtype=np.float32)
+        dones = np.zeros((steps, n), dtype=np.float32)
+        for t in range(steps):
+            obs_buf[t] = self._obs
+            with torch.no_grad():
+                logits, value = self.policy(torch.from_numpy(self._obs))
+                dist = torch.distributions.Categorical(logits=logits)
+                action = _sample(logits, self.generator)
+                logprobs[t] = dist.log_prob(action).numpy()
+            values[t] = value.numpy()
+            actions[t] = action.numpy()
+            for i, env in enumerate(self.envs):
+                obs, reward, terminated, truncated, info = env.step(int(actions[t, i]))
+                rewards[t, i] = reward
+                self._episode_return[i] += reward
+                self._episode_length[i] += 1
+                if terminated or truncated:
+                    self.stats.add(
+                        self._episode_return[i],
+                        self._success(info, reward, terminated),
+                        int(self._episode_length[i]),
+                    )
+                    self._episode_return[i] = 0.0
+                    self._episode_length[i] = 0
+                    obs, _ = env.reset()
+                    # Truncation is treated as an end too: the time limit is part of
+                    # the task (an interaction's budget, an episode's max_steps).
+                    dones[t, i] = 1.0
+                self._obs[i] = obs
+        with torch.no_grad():
+            last_values = self.policy(torch.from_numpy(self._obs))[1].numpy()
+        advantages, returns = compute_gae(
+            rewards, values, dones, last_values, self.config.gamma, self.config.gae_lambda
+        )
+        self.frames += steps * n
+        return {
+            "obs": torch.from_numpy(obs_buf.reshape(steps * n, *obs_buf.shape[2:])),
+            "actions": torch.from_numpy(actions.reshape(-1)),
+            "logprobs": torch.from_numpy(logprobs.reshape(-1)),
+            "advantages": torch.from_numpy(advantages.reshape(-1)),
+            "returns": torch.from_numpy(returns.reshape(-1)),
+        }
+
+    def update(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
+        """The PPO update on one collected batch."""
+        obs, actions = batch["obs"], batch["actions"]
+
+        def evaluate(idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+            logits, value = self.policy(obs[idx])
+            dist = torch.distributions.Categorical(logits=logits)
+            return dist.log_prob(actions[idx]), dist.entropy(), value
+
+        logs = ppo_update(
+            evaluate,
+            self.optimizer,
+            self.policy.parameters(),
+            batch["logprobs"],
+            batch["advantages"],
+            batch["returns"],
+            self.config,
+            self.generator,
+        )
+        self.updates += 1
+        return logs
+
+    def train_iteration(self) -> dict[str, float]:
+        """collect() then update(); returns the update's logs plus episode statistics."""
+        logs = self.update(self.collect())
+        logs.update({f"charts/{k}": v for k, v in self.stats.summary().items()})
+        return logs
+
+
+def _sample(logits: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+    """Sample from categorical logits with an explicit generator (reproducible runs)."""
+    probs = torch.softmax(logits, dim=-1)
+    return torch.multinomial(probs, 1, generator=generator).squeeze(-1)
