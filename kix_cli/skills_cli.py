@@ -3,11 +3,13 @@
 Skills come only from plugins (:mod:`kix_registry.manager`); this module never runs a
 hook at import time and imports torch only inside the commands that verify weights.
 
-A run checkpoint keeps its skill weights as ``<CKPT>/skills/<name>.<variant>.safetensors``
-(:data:`CHECKPOINT_SKILLS_DIR`); ``export`` copies them out into a plain folder, which
-``$KIX_SKILL_WEIGHTS`` or a plugin's ``weights/`` package data can serve, and ``import``
-copies such files into a checkpoint (the transfer experiment swaps skills in this way).
-Every copy is verified first and keeps its metadata.
+A run checkpoint is one safetensors file (:mod:`kix_cli.checkpoint`) holding every
+skill's weights under ``skill/<name>/``. ``export`` writes them out as standalone
+``<name>.<variant>.safetensors`` files into a folder, which ``$KIX_SKILL_WEIGHTS`` or a
+plugin's ``weights/`` package data can serve; ``import`` swaps such files into a
+checkpoint, rewriting it atomically (the transfer experiment swaps skills in this way).
+Everything is verified (checksums, shapes) before anything is written, and the skill
+metadata is kept both ways.
 """
 
 from __future__ import annotations
@@ -21,7 +23,6 @@ import typer
 if TYPE_CHECKING:
     from kix_registry.manager import SkillEntry, SkillRegistry
 
-CHECKPOINT_SKILLS_DIR = "skills"
 WEIGHTS_SUFFIX = ".safetensors"
 
 # Option types live at module level: typer resolves the (string) annotations here.
@@ -99,62 +100,155 @@ def _weights_text(summary: dict[str, Any]) -> str:
 
 
 def _weight_files(source: Path) -> list[Path]:
-    """Weights files of a checkpoint, a folder of weights, or one file."""
+    """One weights file, or the weights files of a folder."""
     if source.is_file():
         return [source]
     if not source.is_dir():
-        raise _error(f"no such checkpoint or weights folder: {source}", True)
-    folder = source / CHECKPOINT_SKILLS_DIR
-    folder = folder if folder.is_dir() else source
-    return sorted(folder.glob(f"*{WEIGHTS_SUFFIX}"))
-
-
-def _copy_verified(
-    files: list[Path], destination: Path, skills: list[str], variant: str | None
-) -> list[dict[str, Any]]:
-    """Verify each file fully, then write it to ``destination`` with its metadata."""
-    from kix_registry.skill import weights_filename
-    from kix_registry.weights import WeightsError, load_weights, read_metadata, resave
-
+        raise _error(f"no such weights file or folder: {source}", True)
+    files = sorted(source.glob(f"*{WEIGHTS_SUFFIX}"))
     if not files:
-        raise _error("no skill weights files found", True)
-    chosen = []
-    for path in files:
-        try:
-            metadata = read_metadata(path)
-        except WeightsError as error:
-            raise _error(str(error)) from None
-        if skills and metadata.skill not in skills:
-            continue
-        if variant and metadata.variant != variant:
-            continue
-        chosen.append((path, metadata))
-    missing = sorted(set(skills) - {m.skill for _, m in chosen})
-    if missing:
-        raise _error(f"no weights for skill {missing[0]!r} in {files[0].parent}", True)
-    if not chosen:
-        raise _error("no skill weights to copy", True)
+        raise _error(f"no *{WEIGHTS_SUFFIX} skill weights files in {source}", True)
+    return files
 
+
+def _checkpoint_error(error: Exception) -> Exception:
+    from kix_cli.checkpoint import CheckpointNotFoundError
+
+    return _error(str(error), isinstance(error, CheckpointNotFoundError))
+
+
+def _select(
+    found: dict[str, str], skills: list[str], variant: str | None, where: Path
+) -> list[str]:
+    """Names in ``found`` (skill -> variant) that pass ``--skill`` and ``--variant``."""
+    missing = sorted(set(skills) - set(found))
+    if missing:
+        have = ", ".join(sorted(found)) or "none"
+        raise _error(f"no weights for skill {missing[0]!r} in {where} (it has: {have})", True)
+    chosen = [
+        name
+        for name in sorted(found)
+        if (not skills or name in skills) and (not variant or found[name] == variant)
+    ]
+    if not chosen:
+        raise _error(f"no skill weights to copy from {where} with these filters", True)
+    return chosen
+
+
+def _export(
+    ckpt_path: Path, out: Path, skills: list[str], variant: str | None
+) -> list[dict[str, Any]]:
+    """Write the chosen skills of a checkpoint as standalone weights files in ``out``."""
+    from kix_registry.weights import WeightsError, read_metadata
+
+    from kix_cli.checkpoint import (
+        CheckpointError,
+        load_checkpoint,
+        skill_weights_file_from_checkpoint,
+    )
+
+    try:
+        ckpt = load_checkpoint(ckpt_path, map_optimizers=False)  # checksums verified here
+    except CheckpointError as error:
+        raise _checkpoint_error(error) from None
+    found = {name: ckpt.skills[name]["variant"] for name in ckpt.skill_names()}
+    chosen = _select(found, skills, variant, ckpt_path)
     builders = _registry().builders()
+    out.mkdir(parents=True, exist_ok=True)
     written = []
-    for path, metadata in chosen:
-        target = destination / weights_filename(metadata.skill, metadata.variant)
+    for name in chosen:
         try:
-            # Full check (checksum, shapes) before anything is written.
-            load_weights(path, skill=metadata.skill, architectures=builders)
-            resave(path, target)
-        except WeightsError as error:
-            raise _error(str(error)) from None
+            target = skill_weights_file_from_checkpoint(ckpt, name, out, architectures=builders)
+            metadata = read_metadata(target, skill=name)
+        except (CheckpointError, WeightsError) as error:
+            raise _error(f"checkpoint {ckpt_path}: {error}") from None
         written.append(
             {
-                "skill": metadata.skill,
+                "skill": name,
                 "variant": metadata.variant,
-                "from": str(path),
+                "from": str(ckpt_path),
                 "to": str(target),
                 "sha256": metadata.sha256,
             }
         )
     return written
+
+
+def _import(
+    files: list[Path], into: Path, skills: list[str], variant: str | None
+) -> list[dict[str, Any]]:
+    """Verify each weights file fully, swap it into the checkpoint, write that once."""
+    from kix_registry.weights import WeightsError, load_weights, read_metadata
+
+    from kix_cli.checkpoint import (
+        CheckpointError,
+        checkpoint_with_skill,
+        load_checkpoint,
+        save_checkpoint,
+    )
+
+    by_skill: dict[str, tuple[Path, str]] = {}
+    for path in files:
+        try:
+            metadata = read_metadata(path)
+        except WeightsError as error:
+            if _is_checkpoint(path):
+                raise _error(
+                    f"{path} is a run checkpoint, not a skill weights file; "
+                    "write its skills out with `kix skills export` first",
+                    True,
+                ) from None
+            raise _error(str(error)) from None
+        if variant and metadata.variant != variant:
+            continue
+        if metadata.skill in by_skill:
+            raise _error(
+                f"both {by_skill[metadata.skill][0]} and {path} hold skill "
+                f"{metadata.skill!r}; pass --variant or --skill",
+                True,
+            )
+        by_skill[metadata.skill] = (path, metadata.variant)
+    where = files[0] if len(files) == 1 else files[0].parent
+    chosen = _select({k: v for k, (_, v) in by_skill.items()}, skills, None, where)
+
+    try:
+        ckpt = load_checkpoint(into)
+    except CheckpointError as error:
+        raise _checkpoint_error(error) from None
+    builders = _registry().builders()
+    written = []
+    for name in chosen:
+        path = by_skill[name][0]
+        try:
+            # Full check (checksum, shapes) before anything is written.
+            loaded = load_weights(path, skill=name, architectures=builders)
+            ckpt = checkpoint_with_skill(ckpt, name, loaded.module.state_dict(), loaded.metadata)
+        except (WeightsError, CheckpointError) as error:
+            raise _error(f"cannot import {path} into {into}: {error}") from None
+        written.append(
+            {
+                "skill": name,
+                "variant": loaded.metadata.variant,
+                "from": str(path),
+                "to": str(into),
+                "sha256": loaded.metadata.sha256,
+            }
+        )
+    try:
+        save_checkpoint(into, ckpt)  # atomic: the old file stays intact if this fails
+    except (CheckpointError, OSError) as error:
+        raise _error(f"cannot write checkpoint {into}: {error}") from None
+    return written
+
+
+def _is_checkpoint(path: Path) -> bool:
+    from kix_cli.checkpoint import CheckpointError, read_checkpoint_info
+
+    try:
+        read_checkpoint_info(path)
+    except CheckpointError:
+        return False
+    return True
 
 
 def _report_copies(written: list[dict[str, Any]], as_json: bool) -> None:
@@ -274,37 +368,38 @@ def build_skills_app() -> typer.Typer:
 
     @app.command()
     def export(
-        ckpt: Annotated[Path, typer.Argument(help="Run checkpoint folder (or a weights file).")],
+        ckpt: Annotated[Path, typer.Argument(help="Run checkpoint file (.ckpt).")],
         out: Annotated[Path, typer.Option("--out", help="Folder to write weights files into.")],
         skill: SkillOption = None,
         variant: VariantFilter = None,
         as_json: JsonOption = False,
     ) -> None:
-        """Copy skill weights out of a checkpoint into a folder, verified, metadata kept.
+        """Write a checkpoint's skills out as <name>.<variant>.safetensors, verified.
 
-        Point $KIX_SKILL_WEIGHTS at the folder, or ship its files in a plugin's
-        weights/ package data.
+        Metadata is kept. Point $KIX_SKILL_WEIGHTS at the folder, or ship its files in
+        a plugin's weights/ package data.
         """
         if variant:
             _check_variant(variant)
-        written = _copy_verified(_weight_files(ckpt), out, skill or [], variant)
-        _report_copies(written, as_json)
+        _report_copies(_export(ckpt, out, skill or [], variant), as_json)
 
     @app.command("import")
     def import_weights(
         source: Annotated[Path, typer.Argument(help="Weights file or folder of weights files.")],
-        into: Annotated[Path, typer.Option("--into", help="Run checkpoint folder to update.")],
+        into: Annotated[
+            Path, typer.Option("--into", help="Run checkpoint file (.ckpt) to update.")
+        ],
         skill: SkillOption = None,
         variant: VariantFilter = None,
         as_json: JsonOption = False,
     ) -> None:
-        """Copy skill weights into a checkpoint's skills/ folder (swap skills in)."""
+        """Swap skill weights into a checkpoint, verified; the file is rewritten atomically.
+
+        Only skills the checkpoint already has, with the same variant, architecture,
+        config and tensor shapes, are accepted.
+        """
         if variant:
             _check_variant(variant)
-        if not into.is_dir():
-            raise _error(f"no such checkpoint folder: {into}", True)
-        files = _weight_files(source)
-        written = _copy_verified(files, into / CHECKPOINT_SKILLS_DIR, skill or [], variant)
-        _report_copies(written, as_json)
+        _report_copies(_import(_weight_files(source), into, skill or [], variant), as_json)
 
     return app

@@ -267,27 +267,34 @@ def test_cli_unknown_skill_and_bad_variant_are_user_errors(run):
     assert isinstance(run("list", "--variant", "kix-z").exception, KixError)
 
 
-def _checkpoint(tmp_path):
-    from kix_registry import PolicySpec
-    from kix_registry.weights import save_weights
+def _checkpoint(path, seed=0):
+    """A kix-r run checkpoint at ``path`` with random weights for every built-in skill."""
+    import torch
 
-    ckpt = tmp_path / "run" / "skills"
-    ckpt.mkdir(parents=True)
-    for name in ("open", "pickup"):
-        save_weights(
-            ckpt / f"{name}.kix-r.safetensors",
-            PolicySpec().build(),
-            skill=name,
-            skill_version="0.1.0",
-            variant="kix-r",
-            trained_on="MiniGrid-ObstructedMaze-2Dlh-v0",
-            frames=4096,
-        )
-    return ckpt.parent
+    from kix_cli.checkpoint import Checkpoint, save_checkpoint
+
+    torch.manual_seed(seed)
+    modules, skills = {}, {}
+    for entry in discover(only=["kix-skills"]):
+        skill = entry.skill
+        modules[f"skill/{skill.name}"] = skill.policy.build().state_dict()
+        skills[skill.name] = {
+            "version": skill.version,
+            "variant": "kix-r",
+            "arch": skill.policy.arch,
+            "config": skill.policy.resolved_config(),
+            "trained_on": "MiniGrid-ObstructedMaze-2Dlh-v0",
+            "frames": 4096,
+        }
+    ckpt = Checkpoint(
+        agent="kix-r", env="MiniGrid-ObstructedMaze-2Dlh-v0", modules=modules, skills=skills
+    )
+    save_checkpoint(path, ckpt)
+    return path
 
 
 def test_cli_export_then_serve_weights_from_a_path(run, tmp_path, monkeypatch):
-    ckpt = _checkpoint(tmp_path)
+    ckpt = _checkpoint(tmp_path / "run.ckpt")
     out = tmp_path / "exported"
     result = run("export", str(ckpt), "--out", str(out), "--skill", "open", "--json")
     assert result.exit_code == 0, result.output
@@ -308,26 +315,58 @@ def test_cli_export_then_serve_weights_from_a_path(run, tmp_path, monkeypatch):
 
 
 def test_cli_import_into_a_checkpoint(run, tmp_path):
-    ckpt = _checkpoint(tmp_path)
-    other = tmp_path / "other-run"
-    other.mkdir()
-    result = run("import", str(ckpt), "--into", str(other), "--variant", "kix-r")
+    from kix_cli.checkpoint import load_checkpoint
+
+    exported = tmp_path / "exported"
+    assert (
+        run("export", str(_checkpoint(tmp_path / "a.ckpt")), "--out", str(exported)).exit_code == 0
+    )
+    assert sorted(p.name for p in exported.iterdir()) == sorted(
+        f"{n}.kix-r.safetensors" for n in BUILTINS
+    )
+    other = _checkpoint(tmp_path / "b.ckpt", seed=1)
+    result = run("import", str(exported), "--into", str(other), "--variant", "kix-r", "--json")
     assert result.exit_code == 0, result.output
-    assert sorted(p.name for p in (other / "skills").iterdir()) == [
-        "open.kix-r.safetensors",
-        "pickup.kix-r.safetensors",
-    ]
+    assert sorted(w["skill"] for w in json.loads(result.stdout)) == sorted(BUILTINS)
+    a, b = load_checkpoint(tmp_path / "a.ckpt"), load_checkpoint(other)
+    assert a.skills["open"]["sha256"] == b.skills["open"]["sha256"]
+
+    kix_a = run("import", str(exported), "--into", str(other), "--variant", "kix-a")
+    assert isinstance(kix_a.exception, KixError) and kix_a.exception.exit_code == 2
+
+
+def test_cli_import_refuses_a_mismatched_skill(run, tmp_path):
+    from kix_registry import PolicySpec
+    from kix_registry.weights import save_weights
+
+    ckpt = _checkpoint(tmp_path / "run.ckpt")
+    before = ckpt.read_bytes()
+    wide = PolicySpec(config={"hidden": 32})
+    for variant, spec in (("kix-a", PolicySpec()), ("kix-r", wide)):
+        path = tmp_path / variant / "open.safetensors"
+        save_weights(
+            path, spec.build(), skill="open", skill_version="0.1.0", variant=variant, spec=spec
+        )
+        result = run("import", str(path), "--into", str(ckpt))
+        assert isinstance(result.exception, KixError) and result.exception.exit_code == 1
+        message = str(result.exception)
+        assert "\n" not in message and str(path) in message and "skill 'open'" in message
+    assert "hidden: 32 vs 64" in message
+    assert ckpt.read_bytes() == before
 
 
 def test_cli_export_refuses_a_corrupt_file(run, tmp_path):
-    ckpt = _checkpoint(tmp_path)
-    path = ckpt / "skills" / "open.kix-r.safetensors"
-    data = bytearray(path.read_bytes())
+    ckpt = _checkpoint(tmp_path / "run.ckpt")
+    data = bytearray(ckpt.read_bytes())
     data[-1] ^= 0xFF
-    path.write_bytes(bytes(data))
+    ckpt.write_bytes(bytes(data))
     result = run("export", str(ckpt), "--out", str(tmp_path / "out"))
     assert isinstance(result.exception, KixError) and result.exception.exit_code == 1
-    assert "skill 'open'" in str(result.exception) and "sha256" in str(result.exception)
-    assert not (tmp_path / "out" / "open.kix-r.safetensors").exists()
-    missing = run("export", str(tmp_path / "nowhere"), "--out", str(tmp_path / "out"))
+    assert str(ckpt) in str(result.exception) and "sha256" in str(result.exception)
+    assert not (tmp_path / "out").exists()
+    missing = run("export", str(tmp_path / "nowhere.ckpt"), "--out", str(tmp_path / "out"))
     assert isinstance(missing.exception, KixError) and missing.exception.exit_code == 2
+    weights = tmp_path / "open.kix-r.safetensors"
+    run("export", str(_checkpoint(tmp_path / "ok.ckpt")), "--out", str(tmp_path), "--skill", "open")
+    not_ckpt = run("export", str(weights), "--out", str(tmp_path / "out"))
+    assert "a skill weights file" in str(not_ckpt.exception)
