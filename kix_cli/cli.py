@@ -186,10 +186,9 @@ def build_app() -> typer.Typer:
                 )
             console.print(episodes_table)
 
-    @app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
-    def train() -> None:
-        """Train a KIX-A, KIX-R or BASE agent (not yet implemented)."""
-        _not_yet("train")
+    from kix_cli.train_cli import train_command
+
+    app.command(name="train")(train_command)
 
     @app.command(
         name="eval", context_settings={"allow_extra_args": True, "ignore_unknown_options": True}

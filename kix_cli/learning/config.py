@@ -1,0 +1,101 @@
+"""Training configuration and presets; a checkpoint stores the whole config as JSON.
+
+``paper`` is Table 2 of the paper. ``default`` is what learns faster on a 2-core
+machine: larger learning rates and entropy bonus for both levels and longer skill
+rollouts (see the README's learning section for the comparison).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Any
+
+from kix_cli.learning.ppo import PPOConfig
+
+AGENTS: tuple[str, ...] = ("kix-r", "kix-a", "base")
+STAGES: tuple[str, ...] = ("all", "skills", "meta")
+
+
+@dataclass
+class TrainConfig:
+    """Everything a training run depends on (besides the installed skills)."""
+
+    agent: str = "kix-r"
+    """kix-r (separate reach skill), kix-a (reaching inside every skill) or base."""
+    env: str = "KIX/ObstructedMaze-1Dlhb-v0"
+    """Gymnasium ID of the task the meta level (or BASE) trains on."""
+    frames: int = 1_000_000
+    """Environment frames of the meta stage (BASE: of the whole run)."""
+    envs: int = 16
+    """Environments stepped in lockstep."""
+    seed: int = 0
+    preset: str = "default"
+    stage: str = "all"
+    """all: skill pretraining then the meta stage; skills or meta: that stage alone."""
+    pretrain_frames: int = 1_000_000
+    """Most frames of skill pretraining per skill."""
+    pretrain_target: float = 0.97
+    """Stop a skill's pretraining early once its success rate over the last 200 scene
+    episodes reaches this (1.0 or more: always use all ``pretrain_frames``)."""
+    pretrain_eval_episodes: int = 200
+    """Scene episodes that measure each skill's success after pretraining."""
+    finetune_skills: bool = False
+    """Keep training the skills during the meta stage (else they are frozen)."""
+    interaction_reward: float = 0.1
+    """Meta reward of a successful interaction (the paper's 0.1)."""
+    reward_repeats: bool = False
+    """Reward every successful interaction, as the paper does; by default only the first
+    success of each (object, interaction) in an episode earns it."""
+    object_temperature: float = 1.0
+    """Temperature of the softmax over candidate activation values."""
+    shaped_skill_reward: bool = False
+    """Pretraining reward 1 - 0.9 * steps / budget instead of the paper's 1."""
+    reference_obs: bool = False
+    """Use minigrid's own observations and the reference Phi/Psi (slow, for checks)."""
+    meta_exp_size: int = 8
+    """Meta decisions per environment per meta update ("meta exp size")."""
+    exp_size: int = 128
+    """Low-level steps per environment per rollout ("exp size")."""
+    meta_ppo: PPOConfig = field(default_factory=PPOConfig)
+    skill_ppo: PPOConfig = field(default_factory=PPOConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"unknown config keys {unknown}")
+        values = dict(data)
+        for key in ("meta_ppo", "skill_ppo"):
+            if key in values and isinstance(values[key], dict):
+                values[key] = PPOConfig(**values[key])
+        return cls(**values)
+
+    @property
+    def variant(self) -> str | None:
+        return self.agent if self.agent in ("kix-a", "kix-r") else None
+
+
+def preset(name: str) -> dict[str, Any]:
+    """The config fields a preset sets."""
+    if name == "paper":
+        meta = PPOConfig(lr=1e-5, entropy_coef=1e-4, value_coef=1.0, minibatch_size=64)
+        skill = PPOConfig(lr=1e-5, entropy_coef=1e-4, value_coef=1.0, minibatch_size=64)
+        return {"meta_ppo": meta, "skill_ppo": skill, "meta_exp_size": 8, "exp_size": 64}
+    if name == "default":
+        meta = PPOConfig(lr=3e-4, entropy_coef=0.01, value_coef=0.5, minibatch_size=64)
+        skill = PPOConfig(lr=2.5e-4, entropy_coef=0.01, value_coef=0.5, minibatch_size=256)
+        return {"meta_ppo": meta, "skill_ppo": skill, "meta_exp_size": 8, "exp_size": 128}
+    raise ValueError(f"unknown preset {name!r} (known: {', '.join(PRESETS)})")
+
+
+PRESETS: tuple[str, ...] = ("default", "paper")
+
+
+def make_config(preset_name: str = "default", **overrides: Any) -> TrainConfig:
+    """A config from a preset with explicit overrides on top."""
+    config = replace(TrainConfig(preset=preset_name), **preset(preset_name))
+    return replace(config, **{k: v for k, v in overrides.items() if v is not None})

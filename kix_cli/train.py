@@ -1,0 +1,477 @@
+"""``kix train``: build the networks, run the stages, save checkpoints and metrics.
+
+Stages (``TrainConfig.stage``):
+
+* ``skills``: each skill is pretrained with PPO on procedurally generated scenes
+  (:mod:`kix_cli.envs.scenes`) for ``pretrain_frames`` frames, then its success rate
+  is measured on ``pretrain_eval_episodes`` fresh scenes;
+* ``meta``: the meta-policy learns on the task with the skills frozen (or fine-tuned
+  with ``finetune_skills``);
+* ``all``: both, in that order. BASE has a single stage on the task.
+
+A checkpoint is written atomically every ``save_every_s`` seconds, at the end of every
+stage, at the end of the run and on Ctrl-C. Resuming loads networks, optimisers and
+counters and carries on where the counters say; environments restart with seeds
+derived from the run seed and the update count, so a resumed run is reproducible,
+though not bit-identical to one that never stopped. Metrics go, one row per value, to
+``<checkpoint stem>.csv`` beside the checkpoint (columns wall_s, stage, frames,
+metric, value).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from kix_registry import Skill
+from kix_registry.manager import SkillRegistry
+from kix_registry.policy import PolicySpec
+
+from kix_cli.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
+from kix_cli.learning.config import TrainConfig
+
+Logger = Callable[[str, dict[str, Any]], None]
+
+
+class TrainingError(RuntimeError):
+    """A run that cannot start or continue (reported as one line)."""
+
+
+def meta_interactions(registry: SkillRegistry, variant: str) -> list[str]:
+    """The meta level's action set: the variant's interactions, reach excluded (KIX-R
+    runs reach before every interaction rather than as a choice of its own)."""
+    return [name for name in registry.interaction_names(variant) if name != "reach"]
+
+
+def variant_skills(registry: SkillRegistry, variant: str) -> list[str]:
+    """Every skill a variant executes (KIX-R includes reach)."""
+    return list(registry.interaction_names(variant))
+
+
+def seed_everything(seed: int) -> None:
+    import random
+
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def make_task_envs(config: TrainConfig, count: int) -> list[Any]:
+    """Task environments with kix's observations (fast path unless reference_obs)."""
+    from kix_cli.envs.catalog import make_env
+    from kix_cli.fastobs import FastObservationWrapper
+    from kix_cli.knowledge import ObjectViewWrapper
+
+    wrap = ObjectViewWrapper if config.reference_obs else FastObservationWrapper
+    return [wrap(make_env(config.env)) for _ in range(count)]
+
+
+@dataclass
+class StageProgress:
+    """What the progress display shows."""
+
+    stage: str
+    frames: int
+    total: int
+    fps: float
+    stats: dict[str, float]
+
+
+class TrainingRun:
+    """One ``kix train`` run: networks, optimisers, counters and the stage loops."""
+
+    def __init__(
+        self,
+        config: TrainConfig,
+        out: Path,
+        registry: SkillRegistry | None = None,
+        on_progress: Callable[[StageProgress], None] | None = None,
+        save_every_s: float = 120.0,
+    ) -> None:
+        self.config = config
+        self.out = Path(out)
+        self.on_progress = on_progress or (lambda progress: None)
+        self.save_every_s = save_every_s
+        self.csv_path = self.out.with_suffix(".csv")
+        self.counters: dict[str, Any] = {
+            "frames": 0,
+            "episodes": 0,
+            "updates": 0,
+            "wall_s": 0.0,
+            "stage_frames": {"skills": {}, "meta": 0, "base": 0},
+            "skill_success": {},
+            "stages_done": [],
+        }
+        self.optimizers: dict[str, torch.optim.Optimizer] = {}
+        self.last_stats: dict[str, float] = {}
+        self._started = time.monotonic()
+        self._last_save = time.monotonic()
+        self._wall_before = 0.0
+        self.modules: dict[str, torch.nn.Module] = {}
+        self.specs: dict[str, dict[str, Any]] = {}
+        self.skill_objects: dict[str, Skill] = {}
+        if config.agent == "base":
+            spec = PolicySpec(config={"in_channels": 3})
+            self.modules["base"] = spec.build()
+            self.specs["base"] = {"arch": spec.arch, "config": spec.resolved_config()}
+            self.meta_names: list[str] = []
+        else:
+            if registry is None:
+                from kix_registry.manager import discover
+
+                registry = discover()
+            variant = config.agent
+            names = variant_skills(registry, variant)
+            if variant == "kix-r" and "reach" not in names:
+                raise TrainingError("kix-r needs a 'reach' skill; none is installed")
+            builders = registry.builders()
+            for name in names:
+                skill = registry.get(name).skill
+                self.skill_objects[name] = skill
+                self.modules[f"skill/{name}"] = skill.policy.build(builders)
+                self.specs[f"skill/{name}"] = {
+                    "arch": skill.policy.arch,
+                    "config": skill.policy.resolved_config(),
+                }
+            from kix_cli.knowledge.metapolicy import META_ARCH, MetaPolicy, MetaPolicyConfig
+
+            self.meta_names = meta_interactions(registry, variant)
+            meta_config = MetaPolicyConfig(interactions=self.meta_names)
+            self.modules["meta"] = MetaPolicy(meta_config)
+            self.specs["meta"] = {"arch": META_ARCH, "config": meta_config.to_dict()}
+
+    # ----------------------------------------------------------- checkpoints
+    def optimizer(self, module: str, lr: float) -> torch.optim.Optimizer:
+        """The Adam optimiser of one module, created on first use (or restored).
+
+        Optimisers are keyed ``meta``, ``base`` or ``skill:<name>`` in the checkpoint.
+        """
+        key = module.replace("/", ":")
+        if key not in self.optimizers:
+            params = self.modules[module].parameters()
+            self.optimizers[key] = torch.optim.Adam(params, lr=lr, eps=1e-5)
+        return self.optimizers[key]
+
+    def to_checkpoint(self) -> Checkpoint:
+        self.counters["wall_s"] = self._wall_before + time.monotonic() - self._started
+        skills = {}
+        for name, skill in self.skill_objects.items():
+            spec = self.specs[f"skill/{name}"]
+            skills[name] = {
+                "version": skill.version,
+                "variant": self.config.agent,
+                "arch": spec["arch"],
+                "config": spec["config"],
+                "obs_spec": skill.policy.obs_spec(),
+                "trained_on": self._trained_on(name),
+                "frames": int(self._skill_frames(name)),
+            }
+        return Checkpoint(
+            agent=self.config.agent,
+            env=self.config.env,
+            config=self.config.to_dict(),
+            counters=dict(self.counters),
+            modules={k: m.state_dict() for k, m in self.modules.items()},
+            module_specs=self.specs,
+            skills=skills,
+            optimizers={k: o.state_dict() for k, o in self.optimizers.items()},
+        )
+
+    def _skill_frames(self, name: str) -> int:
+        frames = self.counters["stage_frames"]["skills"].get(name, 0)
+        if self.config.finetune_skills:
+            frames += self.counters.get("finetune_frames", {}).get(name, 0)
+        return frames
+
+    def _trained_on(self, name: str) -> str:
+        parts = []
+        if self.counters["stage_frames"]["skills"].get(name):
+            parts.append("kix scenes")
+        if self.config.finetune_skills and self.counters.get("finetune_frames", {}).get(name):
+            parts.append(self.config.env)
+        return " + ".join(parts)
+
+    def save(self) -> None:
+        save_checkpoint(self.out, self.to_checkpoint())
+        self._last_save = time.monotonic()
+
+    def maybe_save(self) -> None:
+        if time.monotonic() - self._last_save >= self.save_every_s:
+            self.save()
+
+    def restore(self, ckpt: Checkpoint) -> None:
+        """Load networks, optimisers and counters from a checkpoint of this config."""
+        missing = sorted(set(self.modules) - set(ckpt.modules))
+        if missing:
+            raise TrainingError(f"checkpoint lacks module {missing[0]!r}")
+        for name, module in self.modules.items():
+            try:
+                module.load_state_dict(ckpt.modules[name], strict=True)
+            except RuntimeError as error:
+                first = str(error).strip().splitlines()[0]
+                raise TrainingError(f"module {name!r} does not match: {first}") from None
+        for key, state in ckpt.optimizers.items():
+            module = key.replace(":", "/")
+            if module in self.modules:
+                lr = self.config.meta_ppo.lr if module == "meta" else self.config.skill_ppo.lr
+                self.optimizer(module, lr).load_state_dict(state)
+        self.counters.update(ckpt.counters)
+        self._wall_before = float(self.counters.get("wall_s", 0.0))
+
+    # --------------------------------------------------------------- metrics
+    def log(self, stage: str, frames: int, metrics: dict[str, float]) -> None:
+        new = not self.csv_path.exists()
+        wall = round(self._wall_before + time.monotonic() - self._started, 2)
+        with self.csv_path.open("a", newline="") as handle:
+            writer = csv.writer(handle)
+            if new:
+                writer.writerow(["wall_s", "stage", "frames", "metric", "value"])
+            for key, value in sorted(metrics.items()):
+                if isinstance(value, float) and math.isnan(value):
+                    continue
+                writer.writerow([wall, stage, frames, key, f"{value:.6g}"])
+
+    # ---------------------------------------------------------------- stages
+    def run(self) -> dict[str, Any]:
+        config = self.config
+        seed_everything(config.seed + int(self.counters["updates"]))
+        torch.set_num_threads(1)
+        try:
+            if config.agent == "base":
+                self._run_base()
+            else:
+                if config.stage in ("all", "skills"):
+                    for name in self.skill_objects:
+                        self._pretrain_skill(name)
+                if config.stage in ("all", "meta"):
+                    self._run_meta()
+        finally:
+            self.save()
+        return self.summary()
+
+    def summary(self) -> dict[str, Any]:
+        stats = self.last_stats
+        return {
+            "ckpt": str(self.out),
+            "agent": self.config.agent,
+            "env": self.config.env,
+            "frames": int(self.counters["frames"]),
+            "episodes": int(self.counters["episodes"]),
+            "success_rate": _finite(stats.get("success_rate")),
+            "mean_return": _finite(stats.get("mean_return")),
+            "wall_s": round(float(self.counters["wall_s"]), 1),
+            "stage_frames": self.counters["stage_frames"],
+            "skill_success": self.counters["skill_success"],
+        }
+
+    def _seed(self, offset: int) -> int:
+        return self.config.seed * 1_000_003 + 7919 * int(self.counters["updates"]) + offset
+
+    def _pretrain_skill(self, name: str) -> None:
+        from kix_cli.envs.scenes import SkillSceneEnv
+        from kix_cli.learning.flat import FlatPPO
+
+        config = self.config
+        done = self.counters["stage_frames"]["skills"].get(name, 0)
+        if done >= config.pretrain_frames or name in self.counters["skill_success"]:
+            return
+        skill = self.skill_objects[name]
+        module = self.modules[f"skill/{name}"]
+        envs = [
+            SkillSceneEnv(skill, config.agent, shaped=config.shaped_skill_reward)
+            for _ in range(config.envs)
+        ]
+        trainer = FlatPPO(
+            envs,
+            module,
+            config.skill_ppo,
+            config.exp_size,
+            self._seed(1),
+            optimizer=self.optimizer(f"skill/{name}", config.skill_ppo.lr),
+        )
+        stage = f"skills/{name}"
+        start = time.monotonic()
+        frames0 = done
+        while done < config.pretrain_frames:
+            logs = trainer.train_iteration()
+            step = trainer.rollout_steps * len(envs)
+            done += step
+            self.counters["frames"] += step
+            self.counters["updates"] += 1
+            self.counters["stage_frames"]["skills"][name] = done
+            self.last_stats = {k.split("/", 1)[1]: v for k, v in logs.items() if "charts/" in k}
+            fps = (done - frames0) / max(time.monotonic() - start, 1e-9)
+            self.log(stage, self.counters["frames"], {**logs, "charts/fps": fps})
+            self.on_progress(
+                StageProgress(stage, done, config.pretrain_frames, fps, self.last_stats)
+            )
+            self.maybe_save()
+            window = trainer.stats
+            if (
+                len(window.successes) == window.successes.maxlen
+                and self.last_stats["success_rate"] >= config.pretrain_target
+            ):
+                break
+        rate = evaluate_skill(
+            module, skill, config.agent, config.pretrain_eval_episodes, config.seed
+        )
+        self.counters["skill_success"][name] = rate
+        self.log(stage, self.counters["frames"], {"eval/success_rate": rate})
+        self.save()
+
+    def _run_meta(self) -> None:
+        from kix_cli.execution.runner import KixRunner
+        from kix_cli.interaction.recommender import Recommender
+        from kix_cli.learning.kix import KixTrainer, MetaLearner, SkillLearner
+
+        config = self.config
+        done = self.counters["stage_frames"]["meta"]
+        if done >= config.frames:
+            return
+        skills = self.skill_objects
+        policies = {name: self.modules[f"skill/{name}"] for name in skills}
+        recommender = Recommender(
+            self.modules["meta"],
+            [skills[n].applies_to for n in self.meta_names],
+            [skills[n].carried for n in self.meta_names],
+            temperature=config.object_temperature,
+        )
+        envs = make_task_envs(config, config.envs)
+        runner = KixRunner(
+            envs,
+            recommender,
+            skills,
+            policies,
+            config.agent,
+            self._seed(2),
+            interaction_reward=config.interaction_reward,
+            reward_repeats=config.reward_repeats,
+            record_segments=lambda name: config.finetune_skills,
+        )
+        meta = MetaLearner(
+            recommender,
+            config.meta_ppo,
+            config.envs,
+            config.meta_exp_size * config.envs,
+            self._seed(3),
+            optimizer=self.optimizer("meta", config.meta_ppo.lr),
+        )
+        learners = {}
+        if config.finetune_skills:
+            for name in skills:
+                learners[name] = SkillLearner(
+                    name,
+                    policies[name],
+                    config.skill_ppo,
+                    config.exp_size * config.envs,
+                    self._seed(4),
+                    optimizer=self.optimizer(f"skill/{name}", config.skill_ppo.lr),
+                )
+        trainer = KixTrainer(runner, meta, learners)
+        start = time.monotonic()
+        frames0 = done
+        finetune = self.counters.setdefault("finetune_frames", {})
+        while done < config.frames:
+            before = trainer.frames
+            episodes_before = trainer.stats.episodes
+            logs = trainer.train_iteration()
+            step = trainer.frames - before
+            done += step
+            self.counters["frames"] += step
+            self.counters["episodes"] += trainer.stats.episodes - episodes_before
+            self.counters["updates"] += 1
+            self.counters["stage_frames"]["meta"] = done
+            if config.finetune_skills:
+                for name in skills:
+                    finetune[name] = finetune.get(name, 0) + step
+            self.last_stats = {k.split("/", 1)[1]: v for k, v in logs.items() if "charts/" in k}
+            fps = (done - frames0) / max(time.monotonic() - start, 1e-9)
+            self.log("meta", self.counters["frames"], {**logs, "charts/fps": fps})
+            self.on_progress(StageProgress("meta", done, config.frames, fps, self.last_stats))
+            self.maybe_save()
+
+    def _run_base(self) -> None:
+        from kix_cli.learning.flat import FlatPPO, ImageObservation
+
+        config = self.config
+        done = self.counters["stage_frames"]["base"]
+        if done >= config.frames:
+            return
+        envs = [ImageObservation(env) for env in make_task_envs(config, config.envs)]
+        trainer = FlatPPO(
+            envs,
+            self.modules["base"],
+            config.skill_ppo,
+            config.exp_size,
+            self._seed(5),
+            optimizer=self.optimizer("base", config.skill_ppo.lr),
+        )
+        start = time.monotonic()
+        frames0 = done
+        while done < config.frames:
+            episodes_before = trainer.stats.episodes
+            logs = trainer.train_iteration()
+            step = trainer.rollout_steps * len(envs)
+            done += step
+            self.counters["frames"] += step
+            self.counters["episodes"] += trainer.stats.episodes - episodes_before
+            self.counters["updates"] += 1
+            self.counters["stage_frames"]["base"] = done
+            self.last_stats = {k.split("/", 1)[1]: v for k, v in logs.items() if "charts/" in k}
+            fps = (done - frames0) / max(time.monotonic() - start, 1e-9)
+            self.log("base", self.counters["frames"], {**logs, "charts/fps": fps})
+            self.on_progress(StageProgress("base", done, config.frames, fps, self.last_stats))
+            self.maybe_save()
+
+
+def _finite(value: float | None) -> float | None:
+    if value is None or not math.isfinite(value):
+        return None
+    return round(float(value), 4)
+
+
+def evaluate_skill(
+    policy: torch.nn.Module, skill: Skill, variant: str, episodes: int, seed: int
+) -> float:
+    """Success rate of a skill policy (sampling its actions) on fresh scenes."""
+    from kix_cli.envs.scenes import SkillSceneEnv
+
+    if episodes <= 0:
+        return float("nan")
+    generator = torch.Generator().manual_seed(seed + 99_991)
+    batch = min(16, episodes)
+    envs = [SkillSceneEnv(skill, variant) for _ in range(batch)]
+    obs = [env.reset(seed=10_000_000 + seed * 10_007 + i)[0] for i, env in enumerate(envs)]
+    started, successes, finished = batch, 0, 0
+    active = list(range(batch))
+    while active:
+        with torch.no_grad():
+            logits, _ = policy(torch.from_numpy(np.stack([obs[i] for i in active])))
+            actions = torch.multinomial(logits.softmax(-1), 1, generator=generator).squeeze(-1)
+        still = []
+        for row, i in enumerate(active):
+            o, _, terminated, truncated, info = envs[i].step(int(actions[row]))
+            obs[i] = o
+            if terminated or truncated:
+                finished += 1
+                successes += bool(info.get("success"))
+                if started < episodes:
+                    obs[i] = envs[i].reset(seed=10_000_000 + seed * 10_007 + started)[0]
+                    started += 1
+                    still.append(i)
+            else:
+                still.append(i)
+        active = still
+    return successes / finished
+
+
+def load_for_resume(path: Path) -> Checkpoint:
+    """The checkpoint ``--resume`` names (errors are :class:`CheckpointError`)."""
+    return load_checkpoint(path)

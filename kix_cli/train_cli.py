@@ -1,0 +1,220 @@
+"""``kix train``: options, resume checks, the progress display and the JSON summary."""
+
+from __future__ import annotations
+
+import json
+import signal
+import time
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+Panel = "Run"
+Learning = "Learning"
+
+
+def _error(message: str, usage: bool = False) -> Exception:
+    from kix_cli.cli import EXIT_USAGE, KixError
+
+    return KixError(message, EXIT_USAGE if usage else 1)
+
+
+def _stats_line(stats: dict[str, float]) -> str:
+    def pct(key: str) -> str:
+        value = stats.get(key)
+        return "-" if value is None or value != value else f"{value:.0%}"
+
+    parts = [f"success {pct('success_rate')}"]
+    if stats.get("mean_return") == stats.get("mean_return") and "mean_return" in stats:
+        parts.append(f"return {stats['mean_return']:.3f}")
+    if "meta_return" in stats and stats["meta_return"] == stats["meta_return"]:
+        parts.append(f"meta {stats['meta_return']:.2f}")
+    skills = [
+        f"{key.split('/', 1)[1]} {pct(key)}" for key in sorted(stats) if key.startswith("skill_")
+    ]
+    if skills:
+        parts.append("skills: " + ", ".join(skills))
+    return " · ".join(parts)
+
+
+def train_command(
+    agent: Annotated[
+        str, typer.Option("--agent", help="kix-r, kix-a or base.", rich_help_panel=Panel)
+    ] = "kix-r",
+    env: Annotated[
+        str,
+        typer.Option(
+            "--env", help="Task: full, task1-3, 1dlhb or a gym ID.", rich_help_panel=Panel
+        ),
+    ] = "1dlhb",
+    frames: Annotated[
+        int | None,
+        typer.Option(
+            "--frames",
+            min=1,
+            help="Frames of the meta stage (BASE: the whole run). Default 1,000,000.",
+            rich_help_panel=Panel,
+        ),
+    ] = None,
+    pretrain_frames: Annotated[
+        int | None,
+        typer.Option(
+            "--pretrain-frames",
+            min=0,
+            help="Most skill pretraining frames per skill (it stops at 97% success). Default 1,000,000.",
+            rich_help_panel=Learning,
+        ),
+    ] = None,
+    stage: Annotated[
+        str,
+        typer.Option(
+            "--stage", help="all, skills (pretraining only) or meta.", rich_help_panel=Learning
+        ),
+    ] = "all",
+    finetune_skills: Annotated[
+        bool,
+        typer.Option(
+            "--finetune-skills/--freeze-skills",
+            help="Keep training the skills in the meta stage.",
+            rich_help_panel=Learning,
+        ),
+    ] = False,
+    envs: Annotated[
+        int, typer.Option("--envs", min=1, help="Parallel environments.", rich_help_panel=Panel)
+    ] = 16,
+    seed: Annotated[int, typer.Option("--seed", help="Run seed.", rich_help_panel=Panel)] = 0,
+    preset: Annotated[
+        str, typer.Option("--preset", help="default or paper.", rich_help_panel=Learning)
+    ] = "default",
+    out: Annotated[
+        Path | None,
+        typer.Option("--out", help="Checkpoint to write (default runs/<agent>-<env>.ckpt)."),
+    ] = None,
+    resume: Annotated[
+        Path | None,
+        typer.Option("--resume", help="Continue the run saved in this checkpoint."),
+    ] = None,
+    reference_obs: Annotated[
+        bool,
+        typer.Option("--reference-obs", help="Use minigrid's own observations (slow)."),
+    ] = False,
+    save_every: Annotated[
+        float, typer.Option("--save-every", min=1.0, help="Seconds between checkpoints.")
+    ] = 120.0,
+    as_json: Annotated[
+        bool, typer.Option("--json", help="Print a JSON summary on stdout.")
+    ] = False,
+) -> None:
+    """Train a KIX-R, KIX-A or BASE agent: skill pretraining, then the meta stage."""
+    from kix_cli.checkpoint import CheckpointError
+    from kix_cli.envs.catalog import resolve_env
+    from kix_cli.learning.config import AGENTS, PRESETS, STAGES, TrainConfig, make_config
+
+    if agent not in AGENTS:
+        raise _error(f"--agent must be one of {', '.join(AGENTS)}, got {agent!r}", usage=True)
+    if stage not in STAGES:
+        raise _error(f"--stage must be one of {', '.join(STAGES)}, got {stage!r}", usage=True)
+    if preset not in PRESETS:
+        raise _error(f"--preset must be one of {', '.join(PRESETS)}, got {preset!r}", usage=True)
+
+    ckpt = None
+    if resume is not None:
+        from kix_cli.train import load_for_resume
+
+        try:
+            ckpt = load_for_resume(resume)
+        except CheckpointError as error:
+            raise _error(f"cannot resume: {error}") from None
+        try:
+            config = TrainConfig.from_dict(ckpt.config)
+        except (TypeError, ValueError) as error:
+            raise _error(f"cannot resume {resume}: its config is not valid ({error})") from None
+        # Only the length of the run may change when resuming.
+        if frames is not None:
+            config.frames = frames
+        if pretrain_frames is not None:
+            config.pretrain_frames = pretrain_frames
+        out = out or resume
+    else:
+        config = make_config(
+            preset,
+            agent=agent,
+            env=resolve_env(env),
+            frames=frames,
+            pretrain_frames=pretrain_frames,
+            envs=envs,
+            seed=seed,
+            stage=stage,
+            finetune_skills=finetune_skills,
+            reference_obs=reference_obs,
+        )
+        if out is None:
+            short = env.lower().replace("/", "-")
+            out = Path("runs") / f"{agent}-{short}.ckpt"
+        if out.exists():
+            raise _error(
+                f"{out} exists; pass --resume {out} to continue it or --out for a new file",
+                usage=True,
+            )
+    if out.suffix != ".ckpt":
+        raise _error(f"--out must end in .ckpt, got {out}", usage=True)
+    out.parent.mkdir(parents=True, exist_ok=True)
+
+    from rich.console import Console
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from kix_cli.train import StageProgress, TrainingError, TrainingRun
+
+    console = Console(stderr=True)
+    try:
+        run = TrainingRun(config, out, save_every_s=save_every)
+        if ckpt is not None:
+            run.restore(ckpt)
+    except TrainingError as error:
+        raise _error(str(error)) from None
+
+    progress = Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        TextColumn("{task.completed:,.0f}/{task.total:,.0f} frames"),
+        TextColumn("{task.fields[fps]:,.0f} fps"),
+        TimeElapsedColumn(),
+        TextColumn("{task.fields[stats]}"),
+        console=console,
+    )
+    tasks: dict[str, Any] = {}
+
+    def on_progress(p: StageProgress) -> None:
+        if p.stage not in tasks:
+            tasks[p.stage] = progress.add_task(p.stage, total=p.total, fps=0.0, stats="")
+        progress.update(tasks[p.stage], completed=p.frames, fps=p.fps, stats=_stats_line(p.stats))
+
+    run.on_progress = on_progress
+    # SIGTERM saves like Ctrl-C does: the run is killed between two updates at worst.
+    previous = signal.signal(signal.SIGTERM, signal.default_int_handler)
+    started = time.monotonic()
+    try:
+        with progress:
+            summary = run.run()
+    except KeyboardInterrupt:
+        console.print(f"interrupted: checkpoint saved to {out}; continue with --resume {out}")
+        raise
+    except TrainingError as error:
+        raise _error(str(error)) from None
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    summary["session_wall_s"] = round(time.monotonic() - started, 1)
+    rates = summary["skill_success"]
+    if rates:
+        console.print(
+            "skill success after pretraining: "
+            + ", ".join(f"{k} {v:.0%}" for k, v in sorted(rates.items()))
+        )
+    console.print(
+        f"saved {out} · {summary['frames']:,} frames · {summary['episodes']:,} episodes · "
+        f"metrics in {out.with_suffix('.csv')}"
+    )
+    if as_json:
+        keys = ("ckpt", "agent", "env", "frames", "episodes", "success_rate", "mean_return")
+        print(json.dumps({**{k: summary[k] for k in keys}, "wall_s": summary["wall_s"]}))
