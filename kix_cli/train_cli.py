@@ -62,7 +62,7 @@ def train_command(
         typer.Option(
             "--pretrain-frames",
             min=0,
-            help="Most skill pretraining frames per skill (it stops at 97% success). Default 1,000,000.",
+            help="Most pretraining frames per skill (stops at 97% success). Default 1,000,000.",
             rich_help_panel=Learning,
         ),
     ] = None,
