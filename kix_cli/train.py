@@ -117,6 +117,7 @@ class TrainingRun:
         self.modules: dict[str, torch.nn.Module] = {}
         self.specs: dict[str, dict[str, Any]] = {}
         self.skill_objects: dict[str, Skill] = {}
+        seed_everything(config.seed)  # before any network is initialised
         if config.agent == "base":
             spec = PolicySpec(config={"in_channels": 3})
             self.modules["base"] = spec.build()

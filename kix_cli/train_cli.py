@@ -66,6 +66,15 @@ def train_command(
             rich_help_panel=Learning,
         ),
     ] = None,
+    skill_eval_episodes: Annotated[
+        int,
+        typer.Option(
+            "--skill-eval-episodes",
+            min=0,
+            help="Scene episodes measuring each skill after pretraining.",
+            rich_help_panel=Learning,
+        ),
+    ] = 200,
     stage: Annotated[
         str,
         typer.Option(
@@ -143,6 +152,7 @@ def train_command(
             env=resolve_env(env),
             frames=frames,
             pretrain_frames=pretrain_frames,
+            pretrain_eval_episodes=skill_eval_episodes,
             envs=envs,
             seed=seed,
             stage=stage,

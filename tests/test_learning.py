@@ -1,0 +1,255 @@
+"""The learning core: GAE, the PPO update, the recommender and the KIX runner."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from kix_registry.manager import discover
+from minigrid.core.world_object import Ball, Box, Door, Key
+
+from kix_cli.execution.runner import KixRunner
+from kix_cli.fastobs import FastObservationWrapper, fast_graphs
+from kix_cli.interaction.recommender import Recommender
+from kix_cli.knowledge.metapolicy import MetaPolicy, MetaPolicyConfig
+from kix_cli.learning.ppo import PPOConfig, compute_gae, explained_variance, ppo_update
+from kix_cli.train import meta_interactions
+from tests.scenes import Scene
+
+# ------------------------------------------------------------------------ GAE / PPO
+
+
+def test_gae_matches_a_hand_computation() -> None:
+    rewards = np.array([[1.0], [0.0], [2.0]], dtype=np.float32)
+    values = np.array([[0.5], [0.4], [0.3]], dtype=np.float32)
+    dones = np.array([[0.0], [1.0], [0.0]], dtype=np.float32)
+    gamma, lam = 0.9, 0.8
+    adv, ret = compute_gae(rewards, values, dones, np.array([0.7], np.float32), gamma, lam)
+    d2 = 2.0 + gamma * 0.7 - 0.3
+    d1 = 0.0 - 0.4  # done after step 1: no bootstrap
+    d0 = 1.0 + gamma * 0.4 - 0.5
+    expected = np.array([d0 + gamma * lam * d1, d1, d2], dtype=np.float32)
+    np.testing.assert_allclose(adv[:, 0], expected, rtol=1e-6)
+    np.testing.assert_allclose(ret, adv + values, rtol=1e-6)
+
+
+def test_explained_variance() -> None:
+    target = torch.tensor([1.0, 2.0, 3.0])
+    assert explained_variance(target, target) == pytest.approx(1.0)
+    assert explained_variance(torch.zeros(3), target) == pytest.approx(1.0 - 1.0)
+    assert np.isnan(explained_variance(target, torch.ones(3)))
+
+
+def test_ppo_update_raises_the_probability_of_advantaged_actions() -> None:
+    torch.manual_seed(0)
+    logits = torch.nn.Parameter(torch.zeros(4, 3))
+    actions = torch.tensor([0, 1, 2, 0])
+    advantages = torch.tensor([1.0, -1.0, -1.0, 1.0])
+    optimizer = torch.optim.Adam([logits], lr=0.05)
+
+    def evaluate(idx: torch.Tensor):
+        dist = torch.distributions.Categorical(logits=logits[idx])
+        return dist.log_prob(actions[idx]), dist.entropy(), torch.zeros(len(idx))
+
+    old = torch.distributions.Categorical(logits=logits.detach()).log_prob(actions)
+    config = PPOConfig(epochs=4, minibatch_size=4, entropy_coef=0.0)
+    logs = ppo_update(
+        evaluate, optimizer, [logits], old, advantages, torch.zeros(4), config, torch.Generator()
+    )
+    new = torch.distributions.Categorical(logits=logits.detach()).log_prob(actions)
+    assert new[0] > old[0] and new[3] > old[3]
+    assert new[1] < old[1] and new[2] < old[2]
+    assert logs["losses/approx_kl"] > 0
+    assert 0.0 <= logs["losses/clipfrac"] <= 1.0
+
+
+# ------------------------------------------------------------------ recommender
+
+
+def _recommender(variant: str = "kix-r", temperature: float = 1.0) -> Recommender:
+    registry = discover()
+    names = meta_interactions(registry, variant)
+    skills = [registry.get(n).skill for n in names]
+    torch.manual_seed(0)
+    policy = MetaPolicy(MetaPolicyConfig(interactions=names))
+    return Recommender(
+        policy, [s.applies_to for s in skills], [s.carried for s in skills], temperature
+    )
+
+
+def _room(build, carrying=None):
+    env = FastObservationWrapper(Scene(build))
+
+    def reset_with_carry():
+        obs, _ = env.reset(seed=0)
+        if carrying is not None:
+            env.unwrapped.carrying = carrying
+            env.resync()
+            obs = env.observation()
+        return obs
+
+    return env, reset_with_carry()
+
+
+def test_reach_is_not_a_meta_action_and_kix_a_has_no_reach() -> None:
+    registry = discover()
+    assert "reach" not in meta_interactions(registry, "kix-r")
+    assert meta_interactions(registry, "kix-r") == meta_interactions(registry, "kix-a")
+
+
+def test_mask_follows_object_types_and_the_carried_rule() -> None:
+    def build(env):
+        env.agent_pos, env.agent_dir = (5, 8), 3  # facing north
+        env.grid.set(5, 6, Key("red"))
+        env.grid.set(4, 5, Box("grey"))
+        env.grid.set(6, 5, Door("blue", is_locked=True))
+        env.grid.set(3, 6, Ball("green"))
+
+    recommender = _recommender()
+    names = recommender.policy.config.interactions
+    env, obs = _room(build, carrying=Key("yellow"))
+    graph, _ = fast_graphs(obs)
+    mask = recommender.mask(graph)
+    for row, node in enumerate(graph.candidates):
+        kind = graph.node(int(node))["type"]
+        allowed = {names[p] for p in np.flatnonzero(mask[row])}
+        if node == graph.carried:
+            assert allowed == {"drop"}, kind
+        elif kind == "door":
+            assert allowed == {"open", "open-with-key"}
+        elif kind == "box":
+            assert allowed == {"reveal", "pickup"}
+        else:
+            assert allowed == {"pickup"}, kind
+
+
+def test_recommendation_logprob_is_reproduced_by_evaluate() -> None:
+    """PPO's ratio starts at exactly 1: evaluate() rebuilds what recommend() sampled."""
+    from kix_cli.envs.catalog import make_env
+
+    recommender = _recommender(temperature=0.5)
+    graphs = []
+    for seed in range(6):
+        env = FastObservationWrapper(make_env("full"))
+        obs, _ = env.reset(seed=seed)
+        graphs.append(fast_graphs(obs))
+    decisions = recommender.recommend(graphs, torch.Generator().manual_seed(1))
+    decisions = [d for d in decisions if d is not None]
+    assert decisions
+    logprob, entropy, chosen, state = recommender.evaluate(decisions)
+    np.testing.assert_allclose(logprob.detach().numpy(), [d.logprob for d in decisions], atol=1e-5)
+    np.testing.assert_allclose(state.detach().numpy(), [d.value for d in decisions], atol=1e-5)
+    assert torch.all(entropy > 0)
+    for d in decisions:
+        assert d.mask[d.choice, d.interaction]  # never an inapplicable pair
+
+
+def test_no_candidate_means_no_decision() -> None:
+    env, obs = _room(lambda env: setattr(env, "agent_pos", (5, 5)) or setattr(env, "agent_dir", 0))
+    graph = fast_graphs(obs)
+    assert graph[0].num_nodes == 1
+    assert _recommender().recommend([graph], torch.Generator()) == [None]
+
+
+# ------------------------------------------------------------------------ runner
+
+
+class FixedAction(torch.nn.Module):
+    """A stand-in skill policy that always takes one MiniGrid action."""
+
+    def __init__(self, action: int) -> None:
+        super().__init__()
+        self.action = action
+
+    def forward(self, obs: torch.Tensor):
+        logits = torch.full((obs.shape[0], 7), -30.0)
+        logits[:, self.action] = 30.0
+        return logits, torch.zeros(obs.shape[0])
+
+
+def _key_runner(reward_repeats: bool) -> KixRunner:
+    def build(env):
+        env.agent_pos, env.agent_dir = (5, 5), 0
+        env.grid.set(6, 5, Key("red"))  # right in front of the agent
+
+    registry = discover()
+    names = registry.interaction_names("kix-r")
+    skills = {n: registry.get(n).skill for n in names}
+    policies = {n: FixedAction(6) for n in names}  # "done": does nothing
+    policies["pickup"], policies["drop"] = FixedAction(3), FixedAction(4)
+    env = FastObservationWrapper(Scene(build))
+    return KixRunner(
+        [env], _recommender(), skills, policies, "kix-r", seed=0, reward_repeats=reward_repeats
+    )
+
+
+@pytest.mark.parametrize("repeats", [False, True])
+def test_meta_reward_for_interactions(repeats: bool) -> None:
+    """Only pickup (key on the floor) and drop (key in hand) apply, so the agent
+    alternates them; each succeeds in one step. The paper rewards every success with
+    0.1; the default rewards only the first success of each (object, interaction)."""
+    runner = _key_runner(repeats)
+    transitions = []
+    for _ in range(12):
+        transitions += [t for _, t in runner.tick().transitions]
+    kinds = [t.interaction for t in transitions]
+    assert kinds[:4] == ["pickup", "drop", "pickup", "drop"]
+    assert all(t.success and t.steps == 1 for t in transitions)
+    rewards = [t.reward for t in transitions]
+    if repeats:
+        assert rewards == pytest.approx([0.1] * len(rewards))
+    else:
+        assert rewards[:2] == pytest.approx([0.1, 0.1])
+        assert rewards[2:] == pytest.approx([0.0] * (len(rewards) - 2))
+    assert runner.skill_successes["pickup"] >= 2 and runner.skill_attempts["reach"] == 0
+
+
+def test_goal_reward_is_one_plus_the_env_return() -> None:
+    from kix_cli.envs.catalog import make_env
+    from kix_cli.envs.planner import PrivilegedPlanner
+
+    # Walk the planner up to the blue ball, then let the runner pick it up.
+    env = FastObservationWrapper(make_env("1dlhb"))
+    registry = discover()
+    names = registry.interaction_names("kix-r")
+    skills = {n: registry.get(n).skill for n in names}
+    policies = {n: FixedAction(6) for n in names}
+    policies["pickup"] = FixedAction(3)
+    runner = KixRunner([env], _recommender(), skills, policies, "kix-r", seed=0)
+    planner = PrivilegedPlanner(env)
+    planner.reset()
+    base = env.unwrapped
+    while True:
+        action = planner.act()
+        front = base.grid.get(*base.front_pos)
+        if action == 3 and front is not None and front.type == "ball" and front.color == "blue":
+            break
+        runner.obs[0], *_ = env.step(action)
+        runner._length[0] += 1
+    env.unwrapped.carrying = None
+    env.resync()
+    runner.obs[0] = env.observation()
+    # Force the recommendation "pickup the blue ball" by masking everything else.
+    graph, types = fast_graphs(runner.obs[0])
+    ball = next(
+        int(n)
+        for n in graph.candidates
+        if graph.node(int(n))["type"] == "ball" and graph.node(int(n))["color"] == "blue"
+    )
+    decision = runner.recommender.recommend([(graph, types)], torch.Generator())[0]
+    import dataclasses
+
+    decision = dataclasses.replace(
+        decision,
+        choice=int(np.flatnonzero(graph.candidates == ball)[0]),
+        interaction=runner.interactions.index("pickup"),
+        target_node=ball,
+        target_id=int(graph.ids[ball]),
+    )
+    runner._start(0, decision)
+    result = runner.tick()
+    ((_, transition),) = result.transitions
+    assert transition.success and transition.done
+    (episode,) = result.episodes
+    assert episode.success and episode.env_return > 0
+    assert transition.reward == pytest.approx(0.1 + 1.0 + episode.env_return)

@@ -1,0 +1,189 @@
+"""`kix train` end to end at test size: every agent, checkpoints, resume, refusals."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import pickle
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from kix_cli.checkpoint import load_checkpoint
+
+TINY = ["--envs", "2", "--skill-eval-episodes", "4", "--save-every", "600"]
+
+
+def kix(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "kix_cli", *args], capture_output=True, text=True, timeout=600
+    )
+
+
+def _metrics(path: Path) -> dict[str, list[float]]:
+    out: dict[str, list[float]] = {}
+    with path.open() as handle:
+        for row in csv.DictReader(handle):
+            out.setdefault(row["metric"], []).append(float(row["value"]))
+    return out
+
+
+@pytest.fixture(scope="module")
+def kix_r_run(tmp_path_factory) -> tuple[Path, dict]:
+    out = tmp_path_factory.mktemp("kixr") / "r.ckpt"
+    result = kix(
+        "train", "--agent", "kix-r", "--env", "1dlhb", "--frames", "600",
+        "--pretrain-frames", "256", "--out", str(out), "--json", *TINY,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    return out, json.loads(result.stdout)
+
+
+def test_kix_r_runs_both_stages_and_saves_everything(kix_r_run) -> None:
+    out, summary = kix_r_run
+    assert set(summary) == {
+        "ckpt", "agent", "env", "frames", "episodes", "success_rate", "mean_return", "wall_s"
+    }  # fmt: skip
+    assert summary["agent"] == "kix-r" and summary["env"] == "KIX/ObstructedMaze-1Dlhb-v0"
+    ckpt = load_checkpoint(out)
+    skills = {"reach", "open", "open-with-key", "reveal", "pickup", "drop"}
+    assert set(ckpt.skill_names()) == skills
+    assert "meta" in ckpt.modules
+    assert ckpt.module_specs["meta"]["config"]["interactions"] == [
+        "open", "open-with-key", "reveal", "pickup", "drop"
+    ]  # fmt: skip
+    stage = ckpt.counters["stage_frames"]
+    assert all(stage["skills"][name] >= 256 for name in skills)
+    assert stage["meta"] >= 600
+    assert (
+        ckpt.counters["frames"]
+        == summary["frames"]
+        == sum(stage["skills"].values()) + stage["meta"]
+    )
+    assert set(ckpt.counters["skill_success"]) == skills
+    assert {"meta", "skill:reach", "skill:drop"} <= set(ckpt.optimizers)
+    assert ckpt.config["agent"] == "kix-r" and ckpt.config["reference_obs"] is False
+
+
+def test_losses_and_counters_move(kix_r_run) -> None:
+    out, _ = kix_r_run
+    metrics = _metrics(out.with_suffix(".csv"))
+    for key in ("meta/losses/policy_loss", "meta/losses/value_loss", "losses/policy_loss"):
+        assert metrics[key] and all(math.isfinite(v) for v in metrics[key])
+    assert max(metrics["meta/losses/approx_kl"]) > 0  # the meta-policy did change
+    assert max(metrics["losses/approx_kl"]) > 0  # and so did the skills
+    assert metrics["charts/fps"][-1] > 0
+
+
+def test_resume_continues_without_repeating_pretraining(kix_r_run, tmp_path) -> None:
+    out, summary = kix_r_run
+    copy = tmp_path / "r.ckpt"
+    copy.write_bytes(out.read_bytes())
+    before = load_checkpoint(copy)
+    target = before.counters["stage_frames"]["meta"] + 500
+    result = kix("train", "--resume", str(copy), "--frames", str(target), "--json")
+    assert result.returncode == 0, result.stderr
+    after = load_checkpoint(copy)
+    assert after.counters["stage_frames"]["skills"] == before.counters["stage_frames"]["skills"]
+    assert after.counters["stage_frames"]["meta"] >= target
+    assert json.loads(result.stdout)["frames"] > summary["frames"]
+    # The skills are frozen in the meta stage: bit-identical across the resumed run.
+    for name in before.skill_names():
+        for key, tensor in before.skill_state(name).items():
+            assert torch.equal(tensor, after.skill_state(name)[key])
+    changed = any(
+        not torch.equal(t, after.modules["meta"][k]) for k, t in before.modules["meta"].items()
+    )
+    assert changed
+
+
+def test_base_runs_and_is_reproducible(tmp_path) -> None:
+    runs = []
+    for name in ("a", "b"):
+        out = tmp_path / f"{name}.ckpt"
+        result = kix(
+            "train", "--agent", "base", "--env", "1dlhb", "--frames", "512", "--seed", "3",
+            "--out", str(out), "--json", *TINY,
+        )  # fmt: skip
+        assert result.returncode == 0, result.stderr
+        runs.append(load_checkpoint(out))
+    a, b = runs
+    assert set(a.modules) == {"base"} and a.counters["frames"] == 512
+    for key, tensor in a.modules["base"].items():
+        assert torch.equal(tensor, b.modules["base"][key]), key
+
+
+def test_kix_a_has_no_reach_skill(tmp_path) -> None:
+    out = tmp_path / "a.ckpt"
+    result = kix(
+        "train", "--agent", "kix-a", "--frames", "300", "--pretrain-frames", "256",
+        "--out", str(out), *TINY,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    ckpt = load_checkpoint(out)
+    assert "reach" not in ckpt.skill_names() and len(ckpt.skill_names()) == 5
+    assert all(meta["variant"] == "kix-a" for meta in ckpt.skills.values())
+
+
+def _bad_files(tmp_path: Path, good: Path) -> dict[str, Path]:
+    files = {
+        "missing": tmp_path / "missing.ckpt",
+        "truncated": tmp_path / "truncated.ckpt",
+        "pickle": tmp_path / "pickle.ckpt",
+        "random": tmp_path / "random.ckpt",
+    }
+    data = good.read_bytes()
+    files["truncated"].write_bytes(data[: len(data) // 2])
+    files["pickle"].write_bytes(pickle.dumps({"weights": [1, 2, 3]}))
+    files["random"].write_bytes(b"not a checkpoint at all" * 10)
+    return files
+
+
+def test_resume_refuses_bad_files_with_one_line(kix_r_run, tmp_path) -> None:
+    good, _ = kix_r_run
+    for kind, path in _bad_files(tmp_path, good).items():
+        before = path.read_bytes() if path.exists() else None
+        result = kix("train", "--resume", str(path))
+        assert result.returncode != 0, kind
+        lines = result.stderr.strip().splitlines()
+        assert len(lines) == 1 and "cannot resume" in lines[0], (kind, result.stderr)
+        assert (path.read_bytes() if path.exists() else None) == before, kind
+
+
+def test_existing_output_is_not_overwritten(kix_r_run) -> None:
+    good, _ = kix_r_run
+    before = good.read_bytes()
+    result = kix("train", "--agent", "base", "--out", str(good))
+    assert result.returncode == 2 and "--resume" in result.stderr
+    assert good.read_bytes() == before
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--agent", "kix-z"], "--agent must be one of"),
+        (["--stage", "half"], "--stage must be one of"),
+        (["--preset", "fastest"], "--preset must be one of"),
+        (["--env", "nowhere"], "nowhere"),
+    ],
+)
+def test_bad_flags_are_one_line_usage_errors(args, message, tmp_path) -> None:
+    result = kix("train", *args, "--out", str(tmp_path / "x.ckpt"))
+    assert result.returncode == 2
+    assert message in result.stderr and len(result.stderr.strip().splitlines()) == 1
+
+
+def test_fast_observations_are_the_default() -> None:
+    from kix_cli.fastobs import FastObservationWrapper
+    from kix_cli.knowledge import ObjectViewWrapper
+    from kix_cli.learning.config import make_config
+    from kix_cli.train import make_task_envs
+
+    (fast,) = make_task_envs(make_config(), 1)
+    (reference,) = make_task_envs(make_config(reference_obs=True), 1)
+    assert isinstance(fast, FastObservationWrapper)
+    assert isinstance(reference, ObjectViewWrapper)
