@@ -8,6 +8,10 @@ seeded stream of random actions, resetting when an episode ends:
                        plus Φ and Ψ, memoised on the view (``GraphCache``)
 ``kix_env_uncached_sps`` the same with Φ and Ψ built for every step (``fast_graphs``)
 ``reference_env_sps``  the reference path: ``ObjectViewWrapper`` plus ``psi(phi(obs))``
+``train_fps``          end-to-end ``kix train`` frames/s on ObstructedMaze-Full (Task 0)
+                       for BASE and KIX-R: collection and PPO updates together. KIX-R
+                       runs its meta stage with untrained skills (throughput does not
+                       need trained ones).
 """
 
 from __future__ import annotations
@@ -94,18 +98,48 @@ def reference_env_sps(seconds: float, seed: int = 0) -> float:
     return measure_sps(ObjectViewWrapper(_make_raw()), seconds, lambda o: psi(phi(o)), seed)
 
 
-def run_bench(seconds: float = 6.0) -> dict[str, Any]:
-    """Run all measurements within about ``seconds`` in total (split evenly).
+def train_fps(agent: str, seconds: float, envs: int = 16, seed: int = 0) -> float:
+    """(c) frames/s of ``kix train`` (rollouts and updates) for about ``seconds``.
 
-    End-to-end training frames/s are not measured here.
+    At least one full rollout and update always runs, so tiny budgets overrun.
+    """
+    import tempfile
+    from pathlib import Path
+
+    from kix_cli.envs.catalog import resolve_env
+    from kix_cli.learning.config import make_config
+    from kix_cli.train import StageProgress, TrainingRun
+
+    config = make_config(
+        agent=agent, env=resolve_env("full"), frames=10**12, stage="meta", envs=envs, seed=seed
+    )
+    seen: list[StageProgress] = []
+    with tempfile.TemporaryDirectory() as folder:
+        run = TrainingRun(
+            config,
+            Path(folder) / "bench.ckpt",
+            on_progress=seen.append,
+            save_every_s=float("inf"),
+            time_limit_s=seconds,
+        )
+        run.run()
+    return seen[-1].fps
+
+
+def run_bench(seconds: float = 6.0, train_envs: int = 16) -> dict[str, Any]:
+    """Run all measurements within about ``seconds`` in total.
+
+    The four environment paths get one share each and the two training runs two
+    shares each (a training iteration is long, so a short share is noisier).
     """
     if seconds <= 0:
         raise ValueError("seconds must be positive")
-    share = seconds / 4
+    share = seconds / 8
     raw = raw_minigrid_sps(share)
     kix, hit_rate = kix_env_sps(share)
     uncached, _ = kix_env_sps(share, cached=False)
     reference = reference_env_sps(share)
+    trained = {agent: train_fps(agent, 2 * share, train_envs) for agent in ("base", "kix-r")}
     return {
         "env_id": ENV_ID,
         "seconds": seconds,
@@ -114,10 +148,12 @@ def run_bench(seconds: float = 6.0) -> dict[str, Any]:
         "kix_env_uncached_sps": uncached,
         "reference_env_sps": reference,
         "graph_cache_hit_rate": hit_rate,
+        "train_fps": trained,
         "ratios": {
             "kix_env_vs_raw": kix / raw,
             "kix_env_uncached_vs_raw": uncached / raw,
             "reference_env_vs_raw": reference / raw,
+            **{f"train_{agent}_vs_raw": fps / raw for agent, fps in trained.items()},
         },
     }
 
@@ -129,4 +165,5 @@ __all__ = [
     "raw_minigrid_sps",
     "reference_env_sps",
     "run_bench",
+    "train_fps",
 ]

@@ -213,15 +213,11 @@ def build_app() -> typer.Typer:
         ] = 20.0,
         as_json: Annotated[bool, typer.Option("--json", help="Print JSON on stdout.")] = False,
     ) -> None:
-        """Measure environment throughput against raw minigrid, in one run.
-
-        End-to-end training frames/s are reported as null until `kix train` exists.
-        """
+        """Measure environment and training throughput against raw minigrid, in one run."""
         from kix_cli.bench import run_bench
 
         with _stderr().status(f"measuring for about {seconds:.0f} s"):
             result = run_bench(seconds)
-        result["train_fps"] = None  # needs `kix train`, which is not implemented yet
         if as_json:
             print(json.dumps(result, indent=2))
             return
@@ -237,14 +233,13 @@ def build_app() -> typer.Typer:
             ("kix env path: fast obs + cached Φ/Ψ", result["kix_env_sps"]),
             ("kix env path: fast obs + uncached Φ/Ψ", result["kix_env_uncached_sps"]),
             ("minigrid obs + ObjectViewWrapper + Φ/Ψ", result["reference_env_sps"]),
+            ("kix train --agent base (frames/s)", result["train_fps"]["base"]),
+            ("kix train --agent kix-r (frames/s)", result["train_fps"]["kix-r"]),
         ]
         for name, sps in rows:
             table.add_row(name, f"{sps:,.0f}", f"{sps / raw:.2f}x")
         Console().print(table)
-        _stderr().print(
-            f"graph cache hit rate {result['graph_cache_hit_rate']:.0%}; "
-            "training frames/s: not measured (`kix train` is not implemented yet)"
-        )
+        _stderr().print(f"graph cache hit rate {result['graph_cache_hit_rate']:.0%}")
 
     return app
 

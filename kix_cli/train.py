@@ -94,8 +94,10 @@ class TrainingRun:
         registry: SkillRegistry | None = None,
         on_progress: Callable[[StageProgress], None] | None = None,
         save_every_s: float = 120.0,
+        time_limit_s: float | None = None,
     ) -> None:
         self.config = config
+        self.time_limit_s = time_limit_s
         self.out = Path(out)
         self.on_progress = on_progress or (lambda progress: None)
         self.save_every_s = save_every_s
@@ -206,6 +208,11 @@ class TrainingRun:
     def maybe_save(self) -> None:
         if time.monotonic() - self._last_save >= self.save_every_s:
             self.save()
+
+    def out_of_time(self) -> bool:
+        """The run's time limit (``kix bench`` measures this way) has passed."""
+        limit = self.time_limit_s
+        return limit is not None and time.monotonic() - self._started >= limit
 
     def restore(self, ckpt: Checkpoint) -> None:
         """Load networks, optimisers and counters from a checkpoint of this config."""
@@ -397,6 +404,8 @@ class TrainingRun:
             self.log("meta", self.counters["frames"], {**logs, "charts/fps": fps})
             self.on_progress(StageProgress("meta", done, config.frames, fps, self.last_stats))
             self.maybe_save()
+            if self.out_of_time():
+                break
 
     def _run_base(self) -> None:
         from kix_cli.learning.flat import FlatPPO, ImageObservation
@@ -430,6 +439,8 @@ class TrainingRun:
             self.log("base", self.counters["frames"], {**logs, "charts/fps": fps})
             self.on_progress(StageProgress("base", done, config.frames, fps, self.last_stats))
             self.maybe_save()
+            if self.out_of_time():
+                break
 
 
 def _finite(value: float | None) -> float | None:

@@ -8,13 +8,21 @@ from kix_cli.bench import ENV_ID, measure_sps, run_bench
 
 
 def test_run_bench_reports_every_measurement():
-    result = run_bench(seconds=0.4)
+    result = run_bench(seconds=0.4, train_envs=2)
     assert result["env_id"] == ENV_ID
     for key in ("raw_minigrid_sps", "kix_env_sps", "kix_env_uncached_sps", "reference_env_sps"):
         assert math.isfinite(result[key]) and result[key] > 0, key
     assert 0 <= result["graph_cache_hit_rate"] <= 1
     ratios = result["ratios"]
-    assert set(ratios) == {"kix_env_vs_raw", "kix_env_uncached_vs_raw", "reference_env_vs_raw"}
+    assert set(ratios) == {
+        "kix_env_vs_raw",
+        "kix_env_uncached_vs_raw",
+        "reference_env_vs_raw",
+        "train_base_vs_raw",
+        "train_kix-r_vs_raw",
+    }
+    assert set(result["train_fps"]) == {"base", "kix-r"}
+    assert all(fps > 0 for fps in result["train_fps"].values())
     assert math.isclose(
         ratios["kix_env_vs_raw"], result["kix_env_sps"] / result["raw_minigrid_sps"]
     )

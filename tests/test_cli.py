@@ -112,4 +112,7 @@ def test_bench_json_has_the_measurements_and_their_ratios():
     assert report["ratios"]["kix_env_vs_raw"] == pytest.approx(
         report["kix_env_sps"] / report["raw_minigrid_sps"], rel=1e-6
     )
-    assert report["train_fps"] is None  # no trainer yet
+    assert report["train_fps"]["base"] > 0 and report["train_fps"]["kix-r"] > 0
+    assert report["ratios"]["train_kix-r_vs_raw"] == pytest.approx(
+        report["train_fps"]["kix-r"] / report["raw_minigrid_sps"], rel=1e-6
+    )
