@@ -119,6 +119,7 @@ class TrainingRun:
         self.modules: dict[str, torch.nn.Module] = {}
         self.specs: dict[str, dict[str, Any]] = {}
         self.skill_objects: dict[str, Skill] = {}
+        self.skills_from: str | None = None
         seed_everything(config.seed)  # before any network is initialised
         if config.agent == "base":
             spec = PolicySpec(config={"in_channels": 3})
@@ -176,7 +177,9 @@ class TrainingRun:
                 "trained_on": self._trained_on(name),
                 "frames": int(self._skill_frames(name)),
             }
+        extra = {"skills_from": self.skills_from} if self.skills_from else {}
         return Checkpoint(
+            extra=extra,
             agent=self.config.agent,
             env=self.config.env,
             config=self.config.to_dict(),
@@ -189,12 +192,16 @@ class TrainingRun:
 
     def _skill_frames(self, name: str) -> int:
         frames = self.counters["stage_frames"]["skills"].get(name, 0)
+        frames += self.counters.get("inherited_skill_frames", {}).get(name, 0)
         if self.config.finetune_skills:
             frames += self.counters.get("finetune_frames", {}).get(name, 0)
         return frames
 
     def _trained_on(self, name: str) -> str:
         parts = []
+        origin = self.counters.get("inherited_trained_on", {}).get(name)
+        if origin:
+            parts.append(f"{origin} (from {Path(self.skills_from or '').name})")
         if self.counters["stage_frames"]["skills"].get(name):
             parts.append("kix scenes")
         if self.config.finetune_skills and self.counters.get("finetune_frames", {}).get(name):
@@ -214,6 +221,32 @@ class TrainingRun:
         limit = self.time_limit_s
         return limit is not None and time.monotonic() - self._started >= limit
 
+    def adopt_skills(self, ckpt: Checkpoint, source: str) -> list[str]:
+        """Start from another run's skills (same variant): load their weights and skip
+        their pretraining. Returns the skills adopted; the others are pretrained."""
+        if ckpt.agent != self.config.agent:
+            raise TrainingError(
+                f"{source} holds {ckpt.agent} skills; this run is {self.config.agent}"
+            )
+        adopted = []
+        for name in self.skill_objects:
+            if name not in ckpt.skills:
+                continue
+            try:
+                self.modules[f"skill/{name}"].load_state_dict(ckpt.skill_state(name), strict=True)
+            except RuntimeError as error:
+                first = str(error).strip().splitlines()[0]
+                raise TrainingError(f"skill {name!r} in {source} does not match: {first}") from None
+            inherited = self.counters.setdefault("inherited_skill_frames", {})
+            inherited[name] = int(ckpt.skills[name].get("frames", 0))
+            origin = self.counters.setdefault("inherited_trained_on", {})
+            origin[name] = ckpt.skills[name].get("trained_on") or "unknown"
+            rate = ckpt.counters.get("skill_success", {}).get(name)
+            self.counters["skill_success"][name] = rate if rate is not None else float("nan")
+            adopted.append(name)
+        self.skills_from = source
+        return adopted
+
     def restore(self, ckpt: Checkpoint) -> None:
         """Load networks, optimisers and counters from a checkpoint of this config."""
         missing = sorted(set(self.modules) - set(ckpt.modules))
@@ -231,6 +264,7 @@ class TrainingRun:
                 lr = self.config.meta_ppo.lr if module == "meta" else self.config.skill_ppo.lr
                 self.optimizer(module, lr).load_state_dict(state)
         self.counters.update(ckpt.counters)
+        self.skills_from = ckpt.extra.get("skills_from")
         self._wall_before = float(self.counters.get("wall_s", 0.0))
 
     # --------------------------------------------------------------- metrics

@@ -81,6 +81,15 @@ def train_command(
             "--stage", help="all, skills (pretraining only) or meta.", rich_help_panel=Learning
         ),
     ] = "all",
+    skills_from: Annotated[
+        Path | None,
+        typer.Option(
+            "--skills-from",
+            help="Start from the skills of this checkpoint (same agent) and skip their "
+            "pretraining.",
+            rich_help_panel=Learning,
+        ),
+    ] = None,
     finetune_skills: Annotated[
         bool,
         typer.Option(
@@ -127,10 +136,10 @@ def train_command(
     if preset not in PRESETS:
         raise _error(f"--preset must be one of {', '.join(PRESETS)}, got {preset!r}", usage=True)
 
+    from kix_cli.train import load_for_resume
+
     ckpt = None
     if resume is not None:
-        from kix_cli.train import load_for_resume
-
         try:
             ckpt = load_for_resume(resume)
         except CheckpointError as error:
@@ -177,10 +186,20 @@ def train_command(
     from kix_cli.train import StageProgress, TrainingError, TrainingRun
 
     console = Console(stderr=True)
+    if skills_from is not None and resume is not None:
+        raise _error("--skills-from starts a new run; it cannot be combined with --resume", True)
+    if skills_from is not None and agent == "base":
+        raise _error("--skills-from needs a KIX agent (kix-r or kix-a)", usage=True)
     try:
         run = TrainingRun(config, out, save_every_s=save_every)
         if ckpt is not None:
             run.restore(ckpt)
+        if skills_from is not None:
+            try:
+                source = load_for_resume(skills_from)
+            except CheckpointError as error:
+                raise _error(f"cannot read --skills-from: {error}") from None
+            run.adopt_skills(source, str(skills_from))
     except TrainingError as error:
         raise _error(str(error)) from None
 

@@ -2,10 +2,12 @@
 
 For every candidate object of the instance graph G_I it adds the ``activated``
 relation agent -> object to the type graph G_K, and scores all candidates of all
-environments in one batched forward pass of the meta-policy. The critic's value of
-each activated graph is the value of activating that object; the object is sampled
-from a softmax over those values (divided by ``temperature``), and the interaction
-from that object's actor distribution, masked to the skills that apply to it.
+environments in one batched forward pass of the meta-policy. Each activated graph
+gets an activation score (by default an extra actor output; with
+``activation_score=False`` the critic's value, as the paper words it); the object is
+sampled from a softmax over the candidates' scores (divided by ``temperature``), and
+the interaction from that object's actor distribution, masked to the skills that
+apply to it.
 
 The PPO ratio uses the joint probability p(object) * p(interaction | object). The
 state value the meta level bootstraps from is the expected activation value
@@ -108,8 +110,11 @@ class Recommender:
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Log p(object) (K,) and log p(interaction | object) (K, P) for one decision."""
         usable = mask.any(dim=1)
+        n = mask.shape[1]
+        scores = logits[:, n] if logits.shape[1] > n else values
+        logits = logits[:, :n]
         object_logits = torch.where(
-            usable, values / self.temperature, torch.full_like(values, _NEG)
+            usable, scores / self.temperature, torch.full_like(scores, _NEG)
         )
         log_object = torch.log_softmax(object_logits, dim=0)
         masked = torch.where(mask, logits, torch.full_like(logits, _NEG))

@@ -33,6 +33,11 @@ class MetaPolicyConfig:
     heads: int = 4
     head_dim: int = 16
     hidden: int = 64
+    activation_score: bool = True
+    """The actor also outputs a score for activating the object, and the recommender
+    samples objects from these scores. False samples them from the critic's values
+    (the paper's wording); that lets the value loss move the object distribution
+    outside PPO's clipping (approx_kl of 1 to 9 per update on 1Dlhb)."""
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -45,13 +50,17 @@ def _orthogonal(layer: nn.Linear, gain: float) -> nn.Linear:
 
 
 class MetaPolicy(nn.Module):
-    """GATv2 actor-critic; ``forward`` returns (logits (G, P), values (G,))."""
+    """GATv2 actor-critic; ``forward`` returns (logits (G, P [+1]), values (G,)).
+
+    With ``activation_score`` the last logit column is the object's activation score.
+    """
 
     def __init__(self, config: MetaPolicyConfig) -> None:
         super().__init__()
         if not config.interactions:
             raise ValueError("the meta-policy needs at least one interaction type")
         self.config = config
+        self.n_outputs = len(config.interactions) + int(config.activation_score)
         width = config.heads * config.head_dim
         common = {"heads": config.heads, "edge_dim": config.edge_features, "share_weights": True}
         self.gat1 = GATv2Conv(config.node_features, config.head_dim, **common)
@@ -60,7 +69,7 @@ class MetaPolicy(nn.Module):
         self.actor = nn.Sequential(
             _orthogonal(nn.Linear(width, config.hidden), gain),
             nn.Tanh(),
-            _orthogonal(nn.Linear(config.hidden, len(config.interactions)), 0.01),
+            _orthogonal(nn.Linear(config.hidden, self.n_outputs), 0.01),
         )
         self.critic = nn.Sequential(
             _orthogonal(nn.Linear(width, config.hidden), gain),
