@@ -187,3 +187,30 @@ def test_fast_observations_are_the_default() -> None:
     (reference,) = make_task_envs(make_config(reference_obs=True), 1)
     assert isinstance(fast, FastObservationWrapper)
     assert isinstance(reference, ObjectViewWrapper)
+
+
+def test_skills_from_reuses_skills_without_pretraining(kix_r_run, tmp_path) -> None:
+    source, _ = kix_r_run
+    out = tmp_path / "full.ckpt"
+    result = kix(
+        "train", "--agent", "kix-r", "--env", "full", "--frames", "200",
+        "--skills-from", str(source), "--out", str(out), *TINY,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    before, after = load_checkpoint(source), load_checkpoint(out)
+    assert after.extra["skills_from"] == str(source)
+    assert after.counters["stage_frames"]["skills"] == {}
+    for name in before.skill_names():
+        assert after.skills[name]["frames"] == before.skills[name]["frames"]
+        for key, tensor in before.skill_state(name).items():
+            assert torch.equal(tensor, after.skill_state(name)[key])
+
+
+def test_skills_from_refuses_another_variant(kix_r_run, tmp_path) -> None:
+    source, _ = kix_r_run
+    result = kix(
+        "train", "--agent", "kix-a", "--skills-from", str(source),
+        "--out", str(tmp_path / "a.ckpt"), *TINY,
+    )  # fmt: skip
+    assert result.returncode == 1
+    assert "holds kix-r skills" in result.stderr and len(result.stderr.strip().splitlines()) == 1
