@@ -143,21 +143,51 @@ def test_wrong_action_does_not_succeed(skills: dict[str, Skill]) -> None:
     assert (reward, terminated, truncated, info) == (0.0, False, False, {})
 
 
-def test_drop_succeeds_when_facing_an_empty_cell(skills: dict[str, Skill]) -> None:
+def _front_touches_door(scene) -> bool:
+    fx, fy = scene.front_pos
+    for dx, dy in ((1, 0), (0, 1), (-1, 0), (0, -1)):
+        cell = scene.grid.get(fx + dx, fy + dy)
+        if cell is not None and cell.type == "door":
+            return True
+    return False
+
+
+def test_drop_succeeds_when_facing_an_empty_cell_away_from_doors(
+    skills: dict[str, Skill],
+) -> None:
     env = SkillSceneEnv(skills["drop"], "kix-r")
-    blocked = 0
+    blocked = before_door = 0
     for seed in SEEDS:
         env.reset(seed=seed)
         scene = env.scene
+        before_door += scene.grid.get(*scene.front_pos) is None and _front_touches_door(scene)
         steps = 0
-        while scene.grid.get(*scene.front_pos) is not None:
+        while scene.grid.get(*scene.front_pos) is not None or _front_touches_door(scene):
             env.step(LEFT)
             steps += 1
+            if steps == 4:
+                break
+        if steps == 4:
+            continue  # no clean drop from this cell: turning alone does not do
         blocked += steps > 0
         obs, reward, terminated, _, info = env.step(DROP)
         assert reward == 1.0 and terminated and info["steps"] == steps + 1, f"seed {seed}"
         assert obs[3].sum() == 1  # the dropped target is now in view, in front
     assert blocked > 0, "drop never starts facing a blocked cell"
+    assert before_door > 0, "drop never starts where a blocking ball is picked up"
+
+
+def test_drop_next_to_a_door_is_not_a_success(skills: dict[str, Skill]) -> None:
+    env = SkillSceneEnv(skills["drop"], "kix-r")
+    tried = 0
+    for seed in SEEDS:
+        env.reset(seed=seed)
+        scene = env.scene
+        if scene.grid.get(*scene.front_pos) is None and _front_touches_door(scene):
+            _, reward, terminated, _, _ = env.step(DROP)
+            assert reward == 0.0 and not terminated  # dropped, but blocking a doorway
+            tried += 1
+    assert tried > 0
 
 
 def test_budget_exhaustion_truncates(skills: dict[str, Skill]) -> None:

@@ -288,6 +288,15 @@ class SkillScene(RoomGrid):
         cells = [p for p in self._free_cells(self.active) if self._empty_neighbours(p)]
         if not cells:
             raise _Retry
+        # Half the time the agent stands where ObstructedMaze's blocking balls are
+        # picked up: two cells before a doorway, facing it, so dropping at once would
+        # block the door again (drop succeeds only away from doorways).
+        before_door = [p for p in cells if self._faces_doorway(p) is not None]
+        if before_door and self._rand_bool():
+            pos = self._rand_elem(before_door)
+            self.agent_pos = np.array(pos)
+            self.agent_dir = self._faces_doorway(pos)
+            return
         pos = self._rand_elem(cells)
         empty = self._empty_neighbours(pos)
         blocked = [d for d in range(4) if d not in empty]
@@ -414,6 +423,18 @@ class SkillScene(RoomGrid):
             for p in self._interior_cells(self.active)
             if (cell := self.grid.get(*p)) is not None and cell.type in ("key", "ball", "box")
         ]
+
+    def _faces_doorway(self, pos: tuple[int, int]) -> int | None:
+        """A direction in which the cell ahead is empty and the one after it a door."""
+        for d in range(4):
+            ahead = self._front(pos, d)
+            beyond = self._front(ahead, d)
+            if not (self._in_grid(ahead) and self._in_grid(beyond)):
+                continue
+            cell = self.grid.get(*beyond)
+            if self.grid.get(*ahead) is None and cell is not None and cell.type == "door":
+                return d
+        return None
 
     def _empty_neighbours(self, pos: tuple[int, int]) -> list[int]:
         """Directions whose front cell could take a dropped object."""

@@ -63,6 +63,9 @@ class InteractionState:
     target_in_front: bool
     cell_pos: tuple[int, int] | None
     cell: ObjectInfo | None
+    #: The cell in front of the agent touches a door (one of its four neighbours is a
+    #: door), so an object put there could block the way through that door.
+    front_next_to_door: bool = False
 
     @property
     def target_present(self) -> bool:
@@ -88,12 +91,30 @@ class InteractionState:
         front_obj = grid.get(fx, fy) if 0 <= fx < grid.width and 0 <= fy < grid.height else None
 
         target_pos = None
-        for index, obj in enumerate(grid.grid):
+        # MiniGrid keeps an object's cur_pos up to date; trust it when the grid agrees,
+        # else scan (an object someone moved by hand).
+        known = getattr(target, "cur_pos", None)
+        if (
+            known is not None
+            and 0 <= known[0] < grid.width
+            and 0 <= known[1] < grid.height
+            and grid.get(int(known[0]), int(known[1])) is target
+        ):
+            target_pos = (int(known[0]), int(known[1]))
+        for index, obj in enumerate(grid.grid if target_pos is None else ()):
             if obj is target:  # identity, not equality: same-looking objects differ
                 target_pos = (index % grid.width, index // grid.width)
                 break
         cell_pos = target_pos if target_pos is not None else (previous and previous.cell_pos)
         cell = ObjectInfo.of(grid.get(*cell_pos)) if cell_pos is not None else None
+        next_to_door = False
+        for ddx, ddy in _DIR_TO_VEC:
+            nx, ny = fx + ddx, fy + ddy
+            if 0 <= nx < grid.width and 0 <= ny < grid.height:
+                neighbour = grid.get(nx, ny)
+                if neighbour is not None and neighbour.type == "door":
+                    next_to_door = True
+                    break
 
         return cls(
             agent_pos=(ax, ay),
@@ -107,4 +128,5 @@ class InteractionState:
             target_in_front=front_obj is target and target is not None,
             cell_pos=cell_pos,
             cell=cell,
+            front_next_to_door=next_to_door,
         )

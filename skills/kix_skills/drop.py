@@ -10,7 +10,7 @@ from kix_registry import InteractionState, Skill, hookimpl
 
 class Drop(Skill):
     name = "drop"
-    description = "Put the carried object down in the empty cell in front of the agent."
+    description = "Put the carried object down in front of the agent, blocking no doorway."
     applies_to = ("key", "ball", "box")
     step_budget = 8
     carried = "only"
@@ -18,6 +18,10 @@ class Drop(Skill):
 
     def succeeded(self, before: InteractionState, after: InteractionState, target: Any) -> bool:
         if before.carrying is None or after.carrying is not None:
+            return False
+        # Dropped next to a door, an object can block the way through it (as the balls
+        # of ObstructedMaze do); that is not the clean drop an interaction asks for.
+        if after.front_next_to_door:
             return False
         if before.target_carried:
             # The target is the carried object: it must be the very object now in front.
