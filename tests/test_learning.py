@@ -253,3 +253,25 @@ def test_goal_reward_is_one_plus_the_env_return() -> None:
     (episode,) = result.episodes
     assert episode.success and episode.env_return > 0
     assert transition.reward == pytest.approx(0.1 + 1.0 + episode.env_return)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name, frames", [("open", 40_960), ("pickup", 40_960)])
+def test_pretraining_learns_a_toggle_skill(name: str, frames: int) -> None:
+    """A real learning check: the default preset teaches a one-action skill quickly."""
+    from kix_cli.envs.scenes import SkillSceneEnv
+    from kix_cli.learning.config import make_config
+    from kix_cli.learning.flat import FlatPPO
+    from kix_cli.train import evaluate_skill, seed_everything
+
+    config = make_config()
+    seed_everything(0)
+    skill = discover().get(name).skill
+    policy = skill.policy.build()
+    envs = [SkillSceneEnv(skill, "kix-r") for _ in range(16)]
+    untrained = evaluate_skill(policy, skill, "kix-r", 100, seed=1)
+    trainer = FlatPPO(envs, policy, config.skill_ppo, config.exp_size, seed=0)
+    while trainer.frames < frames:
+        trainer.train_iteration()
+    trained = evaluate_skill(policy, skill, "kix-r", 100, seed=1)
+    assert trained >= 0.9 and trained > untrained + 0.3, (untrained, trained)
