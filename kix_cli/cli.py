@@ -190,12 +190,9 @@ def build_app() -> typer.Typer:
 
     app.command(name="train")(train_command)
 
-    @app.command(
-        name="eval", context_settings={"allow_extra_args": True, "ignore_unknown_options": True}
-    )
-    def evaluate() -> None:
-        """Evaluate checkpoints on a task (not yet implemented)."""
-        _not_yet("eval")
+    from kix_cli.eval_cli import eval_command
+
+    app.command(name="eval")(eval_command)
 
     @app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
     def transfer() -> None:

@@ -31,7 +31,7 @@ def test_building_the_app_imports_neither_torch_nor_minigrid():
     assert out.stdout.strip() == "[]"
 
 
-@pytest.mark.parametrize("command", ["eval", "transfer"])
+@pytest.mark.parametrize("command", ["transfer"])
 def test_unimplemented_commands_say_so_and_exit_2(command):
     result = kix(command)
     assert result.returncode == 2

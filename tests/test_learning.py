@@ -275,3 +275,13 @@ def test_pretraining_learns_a_toggle_skill(name: str, frames: int) -> None:
         trainer.train_iteration()
     trained = evaluate_skill(policy, skill, "kix-r", 100, seed=1)
     assert trained >= 0.9 and trained > untrained + 0.3, (untrained, trained)
+
+
+def test_wilson_interval_on_known_inputs() -> None:
+    from kix_cli.evaluate import Evaluation
+
+    half = Evaluation("x", "kix-r", "env", seeds=list(range(10)), successes=[True, False] * 5)
+    low, high = half.wilson_interval()
+    assert (round(low, 4), round(high, 4)) == (0.2366, 0.7634)
+    none = Evaluation("x", "kix-r", "env", seeds=list(range(20)), successes=[False] * 20)
+    assert none.wilson_interval()[0] == 0.0 and round(none.wilson_interval()[1], 4) == 0.1611

@@ -214,3 +214,30 @@ def test_skills_from_refuses_another_variant(kix_r_run, tmp_path) -> None:
     )  # fmt: skip
     assert result.returncode == 1
     assert "holds kix-r skills" in result.stderr and len(result.stderr.strip().splitlines()) == 1
+
+
+def test_eval_reports_fixed_seed_episodes_reproducibly(kix_r_run) -> None:
+    out, _ = kix_r_run
+    args = ("eval", "--ckpt", str(out), "--episodes", "5", "--envs", "2", "--seed", "7", "--json")
+    first, second = kix(*args), kix(*args)
+    assert first.returncode == 0, first.stderr
+    (report,) = json.loads(first.stdout)["agents"]
+    assert report["episodes"] == 5 and report["agent"] == "kix-r"
+    low, high = report["success_ci95"]
+    assert 0.0 <= low <= report["success_rate"] <= high <= 1.0
+    assert set(report["skill_success"]) <= {
+        "reach",
+        "open",
+        "open-with-key",
+        "reveal",
+        "pickup",
+        "drop",
+    }
+    assert json.loads(second.stdout) == json.loads(first.stdout)  # same seeds, same result
+
+
+def test_eval_refuses_a_missing_checkpoint_and_a_bad_task(tmp_path) -> None:
+    missing = kix("eval", "--ckpt", str(tmp_path / "none.ckpt"))
+    assert missing.returncode == 1 and "no such file" in missing.stderr
+    bad = kix("eval", "--ckpt", str(tmp_path / "none.ckpt"), "--task", "5")
+    assert bad.returncode == 2 and "--task must be" in bad.stderr

@@ -27,7 +27,7 @@ decisions.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -91,6 +91,8 @@ class EpisodeRecord:
     length: int
     meta_return: float
     interactions: int
+    seed: int | None = None  # the reset seed (None: the env continued its own stream)
+    env: int = -1  # index of the environment that played it
 
 
 @dataclass
@@ -118,6 +120,7 @@ class KixRunner:
         reward_repeats: bool = False,
         record_segments: Callable[[str], bool] = lambda name: False,
         greedy: bool = False,
+        episode_seeds: Iterator[int] | None = None,
     ) -> None:
         if variant not in ("kix-a", "kix-r"):
             raise ValueError(f"unknown KIX variant {variant!r}")
@@ -137,7 +140,13 @@ class KixRunner:
         self.rng = np.random.default_rng(seed)
         self.cache = GraphCache()
         n = len(self.envs)
-        self.obs: list[dict[str, Any]] = [env.reset(seed=seed + i)[0] for i, env in enumerate(envs)]
+        # Evaluation passes episode_seeds so every episode has its own seed; training
+        # seeds each environment once and lets it continue its own stream.
+        self.episode_seeds = episode_seeds
+        self.seed_of: list[int | None] = [self._next_seed(seed + i) for i in range(len(envs))]
+        self.obs: list[dict[str, Any]] = [
+            env.reset(seed=s)[0] for env, s in zip(self.envs, self.seed_of)
+        ]
         self.attempts: list[Attempt | None] = [None] * n
         self._episode_return = np.zeros(n)
         self._meta_return = np.zeros(n)
@@ -287,6 +296,11 @@ class KixRunner:
         if ended:
             self._end_episode(i, goal, result)
 
+    def _next_seed(self, default: int | None) -> int | None:
+        if self.episode_seeds is None:
+            return default
+        return next(self.episode_seeds, default)
+
     def _budget(self, name: str) -> int:
         skill = self.skills[name]
         return skill.budget(self.variant) if name != "reach" else skill.step_budget
@@ -299,6 +313,8 @@ class KixRunner:
                 length=int(self._length[i]),
                 meta_return=float(self._meta_return[i]),
                 interactions=int(self._interactions[i]),
+                seed=self.seed_of[i],
+                env=i,
             )
         )
         self._episode_return[i] = 0.0
@@ -306,5 +322,6 @@ class KixRunner:
         self._length[i] = 0
         self._interactions[i] = 0
         self._succeeded[i].clear()
-        self.obs[i], _ = self.envs[i].reset()
+        self.seed_of[i] = self._next_seed(None)
+        self.obs[i], _ = self.envs[i].reset(seed=self.seed_of[i])
         self.attempts[i] = None

@@ -1,0 +1,85 @@
+"""``kix eval``: evaluate checkpoints on a task or environment, as a table or JSON."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+
+def _error(message: str, usage: bool = False) -> Exception:
+    from kix_cli.cli import EXIT_USAGE, KixError
+
+    return KixError(message, EXIT_USAGE if usage else 1)
+
+
+def eval_command(
+    ckpt: Annotated[
+        list[Path],
+        typer.Option("--ckpt", help="Checkpoint to evaluate (repeatable: one row each)."),
+    ],
+    task: Annotated[
+        int | None, typer.Option("--task", help="Task 0-3 (default: the checkpoint's env).")
+    ] = None,
+    env: Annotated[
+        str | None, typer.Option("--env", help="Environment name or gym ID instead of --task.")
+    ] = None,
+    episodes: Annotated[int, typer.Option("--episodes", min=1, help="Episodes per agent.")] = 200,
+    seed: Annotated[
+        int, typer.Option("--seed", help="Episode i is reset with seed SEED + i.")
+    ] = 1_000_000,
+    envs: Annotated[int, typer.Option("--envs", min=1, help="Environments in lockstep.")] = 16,
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON on stdout.")] = False,
+) -> None:
+    """Evaluate trained agents: success rate (95% Wilson interval), returns, steps."""
+    from kix_cli.checkpoint import CheckpointError
+    from kix_cli.evaluate import EvaluationError, evaluate_checkpoint
+
+    if task is not None and env is not None:
+        raise _error("give --task or --env, not both", usage=True)
+    if task is not None and task not in (0, 1, 2, 3):
+        raise _error(f"--task must be 0, 1, 2 or 3, got {task}", usage=True)
+    target = f"task{task}" if task not in (None, 0) else ("full" if task == 0 else env)
+    from rich.console import Console
+
+    console = Console(stderr=True)
+    results = []
+    for path in ckpt:
+        try:
+            with console.status(f"evaluating {path} for {episodes} episodes"):
+                results.append(evaluate_checkpoint(path, target, episodes, seed, envs))
+        except (CheckpointError, EvaluationError) as error:
+            raise _error(str(error)) from None
+    summaries = [r.summary() for r in results]
+    if as_json:
+        print(json.dumps({"agents": summaries}, indent=2, allow_nan=False, default=_nan))
+        return
+    from rich.table import Table
+
+    from kix_cli.cli import _short_name
+
+    table = Table(title=f"{episodes} episodes each, seeds {seed}..{seed + episodes - 1}")
+    for column in ("checkpoint", "agent", "env", "success", "95% CI", "mean return", "steps"):
+        left = column in ("checkpoint", "env")
+        table.add_column(column, justify="left" if left else "right", overflow="fold")
+    for s in summaries:
+        low, high = s["success_ci95"]
+        table.add_row(
+            s["ckpt"],
+            s["agent"],
+            _short_name(s["env"]),
+            f"{s['success_rate']:.1%}",
+            f"{low:.1%}–{high:.1%}",
+            f"{s['mean_return']:.3f}",
+            f"{s['mean_steps']:.1f}",
+        )
+    Console().print(table)
+
+
+def _nan(value: object) -> object:
+    if isinstance(value, float) and math.isnan(value):
+        return None
+    raise TypeError(type(value).__name__)

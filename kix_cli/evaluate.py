@@ -1,0 +1,262 @@
+"""Evaluate a checkpoint: episodes with fixed seeds, success, returns, interactions.
+
+Every network is rebuilt from the checkpoint alone (its ``module_specs``); only the
+skills' success predicates come from the installed plugins, and a checkpoint whose
+skills are not installed is refused. Episode ``i`` always uses reset seed
+``seed + i``, so two evaluations with the same seed play the same layouts. Actions
+are sampled from the policies (as in training).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from kix_cli.checkpoint import Checkpoint, load_checkpoint
+
+
+class EvaluationError(ValueError):
+    """A checkpoint that cannot be evaluated as asked (one line)."""
+
+
+@dataclass
+class Evaluation:
+    """What one agent did over a set of episodes."""
+
+    ckpt: str
+    agent: str
+    env: str
+    seeds: list[int] = field(default_factory=list)
+    successes: list[bool] = field(default_factory=list)
+    returns: list[float] = field(default_factory=list)
+    lengths: list[int] = field(default_factory=list)
+    interactions: list[int] = field(default_factory=list)
+    skill_attempts: dict[str, int] = field(default_factory=dict)
+    skill_successes: dict[str, int] = field(default_factory=dict)
+    recommendations: Counter = field(default_factory=Counter)
+
+    @property
+    def episodes(self) -> int:
+        return len(self.seeds)
+
+    @property
+    def success_rate(self) -> float:
+        return float(np.mean(self.successes)) if self.successes else float("nan")
+
+    def wilson_interval(self, z: float = 1.96) -> tuple[float, float]:
+        """95% Wilson score interval of the success rate."""
+        n = self.episodes
+        if n == 0:
+            return (float("nan"), float("nan"))
+        p = self.success_rate
+        centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+        half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+        return (max(0.0, centre - half), min(1.0, centre + half))
+
+    def summary(self) -> dict[str, Any]:
+        low, high = self.wilson_interval()
+        out: dict[str, Any] = {
+            "ckpt": self.ckpt,
+            "agent": self.agent,
+            "env": self.env,
+            "episodes": self.episodes,
+            "success_rate": self.success_rate,
+            "success_ci95": [low, high],
+            "mean_return": float(np.mean(self.returns)) if self.returns else float("nan"),
+            "median_return": float(np.median(self.returns)) if self.returns else float("nan"),
+            "mean_steps": float(np.mean(self.lengths)) if self.lengths else float("nan"),
+        }
+        if self.skill_attempts:
+            out["interactions_per_episode"] = float(np.mean(self.interactions))
+            out["skill_success"] = {
+                name: self.skill_successes.get(name, 0) / count
+                for name, count in sorted(self.skill_attempts.items())
+                if count
+            }
+            out["top_recommendations"] = [
+                {"object": obj, "interaction": inter, "count": n}
+                for (obj, inter), n in self.recommendations.most_common(5)
+            ]
+        return out
+
+
+def _registry_skills(ckpt: Checkpoint, where: str) -> dict[str, Any]:
+    from kix_registry.manager import discover
+
+    registry = discover()
+    skills = {}
+    for name in ckpt.skill_names():
+        if name not in registry:
+            raise EvaluationError(
+                f"{where} uses skill {name!r}, which is not installed "
+                f"(installed: {', '.join(e.skill.name for e in registry.ordered())})"
+            )
+        skills[name] = registry.get(name).skill
+    return skills
+
+
+def build_kix_agent(ckpt: Checkpoint, where: str) -> tuple[Any, dict[str, Any], dict[str, Any]]:
+    """(meta-policy, skill predicates, skill policies), rebuilt from the checkpoint."""
+    from kix_registry.manager import discover
+    from kix_registry.policy import PolicySpec
+
+    from kix_cli.knowledge.metapolicy import MetaPolicy, MetaPolicyConfig
+
+    skills = _registry_skills(ckpt, where)
+    builders = discover().builders()
+    policies = {}
+    for name in ckpt.skill_names():
+        spec = ckpt.module_specs.get(f"skill/{name}") or ckpt.skills[name]
+        module = PolicySpec(spec["arch"], spec["config"]).build(builders)
+        _load(module, ckpt.skill_state(name), f"skill {name!r}", where)
+        policies[name] = module
+    meta_spec = ckpt.module_specs.get("meta")
+    if meta_spec is None or "meta" not in ckpt.modules:
+        raise EvaluationError(f"{where} has no meta-policy (was its meta stage run?)")
+    meta = MetaPolicy(MetaPolicyConfig(**meta_spec["config"]))
+    _load(meta, ckpt.modules["meta"], "the meta-policy", where)
+    missing = [n for n in meta.config.interactions if n not in skills]
+    if missing:
+        raise EvaluationError(f"{where}: the meta-policy acts with {missing[0]!r}, not stored")
+    return meta, skills, policies
+
+
+def _load(module: torch.nn.Module, state: dict, what: str, where: str) -> None:
+    try:
+        module.load_state_dict(state, strict=True)
+    except RuntimeError as error:
+        first = str(error).strip().splitlines()[0]
+        raise EvaluationError(f"{where}: {what} does not match its spec ({first})") from None
+
+
+def evaluate_checkpoint(
+    path: str | Path,
+    env: str | None = None,
+    episodes: int = 200,
+    seed: int = 1_000_000,
+    envs: int = 16,
+    reference_obs: bool = False,
+) -> Evaluation:
+    """Run ``episodes`` episodes of the checkpoint's agent on ``env`` (default: the
+    env it was trained on)."""
+    from kix_cli.envs.catalog import resolve_env
+    from kix_cli.learning.config import TrainConfig
+    from kix_cli.train import make_task_envs
+
+    where = str(path)
+    ckpt = load_checkpoint(path, map_optimizers=False)
+    env_id = resolve_env(env) if env else ckpt.env
+    config = TrainConfig.from_dict({**ckpt.config, "env": env_id, "reference_obs": reference_obs})
+    torch.set_num_threads(1)
+    n = max(1, min(envs, episodes))
+    result = Evaluation(ckpt=where, agent=ckpt.agent, env=env_id)
+    if ckpt.agent == "base":
+        _evaluate_base(ckpt, make_task_envs(config, n), episodes, seed, result, where)
+        return result
+    _evaluate_kix(ckpt, config, make_task_envs(config, n), episodes, seed, result, where)
+    return result
+
+
+def _evaluate_kix(
+    ckpt: Checkpoint,
+    config: Any,
+    envs: list[Any],
+    episodes: int,
+    seed: int,
+    result: Evaluation,
+    where: str,
+) -> None:
+    from kix_cli.execution.runner import KixRunner
+    from kix_cli.interaction.recommender import Recommender
+    from kix_cli.knowledge.graphs import NODE_TYPES
+
+    meta, skills, policies = build_kix_agent(ckpt, where)
+    names = meta.config.interactions
+    recommender = Recommender(
+        meta,
+        [skills[n].applies_to for n in names],
+        [skills[n].carried for n in names],
+        temperature=config.object_temperature,
+    )
+    wanted = set(range(seed, seed + episodes))
+    runner = KixRunner(
+        envs,
+        recommender,
+        skills,
+        policies,
+        ckpt.agent,
+        seed,
+        interaction_reward=config.interaction_reward,
+        reward_repeats=config.reward_repeats,
+        episode_seeds=iter(range(seed, seed + episodes)),
+    )
+    pending: dict[int, list[tuple[str, str]]] = {}
+    while len(result.seeds) < episodes:
+        out = runner.tick()
+        for i, transition in out.transitions:
+            d = transition.decision
+            kind = NODE_TYPES[int(np.argmax(d.type_graph.x[d.target_node, : len(NODE_TYPES)]))]
+            pending.setdefault(i, []).append((kind, transition.interaction))
+        for segment in out.segments:
+            result.skill_attempts[segment.skill] = result.skill_attempts.get(segment.skill, 0) + 1
+            result.skill_successes[segment.skill] = result.skill_successes.get(
+                segment.skill, 0
+            ) + int(segment.success)
+        for episode in out.episodes:
+            played = pending.pop(episode.env, [])
+            if episode.seed in wanted:
+                wanted.discard(episode.seed)
+                result.seeds.append(int(episode.seed))
+                result.successes.append(episode.success)
+                result.returns.append(episode.env_return)
+                result.lengths.append(episode.length)
+                result.interactions.append(episode.interactions)
+                result.recommendations.update(played)
+
+
+def _evaluate_base(
+    ckpt: Checkpoint, envs: list[Any], episodes: int, seed: int, result: Evaluation, where: str
+) -> None:
+    from kix_registry.policy import PolicySpec
+
+    from kix_cli.learning.flat import ImageObservation
+
+    spec = ckpt.module_specs["base"]
+    policy = PolicySpec(spec["arch"], spec["config"]).build()
+    _load(policy, ckpt.modules["base"], "the BASE policy", where)
+    wrapped = [ImageObservation(env) for env in envs]
+    generator = torch.Generator().manual_seed(seed)
+    seeds = iter(range(seed, seed + episodes))
+    slots: list[int | None] = []
+    obs = []
+    for env in wrapped:
+        s = next(seeds, None)
+        slots.append(s)
+        obs.append(env.reset(seed=s)[0] if s is not None else None)
+    ret = [0.0] * len(wrapped)
+    length = [0] * len(wrapped)
+    while any(s is not None for s in slots):
+        active = [i for i, s in enumerate(slots) if s is not None]
+        with torch.no_grad():
+            logits, _ = policy(torch.from_numpy(np.stack([obs[i] for i in active])))
+            actions = torch.multinomial(logits.softmax(-1), 1, generator=generator).squeeze(-1)
+        for row, i in enumerate(active):
+            o, reward, terminated, truncated, _ = wrapped[i].step(int(actions[row]))
+            obs[i] = o
+            ret[i] += reward
+            length[i] += 1
+            if terminated or truncated:
+                result.seeds.append(int(slots[i]))
+                result.successes.append(bool(terminated and reward > 0))
+                result.returns.append(ret[i])
+                result.lengths.append(length[i])
+                ret[i], length[i] = 0.0, 0
+                slots[i] = next(seeds, None)
+                if slots[i] is not None:
+                    obs[i] = wrapped[i].reset(seed=slots[i])[0]
