@@ -404,6 +404,7 @@ class TrainingRun:
             config.meta_exp_size * config.envs,
             self._seed(3),
             optimizer=self.optimizer("meta", config.meta_ppo.lr),
+            discount_per_step=config.meta_discount == "steps",
         )
         learners = {}
         if config.finetune_skills:

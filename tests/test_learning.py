@@ -285,3 +285,14 @@ def test_wilson_interval_on_known_inputs() -> None:
     assert (round(low, 4), round(high, 4)) == (0.2366, 0.7634)
     none = Evaluation("x", "kix-r", "env", seeds=list(range(20)), successes=[False] * 20)
     assert none.wilson_interval()[0] == 0.0 and round(none.wilson_interval()[1], 4) == 0.1611
+
+
+def test_gae_with_per_step_discounts() -> None:
+    """SMDP discounting: step t discounts by its own gamma_t."""
+    rewards = np.array([[0.1], [1.0]], dtype=np.float32)
+    values = np.array([[0.2], [0.5]], dtype=np.float32)
+    gammas = np.array([[0.5], [0.25]], dtype=np.float32)
+    adv, _ = compute_gae(rewards, values, np.zeros((2, 1)), np.array([0.4]), gammas, 1.0)
+    d1 = 1.0 + 0.25 * 0.4 - 0.5
+    d0 = 0.1 + 0.5 * 0.5 - 0.2
+    np.testing.assert_allclose(adv[:, 0], [d0 + 0.5 * d1, d1], rtol=1e-6)

@@ -46,6 +46,9 @@ class TrainConfig:
     reward_repeats: bool = False
     """Reward every successful interaction, as the paper does; by default only the first
     success of each (object, interaction) in an episode earns it."""
+    meta_discount: str = "steps"
+    """How the meta level discounts: "steps" (gamma to the power of the low-level steps
+    an interaction took, SMDP-style) or "decision" (gamma per recommendation)."""
     object_temperature: float = 1.0
     """Temperature of the softmax over candidate activation values."""
     shaped_skill_reward: bool = False
@@ -84,15 +87,30 @@ def preset(name: str) -> dict[str, Any]:
     if name == "paper":
         meta = PPOConfig(lr=1e-5, entropy_coef=1e-4, value_coef=1.0, minibatch_size=64)
         skill = PPOConfig(lr=1e-5, entropy_coef=1e-4, value_coef=1.0, minibatch_size=64)
-        return {"meta_ppo": meta, "skill_ppo": skill, "meta_exp_size": 8, "exp_size": 64}
+        return {
+            "meta_ppo": meta,
+            "skill_ppo": skill,
+            "meta_exp_size": 8,
+            "exp_size": 64,
+            "meta_discount": "decision",
+        }
     if name == "default":
         meta = PPOConfig(lr=3e-4, entropy_coef=0.01, value_coef=0.5, minibatch_size=64)
         skill = PPOConfig(lr=2.5e-4, entropy_coef=0.01, value_coef=0.5, minibatch_size=256)
-        return {"meta_ppo": meta, "skill_ppo": skill, "meta_exp_size": 8, "exp_size": 128}
+        return {
+            "meta_ppo": meta,
+            "skill_ppo": skill,
+            "meta_exp_size": 8,
+            "exp_size": 128,
+            "meta_discount": "steps",
+        }
     raise ValueError(f"unknown preset {name!r} (known: {', '.join(PRESETS)})")
 
 
 PRESETS: tuple[str, ...] = ("default", "paper")
+
+
+META_DISCOUNTS: tuple[str, ...] = ("steps", "decision")
 
 
 def make_config(preset_name: str = "default", **overrides: Any) -> TrainConfig:

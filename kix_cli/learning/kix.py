@@ -32,8 +32,10 @@ class MetaLearner:
         batch_decisions: int,
         seed: int,
         optimizer: torch.optim.Optimizer | None = None,
+        discount_per_step: bool = True,
     ) -> None:
         self.recommender = recommender
+        self.discount_per_step = discount_per_step
         self.config = config
         self.batch_decisions = batch_decisions
         params = recommender.policy.parameters()
@@ -62,12 +64,16 @@ class MetaLearner:
             rewards = np.array([[t.reward] for t in sequence], dtype=np.float32)
             values = np.array([[t.decision.value] for t in sequence], dtype=np.float32)
             dones = np.array([[float(t.done)] for t in sequence], dtype=np.float32)
+            # SMDP discounting: an interaction that took k low-level steps discounts
+            # by gamma**k, so long failures cost value; else gamma per decision.
+            steps = np.array([[t.steps if self.discount_per_step else 1] for t in sequence])
+            gammas = np.power(self.config.gamma, np.maximum(steps, 1)).astype(np.float32)
             adv, ret = compute_gae(
                 rewards,
                 values,
                 dones,
                 np.array([last_value], np.float32),
-                self.config.gamma,
+                gammas,
                 self.config.gae_lambda,
             )
             decisions.extend(t.decision for t in sequence)

@@ -53,15 +53,18 @@ def compute_gae(
     values: np.ndarray,
     dones: np.ndarray,
     last_values: np.ndarray,
-    gamma: float,
+    gamma: float | np.ndarray,
     gae_lambda: float,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Generalised advantage estimation over a (T, N) rollout.
 
     ``dones[t]`` says the episode ended *after* step t (no bootstrap from t+1);
-    ``last_values`` (N,) bootstraps the step after the rollout. Returns
-    ``(advantages, returns)``, both (T, N) float32.
+    ``last_values`` (N,) bootstraps the step after the rollout. ``gamma`` may be a
+    (T, N) array: the discount from step t to step t+1, for steps that last several
+    time units (the meta level's interactions). Returns ``(advantages, returns)``,
+    both (T, N) float32.
     """
+    gammas = np.broadcast_to(np.asarray(gamma, dtype=np.float32), np.shape(rewards))
     rewards = np.asarray(rewards, dtype=np.float32)
     steps = rewards.shape[0]
     advantages = np.zeros_like(rewards)
@@ -69,8 +72,8 @@ def compute_gae(
     next_values = np.asarray(last_values, dtype=np.float32)
     for t in reversed(range(steps)):
         not_done = 1.0 - np.asarray(dones[t], dtype=np.float32)
-        delta = rewards[t] + gamma * next_values * not_done - values[t]
-        last_gae = delta + gamma * gae_lambda * not_done * last_gae
+        delta = rewards[t] + gammas[t] * next_values * not_done - values[t]
+        last_gae = delta + gammas[t] * gae_lambda * not_done * last_gae
         advantages[t] = last_gae
         next_values = values[t]
     return advantages, advantages + np.asarray(values, dtype=np.float32)
