@@ -241,3 +241,26 @@ def test_eval_refuses_a_missing_checkpoint_and_a_bad_task(tmp_path) -> None:
     assert missing.returncode == 1 and "no such file" in missing.stderr
     bad = kix("eval", "--ckpt", str(tmp_path / "none.ckpt"), "--task", "5")
     assert bad.returncode == 2 and "--task must be" in bad.stderr
+
+
+def test_ctrl_c_saves_a_resumable_checkpoint(tmp_path) -> None:
+    import signal
+    import time
+
+    out = tmp_path / "interrupted.ckpt"
+    process = subprocess.Popen(
+        [sys.executable, "-m", "kix_cli", "train", "--agent", "base", "--frames", "100000000",
+         "--out", str(out), *TINY],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    csv_path = out.with_suffix(".csv")
+    deadline = time.monotonic() + 120
+    while not csv_path.exists() and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert csv_path.exists(), "training never logged"
+    process.send_signal(signal.SIGINT)
+    _, stderr = process.communicate(timeout=120)
+    assert process.returncode == 130, stderr
+    assert "--resume" in stderr
+    ckpt = load_checkpoint(out)
+    assert ckpt.counters["frames"] > 0 and "base" in ckpt.optimizers
