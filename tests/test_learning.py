@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -142,6 +144,18 @@ def test_recommendation_logprob_is_reproduced_by_evaluate() -> None:
     assert torch.all(entropy > 0)
     for d in decisions:
         assert d.mask[d.choice, d.interaction]  # never an inapplicable pair
+    # The joint entropy equals a brute-force sum over every (object, interaction) pair.
+    for row, d in enumerate(decisions):
+        joint = []
+        for k in range(len(d.candidates)):
+            for p in range(d.mask.shape[1]):
+                if d.mask[k, p]:
+                    other = dataclasses.replace(d, choice=k, interaction=p)
+                    joint.append(float(recommender.evaluate([other])[0][0].detach().exp()))
+        joint = np.array(joint)
+        assert joint.sum() == pytest.approx(1.0, abs=1e-5)
+        brute = -(joint * np.log(np.maximum(joint, 1e-30))).sum()
+        assert float(entropy[row].detach()) == pytest.approx(brute, abs=1e-4)
 
 
 def test_no_candidate_means_no_decision() -> None:
@@ -237,8 +251,6 @@ def test_goal_reward_is_one_plus_the_env_return() -> None:
         if graph.node(int(n))["type"] == "ball" and graph.node(int(n))["color"] == "blue"
     )
     decision = runner.recommender.recommend([(graph, types)], torch.Generator())[0]
-    import dataclasses
-
     decision = dataclasses.replace(
         decision,
         choice=int(np.flatnonzero(graph.candidates == ball)[0]),

@@ -170,30 +170,34 @@ class Recommender:
     def evaluate(
         self, decisions: Sequence[Decision]
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(logprob, entropy, chosen V_k, state value) of each decision, with gradients."""
+        """(logprob, entropy, chosen V_k, state value) of each decision, with gradients.
+
+        Vectorised over all candidates of all decisions: per-decision softmaxes are
+        segment operations over the candidates' decision index.
+        """
         logits, values, sizes = self._scores(
             [d.type_graph for d in decisions], [d.candidates for d in decisions]
         )
-        logprobs, entropies, chosen, state = [], [], [], []
-        start = 0
-        for d, size in zip(decisions, sizes):
-            v = values[start : start + size]
-            log_object, log_interaction = self._distributions(
-                logits[start : start + size], v, torch.from_numpy(d.mask)
-            )
-            p_object = log_object.exp()
-            p_interaction = log_interaction.exp()
-            logprobs.append(log_object[d.choice] + log_interaction[d.choice, d.interaction])
-            # Joint entropy: H(object) + E_object[H(interaction | object)].
-            h_object = -(p_object * log_object).sum()
-            h_interaction = -(p_interaction * log_interaction).sum(dim=1)
-            entropies.append(h_object + (p_object * h_interaction).sum())
-            chosen.append(v[d.choice])
-            state.append((p_object.detach() * v).sum())
-            start += size
-        return (
-            torch.stack(logprobs),
-            torch.stack(entropies),
-            torch.stack(chosen),
-            torch.stack(state),
-        )
+        count = len(decisions)
+        group = torch.repeat_interleave(torch.arange(count), torch.tensor(sizes))
+        mask = torch.from_numpy(np.concatenate([d.mask for d in decisions]))
+        n = mask.shape[1]
+        scores = logits[:, n] if logits.shape[1] > n else values
+        scores = torch.where(mask.any(dim=1), scores / self.temperature, _NEG)
+        # log-softmax of the object scores within each decision
+        peak = torch.full((count,), _NEG).scatter_reduce(0, group, scores.detach(), "amax")
+        shifted = (scores - peak[group]).exp()
+        total = torch.zeros(count).index_add(0, group, shifted)
+        log_object = scores - (peak + total.log())[group]
+        log_interaction = torch.log_softmax(torch.where(mask, logits[:, :n], _NEG), dim=1)
+        p_object = log_object.exp()
+        starts = torch.tensor(np.cumsum([0, *sizes[:-1]]), dtype=torch.long)
+        chosen = starts + torch.tensor([d.choice for d in decisions])
+        interaction = torch.tensor([d.interaction for d in decisions])
+        logprob = log_object[chosen] + log_interaction[chosen, interaction]
+        # Joint entropy: H(object) + E_object[H(interaction | object)].
+        h_interaction = -(log_interaction.exp() * log_interaction).sum(dim=1)
+        per_candidate = -p_object * log_object + p_object * h_interaction
+        entropy = torch.zeros(count).index_add(0, group, per_candidate)
+        state = torch.zeros(count).index_add(0, group, p_object.detach() * values)
+        return logprob, entropy, values[chosen], state
