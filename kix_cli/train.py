@@ -519,6 +519,33 @@ def evaluate_skill(
     return successes / finished
 
 
+BUNDLED = "bundled"
+
+
+def bundled_skills_checkpoint(agent: str, registry: SkillRegistry | None = None) -> Checkpoint:
+    """The installed skills' own weights (``$KIX_SKILL_WEIGHTS``, a plugin's folder or
+    its bundled files) as a checkpoint that :meth:`TrainingRun.adopt_skills` accepts.
+    Skills without weights for ``agent`` are left out (and so get pretrained)."""
+    from kix_registry.manager import discover
+    from kix_registry.weights import load_weights
+
+    from kix_cli.checkpoint import skill_metadata
+
+    registry = registry or discover()
+    ckpt = Checkpoint(agent=agent, env="")
+    for name in variant_skills(registry, agent):
+        skill = registry.get(name).skill
+        ref = skill.weights(agent)
+        if ref.path is None:
+            continue
+        loaded = load_weights(
+            ref.path, skill=name, variant=agent, architectures=registry.builders()
+        )
+        ckpt.modules[f"skill/{name}"] = loaded.module.state_dict()
+        ckpt.skills[name] = skill_metadata(loaded.metadata)
+    return ckpt
+
+
 def load_for_resume(path: Path) -> Checkpoint:
     """The checkpoint ``--resume`` names (errors are :class:`CheckpointError`)."""
     return load_checkpoint(path)

@@ -85,8 +85,8 @@ def train_command(
         Path | None,
         typer.Option(
             "--skills-from",
-            help="Start from the skills of this checkpoint (same agent) and skip their "
-            "pretraining.",
+            help="Start from the skills of this checkpoint (same agent), or 'bundled' for "
+            "the installed skills' weights, and skip their pretraining.",
             rich_help_panel=Learning,
         ),
     ] = None,
@@ -186,6 +186,8 @@ def train_command(
     from kix_cli.train import StageProgress, TrainingError, TrainingRun
 
     console = Console(stderr=True)
+
+    console = Console(stderr=True)
     if skills_from is not None and resume is not None:
         raise _error("--skills-from starts a new run; it cannot be combined with --resume", True)
     if skills_from is not None and agent == "base":
@@ -195,11 +197,19 @@ def train_command(
         if ckpt is not None:
             run.restore(ckpt)
         if skills_from is not None:
+            from kix_registry.weights import WeightsError
+
+            from kix_cli.train import BUNDLED, bundled_skills_checkpoint
+
             try:
-                source = load_for_resume(skills_from)
-            except CheckpointError as error:
+                if str(skills_from) == BUNDLED:
+                    source = bundled_skills_checkpoint(config.agent)
+                else:
+                    source = load_for_resume(skills_from)
+            except (CheckpointError, WeightsError) as error:
                 raise _error(f"cannot read --skills-from: {error}") from None
-            run.adopt_skills(source, str(skills_from))
+            adopted = run.adopt_skills(source, str(skills_from))
+            console.print(f"skills from {skills_from}: {', '.join(adopted) or 'none'}")
     except TrainingError as error:
         raise _error(str(error)) from None
 
@@ -234,10 +244,10 @@ def train_command(
     finally:
         signal.signal(signal.SIGTERM, previous)
     summary["session_wall_s"] = round(time.monotonic() - started, 1)
-    rates = summary["skill_success"]
+    rates = {k: v for k, v in summary["skill_success"].items() if v == v}  # drop NaN
     if rates:
         console.print(
-            "skill success after pretraining: "
+            "skill success on fresh scenes: "
             + ", ".join(f"{k} {v:.0%}" for k, v in sorted(rates.items()))
         )
     console.print(

@@ -200,9 +200,10 @@ def test_builtin_contracts():
     assert by_name["reach"].variants == ("kix-r",)
     for skill in by_name.values():
         assert skill.policy.arch == "kix-cnn" and skill.description
-        # No trained weights are shipped yet, and none are pretended.
-        for variant in skill.variants:
-            assert skill.weights(variant).source == "untrained"
+        # kix-r weights are shipped (pretrained on kix scenes); kix-a ones are not yet.
+        assert skill.weights("kix-r").source == "bundled"
+        if "kix-a" in skill.variants:
+            assert skill.weights("kix-a").source == "untrained"
 
 
 # --- kix skills (the sub-app, tested on its own) ---------------------------------------------
@@ -230,7 +231,7 @@ def run(monkeypatch):
     return invoke
 
 
-def test_cli_list_json_shows_the_six_builtins_untrained(run):
+def test_cli_list_json_shows_the_six_builtins_and_their_bundled_weights(run):
     result = run("list", "--json")
     assert result.exit_code == 0, result.output
     rows = json.loads(result.stdout)
@@ -238,8 +239,23 @@ def test_cli_list_json_shows_the_six_builtins_untrained(run):
     for row in rows:
         assert set(row) == {"name", "version", "distribution", "applies_to", "weights"}
         assert row["distribution"] == "kix-skills"
-        assert row["weights"] == {"source": "untrained", "trained_on": None, "frames": None}
+        weights = row["weights"]
+        assert weights["source"] == "bundled" and weights["trained_on"] == "kix scenes"
+        assert weights["frames"] > 0
     assert rows[1]["applies_to"] == ["door"]
+    kix_a = json.loads(run("list", "--json", "--variant", "kix-a").stdout)
+    assert all(r["weights"]["source"] == "untrained" for r in kix_a)
+
+
+def test_bundled_weights_load_strictly_and_match_their_skill():
+    from kix_registry.manager import discover
+    from kix_registry.weights import load_weights
+
+    registry = discover()
+    for name in BUILTINS:
+        ref = registry.get(name).skill.weights("kix-r")
+        loaded = load_weights(ref.path, skill=name, variant="kix-r")
+        assert loaded.metadata.skill == name and loaded.metadata.frames > 0
 
 
 def test_cli_list_table(run):
@@ -247,7 +263,7 @@ def test_cli_list_table(run):
     assert result.exit_code == 0
     for name in BUILTINS:
         assert name in result.stdout
-    assert "untrained" in result.stdout and "kix-skills" in result.stdout
+    assert "bundled" in result.stdout and "kix-skills" in result.stdout
 
 
 def test_cli_show(run):
@@ -256,7 +272,8 @@ def test_cli_show(run):
     assert details["applies_to"] == ["door"] and details["variants"] == ["kix-a", "kix-r"]
     assert details["step_budget"]["kix-a"] > details["step_budget"]["kix-r"]
     assert details["policy"]["config"]["channels"] == [16, 32, 64]
-    assert details["weights"]["kix-r"]["source"] == "untrained"
+    assert details["weights"]["kix-r"]["source"] == "bundled"
+    assert details["weights"]["kix-a"]["source"] == "untrained"
     assert "Open a locked target door" in run("show", "open-with-key").stdout
 
 
@@ -309,7 +326,7 @@ def test_cli_export_then_serve_weights_from_a_path(run, tmp_path, monkeypatch):
         "trained_on": "MiniGrid-ObstructedMaze-2Dlh-v0",
         "frames": 4096,
     }
-    assert rows["pickup"]["weights"]["source"] == "untrained"
+    assert rows["pickup"]["weights"]["source"] == "bundled"
     shown = json.loads(run("show", "open", "--json").stdout)
     assert shown["weights"]["kix-r"]["metadata"]["kix.frames"] == "4096"
 
