@@ -32,6 +32,10 @@ def eval_command(
         int, typer.Option("--seed", help="Episode i is reset with seed SEED + i.")
     ] = 1_000_000,
     envs: Annotated[int, typer.Option("--envs", min=1, help="Environments in lockstep.")] = 16,
+    reference_obs: Annotated[
+        bool,
+        typer.Option("--reference-obs", help="Use minigrid's observations and Φ/Ψ (slow)."),
+    ] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON on stdout.")] = False,
 ) -> None:
     """Evaluate trained agents: success rate (95% Wilson interval), returns, steps."""
@@ -50,7 +54,9 @@ def eval_command(
     for path in ckpt:
         try:
             with console.status(f"evaluating {path} for {episodes} episodes"):
-                results.append(evaluate_checkpoint(path, target, episodes, seed, envs))
+                results.append(
+                    evaluate_checkpoint(path, target, episodes, seed, envs, reference_obs)
+                )
         except (CheckpointError, EvaluationError) as error:
             raise _error(str(error)) from None
     summaries = [r.summary() for r in results]

@@ -172,7 +172,7 @@ def _evaluate_kix(
     result: Evaluation,
     where: str,
 ) -> None:
-    from kix_cli.execution.runner import KixRunner
+    from kix_cli.execution.runner import KixRunner, reference_graphs
     from kix_cli.interaction.recommender import Recommender
     from kix_cli.knowledge.graphs import NODE_TYPES
 
@@ -195,6 +195,7 @@ def _evaluate_kix(
         interaction_reward=config.interaction_reward,
         reward_repeats=config.reward_repeats,
         episode_seeds=iter(range(seed, seed + episodes)),
+        graphs=reference_graphs if config.reference_obs else None,
     )
     pending: dict[int, list[tuple[str, str]]] = {}
     while len(result.seeds) < episodes:

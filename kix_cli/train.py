@@ -369,7 +369,7 @@ class TrainingRun:
         self.save()
 
     def _run_meta(self) -> None:
-        from kix_cli.execution.runner import KixRunner
+        from kix_cli.execution.runner import KixRunner, reference_graphs
         from kix_cli.interaction.recommender import Recommender
         from kix_cli.learning.kix import KixTrainer, MetaLearner, SkillLearner
 
@@ -396,6 +396,7 @@ class TrainingRun:
             interaction_reward=config.interaction_reward,
             reward_repeats=config.reward_repeats,
             record_segments=lambda name: config.finetune_skills,
+            graphs=reference_graphs if config.reference_obs else None,
         )
         meta = MetaLearner(
             recommender,

@@ -283,3 +283,34 @@ def test_skills_from_bundled_starts_from_the_shipped_weights(tmp_path) -> None:
         shipped = load_weights(registry.get(name).skill.weights("kix-r").path).module
         for key, tensor in shipped.state_dict().items():
             assert torch.equal(tensor, ckpt.skill_state(name)[key]), (name, key)
+
+
+def test_eval_reference_path_gives_the_same_result(kix_r_run) -> None:
+    """The fast observation path is the default and changes nothing: minigrid's own
+    observations with the reference Φ/Ψ give the same episodes, step for step."""
+    out, _ = kix_r_run
+    args = ("eval", "--ckpt", str(out), "--episodes", "4", "--envs", "2", "--json")
+    fast, reference = kix(*args), kix(*args, "--reference-obs")
+    assert fast.returncode == 0 and reference.returncode == 0, reference.stderr
+    assert json.loads(fast.stdout) == json.loads(reference.stdout)
+
+
+def test_eval_uses_the_fast_path_unless_asked(kix_r_run, monkeypatch) -> None:
+    import kix_cli.train as train
+    from kix_cli.evaluate import evaluate_checkpoint
+    from kix_cli.fastobs import FastObservationWrapper
+    from kix_cli.knowledge import ObjectViewWrapper
+
+    out, _ = kix_r_run
+    made = []
+    original = train.make_task_envs
+
+    def spy(config, count):
+        envs = original(config, count)
+        made.append(type(envs[0]))
+        return envs
+
+    monkeypatch.setattr(train, "make_task_envs", spy)
+    evaluate_checkpoint(out, episodes=1, envs=1)
+    evaluate_checkpoint(out, episodes=1, envs=1, reference_obs=True)
+    assert made == [FastObservationWrapper, ObjectViewWrapper]

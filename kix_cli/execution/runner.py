@@ -105,6 +105,14 @@ class TickResult:
     frames: int = 0
 
 
+def reference_graphs(obs: dict[str, Any]) -> tuple[Any, Any]:
+    """Φ and Ψ by the reference implementation (``kix_cli.knowledge.graphs``)."""
+    from kix_cli.knowledge.graphs import phi, psi
+
+    graph = phi(obs)
+    return graph, psi(graph)
+
+
 class KixRunner:
     """N environments driven by a recommender and a set of skill policies."""
 
@@ -121,6 +129,7 @@ class KixRunner:
         record_segments: Callable[[str], bool] = lambda name: False,
         greedy: bool = False,
         episode_seeds: Iterator[int] | None = None,
+        graphs: Callable[[dict[str, Any]], tuple[Any, Any]] | None = None,
     ) -> None:
         if variant not in ("kix-a", "kix-r"):
             raise ValueError(f"unknown KIX variant {variant!r}")
@@ -138,7 +147,8 @@ class KixRunner:
         self.greedy = greedy
         self.generator = torch.Generator().manual_seed(seed)
         self.rng = np.random.default_rng(seed)
-        self.cache = GraphCache()
+        # Φ and Ψ: the memoised fast build by default; reference_graphs for checks.
+        self.graphs = graphs or GraphCache()
         n = len(self.envs)
         # Evaluation passes episode_seeds so every episode has its own seed; training
         # seeds each environment once and lets it continue its own stream.
@@ -163,7 +173,7 @@ class KixRunner:
         result = TickResult()
         deciding = [i for i, a in enumerate(self.attempts) if a is None]
         if deciding:
-            graphs = [self.cache(self.obs[i]) for i in deciding]
+            graphs = [self.graphs(self.obs[i]) for i in deciding]
             decisions = self.recommender.recommend(graphs, self.generator, greedy=self.greedy)
             for i, decision in zip(deciding, decisions):
                 if decision is None:
