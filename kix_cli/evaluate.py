@@ -183,6 +183,7 @@ def _evaluate_kix(
         [skills[n].applies_to for n in names],
         [skills[n].carried for n in names],
         temperature=config.object_temperature,
+        requires=[skills[n].requires for n in names] if config.mask_preconditions else None,
     )
     wanted = set(range(seed, seed + episodes))
     runner = KixRunner(

@@ -384,6 +384,9 @@ class TrainingRun:
             [skills[n].applies_to for n in self.meta_names],
             [skills[n].carried for n in self.meta_names],
             temperature=config.object_temperature,
+            requires=[skills[n].requires for n in self.meta_names]
+            if config.mask_preconditions
+            else None,
         )
         envs = make_task_envs(config, config.envs)
         runner = KixRunner(

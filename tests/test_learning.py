@@ -308,3 +308,45 @@ def test_gae_with_per_step_discounts() -> None:
     d1 = 1.0 + 0.25 * 0.4 - 0.5
     d0 = 0.1 + 0.5 * 0.5 - 0.2
     np.testing.assert_allclose(adv[:, 0], [d0 + 0.5 * d1, d1], rtol=1e-6)
+
+
+def test_precondition_masks_follow_what_the_agent_carries() -> None:
+    registry = discover()
+    names = meta_interactions(registry, "kix-r")
+    skills = [registry.get(n).skill for n in names]
+    policy = MetaPolicy(MetaPolicyConfig(interactions=names))
+    plain = Recommender(policy, [s.applies_to for s in skills], [s.carried for s in skills])
+    checked = Recommender(
+        policy,
+        [s.applies_to for s in skills],
+        [s.carried for s in skills],
+        requires=[s.requires for s in skills],
+    )
+
+    def build(env):
+        env.agent_pos, env.agent_dir = (5, 8), 3
+        env.grid.set(5, 6, Key("red"))
+        env.grid.set(6, 5, Door("blue", is_locked=True))
+        env.grid.set(4, 5, Door("red", is_locked=True))
+
+    def allowed(recommender, carrying):
+        _, obs = _room(build, carrying=carrying)
+        graph, _ = fast_graphs(obs)
+        mask = recommender.mask(graph)
+        out = {}
+        for row, node in enumerate(graph.candidates):
+            info = graph.node(int(node))
+            label = f"{info['color']} {info['type']}" + (
+                " (carried)" if node == graph.carried else ""
+            )
+            out[label] = {names[p] for p in np.flatnonzero(mask[row])}
+        return out
+
+    assert allowed(checked, None)["red key"] == {"pickup"}
+    assert "open-with-key" not in allowed(checked, None)["blue door"]
+    holding = allowed(checked, Key("blue"))
+    assert holding["red key"] == set()  # hands full: no pickup
+    assert holding["blue door"] == {"open", "open-with-key"}  # the key fits
+    assert holding["red door"] == {"open"}  # the wrong colour
+    assert holding["blue key (carried)"] == {"drop"}
+    assert allowed(plain, Key("blue"))["red key"] == {"pickup"}  # unchecked: type rules only

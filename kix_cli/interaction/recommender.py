@@ -16,7 +16,9 @@ sum_k p(k) V_k; the value loss trains the chosen object's V_k towards the return
 Masking: an interaction applies to a candidate when the object's type is in the
 skill's ``applies_to`` and the candidate respects the skill's ``carried`` rule
 (``drop`` targets only the carried object, the other built-ins only objects in the
-grid). A candidate to which nothing applies is never chosen. With no candidate at
+grid). With ``requires`` given, a skill's declared preconditions must also visibly
+hold (``pickup`` needs empty hands, ``open-with-key`` a carried key of the door's
+colour). A candidate to which nothing applies is never chosen. With no candidate at
 all, :meth:`Recommender.recommend` returns ``None`` for that environment and the
 caller explores (see :mod:`kix_cli.execution.runner`).
 """
@@ -59,6 +61,7 @@ class Recommender:
         applies_to: Sequence[Sequence[str]],
         carried_rules: Sequence[str],
         temperature: float = 1.0,
+        requires: Sequence[Sequence[str]] | None = None,
     ) -> None:
         if len(applies_to) != len(policy.config.interactions):
             raise ValueError("one applies_to entry per interaction type is needed")
@@ -70,6 +73,8 @@ class Recommender:
         for p, types in enumerate(applies_to):
             for t in types:
                 self._by_type[NODE_TYPES.index(t), p] = True
+        # Preconditions per interaction (None: not checked, as the paper's agent).
+        self._requires = [tuple(r) for r in requires] if requires is not None else None
         rules = np.asarray(carried_rules)
         self._carried_ok = np.isin(rules, ("only", "any"))
         self._grid_ok = np.isin(rules, ("no", "any"))
@@ -81,6 +86,15 @@ class Recommender:
         carried = candidates == (graph.carried if graph.carried is not None else -1)
         mask[carried] &= self._carried_ok
         mask[~carried] &= self._grid_ok
+        if self._requires is not None:
+            holding = graph.carried is not None
+            for p, needs in enumerate(self._requires):
+                if "empty-hands" in needs and holding:
+                    mask[:, p] = False
+                if "matching-key" in needs:
+                    key = holding and NODE_TYPES[graph.types[graph.carried]] == "key"
+                    colour = graph.colors[graph.carried] if key else -1
+                    mask[:, p] &= graph.colors[candidates] == colour
         return mask
 
     def _scores(

@@ -49,6 +49,10 @@ class TrainConfig:
     meta_discount: str = "steps"
     """How the meta level discounts: "steps" (gamma to the power of the low-level steps
     an interaction took, SMDP-style) or "decision" (gamma per recommendation)."""
+    mask_preconditions: bool = True
+    """Mask interactions whose declared preconditions visibly fail (pickup with full
+    hands, open-with-key without a key of the door's colour); the paper's agent has
+    to learn these."""
     object_temperature: float = 1.0
     """Temperature of the softmax over candidate activation values."""
     shaped_skill_reward: bool = False
@@ -93,6 +97,7 @@ def preset(name: str) -> dict[str, Any]:
             "meta_exp_size": 8,
             "exp_size": 64,
             "meta_discount": "decision",
+            "mask_preconditions": False,
         }
     if name == "default":
         meta = PPOConfig(lr=3e-4, entropy_coef=0.01, value_coef=0.5, minibatch_size=64)

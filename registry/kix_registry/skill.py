@@ -26,6 +26,10 @@ from kix_registry.state import OBJECT_TYPES, InteractionState
 
 VARIANTS: tuple[str, ...] = ("kix-a", "kix-r")
 CARRIED_RULES: tuple[str, ...] = ("no", "only", "any")
+#: Preconditions a skill may declare, which the recommender can check on what the agent
+#: sees: "empty-hands" (the agent carries nothing) and "matching-key" (it carries a key
+#: of the target's colour).
+PRECONDITIONS: tuple[str, ...] = ("empty-hands", "matching-key")
 WeightsSource = Literal["bundled", "path", "untrained"]
 # Folders (os.pathsep-separated) searched for exported weights before bundled ones.
 WEIGHTS_PATH_ENV = "KIX_SKILL_WEIGHTS"
@@ -72,6 +76,10 @@ class Skill(ABC):
     #: "only" (only the carried object, like ``drop``) or "any". The recommender masks
     #: interactions whose target rule a candidate breaks.
     carried: ClassVar[str] = "no"
+    #: Preconditions from :data:`PRECONDITIONS` without which the interaction cannot
+    #: succeed; the recommender masks the interaction when they visibly do not hold
+    #: (unless preconditions masking is switched off).
+    requires: ClassVar[tuple[str, ...]] = ()
     #: Sort key of the interaction set (then the name); a stable action index.
     order: ClassVar[int] = 100
     #: The network that acts for the skill.
@@ -143,6 +151,8 @@ def check_skill(skill: Any) -> None:
         )
     if not skill.variants or not set(skill.variants) <= set(VARIANTS):
         raise SkillContractError(f"{label}: variants must be drawn from {VARIANTS}")
+    if not set(skill.requires) <= set(PRECONDITIONS):
+        raise SkillContractError(f"{label}: requires must be drawn from {PRECONDITIONS}")
     if skill.carried not in CARRIED_RULES:
         raise SkillContractError(f"{label}: carried must be one of {CARRIED_RULES}")
     if int(skill.step_budget) <= 0 or int(skill.reach_budget) < 0:

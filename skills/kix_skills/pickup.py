@@ -13,6 +13,7 @@ class Pickup(Skill):
     description = "Pick up the target object so the agent carries it."
     applies_to = ("key", "ball", "box")
     step_budget = 8
+    requires = ("empty-hands",)  # MiniGrid picks up only with empty hands
     order = 50
 
     def succeeded(self, before: InteractionState, after: InteractionState, target: Any) -> bool:
