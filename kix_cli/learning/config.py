@@ -71,11 +71,14 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        """Rebuild a stored config. Fields added after a checkpoint was written take
+        the value that reproduces what that run did (:data:`ADDED_FIELDS`), not today's
+        default."""
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(data) - known)
         if unknown:
             raise ValueError(f"unknown config keys {unknown}")
-        values = dict(data)
+        values = {**ADDED_FIELDS, **data}
         for key in ("meta_ppo", "skill_ppo"):
             if key in values and isinstance(values[key], dict):
                 values[key] = PPOConfig(**values[key])
@@ -84,6 +87,10 @@ class TrainConfig:
     @property
     def variant(self) -> str | None:
         return self.agent if self.agent in ("kix-a", "kix-r") else None
+
+
+# Behaviour of runs whose stored config predates a field.
+ADDED_FIELDS: dict[str, Any] = {"mask_preconditions": False}
 
 
 def preset(name: str) -> dict[str, Any]:
