@@ -109,7 +109,6 @@ class TrainingRun:
             "wall_s": 0.0,
             "stage_frames": {"skills": {}, "meta": 0, "base": 0},
             "skill_success": {},
-            "stages_done": [],
         }
         self.optimizers: dict[str, torch.optim.Optimizer] = {}
         self.last_stats: dict[str, float] = {}
