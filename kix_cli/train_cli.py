@@ -20,12 +20,12 @@ def _error(message: str, usage: bool = False) -> Exception:
     return KixError(message, EXIT_USAGE if usage else 1)
 
 
-def _stats_line(stats: dict[str, float]) -> str:
+def _stats_line(stats: dict[str, float], episodes: int) -> str:
     def pct(key: str) -> str:
         value = stats.get(key)
         return "-" if value is None or value != value else f"{value:.0%}"
 
-    parts = [f"success {pct('success_rate')}"]
+    parts = [f"{episodes:,} episodes", f"success {pct('success_rate')}"]
     if stats.get("mean_return") == stats.get("mean_return") and "mean_return" in stats:
         parts.append(f"return {stats['mean_return']:.3f}")
     if "meta_return" in stats and stats["meta_return"] == stats["meta_return"]:
@@ -227,7 +227,12 @@ def train_command(
     def on_progress(p: StageProgress) -> None:
         if p.stage not in tasks:
             tasks[p.stage] = progress.add_task(p.stage, total=p.total, fps=0.0, stats="")
-        progress.update(tasks[p.stage], completed=p.frames, fps=p.fps, stats=_stats_line(p.stats))
+        progress.update(
+            tasks[p.stage],
+            completed=p.frames,
+            fps=p.fps,
+            stats=_stats_line(p.stats, int(run.counters["episodes"])),
+        )
 
     run.on_progress = on_progress
     # SIGTERM saves like Ctrl-C does: the run is killed between two updates at worst.
