@@ -19,7 +19,11 @@ def _error(message: str, usage: bool = False) -> Exception:
 def eval_command(
     ckpt: Annotated[
         list[Path],
-        typer.Option("--ckpt", help="Checkpoint to evaluate (repeatable: one row each)."),
+        typer.Option(
+            "--ckpt",
+            help="Checkpoint to evaluate, or 'planner' for the privileged planner "
+            "(repeatable: one row each).",
+        ),
     ],
     task: Annotated[
         int | None, typer.Option("--task", help="Task 0-3 (default: the checkpoint's env).")
@@ -36,11 +40,14 @@ def eval_command(
         bool,
         typer.Option("--reference-obs", help="Use minigrid's observations and Φ/Ψ (slow)."),
     ] = False,
+    top_k: Annotated[
+        int, typer.Option("--top-k", min=1, help="Returns kept in the top-k return profile.")
+    ] = 100,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON on stdout.")] = False,
 ) -> None:
     """Evaluate trained agents: success rate (95% Wilson interval), returns, steps."""
     from kix_cli.checkpoint import CheckpointError
-    from kix_cli.evaluate import EvaluationError, evaluate_checkpoint
+    from kix_cli.evaluate import PLANNER, EvaluationError, evaluate_checkpoint, evaluate_planner
 
     if task is not None and env is not None:
         raise _error("give --task or --env, not both", usage=True)
@@ -54,12 +61,17 @@ def eval_command(
     for path in ckpt:
         try:
             with console.status(f"evaluating {path} for {episodes} episodes"):
-                results.append(
-                    evaluate_checkpoint(path, target, episodes, seed, envs, reference_obs)
-                )
+                if str(path) == PLANNER:
+                    if target is None:
+                        raise _error("the planner needs --task or --env", usage=True)
+                    results.append(evaluate_planner(target, episodes, seed))
+                else:
+                    results.append(
+                        evaluate_checkpoint(path, target, episodes, seed, envs, reference_obs)
+                    )
         except (CheckpointError, EvaluationError) as error:
             raise _error(str(error)) from None
-    summaries = [r.summary() for r in results]
+    summaries = [r.summary(top_k) for r in results]
     if as_json:
         print(json.dumps({"agents": summaries}, indent=2, allow_nan=False, default=_nan))
         return

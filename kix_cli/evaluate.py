@@ -59,7 +59,11 @@ class Evaluation:
         half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
         return (max(0.0, centre - half), min(1.0, centre + half))
 
-    def summary(self) -> dict[str, Any]:
+    def topk_returns(self, k: int) -> list[float]:
+        """The k highest episode returns, best first (the paper's return profile)."""
+        return sorted(self.returns, reverse=True)[:k]
+
+    def summary(self, top_k: int = 100) -> dict[str, Any]:
         low, high = self.wilson_interval()
         out: dict[str, Any] = {
             "ckpt": self.ckpt,
@@ -71,6 +75,7 @@ class Evaluation:
             "mean_return": float(np.mean(self.returns)) if self.returns else float("nan"),
             "median_return": float(np.median(self.returns)) if self.returns else float("nan"),
             "mean_steps": float(np.mean(self.lengths)) if self.lengths else float("nan"),
+            "topk_returns": self.topk_returns(top_k),
         }
         if self.skill_attempts:
             out["interactions_per_episode"] = float(np.mean(self.interactions))
@@ -133,6 +138,27 @@ def _load(module: torch.nn.Module, state: dict, what: str, where: str) -> None:
     except RuntimeError as error:
         first = str(error).strip().splitlines()[0]
         raise EvaluationError(f"{where}: {what} does not match its spec ({first})") from None
+
+
+PLANNER = "planner"
+
+
+def evaluate_planner(env: str, episodes: int = 200, seed: int = 1_000_000) -> Evaluation:
+    """The privileged planner as a reference agent (the upper bound of every table)."""
+    from kix_cli.envs.catalog import make_env, resolve_env
+    from kix_cli.envs.planner import run_planner_episode
+
+    env_id = resolve_env(env)
+    result = Evaluation(ckpt=PLANNER, agent=PLANNER, env=env_id)
+    instance = make_env(env_id)
+    for episode_seed in range(seed, seed + episodes):
+        played = run_planner_episode(instance, episode_seed)
+        result.seeds.append(episode_seed)
+        result.successes.append(played.success)
+        result.returns.append(played.episode_return)
+        result.lengths.append(played.steps)
+        result.interactions.append(len(played.interactions))
+    return result
 
 
 def evaluate_checkpoint(

@@ -350,3 +350,11 @@ def test_precondition_masks_follow_what_the_agent_carries() -> None:
     assert holding["red door"] == {"open"}  # the wrong colour
     assert holding["blue key (carried)"] == {"drop"}
     assert allowed(plain, Key("blue"))["red key"] == {"pickup"}  # unchecked: type rules only
+
+
+def test_topk_returns_are_the_best_first() -> None:
+    from kix_cli.evaluate import Evaluation
+
+    result = Evaluation("x", "kix-r", "env", seeds=[1, 2, 3, 4], returns=[0.2, 0.9, 0.0, 0.5])
+    assert result.topk_returns(2) == [0.9, 0.5]
+    assert result.topk_returns(10) == [0.9, 0.5, 0.2, 0.0]

@@ -314,3 +314,16 @@ def test_eval_uses_the_fast_path_unless_asked(kix_r_run, monkeypatch) -> None:
     evaluate_checkpoint(out, episodes=1, envs=1)
     evaluate_checkpoint(out, episodes=1, envs=1, reference_obs=True)
     assert made == [FastObservationWrapper, ObjectViewWrapper]
+
+
+def test_eval_planner_is_a_reference_row(kix_r_run) -> None:
+    out, _ = kix_r_run
+    result = kix(
+        "eval", "--ckpt", "planner", "--ckpt", str(out), "--env", "1dlhb",
+        "--episodes", "3", "--envs", "2", "--top-k", "2", "--json",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    planner, agent = json.loads(result.stdout)["agents"]
+    assert planner["agent"] == "planner" and planner["success_rate"] == 1.0
+    assert len(planner["topk_returns"]) == 2 and planner["topk_returns"][0] > 0
+    assert agent["agent"] == "kix-r" and agent["episodes"] == 3
