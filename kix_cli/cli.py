@@ -194,6 +194,10 @@ def build_app() -> typer.Typer:
 
     app.command(name="eval")(eval_command)
 
+    from kix_cli.plot_cli import plot_command
+
+    app.command(name="plot")(plot_command)
+
     @app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
     def transfer() -> None:
         """Reuse trained skills on a new environment (not yet implemented)."""

@@ -43,6 +43,9 @@ def eval_command(
     top_k: Annotated[
         int, typer.Option("--top-k", min=1, help="Returns kept in the top-k return profile.")
     ] = 100,
+    plot: Annotated[
+        Path | None, typer.Option("--plot", help="Draw the top-k return profiles to this PNG.")
+    ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON on stdout.")] = False,
 ) -> None:
     """Evaluate trained agents: success rate (95% Wilson interval), returns, steps."""
@@ -72,6 +75,12 @@ def eval_command(
         except (CheckpointError, EvaluationError) as error:
             raise _error(str(error)) from None
     summaries = [r.summary(top_k) for r in results]
+    if plot is not None:
+        from kix_cli.plots import plot_return_profiles
+
+        title = f"top-{min(top_k, episodes)} returns of {episodes} episodes on "
+        title += _short_name_of(summaries[0]["env"])
+        console.print(f"wrote {plot_return_profiles(summaries, plot, title)}")
     if as_json:
         print(json.dumps({"agents": summaries}, indent=2, allow_nan=False, default=_nan))
         return
@@ -95,6 +104,12 @@ def eval_command(
             f"{s['mean_steps']:.1f}",
         )
     Console().print(table)
+
+
+def _short_name_of(env_id: str) -> str:
+    from kix_cli.cli import _short_name
+
+    return _short_name(env_id)
 
 
 def _nan(value: object) -> object:

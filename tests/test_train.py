@@ -327,3 +327,32 @@ def test_eval_planner_is_a_reference_row(kix_r_run) -> None:
     assert planner["agent"] == "planner" and planner["success_rate"] == 1.0
     assert len(planner["topk_returns"]) == 2 and planner["topk_returns"][0] > 0
     assert agent["agent"] == "kix-r" and agent["episodes"] == 3
+
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def test_plot_draws_the_training_curves(kix_r_run, tmp_path) -> None:
+    out, _ = kix_r_run
+    png = tmp_path / "curves.png"
+    result = kix("plot", str(out), "--out", str(png))
+    assert result.returncode == 0, result.stderr
+    assert png.read_bytes()[:8] == PNG_MAGIC
+
+
+def test_plot_refuses_a_file_that_is_not_kix_metrics(tmp_path) -> None:
+    bad = tmp_path / "other.csv"
+    bad.write_text("a,b\n1,2\n")
+    result = kix("plot", str(bad))
+    assert result.returncode == 1 and "not a kix metrics CSV" in result.stderr
+    missing = kix("plot", str(tmp_path / "none.ckpt"))
+    assert missing.returncode == 1 and "no such metrics file" in missing.stderr
+
+
+def test_eval_plot_draws_return_profiles(tmp_path) -> None:
+    png = tmp_path / "profiles.png"
+    result = kix(
+        "eval", "--ckpt", "planner", "--env", "1dlhb", "--episodes", "3", "--plot", str(png)
+    )
+    assert result.returncode == 0, result.stderr
+    assert png.read_bytes()[:8] == PNG_MAGIC

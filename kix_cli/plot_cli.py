@@ -1,0 +1,29 @@
+"""``kix plot``: a run's learning curves as a PNG."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+
+def plot_command(
+    run: Annotated[Path, typer.Argument(help="A run's checkpoint (.ckpt) or its metrics CSV.")],
+    out: Annotated[
+        Path | None, typer.Option("--out", help="PNG to write (default: beside the run).")
+    ] = None,
+) -> None:
+    """Plot a training run: meta-level (or BASE) return and success, and each skill."""
+    from kix_cli.cli import KixError
+    from kix_cli.plots import MetricsError, plot_training_curves
+
+    csv_path = run.with_suffix(".csv") if run.suffix == ".ckpt" else run
+    target = out or csv_path.with_suffix(".png")
+    try:
+        written = plot_training_curves(csv_path, target)
+    except MetricsError as error:
+        raise KixError(str(error)) from None
+    from rich.console import Console
+
+    Console(stderr=True).print(f"wrote {written}")

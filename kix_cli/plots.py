@@ -1,0 +1,125 @@
+"""Pictures: return profiles (the paper's evaluation figure) and training curves.
+
+matplotlib is imported inside each function with the non-interactive Agg backend, so
+plotting works on machines without a display and costs nothing until it is used.
+"""
+
+from __future__ import annotations
+
+import csv
+from collections import defaultdict
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+
+def _pyplot() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig: Any, path: Path) -> Path:
+    """Write the figure atomically (a temporary file beside it, then rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        fig.savefig(tmp, format=path.suffix.lstrip(".") or "png", dpi=120, bbox_inches="tight")
+        tmp.replace(path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
+
+
+def plot_return_profiles(summaries: Sequence[dict[str, Any]], path: Path, title: str) -> Path:
+    """One curve per agent: its top-k episode returns, best first."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for s in summaries:
+        returns = s["topk_returns"]
+        label = (
+            f"{s['agent']} ({Path(str(s['ckpt'])).stem})" if s["agent"] != "planner" else "planner"
+        )
+        ax.plot(range(1, len(returns) + 1), returns, label=label, linewidth=1.8)
+    ax.set_xlabel("rank of episode (by return)")
+    ax.set_ylabel("environment return")
+    ax.set_ylim(bottom=0)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    try:
+        return _save(fig, path)
+    finally:
+        plt.close(fig)
+
+
+class MetricsError(ValueError):
+    """A metrics CSV that is missing or not kix's format."""
+
+
+def read_metrics(path: Path) -> dict[tuple[str, str], list[tuple[int, float]]]:
+    """(stage, metric) -> [(frames, value), ...] from a run's CSV."""
+    path = Path(path)
+    if not path.is_file():
+        raise MetricsError(f"{path}: no such metrics file (kix train writes <checkpoint>.csv)")
+    series: dict[tuple[str, str], list[tuple[int, float]]] = defaultdict(list)
+    with path.open(newline="") as handle:
+        reader = csv.DictReader(handle)
+        if reader.fieldnames != ["wall_s", "stage", "frames", "metric", "value"]:
+            raise MetricsError(f"{path}: not a kix metrics CSV (columns {reader.fieldnames})")
+        for row in reader:
+            series[(row["stage"], row["metric"])].append((int(row["frames"]), float(row["value"])))
+    if not series:
+        raise MetricsError(f"{path}: no metrics recorded yet")
+    return series
+
+
+def plot_training_curves(csv_path: Path, path: Path) -> Path:
+    """Learning curves like the paper's training figure: one panel per level.
+
+    Panels: the meta level's return and success rate over frames (or BASE's), and
+    each skill's success rate during its pretraining.
+    """
+    series = read_metrics(csv_path)
+    plt = _pyplot()
+    skills = sorted({stage.split("/", 1)[1] for stage, _ in series if stage.startswith("skills/")})
+    task_stage = "meta" if any(stage == "meta" for stage, _ in series) else "base"
+    panels = [("task", task_stage)] + [("skill", name) for name in skills]
+    columns = min(3, len(panels))
+    rows = (len(panels) + columns - 1) // columns
+    fig, axes = plt.subplots(rows, columns, figsize=(4.2 * columns, 3.2 * rows), squeeze=False)
+    for ax, (kind, name) in zip(axes.flat, panels):
+        if kind == "task":
+            for metric, label in (
+                ("charts/meta_return", "meta return"),
+                ("charts/mean_return", "env return"),
+                ("charts/success_rate", "success rate"),
+            ):
+                points = series.get((name, metric))
+                if points:
+                    ax.plot(*zip(*points), label=label)
+            ax.set_title(f"{name} stage")
+            ax.legend(fontsize=7)
+            ax.set_xlabel("frames (whole run)")
+        else:
+            points = series.get((f"skills/{name}", "charts/success_rate"), [])
+            if points:
+                start = points[0][0]  # skills train one after another: frames of this skill
+                ax.plot([f - start for f, _ in points], [v for _, v in points], color="tab:green")
+            ax.set_title(f"skill {name}: success on its scenes", fontsize=9)
+            ax.set_ylim(0, 1.02)
+            ax.set_xlabel("pretraining frames")
+        ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 3))
+        ax.grid(alpha=0.3)
+    for ax in list(axes.flat)[len(panels) :]:
+        ax.axis("off")
+    fig.suptitle(Path(csv_path).stem)
+    fig.tight_layout()
+    try:
+        return _save(fig, path)
+    finally:
+        plt.close(fig)
