@@ -18,13 +18,14 @@ def _error(message: str, usage: bool = False) -> Exception:
 
 def eval_command(
     ckpt: Annotated[
-        list[Path],
+        list[Path] | None,
         typer.Option(
             "--ckpt",
             help="Checkpoint to evaluate, or 'planner' for the privileged planner "
-            "(repeatable: one row each).",
+            "(repeatable: one row each). Default: the bundled checkpoints trained on "
+            "the task's environment, and the planner.",
         ),
-    ],
+    ] = None,
     task: Annotated[
         int | None, typer.Option("--task", help="Task 0-3 (default: the checkpoint's env).")
     ] = None,
@@ -57,6 +58,10 @@ def eval_command(
     if task is not None and task not in (0, 1, 2, 3):
         raise _error(f"--task must be 0, 1, 2 or 3, got {task}", usage=True)
     target = f"task{task}" if task not in (None, 0) else ("full" if task == 0 else env)
+    if not ckpt:
+        if target is None:
+            raise _error("give --ckpt, or --task/--env to use the bundled checkpoints", True)
+        ckpt = [*bundled_checkpoints(target), Path(PLANNER)]
     from rich.console import Console
 
     console = Console(stderr=True)
@@ -104,6 +109,28 @@ def eval_command(
             f"{s['mean_steps']:.1f}",
         )
     Console().print(table)
+
+
+BUNDLED_DIR = Path(__file__).parent / "checkpoints"
+
+
+def bundled_checkpoints(env: str) -> list[Path]:
+    """Shipped checkpoints trained on ``env``'s maze (any of Tasks 0-3 means Task 0,
+    the only one agents train on)."""
+    from kix_cli.checkpoint import CheckpointError, read_checkpoint_info
+    from kix_cli.envs.catalog import resolve_env, task_spec
+
+    env_id = resolve_env(env)
+    tasks = {task_spec(t).id for t in range(4)}
+    trained_on = task_spec(0).id if env_id in tasks else env_id
+    found = []
+    for path in sorted(BUNDLED_DIR.glob("*.ckpt")):
+        try:
+            if read_checkpoint_info(path)["env"] == trained_on:
+                found.append(path)
+        except CheckpointError:
+            continue
+    return found
 
 
 def _short_name_of(env_id: str) -> str:
