@@ -13,7 +13,7 @@ from typing import Annotated
 
 import typer
 
-EXIT_USAGE = 2  # bad input, unknown names, and commands that do not exist yet
+EXIT_USAGE = 2  # bad input and unknown names
 
 
 class KixError(Exception):
@@ -28,10 +28,6 @@ def _stderr():
     from rich.console import Console
 
     return Console(stderr=True)
-
-
-def _not_yet(command: str) -> None:
-    raise KixError(f"`kix {command}` is not yet implemented in this version of kix", EXIT_USAGE)
 
 
 def _parse_tasks(task: str) -> list[int]:
@@ -198,10 +194,9 @@ def build_app() -> typer.Typer:
 
     app.command(name="plot")(plot_command)
 
-    @app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
-    def transfer() -> None:
-        """Reuse trained skills on a new environment (not yet implemented)."""
-        _not_yet("transfer")
+    from kix_cli.transfer_cli import transfer_command
+
+    app.command(name="transfer")(transfer_command)
 
     from kix_cli.skills_cli import build_skills_app
 

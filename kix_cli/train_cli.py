@@ -181,9 +181,8 @@ def train_command(
     out.parent.mkdir(parents=True, exist_ok=True)
 
     from rich.console import Console
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from kix_cli.train import StageProgress, TrainingError, TrainingRun
+    from kix_cli.train import TrainingError, TrainingRun
 
     console = Console(stderr=True)
 
@@ -213,6 +212,31 @@ def train_command(
     except TrainingError as error:
         raise _error(str(error)) from None
 
+    started = time.monotonic()
+    summary = run_with_progress(run, out, console)
+    summary["session_wall_s"] = round(time.monotonic() - started, 1)
+    rates = {k: v for k, v in summary["skill_success"].items() if v == v}  # drop NaN
+    if rates:
+        console.print(
+            "skill success on fresh scenes: "
+            + ", ".join(f"{k} {v:.0%}" for k, v in sorted(rates.items()))
+        )
+    console.print(
+        f"saved {out} · {summary['frames']:,} frames · {summary['episodes']:,} episodes · "
+        f"metrics in {out.with_suffix('.csv')}"
+    )
+    if as_json:
+        keys = ("ckpt", "agent", "env", "frames", "episodes", "success_rate", "mean_return")
+        print(json.dumps({**{k: summary[k] for k in keys}, "wall_s": summary["wall_s"]}))
+
+
+def run_with_progress(run: Any, out: Path, console: Any) -> dict[str, Any]:
+    """Run a :class:`~kix_cli.train.TrainingRun` under a rich progress display;
+    Ctrl-C and SIGTERM save the checkpoint and say how to resume."""
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from kix_cli.train import StageProgress, TrainingError
+
     progress = Progress(
         TextColumn("[bold]{task.description}"),
         BarColumn(),
@@ -237,7 +261,6 @@ def train_command(
     run.on_progress = on_progress
     # SIGTERM saves like Ctrl-C does: the run is killed between two updates at worst.
     previous = signal.signal(signal.SIGTERM, signal.default_int_handler)
-    started = time.monotonic()
     try:
         with progress:
             summary = run.run()
@@ -248,17 +271,4 @@ def train_command(
         raise _error(str(error)) from None
     finally:
         signal.signal(signal.SIGTERM, previous)
-    summary["session_wall_s"] = round(time.monotonic() - started, 1)
-    rates = {k: v for k, v in summary["skill_success"].items() if v == v}  # drop NaN
-    if rates:
-        console.print(
-            "skill success on fresh scenes: "
-            + ", ".join(f"{k} {v:.0%}" for k, v in sorted(rates.items()))
-        )
-    console.print(
-        f"saved {out} · {summary['frames']:,} frames · {summary['episodes']:,} episodes · "
-        f"metrics in {out.with_suffix('.csv')}"
-    )
-    if as_json:
-        keys = ("ckpt", "agent", "env", "frames", "episodes", "success_rate", "mean_return")
-        print(json.dumps({**{k: summary[k] for k in keys}, "wall_s": summary["wall_s"]}))
+    return summary

@@ -31,14 +31,6 @@ def test_building_the_app_imports_neither_torch_nor_minigrid():
     assert out.stdout.strip() == "[]"
 
 
-@pytest.mark.parametrize("command", ["transfer"])
-def test_unimplemented_commands_say_so_and_exit_2(command):
-    result = kix(command)
-    assert result.returncode == 2
-    assert "not yet implemented" in result.stderr
-    assert len(result.stderr.strip().splitlines()) == 1
-
-
 def test_envs_json_lists_tasks_and_transfer_env():
     result = kix("envs", "--json")
     assert result.returncode == 0

@@ -1,0 +1,129 @@
+"""``kix transfer``: reuse trained skills on another environment.
+
+The interaction policies come from a checkpoint (or the installed skills'
+``bundled`` weights), frozen; single skills can be swapped for exported weights
+files with ``--skill NAME=PATH``. Only a new meta-policy is trained on the target
+environment, the checkpoint records where the skills came from, and the result is
+evaluated at once.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+
+def _error(message: str, usage: bool = False) -> Exception:
+    from kix_cli.cli import EXIT_USAGE, KixError
+
+    return KixError(message, EXIT_USAGE if usage else 1)
+
+
+def transfer_command(
+    skills_from: Annotated[
+        str,
+        typer.Option("--skills-from", help="Checkpoint whose skills to reuse, or 'bundled'."),
+    ],
+    env: Annotated[str, typer.Option("--env", help="Target environment.")] = "1dlhb",
+    agent: Annotated[
+        str | None,
+        typer.Option("--agent", help="kix-r or kix-a (default: the checkpoint's; kix-r)."),
+    ] = None,
+    skill: Annotated[
+        list[str] | None,
+        typer.Option("--skill", help="Swap one skill in: NAME=PATH.safetensors (repeatable)."),
+    ] = None,
+    frames: Annotated[int, typer.Option("--frames", min=1, help="Meta-stage frames.")] = 1_000_000,
+    envs: Annotated[int, typer.Option("--envs", min=1, help="Parallel environments.")] = 16,
+    seed: Annotated[int, typer.Option("--seed", help="Run seed.")] = 0,
+    preset: Annotated[str, typer.Option("--preset", help="default or paper.")] = "default",
+    episodes: Annotated[
+        int, typer.Option("--episodes", min=0, help="Evaluation episodes afterwards.")
+    ] = 200,
+    out: Annotated[Path | None, typer.Option("--out", help="Checkpoint to write.")] = None,
+    save_every: Annotated[
+        float, typer.Option("--save-every", min=1.0, help="Seconds between checkpoints.")
+    ] = 120.0,
+    as_json: Annotated[
+        bool, typer.Option("--json", help="Print a JSON summary on stdout.")
+    ] = False,
+) -> None:
+    """Train a new meta-policy on ENV over frozen skills from another run."""
+    from kix_registry.weights import WeightsError, load_weights
+    from rich.console import Console
+
+    from kix_cli.checkpoint import (
+        CheckpointError,
+        checkpoint_with_skill,
+        load_checkpoint,
+        skill_metadata,
+    )
+    from kix_cli.envs.catalog import resolve_env
+    from kix_cli.learning.config import PRESETS, make_config
+    from kix_cli.train import BUNDLED, TrainingError, TrainingRun, bundled_skills_checkpoint
+    from kix_cli.train_cli import run_with_progress
+
+    if preset not in PRESETS:
+        raise _error(f"--preset must be one of {', '.join(PRESETS)}, got {preset!r}", True)
+    console = Console(stderr=True)
+    try:
+        if skills_from == BUNDLED:
+            source = bundled_skills_checkpoint(agent or "kix-r")
+        else:
+            source = load_checkpoint(skills_from, map_optimizers=False)
+    except (CheckpointError, WeightsError) as error:
+        raise _error(f"cannot read --skills-from: {error}") from None
+    agent = agent or source.agent
+    if agent not in ("kix-r", "kix-a"):
+        raise _error(f"transfer needs KIX skills; {skills_from} holds a {agent} agent", True)
+    for entry in skill or []:
+        name, sep, path = entry.partition("=")
+        if not sep or not name or not path:
+            raise _error(f"--skill must be NAME=PATH, got {entry!r}", usage=True)
+        try:
+            loaded = load_weights(path, skill=name, variant=agent)
+            source = checkpoint_with_skill(
+                source, name, loaded.module.state_dict(), skill_metadata(loaded.metadata)
+            )
+        except (WeightsError, CheckpointError) as error:
+            raise _error(f"--skill {name}: {error}") from None
+    env_id = resolve_env(env)
+    if out is None:
+        out = Path("runs") / f"transfer-{agent}-{env.lower().replace('/', '-')}.ckpt"
+    if out.exists():
+        raise _error(f"{out} exists; choose another --out", usage=True)
+    config = make_config(
+        preset, agent=agent, env=env_id, frames=frames, envs=envs, seed=seed, stage="meta"
+    )
+    try:
+        run = TrainingRun(config, out, save_every_s=save_every)
+        adopted = run.adopt_skills(source, str(skills_from))
+    except TrainingError as error:
+        raise _error(str(error)) from None
+    missing = sorted(set(run.skill_objects) - set(adopted))
+    if missing:
+        raise _error(
+            f"{skills_from} has no {agent} weights for {', '.join(missing)}; "
+            "give them with --skill NAME=PATH"
+        )
+    console.print(f"skills from {skills_from} (frozen): {', '.join(adopted)}")
+    summary = run_with_progress(run, out, console)
+    result = {
+        "ckpt": str(out),
+        "skills_from": str(skills_from),
+        "agent": agent,
+        "env": env_id,
+        "frames": summary["frames"],
+    }
+    if episodes:
+        from kix_cli.evaluate import evaluate_checkpoint
+
+        with console.status(f"evaluating {out} for {episodes} episodes"):
+            result["eval"] = evaluate_checkpoint(out, episodes=episodes, envs=envs).summary()
+        rate = result["eval"]["success_rate"]
+        console.print(f"{out}: {rate:.1%} success over {episodes} episodes on {env}")
+    if as_json:
+        print(json.dumps(result))
