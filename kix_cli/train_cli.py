@@ -90,6 +90,15 @@ def train_command(
             rich_help_panel=Learning,
         ),
     ] = None,
+    meta_discount: Annotated[
+        str | None,
+        typer.Option(
+            "--meta-discount",
+            help="steps (gamma per low-level step, the default preset) or decision "
+            "(gamma per recommendation, the paper's).",
+            rich_help_panel=Learning,
+        ),
+    ] = None,
     finetune_skills: Annotated[
         bool,
         typer.Option(
@@ -127,7 +136,14 @@ def train_command(
     """Train a KIX-R, KIX-A or BASE agent: skill pretraining, then the meta stage."""
     from kix_cli.checkpoint import CheckpointError
     from kix_cli.envs.catalog import resolve_env
-    from kix_cli.learning.config import AGENTS, PRESETS, STAGES, TrainConfig, make_config
+    from kix_cli.learning.config import (
+        AGENTS,
+        META_DISCOUNTS,
+        PRESETS,
+        STAGES,
+        TrainConfig,
+        make_config,
+    )
 
     if agent not in AGENTS:
         raise _error(f"--agent must be one of {', '.join(AGENTS)}, got {agent!r}", usage=True)
@@ -135,6 +151,8 @@ def train_command(
         raise _error(f"--stage must be one of {', '.join(STAGES)}, got {stage!r}", usage=True)
     if preset not in PRESETS:
         raise _error(f"--preset must be one of {', '.join(PRESETS)}, got {preset!r}", usage=True)
+    if meta_discount is not None and meta_discount not in META_DISCOUNTS:
+        raise _error(f"--meta-discount must be one of {', '.join(META_DISCOUNTS)}", usage=True)
 
     from kix_cli.train import load_for_resume
 
@@ -167,6 +185,7 @@ def train_command(
             stage=stage,
             finetune_skills=finetune_skills,
             reference_obs=reference_obs,
+            meta_discount=meta_discount,
         )
         if out is None:
             short = env.lower().replace("/", "-")
