@@ -221,6 +221,7 @@ def _evaluate_kix(
         seed,
         interaction_reward=config.interaction_reward,
         reward_repeats=config.reward_repeats,
+        interaction_cost=config.interaction_cost,
         episode_seeds=iter(range(seed, seed + episodes)),
         graphs=reference_graphs if config.reference_obs else None,
     )

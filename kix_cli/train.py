@@ -397,6 +397,7 @@ class TrainingRun:
             self._seed(2),
             interaction_reward=config.interaction_reward,
             reward_repeats=config.reward_repeats,
+            interaction_cost=config.interaction_cost,
             record_segments=lambda name: config.finetune_skills,
             graphs=reference_graphs if config.reference_obs else None,
         )

@@ -358,3 +358,14 @@ def test_topk_returns_are_the_best_first() -> None:
     result = Evaluation("x", "kix-r", "env", seeds=[1, 2, 3, 4], returns=[0.2, 0.9, 0.0, 0.5])
     assert result.topk_returns(2) == [0.9, 0.5]
     assert result.topk_returns(10) == [0.9, 0.5, 0.2, 0.0]
+
+
+def test_interaction_cost_is_charged_for_every_recommendation() -> None:
+    runner = _key_runner(reward_repeats=False)
+    runner.interaction_cost = 0.01
+    transitions = []
+    for _ in range(8):
+        transitions += [t for _, t in runner.tick().transitions]
+    rewards = [t.reward for t in transitions]
+    assert rewards[:2] == pytest.approx([0.09, 0.09])
+    assert rewards[2:] == pytest.approx([-0.01] * (len(rewards) - 2))

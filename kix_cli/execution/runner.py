@@ -17,7 +17,9 @@ phase ends the attempt. The status then goes back to the meta level as its rewar
 ``interaction_reward`` for a successful interaction (by default only the first time
 that object and interaction succeed in an episode, so picking a key up and dropping
 it again cannot farm reward; ``reward_repeats=True`` is the paper's rule) plus
-``1 + r`` when the environment's goal is reached, r being the environment's return.
+``1 + r`` when the environment's goal is reached, r being the environment's return,
+minus ``interaction_cost`` for every recommendation (0 in the paper; a small cost
+stops the meta level from looping through free pickup-and-drop cycles).
 
 Exploration: when no visible object has an applicable interaction, the environment
 takes one uniformly random action among turn left, turn right and forward, and
@@ -126,6 +128,7 @@ class KixRunner:
         seed: int,
         interaction_reward: float = 0.1,
         reward_repeats: bool = False,
+        interaction_cost: float = 0.0,
         record_segments: Callable[[str], bool] = lambda name: False,
         greedy: bool = False,
         episode_seeds: Iterator[int] | None = None,
@@ -143,6 +146,7 @@ class KixRunner:
         self.interactions = recommender.policy.config.interactions
         self.interaction_reward = interaction_reward
         self.reward_repeats = reward_repeats
+        self.interaction_cost = interaction_cost
         self.record_segments = record_segments
         self.greedy = greedy
         self.generator = torch.Generator().manual_seed(seed)
@@ -283,7 +287,7 @@ class KixRunner:
         # The attempt is over: hand its status to the meta level.
         interaction = attempt.phases[-1]
         success = succeeded and attempt.phase == len(attempt.phases) - 1
-        meta_reward = 0.0
+        meta_reward = -self.interaction_cost
         if success:
             key = (attempt.decision.target_id, interaction)
             if self.reward_repeats or key not in self._succeeded[i]:

@@ -43,6 +43,10 @@ class TrainConfig:
     """Keep training the skills during the meta stage (else they are frozen)."""
     interaction_reward: float = 0.1
     """Meta reward of a successful interaction (the paper's 0.1)."""
+    interaction_cost: float = 0.01
+    """Meta reward subtracted for every recommendation, successful or not (not in the
+    paper): without it a trained agent spent most of its 1Dlhb episodes picking a key
+    up and dropping it again."""
     reward_repeats: bool = False
     """Reward every successful interaction, as the paper does; by default only the first
     success of each (object, interaction) in an episode earns it."""
@@ -90,7 +94,7 @@ class TrainConfig:
 
 
 # Behaviour of runs whose stored config predates a field.
-ADDED_FIELDS: dict[str, Any] = {"mask_preconditions": False}
+ADDED_FIELDS: dict[str, Any] = {"mask_preconditions": False, "interaction_cost": 0.0}
 
 
 def preset(name: str) -> dict[str, Any]:
@@ -105,6 +109,7 @@ def preset(name: str) -> dict[str, Any]:
             "exp_size": 64,
             "meta_discount": "decision",
             "mask_preconditions": False,
+            "interaction_cost": 0.0,
         }
     if name == "default":
         meta = PPOConfig(lr=3e-4, entropy_coef=0.01, value_coef=0.5, minibatch_size=64)
