@@ -194,6 +194,10 @@ def build_app() -> typer.Typer:
 
     app.command(name="plot")(plot_command)
 
+    from kix_cli.render_cli import render_command
+
+    app.command(name="render")(render_command)
+
     from kix_cli.transfer_cli import transfer_command
 
     app.command(name="transfer")(transfer_command)

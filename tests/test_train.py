@@ -394,3 +394,27 @@ def test_transfer_swaps_in_one_exported_skill(kix_r_run, tmp_path) -> None:
         assert torch.equal(tensor, after.skill_state("open")[key])
     bad = kix("transfer", "--skills-from", "bundled", "--skill", "open", "--out", str(out))
     assert bad.returncode == 2 and "NAME=PATH" in bad.stderr
+
+
+def test_render_writes_an_annotated_gif_and_strip(kix_r_run, tmp_path) -> None:
+    from PIL import Image
+
+    out, _ = kix_r_run
+    gif = tmp_path / "episode.gif"
+    result = kix("render", "--env", "1dlhb", "--ckpt", str(out), "--max-steps", "12",
+                 "--out", str(gif))  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    with Image.open(gif) as image:
+        assert image.n_frames >= 3  # start, some steps, the ending caption
+    strip = tmp_path / "planner.png"
+    result = kix("render", "--task", "1", "--ckpt", "planner", "--out", str(strip))
+    assert result.returncode == 0 and "reached the goal" in result.stderr
+    assert strip.read_bytes()[:8] == PNG_MAGIC
+
+
+def test_render_refuses_bad_requests(tmp_path) -> None:
+    both = kix("render", "--task", "1", "--env", "1dlhb", "--out", str(tmp_path / "a.gif"))
+    assert both.returncode == 2 and "exactly one" in both.stderr
+    suffix = kix("render", "--task", "1", "--out", str(tmp_path / "a.mp3"))
+    assert suffix.returncode == 2 and ".gif or .png" in suffix.stderr
+    assert not list(tmp_path.iterdir())  # nothing was written

@@ -1,0 +1,66 @@
+"""``kix render``: replay one episode as an annotated GIF or PNG strip."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+
+def render_command(
+    out: Annotated[Path, typer.Option("--out", help="episode.gif, or a .png strip of frames.")],
+    task: Annotated[int | None, typer.Option("--task", help="Task 0-3.")] = None,
+    env: Annotated[str | None, typer.Option("--env", help="Environment instead of --task.")] = None,
+    ckpt: Annotated[
+        str | None,
+        typer.Option(
+            "--ckpt", help="KIX checkpoint or 'planner' (default: bundled, else planner)."
+        ),
+    ] = None,
+    seed: Annotated[int, typer.Option("--seed", help="Reset seed of the episode.")] = 1_000_000,
+    max_steps: Annotated[
+        int | None, typer.Option("--max-steps", min=1, help="Stop the replay after N steps.")
+    ] = None,
+) -> None:
+    """Replay an episode with the meta level's recommendations drawn on every frame."""
+    from rich.console import Console
+
+    from kix_cli.checkpoint import CheckpointError, read_checkpoint_info
+    from kix_cli.cli import EXIT_USAGE, KixError
+    from kix_cli.envs.catalog import resolve_env
+    from kix_cli.eval_cli import bundled_checkpoints
+    from kix_cli.evaluate import PLANNER, EvaluationError
+    from kix_cli.render import replay_kix, replay_planner, write_gif, write_strip
+
+    if (task is None) == (env is None):
+        raise KixError("give exactly one of --task or --env", EXIT_USAGE)
+    if task is not None and task not in (0, 1, 2, 3):
+        raise KixError(f"--task must be 0, 1, 2 or 3, got {task}", EXIT_USAGE)
+    if out.suffix.lower() not in (".gif", ".png"):
+        raise KixError(f"--out must end in .gif or .png, got {out}", EXIT_USAGE)
+    target = resolve_env("full" if task == 0 else f"task{task}" if task else env)
+    if ckpt is None:
+        bundled = [p for p in bundled_checkpoints(target) if _is_kix(p)]
+        ckpt = str(bundled[0]) if bundled else PLANNER
+    try:
+        if ckpt == PLANNER:
+            replay = replay_planner(target, seed)
+        else:
+            if read_checkpoint_info(ckpt)["agent"] == "base":
+                raise KixError("kix render shows KIX agents and the planner, not BASE", 2)
+            replay = replay_kix(ckpt, target, seed, max_steps)
+    except (CheckpointError, EvaluationError) as error:
+        raise KixError(str(error)) from None
+    writer = write_gif if out.suffix.lower() == ".gif" else write_strip
+    written = writer(replay, out)
+    outcome = "reached the goal" if replay.success else "did not reach the goal"
+    Console(stderr=True).print(
+        f"wrote {written}: {ckpt} {outcome} in {replay.steps} steps ({len(replay.frames)} frames)"
+    )
+
+
+def _is_kix(path: Path) -> bool:
+    from kix_cli.checkpoint import read_checkpoint_info
+
+    return read_checkpoint_info(path)["agent"] in ("kix-r", "kix-a")
