@@ -36,7 +36,13 @@ def eval_command(
     seed: Annotated[
         int, typer.Option("--seed", help="Episode i is reset with seed SEED + i.")
     ] = 1_000_000,
-    envs: Annotated[int, typer.Option("--envs", min=1, help="Environments in lockstep.")] = 16,
+    envs: Annotated[
+        int, typer.Option("--envs", min=1, help="Environments in lockstep per worker.")
+    ] = 16,
+    workers: Annotated[
+        int | None,
+        typer.Option("--workers", min=1, help="Processes (default: all cores)."),
+    ] = None,
     reference_obs: Annotated[
         bool,
         typer.Option("--reference-obs", help="Use minigrid's observations and Φ/Ψ (slow)."),
@@ -65,6 +71,9 @@ def eval_command(
     from rich.console import Console
 
     console = Console(stderr=True)
+    import os
+
+    cores = workers or os.cpu_count() or 1
     results = []
     for path in ckpt:
         try:
@@ -75,7 +84,9 @@ def eval_command(
                     results.append(evaluate_planner(target, episodes, seed))
                 else:
                     results.append(
-                        evaluate_checkpoint(path, target, episodes, seed, envs, reference_obs)
+                        evaluate_checkpoint(
+                            path, target, episodes, seed, envs, reference_obs, cores
+                        )
                     )
         except (CheckpointError, EvaluationError) as error:
             raise _error(str(error)) from None

@@ -168,9 +168,15 @@ def evaluate_checkpoint(
     seed: int = 1_000_000,
     envs: int = 16,
     reference_obs: bool = False,
+    workers: int = 1,
 ) -> Evaluation:
     """Run ``episodes`` episodes of the checkpoint's agent on ``env`` (default: the
-    env it was trained on)."""
+    env it was trained on), split over ``workers`` processes by seed ranges.
+
+    Every episode samples from generators seeded by its own seed, so the result is
+    the same for any number of workers and environments."""
+    if workers > 1 and episodes > 1:
+        return _evaluate_parallel(path, env, episodes, seed, envs, reference_obs, workers)
     from kix_cli.envs.catalog import resolve_env
     from kix_cli.learning.config import TrainConfig
     from kix_cli.train import make_task_envs
@@ -184,9 +190,68 @@ def evaluate_checkpoint(
     result = Evaluation(ckpt=where, agent=ckpt.agent, env=env_id)
     if ckpt.agent == "base":
         _evaluate_base(ckpt, make_task_envs(config, n), episodes, seed, result, where)
-        return result
-    _evaluate_kix(ckpt, config, make_task_envs(config, n), episodes, seed, result, where)
-    return result
+    else:
+        _evaluate_kix(ckpt, config, make_task_envs(config, n), episodes, seed, result, where)
+    return merge_evaluations([result])  # episodes in seed order
+
+
+def _evaluate_parallel(
+    path: str | Path,
+    env: str | None,
+    episodes: int,
+    seed: int,
+    envs: int,
+    reference_obs: bool,
+    workers: int,
+) -> Evaluation:
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    workers = min(workers, episodes)
+    bounds = np.linspace(0, episodes, workers + 1).astype(int)
+    chunks = [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+    context = multiprocessing.get_context("spawn")  # no forked torch state
+    with ProcessPoolExecutor(max_workers=len(chunks), mp_context=context) as pool:
+        futures = [
+            pool.submit(evaluate_checkpoint, path, env, b - a, seed + a, envs, reference_obs, 1)
+            for a, b in chunks
+        ]
+        parts = [future.result() for future in futures]
+    return merge_evaluations(parts)
+
+
+def merge_evaluations(parts: list[Evaluation]) -> Evaluation:
+    """One evaluation from several over disjoint seeds, episodes ordered by seed."""
+    first = parts[0]
+    merged = Evaluation(ckpt=first.ckpt, agent=first.agent, env=first.env)
+    rows = sorted(
+        (
+            (
+                p.seeds[j],
+                p.successes[j],
+                p.returns[j],
+                p.lengths[j],
+                p.interactions[j] if j < len(p.interactions) else None,
+            )
+            for p in parts
+            for j in range(len(p.seeds))
+        ),
+        key=lambda row: row[0],
+    )
+    for seed_, success, ret, length, interactions in rows:
+        merged.seeds.append(seed_)
+        merged.successes.append(success)
+        merged.returns.append(ret)
+        merged.lengths.append(length)
+        if interactions is not None:  # BASE has no interactions
+            merged.interactions.append(interactions)
+    for p in parts:
+        for name, count in p.skill_attempts.items():
+            merged.skill_attempts[name] = merged.skill_attempts.get(name, 0) + count
+        for name, count in p.skill_successes.items():
+            merged.skill_successes[name] = merged.skill_successes.get(name, 0) + count
+        merged.recommendations.update(p.recommendations)
+    return merged
 
 
 def _evaluate_kix(
@@ -225,7 +290,10 @@ def _evaluate_kix(
         episode_seeds=iter(range(seed, seed + episodes)),
         graphs=reference_graphs if config.reference_obs else None,
     )
+    # Recommendations and skill phases of each environment's current episode, kept
+    # only if that episode is one of the evaluated seeds.
     pending: dict[int, list[tuple[str, str]]] = {}
+    phases: dict[int, list[tuple[str, bool]]] = {}
     while len(result.seeds) < episodes:
         out = runner.tick()
         for i, transition in out.transitions:
@@ -233,12 +301,10 @@ def _evaluate_kix(
             kind = NODE_TYPES[int(np.argmax(d.type_graph.x[d.target_node, : len(NODE_TYPES)]))]
             pending.setdefault(i, []).append((kind, transition.interaction))
         for segment in out.segments:
-            result.skill_attempts[segment.skill] = result.skill_attempts.get(segment.skill, 0) + 1
-            result.skill_successes[segment.skill] = result.skill_successes.get(
-                segment.skill, 0
-            ) + int(segment.success)
+            phases.setdefault(segment.env, []).append((segment.skill, segment.success))
         for episode in out.episodes:
             played = pending.pop(episode.env, [])
+            ran = phases.pop(episode.env, [])
             if episode.seed in wanted:
                 wanted.discard(episode.seed)
                 result.seeds.append(int(episode.seed))
@@ -247,6 +313,9 @@ def _evaluate_kix(
                 result.lengths.append(episode.length)
                 result.interactions.append(episode.interactions)
                 result.recommendations.update(played)
+                for skill, success in ran:
+                    result.skill_attempts[skill] = result.skill_attempts.get(skill, 0) + 1
+                    result.skill_successes[skill] = result.skill_successes.get(skill, 0) + success
 
 
 def _evaluate_base(
@@ -260,21 +329,31 @@ def _evaluate_base(
     policy = PolicySpec(spec["arch"], spec["config"]).build()
     _load(policy, ckpt.modules["base"], "the BASE policy", where)
     wrapped = [ImageObservation(env) for env in envs]
-    generator = torch.Generator().manual_seed(seed)
+    # One generator per environment, reseeded from each episode's seed: an episode
+    # plays the same whichever environment or worker runs it.
+    generators = [torch.Generator() for _ in wrapped]
     seeds = iter(range(seed, seed + episodes))
     slots: list[int | None] = []
     obs = []
-    for env in wrapped:
+    for env, generator in zip(wrapped, generators):
         s = next(seeds, None)
         slots.append(s)
         obs.append(env.reset(seed=s)[0] if s is not None else None)
+        if s is not None:
+            generator.manual_seed(s)
     ret = [0.0] * len(wrapped)
     length = [0] * len(wrapped)
     while any(s is not None for s in slots):
         active = [i for i, s in enumerate(slots) if s is not None]
         with torch.no_grad():
             logits, _ = policy(torch.from_numpy(np.stack([obs[i] for i in active])))
-            actions = torch.multinomial(logits.softmax(-1), 1, generator=generator).squeeze(-1)
+            probs = logits.softmax(-1)
+            actions = torch.cat(
+                [
+                    torch.multinomial(probs[row], 1, generator=generators[i])
+                    for row, i in enumerate(active)
+                ]
+            )
         for row, i in enumerate(active):
             o, reward, terminated, truncated, _ = wrapped[i].step(int(actions[row]))
             obs[i] = o
@@ -289,3 +368,4 @@ def _evaluate_base(
                 slots[i] = next(seeds, None)
                 if slots[i] is not None:
                     obs[i] = wrapped[i].reset(seed=slots[i])[0]
+                    generators[i].manual_seed(slots[i])

@@ -418,3 +418,20 @@ def test_render_refuses_bad_requests(tmp_path) -> None:
     suffix = kix("render", "--task", "1", "--out", str(tmp_path / "a.mp3"))
     assert suffix.returncode == 2 and ".gif or .png" in suffix.stderr
     assert not list(tmp_path.iterdir())  # nothing was written
+
+
+@pytest.mark.parametrize("agent_run", ["kix_r_run", "base"])
+def test_parallel_evaluation_equals_serial(agent_run, request, tmp_path) -> None:
+    from kix_cli.evaluate import evaluate_checkpoint
+
+    if agent_run == "base":
+        path = tmp_path / "b.ckpt"
+        trained = kix("train", "--agent", "base", "--frames", "256", "--out", str(path), *TINY)
+        assert trained.returncode == 0, trained.stderr
+    else:
+        path, _ = request.getfixturevalue(agent_run)
+    serial = evaluate_checkpoint(path, episodes=6, seed=40, envs=3, workers=1)
+    parallel = evaluate_checkpoint(path, episodes=6, seed=40, envs=2, workers=2)
+    assert serial.seeds == parallel.seeds == list(range(40, 46))
+    assert serial.returns == parallel.returns and serial.lengths == parallel.lengths
+    assert serial.summary() == parallel.summary()

@@ -50,6 +50,7 @@ class Segment:
 
     skill: str
     record: bool = False  # keep the low-level experience (the skill is learning)
+    env: int = -1  # index of the environment it ran in
     obs: list[np.ndarray] = field(default_factory=list)
     actions: list[int] = field(default_factory=list)
     logprobs: list[float] = field(default_factory=list)
@@ -151,6 +152,12 @@ class KixRunner:
         self.greedy = greedy
         self.generator = torch.Generator().manual_seed(seed)
         self.rng = np.random.default_rng(seed)
+        # With episode seeds every environment samples from its own generators,
+        # reseeded from the episode's seed, so an episode plays the same however
+        # many environments run beside it (parallel evaluation equals serial).
+        self.per_episode = episode_seeds is not None
+        self.generators = [torch.Generator() for _ in envs]
+        self.rngs = [np.random.default_rng(0) for _ in envs]
         # Φ and Ψ: the memoised fast build by default; reference_graphs for checks.
         self.graphs = graphs or GraphCache()
         n = len(self.envs)
@@ -161,6 +168,8 @@ class KixRunner:
         self.obs: list[dict[str, Any]] = [
             env.reset(seed=s)[0] for env, s in zip(self.envs, self.seed_of)
         ]
+        for i, s in enumerate(self.seed_of):
+            self._reseed(i, s)
         self.attempts: list[Attempt | None] = [None] * n
         self._episode_return = np.zeros(n)
         self._meta_return = np.zeros(n)
@@ -178,10 +187,14 @@ class KixRunner:
         deciding = [i for i, a in enumerate(self.attempts) if a is None]
         if deciding:
             graphs = [self.graphs(self.obs[i]) for i in deciding]
-            decisions = self.recommender.recommend(graphs, self.generator, greedy=self.greedy)
+            generator = (
+                [self.generators[i] for i in deciding] if self.per_episode else self.generator
+            )
+            decisions = self.recommender.recommend(graphs, generator, greedy=self.greedy)
             for i, decision in zip(deciding, decisions):
                 if decision is None:
-                    action = int(self.rng.choice(_EXPLORE_ACTIONS))
+                    rng = self.rngs[i] if self.per_episode else self.rng
+                    action = int(rng.choice(_EXPLORE_ACTIONS))
                     self._step(i, action, result)
                 else:
                     self._start(i, decision)
@@ -197,11 +210,18 @@ class KixRunner:
             obs4 = np.stack([self._skill_obs(i) for i in indices])
             with torch.no_grad():
                 logits, values = self.policies[name](torch.from_numpy(obs4))
+                probs = logits.softmax(-1)
                 if self.greedy:
                     actions = logits.argmax(-1)
+                elif self.per_episode:
+                    actions = torch.cat(
+                        [
+                            torch.multinomial(probs[row], 1, generator=self.generators[i])
+                            for row, i in enumerate(indices)
+                        ]
+                    )
                 else:
-                    actions = torch.multinomial(logits.softmax(-1), 1, generator=self.generator)
-                    actions = actions.squeeze(-1)
+                    actions = torch.multinomial(probs, 1, generator=self.generator).squeeze(-1)
                 logprobs = torch.log_softmax(logits, -1).gather(1, actions[:, None]).squeeze(1)
             for row, i in enumerate(indices):
                 attempt = self.attempts[i]
@@ -238,7 +258,7 @@ class KixRunner:
         name = attempt.phases[attempt.phase]
         attempt.before = InteractionState.from_env(self.envs[i], attempt.target)
         attempt.steps = 0
-        attempt.segment = Segment(name, record=self.record_segments(name))
+        attempt.segment = Segment(name, record=self.record_segments(name), env=i)
         self.skill_attempts[name] += 1
 
     # ---------------------------------------------------------------- stepping
@@ -310,6 +330,11 @@ class KixRunner:
         if ended:
             self._end_episode(i, goal, result)
 
+    def _reseed(self, i: int, seed: int | None) -> None:
+        if self.per_episode and seed is not None:
+            self.generators[i].manual_seed(seed)
+            self.rngs[i] = np.random.default_rng(seed)
+
     def _next_seed(self, default: int | None) -> int | None:
         if self.episode_seeds is None:
             return default
@@ -338,4 +363,5 @@ class KixRunner:
         self._succeeded[i].clear()
         self.seed_of[i] = self._next_seed(None)
         self.obs[i], _ = self.envs[i].reset(seed=self.seed_of[i])
+        self._reseed(i, self.seed_of[i])
         self.attempts[i] = None

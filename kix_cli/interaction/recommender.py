@@ -139,10 +139,15 @@ class Recommender:
     def recommend(
         self,
         graphs: Sequence[tuple[InstanceGraph, TypeGraph]],
-        generator: torch.Generator,
+        generator: torch.Generator | Sequence[torch.Generator],
         greedy: bool = False,
     ) -> list[Decision | None]:
-        """One decision per environment (``None`` where no candidate applies)."""
+        """One decision per environment (``None`` where no candidate applies).
+
+        ``generator`` may be one generator per environment (per-episode randomness,
+        so a decision does not depend on which other environments are deciding).
+        """
+        own = not isinstance(generator, torch.Generator)
         masks = [self.mask(g) for g, _ in graphs]
         active = [i for i, m in enumerate(masks) if m.size and m.any()]
         decisions: list[Decision | None] = [None] * len(graphs)
@@ -164,8 +169,9 @@ class Recommender:
                 k = int(object_probs.argmax())
                 p = int(log_interaction[k].argmax())
             else:
-                k = int(torch.multinomial(object_probs, 1, generator=generator))
-                p = int(torch.multinomial(log_interaction[k].exp(), 1, generator=generator))
+                rng = generator[i] if own else generator
+                k = int(torch.multinomial(object_probs, 1, generator=rng))
+                p = int(torch.multinomial(log_interaction[k].exp(), 1, generator=rng))
             node = int(instance.candidates[k])
             decisions[i] = Decision(
                 type_graph=types,
