@@ -99,6 +99,23 @@ def train_command(
             rich_help_panel=Learning,
         ),
     ] = None,
+    mask_preconditions: Annotated[
+        bool | None,
+        typer.Option(
+            "--mask-preconditions/--no-mask-preconditions",
+            help="Mask interactions whose declared preconditions visibly fail.",
+            rich_help_panel=Learning,
+        ),
+    ] = None,
+    interaction_cost: Annotated[
+        float | None,
+        typer.Option(
+            "--interaction-cost",
+            min=0.0,
+            help="Meta reward subtracted per recommendation (default preset 0.01).",
+            rich_help_panel=Learning,
+        ),
+    ] = None,
     finetune_skills: Annotated[
         bool,
         typer.Option(
@@ -186,6 +203,8 @@ def train_command(
             finetune_skills=finetune_skills,
             reference_obs=reference_obs,
             meta_discount=meta_discount,
+            mask_preconditions=mask_preconditions,
+            interaction_cost=interaction_cost,
         )
         if out is None:
             short = env.lower().replace("/", "-")
