@@ -121,10 +121,13 @@ def test_kix_a_has_no_reach_skill(tmp_path) -> None:
     out = tmp_path / "a.ckpt"
     result = kix(
         "train", "--agent", "kix-a", "--frames", "300", "--pretrain-frames", "256",
+        "--no-mask-preconditions", "--interaction-cost", "0", "--meta-discount", "decision",
         "--out", str(out), *TINY,
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
     ckpt = load_checkpoint(out)
+    assert ckpt.config["mask_preconditions"] is False and ckpt.config["interaction_cost"] == 0
+    assert ckpt.config["meta_discount"] == "decision"
     assert "reach" not in ckpt.skill_names() and len(ckpt.skill_names()) == 5
     assert all(meta["variant"] == "kix-a" for meta in ckpt.skills.values())
 
