@@ -112,7 +112,7 @@ def train_command(
         typer.Option(
             "--interaction-cost",
             min=0.0,
-            help="Meta reward subtracted per recommendation (default preset 0.01).",
+            help="Meta reward subtracted per recommendation (default 0).",
             rich_help_panel=Learning,
         ),
     ] = None,

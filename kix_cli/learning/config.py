@@ -43,20 +43,21 @@ class TrainConfig:
     """Keep training the skills during the meta stage (else they are frozen)."""
     interaction_reward: float = 0.1
     """Meta reward of a successful interaction (the paper's 0.1)."""
-    interaction_cost: float = 0.01
+    interaction_cost: float = 0.0
     """Meta reward subtracted for every recommendation, successful or not (not in the
-    paper): without it a trained agent spent most of its 1Dlhb episodes picking a key
-    up and dropping it again."""
+    paper). Meant against pickup-and-drop cycles; off by default, as the 1Dlhb run
+    with 0.01 learnt slower (see the README's comparison)."""
     reward_repeats: bool = False
     """Reward every successful interaction, as the paper does; by default only the first
     success of each (object, interaction) in an episode earns it."""
     meta_discount: str = "steps"
     """How the meta level discounts: "steps" (gamma to the power of the low-level steps
     an interaction took, SMDP-style) or "decision" (gamma per recommendation)."""
-    mask_preconditions: bool = True
+    mask_preconditions: bool = False
     """Mask interactions whose declared preconditions visibly fail (pickup with full
-    hands, open-with-key without a key of the door's colour); the paper's agent has
-    to learn these."""
+    hands, open-with-key without a key of the door's colour), instead of leaving the
+    meta-policy to learn them. Off by default: on 1Dlhb it learnt slower with it
+    (see the README's comparison)."""
     object_temperature: float = 1.0
     """Temperature of the softmax over candidate activation values."""
     shaped_skill_reward: bool = False
