@@ -35,12 +35,14 @@ test: lint
 test-slow: $(STAMP)
 	$(VENV)/bin/pytest -m slow
 
-# Until bundled checkpoints exist, the demo is the best real thing there is: the
-# environments, and the privileged planner solving every task and the transfer env.
+# The environments, the planner, the shipped skills, and the bundled checkpoints
+# evaluated against BASE and the planner on 1Dlhb (with the return-profile plot).
 demo: $(STAMP)
 	$(VENV)/bin/kix envs
-	$(VENV)/bin/kix plan --task all --episodes 5 --details
-	$(VENV)/bin/kix plan --env 1dlhb --episodes 5
+	$(VENV)/bin/kix plan --task all --episodes 5
+	$(VENV)/bin/kix skills list
+	$(VENV)/bin/kix eval --env 1dlhb --episodes 50 --plot demo-1dlhb.png
+	$(VENV)/bin/kix render --env 1dlhb --seed 1000003 --out demo-episode.gif
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache
