@@ -438,3 +438,19 @@ def test_parallel_evaluation_equals_serial(agent_run, request, tmp_path) -> None
     assert serial.seeds == parallel.seeds == list(range(40, 46))
     assert serial.returns == parallel.returns and serial.lengths == parallel.lengths
     assert serial.summary() == parallel.summary()
+
+
+def test_eval_without_ckpt_uses_the_bundled_checkpoints() -> None:
+    result = kix("eval", "--env", "1dlhb", "--episodes", "2", "--workers", "1", "--json")
+    assert result.returncode == 0, result.stderr
+    rows = json.loads(result.stdout)["agents"]
+    names = [Path(row["ckpt"]).name for row in rows]
+    assert names == ["base-1dlhb.ckpt", "kix-r-1dlhb.ckpt", "planner"]
+    assert all(row["episodes"] == 2 for row in rows)
+
+
+def test_bundled_task0_checkpoint_is_found_for_every_task() -> None:
+    from kix_cli.eval_cli import bundled_checkpoints
+
+    for task in ("full", "task1", "task2", "task3"):
+        assert [p.name for p in bundled_checkpoints(task)] == ["kix-r-task0.ckpt"]
