@@ -268,13 +268,8 @@ def _evaluate_kix(
     from kix_cli.knowledge.graphs import NODE_TYPES
 
     meta, skills, policies = build_kix_agent(ckpt, where)
-    names = meta.config.interactions
-    recommender = Recommender(
-        meta,
-        [skills[n].applies_to for n in names],
-        [skills[n].carried for n in names],
-        temperature=config.object_temperature,
-        requires=[skills[n].requires for n in names] if config.mask_preconditions else None,
+    recommender = Recommender.for_skills(
+        meta, skills, config.object_temperature, config.mask_preconditions
     )
     wanted = set(range(seed, seed + episodes))
     runner = KixRunner(

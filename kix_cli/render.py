@@ -56,12 +56,8 @@ def replay_kix(ckpt_path: str | Path, env: str, seed: int, max_steps: int | None
     config = TrainConfig.from_dict({**ckpt.config, "env": env})
     meta, skills, policies = build_kix_agent(ckpt, str(ckpt_path))
     names = meta.config.interactions
-    recommender = Recommender(
-        meta,
-        [skills[n].applies_to for n in names],
-        [skills[n].carried for n in names],
-        temperature=config.object_temperature,
-        requires=[skills[n].requires for n in names] if config.mask_preconditions else None,
+    recommender = Recommender.for_skills(
+        meta, skills, config.object_temperature, config.mask_preconditions
     )
     (instance,) = make_task_envs(config, 1)
     runner = KixRunner(

@@ -378,14 +378,8 @@ class TrainingRun:
             return
         skills = self.skill_objects
         policies = {name: self.modules[f"skill/{name}"] for name in skills}
-        recommender = Recommender(
-            self.modules["meta"],
-            [skills[n].applies_to for n in self.meta_names],
-            [skills[n].carried for n in self.meta_names],
-            temperature=config.object_temperature,
-            requires=[skills[n].requires for n in self.meta_names]
-            if config.mask_preconditions
-            else None,
+        recommender = Recommender.for_skills(
+            self.modules["meta"], skills, config.object_temperature, config.mask_preconditions
         )
         envs = make_task_envs(config, config.envs)
         runner = KixRunner(

@@ -25,8 +25,9 @@ caller explores (see :mod:`kix_cli.execution.runner`).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -78,6 +79,24 @@ class Recommender:
         rules = np.asarray(carried_rules)
         self._carried_ok = np.isin(rules, ("only", "any"))
         self._grid_ok = np.isin(rules, ("no", "any"))
+
+    @classmethod
+    def for_skills(
+        cls,
+        policy: MetaPolicy,
+        skills: Mapping[str, Any],
+        temperature: float = 1.0,
+        mask_preconditions: bool = False,
+    ) -> Recommender:
+        """A recommender over the policy's interactions, with their skills' rules."""
+        chosen = [skills[name] for name in policy.config.interactions]
+        return cls(
+            policy,
+            [s.applies_to for s in chosen],
+            [s.carried for s in chosen],
+            temperature=temperature,
+            requires=[s.requires for s in chosen] if mask_preconditions else None,
+        )
 
     def mask(self, graph: InstanceGraph) -> np.ndarray:
         """(K, P) applicability of each interaction to each candidate of ``graph``."""
