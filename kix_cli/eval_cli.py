@@ -111,7 +111,7 @@ def eval_command(
     for s in summaries:
         low, high = s["success_ci95"]
         table.add_row(
-            s["ckpt"],
+            Path(str(s["ckpt"])).name,
             s["agent"],
             _short_name(s["env"]),
             f"{s['success_rate']:.1%}",
