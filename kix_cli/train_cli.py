@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import signal
-import time
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -250,9 +249,7 @@ def train_command(
     except TrainingError as error:
         raise _error(str(error)) from None
 
-    started = time.monotonic()
     summary = run_with_progress(run, out, console)
-    summary["session_wall_s"] = round(time.monotonic() - started, 1)
     rates = {k: v for k, v in summary["skill_success"].items() if v == v}  # drop NaN
     if rates:
         console.print(
