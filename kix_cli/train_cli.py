@@ -12,6 +12,12 @@ import typer
 Panel = "Run"
 Learning = "Learning"
 
+# Options kix train and kix transfer share.
+SaveEveryOption = Annotated[
+    float, typer.Option("--save-every", min=1.0, help="Seconds between checkpoints.")
+]
+JsonSummaryOption = Annotated[bool, typer.Option("--json", help="Print a JSON summary on stdout.")]
+
 
 def _error(message: str, usage: bool = False) -> Exception:
     from kix_cli.cli import EXIT_USAGE, KixError
@@ -142,12 +148,8 @@ def train_command(
         bool,
         typer.Option("--reference-obs", help="Use minigrid's own observations (slow)."),
     ] = False,
-    save_every: Annotated[
-        float, typer.Option("--save-every", min=1.0, help="Seconds between checkpoints.")
-    ] = 120.0,
-    as_json: Annotated[
-        bool, typer.Option("--json", help="Print a JSON summary on stdout.")
-    ] = False,
+    save_every: SaveEveryOption = 120.0,
+    as_json: JsonSummaryOption = False,
 ) -> None:
     """Train a KIX-R, KIX-A or BASE agent: skill pretraining, then the meta stage."""
     from kix_cli.checkpoint import CheckpointError

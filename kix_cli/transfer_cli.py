@@ -15,6 +15,8 @@ from typing import Annotated
 
 import typer
 
+from kix_cli.train_cli import JsonSummaryOption, SaveEveryOption
+
 
 def _error(message: str, usage: bool = False) -> Exception:
     from kix_cli.cli import EXIT_USAGE, KixError
@@ -44,12 +46,8 @@ def transfer_command(
         int, typer.Option("--episodes", min=0, help="Evaluation episodes afterwards.")
     ] = 200,
     out: Annotated[Path | None, typer.Option("--out", help="Checkpoint to write.")] = None,
-    save_every: Annotated[
-        float, typer.Option("--save-every", min=1.0, help="Seconds between checkpoints.")
-    ] = 120.0,
-    as_json: Annotated[
-        bool, typer.Option("--json", help="Print a JSON summary on stdout.")
-    ] = False,
+    save_every: SaveEveryOption = 120.0,
+    as_json: JsonSummaryOption = False,
 ) -> None:
     """Train a new meta-policy on ENV over frozen skills from another run."""
     from kix_registry.weights import WeightsError, load_weights

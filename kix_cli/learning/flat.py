@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from kix_cli.learning.ppo import PPOConfig, compute_gae, ppo_update
+from kix_cli.learning.ppo import PPOConfig, categorical_evaluate, compute_gae, ppo_update
 
 
 class ImageObservation(gym.ObservationWrapper):
@@ -138,13 +138,7 @@ class FlatPPO:
 
     def update(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
         """The PPO update on one collected batch."""
-        obs, actions = batch["obs"], batch["actions"]
-
-        def evaluate(idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-            logits, value = self.policy(obs[idx])
-            dist = torch.distributions.Categorical(logits=logits)
-            return dist.log_prob(actions[idx]), dist.entropy(), value
-
+        evaluate = categorical_evaluate(self.policy, batch["obs"], batch["actions"])
         logs = ppo_update(
             evaluate,
             self.optimizer,

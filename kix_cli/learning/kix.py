@@ -18,7 +18,13 @@ import torch
 
 from kix_cli.execution.runner import KixRunner, MetaTransition, Segment
 from kix_cli.interaction.recommender import Recommender
-from kix_cli.learning.ppo import PPOConfig, compute_gae, ppo_update, segment_gae
+from kix_cli.learning.ppo import (
+    PPOConfig,
+    categorical_evaluate,
+    compute_gae,
+    ppo_update,
+    segment_gae,
+)
 
 
 class MetaLearner:
@@ -140,14 +146,9 @@ class SkillLearner:
             advantages.extend(adv)
             returns.extend(ret)
         self.segments.clear()
-        obs_t = torch.from_numpy(np.stack(obs))
-        actions_t = torch.tensor(actions)
-
-        def evaluate(idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-            logits, value = self.policy(obs_t[idx])
-            dist = torch.distributions.Categorical(logits=logits)
-            return dist.log_prob(actions_t[idx]), dist.entropy(), value
-
+        evaluate = categorical_evaluate(
+            self.policy, torch.from_numpy(np.stack(obs)), torch.tensor(actions)
+        )
         logs = ppo_update(
             evaluate,
             self.optimizer,

@@ -99,6 +99,19 @@ def segment_gae(
 Evaluate = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor, torch.Tensor]]
 
 
+def categorical_evaluate(
+    policy: torch.nn.Module, obs: torch.Tensor, actions: torch.Tensor
+) -> Evaluate:
+    """``evaluate`` for an actor-critic returning (logits, value) on stored observations."""
+
+    def evaluate(idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        logits, value = policy(obs[idx])
+        dist = torch.distributions.Categorical(logits=logits)
+        return dist.log_prob(actions[idx]), dist.entropy(), value
+
+    return evaluate
+
+
 def ppo_update(
     evaluate: Evaluate,
     optimizer: torch.optim.Optimizer,
