@@ -190,6 +190,24 @@ def test_drop_next_to_a_door_is_not_a_success(skills: dict[str, Skill]) -> None:
     assert tried > 0
 
 
+def test_drop_sometimes_starts_in_an_open_doorway(skills: dict[str, Skill]) -> None:
+    # Where a door has just been opened with a key: no drop is clean from the doorway
+    # itself, so the skill must learn to step into a room first.
+    env = SkillSceneEnv(skills["drop"], "kix-r")
+    in_doorway = 0
+    for seed in SEEDS:
+        env.reset(seed=seed)
+        scene = env.scene
+        cell = scene.grid.get(*scene.agent_pos)
+        if cell is None or cell.type != "door":
+            continue
+        assert cell.is_open, f"seed {seed}"
+        in_doorway += 1
+        _, reward, terminated, _, _ = env.step(DROP)
+        assert reward == 0.0 and not terminated, f"seed {seed}"
+    assert in_doorway > 0, "drop never starts in a doorway"
+
+
 def test_budget_exhaustion_truncates(skills: dict[str, Skill]) -> None:
     for name, variant in (("open", "kix-r"), ("pickup", "kix-a")):
         env = SkillSceneEnv(skills[name], variant)

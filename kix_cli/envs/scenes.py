@@ -278,8 +278,9 @@ class SkillScene(RoomGrid):
         self._place_agent_for_interaction()
 
     def _build_drop(self, kind: str | None = None) -> None:
-        """Carry a key or ball (sometimes a box); stand anywhere with an empty cell
-        beside, facing it or (half the time) facing something it cannot drop onto.
+        """Carry a key or ball (sometimes a box); stand in an open doorway, two cells
+        before a doorway facing it, or anywhere with an empty cell beside, facing it or
+        (half the time) facing something it cannot drop onto.
         """
         if kind is None:
             kind = self._rand_elem(["key", "ball", "key", "ball", "box"])
@@ -288,6 +289,15 @@ class SkillScene(RoomGrid):
         cells = [p for p in self._free_cells(self.active) if self._empty_neighbours(p)]
         if not cells:
             raise _Retry
+        # A quarter of the time the agent stands in an open doorway, where a door is
+        # opened and a key is dropped in ObstructedMaze: every cell it faces there
+        # touches the door, so it has to step into a room before it can drop.
+        if self.doors and self._rand_int(0, 4) == 0:
+            door = self._rand_elem(self.doors)
+            door.is_open, door.is_locked = True, False
+            self.agent_pos = np.array(door.cur_pos)
+            self.agent_dir = self._rand_int(0, 4)
+            return
         # Half the time the agent stands where ObstructedMaze's blocking balls are
         # picked up: two cells before a doorway, facing it, so dropping at once would
         # block the door again (drop succeeds only away from doorways).
