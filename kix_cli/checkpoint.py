@@ -142,6 +142,46 @@ class Checkpoint:
             raise CheckpointError(f"checkpoint has no skill {name!r} (skills: {have})")
         return self.modules[module]
 
+    def observation_mismatch(self) -> str | None:
+        """Why this checkpoint's networks cannot read the observations kix feeds them
+        (a skill's stored ``obs_spec`` or input width, BASE's image shape, the
+        meta-policy's node or edge features), or ``None`` when they can."""
+        from kix_registry.policy import DEFAULT_ARCH, ArchitectureError, PolicySpec
+
+        from kix_cli.knowledge.graphs import RELATIONS, TYPE_FEATURES
+
+        def built_spec(spec: Mapping[str, Any]) -> dict[str, Any]:
+            try:
+                policy = PolicySpec(spec.get("arch", DEFAULT_ARCH), spec.get("config", {}))
+                return policy.obs_spec()
+            except ArchitectureError:
+                return {}  # building it fails later, with its own message
+
+        fed = PolicySpec().obs_spec()
+        for name in self.skill_names():
+            spec = self.module_specs.get(SKILL_PREFIX + name) or self.skills[name]
+            for stored in (self.skills[name].get("obs_spec") or {}, built_spec(spec)):
+                for key in ("shape", "channels"):
+                    if key in stored and stored[key] != fed[key]:
+                        return (
+                            f"skill {name!r} was trained on observations with {key} "
+                            f"{stored[key]}; kix feeds {fed[key]}"
+                        )
+        if "base" in self.module_specs:
+            spec = self.module_specs["base"]
+            shape = built_spec(spec).get("shape")
+            image = [3, *fed["shape"][1:]]  # MiniGrid's image, without the target channel
+            if shape is not None and shape != image:
+                return f"the BASE policy reads images of shape {shape}; kix feeds {image}"
+        meta = (self.module_specs.get("meta") or {}).get("config", {})
+        for key, fed_width in (("node_features", TYPE_FEATURES), ("edge_features", len(RELATIONS))):
+            if key in meta and meta[key] != fed_width:
+                return (
+                    f"the meta-policy reads {meta[key]} {key.replace('_', ' ')}; "
+                    f"kix's type graphs have {fed_width}"
+                )
+        return None
+
 
 # --- skill metadata ---------------------------------------------------------------------
 

@@ -27,7 +27,11 @@ def eval_command(
         ),
     ] = None,
     task: Annotated[
-        int | None, typer.Option("--task", help="Task 0-3 (default: the checkpoint's env).")
+        str | None,
+        typer.Option(
+            "--task",
+            help="Task 0-3, or 'all' for each of them in turn (default: the checkpoint's env).",
+        ),
     ] = None,
     env: Annotated[
         str | None, typer.Option("--env", help="Environment name or gym ID instead of --task.")
@@ -61,54 +65,85 @@ def eval_command(
 
     if task is not None and env is not None:
         raise _error("give --task or --env, not both", usage=True)
-    if task is not None and task not in (0, 1, 2, 3):
-        raise _error(f"--task must be 0, 1, 2 or 3, got {task}", usage=True)
-    target = f"task{task}" if task not in (None, 0) else ("full" if task == 0 else env)
-    if not ckpt:
-        if target is None:
-            raise _error("give --ckpt, or --task/--env to use the bundled checkpoints", True)
-        ckpt = [*bundled_checkpoints(target), Path(PLANNER)]
+    tasks = _parse_tasks(task)
+    targets: list[str | None] = [_task_env(t) for t in tasks] if tasks else [env]
+    if not ckpt and targets == [None]:
+        raise _error("give --ckpt, or --task/--env to use the bundled checkpoints", True)
     from rich.console import Console
 
     console = Console(stderr=True)
     import os
 
     cores = workers or os.cpu_count() or 1
-    results = []
-    for path in ckpt:
-        try:
-            with console.status(f"evaluating {path} for {episodes} episodes"):
-                if str(path) == PLANNER:
-                    if target is None:
-                        raise _error("the planner needs --task or --env", usage=True)
-                    results.append(evaluate_planner(target, episodes, seed))
-                else:
-                    results.append(
-                        evaluate_checkpoint(
-                            path, target, episodes, seed, envs, reference_obs, cores
+    reports = []
+    for number, target in zip(tasks or [None], targets):
+        paths = ckpt or [*bundled_checkpoints(str(target)), Path(PLANNER)]
+        results = []
+        for path in paths:
+            where = f" on task {number}" if number is not None else ""
+            try:
+                with console.status(f"evaluating {path}{where} for {episodes} episodes"):
+                    if str(path) == PLANNER:
+                        if target is None:
+                            raise _error("the planner needs --task or --env", usage=True)
+                        results.append(evaluate_planner(target, episodes, seed))
+                    else:
+                        results.append(
+                            evaluate_checkpoint(
+                                path, target, episodes, seed, envs, reference_obs, cores
+                            )
                         )
-                    )
-        except (CheckpointError, EvaluationError) as error:
-            raise _error(str(error)) from None
-    summaries = [r.summary(top_k) for r in results]
+            except (CheckpointError, EvaluationError) as error:
+                raise _error(str(error)) from None
+        summaries = [r.summary(top_k) for r in results]
+        reports.append({"task": number, "env": summaries[0]["env"], "agents": summaries})
     if plot is not None:
-        from kix_cli.plots import plot_return_profiles
+        from kix_cli.plots import plot_return_profiles, plot_task_comparison
 
-        title = f"top-{min(top_k, episodes)} returns of {episodes} episodes on "
-        title += _short_name_of(summaries[0]["env"])
-        console.print(f"wrote {plot_return_profiles(summaries, plot, title)}")
+        if len(reports) == 1:
+            title = f"top-{min(top_k, episodes)} returns of {episodes} episodes on "
+            title += _short_name_of(reports[0]["env"])
+            written = plot_return_profiles(reports[0]["agents"], plot, title)
+        else:
+            written = plot_task_comparison(reports, plot, episodes, top_k)
+        console.print(f"wrote {written}")
     if as_json:
-        print(json.dumps({"agents": summaries}, indent=2, allow_nan=False, default=_nan))
+        out = reports[0] if len(reports) == 1 else {"tasks": reports}
+        print(json.dumps(out, indent=2, allow_nan=False, default=_nan))
         return
+    for report in reports:
+        _print_table(report, episodes, seed)
+
+
+def _parse_tasks(task: str | None) -> list[int]:
+    """``--task``: nothing, one of 0-3, or ``all``."""
+    if task is None:
+        return []
+    if task.strip().lower() == "all":
+        return [0, 1, 2, 3]
+    if task.strip() not in ("0", "1", "2", "3"):
+        raise _error(f"--task must be 0, 1, 2, 3 or all, got {task}", usage=True)
+    return [int(task)]
+
+
+def _task_env(task: int) -> str:
+    return "full" if task == 0 else f"task{task}"
+
+
+def _print_table(report: dict, episodes: int, seed: int) -> None:
+    from rich.console import Console
     from rich.table import Table
 
     from kix_cli.cli import _short_name
 
-    table = Table(title=f"{episodes} episodes each, seeds {seed}..{seed + episodes - 1}")
+    title = f"{episodes} episodes each, seeds {seed}..{seed + episodes - 1}"
+    if report["task"] is not None:
+        title = f"Task {report['task']}: {title}"
+    table = Table(title=title)
     for column in ("checkpoint", "agent", "env", "success", "95% CI", "mean return", "steps"):
         left = column in ("checkpoint", "env")
         table.add_column(column, justify="left" if left else "right", overflow="fold")
-    for s in summaries:
+    for s in report["agents"]:
         low, high = s["success_ci95"]
         table.add_row(
             Path(str(s["ckpt"])).name,

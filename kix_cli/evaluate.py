@@ -113,6 +113,7 @@ def build_kix_agent(ckpt: Checkpoint, where: str) -> tuple[Any, dict[str, Any], 
 
     from kix_cli.knowledge.metapolicy import MetaPolicy, MetaPolicyConfig
 
+    _check_observations(ckpt, where)
     skills = _registry_skills(ckpt, where)
     builders = discover().builders()
     policies = {}
@@ -130,6 +131,12 @@ def build_kix_agent(ckpt: Checkpoint, where: str) -> tuple[Any, dict[str, Any], 
     if missing:
         raise EvaluationError(f"{where}: the meta-policy acts with {missing[0]!r}, not stored")
     return meta, skills, policies
+
+
+def _check_observations(ckpt: Checkpoint, where: str) -> None:
+    mismatch = ckpt.observation_mismatch()
+    if mismatch:
+        raise EvaluationError(f"{where}: {mismatch}; retrain it with this version of kix")
 
 
 def _load(module: torch.nn.Module, state: dict, what: str, where: str) -> None:
@@ -320,6 +327,7 @@ def _evaluate_base(
 
     from kix_cli.learning.flat import ImageObservation
 
+    _check_observations(ckpt, where)
     spec = ckpt.module_specs["base"]
     policy = PolicySpec(spec["arch"], spec["config"]).build()
     _load(policy, ckpt.modules["base"], "the BASE policy", where)

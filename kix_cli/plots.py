@@ -41,16 +41,76 @@ def plot_return_profiles(summaries: Sequence[dict[str, Any]], path: Path, title:
     fig, ax = plt.subplots(figsize=(6, 4))
     for s in summaries:
         returns = s["topk_returns"]
-        label = (
-            f"{s['agent']} ({Path(str(s['ckpt'])).stem})" if s["agent"] != "planner" else "planner"
-        )
-        ax.plot(range(1, len(returns) + 1), returns, label=label, linewidth=1.8)
+        ax.plot(range(1, len(returns) + 1), returns, label=_agent_label(s), linewidth=1.8)
     ax.set_xlabel("rank of episode (by return)")
     ax.set_ylabel("environment return")
     ax.set_ylim(bottom=0)
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
+    try:
+        return _save(fig, path)
+    finally:
+        plt.close(fig)
+
+
+def _agent_label(summary: dict[str, Any]) -> str:
+    if summary["agent"] == "planner":
+        return "planner"
+    return f"{summary['agent']} ({Path(str(summary['ckpt'])).stem})"
+
+
+def plot_task_comparison(
+    reports: Sequence[dict[str, Any]], path: Path, episodes: int, top_k: int
+) -> Path:
+    """Several tasks at once: each task's top-k return profiles in a row of panels,
+    and below them a bar chart of every agent's success rate on every task, with its
+    95% interval as the error bar."""
+    plt = _pyplot()
+    import numpy as np
+
+    count = len(reports)
+    fig = plt.figure(figsize=(3.4 * count, 7.2))
+    grid = fig.add_gridspec(2, count, height_ratios=[1, 1.1], hspace=0.45)
+    labels: list[str] = []
+    for report in reports:
+        for s in report["agents"]:
+            if _agent_label(s) not in labels:
+                labels.append(_agent_label(s))
+    colours = {label: f"C{i}" for i, label in enumerate(labels)}
+    for column, report in enumerate(reports):
+        ax = fig.add_subplot(grid[0, column])
+        for s in report["agents"]:
+            returns = s["topk_returns"]
+            label = _agent_label(s)
+            ax.plot(range(1, len(returns) + 1), returns, color=colours[label], linewidth=1.6)
+        ax.set_title(f"Task {report['task']}: top-{min(top_k, episodes)} returns", fontsize=9)
+        ax.set_xlabel("rank of episode", fontsize=8)
+        if column == 0:
+            ax.set_ylabel("environment return", fontsize=8)
+        ax.set_ylim(bottom=0)
+        ax.grid(alpha=0.3)
+    bars = fig.add_subplot(grid[1, :])
+    width = 0.8 / max(1, len(labels))
+    for i, label in enumerate(labels):
+        xs, rates, low, high = [], [], [], []
+        for t, report in enumerate(reports):
+            for s in report["agents"]:
+                if _agent_label(s) == label:
+                    xs.append(t + (i - (len(labels) - 1) / 2) * width)
+                    rates.append(s["success_rate"])
+                    lo, hi = s["success_ci95"]
+                    low.append(max(0.0, s["success_rate"] - lo))  # rounding can cross
+                    high.append(max(0.0, hi - s["success_rate"]))
+        bars.bar(
+            xs, rates, width, yerr=np.array([low, high]), capsize=3, label=label,
+            color=colours[label],
+        )  # fmt: skip
+    bars.set_xticks(range(count), [f"Task {r['task']}" for r in reports])
+    bars.set_ylabel(f"success rate ({episodes} episodes, 95% CI)")
+    bars.set_ylim(0, 1.05)
+    bars.grid(axis="y", alpha=0.3)
+    bars.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=len(labels))
     try:
         return _save(fig, path)
     finally:

@@ -227,6 +227,9 @@ class TrainingRun:
             raise TrainingError(
                 f"{source} holds {ckpt.agent} skills; this run is {self.config.agent}"
             )
+        mismatch = ckpt.observation_mismatch()
+        if mismatch:
+            raise TrainingError(f"{source}: {mismatch}")
         adopted = []
         for name in self.skill_objects:
             if name not in ckpt.skills:

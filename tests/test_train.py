@@ -246,6 +246,65 @@ def test_eval_refuses_a_missing_checkpoint_and_a_bad_task(tmp_path) -> None:
     assert bad.returncode == 2 and "--task must be" in bad.stderr
 
 
+def _altered_copy(source: Path, out: Path, alter) -> Path:
+    from kix_cli.checkpoint import save_checkpoint
+
+    ckpt = load_checkpoint(source)
+    alter(ckpt)
+    save_checkpoint(out, ckpt)
+    return out
+
+
+def _rename_skill(ckpt, old: str, new: str) -> None:
+    ckpt.modules[f"skill/{new}"] = ckpt.modules.pop(f"skill/{old}")
+    ckpt.module_specs[f"skill/{new}"] = ckpt.module_specs.pop(f"skill/{old}")
+    ckpt.skills[new] = {**ckpt.skills.pop(old), "skill": new}
+    meta = ckpt.module_specs["meta"]["config"]
+    meta["interactions"] = [new if n == old else n for n in meta["interactions"]]
+
+
+def test_eval_refuses_a_checkpoint_whose_skill_is_not_installed(kix_r_run, tmp_path) -> None:
+    source, _ = kix_r_run
+    ckpt = _altered_copy(source, tmp_path / "fly.ckpt", lambda c: _rename_skill(c, "open", "fly"))
+    result = kix("eval", "--ckpt", str(ckpt), "--episodes", "1", "--workers", "1")
+    assert result.returncode == 1
+    assert "uses skill 'fly', which is not installed" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1 and "Traceback" not in result.stderr
+
+
+def _three_channel_reach(ckpt) -> None:
+    ckpt.skills["reach"]["obs_spec"] = {**ckpt.skills["reach"]["obs_spec"], "shape": [3, 7, 7]}
+
+
+def _wider_type_graphs(ckpt) -> None:
+    ckpt.module_specs["meta"]["config"]["node_features"] += 1
+
+
+@pytest.mark.parametrize(
+    ("alter", "expected"),
+    [
+        (_three_channel_reach, "skill 'reach' was trained on observations with shape [3, 7, 7]"),
+        (_wider_type_graphs, "the meta-policy reads"),
+    ],
+)
+def test_a_different_observation_spec_is_refused(kix_r_run, tmp_path, alter, expected) -> None:
+    source, _ = kix_r_run
+    ckpt = _altered_copy(source, tmp_path / "other-obs.ckpt", alter)
+    before = ckpt.read_bytes()
+    result = kix("eval", "--ckpt", str(ckpt), "--episodes", "1", "--workers", "1")
+    assert result.returncode == 1 and expected in result.stderr, result.stderr
+    assert "Traceback" not in result.stderr
+    if alter is _three_channel_reach:  # nor can another run start from its skills
+        out = tmp_path / "t.ckpt"
+        transfer = kix(
+            "transfer", "--skills-from", str(ckpt), "--frames", "100", "--envs", "2",
+            "--out", str(out),
+        )  # fmt: skip
+        assert transfer.returncode != 0 and expected in transfer.stderr, transfer.stderr
+        assert not out.exists()
+    assert ckpt.read_bytes() == before  # nothing was overwritten
+
+
 def test_ctrl_c_saves_a_resumable_checkpoint(tmp_path) -> None:
     import signal
     import time
@@ -359,6 +418,22 @@ def test_eval_plot_draws_return_profiles(tmp_path) -> None:
     )
     assert result.returncode == 0, result.stderr
     assert png.read_bytes()[:8] == PNG_MAGIC
+
+
+def test_eval_task_all_reports_every_task_and_draws_the_bar_chart(tmp_path) -> None:
+    png = tmp_path / "tasks.png"
+    result = kix(
+        "eval", "--ckpt", "planner", "--task", "all", "--episodes", "2", "--json",
+        "--plot", str(png),
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    reports = json.loads(result.stdout)["tasks"]
+    assert [r["task"] for r in reports] == [0, 1, 2, 3]
+    envs = [r["env"] for r in reports]
+    assert len(set(envs)) == 4 and all(r["agents"][0]["episodes"] == 2 for r in reports)
+    assert png.read_bytes()[:8] == PNG_MAGIC
+    single = kix("eval", "--ckpt", "planner", "--task", "2", "--episodes", "1", "--json")
+    assert json.loads(single.stdout)["task"] == 2
 
 
 def test_transfer_trains_a_new_meta_policy_over_frozen_skills(kix_r_run, tmp_path) -> None:
