@@ -42,6 +42,7 @@ demo: $(STAMP)
 	$(VENV)/bin/kix plan --task all --episodes 5
 	$(VENV)/bin/kix skills list
 	$(VENV)/bin/kix eval --env 1dlhb --episodes 50 --plot demo-1dlhb.png
+	$(VENV)/bin/kix eval --task all --episodes 20 --plot demo-tasks.png
 	$(VENV)/bin/kix render --env 1dlhb --seed 1000003 --out demo-episode.gif
 
 clean:

@@ -146,7 +146,9 @@ class TrainingRun:
             from kix_cli.knowledge.metapolicy import META_ARCH, MetaPolicy, MetaPolicyConfig
 
             self.meta_names = meta_interactions(registry, variant)
-            meta_config = MetaPolicyConfig(interactions=self.meta_names)
+            meta_config = MetaPolicyConfig(
+                interactions=self.meta_names, relation_features=config.relation_features
+            )
             self.modules["meta"] = MetaPolicy(meta_config)
             self.specs["meta"] = {"arch": META_ARCH, "config": meta_config.to_dict()}
 

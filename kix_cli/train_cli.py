@@ -112,6 +112,14 @@ def train_command(
             rich_help_panel=Learning,
         ),
     ] = None,
+    relation_features: Annotated[
+        bool | None,
+        typer.Option(
+            "--relation-features/--no-relation-features",
+            help="Give the meta-policy's nodes counts of their relations by type.",
+            rich_help_panel=Learning,
+        ),
+    ] = None,
     interaction_cost: Annotated[
         float | None,
         typer.Option(
@@ -206,6 +214,7 @@ def train_command(
             meta_discount=meta_discount,
             mask_preconditions=mask_preconditions,
             interaction_cost=interaction_cost,
+            relation_features=relation_features,
         )
         if out is None:
             short = env.lower().replace("/", "-")

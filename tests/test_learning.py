@@ -369,3 +369,37 @@ def test_interaction_cost_is_charged_for_every_recommendation() -> None:
     rewards = [t.reward for t in transitions]
     assert rewards[:2] == pytest.approx([0.09, 0.09])
     assert rewards[2:] == pytest.approx([-0.01] * (len(rewards) - 2))
+
+
+def test_relation_features_count_each_nodes_relations() -> None:
+    from kix_cli.knowledge.metapolicy import _relation_counts
+
+    # agent 0 -> 1 carrying, agent 0 -> 2 visible, 0 -> 2 activated, 2 <-> 0 adjacent
+    edge_index = torch.tensor([[0, 0, 0, 2, 0], [1, 2, 2, 0, 2]])
+    relation = torch.tensor([2, 0, 3, 1, 1])
+    incoming, outgoing = _relation_counts(3, edge_index, torch.eye(4)[relation])
+    assert incoming.tolist() == [[0, 1, 0, 0], [0, 0, 1, 0], [1, 1, 0, 1]]
+    assert outgoing.tolist() == [[1, 1, 1, 1], [0, 0, 0, 0], [0, 1, 0, 0]]
+
+
+def test_relation_features_widen_only_the_first_layer_and_default_off() -> None:
+    names = ["open", "pickup"]
+    legacy = MetaPolicy(MetaPolicyConfig(**{"interactions": names}))  # a stored old config
+    assert not legacy.config.relation_features
+    wide = MetaPolicy(MetaPolicyConfig(interactions=names, relation_features=True))
+    width = legacy.config.node_features + 2 * legacy.config.edge_features
+    assert wide.gat1.in_channels == width
+    assert legacy.gat1.in_channels == legacy.config.node_features
+    x = torch.zeros(3, legacy.config.node_features)
+    x[:, 0] = 1.0  # three nodes with identical type features
+    edge_index = torch.tensor([[0, 0], [1, 2]])
+    attr = torch.eye(4)[torch.tensor([2, 0])]  # 1 is carried, 2 only visible
+    batch = torch.zeros(3, dtype=torch.long)
+    both_visible = torch.eye(4)[torch.tensor([0, 0])]
+    # Nodes with equal features send equal messages, and GATv2 uses edge attributes
+    # only in the attention weights: the plain network cannot see what is carried.
+    assert torch.allclose(
+        legacy(x, edge_index, attr, batch, 1)[0], legacy(x, edge_index, both_visible, batch, 1)[0]
+    )
+    carried, _ = wide(x, edge_index, attr, batch, 1)
+    assert not torch.allclose(carried, wide(x, edge_index, both_visible, batch, 1)[0])

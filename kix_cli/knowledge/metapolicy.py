@@ -39,6 +39,19 @@ class MetaPolicyConfig:
     (the paper's wording); that lets the value loss move the object distribution
     outside PPO's clipping (approx_kl of 1 to 9 per update on 1Dlhb)."""
 
+    relation_features: bool = False
+    """Append to each node's features how many edges of each relation enter and leave
+    it. GATv2 uses edge attributes only to weigh attention, never in the messages, so
+    without these a node hardly knows it is the carried or the activated object.
+    False (what checkpoints without this key were trained with) keeps the plain type
+    features."""
+
+    @property
+    def input_features(self) -> int:
+        """Width of the first layer's node input."""
+        extra = 2 * self.edge_features if self.relation_features else 0
+        return self.node_features + extra
+
     def to_dict(self) -> dict:
         return asdict(self)
 
@@ -63,7 +76,7 @@ class MetaPolicy(nn.Module):
         self.n_outputs = len(config.interactions) + int(config.activation_score)
         width = config.heads * config.head_dim
         common = {"heads": config.heads, "edge_dim": config.edge_features, "share_weights": True}
-        self.gat1 = GATv2Conv(config.node_features, config.head_dim, **common)
+        self.gat1 = GATv2Conv(config.input_features, config.head_dim, **common)
         self.gat2 = GATv2Conv(width, config.head_dim, **common)
         gain = math.sqrt(2)
         self.actor = nn.Sequential(
@@ -85,7 +98,19 @@ class MetaPolicy(nn.Module):
         batch: torch.Tensor,
         num_graphs: int,
     ) -> tuple[torch.Tensor, torch.Tensor]:
+        if self.config.relation_features:
+            x = torch.cat([x, *_relation_counts(x.shape[0], edge_index, edge_attr)], dim=1)
         h = nn.functional.elu(self.gat1(x, edge_index, edge_attr))
         h = nn.functional.elu(self.gat2(h, edge_index, edge_attr))
         pooled = global_add_pool(h, batch, size=num_graphs)
         return self.actor(pooled), self.critic(pooled).squeeze(-1)
+
+
+def _relation_counts(
+    nodes: int, edge_index: torch.Tensor, edge_attr: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per node, the one-hot relation attributes summed over its incoming and over
+    its outgoing edges."""
+    incoming = edge_attr.new_zeros(nodes, edge_attr.shape[1]).index_add(0, edge_index[1], edge_attr)
+    outgoing = edge_attr.new_zeros(nodes, edge_attr.shape[1]).index_add(0, edge_index[0], edge_attr)
+    return incoming, outgoing

@@ -58,6 +58,9 @@ class TrainConfig:
     hands, open-with-key without a key of the door's colour), instead of leaving the
     meta-policy to learn them. Off by default: on 1Dlhb it learnt slower with it
     (see the README's comparison)."""
+    relation_features: bool = False
+    """Give the meta-policy's nodes counts of their incoming and outgoing relations
+    (see :class:`~kix_cli.knowledge.metapolicy.MetaPolicyConfig`)."""
     object_temperature: float = 1.0
     """Temperature of the softmax over candidate activation values."""
     shaped_skill_reward: bool = False
@@ -95,7 +98,11 @@ class TrainConfig:
 
 
 # Behaviour of runs whose stored config predates a field.
-ADDED_FIELDS: dict[str, Any] = {"mask_preconditions": False, "interaction_cost": 0.0}
+ADDED_FIELDS: dict[str, Any] = {
+    "mask_preconditions": False,
+    "interaction_cost": 0.0,
+    "relation_features": False,
+}
 
 
 def preset(name: str) -> dict[str, Any]:
