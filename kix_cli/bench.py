@@ -98,7 +98,7 @@ def reference_env_sps(seconds: float, seed: int = 0) -> float:
     return measure_sps(ObjectViewWrapper(_make_raw()), seconds, lambda o: psi(phi(o)), seed)
 
 
-def train_fps(agent: str, seconds: float, envs: int = 16, seed: int = 0) -> float:
+def train_fps(agent: str, seconds: float, envs: int = 16, seed: int = 0, threads: int = 1) -> float:
     """(c) frames/s of ``kix train`` (rollouts and updates) for about ``seconds``.
 
     At least one full rollout and update always runs, so tiny budgets overrun.
@@ -113,6 +113,9 @@ def train_fps(agent: str, seconds: float, envs: int = 16, seed: int = 0) -> floa
     config = make_config(
         agent=agent, env=resolve_env("full"), frames=10**12, stage="meta", envs=envs, seed=seed
     )
+    import torch
+
+    before = torch.get_num_threads()
     seen: list[StageProgress] = []
     with tempfile.TemporaryDirectory() as folder:
         run = TrainingRun(
@@ -121,25 +124,33 @@ def train_fps(agent: str, seconds: float, envs: int = 16, seed: int = 0) -> floa
             on_progress=seen.append,
             save_every_s=float("inf"),
             time_limit_s=seconds,
+            threads=threads,
         )
-        run.run()
+        try:
+            run.run()
+        finally:
+            torch.set_num_threads(before)
     return seen[-1].fps
 
 
 def run_bench(seconds: float = 6.0, train_envs: int = 16) -> dict[str, Any]:
     """Run all measurements within about ``seconds`` in total.
 
-    The four environment paths get one share each and the two training runs two
-    shares each (a training iteration is long, so a short share is noisier).
+    The four environment paths get one share each and the four training runs (BASE
+    and KIX-R, with one torch thread and with two) two shares each (a training
+    iteration is long, so a short share is noisier).
     """
     if seconds <= 0:
         raise ValueError("seconds must be positive")
-    share = seconds / 8
+    share = seconds / 12
     raw = raw_minigrid_sps(share)
     kix, hit_rate = kix_env_sps(share)
     uncached, _ = kix_env_sps(share, cached=False)
     reference = reference_env_sps(share)
     trained = {agent: train_fps(agent, 2 * share, train_envs) for agent in ("base", "kix-r")}
+    two_threads = {
+        agent: train_fps(agent, 2 * share, train_envs, threads=2) for agent in ("base", "kix-r")
+    }
     return {
         "env_id": ENV_ID,
         "seconds": seconds,
@@ -149,11 +160,15 @@ def run_bench(seconds: float = 6.0, train_envs: int = 16) -> dict[str, Any]:
         "reference_env_sps": reference,
         "graph_cache_hit_rate": hit_rate,
         "train_fps": trained,
+        "train_fps_two_threads": two_threads,
         "ratios": {
             "kix_env_vs_raw": kix / raw,
             "kix_env_uncached_vs_raw": uncached / raw,
             "reference_env_vs_raw": reference / raw,
             **{f"train_{agent}_vs_raw": fps / raw for agent, fps in trained.items()},
+            **{
+                f"train_{agent}_two_threads_vs_raw": fps / raw for agent, fps in two_threads.items()
+            },
         },
     }
 

@@ -95,9 +95,14 @@ class TrainingRun:
         on_progress: Callable[[StageProgress], None] | None = None,
         save_every_s: float = 120.0,
         time_limit_s: float | None = None,
+        threads: int = 1,
     ) -> None:
         self.config = config
         self.time_limit_s = time_limit_s
+        # torch's intra-op threads (``kix bench`` measures one against two). Not part
+        # of the config: a run resumed with another count continues the same
+        # experiment, only not bit for bit.
+        self.threads = threads
         self.out = Path(out)
         self.on_progress = on_progress or (lambda progress: None)
         self.save_every_s = save_every_s
@@ -288,7 +293,7 @@ class TrainingRun:
     def run(self) -> dict[str, Any]:
         config = self.config
         seed_everything(config.seed + int(self.counters["updates"]))
-        torch.set_num_threads(1)
+        torch.set_num_threads(self.threads)
         try:
             if config.agent == "base":
                 self._run_base()

@@ -17,6 +17,10 @@ SaveEveryOption = Annotated[
     float, typer.Option("--save-every", min=1.0, help="Seconds between checkpoints.")
 ]
 JsonSummaryOption = Annotated[bool, typer.Option("--json", help="Print a JSON summary on stdout.")]
+ThreadsOption = Annotated[
+    int,
+    typer.Option("--threads", min=1, help="torch threads (kix bench compares 1 and 2)."),
+]
 
 
 def _error(message: str, usage: bool = False) -> Exception:
@@ -157,6 +161,7 @@ def train_command(
         typer.Option("--reference-obs", help="Use minigrid's own observations (slow)."),
     ] = False,
     save_every: SaveEveryOption = 120.0,
+    threads: ThreadsOption = 1,
     as_json: JsonSummaryOption = False,
 ) -> None:
     """Train a KIX-R, KIX-A or BASE agent: skill pretraining, then the meta stage."""
@@ -240,7 +245,7 @@ def train_command(
     if skills_from is not None and agent == "base":
         raise _error("--skills-from needs a KIX agent (kix-r or kix-a)", usage=True)
     try:
-        run = TrainingRun(config, out, save_every_s=save_every)
+        run = TrainingRun(config, out, save_every_s=save_every, threads=threads)
         if ckpt is not None:
             run.restore(ckpt)
         if skills_from is not None:

@@ -15,7 +15,7 @@ from typing import Annotated
 
 import typer
 
-from kix_cli.train_cli import JsonSummaryOption, SaveEveryOption
+from kix_cli.train_cli import JsonSummaryOption, SaveEveryOption, ThreadsOption
 
 
 def _error(message: str, usage: bool = False) -> Exception:
@@ -47,6 +47,7 @@ def transfer_command(
     ] = 200,
     out: Annotated[Path | None, typer.Option("--out", help="Checkpoint to write.")] = None,
     save_every: SaveEveryOption = 120.0,
+    threads: ThreadsOption = 1,
     as_json: JsonSummaryOption = False,
 ) -> None:
     """Train a new meta-policy on ENV over frozen skills from another run."""
@@ -97,7 +98,7 @@ def transfer_command(
         preset, agent=agent, env=env_id, frames=frames, envs=envs, seed=seed, stage="meta"
     )
     try:
-        run = TrainingRun(config, out, save_every_s=save_every)
+        run = TrainingRun(config, out, save_every_s=save_every, threads=threads)
         adopted = run.adopt_skills(source, str(skills_from))
     except TrainingError as error:
         raise _error(str(error)) from None

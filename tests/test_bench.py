@@ -20,9 +20,12 @@ def test_run_bench_reports_every_measurement():
         "reference_env_vs_raw",
         "train_base_vs_raw",
         "train_kix-r_vs_raw",
+        "train_base_two_threads_vs_raw",
+        "train_kix-r_two_threads_vs_raw",
     }
-    assert set(result["train_fps"]) == {"base", "kix-r"}
-    assert all(fps > 0 for fps in result["train_fps"].values())
+    for key in ("train_fps", "train_fps_two_threads"):
+        assert set(result[key]) == {"base", "kix-r"}
+        assert all(fps > 0 for fps in result[key].values())
     assert math.isclose(
         ratios["kix_env_vs_raw"], result["kix_env_sps"] / result["raw_minigrid_sps"]
     )
