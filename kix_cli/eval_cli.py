@@ -41,8 +41,14 @@ def eval_command(
         int, typer.Option("--seed", help="Episode i is reset with seed SEED + i.")
     ] = 1_000_000,
     envs: Annotated[
-        int, typer.Option("--envs", min=1, help="Environments in lockstep per worker.")
-    ] = 16,
+        int,
+        typer.Option(
+            "--envs",
+            min=1,
+            help="Environments in lockstep per worker (results do not depend on it; "
+            "more amortise each batched forward pass).",
+        ),
+    ] = 64,
     workers: Annotated[
         int | None,
         typer.Option("--workers", min=1, help="Processes (default: all cores)."),

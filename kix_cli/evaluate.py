@@ -173,7 +173,7 @@ def evaluate_checkpoint(
     env: str | None = None,
     episodes: int = 200,
     seed: int = 1_000_000,
-    envs: int = 16,
+    envs: int = 64,
     reference_obs: bool = False,
     workers: int = 1,
 ) -> Evaluation:
