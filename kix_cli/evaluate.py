@@ -127,7 +127,9 @@ def build_kix_agent(ckpt: Checkpoint, where: str) -> tuple[Any, dict[str, Any], 
         raise EvaluationError(f"{where} has no meta-policy (was its meta stage run?)")
     meta = MetaPolicy(MetaPolicyConfig(**meta_spec["config"]))
     _load(meta, ckpt.modules["meta"], "the meta-policy", where)
-    missing = [n for n in meta.config.interactions if n not in skills]
+    from kix_cli.interaction.recommender import EXPLORE
+
+    missing = [n for n in meta.config.interactions if n not in skills and n != EXPLORE]
     if missing:
         raise EvaluationError(f"{where}: the meta-policy acts with {missing[0]!r}, not stored")
     return meta, skills, policies

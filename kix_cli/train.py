@@ -148,9 +148,17 @@ class TrainingRun:
                     "arch": skill.policy.arch,
                     "config": skill.policy.resolved_config(),
                 }
+            from kix_cli.interaction.recommender import EXPLORE
             from kix_cli.knowledge.metapolicy import META_ARCH, MetaPolicy, MetaPolicyConfig
 
             self.meta_names = meta_interactions(registry, variant)
+            if config.explore_option:
+                if EXPLORE in self.meta_names:
+                    raise TrainingError(
+                        f"a skill plugin is named {EXPLORE!r}, the meta level's own explore "
+                        "option; train without --explore-option or rename the skill"
+                    )
+                self.meta_names = [*self.meta_names, EXPLORE]
             meta_config = MetaPolicyConfig(
                 interactions=self.meta_names, relation_features=config.relation_features
             )

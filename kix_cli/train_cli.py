@@ -116,6 +116,14 @@ def train_command(
             rich_help_panel=Learning,
         ),
     ] = None,
+    explore_option: Annotated[
+        bool | None,
+        typer.Option(
+            "--explore-option/--no-explore-option",
+            help="Let the meta level choose an exploration step while objects are visible.",
+            rich_help_panel=Learning,
+        ),
+    ] = None,
     relation_features: Annotated[
         bool | None,
         typer.Option(
@@ -220,6 +228,7 @@ def train_command(
             mask_preconditions=mask_preconditions,
             interaction_cost=interaction_cost,
             relation_features=relation_features,
+            explore_option=explore_option,
         )
         if out is None:
             short = env.lower().replace("/", "-")

@@ -218,11 +218,15 @@ def test_activation_batch_equals_one_activated_copy_per_candidate():
         assert activated.sum() == len(candidates)
 
 
-def test_activation_rejects_the_agent_and_missing_nodes():
+def test_activation_rejects_missing_nodes_and_loops_on_the_agent():
     graph = _real_type_graphs(1)[0]
-    with pytest.raises(ValueError):
-        activation_batch(graph, [0])
-    with pytest.raises(ValueError):
-        activation_batch(graph, [graph.num_nodes])
-    with pytest.raises(ValueError):
-        graph.with_activation(0)
+    for missing in (-1, graph.num_nodes):
+        with pytest.raises(ValueError):
+            activation_batch(graph, [missing])
+        with pytest.raises(ValueError):
+            graph.with_activation(missing)
+    # The agent itself is the explore option's candidate: an activated self-loop.
+    explore = activation_batch(graph, [0])
+    assert np.array_equal(explore.edge_index[:, -1], [0, 0])
+    assert explore.edge_attr[-1, RELATIONS.index("activated")] == 1
+    assert np.array_equal(explore.edge_index, graph.with_activation(0).edge_index)

@@ -403,3 +403,65 @@ def test_relation_features_widen_only_the_first_layer_and_default_off() -> None:
     )
     carried, _ = wide(x, edge_index, attr, batch, 1)
     assert not torch.allclose(carried, wide(x, edge_index, both_visible, batch, 1)[0])
+
+
+def _explore_recommender() -> Recommender:
+    from kix_cli.interaction.recommender import EXPLORE
+
+    registry = discover()
+    names = meta_interactions(registry, "kix-r")
+    skills = {n: registry.get(n).skill for n in names}
+    torch.manual_seed(0)
+    policy = MetaPolicy(MetaPolicyConfig(interactions=[*names, EXPLORE]))
+    return Recommender.for_skills(policy, skills)
+
+
+def test_explore_applies_to_the_agent_alone() -> None:
+    def build(env):
+        env.agent_pos, env.agent_dir = (5, 5), 0
+        env.grid.set(6, 5, Key("red"))
+
+    _, obs = _room(build)
+    recommender = _explore_recommender()
+    instance, _ = fast_graphs(obs)
+    mask = recommender.mask(instance)
+    assert mask.shape == (instance.num_nodes, len(recommender.policy.config.interactions))
+    assert mask[0].tolist() == [False] * (mask.shape[1] - 1) + [True]  # the agent: explore
+    assert not mask[1:, -1].any() and mask[1:].any()  # objects: never explore
+    chosen = set()
+    for seed in range(40):
+        (d,) = recommender.recommend([fast_graphs(obs)], torch.Generator().manual_seed(seed))
+        chosen.add((d.target_node, recommender.policy.config.interactions[d.interaction]))
+    assert (0, "explore") in chosen and any(node != 0 for node, _ in chosen)
+    # Nothing visible: explore alone is not a decision; the runner explores by itself.
+    _, empty = _room(lambda env: setattr(env, "agent_pos", (5, 5)) or setattr(env, "agent_dir", 0))
+    assert recommender.recommend([fast_graphs(empty)], torch.Generator()) == [None]
+
+
+def test_explore_is_a_one_step_meta_decision() -> None:
+    from kix_cli.interaction.recommender import EXPLORE
+
+    def build(env):
+        env.agent_pos, env.agent_dir = (5, 5), 0
+        env.grid.set(6, 5, Key("red"))
+
+    registry = discover()
+    names = registry.interaction_names("kix-r")
+    skills = {n: registry.get(n).skill for n in names}
+    policies = {n: FixedAction(6) for n in names}
+    recommender = _explore_recommender()
+    explore = recommender.policy.config.interactions.index(EXPLORE)
+    env = FastObservationWrapper(Scene(build))
+    runner = KixRunner([env], recommender, skills, policies, "kix-r", seed=0, interaction_cost=0.01)
+    seen = 0
+    for _ in range(200):
+        before = runner.attempts[0]
+        out = runner.tick()
+        for _, t in out.transitions:
+            if t.interaction == EXPLORE:
+                assert before is None  # decided and explored in the same tick
+                assert t.decision.interaction == explore and t.decision.target_node == 0
+                assert t.steps == 1 and not t.success and t.reward == pytest.approx(-0.01)
+                assert out.frames == 1 and not out.segments
+                seen += 1
+    assert seen > 0

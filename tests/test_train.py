@@ -529,3 +529,18 @@ def test_bundled_task0_checkpoint_is_found_for_every_task() -> None:
 
     for task in ("full", "task1", "task2", "task3"):
         assert [p.name for p in bundled_checkpoints(task)] == ["kix-r-task0.ckpt"]
+
+
+def test_explore_option_and_relation_features_train_and_evaluate(tmp_path) -> None:
+    out = tmp_path / "explore.ckpt"
+    result = kix(
+        "train", "--agent", "kix-r", "--env", "1dlhb", "--skills-from", "bundled",
+        "--frames", "300", "--explore-option", "--relation-features", "--out", str(out),
+        *TINY,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    config = load_checkpoint(out).module_specs["meta"]["config"]
+    assert config["interactions"][-1] == "explore" and config["relation_features"]
+    evaluated = kix("eval", "--ckpt", str(out), "--episodes", "2", "--workers", "1", "--json")
+    assert evaluated.returncode == 0, evaluated.stderr
+    assert json.loads(evaluated.stdout)["agents"][0]["episodes"] == 2

@@ -24,7 +24,10 @@ stops the meta level from looping through free pickup-and-drop cycles).
 Exploration: when no visible object has an applicable interaction, the environment
 takes one uniformly random action among turn left, turn right and forward, and
 decides again on the next tick. These steps count as frames but are not meta
-decisions.
+decisions. A meta-policy with the explore option (see
+:mod:`kix_cli.interaction.recommender`) can also choose that step while objects are
+visible; that choice is a meta decision of one step, rewarded only by the goal (and
+charged ``interaction_cost``).
 """
 
 from __future__ import annotations
@@ -39,7 +42,7 @@ from kix_registry import InteractionState, Skill
 from kix_registry.policy import encode_observation
 
 from kix_cli.fastobs import GraphCache
-from kix_cli.interaction.recommender import Decision, Recommender
+from kix_cli.interaction.recommender import EXPLORE, Decision, Recommender
 
 _EXPLORE_ACTIONS = (0, 1, 2)  # MiniGrid: left, right, forward
 
@@ -193,9 +196,9 @@ class KixRunner:
             decisions = self.recommender.recommend(graphs, generator, greedy=self.greedy)
             for i, decision in zip(deciding, decisions):
                 if decision is None:
-                    rng = self.rngs[i] if self.per_episode else self.rng
-                    action = int(rng.choice(_EXPLORE_ACTIONS))
-                    self._step(i, action, result)
+                    self._step(i, self._explore_action(i), result)
+                elif self.interactions[decision.interaction] == EXPLORE:
+                    self._explore(i, decision, result)
                 else:
                     self._start(i, decision)
         just_decided = set(deciding)
@@ -234,6 +237,23 @@ class KixRunner:
                 self._execute(i, int(actions[row]), result)
         return result
 
+    def _explore_action(self, i: int) -> int:
+        rng = self.rngs[i] if self.per_episode else self.rng
+        return int(rng.choice(_EXPLORE_ACTIONS))
+
+    def _explore(self, i: int, decision: Decision, result: TickResult) -> None:
+        """The explore option: one exploration step, then straight back to the meta
+        level with the goal reward (if the step ended the episode) as its reward."""
+        reward, terminated, truncated, _ = self._advance(i, self._explore_action(i), result)
+        goal = bool(terminated and reward > 0)
+        meta_reward = -self.interaction_cost + (1.0 + float(reward) if goal else 0.0)
+        self._meta_return[i] += meta_reward
+        ended = bool(terminated or truncated)
+        transition = MetaTransition(decision, meta_reward, ended, False, EXPLORE, 1)
+        result.transitions.append((i, transition))
+        if ended:
+            self._end_episode(i, goal, result)
+
     def _skill_obs(self, i: int) -> np.ndarray:
         obs = self.obs[i]
         return encode_observation(
@@ -262,14 +282,22 @@ class KixRunner:
         self.skill_attempts[name] += 1
 
     # ---------------------------------------------------------------- stepping
-    def _step(
+    def _advance(
         self, i: int, action: int, result: TickResult
     ) -> tuple[float, bool, bool, dict[str, Any]]:
+        """One low-level step and its bookkeeping; the caller ends the episode."""
         obs, reward, terminated, truncated, info = self.envs[i].step(action)
         self.obs[i] = obs
         self._episode_return[i] += reward
         self._length[i] += 1
         result.frames += 1
+        return reward, terminated, truncated, info
+
+    def _step(
+        self, i: int, action: int, result: TickResult
+    ) -> tuple[float, bool, bool, dict[str, Any]]:
+        """One step; outside an attempt an episode that ends here is closed at once."""
+        reward, terminated, truncated, info = self._advance(i, action, result)
         if (terminated or truncated) and self.attempts[i] is None:
             self._end_episode(i, bool(terminated and reward > 0), result)
         return reward, terminated, truncated, info

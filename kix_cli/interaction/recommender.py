@@ -21,6 +21,13 @@ hold (``pickup`` needs empty hands, ``open-with-key`` a carried key of the door'
 colour). A candidate to which nothing applies is never chosen. With no candidate at
 all, :meth:`Recommender.recommend` returns ``None`` for that environment and the
 caller explores (see :mod:`kix_cli.execution.runner`).
+
+The explore option (not in the paper): when the meta-policy's interaction list ends
+with :data:`EXPLORE`, the agent node itself is one more candidate, to which only
+``explore`` applies (its activated graph has an ``activated`` self-loop on the
+agent). Choosing it makes the runner take one exploration step, so the meta level
+can look for an object it does not see (a door behind the agent) instead of having
+to act on what it sees.
 """
 
 from __future__ import annotations
@@ -36,6 +43,9 @@ from kix_cli.knowledge.graphs import NODE_TYPES, InstanceGraph, TypeGraph, activ
 from kix_cli.knowledge.metapolicy import MetaPolicy
 
 _NEG = -1e9
+
+#: The meta level's built-in explore option: one exploration step, no skill.
+EXPLORE = "explore"
 
 
 @dataclass(frozen=True)
@@ -64,7 +74,14 @@ class Recommender:
         temperature: float = 1.0,
         requires: Sequence[Sequence[str]] | None = None,
     ) -> None:
-        if len(applies_to) != len(policy.config.interactions):
+        interactions = policy.config.interactions
+        self.explore = bool(interactions) and interactions[-1] == EXPLORE
+        if self.explore:
+            # explore applies to the agent node alone, and to nothing else
+            applies_to = [*applies_to, ("agent",)]
+            carried_rules = [*carried_rules, "no"]
+            requires = [*requires, ()] if requires is not None else None
+        if len(applies_to) != len(interactions):
             raise ValueError("one applies_to entry per interaction type is needed")
         self.policy = policy
         self.temperature = float(temperature)
@@ -89,7 +106,7 @@ class Recommender:
         mask_preconditions: bool = False,
     ) -> Recommender:
         """A recommender over the policy's interactions, with their skills' rules."""
-        chosen = [skills[name] for name in policy.config.interactions]
+        chosen = [skills[name] for name in policy.config.interactions if name != EXPLORE]
         return cls(
             policy,
             [s.applies_to for s in chosen],
@@ -98,9 +115,21 @@ class Recommender:
             requires=[s.requires for s in chosen] if mask_preconditions else None,
         )
 
+    def candidates(self, graph: InstanceGraph) -> np.ndarray:
+        """Node indices that may be activated: the objects, and the agent for explore."""
+        if self.explore:
+            return np.arange(graph.num_nodes, dtype=np.int64)
+        return graph.candidates
+
+    def _decides(self, mask: np.ndarray) -> bool:
+        """Some object has an applicable interaction (explore alone is no decision:
+        with nothing else to do, the runner explores without asking)."""
+        objects = mask[1:] if self.explore else mask
+        return bool(objects.size and objects.any())
+
     def mask(self, graph: InstanceGraph) -> np.ndarray:
         """(K, P) applicability of each interaction to each candidate of ``graph``."""
-        candidates = graph.candidates
+        candidates = self.candidates(graph)
         mask = self._by_type[graph.types[candidates]].copy()
         carried = candidates == (graph.carried if graph.carried is not None else -1)
         mask[carried] &= self._carried_ok
@@ -168,12 +197,13 @@ class Recommender:
         """
         own = not isinstance(generator, torch.Generator)
         masks = [self.mask(g) for g, _ in graphs]
-        active = [i for i, m in enumerate(masks) if m.size and m.any()]
+        active = [i for i, m in enumerate(masks) if self._decides(m)]
+        candidates = [self.candidates(g) for g, _ in graphs]
         decisions: list[Decision | None] = [None] * len(graphs)
         if not active:
             return decisions
         logits, values, sizes = self._scores(
-            [graphs[i][1] for i in active], [graphs[i][0].candidates for i in active]
+            [graphs[i][1] for i in active], [candidates[i] for i in active]
         )
         start = 0
         for i, size in zip(active, sizes):
@@ -191,10 +221,10 @@ class Recommender:
                 rng = generator[i] if own else generator
                 k = int(torch.multinomial(object_probs, 1, generator=rng))
                 p = int(torch.multinomial(log_interaction[k].exp(), 1, generator=rng))
-            node = int(instance.candidates[k])
+            node = int(candidates[i][k])
             decisions[i] = Decision(
                 type_graph=types,
-                candidates=instance.candidates,
+                candidates=candidates[i],
                 mask=masks[i],
                 choice=k,
                 interaction=p,

@@ -123,8 +123,10 @@ class TypeGraph:
         return int(self.x.shape[0])
 
     def with_activation(self, node: int) -> TypeGraph:
-        if not 0 < node < self.num_nodes:
-            raise ValueError(f"node {node} is not an object node of this graph")
+        """A copy with ``activated`` agent -> ``node`` (node 0: the explore option's
+        self-loop on the agent)."""
+        if not 0 <= node < self.num_nodes:
+            raise ValueError(f"node {node} is not a node of this graph")
         edge_index = np.concatenate([self.edge_index, [[0], [node]]], axis=1)
         edge_attr = np.concatenate([self.edge_attr, _ACTIVATED_ATTR], axis=0)
         return TypeGraph(self.x, edge_index, edge_attr)
@@ -282,8 +284,10 @@ def activation_batch(graph: TypeGraph, candidates: Sequence[int] | np.ndarray) -
     k, n, e = len(candidates), graph.num_nodes, graph.edge_index.shape[1]
     if k == 0:
         raise ValueError("no candidate objects to activate")
-    if np.any((candidates <= 0) | (candidates >= n)):
-        raise ValueError(f"candidates must be object nodes 1..{n - 1}, got {candidates.tolist()}")
+    # Node 0, the agent itself, is the candidate of the meta level's explore option:
+    # its copy gets an activated self-loop.
+    if np.any((candidates < 0) | (candidates >= n)):
+        raise ValueError(f"candidates must be nodes 0..{n - 1}, got {candidates.tolist()}")
     offsets = np.arange(k, dtype=np.int64) * n
     base = graph.edge_index[:, None, :] + offsets[None, :, None]  # (2, k, e)
     activated = np.stack([offsets, offsets + candidates])[:, :, None]  # (2, k, 1)

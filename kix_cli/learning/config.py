@@ -58,6 +58,9 @@ class TrainConfig:
     hands, open-with-key without a key of the door's colour), instead of leaving the
     meta-policy to learn them. Off by default: on 1Dlhb it learnt slower with it
     (see the README's comparison)."""
+    explore_option: bool = False
+    """Let the meta level choose one exploration step while objects are visible (the
+    agent node becomes a candidate; see :mod:`kix_cli.interaction.recommender`)."""
     relation_features: bool = False
     """Give the meta-policy's nodes counts of their incoming and outgoing relations
     (see :class:`~kix_cli.knowledge.metapolicy.MetaPolicyConfig`)."""
@@ -102,6 +105,7 @@ ADDED_FIELDS: dict[str, Any] = {
     "mask_preconditions": False,
     "interaction_cost": 0.0,
     "relation_features": False,
+    "explore_option": False,
 }
 
 
