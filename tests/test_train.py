@@ -328,13 +328,14 @@ def test_ctrl_c_saves_a_resumable_checkpoint(tmp_path) -> None:
     assert ckpt.counters["frames"] > 0 and "base" in ckpt.optimizers
 
 
-def test_skills_from_bundled_starts_from_the_shipped_weights(tmp_path) -> None:
+@pytest.mark.parametrize("agent", ["kix-r", "kix-a"])
+def test_skills_from_bundled_starts_from_the_shipped_weights(tmp_path, agent) -> None:
     from kix_registry.manager import discover
     from kix_registry.weights import load_weights
 
     out = tmp_path / "b.ckpt"
     result = kix(
-        "train", "--agent", "kix-r", "--frames", "100", "--skills-from", "bundled",
+        "train", "--agent", agent, "--frames", "100", "--skills-from", "bundled",
         "--out", str(out), *TINY,
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
@@ -342,7 +343,7 @@ def test_skills_from_bundled_starts_from_the_shipped_weights(tmp_path) -> None:
     assert ckpt.counters["stage_frames"]["skills"] == {}  # nothing was pretrained
     registry = discover()
     for name in ckpt.skill_names():
-        shipped = load_weights(registry.get(name).skill.weights("kix-r").path).module
+        shipped = load_weights(registry.get(name).skill.weights(agent).path).module
         for key, tensor in shipped.state_dict().items():
             assert torch.equal(tensor, ckpt.skill_state(name)[key]), (name, key)
 
