@@ -1,0 +1,102 @@
+"""Trace a KIX checkpoint's meta decisions on fixed-seed episodes.
+
+Usage: .venv/bin/python scripts/decision_trace.py CKPT [EPISODES] [--env NAME] [--failures]
+
+Prints, for every episode (or only the failed ones with --failures), its
+recommendations in order as ``interaction:object+`` (succeeded) or ``-`` (failed),
+then, over successful and failed episodes apart, how many decisions were taken with
+a door in view, and the counts of each (interaction, outcome, door in view or not).
+Seeds are eval's: 1,000,000 onwards.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections import Counter
+
+import numpy as np
+import torch
+
+from kix_cli.checkpoint import load_checkpoint
+from kix_cli.envs.catalog import resolve_env
+from kix_cli.evaluate import build_kix_agent
+from kix_cli.execution.runner import KixRunner
+from kix_cli.interaction.recommender import Recommender
+from kix_cli.knowledge.graphs import NODE_TYPES
+from kix_cli.learning.config import TrainConfig
+from kix_cli.train import make_task_envs
+
+SEED = 1_000_000
+
+
+def main(argv: list[str]) -> None:
+    failures_only = "--failures" in argv
+    argv = [a for a in argv if a != "--failures"]
+    env = None
+    if "--env" in argv:
+        at = argv.index("--env")
+        env = resolve_env(argv[at + 1])
+        del argv[at : at + 2]
+    if not argv:
+        sys.exit(__doc__.strip().splitlines()[2])
+    path, episodes = argv[0], int(argv[1]) if len(argv) > 1 else 50
+    ckpt = load_checkpoint(path, map_optimizers=False)
+    config = TrainConfig.from_dict({**ckpt.config, **({"env": env} if env else {})})
+    torch.set_num_threads(1)
+    meta, skills, policies = build_kix_agent(ckpt, path)
+    recommender = Recommender.for_skills(
+        meta, skills, config.object_temperature, config.mask_preconditions
+    )
+    runner = KixRunner(
+        make_task_envs(config, 16),
+        recommender,
+        skills,
+        policies,
+        ckpt.agent,
+        SEED,
+        interaction_reward=config.interaction_reward,
+        reward_repeats=config.reward_repeats,
+        interaction_cost=config.interaction_cost,
+        episode_seeds=iter(range(SEED, SEED + episodes)),
+    )
+    counts: dict[bool, Counter] = {True: Counter(), False: Counter()}
+    played: dict[int, list[tuple[str, str, bool, bool]]] = {}
+    done = 0
+    while done < episodes:
+        out = runner.tick()
+        for i, t in out.transitions:
+            x = t.decision.type_graph.x[:, : len(NODE_TYPES)]
+            kinds = [NODE_TYPES[int(k)] for k in np.argmax(x, axis=1)]
+            played.setdefault(i, []).append(
+                (t.interaction, kinds[t.decision.target_node], t.success, "door" in kinds)
+            )
+        for episode in out.episodes:
+            steps = played.pop(episode.env, [])
+            if episode.seed is None or episode.seed >= SEED + episodes:
+                continue
+            done += 1
+            if not (failures_only and episode.success):
+                trace = " ".join(f"{a}:{o}{'+' if ok else '-'}" for a, o, ok, _ in steps)
+                verdict = "success" if episode.success else "failure"
+                print(f"{episode.seed} {verdict} {episode.length} steps: {trace}")
+            tally = counts[episode.success]
+            for interaction, _, ok, door in steps:
+                tally["decisions"] += 1
+                tally["door in view"] += door
+                tally[
+                    f"{interaction}{'+' if ok else '-'} door {'in' if door else 'out of'} view"
+                ] += 1
+    for success, tally in counts.items():
+        if tally["decisions"]:
+            share = tally["door in view"] / tally["decisions"]
+            print(
+                f"\n{'successful' if success else 'failed'} episodes: "
+                f"{tally['decisions']} decisions, door in view at {share:.0%}"
+            )
+            for key, value in tally.most_common():
+                if key not in ("decisions", "door in view"):
+                    print(f"  {key}: {value}")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
