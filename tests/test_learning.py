@@ -465,3 +465,29 @@ def test_explore_is_a_one_step_meta_decision() -> None:
                 assert out.frames == 1 and not out.segments
                 seen += 1
     assert seen > 0
+
+
+def test_recommend_reuses_scores_until_the_weights_change(monkeypatch) -> None:
+    from kix_cli.envs.catalog import make_env
+
+    recommender = _recommender()
+    graphs = []
+    for seed in range(4):
+        env = FastObservationWrapper(make_env("1dlhb"))
+        graphs.append(fast_graphs(env.reset(seed=seed)[0]))
+    passes = []
+    original = recommender._scores
+    monkeypatch.setattr(
+        recommender, "_scores", lambda g, c: passes.append(len(g)) or original(g, c)
+    )
+    first = recommender.recommend(graphs, torch.Generator().manual_seed(3))
+    again = recommender.recommend(graphs, torch.Generator().manual_seed(3))
+    assert len(passes) == 1 and all(d is not None for d in first)  # one pass for both calls
+    assert [(d.choice, d.interaction, d.logprob) for d in first] == [
+        (d.choice, d.interaction, d.logprob) for d in again
+    ]
+    with torch.no_grad():  # an optimiser step changes parameters in place
+        next(recommender.policy.parameters()).add_(0.5)
+    changed = recommender.recommend(graphs, torch.Generator().manual_seed(3))
+    assert len(passes) == 2
+    assert any(a.logprob != b.logprob for a, b in zip(first, changed))

@@ -44,6 +44,8 @@ from kix_cli.knowledge.metapolicy import MetaPolicy
 
 _NEG = -1e9
 
+_CACHE_LIMIT = 100_000  # scored type graphs kept between weight changes
+
 #: The meta level's built-in explore option: one exploration step, no skill.
 EXPLORE = "explore"
 
@@ -96,6 +98,8 @@ class Recommender:
         rules = np.asarray(carried_rules)
         self._carried_ok = np.isin(rules, ("only", "any"))
         self._grid_ok = np.isin(rules, ("no", "any"))
+        self._cache: dict[bytes, tuple[torch.Tensor, torch.Tensor]] = {}
+        self._cache_version: tuple[int, ...] | None = None
 
     @classmethod
     def for_skills(
@@ -202,18 +206,15 @@ class Recommender:
         decisions: list[Decision | None] = [None] * len(graphs)
         if not active:
             return decisions
-        logits, values, sizes = self._scores(
+        scored = self._cached_scores(
             [graphs[i][1] for i in active], [candidates[i] for i in active]
         )
-        start = 0
-        for i, size in zip(active, sizes):
+        for i, (logits, values) in zip(active, scored):
             instance, types = graphs[i]
             mask = torch.from_numpy(masks[i])
-            log_object, log_interaction = self._distributions(
-                logits[start : start + size], values[start : start + size], mask
-            )
+            log_object, log_interaction = self._distributions(logits, values, mask)
             object_probs = log_object.exp()
-            state_value = float((object_probs * values[start : start + size]).sum())
+            state_value = float((object_probs * values).sum())
             if greedy:
                 k = int(object_probs.argmax())
                 p = int(log_interaction[k].argmax())
@@ -233,8 +234,48 @@ class Recommender:
                 target_node=node,
                 target_id=int(instance.ids[node]),
             )
-            start += size
         return decisions
+
+    def _cached_scores(
+        self, graphs: Sequence[TypeGraph], candidates: Sequence[np.ndarray]
+    ) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """(logits, values) of each graph's activated copies, from one batched pass over
+        the graphs not seen since the weights last changed.
+
+        Type graphs repeat a lot (the same room seen again), and with fixed weights
+        their scores do too. Any in-place change of a parameter (an optimiser step,
+        ``load_state_dict``) bumps its version counter and empties the cache.
+        """
+        version = tuple(p._version for p in self.policy.parameters())
+        if version != self._cache_version or len(self._cache) > _CACHE_LIMIT:
+            self._cache.clear()
+            self._cache_version = version
+        keys = [
+            b"".join(
+                (
+                    np.array([*g.x.shape, g.edge_index.shape[1], len(c)]).tobytes(),
+                    g.x.tobytes(),
+                    g.edge_index.tobytes(),
+                    g.edge_attr.tobytes(),
+                    np.asarray(c).tobytes(),
+                )
+            )
+            for g, c in zip(graphs, candidates)
+        ]
+        missing: dict[bytes, int] = {}
+        for j, key in enumerate(keys):
+            if key not in self._cache and key not in missing:
+                missing[key] = j
+        if missing:
+            rows = list(missing.values())
+            logits, values, sizes = self._scores(
+                [graphs[j] for j in rows], [candidates[j] for j in rows]
+            )
+            start = 0
+            for key, size in zip(missing, sizes):
+                self._cache[key] = (logits[start : start + size], values[start : start + size])
+                start += size
+        return [self._cache[key] for key in keys]
 
     def evaluate(
         self, decisions: Sequence[Decision]
