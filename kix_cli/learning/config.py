@@ -58,12 +58,15 @@ class TrainConfig:
     hands, open-with-key without a key of the door's colour), instead of leaving the
     meta-policy to learn them. Off by default: on 1Dlhb it learnt slower with it
     (see the README's comparison)."""
-    explore_option: bool = False
+    explore_option: bool = True
     """Let the meta level choose one exploration step while objects are visible (the
-    agent node becomes a candidate; see :mod:`kix_cli.interaction.recommender`)."""
-    relation_features: bool = False
+    agent node becomes a candidate; see :mod:`kix_cli.interaction.recommender`). On by
+    default (not in the paper, whose preset turns it off): on 1Dlhb it learnt faster
+    (see the README's comparison)."""
+    relation_features: bool = True
     """Give the meta-policy's nodes counts of their incoming and outgoing relations
-    (see :class:`~kix_cli.knowledge.metapolicy.MetaPolicyConfig`)."""
+    (see :class:`~kix_cli.knowledge.metapolicy.MetaPolicyConfig`). On by default with
+    the explore option, the pair measured best; off in the paper preset."""
     object_temperature: float = 1.0
     """Temperature of the softmax over candidate activation values."""
     shaped_skill_reward: bool = False
@@ -122,6 +125,8 @@ def preset(name: str) -> dict[str, Any]:
             "meta_discount": "decision",
             "mask_preconditions": False,
             "interaction_cost": 0.0,
+            "explore_option": False,
+            "relation_features": False,
         }
     if name == "default":
         meta = PPOConfig(lr=3e-4, entropy_coef=0.01, value_coef=0.5, minibatch_size=64)
@@ -132,6 +137,8 @@ def preset(name: str) -> dict[str, Any]:
             "meta_exp_size": 8,
             "exp_size": 128,
             "meta_discount": "steps",
+            "explore_option": True,
+            "relation_features": True,
         }
     raise ValueError(f"unknown preset {name!r} (known: {', '.join(PRESETS)})")
 
