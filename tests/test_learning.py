@@ -491,3 +491,16 @@ def test_recommend_reuses_scores_until_the_weights_change(monkeypatch) -> None:
     changed = recommender.recommend(graphs, torch.Generator().manual_seed(3))
     assert len(passes) == 2
     assert any(a.logprob != b.logprob for a, b in zip(first, changed))
+
+
+def test_configs_stored_before_an_option_existed_keep_it_off() -> None:
+    from kix_cli.learning.config import ADDED_FIELDS, TrainConfig, make_config
+
+    stored = make_config().to_dict()
+    for key in ADDED_FIELDS:
+        stored.pop(key)
+    old = TrainConfig.from_dict(stored)
+    assert not old.explore_option and not old.relation_features and not old.mask_preconditions
+    new = make_config()
+    assert new.explore_option and new.relation_features  # today's default preset
+    assert not make_config("paper").explore_option

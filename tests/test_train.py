@@ -54,7 +54,7 @@ def test_kix_r_runs_both_stages_and_saves_everything(kix_r_run) -> None:
     assert set(ckpt.skill_names()) == skills
     assert "meta" in ckpt.modules
     assert ckpt.module_specs["meta"]["config"]["interactions"] == [
-        "open", "open-with-key", "reveal", "pickup", "drop"
+        "open", "open-with-key", "reveal", "pickup", "drop", "explore"
     ]  # fmt: skip
     stage = ckpt.counters["stage_frames"]
     assert all(stage["skills"][name] >= 256 for name in skills)
@@ -532,16 +532,23 @@ def test_bundled_task0_checkpoint_is_found_for_every_task() -> None:
         assert [p.name for p in bundled_checkpoints(task)] == ["kix-r-task0.ckpt"]
 
 
-def test_explore_option_and_relation_features_train_and_evaluate(tmp_path) -> None:
-    out = tmp_path / "explore.ckpt"
+def test_explore_option_and_relation_features_can_be_turned_off(tmp_path) -> None:
+    out = tmp_path / "plain.ckpt"
     result = kix(
         "train", "--agent", "kix-r", "--env", "1dlhb", "--skills-from", "bundled",
-        "--frames", "300", "--explore-option", "--relation-features", "--out", str(out),
+        "--frames", "300", "--no-explore-option", "--no-relation-features", "--out", str(out),
         *TINY,
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
     config = load_checkpoint(out).module_specs["meta"]["config"]
-    assert config["interactions"][-1] == "explore" and config["relation_features"]
+    assert "explore" not in config["interactions"] and not config["relation_features"]
+    paper = kix(
+        "train", "--agent", "kix-r", "--env", "1dlhb", "--skills-from", "bundled",
+        "--frames", "100", "--preset", "paper", "--out", str(tmp_path / "paper.ckpt"), *TINY,
+    )  # fmt: skip
+    assert paper.returncode == 0, paper.stderr
+    config = load_checkpoint(tmp_path / "paper.ckpt").module_specs["meta"]["config"]
+    assert "explore" not in config["interactions"] and not config["relation_features"]
     evaluated = kix("eval", "--ckpt", str(out), "--episodes", "2", "--workers", "1", "--json")
     assert evaluated.returncode == 0, evaluated.stderr
     assert json.loads(evaluated.stdout)["agents"][0]["episodes"] == 2
