@@ -48,7 +48,7 @@ def replay_kix(ckpt_path: str | Path, env: str, seed: int, max_steps: int | None
     from kix_cli.checkpoint import load_checkpoint
     from kix_cli.evaluate import build_kix_agent
     from kix_cli.execution.runner import KixRunner
-    from kix_cli.interaction.recommender import Recommender
+    from kix_cli.interaction.recommender import EXPLORE, Recommender
     from kix_cli.learning.config import TrainConfig
     from kix_cli.train import make_task_envs
 
@@ -88,6 +88,8 @@ def replay_kix(ckpt_path: str | Path, env: str, seed: int, max_steps: int | None
             replay.steps += result.frames
             now = runner.attempts[0]
             replay.frames.append(_frame(instance, now.target if now else target))
+            if any(t.interaction == EXPLORE for _, t in result.transitions):
+                caption = "explore: the meta level chose a step to look around"
             replay.captions.append(_caption(now, names) if now else caption)
     replay.captions.append(_ending(replay))
     replay.frames.append(replay.frames[-1])
