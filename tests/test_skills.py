@@ -200,10 +200,9 @@ def test_builtin_contracts():
     assert by_name["reach"].variants == ("kix-r",)
     for skill in by_name.values():
         assert skill.policy.arch == "kix-cnn" and skill.description
-        # kix-r weights are shipped (pretrained on kix scenes); kix-a ones are not yet.
-        assert skill.weights("kix-r").source == "bundled"
-        if "kix-a" in skill.variants:
-            assert skill.weights("kix-a").source == "untrained"
+        # Weights of both variants are shipped, pretrained on kix scenes.
+        for variant in skill.variants:
+            assert skill.weights(variant).source == "bundled", (skill.name, variant)
 
 
 # --- kix skills (the sub-app, tested on its own) ---------------------------------------------
@@ -244,7 +243,7 @@ def test_cli_list_json_shows_the_six_builtins_and_their_bundled_weights(run):
         assert weights["frames"] > 0
     assert rows[1]["applies_to"] == ["door"]
     kix_a = json.loads(run("list", "--json", "--variant", "kix-a").stdout)
-    assert all(r["weights"]["source"] == "untrained" for r in kix_a)
+    assert all(r["weights"]["source"] == "bundled" for r in kix_a if r["name"] != "reach")
 
 
 def test_bundled_weights_load_strictly_and_match_their_skill():
@@ -273,7 +272,7 @@ def test_cli_show(run):
     assert details["step_budget"]["kix-a"] > details["step_budget"]["kix-r"]
     assert details["policy"]["config"]["channels"] == [16, 32, 64]
     assert details["weights"]["kix-r"]["source"] == "bundled"
-    assert details["weights"]["kix-a"]["source"] == "untrained"
+    assert details["weights"]["kix-a"]["source"] == "bundled"
     assert "Open a locked target door" in run("show", "open-with-key").stdout
 
 
