@@ -521,7 +521,7 @@ def test_eval_without_ckpt_uses_the_bundled_checkpoints() -> None:
     assert result.returncode == 0, result.stderr
     rows = json.loads(result.stdout)["agents"]
     names = [Path(row["ckpt"]).name for row in rows]
-    assert names == ["base-1dlhb.ckpt", "kix-r-1dlhb.ckpt", "planner"]
+    assert names == ["base-1dlhb.ckpt", "kix-a-1dlhb.ckpt", "kix-r-1dlhb.ckpt", "planner"]
     assert all(row["episodes"] == 2 for row in rows)
 
 
