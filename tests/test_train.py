@@ -310,10 +310,14 @@ def test_ctrl_c_saves_a_resumable_checkpoint(tmp_path) -> None:
     import time
 
     out = tmp_path / "interrupted.ckpt"
+    # A shell running the suite in the background ignores SIGINT, and children inherit
+    # that (Python then installs no KeyboardInterrupt handler); a terminal's Ctrl-C
+    # reaches a foreground run with SIGINT at its default, as here.
     process = subprocess.Popen(
         [sys.executable, "-m", "kix_cli", "train", "--agent", "base", "--frames", "100000000",
          "--out", str(out), *TINY],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )  # fmt: skip
     csv_path = out.with_suffix(".csv")
     deadline = time.monotonic() + 120
