@@ -263,25 +263,19 @@ def merge_evaluations(parts: list[Evaluation]) -> Evaluation:
     return merged
 
 
-def _evaluate_kix(
-    ckpt: Checkpoint,
-    config: Any,
-    envs: list[Any],
-    episodes: int,
-    seed: int,
-    result: Evaluation,
-    where: str,
-) -> None:
+def evaluation_runner(
+    ckpt: Checkpoint, config: Any, envs: list[Any], seed: int, episodes: int, where: str
+) -> Any:
+    """A :class:`~kix_cli.execution.runner.KixRunner` of the checkpoint's agent that
+    plays the episodes seeded ``seed`` .. ``seed + episodes - 1``."""
     from kix_cli.execution.runner import KixRunner, reference_graphs
     from kix_cli.interaction.recommender import Recommender
-    from kix_cli.knowledge.graphs import NODE_TYPES
 
     meta, skills, policies = build_kix_agent(ckpt, where)
     recommender = Recommender.for_skills(
         meta, skills, config.object_temperature, config.mask_preconditions
     )
-    wanted = set(range(seed, seed + episodes))
-    runner = KixRunner(
+    return KixRunner(
         envs,
         recommender,
         skills,
@@ -294,6 +288,21 @@ def _evaluate_kix(
         episode_seeds=iter(range(seed, seed + episodes)),
         graphs=reference_graphs if config.reference_obs else None,
     )
+
+
+def _evaluate_kix(
+    ckpt: Checkpoint,
+    config: Any,
+    envs: list[Any],
+    episodes: int,
+    seed: int,
+    result: Evaluation,
+    where: str,
+) -> None:
+    from kix_cli.knowledge.graphs import NODE_TYPES
+
+    wanted = set(range(seed, seed + episodes))
+    runner = evaluation_runner(ckpt, config, envs, seed, episodes, where)
     # Recommendations and skill phases of each environment's current episode, kept
     # only if that episode is one of the evaluated seeds.
     pending: dict[int, list[tuple[str, str]]] = {}

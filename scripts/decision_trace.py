@@ -19,9 +19,7 @@ import torch
 
 from kix_cli.checkpoint import load_checkpoint
 from kix_cli.envs.catalog import resolve_env
-from kix_cli.evaluate import build_kix_agent
-from kix_cli.execution.runner import KixRunner
-from kix_cli.interaction.recommender import Recommender
+from kix_cli.evaluate import evaluation_runner
 from kix_cli.knowledge.graphs import NODE_TYPES
 from kix_cli.learning.config import TrainConfig
 from kix_cli.train import make_task_envs
@@ -43,22 +41,7 @@ def main(argv: list[str]) -> None:
     ckpt = load_checkpoint(path, map_optimizers=False)
     config = TrainConfig.from_dict({**ckpt.config, **({"env": env} if env else {})})
     torch.set_num_threads(1)
-    meta, skills, policies = build_kix_agent(ckpt, path)
-    recommender = Recommender.for_skills(
-        meta, skills, config.object_temperature, config.mask_preconditions
-    )
-    runner = KixRunner(
-        make_task_envs(config, 16),
-        recommender,
-        skills,
-        policies,
-        ckpt.agent,
-        SEED,
-        interaction_reward=config.interaction_reward,
-        reward_repeats=config.reward_repeats,
-        interaction_cost=config.interaction_cost,
-        episode_seeds=iter(range(SEED, SEED + episodes)),
-    )
+    runner = evaluation_runner(ckpt, config, make_task_envs(config, 16), SEED, episodes, path)
     counts: dict[bool, Counter] = {True: Counter(), False: Counter()}
     played: dict[int, list[tuple[str, str, bool, bool]]] = {}
     done = 0
