@@ -98,7 +98,14 @@ def reference_env_sps(seconds: float, seed: int = 0) -> float:
     return measure_sps(ObjectViewWrapper(_make_raw()), seconds, lambda o: psi(phi(o)), seed)
 
 
-def train_fps(agent: str, seconds: float, envs: int = 16, seed: int = 0, threads: int = 1) -> float:
+def train_fps(
+    agent: str,
+    seconds: float,
+    envs: int = 16,
+    seed: int = 0,
+    threads: int = 1,
+    workers: int = 1,
+) -> float:
     """(c) frames/s of ``kix train`` (rollouts and updates) for about ``seconds``.
 
     At least one full rollout and update always runs, so tiny budgets overrun.
@@ -111,7 +118,13 @@ def train_fps(agent: str, seconds: float, envs: int = 16, seed: int = 0, threads
     from kix_cli.train import StageProgress, TrainingRun
 
     config = make_config(
-        agent=agent, env=resolve_env("full"), frames=10**12, stage="meta", envs=envs, seed=seed
+        agent=agent,
+        env=resolve_env("full"),
+        frames=10**12,
+        stage="meta",
+        envs=envs,
+        seed=seed,
+        rollout_workers=workers,
     )
     import torch
 

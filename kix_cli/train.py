@@ -36,6 +36,7 @@ from kix_registry.policy import PolicySpec
 
 from kix_cli.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
 from kix_cli.learning.config import TrainConfig
+from kix_cli.learning.workers import split_evenly, usable_workers
 
 Logger = Callable[[str, dict[str, Any]], None]
 
@@ -354,13 +355,27 @@ class TrainingRun:
             config.exp_size,
             self._seed(1),
             optimizer=self.optimizer(f"skill/{name}", config.skill_ppo.lr),
+            workers=config.rollout_workers,
         )
+        try:
+            self._pretrain_loop(name, trainer, len(envs), done)
+        finally:
+            trainer.close()
+        rate = evaluate_skill(
+            module, skill, config.agent, config.pretrain_eval_episodes, config.seed
+        )
+        self.counters["skill_success"][name] = rate
+        self.log(f"skills/{name}", self.counters["frames"], {"eval/success_rate": rate})
+        self.save()
+
+    def _pretrain_loop(self, name: str, trainer: Any, n_envs: int, done: int) -> None:
+        config = self.config
         stage = f"skills/{name}"
         start = time.monotonic()
         frames0 = done
         while done < config.pretrain_frames:
             logs = trainer.train_iteration()
-            step = trainer.rollout_steps * len(envs)
+            step = trainer.rollout_steps * n_envs
             done += step
             self.counters["frames"] += step
             self.counters["updates"] += 1
@@ -378,12 +393,6 @@ class TrainingRun:
                 and self.last_stats["success_rate"] >= config.pretrain_target
             ):
                 break
-        rate = evaluate_skill(
-            module, skill, config.agent, config.pretrain_eval_episodes, config.seed
-        )
-        self.counters["skill_success"][name] = rate
-        self.log(stage, self.counters["frames"], {"eval/success_rate": rate})
-        self.save()
 
     def _run_meta(self) -> None:
         from kix_cli.execution.runner import KixRunner, reference_graphs
@@ -400,40 +409,58 @@ class TrainingRun:
             self.modules["meta"], skills, config.object_temperature, config.mask_preconditions
         )
         envs = make_task_envs(config, config.envs)
-        runner = KixRunner(
-            envs,
-            recommender,
-            skills,
-            policies,
-            config.agent,
-            self._seed(2),
-            interaction_reward=config.interaction_reward,
-            reward_repeats=config.reward_repeats,
-            interaction_cost=config.interaction_cost,
-            record_segments=lambda name: config.finetune_skills,
-            graphs=reference_graphs if config.reference_obs else None,
-        )
-        meta = MetaLearner(
-            recommender,
-            config.meta_ppo,
-            config.envs,
-            config.meta_exp_size * config.envs,
-            self._seed(3),
-            optimizer=self.optimizer("meta", config.meta_ppo.lr),
-            discount_per_step=config.meta_discount == "steps",
-        )
-        learners = {}
-        if config.finetune_skills:
-            for name in skills:
-                learners[name] = SkillLearner(
-                    name,
-                    policies[name],
-                    config.skill_ppo,
-                    config.exp_size * config.envs,
-                    self._seed(4),
-                    optimizer=self.optimizer(f"skill/{name}", config.skill_ppo.lr),
-                )
-        trainer = KixTrainer(runner, meta, learners)
+        shares = split_evenly(envs, usable_workers(config.rollout_workers, len(envs)))
+
+        def trainer_for(part: list[Any], stream: int) -> KixTrainer:
+            # Stream 0 is this process's share; the others run in rollout processes
+            # (their learners only gather; this process's optimisers update).
+            offset = 104_729 * stream
+            runner = KixRunner(
+                part,
+                recommender,
+                skills,
+                policies,
+                config.agent,
+                self._seed(2) + offset,
+                interaction_reward=config.interaction_reward,
+                reward_repeats=config.reward_repeats,
+                interaction_cost=config.interaction_cost,
+                record_segments=lambda name: config.finetune_skills,
+                graphs=reference_graphs if config.reference_obs else None,
+            )
+            meta = MetaLearner(
+                recommender,
+                config.meta_ppo,
+                len(part),
+                # The batch is shared out like the environments.
+                round(config.meta_exp_size * config.envs * len(part) / len(envs)),
+                self._seed(3),
+                optimizer=self.optimizer("meta", config.meta_ppo.lr),
+                discount_per_step=config.meta_discount == "steps",
+            )
+            learners = {}
+            if config.finetune_skills:
+                for name in skills:
+                    learners[name] = SkillLearner(
+                        name,
+                        policies[name],
+                        config.skill_ppo,
+                        config.exp_size * config.envs,
+                        self._seed(4),
+                        optimizer=self.optimizer(f"skill/{name}", config.skill_ppo.lr),
+                    )
+            helpers = [trainer_for(p, i) for i, p in enumerate(shares[1:], 1)] if not stream else []
+            return KixTrainer(runner, meta, learners, helpers)
+
+        trainer = trainer_for(shares[0], 0)
+        try:
+            self._meta_loop(trainer, done)
+        finally:
+            trainer.close()
+
+    def _meta_loop(self, trainer: Any, done: int) -> None:
+        config = self.config
+        skills = self.skill_objects
         start = time.monotonic()
         frames0 = done
         finetune = self.counters.setdefault("finetune_frames", {})
@@ -473,13 +500,21 @@ class TrainingRun:
             config.exp_size,
             self._seed(5),
             optimizer=self.optimizer("base", config.skill_ppo.lr),
+            workers=config.rollout_workers,
         )
+        try:
+            self._base_loop(trainer, len(envs), done)
+        finally:
+            trainer.close()
+
+    def _base_loop(self, trainer: Any, n_envs: int, done: int) -> None:
+        config = self.config
         start = time.monotonic()
         frames0 = done
         while done < config.frames:
             episodes_before = trainer.stats.episodes
             logs = trainer.train_iteration()
-            step = trainer.rollout_steps * len(envs)
+            step = trainer.rollout_steps * n_envs
             done += step
             self.counters["frames"] += step
             self.counters["episodes"] += trainer.stats.episodes - episodes_before

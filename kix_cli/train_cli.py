@@ -21,6 +21,15 @@ ThreadsOption = Annotated[
     int,
     typer.Option("--threads", min=1, help="torch threads (kix bench compares 1 and 2)."),
 ]
+RolloutWorkersOption = Annotated[
+    int | None,
+    typer.Option(
+        "--rollout-workers",
+        min=1,
+        help="Processes collecting experience, each with a share of the environments "
+        "(default 1; kix bench compares 1 and 2).",
+    ),
+]
 
 
 def _error(message: str, usage: bool = False) -> Exception:
@@ -170,6 +179,7 @@ def train_command(
     ] = False,
     save_every: SaveEveryOption = 120.0,
     threads: ThreadsOption = 1,
+    rollout_workers: RolloutWorkersOption = None,
     as_json: JsonSummaryOption = False,
 ) -> None:
     """Train a KIX-R, KIX-A or BASE agent: skill pretraining, then the meta stage."""
@@ -206,6 +216,12 @@ def train_command(
         except (TypeError, ValueError) as error:
             raise _error(f"cannot resume {resume}: its config is not valid ({error})") from None
         # Only the length of the run may change when resuming.
+        if rollout_workers is not None and rollout_workers != config.rollout_workers:
+            raise _error(
+                f"{resume} runs with --rollout-workers {config.rollout_workers}; "
+                "a resumed run keeps it",
+                usage=True,
+            )
         if frames is not None:
             config.frames = frames
         if pretrain_frames is not None:
@@ -229,6 +245,7 @@ def train_command(
             interaction_cost=interaction_cost,
             relation_features=relation_features,
             explore_option=explore_option,
+            rollout_workers=rollout_workers,
         )
         if out is None:
             short = env.lower().replace("/", "-")
@@ -295,6 +312,7 @@ def run_with_progress(run: Any, out: Path, console: Any) -> dict[str, Any]:
     Ctrl-C and SIGTERM save the checkpoint and say how to resume."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
+    from kix_cli.learning.workers import CollectorError
     from kix_cli.train import StageProgress, TrainingError
 
     progress = Progress(
@@ -329,6 +347,8 @@ def run_with_progress(run: Any, out: Path, console: Any) -> dict[str, Any]:
         raise
     except TrainingError as error:
         raise _error(str(error)) from None
+    except CollectorError as error:
+        raise _error(f"{error}; checkpoint saved to {out}, continue with --resume {out}") from None
     finally:
         signal.signal(signal.SIGTERM, previous)
     return summary

@@ -15,7 +15,12 @@ from typing import Annotated
 
 import typer
 
-from kix_cli.train_cli import JsonSummaryOption, SaveEveryOption, ThreadsOption
+from kix_cli.train_cli import (
+    JsonSummaryOption,
+    RolloutWorkersOption,
+    SaveEveryOption,
+    ThreadsOption,
+)
 
 
 def _error(message: str, usage: bool = False) -> Exception:
@@ -48,6 +53,7 @@ def transfer_command(
     out: Annotated[Path | None, typer.Option("--out", help="Checkpoint to write.")] = None,
     save_every: SaveEveryOption = 120.0,
     threads: ThreadsOption = 1,
+    rollout_workers: RolloutWorkersOption = None,
     as_json: JsonSummaryOption = False,
 ) -> None:
     """Train a new meta-policy on ENV over frozen skills from another run."""
@@ -95,7 +101,14 @@ def transfer_command(
     if out.exists():
         raise _error(f"{out} exists; choose another --out", usage=True)
     config = make_config(
-        preset, agent=agent, env=env_id, frames=frames, envs=envs, seed=seed, stage="meta"
+        preset,
+        agent=agent,
+        env=env_id,
+        frames=frames,
+        envs=envs,
+        seed=seed,
+        stage="meta",
+        rollout_workers=rollout_workers,
     )
     try:
         run = TrainingRun(config, out, save_every_s=save_every, threads=threads)

@@ -236,6 +236,13 @@ class Recommender:
             )
         return decisions
 
+    def clear_cache(self) -> None:
+        """Forget every cached score. A rollout process calls this before it collects:
+        its trainer updates the shared weights in another process, which bumps no
+        version counter here."""
+        self._cache.clear()
+        self._cache_version = None
+
     def _cached_scores(
         self, graphs: Sequence[TypeGraph], candidates: Sequence[np.ndarray]
     ) -> list[tuple[torch.Tensor, torch.Tensor]]:

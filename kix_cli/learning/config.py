@@ -28,6 +28,10 @@ class TrainConfig:
     """Environment frames of the meta stage (BASE: of the whole run)."""
     envs: int = 16
     """Environments stepped in lockstep."""
+    rollout_workers: int = 1
+    """Processes collecting experience: the environments are shared out among them
+    and the trainer's process (see :mod:`kix_cli.learning.workers`). The same seed
+    with the same count reproduces a run; another count samples other streams."""
     seed: int = 0
     preset: str = "default"
     stage: str = "all"
@@ -105,6 +109,7 @@ class TrainConfig:
 
 # Behaviour of runs whose stored config predates a field.
 ADDED_FIELDS: dict[str, Any] = {
+    "rollout_workers": 1,
     "mask_preconditions": False,
     "interaction_cost": 0.0,
     "relation_features": False,

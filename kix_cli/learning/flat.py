@@ -17,6 +17,7 @@ import torch
 from torch import nn
 
 from kix_cli.learning.ppo import PPOConfig, categorical_evaluate, compute_gae, ppo_update
+from kix_cli.learning.workers import CollectorProcess, share, split_evenly, usable_workers
 
 
 class ImageObservation(gym.ObservationWrapper):
@@ -38,8 +39,15 @@ class EpisodeStats:
         self.successes: deque[float] = deque(maxlen=window)
         self.lengths: deque[int] = deque(maxlen=window)
         self.episodes = 0
+        # Episodes added since the last drain() (a rollout process sends them on).
+        self.finished: list[tuple[float, bool, int]] = []
+
+    def drain(self) -> list[tuple[float, bool, int]]:
+        finished, self.finished = self.finished, []
+        return finished
 
     def add(self, episode_return: float, success: bool, length: int) -> None:
+        self.finished.append((float(episode_return), bool(success), int(length)))
         self.returns.append(episode_return)
         self.successes.append(float(success))
         self.lengths.append(length)
@@ -56,7 +64,14 @@ class EpisodeStats:
 
 
 class FlatPPO:
-    """A CNN actor-critic trained with PPO on a list of environments."""
+    """A CNN actor-critic trained with PPO on a list of environments.
+
+    With ``workers`` > 1 the environments are split into that many contiguous shares;
+    this process collects the first and forked rollout processes the others
+    (:mod:`kix_cli.learning.workers`), each sampling with its own generator; with
+    one worker the run is what it always was. Call
+    :meth:`close` when done to stop them.
+    """
 
     def __init__(
         self,
@@ -66,20 +81,47 @@ class FlatPPO:
         rollout_steps: int,
         seed: int,
         optimizer: torch.optim.Optimizer | None = None,
+        workers: int = 1,
+        first_env: int = 0,
+        stream: int = 0,
     ) -> None:
-        self.envs = envs
+        shares = split_evenly(list(envs), usable_workers(workers, len(envs)))
+        self.envs = shares[0]
         self.policy = policy
         self.config = config
         self.rollout_steps = rollout_steps
         self.optimizer = optimizer or torch.optim.Adam(policy.parameters(), lr=config.lr, eps=1e-5)
-        self.generator = torch.Generator().manual_seed(seed)
+        # A rollout process's share samples from its own stream.
+        self.generator = torch.Generator().manual_seed(seed + 104_729 * stream)
         self.stats = EpisodeStats()
         self.frames = 0
         self.updates = 0
-        obs = [env.reset(seed=seed + i)[0] for i, env in enumerate(envs)]
+        # Environment i resets with seed + i however the environments are shared out.
+        obs = [env.reset(seed=seed + first_env + i)[0] for i, env in enumerate(self.envs)]
         self._obs = np.stack(obs)
-        self._episode_return = np.zeros(len(envs), dtype=np.float64)
-        self._episode_length = np.zeros(len(envs), dtype=np.int64)
+        self._episode_return = np.zeros(len(self.envs), dtype=np.float64)
+        self._episode_length = np.zeros(len(self.envs), dtype=np.int64)
+        self._collectors: list[CollectorProcess] = []
+        if len(shares) > 1:
+            share([policy])
+            start = len(self.envs)
+            for index, part in enumerate(shares[1:], start=1):
+                helper = FlatPPO(
+                    part, policy, config, rollout_steps, seed, self.optimizer, 1, start, index
+                )
+                self._collectors.append(CollectorProcess(helper._collect_for_parent))
+                start += len(part)
+
+    def close(self) -> None:
+        """Stop the rollout processes (a no-op with one worker)."""
+        for collector in self._collectors:
+            collector.close()
+        self._collectors = []
+
+    def _collect_for_parent(self) -> tuple[dict[str, np.ndarray], list, int]:
+        frames = self.frames
+        batch = self._collect_own()
+        return {k: v.numpy() for k, v in batch.items()}, self.stats.drain(), self.frames - frames
 
     def _success(self, info: dict[str, Any], reward: float, terminated: bool) -> bool:
         if "success" in info:
@@ -87,7 +129,25 @@ class FlatPPO:
         return bool(terminated and reward > 0)  # MiniGrid rewards only reaching the goal
 
     def collect(self) -> dict[str, torch.Tensor]:
-        """One rollout of ``rollout_steps`` steps from every environment."""
+        """One rollout of ``rollout_steps`` steps from every environment (all shares)."""
+        for collector in self._collectors:
+            collector.start()
+        batch = self._collect_own()
+        if not self._collectors:
+            self.stats.drain()
+            return batch
+        parts = [batch]
+        for collector in self._collectors:
+            arrays, episodes, frames = collector.result()
+            parts.append({k: torch.from_numpy(v) for k, v in arrays.items()})
+            for episode in episodes:
+                self.stats.add(*episode)
+            self.frames += frames
+        self.stats.drain()
+        return {key: torch.cat([part[key] for part in parts]) for key in batch}
+
+    def _collect_own(self) -> dict[str, torch.Tensor]:
+        """One rollout of this process's environments."""
         steps, n = self.rollout_steps, len(self.envs)
         obs_buf = np.zeros((steps, n, *self._obs.shape[1:]), dtype=np.float32)
         actions = np.zeros((steps, n), dtype=np.int64)

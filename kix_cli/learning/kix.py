@@ -16,8 +16,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from kix_cli.execution.runner import KixRunner, MetaTransition, Segment
-from kix_cli.interaction.recommender import Recommender
+from kix_cli.execution.runner import EpisodeRecord, KixRunner, MetaTransition, Segment
+from kix_cli.interaction.recommender import Decision, Recommender
 from kix_cli.learning.ppo import (
     PPOConfig,
     categorical_evaluate,
@@ -25,6 +25,11 @@ from kix_cli.learning.ppo import (
     ppo_update,
     segment_gae,
 )
+from kix_cli.learning.workers import CollectorProcess, share
+
+# What a rollout process's share of a meta batch is: the decisions with their
+# advantages and returns (GAE runs per environment, so it runs where they were played).
+Prepared = tuple[list[Decision], list[float], list[float]]
 
 
 class MetaLearner:
@@ -61,7 +66,13 @@ class MetaLearner:
         return self.size >= self.batch_decisions
 
     def update(self, runner: KixRunner) -> dict[str, float]:
-        decisions, advantages, returns = [], [], []
+        return self.optimize([self.prepare(runner)])
+
+    def prepare(self, runner: KixRunner) -> Prepared:
+        """Take the gathered sequences: their decisions, advantages and returns."""
+        decisions: list[Decision] = []
+        advantages: list[float] = []
+        returns: list[float] = []
         for i, sequence in enumerate(self.sequences):
             if not sequence:
                 continue
@@ -83,9 +94,16 @@ class MetaLearner:
                 self.config.gae_lambda,
             )
             decisions.extend(t.decision for t in sequence)
-            advantages.extend(adv[:, 0])
-            returns.extend(ret[:, 0])
+            advantages.extend(float(a) for a in adv[:, 0])
+            returns.extend(float(r) for r in ret[:, 0])
             sequence.clear()
+        return decisions, advantages, returns
+
+    def optimize(self, shares: list[Prepared]) -> dict[str, float]:
+        """The PPO update on the prepared shares of one batch."""
+        decisions = [d for share_ in shares for d in share_[0]]
+        advantages = [a for share_ in shares for a in share_[1]]
+        returns = [r for share_ in shares for r in share_[2]]
         old_logprobs = torch.tensor([d.logprob for d in decisions], dtype=torch.float32)
 
         def evaluate(idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -133,6 +151,11 @@ class SkillLearner:
         if segment.record and segment.actions:
             self.segments.append(segment)
 
+    def take_segments(self) -> list[Segment]:
+        """Hand the gathered segments over (a rollout process sends them to its trainer)."""
+        segments, self.segments = self.segments, []
+        return segments
+
     def ready(self) -> bool:
         return sum(len(s.actions) for s in self.segments) >= self.batch_steps
 
@@ -176,6 +199,33 @@ class KixStats:
         self.lengths: deque[int] = deque(maxlen=self.window)
         self.skill_outcomes: dict[str, deque[float]] = {}
         self.episodes = 0
+        # What was added since the last drain() (a rollout process sends it on).
+        self.finished: list[tuple[str, object]] = []
+
+    def add_episode(self, episode: EpisodeRecord) -> None:
+        self.finished.append(("episode", episode))
+        self.episodes += 1
+        self.returns.append(episode.env_return)
+        self.successes.append(float(episode.success))
+        self.meta_returns.append(episode.meta_return)
+        self.lengths.append(episode.length)
+
+    def add_outcome(self, skill: str, success: bool) -> None:
+        self.finished.append(("outcome", (skill, success)))
+        outcomes = self.skill_outcomes.setdefault(skill, deque(maxlen=self.window))
+        outcomes.append(float(success))
+
+    def drain(self) -> list[tuple[str, object]]:
+        finished, self.finished = self.finished, []
+        return finished
+
+    def replay(self, events: list[tuple[str, object]]) -> None:
+        """Add what another process's statistics drained."""
+        for kind, item in events:
+            if kind == "episode":
+                self.add_episode(item)  # type: ignore[arg-type]
+            else:
+                self.add_outcome(*item)  # type: ignore[misc]
 
     def summary(self) -> dict[str, float]:
         def mean(values: deque) -> float:
@@ -193,19 +243,46 @@ class KixStats:
 
 
 class KixTrainer:
-    """Meta-policy (and optionally skill) learning on N environments."""
+    """Meta-policy (and optionally skill) learning on N environments.
+
+    ``helpers`` are trainers over other shares of the environments (their own
+    runners, learners that only gather); each runs in a forked rollout process
+    (:mod:`kix_cli.learning.workers`) and collects while this one does. Call
+    :meth:`close` when done to stop them.
+    """
 
     def __init__(
         self,
         runner: KixRunner,
         meta: MetaLearner | None,
         skills: dict[str, SkillLearner],
+        helpers: list[KixTrainer] | None = None,
     ) -> None:
         self.runner = runner
         self.meta = meta
         self.skills = skills
         self.stats = KixStats()
         self.frames = 0
+        self._collectors: list[CollectorProcess] = []
+        if helpers:
+            modules = [runner.recommender.policy, *runner.policies.values()]
+            share(list({id(m): m for m in modules}.values()))
+            for helper in helpers:
+                self._collectors.append(CollectorProcess(helper._collect_for_parent))
+
+    def close(self) -> None:
+        """Stop the rollout processes (a no-op without helpers)."""
+        for collector in self._collectors:
+            collector.close()
+        self._collectors = []
+
+    def _collect_for_parent(self) -> tuple[Prepared | None, dict[str, list[Segment]], list, int]:
+        self.runner.recommender.clear_cache()
+        frames = self.frames
+        self.collect()
+        prepared = self.meta.prepare(self.runner) if self.meta is not None else None
+        segments = {name: learner.take_segments() for name, learner in self.skills.items()}
+        return prepared, segments, self.stats.drain(), self.frames - frames
 
     def collect(self) -> None:
         """Tick the runner until the meta learner has a full batch."""
@@ -219,23 +296,30 @@ class KixTrainer:
                 if self.meta is not None:
                     self.meta.add(i, transition)
             for segment in result.segments:
-                self.stats.skill_outcomes.setdefault(
-                    segment.skill, deque(maxlen=self.stats.window)
-                ).append(float(segment.success))
+                self.stats.add_outcome(segment.skill, segment.success)
                 if segment.skill in self.skills:
                     self.skills[segment.skill].add(segment)
             for episode in result.episodes:
-                self.stats.episodes += 1
-                self.stats.returns.append(episode.env_return)
-                self.stats.successes.append(float(episode.success))
-                self.stats.meta_returns.append(episode.meta_return)
-                self.stats.lengths.append(episode.length)
+                self.stats.add_episode(episode)
 
     def train_iteration(self) -> dict[str, float]:
+        for collector in self._collectors:
+            collector.start()
         self.collect()
+        prepared = [self.meta.prepare(self.runner)] if self.meta is not None else []
+        for collector in self._collectors:
+            share_, segments, events, frames = collector.result()
+            if share_ is not None:
+                prepared.append(share_)
+            for name, gathered in segments.items():
+                if name in self.skills:
+                    self.skills[name].segments.extend(gathered)
+            self.stats.replay(events)
+            self.frames += frames
+        self.stats.drain()
         logs: dict[str, float] = {}
         if self.meta is not None:
-            logs.update(self.meta.update(self.runner))
+            logs.update(self.meta.optimize(prepared))
         for learner in self.skills.values():
             if learner.ready():
                 logs.update(learner.update())

@@ -1,0 +1,138 @@
+"""Rollouts on several cores: forked processes collect a share of the environments.
+
+PPO here is synchronous, so the split is too. Each iteration the trainer asks every
+:class:`CollectorProcess` to collect, collects its own share at the same time, takes
+the children's results and runs the update alone. The networks' parameters are moved
+to shared memory (``Module.share_memory``) before the fork, so a child always acts
+with the trainer's current weights without copying them, and because updates only
+run while the children wait, nobody reads weights that are being written.
+
+``fork`` rather than ``spawn``: the child inherits its environments, networks and
+generators as they are, with nothing to rebuild or pickle. Children run one torch
+thread (OpenMP thread pools do not survive a fork), ignore Ctrl-C (the trainer
+handles it and stops them) and die with the trainer. Results come back over a pipe.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing
+import os
+import signal
+import traceback
+from collections.abc import Callable
+from typing import Any
+
+import torch
+
+
+class CollectorError(RuntimeError):
+    """A rollout process failed or died; the message carries its traceback's last line."""
+
+
+class _Failure:
+    def __init__(self, text: str) -> None:
+        self.text = text
+
+
+def _serve(connection: Any, collect: Callable[[], Any]) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    torch.set_num_threads(1)
+    while True:
+        try:
+            command = connection.recv()
+        except (EOFError, OSError):
+            return
+        if command != "collect":
+            return
+        try:
+            result = collect()
+        except BaseException:  # report it: the trainer raises it where it waits
+            connection.send(_Failure(traceback.format_exc()))
+            return
+        connection.send(result)
+
+
+class CollectorProcess:
+    """A forked process that runs ``collect()`` each time it is asked to."""
+
+    def __init__(self, collect: Callable[[], Any]) -> None:
+        context = multiprocessing.get_context("fork")
+        self._connection, child_end = context.Pipe()
+        self._process = context.Process(target=_serve, args=(child_end, collect), daemon=True)
+        self._process.start()
+        child_end.close()
+        self._pending = False
+
+    def start(self) -> None:
+        """Ask for one collection; :meth:`result` waits for it."""
+        self._connection.send("collect")
+        self._pending = True
+
+    def result(self) -> Any:
+        try:
+            message = self._connection.recv()
+        except (EOFError, OSError):
+            self._process.join(timeout=5.0)
+            code = self._process.exitcode
+            raise CollectorError(f"a rollout process died (exit code {code})") from None
+        finally:
+            self._pending = False
+        if isinstance(message, _Failure):
+            last = message.text.strip().splitlines()[-1]
+            raise CollectorError(f"a rollout process failed: {last}")
+        return message
+
+    def close(self) -> None:
+        if self._process.is_alive():
+            with contextlib.suppress(BrokenPipeError, OSError):
+                self._connection.send("stop")
+            self._process.join(timeout=2.0)
+            if self._process.is_alive():
+                self._process.terminate()
+                self._process.join(timeout=2.0)
+        self._connection.close()
+
+
+def split_evenly(items: list[Any], parts: int) -> list[list[Any]]:
+    """``items`` in ``parts`` contiguous slices whose sizes differ by at most one."""
+    if parts < 1:
+        raise ValueError("parts must be at least 1")
+    size, extra = divmod(len(items), parts)
+    slices, start = [], 0
+    for part in range(parts):
+        end = start + size + (1 if part < extra else 0)
+        slices.append(items[start:end])
+        start = end
+    return slices
+
+
+def share(modules: list[torch.nn.Module]) -> None:
+    """Move the modules' parameters and buffers to shared memory, in place (the
+    optimisers keep working on the same tensors)."""
+    for module in modules:
+        module.share_memory()
+
+
+def usable_workers(requested: int, envs: int) -> int:
+    """Rollout processes that make sense: at most one per environment."""
+    return max(1, min(int(requested), envs))
+
+
+def available_cores() -> int:
+    """The cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+__all__ = [
+    "CollectorError",
+    "CollectorProcess",
+    "available_cores",
+    "share",
+    "split_evenly",
+    "usable_workers",
+]
