@@ -135,3 +135,40 @@ def test_old_checkpoints_ran_with_one_rollout_worker() -> None:
     stored = make_config().to_dict()
     del stored["rollout_workers"]
     assert TrainConfig.from_dict(stored).rollout_workers == 1
+
+
+@pytest.mark.parametrize("batch", [1, 5, 64])
+def test_numpy_acting_matches_the_torch_network(batch: int) -> None:
+    import numpy as np
+    from kix_registry.nets import KixCNNPolicy
+
+    from kix_cli.execution.inference import _NumpyKixCNN, log_softmax, policy_forward
+
+    torch.manual_seed(batch)
+    for channels, view in ((4, 7), (3, 9)):  # 9: a 2x2 map before the flatten
+        module = KixCNNPolicy(in_channels=channels, view_size=view)
+        forward = policy_forward(module)
+        assert isinstance(forward, _NumpyKixCNN)
+        shape = (batch, channels, view, view)
+        obs = np.random.default_rng(batch).integers(0, 11, shape).astype(np.float32)
+        logits, values = forward(obs)
+        with torch.no_grad():
+            expected_logits, expected_values = module(torch.from_numpy(obs))
+        np.testing.assert_allclose(logits, expected_logits.numpy(), rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(values, expected_values.numpy(), rtol=1e-5, atol=1e-5)
+        expected = torch.log_softmax(expected_logits, -1).numpy()
+        np.testing.assert_allclose(log_softmax(logits), expected, rtol=1e-5, atol=1e-5)
+        with torch.no_grad():  # weights are read in place: an update is seen at once
+            module.actor[-1].bias.add_(1.0)
+        np.testing.assert_allclose(forward(obs)[0], logits + 1.0, rtol=1e-5, atol=1e-5)
+
+
+def test_other_networks_act_in_torch() -> None:
+    from kix_registry.nets import KixCNNPolicy
+
+    from kix_cli.execution.inference import _NumpyKixCNN, policy_forward
+
+    relu = KixCNNPolicy(in_channels=4)
+    relu.conv[1] = torch.nn.ReLU()
+    assert not isinstance(policy_forward(relu), _NumpyKixCNN)
+    assert not isinstance(policy_forward(KixCNNPolicy(), use_numpy=False), _NumpyKixCNN)

@@ -41,6 +41,7 @@ import torch
 from kix_registry import InteractionState, Skill
 from kix_registry.policy import encode_observation
 
+from kix_cli.execution.inference import log_softmax, policy_forward
 from kix_cli.fastobs import GraphCache
 from kix_cli.interaction.recommender import EXPLORE, Decision, Recommender
 
@@ -146,6 +147,8 @@ class KixRunner:
         self.recommender = recommender
         self.skills = skills
         self.policies = policies
+        # Acting runs the paper's CNN in numpy (small batches; see execution.inference).
+        self._forwards = {name: policy_forward(module) for name, module in policies.items()}
         self.variant = variant
         self.interactions = recommender.policy.config.interactions
         self.interaction_reward = interaction_reward
@@ -211,12 +214,13 @@ class KixRunner:
             by_skill.setdefault(attempt.phases[attempt.phase], []).append(i)
         for name, indices in by_skill.items():
             obs4 = np.stack([self._skill_obs(i) for i in indices])
-            with torch.no_grad():
-                logits, values = self.policies[name](torch.from_numpy(obs4))
+            logits_np, values = self._forwards[name](obs4)
+            logits = torch.from_numpy(logits_np)
+            if self.greedy:
+                actions = logits.argmax(-1)
+            else:
                 probs = logits.softmax(-1)
-                if self.greedy:
-                    actions = logits.argmax(-1)
-                elif self.per_episode:
+                if self.per_episode:
                     actions = torch.cat(
                         [
                             torch.multinomial(probs[row], 1, generator=self.generators[i])
@@ -225,7 +229,7 @@ class KixRunner:
                     )
                 else:
                     actions = torch.multinomial(probs, 1, generator=self.generator).squeeze(-1)
-                logprobs = torch.log_softmax(logits, -1).gather(1, actions[:, None]).squeeze(1)
+            logprobs = log_softmax(logits_np)[np.arange(len(indices)), actions.numpy()]
             for row, i in enumerate(indices):
                 attempt = self.attempts[i]
                 segment = attempt.segment

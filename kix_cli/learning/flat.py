@@ -16,6 +16,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from kix_cli.execution.inference import log_softmax, policy_forward
 from kix_cli.learning.ppo import PPOConfig, categorical_evaluate, compute_gae, ppo_update
 from kix_cli.learning.workers import CollectorProcess, share, split_evenly, usable_workers
 
@@ -88,6 +89,7 @@ class FlatPPO:
         shares = split_evenly(list(envs), usable_workers(workers, len(envs)))
         self.envs = shares[0]
         self.policy = policy
+        self._forward = policy_forward(policy)  # numpy for the paper's CNN
         self.config = config
         self.rollout_steps = rollout_steps
         self.optimizer = optimizer or torch.optim.Adam(policy.parameters(), lr=config.lr, eps=1e-5)
@@ -157,13 +159,9 @@ class FlatPPO:
         dones = np.zeros((steps, n), dtype=np.float32)
         for t in range(steps):
             obs_buf[t] = self._obs
-            with torch.no_grad():
-                logits, value = self.policy(torch.from_numpy(self._obs))
-                dist = torch.distributions.Categorical(logits=logits)
-                action = _sample(logits, self.generator)
-                logprobs[t] = dist.log_prob(action).numpy()
-            values[t] = value.numpy()
-            actions[t] = action.numpy()
+            logits, values[t] = self._forward(self._obs)
+            actions[t] = _sample(torch.from_numpy(logits), self.generator).numpy()
+            logprobs[t] = log_softmax(logits)[np.arange(n), actions[t]]
             for i, env in enumerate(self.envs):
                 obs, reward, terminated, truncated, info = env.step(int(actions[t, i]))
                 rewards[t, i] = reward
@@ -182,8 +180,7 @@ class FlatPPO:
                     # the task (an interaction's budget, an episode's max_steps).
                     dones[t, i] = 1.0
                 self._obs[i] = obs
-        with torch.no_grad():
-            last_values = self.policy(torch.from_numpy(self._obs))[1].numpy()
+        last_values = self._forward(self._obs)[1]
         advantages, returns = compute_gae(
             rewards, values, dones, last_values, self.config.gamma, self.config.gae_lambda
         )
