@@ -12,6 +12,9 @@ seeded stream of random actions, resetting when an episode ends:
                        for BASE and KIX-R: collection and PPO updates together. KIX-R
                        runs its meta stage with untrained skills (throughput does not
                        need trained ones).
+``train_fps_two_workers`` the same with ``--rollout-workers 2`` (a forked process
+                       collects half the environments)
+``train_fps_two_threads`` the same with ``--threads 2``
 """
 
 from __future__ import annotations
@@ -149,21 +152,23 @@ def train_fps(
 def run_bench(seconds: float = 6.0, train_envs: int = 16) -> dict[str, Any]:
     """Run all measurements within about ``seconds`` in total.
 
-    The four environment paths get one share each and the four training runs (BASE
-    and KIX-R, with one torch thread and with two) two shares each (a training
-    iteration is long, so a short share is noisier).
+    The four environment paths get one share each and the six training runs (BASE
+    and KIX-R: as ``kix train`` runs by default, with two rollout workers, and with
+    two torch threads) two shares each (a training iteration is long, so a short
+    share is noisier).
     """
     if seconds <= 0:
         raise ValueError("seconds must be positive")
-    share = seconds / 12
+    share = seconds / 16
     raw = raw_minigrid_sps(share)
     kix, hit_rate = kix_env_sps(share)
     uncached, _ = kix_env_sps(share, cached=False)
     reference = reference_env_sps(share)
-    trained = {agent: train_fps(agent, 2 * share, train_envs) for agent in ("base", "kix-r")}
-    two_threads = {
-        agent: train_fps(agent, 2 * share, train_envs, threads=2) for agent in ("base", "kix-r")
-    }
+    agents = ("base", "kix-r")
+    trained = {agent: train_fps(agent, 2 * share, train_envs) for agent in agents}
+    # Forked rollout workers before two threads: a child inherits no OpenMP pool.
+    two_workers = {agent: train_fps(agent, 2 * share, train_envs, workers=2) for agent in agents}
+    two_threads = {agent: train_fps(agent, 2 * share, train_envs, threads=2) for agent in agents}
     return {
         "env_id": ENV_ID,
         "seconds": seconds,
@@ -173,12 +178,16 @@ def run_bench(seconds: float = 6.0, train_envs: int = 16) -> dict[str, Any]:
         "reference_env_sps": reference,
         "graph_cache_hit_rate": hit_rate,
         "train_fps": trained,
+        "train_fps_two_workers": two_workers,
         "train_fps_two_threads": two_threads,
         "ratios": {
             "kix_env_vs_raw": kix / raw,
             "kix_env_uncached_vs_raw": uncached / raw,
             "reference_env_vs_raw": reference / raw,
             **{f"train_{agent}_vs_raw": fps / raw for agent, fps in trained.items()},
+            **{
+                f"train_{agent}_two_workers_vs_raw": fps / raw for agent, fps in two_workers.items()
+            },
             **{
                 f"train_{agent}_two_threads_vs_raw": fps / raw for agent, fps in two_threads.items()
             },

@@ -235,6 +235,11 @@ def build_app() -> typer.Typer:
             ("minigrid obs + ObjectViewWrapper + Φ/Ψ", result["reference_env_sps"]),
             ("kix train --agent base (frames/s)", result["train_fps"]["base"]),
             ("kix train --agent kix-r (frames/s)", result["train_fps"]["kix-r"]),
+            ("kix train --agent base --rollout-workers 2", result["train_fps_two_workers"]["base"]),
+            (
+                "kix train --agent kix-r --rollout-workers 2",
+                result["train_fps_two_workers"]["kix-r"],
+            ),
             ("kix train --agent base --threads 2", result["train_fps_two_threads"]["base"]),
             ("kix train --agent kix-r --threads 2", result["train_fps_two_threads"]["kix-r"]),
         ]

@@ -336,12 +336,14 @@ def _evaluate_base(
 ) -> None:
     from kix_registry.policy import PolicySpec
 
+    from kix_cli.execution.inference import policy_forward
     from kix_cli.learning.flat import ImageObservation
 
     _check_observations(ckpt, where)
     spec = ckpt.module_specs["base"]
     policy = PolicySpec(spec["arch"], spec["config"]).build()
     _load(policy, ckpt.modules["base"], "the BASE policy", where)
+    forward = policy_forward(policy)
     wrapped = [ImageObservation(env) for env in envs]
     # One generator per environment, reseeded from each episode's seed: an episode
     # plays the same whichever environment or worker runs it.
@@ -359,15 +361,14 @@ def _evaluate_base(
     length = [0] * len(wrapped)
     while any(s is not None for s in slots):
         active = [i for i, s in enumerate(slots) if s is not None]
-        with torch.no_grad():
-            logits, _ = policy(torch.from_numpy(np.stack([obs[i] for i in active])))
-            probs = logits.softmax(-1)
-            actions = torch.cat(
-                [
-                    torch.multinomial(probs[row], 1, generator=generators[i])
-                    for row, i in enumerate(active)
-                ]
-            )
+        logits, _ = forward(np.stack([obs[i] for i in active]))
+        probs = torch.from_numpy(logits).softmax(-1)
+        actions = torch.cat(
+            [
+                torch.multinomial(probs[row], 1, generator=generators[i])
+                for row, i in enumerate(active)
+            ]
+        )
         for row, i in enumerate(active):
             o, reward, terminated, truncated, _ = wrapped[i].step(int(actions[row]))
             obs[i] = o
