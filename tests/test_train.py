@@ -533,7 +533,8 @@ def test_bundled_task0_checkpoint_is_found_for_every_task() -> None:
     from kix_cli.eval_cli import bundled_checkpoints
 
     for task in ("full", "task1", "task2", "task3"):
-        assert [p.name for p in bundled_checkpoints(task)] == ["kix-r-task0.ckpt"]
+        names = [p.name for p in bundled_checkpoints(task)]
+        assert names == ["base-task0.ckpt", "kix-a-task0.ckpt", "kix-r-task0.ckpt"]
 
 
 def test_explore_option_and_relation_features_can_be_turned_off(tmp_path) -> None:
