@@ -4,10 +4,11 @@ Collection calls an interaction policy once per tick on a handful of observation
 environments running that skill). At that size torch's per-operator overhead is most
 of the cost: on this project's 2-core machine :class:`KixCNNPolicy`'s forward takes
 328 µs for 16 observations in torch and 128 µs in numpy, and 271 µs against 82 µs
-for 4 (``benchmarks/acting.py``). :func:`policy_forward` runs the paper's network in numpy straight from
-the module's parameters (read in place, so an optimiser step or shared weights are
-seen at once) and any other network in torch. Training's PPO update, where batches
-are large, stays in torch. The two paths agree to float32 rounding (a test checks).
+for 4 (``benchmarks/acting.py``). :func:`policy_forward` runs the paper's network in
+numpy straight from the module's parameters (read in place, so an optimiser step or
+shared weights are seen at once) and any other network in torch. Training's PPO
+update, where batches are large, stays in torch. The two paths agree to float32
+rounding (a test checks).
 """
 
 from __future__ import annotations
