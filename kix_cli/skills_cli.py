@@ -75,6 +75,8 @@ def _weights_summary(entry: SkillEntry, variant: str) -> dict[str, Any]:
     """``{"source", "trained_on", "frames"}`` (plus ``path``/``error`` when relevant)."""
     from kix_registry.weights import WeightsError, read_metadata
 
+    if variant not in entry.skill.variants:  # KIX-A has no reach skill
+        return {"source": "not-in-variant", "trained_on": None, "frames": None}
     ref = entry.skill.weights(variant)
     summary: dict[str, Any] = {"source": ref.source, "trained_on": None, "frames": None}
     if ref.path is None:
@@ -90,7 +92,9 @@ def _weights_summary(entry: SkillEntry, variant: str) -> dict[str, Any]:
     return summary
 
 
-def _weights_text(summary: dict[str, Any]) -> str:
+def _weights_text(summary: dict[str, Any], variant: str) -> str:
+    if summary["source"] == "not-in-variant":
+        return f"not a {variant} skill"
     if summary.get("error"):
         return f"{summary['source']} (unreadable)"
     if summary["source"] == "untrained":
@@ -281,7 +285,7 @@ def build_skills_app() -> typer.Typer:
         rows, texts = [], []
         for entry in registry:
             summary = _weights_summary(entry, variant)
-            texts.append(_weights_text(summary))
+            texts.append(_weights_text(summary, variant))
             rows.append(
                 {
                     "name": entry.skill.name,

@@ -244,6 +244,9 @@ def test_cli_list_json_shows_the_six_builtins_and_their_bundled_weights(run):
     assert rows[1]["applies_to"] == ["door"]
     kix_a = json.loads(run("list", "--json", "--variant", "kix-a").stdout)
     assert all(r["weights"]["source"] == "bundled" for r in kix_a if r["name"] != "reach")
+    assert [r["weights"]["source"] for r in kix_a if r["name"] == "reach"] == ["not-in-variant"]
+    table = run("list", "--variant", "kix-a").stdout
+    assert "not a kix-a" in table and "untrained" not in table
 
 
 def test_bundled_weights_load_strictly_and_match_their_skill():
