@@ -108,6 +108,7 @@ def train_fps(
     seed: int = 0,
     threads: int = 1,
     workers: int = 1,
+    overlap: bool = False,
 ) -> float:
     """(c) frames/s of ``kix train`` (rollouts and updates) for about ``seconds``.
 
@@ -128,6 +129,7 @@ def train_fps(
         envs=envs,
         seed=seed,
         rollout_workers=workers,
+        overlap_rollouts=overlap,
     )
     import torch
 

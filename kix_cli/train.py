@@ -20,6 +20,7 @@ metric, value).
 
 from __future__ import annotations
 
+import copy
 import csv
 import math
 import time
@@ -36,7 +37,7 @@ from kix_registry.policy import PolicySpec
 
 from kix_cli.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
 from kix_cli.learning.config import TrainConfig
-from kix_cli.learning.workers import split_evenly, usable_workers
+from kix_cli.learning.workers import OverlappedRollouts, split_evenly, usable_workers
 
 Logger = Callable[[str, dict[str, Any]], None]
 
@@ -356,6 +357,7 @@ class TrainingRun:
             self._seed(1),
             optimizer=self.optimizer(f"skill/{name}", config.skill_ppo.lr),
             workers=config.rollout_workers,
+            overlap=config.overlap_rollouts,
         )
         try:
             self._pretrain_loop(name, trainer, len(envs), done)
@@ -405,35 +407,22 @@ class TrainingRun:
             return
         skills = self.skill_objects
         policies = {name: self.modules[f"skill/{name}"] for name in skills}
-        recommender = Recommender.for_skills(
-            self.modules["meta"], skills, config.object_temperature, config.mask_preconditions
-        )
         envs = make_task_envs(config, config.envs)
-        shares = split_evenly(envs, usable_workers(config.rollout_workers, len(envs)))
 
-        def trainer_for(part: list[Any], stream: int) -> KixTrainer:
-            # Stream 0 is this process's share; the others run in rollout processes
-            # (their learners only gather; this process's optimisers update).
-            offset = 104_729 * stream
-            runner = KixRunner(
-                part,
-                recommender,
-                skills,
-                policies,
-                config.agent,
-                self._seed(2) + offset,
-                interaction_reward=config.interaction_reward,
-                reward_repeats=config.reward_repeats,
-                interaction_cost=config.interaction_cost,
-                record_segments=lambda name: config.finetune_skills,
-                graphs=reference_graphs if config.reference_obs else None,
+        def recommender_for(meta_module: torch.nn.Module) -> Recommender:
+            return Recommender.for_skills(
+                meta_module, skills, config.object_temperature, config.mask_preconditions
             )
+
+        def learners_for(
+            recommender: Recommender, acting: dict[str, torch.nn.Module], n_envs: int
+        ) -> tuple[MetaLearner, dict[str, SkillLearner]]:
             meta = MetaLearner(
                 recommender,
                 config.meta_ppo,
-                len(part),
+                n_envs,
                 # The batch is shared out like the environments.
-                round(config.meta_exp_size * config.envs * len(part) / len(envs)),
+                round(config.meta_exp_size * config.envs * n_envs / len(envs)),
                 self._seed(3),
                 optimizer=self.optimizer("meta", config.meta_ppo.lr),
                 discount_per_step=config.meta_discount == "steps",
@@ -443,16 +432,57 @@ class TrainingRun:
                 for name in skills:
                     learners[name] = SkillLearner(
                         name,
-                        policies[name],
+                        acting[name],
                         config.skill_ppo,
                         config.exp_size * config.envs,
                         self._seed(4),
                         optimizer=self.optimizer(f"skill/{name}", config.skill_ppo.lr),
                     )
-            helpers = [trainer_for(p, i) for i, p in enumerate(shares[1:], 1)] if not stream else []
-            return KixTrainer(runner, meta, learners, helpers)
+            return meta, learners
 
-        trainer = trainer_for(shares[0], 0)
+        def trainer_for(
+            part: list[Any],
+            stream: int,
+            recommender: Recommender,
+            acting: dict[str, torch.nn.Module],
+            helpers: list[KixTrainer] | None = None,
+        ) -> KixTrainer:
+            # Stream 0 is this process's share; the others run in rollout processes
+            # (their learners only gather; this process's optimisers update).
+            runner = KixRunner(
+                part,
+                recommender,
+                skills,
+                acting,
+                config.agent,
+                self._seed(2) + 104_729 * stream,
+                interaction_reward=config.interaction_reward,
+                reward_repeats=config.reward_repeats,
+                interaction_cost=config.interaction_cost,
+                record_segments=lambda name: config.finetune_skills,
+                graphs=reference_graphs if config.reference_obs else None,
+            )
+            return KixTrainer(runner, *learners_for(recommender, acting, len(part)), helpers)
+
+        recommender = recommender_for(self.modules["meta"])
+        if config.overlap_rollouts:
+            # Every environment runs in the rollout process, with copies of the
+            # networks that the trainer refreshes between batches.
+            acting_meta = copy.deepcopy(self.modules["meta"])
+            acting = {name: copy.deepcopy(module) for name, module in policies.items()}
+            helper = trainer_for(envs, 0, recommender_for(acting_meta), acting)
+            pairs = [(self.modules["meta"], acting_meta)]
+            pairs += [(policies[name], acting[name]) for name in policies]
+            overlapped = OverlappedRollouts(pairs, helper._collect_for_parent)
+            meta, learners = learners_for(recommender, policies, len(envs))
+            trainer = KixTrainer(None, meta, learners, overlapped=overlapped)
+        else:
+            shares = split_evenly(envs, usable_workers(config.rollout_workers, len(envs)))
+            helpers = [
+                trainer_for(part, index, recommender, policies)
+                for index, part in enumerate(shares[1:], start=1)
+            ]
+            trainer = trainer_for(shares[0], 0, recommender, policies, helpers)
         try:
             self._meta_loop(trainer, done)
         finally:
@@ -501,6 +531,7 @@ class TrainingRun:
             self._seed(5),
             optimizer=self.optimizer("base", config.skill_ppo.lr),
             workers=config.rollout_workers,
+            overlap=config.overlap_rollouts,
         )
         try:
             self._base_loop(trainer, len(envs), done)

@@ -30,6 +30,14 @@ RolloutWorkersOption = Annotated[
         "(default 1; kix bench compares 1 and 2).",
     ),
 ]
+OverlapRolloutsOption = Annotated[
+    bool | None,
+    typer.Option(
+        "--overlap-rollouts/--no-overlap-rollouts",
+        help="Collect the next batch in a rollout process while updating on the last "
+        "(asynchronous PPO, one update of policy lag; default off).",
+    ),
+]
 
 
 def _error(message: str, usage: bool = False) -> Exception:
@@ -180,6 +188,7 @@ def train_command(
     save_every: SaveEveryOption = 120.0,
     threads: ThreadsOption = 1,
     rollout_workers: RolloutWorkersOption = None,
+    overlap_rollouts: OverlapRolloutsOption = None,
     as_json: JsonSummaryOption = False,
 ) -> None:
     """Train a KIX-R, KIX-A or BASE agent: skill pretraining, then the meta stage."""
@@ -222,6 +231,9 @@ def train_command(
                 "a resumed run keeps it",
                 usage=True,
             )
+        if overlap_rollouts is not None and overlap_rollouts != config.overlap_rollouts:
+            flag = "--overlap-rollouts" if config.overlap_rollouts else "--no-overlap-rollouts"
+            raise _error(f"{resume} runs with {flag}; a resumed run keeps it", usage=True)
         if frames is not None:
             config.frames = frames
         if pretrain_frames is not None:
@@ -246,6 +258,7 @@ def train_command(
             relation_features=relation_features,
             explore_option=explore_option,
             rollout_workers=rollout_workers,
+            overlap_rollouts=overlap_rollouts,
         )
         if out is None:
             short = env.lower().replace("/", "-")

@@ -17,6 +17,7 @@ import typer
 
 from kix_cli.train_cli import (
     JsonSummaryOption,
+    OverlapRolloutsOption,
     RolloutWorkersOption,
     SaveEveryOption,
     ThreadsOption,
@@ -54,6 +55,7 @@ def transfer_command(
     save_every: SaveEveryOption = 120.0,
     threads: ThreadsOption = 1,
     rollout_workers: RolloutWorkersOption = None,
+    overlap_rollouts: OverlapRolloutsOption = None,
     as_json: JsonSummaryOption = False,
 ) -> None:
     """Train a new meta-policy on ENV over frozen skills from another run."""
@@ -109,6 +111,7 @@ def transfer_command(
         seed=seed,
         stage="meta",
         rollout_workers=rollout_workers,
+        overlap_rollouts=overlap_rollouts,
     )
     try:
         run = TrainingRun(config, out, save_every_s=save_every, threads=threads)

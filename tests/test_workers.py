@@ -1,4 +1,5 @@
-"""Rollout processes: a forked share collects what the same share would in-process."""
+"""Rollout processes: a forked share collects what the same share would in-process, and
+overlapped rollouts lag the weights by exactly one update."""
 
 from __future__ import annotations
 
@@ -68,15 +69,44 @@ def test_rollout_processes_act_with_the_current_weights() -> None:
     trainer = FlatPPO(_flat_envs(4), policy, make_config().skill_ppo, 8, seed=0, workers=2)
     try:
         trainer.collect()
-        with torch.no_grad():  # in place, as an optimiser step writes: always "forward"
-            last = policy.actor[-1]
-            last.weight.zero_()
-            last.bias.fill_(-1e4)
-            last.bias[2] = 1e4
+        _force_forward(policy)
         batch = trainer.collect()
     finally:
         trainer.close()
     assert batch["actions"].eq(2).all(), batch["actions"].unique()
+
+
+def _force_forward(policy: torch.nn.Module) -> None:
+    with torch.no_grad():  # in place, as an optimiser step writes: always "forward"
+        last = policy.actor[-1]
+        last.weight.zero_()
+        last.bias.fill_(-1e4)
+        last.bias[2] = 1e4
+
+
+def test_overlapped_rollouts_lag_one_update_behind() -> None:
+    from kix_cli.learning.config import make_config
+    from kix_cli.learning.flat import FlatPPO
+
+    config = make_config().skill_ppo
+    policy = _policy()
+    state = {k: v.clone() for k, v in policy.state_dict().items()}
+    overlapped = FlatPPO(_flat_envs(3), policy, config, 8, seed=4, overlap=True)
+    try:
+        first = overlapped.collect()  # collected with the initial weights
+        _force_forward(policy)  # "the update", while the next batch is collected
+        second = overlapped.collect()  # started before the update: initial weights
+        third = overlapped.collect()  # started after it
+    finally:
+        overlapped.close()
+    alone = _policy()
+    alone.load_state_dict(state)
+    serial = FlatPPO(_flat_envs(3), alone, config, 8, seed=4)
+    for got, expected in ((first, serial.collect()), (second, serial.collect())):
+        for key in got:
+            assert torch.equal(got[key], expected[key]), key
+    assert third["actions"].eq(2).all() and not second["actions"].eq(2).all()
+    assert overlapped.frames == 3 * 24
 
 
 def test_a_failing_or_dying_rollout_process_is_one_clear_error() -> None:
@@ -105,26 +135,37 @@ def kix(*args: str) -> subprocess.CompletedProcess:
 TINY = ["--envs", "4", "--skill-eval-episodes", "4", "--save-every", "600", "--json"]
 
 
-@pytest.mark.parametrize("agent", ["kix-r", "base"])
-def test_two_rollout_workers_train_reproducibly(agent: str, tmp_path) -> None:
+@pytest.mark.parametrize(
+    "agent, mode",
+    [
+        ("kix-r", ["--rollout-workers", "2"]),
+        ("base", ["--rollout-workers", "2"]),
+        ("kix-r", ["--overlap-rollouts"]),
+        ("base", ["--overlap-rollouts"]),
+    ],
+)
+def test_rollout_processes_train_reproducibly(agent: str, mode: list[str], tmp_path) -> None:
     skills = ["--skills-from", "bundled"] if agent != "base" else []
     runs = []
     for name in ("a", "b"):
         out = tmp_path / f"{name}.ckpt"
         result = kix(
             "train", "--agent", agent, "--env", "1dlhb", "--frames", "1200", "--seed", "2",
-            "--rollout-workers", "2", "--out", str(out), *skills, *TINY,
+            "--out", str(out), *mode, *skills, *TINY,
         )  # fmt: skip
         assert result.returncode == 0, result.stderr
         runs.append((load_checkpoint(out), json.loads(result.stdout.splitlines()[-1])))
     (a, summary), (b, _) = runs
-    assert a.config["rollout_workers"] == 2
-    assert summary["frames"] >= 1200 and a.counters["updates"] >= 1
+    overlap = mode == ["--overlap-rollouts"]
+    assert a.config["rollout_workers"] == (1 if overlap else 2)
+    assert a.config["overlap_rollouts"] is overlap
+    assert summary["frames"] >= 1200 and a.counters["updates"] >= 2
     module = "base" if agent == "base" else "meta"
     for key, tensor in a.modules[module].items():
         assert torch.equal(tensor, b.modules[module][key]), key
 
-    resumed = kix("train", "--resume", str(tmp_path / "a.ckpt"), "--rollout-workers", "1")
+    other = ["--no-overlap-rollouts"] if overlap else ["--rollout-workers", "1"]
+    resumed = kix("train", "--resume", str(tmp_path / "a.ckpt"), *other)
     assert resumed.returncode == 2
     assert "keeps it" in resumed.stderr.strip().splitlines()[-1]
 
@@ -133,8 +174,9 @@ def test_old_checkpoints_ran_with_one_rollout_worker() -> None:
     from kix_cli.learning.config import TrainConfig, make_config
 
     stored = make_config().to_dict()
-    del stored["rollout_workers"]
-    assert TrainConfig.from_dict(stored).rollout_workers == 1
+    del stored["rollout_workers"], stored["overlap_rollouts"]
+    old = TrainConfig.from_dict(stored)
+    assert old.rollout_workers == 1 and old.overlap_rollouts is False
 
 
 @pytest.mark.parametrize("batch", [1, 5, 64])

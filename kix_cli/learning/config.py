@@ -32,6 +32,9 @@ class TrainConfig:
     """Processes collecting experience: the environments are shared out among them
     and the trainer's process (see :mod:`kix_cli.learning.workers`). The same seed
     with the same count reproduces a run; another count samples other streams."""
+    overlap_rollouts: bool = False
+    """Collect the next batch in a rollout process while the trainer updates on the
+    last (asynchronous PPO: each batch comes from the weights one update back)."""
     seed: int = 0
     preset: str = "default"
     stage: str = "all"
@@ -110,6 +113,7 @@ class TrainConfig:
 # Behaviour of runs whose stored config predates a field.
 ADDED_FIELDS: dict[str, Any] = {
     "rollout_workers": 1,
+    "overlap_rollouts": False,
     "mask_preconditions": False,
     "interaction_cost": 0.0,
     "relation_features": False,

@@ -8,6 +8,7 @@ one batched forward pass per step, then runs the shared PPO update.
 
 from __future__ import annotations
 
+import copy
 from collections import deque
 from typing import Any
 
@@ -18,7 +19,13 @@ from torch import nn
 
 from kix_cli.execution.inference import log_softmax, policy_forward
 from kix_cli.learning.ppo import PPOConfig, categorical_evaluate, compute_gae, ppo_update
-from kix_cli.learning.workers import CollectorProcess, share, split_evenly, usable_workers
+from kix_cli.learning.workers import (
+    CollectorProcess,
+    OverlappedRollouts,
+    share,
+    split_evenly,
+    usable_workers,
+)
 
 
 class ImageObservation(gym.ObservationWrapper):
@@ -85,9 +92,10 @@ class FlatPPO:
         workers: int = 1,
         first_env: int = 0,
         stream: int = 0,
+        overlap: bool = False,
     ) -> None:
-        shares = split_evenly(list(envs), usable_workers(workers, len(envs)))
-        self.envs = shares[0]
+        shares = split_evenly(list(envs), 1 if overlap else usable_workers(workers, len(envs)))
+        self.envs = shares[0] if not overlap else []
         self.policy = policy
         self._forward = policy_forward(policy)  # numpy for the paper's CNN
         self.config = config
@@ -98,12 +106,20 @@ class FlatPPO:
         self.stats = EpisodeStats()
         self.frames = 0
         self.updates = 0
+        self._collectors: list[CollectorProcess] = []
+        self._overlapped: OverlappedRollouts | None = None
+        if overlap:
+            # Every environment steps in the rollout process, acting with a copy of
+            # the policy that is refreshed between batches.
+            acting = copy.deepcopy(policy)
+            helper = FlatPPO(list(envs), acting, config, rollout_steps, seed, self.optimizer)
+            self._overlapped = OverlappedRollouts([(policy, acting)], helper._collect_for_parent)
+            return
         # Environment i resets with seed + i however the environments are shared out.
         obs = [env.reset(seed=seed + first_env + i)[0] for i, env in enumerate(self.envs)]
         self._obs = np.stack(obs)
         self._episode_return = np.zeros(len(self.envs), dtype=np.float64)
         self._episode_length = np.zeros(len(self.envs), dtype=np.int64)
-        self._collectors: list[CollectorProcess] = []
         if len(shares) > 1:
             share([policy])
             start = len(self.envs)
@@ -115,10 +131,13 @@ class FlatPPO:
                 start += len(part)
 
     def close(self) -> None:
-        """Stop the rollout processes (a no-op with one worker)."""
+        """Stop the rollout processes (a no-op with one worker and no overlap)."""
         for collector in self._collectors:
             collector.close()
         self._collectors = []
+        if self._overlapped is not None:
+            self._overlapped.close()
+            self._overlapped = None
 
     def _collect_for_parent(self) -> tuple[dict[str, np.ndarray], list, int]:
         frames = self.frames
@@ -131,7 +150,17 @@ class FlatPPO:
         return bool(terminated and reward > 0)  # MiniGrid rewards only reaching the goal
 
     def collect(self) -> dict[str, torch.Tensor]:
-        """One rollout of ``rollout_steps`` steps from every environment (all shares)."""
+        """One rollout of ``rollout_steps`` steps from every environment (all shares).
+
+        With ``overlap`` it is the rollout the process collected during the last
+        update, and the next one starts with the current weights."""
+        if self._overlapped is not None:
+            arrays, episodes, frames = self._overlapped.next()
+            for episode in episodes:
+                self.stats.add(*episode)
+            self.stats.drain()
+            self.frames += frames
+            return {k: torch.from_numpy(v) for k, v in arrays.items()}
         for collector in self._collectors:
             collector.start()
         batch = self._collect_own()

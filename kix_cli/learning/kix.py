@@ -25,7 +25,7 @@ from kix_cli.learning.ppo import (
     ppo_update,
     segment_gae,
 )
-from kix_cli.learning.workers import CollectorProcess, share
+from kix_cli.learning.workers import CollectorProcess, OverlappedRollouts, share
 
 # What a rollout process's share of a meta batch is: the decisions with their
 # advantages and returns (GAE runs per environment, so it runs where they were played).
@@ -253,28 +253,34 @@ class KixTrainer:
 
     def __init__(
         self,
-        runner: KixRunner,
+        runner: KixRunner | None,
         meta: MetaLearner | None,
         skills: dict[str, SkillLearner],
         helpers: list[KixTrainer] | None = None,
+        overlapped: OverlappedRollouts | None = None,
     ) -> None:
+        if (runner is None) == (overlapped is None):
+            raise ValueError("a KixTrainer collects with its runner or overlapped, not both")
         self.runner = runner
         self.meta = meta
         self.skills = skills
         self.stats = KixStats()
         self.frames = 0
         self._collectors: list[CollectorProcess] = []
-        if helpers:
+        self._overlapped = overlapped
+        if helpers and runner is not None:
             modules = [runner.recommender.policy, *runner.policies.values()]
             share(list({id(m): m for m in modules}.values()))
             for helper in helpers:
                 self._collectors.append(CollectorProcess(helper._collect_for_parent))
 
     def close(self) -> None:
-        """Stop the rollout processes (a no-op without helpers)."""
+        """Stop the rollout processes (a no-op without helpers or overlap)."""
         for collector in self._collectors:
             collector.close()
         self._collectors = []
+        if self._overlapped is not None:
+            self._overlapped.close()
 
     def _collect_for_parent(self) -> tuple[Prepared | None, dict[str, list[Segment]], list, int]:
         self.runner.recommender.clear_cache()
@@ -302,20 +308,29 @@ class KixTrainer:
             for episode in result.episodes:
                 self.stats.add_episode(episode)
 
+    def _take(self, result: tuple, prepared: list[Prepared]) -> None:
+        """Merge what a rollout process collected."""
+        share_, segments, events, frames = result
+        if share_ is not None:
+            prepared.append(share_)
+        for name, gathered in segments.items():
+            if name in self.skills:
+                self.skills[name].segments.extend(gathered)
+        self.stats.replay(events)
+        self.frames += frames
+
     def train_iteration(self) -> dict[str, float]:
-        for collector in self._collectors:
-            collector.start()
-        self.collect()
-        prepared = [self.meta.prepare(self.runner)] if self.meta is not None else []
-        for collector in self._collectors:
-            share_, segments, events, frames = collector.result()
-            if share_ is not None:
-                prepared.append(share_)
-            for name, gathered in segments.items():
-                if name in self.skills:
-                    self.skills[name].segments.extend(gathered)
-            self.stats.replay(events)
-            self.frames += frames
+        prepared: list[Prepared] = []
+        if self._overlapped is not None:
+            self._take(self._overlapped.next(), prepared)
+        else:
+            for collector in self._collectors:
+                collector.start()
+            self.collect()
+            if self.meta is not None:
+                prepared.append(self.meta.prepare(self.runner))
+            for collector in self._collectors:
+                self._take(collector.result(), prepared)
         self.stats.drain()
         logs: dict[str, float] = {}
         if self.meta is not None:

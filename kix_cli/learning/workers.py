@@ -1,11 +1,20 @@
-"""Rollouts on several cores: forked processes collect a share of the environments.
+"""Rollouts on several cores: forked processes that collect experience.
 
-PPO here is synchronous, so the split is too. Each iteration the trainer asks every
-:class:`CollectorProcess` to collect, collects its own share at the same time, takes
-the children's results and runs the update alone. The networks' parameters are moved
-to shared memory (``Module.share_memory``) before the fork, so a child always acts
-with the trainer's current weights without copying them, and because updates only
-run while the children wait, nobody reads weights that are being written.
+Two ways to use them:
+
+* **Shares** (``--rollout-workers N``): PPO stays synchronous. Each iteration the
+  trainer asks every :class:`CollectorProcess` to collect its share of the
+  environments, collects its own share at the same time, takes the children's
+  results and runs the update alone. The networks' parameters are moved to shared
+  memory (``Module.share_memory``) before the fork, so a child always acts with the
+  trainer's current weights without copying them, and because updates only run while
+  the children wait, nobody reads weights that are being written.
+* **Overlap** (``--overlap-rollouts``, :class:`OverlappedRollouts`): one process
+  collects every environment's next batch while the trainer updates on the last
+  one. It acts with its own copy of the networks in shared memory, which the trainer
+  refreshes between two batches, so each batch comes from the weights one update
+  before those it updates (the policy lag of asynchronous PPO; the clipped ratio
+  corrects for it).
 
 ``fork`` rather than ``spawn``: the child inherits its environments, networks and
 generators as they are, with nothing to rebuild or pickle. Children run one torch
@@ -65,6 +74,11 @@ class CollectorProcess:
         child_end.close()
         self._pending = False
 
+    @property
+    def pending(self) -> bool:
+        """A collection was asked for and its result not yet taken."""
+        return self._pending
+
     def start(self) -> None:
         """Ask for one collection; :meth:`result` waits for it."""
         self._connection.send("collect")
@@ -85,6 +99,8 @@ class CollectorProcess:
         return message
 
     def close(self) -> None:
+        if self._pending:  # busy collecting a result nobody will read
+            self._process.terminate()
         if self._process.is_alive():
             with contextlib.suppress(BrokenPipeError, OSError):
                 self._connection.send("stop")
@@ -93,6 +109,43 @@ class CollectorProcess:
                 self._process.terminate()
                 self._process.join(timeout=2.0)
         self._connection.close()
+
+
+class OverlappedRollouts:
+    """A rollout process that collects the next batch while the trainer updates.
+
+    ``pairs`` are (trainer's module, acting copy) pairs; the copies are what the
+    process's ``collect`` acts with. :meth:`next` returns the batch collected since
+    the last call (the first call collects one first) and starts the next one with
+    the trainer's weights as they are now.
+    """
+
+    def __init__(
+        self, pairs: list[tuple[torch.nn.Module, torch.nn.Module]], collect: Callable[[], Any]
+    ) -> None:
+        self.pairs = pairs
+        share([acting for _, acting in pairs])
+        self._sync()
+        self.process = CollectorProcess(collect)
+
+    def _sync(self) -> None:
+        with torch.no_grad():
+            for module, acting in self.pairs:
+                for target, source in zip(
+                    acting.state_dict().values(), module.state_dict().values()
+                ):
+                    target.copy_(source)
+
+    def next(self) -> Any:
+        if not self.process.pending:
+            self.process.start()
+        result = self.process.result()
+        self._sync()  # the process is idle: safe to write its weights
+        self.process.start()
+        return result
+
+    def close(self) -> None:
+        self.process.close()
 
 
 def split_evenly(items: list[Any], parts: int) -> list[list[Any]]:
@@ -131,6 +184,7 @@ def available_cores() -> int:
 __all__ = [
     "CollectorError",
     "CollectorProcess",
+    "OverlappedRollouts",
     "available_cores",
     "share",
     "split_evenly",
