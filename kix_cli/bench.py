@@ -14,6 +14,8 @@ seeded stream of random actions, resetting when an episode ends:
                        need trained ones).
 ``train_fps_two_workers`` the same with ``--rollout-workers 2`` (a forked process
                        collects half the environments)
+``train_fps_overlap``  the same with ``--overlap-rollouts`` (a forked process collects
+                       the next batch during the update)
 ``train_fps_two_threads`` the same with ``--threads 2``
 """
 
@@ -154,14 +156,14 @@ def train_fps(
 def run_bench(seconds: float = 6.0, train_envs: int = 16) -> dict[str, Any]:
     """Run all measurements within about ``seconds`` in total.
 
-    The four environment paths get one share each and the six training runs (BASE
-    and KIX-R: as ``kix train`` runs by default, with two rollout workers, and with
-    two torch threads) two shares each (a training iteration is long, so a short
-    share is noisier).
+    The four environment paths get one share each and the eight training runs (BASE
+    and KIX-R: as ``kix train`` runs by default, with two rollout workers, with
+    overlapped rollouts and with two torch threads) two shares each (a training
+    iteration is long, so a short share is noisier).
     """
     if seconds <= 0:
         raise ValueError("seconds must be positive")
-    share = seconds / 16
+    share = seconds / 20
     raw = raw_minigrid_sps(share)
     kix, hit_rate = kix_env_sps(share)
     uncached, _ = kix_env_sps(share, cached=False)
@@ -170,6 +172,7 @@ def run_bench(seconds: float = 6.0, train_envs: int = 16) -> dict[str, Any]:
     trained = {agent: train_fps(agent, 2 * share, train_envs) for agent in agents}
     # Forked rollout workers before two threads: a child inherits no OpenMP pool.
     two_workers = {agent: train_fps(agent, 2 * share, train_envs, workers=2) for agent in agents}
+    overlap = {agent: train_fps(agent, 2 * share, train_envs, overlap=True) for agent in agents}
     two_threads = {agent: train_fps(agent, 2 * share, train_envs, threads=2) for agent in agents}
     return {
         "env_id": ENV_ID,
@@ -181,6 +184,7 @@ def run_bench(seconds: float = 6.0, train_envs: int = 16) -> dict[str, Any]:
         "graph_cache_hit_rate": hit_rate,
         "train_fps": trained,
         "train_fps_two_workers": two_workers,
+        "train_fps_overlap": overlap,
         "train_fps_two_threads": two_threads,
         "ratios": {
             "kix_env_vs_raw": kix / raw,
@@ -190,6 +194,7 @@ def run_bench(seconds: float = 6.0, train_envs: int = 16) -> dict[str, Any]:
             **{
                 f"train_{agent}_two_workers_vs_raw": fps / raw for agent, fps in two_workers.items()
             },
+            **{f"train_{agent}_overlap_vs_raw": fps / raw for agent, fps in overlap.items()},
             **{
                 f"train_{agent}_two_threads_vs_raw": fps / raw for agent, fps in two_threads.items()
             },

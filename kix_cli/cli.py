@@ -240,6 +240,8 @@ def build_app() -> typer.Typer:
                 "kix train --agent kix-r --rollout-workers 2",
                 result["train_fps_two_workers"]["kix-r"],
             ),
+            ("kix train --agent base --overlap-rollouts", result["train_fps_overlap"]["base"]),
+            ("kix train --agent kix-r --overlap-rollouts", result["train_fps_overlap"]["kix-r"]),
             ("kix train --agent base --threads 2", result["train_fps_two_threads"]["base"]),
             ("kix train --agent kix-r --threads 2", result["train_fps_two_threads"]["kix-r"]),
         ]

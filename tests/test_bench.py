@@ -22,10 +22,12 @@ def test_run_bench_reports_every_measurement():
         "train_kix-r_vs_raw",
         "train_base_two_workers_vs_raw",
         "train_kix-r_two_workers_vs_raw",
+        "train_base_overlap_vs_raw",
+        "train_kix-r_overlap_vs_raw",
         "train_base_two_threads_vs_raw",
         "train_kix-r_two_threads_vs_raw",
     }
-    for key in ("train_fps", "train_fps_two_workers", "train_fps_two_threads"):
+    for key in ("train_fps", "train_fps_two_workers", "train_fps_overlap", "train_fps_two_threads"):
         assert set(result[key]) == {"base", "kix-r"}
         assert all(fps > 0 for fps in result[key].values())
     assert math.isclose(
