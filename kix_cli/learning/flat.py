@@ -22,6 +22,7 @@ from kix_cli.learning.ppo import PPOConfig, categorical_evaluate, compute_gae, p
 from kix_cli.learning.workers import (
     CollectorProcess,
     OverlappedRollouts,
+    close_rollouts,
     share,
     split_evenly,
     usable_workers,
@@ -132,12 +133,8 @@ class FlatPPO:
 
     def close(self) -> None:
         """Stop the rollout processes (a no-op with one worker and no overlap)."""
-        for collector in self._collectors:
-            collector.close()
-        self._collectors = []
-        if self._overlapped is not None:
-            self._overlapped.close()
-            self._overlapped = None
+        close_rollouts(self._collectors, self._overlapped)
+        self._collectors, self._overlapped = [], None
 
     def _collect_for_parent(self) -> tuple[dict[str, np.ndarray], list, int]:
         frames = self.frames

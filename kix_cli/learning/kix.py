@@ -25,7 +25,12 @@ from kix_cli.learning.ppo import (
     ppo_update,
     segment_gae,
 )
-from kix_cli.learning.workers import CollectorProcess, OverlappedRollouts, share
+from kix_cli.learning.workers import (
+    CollectorProcess,
+    OverlappedRollouts,
+    close_rollouts,
+    share,
+)
 
 # What a rollout process's share of a meta batch is: the decisions with their
 # advantages and returns (GAE runs per environment, so it runs where they were played).
@@ -276,11 +281,8 @@ class KixTrainer:
 
     def close(self) -> None:
         """Stop the rollout processes (a no-op without helpers or overlap)."""
-        for collector in self._collectors:
-            collector.close()
-        self._collectors = []
-        if self._overlapped is not None:
-            self._overlapped.close()
+        close_rollouts(self._collectors, self._overlapped)
+        self._collectors, self._overlapped = [], None
 
     def _collect_for_parent(self) -> tuple[Prepared | None, dict[str, list[Segment]], list, int]:
         self.runner.recommender.clear_cache()

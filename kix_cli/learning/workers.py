@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import contextlib
 import multiprocessing
-import os
 import signal
 import traceback
 from collections.abc import Callable
@@ -148,6 +147,16 @@ class OverlappedRollouts:
         self.process.close()
 
 
+def close_rollouts(
+    collectors: list[CollectorProcess], overlapped: OverlappedRollouts | None
+) -> None:
+    """Stop a trainer's rollout processes, whichever kind it has."""
+    for collector in collectors:
+        collector.close()
+    if overlapped is not None:
+        overlapped.close()
+
+
 def split_evenly(items: list[Any], parts: int) -> list[list[Any]]:
     """``items`` in ``parts`` contiguous slices whose sizes differ by at most one."""
     if parts < 1:
@@ -173,19 +182,11 @@ def usable_workers(requested: int, envs: int) -> int:
     return max(1, min(int(requested), envs))
 
 
-def available_cores() -> int:
-    """The cores this process may run on."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        return os.cpu_count() or 1
-
-
 __all__ = [
     "CollectorError",
     "CollectorProcess",
     "OverlappedRollouts",
-    "available_cores",
+    "close_rollouts",
     "share",
     "split_evenly",
     "usable_workers",
