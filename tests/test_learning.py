@@ -268,9 +268,13 @@ def test_goal_reward_is_one_plus_the_env_return() -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name, frames", [("open", 40_960), ("pickup", 40_960)])
-def test_pretraining_learns_a_toggle_skill(name: str, frames: int) -> None:
-    """A real learning check: the default preset teaches a one-action skill quickly."""
+@pytest.mark.parametrize(
+    "name, frames, overlap",
+    [("open", 40_960, False), ("pickup", 40_960, False), ("open", 40_960, True)],
+)
+def test_pretraining_learns_a_toggle_skill(name: str, frames: int, overlap: bool) -> None:
+    """A real learning check: the default preset teaches a one-action skill quickly,
+    with synchronous PPO and with overlapped rollouts (one update of policy lag)."""
     from kix_cli.envs.scenes import SkillSceneEnv
     from kix_cli.learning.config import make_config
     from kix_cli.learning.flat import FlatPPO
@@ -282,9 +286,12 @@ def test_pretraining_learns_a_toggle_skill(name: str, frames: int) -> None:
     policy = skill.policy.build()
     envs = [SkillSceneEnv(skill, "kix-r") for _ in range(16)]
     untrained = evaluate_skill(policy, skill, "kix-r", 100, seed=1)
-    trainer = FlatPPO(envs, policy, config.skill_ppo, config.exp_size, seed=0)
-    while trainer.frames < frames:
-        trainer.train_iteration()
+    trainer = FlatPPO(envs, policy, config.skill_ppo, config.exp_size, seed=0, overlap=overlap)
+    try:
+        while trainer.frames < frames:
+            trainer.train_iteration()
+    finally:
+        trainer.close()
     trained = evaluate_skill(policy, skill, "kix-r", 100, seed=1)
     assert trained >= 0.9 and trained > untrained + 0.3, (untrained, trained)
 
