@@ -95,8 +95,9 @@ class FlatPPO:
         stream: int = 0,
         overlap: bool = False,
     ) -> None:
+        # With overlap every environment steps in the rollout process, none here.
         shares = split_evenly(list(envs), 1 if overlap else usable_workers(workers, len(envs)))
-        self.envs = shares[0] if not overlap else []
+        self.envs = [] if overlap else shares[0]
         self.policy = policy
         self._forward = policy_forward(policy)  # numpy for the paper's CNN
         self.config = config
@@ -110,8 +111,8 @@ class FlatPPO:
         self._collectors: list[CollectorProcess] = []
         self._overlapped: OverlappedRollouts | None = None
         if overlap:
-            # Every environment steps in the rollout process, acting with a copy of
-            # the policy that is refreshed between batches.
+            # The rollout process acts with a copy of the policy, refreshed between
+            # batches.
             acting = copy.deepcopy(policy)
             helper = FlatPPO(list(envs), acting, config, rollout_steps, seed, self.optimizer)
             self._overlapped = OverlappedRollouts([(policy, acting)], helper._collect_for_parent)

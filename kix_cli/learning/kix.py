@@ -273,7 +273,9 @@ class KixTrainer:
         self.frames = 0
         self._collectors: list[CollectorProcess] = []
         self._overlapped = overlapped
-        if helpers and runner is not None:
+        if helpers:
+            if runner is None:
+                raise ValueError("helpers collect beside this trainer's runner; it has none")
             modules = [runner.recommender.policy, *runner.policies.values()]
             share(list({id(m): m for m in modules}.values()))
             for helper in helpers:
