@@ -23,16 +23,13 @@ def _pyplot() -> Any:
 
 
 def _save(fig: Any, path: Path) -> Path:
-    """Write the figure atomically (a temporary file beside it, then rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    try:
-        fig.savefig(tmp, format=path.suffix.lstrip(".") or "png", dpi=120, bbox_inches="tight")
-        tmp.replace(path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return path
+    """Write the figure atomically (:func:`~kix_registry.weights.atomic_write`)."""
+    from kix_registry.weights import atomic_write
+
+    fmt = Path(path).suffix.lstrip(".") or "png"
+    return atomic_write(
+        path, lambda handle: fig.savefig(handle, format=fmt, dpi=120, bbox_inches="tight")
+    )
 
 
 def plot_return_profiles(summaries: Sequence[dict[str, Any]], path: Path, title: str) -> Path:

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from kix_registry.weights import atomic_write
 
 TILE = 16  # pixels per grid cell: small files, still legible
 
@@ -49,7 +50,7 @@ def replay_kix(ckpt_path: str | Path, env: str, seed: int, max_steps: int | None
     from kix_cli.evaluate import build_kix_agent
     from kix_cli.execution.runner import KixRunner
     from kix_cli.interaction.recommender import EXPLORE, Recommender
-    from kix_cli.learning.config import TrainConfig
+    from kix_cli.learning.config import TrainConfig, runner_options
     from kix_cli.train import make_task_envs
 
     ckpt = load_checkpoint(ckpt_path, map_optimizers=False)
@@ -67,7 +68,7 @@ def replay_kix(ckpt_path: str | Path, env: str, seed: int, max_steps: int | None
         policies,
         ckpt.agent,
         seed,
-        interaction_cost=config.interaction_cost,
+        **runner_options(config),
         episode_seeds=iter([seed]),
     )
     replay = Replay()
@@ -152,8 +153,8 @@ def _annotated(frame: np.ndarray, caption: str, index: int) -> Any:
 def write_gif(replay: Replay, path: Path, frame_ms: int = 120) -> Path:
     """The replay as an animated GIF, written atomically."""
     images = [_annotated(f, c, i) for i, (f, c) in enumerate(zip(replay.frames, replay.captions))]
-    return _atomic(path, lambda tmp: images[0].save(
-        tmp, format="GIF", save_all=True, append_images=images[1:], duration=frame_ms, loop=0
+    return atomic_write(path, lambda handle: images[0].save(
+        handle, format="GIF", save_all=True, append_images=images[1:], duration=frame_ms, loop=0
     ))  # fmt: skip
 
 
@@ -170,16 +171,4 @@ def write_strip(replay: Replay, path: Path, columns: int = 8, every: int | None 
     sheet = Image.new("RGB", (width * min(columns, len(images)), height * rows), "white")
     for n, image in enumerate(images):
         sheet.paste(image, ((n % columns) * width, (n // columns) * height))
-    return _atomic(path, lambda tmp: sheet.save(tmp, format="PNG"))
-
-
-def _atomic(path: Path, write: Any) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    try:
-        write(tmp)
-        tmp.replace(path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return path
+    return atomic_write(path, lambda handle: sheet.save(handle, format="PNG"))

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import copy
 import csv
+import io
 import math
 import time
 from collections.abc import Callable
@@ -122,6 +123,10 @@ class TrainingRun:
         self._started = time.monotonic()
         self._last_save = time.monotonic()
         self._wall_before = 0.0
+        self._saves = 0
+        # The metrics file is started afresh by a new run's first row; resuming
+        # carries over the rows of the checkpoint's frames first (carry_metrics).
+        self._csv_started = False
         self.modules: dict[str, torch.nn.Module] = {}
         self.specs: dict[str, dict[str, Any]] = {}
         self.skill_objects: dict[str, Skill] = {}
@@ -227,6 +232,7 @@ class TrainingRun:
     def save(self) -> None:
         save_checkpoint(self.out, self.to_checkpoint())
         self._last_save = time.monotonic()
+        self._saves += 1
 
     def maybe_save(self) -> None:
         if time.monotonic() - self._last_save >= self.save_every_s:
@@ -287,10 +293,41 @@ class TrainingRun:
         self._wall_before = float(self.counters.get("wall_s", 0.0))
 
     # --------------------------------------------------------------- metrics
+    def carry_metrics(self, source: Path) -> None:
+        """Start the metrics file from ``source``'s rows (the resumed run's), dropping
+        those past the checkpoint's frame count, which a crash after the last save
+        left behind and the resumed run logs again, and any cut-off last row."""
+        from kix_registry.weights import atomic_write
+
+        if not source.exists():
+            return
+        frames = int(self.counters["frames"])
+        kept = []
+        with source.open(newline="") as handle:
+            for row in csv.reader(handle):
+                if len(row) != 5 or row[0] == "wall_s":
+                    continue
+                try:
+                    if int(row[2]) <= frames:
+                        kept.append(row)
+                except ValueError:
+                    continue
+
+        def write(handle: Any) -> None:
+            text = io.StringIO()
+            writer = csv.writer(text)
+            writer.writerow(["wall_s", "stage", "frames", "metric", "value"])
+            writer.writerows(kept)
+            handle.write(text.getvalue().encode())
+
+        atomic_write(self.csv_path, write)
+        self._csv_started = True
+
     def log(self, stage: str, frames: int, metrics: dict[str, float]) -> None:
-        new = not self.csv_path.exists()
+        new = not self._csv_started
+        self._csv_started = True
         wall = round(self._wall_before + time.monotonic() - self._started, 2)
-        with self.csv_path.open("a", newline="") as handle:
+        with self.csv_path.open("w" if new else "a", newline="") as handle:
             writer = csv.writer(handle)
             if new:
                 writer.writerow(["wall_s", "stage", "frames", "metric", "value"])
@@ -304,6 +341,7 @@ class TrainingRun:
         config = self.config
         seed_everything(config.seed + int(self.counters["updates"]))
         torch.set_num_threads(self.threads)
+        updates = int(self.counters["updates"])
         try:
             if config.agent == "base":
                 self._run_base()
@@ -314,7 +352,10 @@ class TrainingRun:
                 if config.stage in ("all", "meta"):
                     self._run_meta()
         finally:
-            self.save()
+            # A run that failed before its first update writes nothing, so the same
+            # command can simply be run again.
+            if self.counters["updates"] > updates or self._saves:
+                self.save()
         return self.summary()
 
     def summary(self) -> dict[str, Any]:

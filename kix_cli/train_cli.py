@@ -65,6 +65,7 @@ def _stats_line(stats: dict[str, float], episodes: int) -> str:
 
 
 def train_command(
+    ctx: typer.Context,
     agent: Annotated[
         str, typer.Option("--agent", help="kix-r, kix-a or base.", rich_help_panel=Panel)
     ] = "kix-r",
@@ -212,8 +213,10 @@ def train_command(
     if meta_discount is not None and meta_discount not in META_DISCOUNTS:
         raise _error(f"--meta-discount must be one of {', '.join(META_DISCOUNTS)}", usage=True)
 
+    from kix_cli import guards
     from kix_cli.train import load_for_resume
 
+    guards.check_seed(seed)
     ckpt = None
     if resume is not None:
         try:
@@ -224,6 +227,22 @@ def train_command(
             config = TrainConfig.from_dict(ckpt.config)
         except (TypeError, ValueError) as error:
             raise _error(f"cannot resume {resume}: its config is not valid ({error})") from None
+        if ckpt.agent not in AGENTS or config.agent != ckpt.agent:
+            raise _error(
+                f"cannot resume {resume}: its agent is {ckpt.agent!r}, not one of "
+                f"{', '.join(AGENTS)}; it was not written by kix train"
+            )
+        # Every option typed must agree with the run being continued.
+        conflicts = guards.resume_conflicts(
+            guards.given_on_command_line(ctx), config.to_dict(), {"env": resolve_env}
+        )
+        if conflicts:
+            raise _error(
+                f"--resume {resume} keeps its run's settings; these contradict it: "
+                + "; ".join(conflicts)
+                + " (only --frames and --pretrain-frames may change)",
+                usage=True,
+            )
         # Only the length of the run may change when resuming.
         if rollout_workers is not None and rollout_workers != config.rollout_workers:
             raise _error(
@@ -239,6 +258,7 @@ def train_command(
         if pretrain_frames is not None:
             config.pretrain_frames = pretrain_frames
         out = out or resume
+        guards.check_resume_target(resume, out)
     else:
         config = make_config(
             preset,
@@ -270,7 +290,7 @@ def train_command(
             )
     if out.suffix != ".ckpt":
         raise _error(f"--out must end in .ckpt, got {out}", usage=True)
-    out.parent.mkdir(parents=True, exist_ok=True)
+    guards.check_output(out)
 
     from rich.console import Console
 
@@ -283,10 +303,16 @@ def train_command(
         raise _error("--skills-from starts a new run; it cannot be combined with --resume", True)
     if skills_from is not None and agent == "base":
         raise _error("--skills-from needs a KIX agent (kix-r or kix-a)", usage=True)
+    registry = guards.load_registry(console) if config.agent != "base" else None
+    if ckpt is None:
+        guards.check_env(config.env, config.agent, registry)
+    # Held until the command ends; checks again that a new run's --out is still free.
+    guards.lock_output(ctx, out, "kix train", new=ckpt is None)
     try:
-        run = TrainingRun(config, out, save_every_s=save_every, threads=threads)
+        run = TrainingRun(config, out, registry=registry, save_every_s=save_every, threads=threads)
         if ckpt is not None:
             run.restore(ckpt)
+            run.carry_metrics(resume.with_suffix(".csv"))
         if skills_from is not None:
             from kix_registry.weights import WeightsError
 
@@ -356,11 +382,16 @@ def run_with_progress(run: Any, out: Path, console: Any) -> dict[str, Any]:
         with progress:
             summary = run.run()
     except KeyboardInterrupt:
-        console.print(f"interrupted: checkpoint saved to {out}; continue with --resume {out}")
+        if run.counters["updates"] or out.exists():
+            console.print(f"interrupted: checkpoint saved to {out}; continue with --resume {out}")
+        else:
+            console.print("interrupted before the first update: nothing was saved")
         raise
     except TrainingError as error:
         raise _error(str(error)) from None
     except CollectorError as error:
+        if not out.exists():
+            raise _error(f"{error}; nothing was saved") from None
         raise _error(f"{error}; checkpoint saved to {out}, continue with --resume {out}") from None
     finally:
         signal.signal(signal.SIGTERM, previous)

@@ -29,16 +29,22 @@ pickled or passed to ``torch.load``.
 from __future__ import annotations
 
 import datetime as _dt
+import glob
 import hashlib
 import json
 import os
 import tempfile
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 from kix_registry.policy import ArchitectureError, Builder, PolicySpec
+
+try:
+    import fcntl
+except ImportError:  # Windows: writes stay atomic, stale temporaries stay
+    fcntl = None  # type: ignore[assignment]
 
 FORMAT_VERSION = "1"
 PREFIX = "kix."
@@ -235,35 +241,104 @@ def library_versions() -> dict[str, str]:
     return versions
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` so that readers see the old file or the new one, never half."""
+def _try_lock(fd: int) -> bool:
+    """Take an exclusive lock on ``fd`` without waiting; False when someone holds it."""
+    if fcntl is None:
+        return True
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        return False
+    return True
+
+
+def remove_stale_temporaries(path: Path) -> list[Path]:
+    """Delete the temporary files that crashed writes of ``path`` left behind.
+
+    Every writer holds an exclusive ``flock`` on its temporary file until the rename,
+    so a temporary nobody holds belongs to a dead process. Another process's write in
+    progress is never touched. Returns what was removed.
+    """
+    path = Path(path)
+    removed: list[Path] = []
+    if fcntl is None:  # no way to tell a live write from a dead one
+        return removed
+    try:
+        candidates = list(path.parent.glob(f".{glob.escape(path.name)}.*.tmp"))
+    except OSError:
+        return removed
+    for candidate in candidates:
+        try:
+            fd = os.open(candidate, os.O_RDONLY)
+        except OSError:
+            continue  # renamed or removed meanwhile
+        try:
+            if not _try_lock(fd):
+                continue  # a live writer
+            # The name may have been renamed onto the target since we opened it.
+            if os.stat(candidate).st_ino == os.fstat(fd).st_ino:
+                candidate.unlink()
+                removed.append(candidate)
+        except OSError:
+            continue
+        finally:
+            os.close(fd)
+    return removed
+
+
+def atomic_write(path: str | Path, write: Callable[[BinaryIO], None]) -> Path:
+    """Write a file so that readers see the old one or the new one, never half of it.
+
+    ``write`` fills an open binary file; it goes to a uniquely named temporary file in
+    the same folder (so concurrent writers of one target never share a temporary),
+    which is fsynced and renamed over ``path``. The writer holds an ``flock`` on its
+    temporary until the rename, which lets :func:`remove_stale_temporaries` (called
+    first) delete those of crashed writes. Any failure removes the temporary and
+    leaves ``path`` as it was.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    remove_stale_temporaries(path)
+    while True:
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        if fcntl is not None:
+            fcntl.flock(fd, fcntl.LOCK_EX)  # waits only for a cleaner mid-check
+            if os.fstat(fd).st_nlink == 0:  # a cleaner took it for stale: start again
+                os.close(fd)
+                continue
+        break
     try:
         # mkstemp makes the file private (0600); give it the permissions an ordinary
         # new file would have, so shared weights and checkpoints stay readable.
         umask = os.umask(0)
         os.umask(umask)
         os.fchmod(fd, 0o666 & ~umask)
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
+        with os.fdopen(os.dup(fd), "wb") as handle:
+            write(handle)
             handle.flush()
             os.fsync(handle.fileno())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+    finally:
+        os.close(fd)  # releases the lock, after the rename
     try:  # persist the rename itself; not possible on every platform
         dir_fd = os.open(path.parent, os.O_RDONLY)
     except OSError:
-        return
+        return path
     try:
         os.fsync(dir_fd)
     except OSError:
         pass
     finally:
         os.close(dir_fd)
+    return path
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` so that readers see the old file or the new one, never half."""
+    atomic_write(path, lambda handle: handle.write(data))
 
 
 def write_weights(

@@ -1,0 +1,203 @@
+"""Checks that run before a command writes anything: each failure is one line.
+
+``kix train``, ``kix transfer``, ``kix eval --plot`` and ``kix skills export`` call
+these up front, so bad input is refused before minutes of work and before any file
+appears: a seed out of range, an environment kix cannot train on, an output folder
+that cannot be written, ``--resume`` flags that contradict the checkpoint.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from kix_registry.manager import SkillRegistry
+
+MAX_SEED = 2**32 - 1  # numpy's and gymnasium's seeds are 32-bit
+# Resets looked at before deciding that no skill can ever apply on an environment.
+PROBE_RESETS = 5
+
+
+def _error(message: str, usage: bool = True) -> Exception:
+    from kix_cli.cli import EXIT_USAGE, KixError
+
+    return KixError(message, EXIT_USAGE if usage else 1)
+
+
+def check_seed(seed: int, flag: str = "--seed") -> None:
+    """Seeds must fit numpy's 32-bit generators."""
+    if not 0 <= seed <= MAX_SEED:
+        raise _error(f"{flag} must be between 0 and {MAX_SEED}, got {seed}")
+
+
+def check_output(path: Path, flag: str = "--out") -> None:
+    """The folder of ``path`` exists or can be created, and is writable."""
+    parent = path.parent
+    for above in (parent, *parent.parents):
+        if above.exists():
+            if not above.is_dir():
+                raise _error(f"{flag} {path}: {above} is a file, not a folder; choose another path")
+            break
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        reason = error.strerror or type(error).__name__
+        raise _error(
+            f"{flag} {path}: cannot create {parent} ({reason}); choose another path"
+        ) from None
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise _error(f"{flag} {path}: {parent} is not writable; choose another path")
+    if path.is_dir():
+        raise _error(f"{flag} {path} is a folder; give a file name")
+
+
+def _environment(env_id: str) -> Any:
+    from minigrid.minigrid_env import MiniGridEnv
+
+    from kix_cli.envs.catalog import make_env
+
+    try:
+        env = make_env(env_id)
+    except Exception as error:  # gymnasium raises many kinds for an unusable ID
+        raise _error(f"--env {env_id}: cannot be created ({error})") from None
+    if not isinstance(env.unwrapped, MiniGridEnv):
+        raise _error(
+            f"--env {env_id} is not a MiniGrid environment; kix trains on MiniGrid "
+            "tasks (see `kix envs`, or give a MiniGrid-* ID)"
+        )
+    return env
+
+
+def object_types(env: Any, resets: int = PROBE_RESETS) -> set[str]:
+    """The object types (door, key, ...) in the environment's grid over a few resets."""
+    found: set[str] = set()
+    for seed in range(resets):
+        env.reset(seed=seed)
+        found.update(cell.type for cell in env.unwrapped.grid.grid if cell is not None)
+    return found
+
+
+def check_env(env_id: str, agent: str, registry: SkillRegistry | None) -> None:
+    """A MiniGrid environment, and for KIX agents one with an object some skill of the
+    variant can target: otherwise the meta level would wait forever for a decision."""
+    env = _environment(env_id)
+    if agent == "base" or registry is None:
+        return
+    from kix_cli.train import variant_skills
+
+    targets = {
+        kind
+        for name in variant_skills(registry, agent)
+        for kind in registry.get(name).skill.applies_to
+    }
+    present = object_types(env) - {"wall", "floor", "empty", "unseen"}
+    if not present & targets:
+        have = ", ".join(sorted(present)) or "none"
+        raise _error(
+            f"--env {env_id}: no {agent} skill can ever apply there (its objects: {have}; "
+            f"the skills target {', '.join(sorted(targets))}); train --agent base on it"
+        )
+
+
+# Options that may change when resuming; every other option given on the command line
+# must agree with the checkpoint's config.
+RESUME_MAY_CHANGE = frozenset(
+    {"frames", "pretrain_frames", "out", "resume", "save_every", "threads", "as_json"}
+)
+# Option name -> config field, where they differ.
+CONFIG_FIELDS = {"skill_eval_episodes": "pretrain_eval_episodes"}
+
+
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def resume_conflicts(
+    given: Mapping[str, Any], config: Mapping[str, Any], resolve: Mapping[str, Any] | None = None
+) -> list[str]:
+    """``--flag X (checkpoint: Y)`` for each option given that contradicts the config.
+
+    ``given`` holds the options typed on the command line; ``resolve`` maps an option
+    to a function turning its value into the config's form (``--env 1dlhb`` into the
+    gym ID). Options the config does not know (``--skills-from``) are not compared.
+    """
+    resolve = resolve or {}
+    conflicts = []
+    for name, value in given.items():
+        field = CONFIG_FIELDS.get(name, name)
+        if name in RESUME_MAY_CHANGE or field not in config or value is None:
+            continue
+        wanted = resolve[name](value) if name in resolve else value
+        if wanted != config[field]:
+            conflicts.append(f"{_flag(name)} {value} (checkpoint: {config[field]})")
+    return conflicts
+
+
+def given_on_command_line(context: Any) -> dict[str, Any]:
+    """The options of the running command (its ``typer.Context``) that the user typed."""
+    return {
+        name: value
+        for name, value in context.params.items()
+        if getattr(context.get_parameter_source(name), "name", None) == "COMMANDLINE"
+    }
+
+
+def check_resume_target(resume: Path, out: Path) -> None:
+    """``--resume A --out B`` may write B only when B is A or does not exist yet."""
+    if out.exists() and not (resume.exists() and os.path.samefile(resume, out)):
+        raise _error(
+            f"{out} exists; --resume {resume} writes to --out, so give a new file "
+            f"or leave --out out to continue in {resume}"
+        )
+
+
+def load_registry(console: Any | None = None) -> SkillRegistry:
+    """Discover the skill plugins, warn about each broken one, and turn a conflict
+    between plugins into one line."""
+    from kix_registry.manager import PluginError, discover
+
+    try:
+        registry = discover()
+    except PluginError as error:
+        raise _error(str(error), usage=False) from None
+    if console is not None:
+        for problem in registry.problems:
+            console.print(f"[yellow]warning:[/] skipped {problem}", markup=True, highlight=False)
+    return registry
+
+
+def missing_skill_reason(name: str, registry: SkillRegistry) -> str:
+    """Why skill ``name`` is not installed: the import error of a broken plugin that
+    would provide it, or the list of installed skills."""
+    for problem in registry.problems:
+        if problem.plugin == name or name in problem.message:
+            return f"its plugin failed to load: {problem}"
+    installed = ", ".join(e.skill.name for e in registry.ordered()) or "none"
+    return f"installed: {installed}"
+
+
+def lock_output(context: Any, out: Path, what: str, new: bool) -> None:
+    """Take ``out``'s lock (:mod:`kix_cli.runlock`) until the running command (its
+    ``typer.Context``) ends.
+
+    With ``new``, ``out`` must not exist once the lock is held: a run that finished
+    while this one waited for its checks is not overwritten.
+    """
+    from kix_cli.runlock import OutputLockedError, output_lock
+
+    lock = output_lock(out, what)
+    try:
+        lock.__enter__()
+    except OutputLockedError as error:
+        raise _error(str(error), usage=False) from None
+    except OSError as error:
+        reason = error.strerror or type(error).__name__
+        raise _error(
+            f"--out {out}: cannot create its lock file ({reason}); choose another path"
+        ) from None
+    context.call_on_close(lambda: lock.__exit__(None, None, None))
+    if new and out.exists():
+        raise _error(f"{out} exists; pass --resume {out} to continue it or --out for a new file")
