@@ -270,6 +270,7 @@ def evaluation_runner(
     plays the episodes seeded ``seed`` .. ``seed + episodes - 1``."""
     from kix_cli.execution.runner import KixRunner, reference_graphs
     from kix_cli.interaction.recommender import Recommender
+    from kix_cli.learning.config import runner_options
 
     meta, skills, policies = build_kix_agent(ckpt, where)
     recommender = Recommender.for_skills(
@@ -282,9 +283,7 @@ def evaluation_runner(
         policies,
         ckpt.agent,
         seed,
-        interaction_reward=config.interaction_reward,
-        reward_repeats=config.reward_repeats,
-        interaction_cost=config.interaction_cost,
+        **runner_options(config),
         episode_seeds=iter(range(seed, seed + episodes)),
         graphs=reference_graphs if config.reference_obs else None,
     )

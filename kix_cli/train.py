@@ -37,7 +37,7 @@ from kix_registry.manager import SkillRegistry
 from kix_registry.policy import PolicySpec
 
 from kix_cli.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
-from kix_cli.learning.config import TrainConfig
+from kix_cli.learning.config import TrainConfig, runner_options
 from kix_cli.learning.workers import OverlappedRollouts, split_evenly, usable_workers
 
 Logger = Callable[[str, dict[str, Any]], None]
@@ -497,9 +497,7 @@ class TrainingRun:
                 acting,
                 config.agent,
                 self._seed(2) + 104_729 * stream,
-                interaction_reward=config.interaction_reward,
-                reward_repeats=config.reward_repeats,
-                interaction_cost=config.interaction_cost,
+                **runner_options(config),
                 record_segments=lambda name: config.finetune_skills,
                 graphs=reference_graphs if config.reference_obs else None,
             )

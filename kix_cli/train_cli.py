@@ -142,6 +142,23 @@ def train_command(
             rich_help_panel=Learning,
         ),
     ] = None,
+    explore_mode: Annotated[
+        str | None,
+        typer.Option(
+            "--explore-mode",
+            help="How exploring moves: step (one random step, the paper-era default) or "
+            "frontier (walk to the nearest cell never seen, on the agent's own map).",
+            rich_help_panel=Learning,
+        ),
+    ] = None,
+    fail_fast: Annotated[
+        bool | None,
+        typer.Option(
+            "--fail-fast/--no-fail-fast",
+            help="End an interaction whose preconditions visibly fail after one step.",
+            rich_help_panel=Learning,
+        ),
+    ] = None,
     relation_features: Annotated[
         bool | None,
         typer.Option(
@@ -197,6 +214,7 @@ def train_command(
     from kix_cli.envs.catalog import resolve_env
     from kix_cli.learning.config import (
         AGENTS,
+        EXPLORE_MODES,
         META_DISCOUNTS,
         PRESETS,
         STAGES,
@@ -212,6 +230,11 @@ def train_command(
         raise _error(f"--preset must be one of {', '.join(PRESETS)}, got {preset!r}", usage=True)
     if meta_discount is not None and meta_discount not in META_DISCOUNTS:
         raise _error(f"--meta-discount must be one of {', '.join(META_DISCOUNTS)}", usage=True)
+    if explore_mode is not None and explore_mode not in EXPLORE_MODES:
+        raise _error(
+            f"--explore-mode must be one of {', '.join(EXPLORE_MODES)}, got {explore_mode!r}",
+            usage=True,
+        )
 
     from kix_cli import guards
     from kix_cli.train import load_for_resume
@@ -274,6 +297,8 @@ def train_command(
             reference_obs=reference_obs,
             meta_discount=meta_discount,
             mask_preconditions=mask_preconditions,
+            explore_mode=explore_mode,
+            fail_fast=fail_fast,
             interaction_cost=interaction_cost,
             relation_features=relation_features,
             explore_option=explore_option,

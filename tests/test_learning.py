@@ -335,6 +335,7 @@ def test_precondition_masks_follow_what_the_agent_carries() -> None:
         env.grid.set(5, 6, Key("red"))
         env.grid.set(6, 5, Door("blue", is_locked=True))
         env.grid.set(4, 5, Door("red", is_locked=True))
+        env.grid.set(5, 4, Door("green"))  # closed, not locked
 
     def allowed(recommender, carrying):
         _, obs = _room(build, carrying=carrying)
@@ -353,8 +354,9 @@ def test_precondition_masks_follow_what_the_agent_carries() -> None:
     assert "open-with-key" not in allowed(checked, None)["blue door"]
     holding = allowed(checked, Key("blue"))
     assert holding["red key"] == set()  # hands full: no pickup
-    assert holding["blue door"] == {"open", "open-with-key"}  # the key fits
-    assert holding["red door"] == {"open"}  # the wrong colour
+    assert holding["blue door"] == {"open-with-key"}  # the key fits; open needs unlocked
+    assert holding["red door"] == set()  # the wrong colour, and locked
+    assert holding["green door"] == {"open"}  # closed, unlocked: no key needed
     assert holding["blue key (carried)"] == {"drop"}
     assert allowed(plain, Key("blue"))["red key"] == {"pickup"}  # unchecked: type rules only
 

@@ -28,6 +28,22 @@ decisions. A meta-policy with the explore option (see
 :mod:`kix_cli.interaction.recommender`) can also choose that step while objects are
 visible; that choice is a meta decision of one step, rewarded only by the goal (and
 charged ``interaction_cost``).
+
+Directed exploration (``explore_mode="frontier"``, beyond the paper): instead of one
+random step, exploring walks the shortest known-free path to the nearest cell the
+agent has never seen, planned on its own dead-reckoned map
+(:class:`~kix_cli.knowledge.egomap.EgoMap`, built from its observations and moves
+only). The walk ends when it faces that cell, when an object it had not seen comes
+into view, or when the episode ends; chosen by the meta level it is one decision.
+With nothing left to explore it falls back to the random step.
+
+Failing fast (``fail_fast=True``, beyond the paper): an interaction whose declared
+preconditions visibly fail when it is recommended (``open`` on a locked door,
+``open-with-key`` without the door's key, ``pickup`` with full hands), or whose
+target has no free cell beside it that the agent's own map knows a way to (a door
+behind its blocking ball), is not executed: the agent spends one no-op step and the
+meta level gets the failure at once, instead of after the reach and the skill's
+whole budget.
 """
 
 from __future__ import annotations
@@ -44,8 +60,23 @@ from kix_registry.policy import encode_observation
 from kix_cli.execution.inference import log_softmax, policy_forward
 from kix_cli.fastobs import GraphCache
 from kix_cli.interaction.recommender import EXPLORE, Decision, Recommender
+from kix_cli.knowledge.egomap import EgoMap
 
 _EXPLORE_ACTIONS = (0, 1, 2)  # MiniGrid: left, right, forward
+_NOOP = 6  # MiniGrid's "done": changes nothing, costs one step
+#: How exploring moves: one random step, or a walk to the nearest unseen cell.
+EXPLORE_MODES: tuple[str, ...] = ("step", "frontier")
+
+
+@dataclass
+class Exploration:
+    """A frontier walk in progress: the planned actions left, and its meta decision
+    (``None`` when no object was visible and the runner explored on its own)."""
+
+    actions: list[int]
+    decision: Decision | None
+    known_ids: frozenset[int]
+    steps: int = 0
 
 
 @dataclass
@@ -138,9 +169,15 @@ class KixRunner:
         greedy: bool = False,
         episode_seeds: Iterator[int] | None = None,
         graphs: Callable[[dict[str, Any]], tuple[Any, Any]] | None = None,
+        explore_mode: str = "step",
+        fail_fast: bool = False,
     ) -> None:
         if variant not in ("kix-a", "kix-r"):
             raise ValueError(f"unknown KIX variant {variant!r}")
+        if explore_mode not in EXPLORE_MODES:
+            raise ValueError(
+                f"unknown explore mode {explore_mode!r} (known: {', '.join(EXPLORE_MODES)})"
+            )
         if variant == "kix-r" and "reach" not in policies:
             raise ValueError("kix-r needs a 'reach' skill")
         self.envs = list(envs)
@@ -156,6 +193,8 @@ class KixRunner:
         self.interaction_cost = interaction_cost
         self.record_segments = record_segments
         self.greedy = greedy
+        self.explore_mode = explore_mode
+        self.fail_fast = fail_fast
         self.generator = torch.Generator().manual_seed(seed)
         self.rng = np.random.default_rng(seed)
         # With episode seeds every environment samples from its own generators,
@@ -176,6 +215,15 @@ class KixRunner:
         ]
         for i, s in enumerate(self.seed_of):
             self._reseed(i, s)
+        # The agent's own maps (frontier exploration only): a radius of the grid's
+        # larger side holds any pose it can reach from where it starts.
+        self.maps: list[EgoMap | None] = [None] * n
+        if explore_mode == "frontier" or fail_fast:
+            for i, env in enumerate(self.envs):
+                base = env.unwrapped
+                self.maps[i] = EgoMap(max(base.width, base.height))
+                self.maps[i].reset(self.obs[i]["image"])
+        self.explorations: list[Exploration | None] = [None] * n
         self.attempts: list[Attempt | None] = [None] * n
         self._episode_return = np.zeros(n)
         self._meta_return = np.zeros(n)
@@ -185,23 +233,37 @@ class KixRunner:
         # Per-skill counters over the whole run: attempts and successes.
         self.skill_attempts: dict[str, int] = {name: 0 for name in policies}
         self.skill_successes: dict[str, int] = {name: 0 for name in policies}
+        # Failed attempts and the low-level steps they spent, per interaction; how
+        # often failing fast cut an attempt short; steps spent exploring.
+        self.failed_attempts: dict[str, int] = {}
+        self.failed_steps: dict[str, int] = {}
+        self.fast_failures = 0
+        self.explore_steps = 0
 
     # ------------------------------------------------------------------ ticks
     def tick(self) -> TickResult:
         """One recommendation round for deciding environments, one step for the rest."""
         result = TickResult()
-        deciding = [i for i, a in enumerate(self.attempts) if a is None]
+        walking = [i for i, e in enumerate(self.explorations) if e is not None]
+        for i in walking:
+            self._continue_exploration(i, result)
+        busy = set(walking)
+        deciding = [i for i, a in enumerate(self.attempts) if a is None and i not in busy]
         if deciding:
             graphs = [self.graphs(self.obs[i]) for i in deciding]
             generator = (
                 [self.generators[i] for i in deciding] if self.per_episode else self.generator
             )
             decisions = self.recommender.recommend(graphs, generator, greedy=self.greedy)
-            for i, decision in zip(deciding, decisions):
+            for i, (instance, _), decision in zip(deciding, graphs, decisions):
                 if decision is None:
-                    self._step(i, self._explore_action(i), result)
+                    if not self._begin_exploration(i, None, result):
+                        self._step(i, self._explore_action(i), result)
                 elif self.interactions[decision.interaction] == EXPLORE:
-                    self._explore(i, decision, result)
+                    if not self._begin_exploration(i, decision, result):
+                        self._explore(i, decision, result)
+                elif self.fail_fast and not self._feasible(i, instance, decision):
+                    self._fail_fast(i, decision, result)
                 else:
                     self._start(i, decision)
         just_decided = set(deciding)
@@ -258,6 +320,77 @@ class KixRunner:
         if ended:
             self._end_episode(i, goal, result)
 
+    # ------------------------------------------------------------- exploration
+    def _begin_exploration(self, i: int, decision: Decision | None, result: TickResult) -> bool:
+        """Start a frontier walk and take its first step; False if there is none
+        (random-step mode, or nothing left to explore)."""
+        ego = self.maps[i]
+        if ego is None:
+            return False
+        actions = ego.plan_frontier()
+        if not actions:
+            return False
+        known = frozenset(int(v) for v in np.unique(self.obs[i]["object_ids"]))
+        self.explorations[i] = Exploration(actions, decision, known)
+        self._continue_exploration(i, result)
+        return True
+
+    def _continue_exploration(self, i: int, result: TickResult) -> None:
+        walk = self.explorations[i]
+        action = walk.actions.pop(0)
+        reward, terminated, truncated, _ = self._advance(i, action, result)
+        walk.steps += 1
+        self.explore_steps += 1
+        ended = bool(terminated or truncated)
+        goal = bool(terminated and reward > 0)
+        # A new object in view is something the meta level may want to act on.
+        ids = self.obs[i]["object_ids"]
+        new_object = bool(np.any((ids != 0) & ~np.isin(ids, list(walk.known_ids))))
+        if not (ended or new_object or not walk.actions):
+            return
+        self.explorations[i] = None
+        if walk.decision is not None:
+            meta_reward = -self.interaction_cost + (1.0 + float(reward) if goal else 0.0)
+            self._meta_return[i] += meta_reward
+            result.transitions.append(
+                (i, MetaTransition(walk.decision, meta_reward, ended, False, EXPLORE, walk.steps))
+            )
+        if ended:
+            self._end_episode(i, goal, result)
+
+    def _feasible(self, i: int, instance: Any, decision: Decision) -> bool:
+        """Could the recommended interaction succeed, as far as the agent can see?
+        Its preconditions hold, and the target is carried, in front, or has a free
+        cell beside it that the agent's map knows a way to."""
+        node = decision.target_node
+        if not self.recommender.preconditions_hold(instance, node, decision.interaction):
+            return False
+        right, forward = (int(v) for v in instance.positions[node])
+        if node == instance.carried or (right, forward) == (0, 1):
+            return True
+        ego = self.maps[i]
+        return ego is None or ego.approachable(*ego.to_map(right, forward))
+
+    def _fail_fast(self, i: int, decision: Decision, result: TickResult) -> None:
+        """An interaction whose preconditions visibly fail: one no-op step, failed."""
+        interaction = self.interactions[decision.interaction]
+        reward, terminated, truncated, _ = self._advance(i, _NOOP, result)
+        ended = bool(terminated or truncated)
+        meta_reward = -self.interaction_cost
+        self._meta_return[i] += meta_reward
+        self._interactions[i] += 1
+        self.fast_failures += 1
+        self._count_failure(interaction, 1)
+        result.transitions.append(
+            (i, MetaTransition(decision, meta_reward, ended, False, interaction, 1))
+        )
+        if ended:
+            self._end_episode(i, False, result)
+
+    def _count_failure(self, interaction: str, steps: int) -> None:
+        self.failed_attempts[interaction] = self.failed_attempts.get(interaction, 0) + 1
+        self.failed_steps[interaction] = self.failed_steps.get(interaction, 0) + steps
+
     def _skill_obs(self, i: int) -> np.ndarray:
         obs = self.obs[i]
         return encode_observation(
@@ -290,7 +423,10 @@ class KixRunner:
         self, i: int, action: int, result: TickResult
     ) -> tuple[float, bool, bool, dict[str, Any]]:
         """One low-level step and its bookkeeping; the caller ends the episode."""
+        before = self.obs[i]
         obs, reward, terminated, truncated, info = self.envs[i].step(action)
+        if self.maps[i] is not None:
+            self.maps[i].step(before["image"], action, obs["image"])
         self.obs[i] = obs
         self._episode_return[i] += reward
         self._length[i] += 1
@@ -339,6 +475,8 @@ class KixRunner:
         # The attempt is over: hand its status to the meta level.
         interaction = attempt.phases[-1]
         success = succeeded and attempt.phase == len(attempt.phases) - 1
+        if not success:
+            self._count_failure(interaction, attempt.total_steps)
         meta_reward = -self.interaction_cost
         if success:
             key = (attempt.decision.target_id, interaction)
@@ -395,5 +533,8 @@ class KixRunner:
         self._succeeded[i].clear()
         self.seed_of[i] = self._next_seed(None)
         self.obs[i], _ = self.envs[i].reset(seed=self.seed_of[i])
+        if self.maps[i] is not None:
+            self.maps[i].reset(self.obs[i]["image"])
         self._reseed(i, self.seed_of[i])
         self.attempts[i] = None
+        self.explorations[i] = None

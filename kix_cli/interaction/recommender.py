@@ -17,9 +17,10 @@ Masking: an interaction applies to a candidate when the object's type is in the
 skill's ``applies_to`` and the candidate respects the skill's ``carried`` rule
 (``drop`` targets only the carried object, the other built-ins only objects in the
 grid). With ``requires`` given, a skill's declared preconditions must also visibly
-hold (``pickup`` needs empty hands, ``open-with-key`` a carried key of the door's
-colour). A candidate to which nothing applies is never chosen. With no candidate at
-all, :meth:`Recommender.recommend` returns ``None`` for that environment and the
+hold (``pickup`` needs empty hands, ``open`` a closed unlocked door, ``open-with-key``
+a locked door and a carried key of its colour). :meth:`Recommender.preconditions_hold`
+checks them for one decision whether or not they mask (the runner's fail-fast). A
+candidate to which nothing applies is never chosen. With no candidate at all, :meth:`Recommender.recommend` returns ``None`` for that environment and the
 caller explores (see :mod:`kix_cli.execution.runner`).
 
 The explore option (not in the paper): when the meta-policy's interaction list ends
@@ -39,7 +40,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from kix_cli.knowledge.graphs import NODE_TYPES, InstanceGraph, TypeGraph, activation_batch
+from kix_cli.knowledge.graphs import (
+    NODE_TYPES,
+    STATES,
+    InstanceGraph,
+    TypeGraph,
+    activation_batch,
+)
 from kix_cli.knowledge.metapolicy import MetaPolicy
 
 _NEG = -1e9
@@ -75,14 +82,18 @@ class Recommender:
         carried_rules: Sequence[str],
         temperature: float = 1.0,
         requires: Sequence[Sequence[str]] | None = None,
+        preconditions: Sequence[Sequence[str]] | None = None,
     ) -> None:
         interactions = policy.config.interactions
         self.explore = bool(interactions) and interactions[-1] == EXPLORE
+        if preconditions is None:
+            preconditions = requires if requires is not None else [()] * len(applies_to)
         if self.explore:
             # explore applies to the agent node alone, and to nothing else
             applies_to = [*applies_to, ("agent",)]
             carried_rules = [*carried_rules, "no"]
             requires = [*requires, ()] if requires is not None else None
+            preconditions = [*preconditions, ()]
         if len(applies_to) != len(interactions):
             raise ValueError("one applies_to entry per interaction type is needed")
         self.policy = policy
@@ -95,6 +106,8 @@ class Recommender:
                 self._by_type[NODE_TYPES.index(t), p] = True
         # Preconditions per interaction (None: not checked, as the paper's agent).
         self._requires = [tuple(r) for r in requires] if requires is not None else None
+        # The declared preconditions, for preconditions_hold whether or not they mask.
+        self._preconditions = [tuple(r) for r in preconditions]
         rules = np.asarray(carried_rules)
         self._carried_ok = np.isin(rules, ("only", "any"))
         self._grid_ok = np.isin(rules, ("no", "any"))
@@ -117,6 +130,7 @@ class Recommender:
             [s.carried for s in chosen],
             temperature=temperature,
             requires=[s.requires for s in chosen] if mask_preconditions else None,
+            preconditions=[s.requires for s in chosen],
         )
 
     def candidates(self, graph: InstanceGraph) -> np.ndarray:
@@ -139,15 +153,15 @@ class Recommender:
         mask[carried] &= self._carried_ok
         mask[~carried] &= self._grid_ok
         if self._requires is not None:
-            holding = graph.carried is not None
             for p, needs in enumerate(self._requires):
-                if "empty-hands" in needs and holding:
-                    mask[:, p] = False
-                if "matching-key" in needs:
-                    key = holding and NODE_TYPES[graph.types[graph.carried]] == "key"
-                    colour = graph.colors[graph.carried] if key else -1
-                    mask[:, p] &= graph.colors[candidates] == colour
+                if needs:
+                    mask[:, p] &= _holds(graph, candidates, needs)
         return mask
+
+    def preconditions_hold(self, graph: InstanceGraph, node: int, interaction: int) -> bool:
+        """Do the declared preconditions of ``interaction`` visibly hold for ``node``?"""
+        needs = self._preconditions[interaction]
+        return not needs or bool(_holds(graph, np.array([node]), needs)[0])
 
     def _scores(
         self, graphs: Sequence[TypeGraph], candidates: Sequence[np.ndarray]
@@ -318,3 +332,24 @@ class Recommender:
         entropy = torch.zeros(count).index_add(0, group, per_candidate)
         state = torch.zeros(count).index_add(0, group, p_object.detach() * values)
         return logprob, entropy, values[chosen], state
+
+
+_STATE_CLOSED = STATES.index("closed")
+_STATE_LOCKED = STATES.index("locked")
+
+
+def _holds(graph: InstanceGraph, candidates: np.ndarray, needs: Sequence[str]) -> np.ndarray:
+    """(K,) bool: the preconditions ``needs`` visibly hold for each candidate node."""
+    ok = np.ones(len(candidates), dtype=bool)
+    holding = graph.carried is not None
+    if "empty-hands" in needs and holding:
+        ok[:] = False
+    if "matching-key" in needs:
+        key = holding and NODE_TYPES[graph.types[graph.carried]] == "key"
+        colour = graph.colors[graph.carried] if key else -1
+        ok &= graph.colors[candidates] == colour
+    if "closed-door" in needs:
+        ok &= graph.states[candidates] == _STATE_CLOSED
+    if "locked-door" in needs:
+        ok &= graph.states[candidates] == _STATE_LOCKED
+    return ok

@@ -70,6 +70,13 @@ class TrainConfig:
     agent node becomes a candidate; see :mod:`kix_cli.interaction.recommender`). On by
     default (not in the paper, whose preset turns it off): on 1Dlhb it learnt faster
     (see the README's comparison)."""
+    explore_mode: str = "step"
+    """How exploring moves (see :mod:`kix_cli.execution.runner`): "step", one uniformly
+    random turn-or-forward step; "frontier", a walk to the nearest cell the agent has
+    never seen, planned on its own dead-reckoned map (not in the paper)."""
+    fail_fast: bool = False
+    """End an interaction whose declared preconditions visibly fail at once, after one
+    no-op step, instead of running its reach and skill budget (not in the paper)."""
     relation_features: bool = True
     """Give the meta-policy's nodes counts of their incoming and outgoing relations
     (see :class:`~kix_cli.knowledge.metapolicy.MetaPolicyConfig`). On by default with
@@ -118,6 +125,8 @@ ADDED_FIELDS: dict[str, Any] = {
     "interaction_cost": 0.0,
     "relation_features": False,
     "explore_option": False,
+    "explore_mode": "step",
+    "fail_fast": False,
 }
 
 
@@ -136,6 +145,8 @@ def preset(name: str) -> dict[str, Any]:
             "interaction_cost": 0.0,
             "explore_option": False,
             "relation_features": False,
+            "explore_mode": "step",
+            "fail_fast": False,
         }
     if name == "default":
         meta = PPOConfig(lr=3e-4, entropy_coef=0.01, value_coef=0.5, minibatch_size=64)
@@ -156,6 +167,19 @@ PRESETS: tuple[str, ...] = ("default", "paper")
 
 
 META_DISCOUNTS: tuple[str, ...] = ("steps", "decision")
+EXPLORE_MODES: tuple[str, ...] = ("step", "frontier")
+
+
+def runner_options(config: TrainConfig) -> dict[str, Any]:
+    """The :class:`~kix_cli.execution.runner.KixRunner` keywords a config sets, so
+    training, evaluation and replays build the same agent."""
+    return {
+        "interaction_reward": config.interaction_reward,
+        "reward_repeats": config.reward_repeats,
+        "interaction_cost": config.interaction_cost,
+        "explore_mode": config.explore_mode,
+        "fail_fast": config.fail_fast,
+    }
 
 
 def make_config(preset_name: str = "default", **overrides: Any) -> TrainConfig:

@@ -203,6 +203,8 @@ class KixStats:
         self.meta_returns: deque[float] = deque(maxlen=self.window)
         self.lengths: deque[int] = deque(maxlen=self.window)
         self.skill_outcomes: dict[str, deque[float]] = {}
+        # Meta decisions per interaction: (succeeded, low-level steps it took).
+        self.decisions: dict[str, deque[tuple[bool, int]]] = {}
         self.episodes = 0
         # What was added since the last drain() (a rollout process sends it on).
         self.finished: list[tuple[str, object]] = []
@@ -220,6 +222,11 @@ class KixStats:
         outcomes = self.skill_outcomes.setdefault(skill, deque(maxlen=self.window))
         outcomes.append(float(success))
 
+    def add_decision(self, interaction: str, success: bool, steps: int) -> None:
+        self.finished.append(("decision", (interaction, success, steps)))
+        made = self.decisions.setdefault(interaction, deque(maxlen=self.window))
+        made.append((bool(success), int(steps)))
+
     def drain(self) -> list[tuple[str, object]]:
         finished, self.finished = self.finished, []
         return finished
@@ -229,6 +236,8 @@ class KixStats:
         for kind, item in events:
             if kind == "episode":
                 self.add_episode(item)  # type: ignore[arg-type]
+            elif kind == "decision":
+                self.add_decision(*item)  # type: ignore[misc]
             else:
                 self.add_outcome(*item)  # type: ignore[misc]
 
@@ -244,6 +253,13 @@ class KixStats:
         }
         for name, outcomes in sorted(self.skill_outcomes.items()):
             out[f"skill_success/{name}"] = mean(outcomes)
+        # Per interaction over its recent meta decisions: how often it failed, the
+        # low-level steps a failed one cost, and the steps per decision.
+        for name, made in sorted(self.decisions.items()):
+            failed = [steps for ok, steps in made if not ok]
+            out[f"interaction_failed/{name}"] = len(failed) / len(made)
+            out[f"failed_steps/{name}"] = float(np.mean(failed)) if failed else 0.0
+            out[f"interaction_steps/{name}"] = float(np.mean([steps for _, steps in made]))
         return out
 
 
@@ -303,6 +319,9 @@ class KixTrainer:
             self.frames += result.frames
             for i, transition in result.transitions:
                 gathered += 1
+                self.stats.add_decision(
+                    transition.interaction, transition.success, transition.steps
+                )
                 if self.meta is not None:
                     self.meta.add(i, transition)
             for segment in result.segments:

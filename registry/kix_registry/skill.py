@@ -27,9 +27,10 @@ from kix_registry.state import OBJECT_TYPES, InteractionState
 VARIANTS: tuple[str, ...] = ("kix-a", "kix-r")
 CARRIED_RULES: tuple[str, ...] = ("no", "only", "any")
 #: Preconditions a skill may declare, which the recommender can check on what the agent
-#: sees: "empty-hands" (the agent carries nothing) and "matching-key" (it carries a key
-#: of the target's colour).
-PRECONDITIONS: tuple[str, ...] = ("empty-hands", "matching-key")
+#: sees: "empty-hands" (the agent carries nothing), "matching-key" (it carries a key
+#: of the target's colour), "closed-door" (the target is a closed, unlocked door) and
+#: "locked-door" (the target is a locked door).
+PRECONDITIONS: tuple[str, ...] = ("empty-hands", "matching-key", "closed-door", "locked-door")
 WeightsSource = Literal["bundled", "path", "untrained"]
 # Folders (os.pathsep-separated) searched for exported weights before bundled ones.
 WEIGHTS_PATH_ENV = "KIX_SKILL_WEIGHTS"

@@ -13,6 +13,7 @@ class Open(Skill):
     description = "Toggle the target door from closed to open."
     applies_to = ("door",)
     step_budget = 8
+    requires = ("closed-door",)  # toggling a locked door without its key does nothing
     order = 20
 
     def succeeded(self, before: InteractionState, after: InteractionState, target: Any) -> bool:

@@ -13,7 +13,7 @@ class OpenWithKey(Skill):
     description = "Open a locked target door with a key of its colour."
     applies_to = ("door",)
     step_budget = 8
-    requires = ("matching-key",)  # a locked door opens only for a key of its colour
+    requires = ("locked-door", "matching-key")  # a locked door opens only for its key
     order = 30
 
     def succeeded(self, before: InteractionState, after: InteractionState, target: Any) -> bool:

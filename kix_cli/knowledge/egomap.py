@@ -1,0 +1,168 @@
+"""The agent's own map of where it has been and what it has seen (beyond the paper).
+
+:class:`EgoMap` is built from two things only: the agent's 7x7 observations and the
+low-level actions it took. Its pose is dead-reckoned in its own frame (it starts at
+the map's centre facing "east" of that frame, whatever minigrid's true direction
+is): a turn changes the heading, and ``forward`` moves one cell exactly when the cell
+in front, which every observation shows, could be entered. Each observation is then
+written into the map at that pose. The hidden grid is never read.
+
+The map answers one question for the explore option: the shortest sequence of
+low-level actions (left, right, forward over cells it knows to be free) that ends
+facing a cell it has never seen (:meth:`EgoMap.plan_frontier`). That is a frontier in
+the sense of frontier-based exploration, the idea behind the "explore" subgoal of
+minigrid's ``baby_ai_bot``: walk to the nearest edge of what is known.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+from minigrid.core.constants import DIR_TO_VEC, OBJECT_TO_IDX, STATE_TO_IDX
+
+from kix_cli.knowledge.view import AGENT_VIEW_POS, VIEW_SIZE, view_to_world
+
+LEFT, RIGHT, FORWARD = 0, 1, 2
+
+_UNSEEN = OBJECT_TO_IDX["unseen"]
+_DOOR = OBJECT_TO_IDX["door"]
+_OPEN = STATE_TO_IDX["open"]
+# Cells the agent can walk onto (minigrid: empty, or an object that can_overlap).
+# Lava can be entered but ends the episode, so planning never walks onto it.
+_ENTERABLE = frozenset(OBJECT_TO_IDX[t] for t in ("empty", "floor", "goal", "lava"))
+_WALKABLE = frozenset(OBJECT_TO_IDX[t] for t in ("empty", "floor", "goal"))
+_FRONT = (AGENT_VIEW_POS[0], AGENT_VIEW_POS[1] - 1)  # the view cell in front of the agent
+
+# View cells (i, j) in a fixed order, and their offsets from the agent per heading.
+_VI, _VJ = np.meshgrid(np.arange(VIEW_SIZE), np.arange(VIEW_SIZE), indexing="ij")
+_VI, _VJ = _VI.ravel(), _VJ.ravel()
+_OFFSETS = [view_to_world((0, 0), d, _VI, _VJ) for d in range(4)]
+_AGENT_CELL = AGENT_VIEW_POS[0] * VIEW_SIZE + AGENT_VIEW_POS[1]
+
+
+def enterable(cell: np.ndarray) -> bool:
+    """Would minigrid's ``forward`` move the agent onto this encoded cell?"""
+    kind = int(cell[0])
+    return kind in _ENTERABLE or (kind == _DOOR and int(cell[2]) == _OPEN)
+
+
+class EgoMap:
+    """An agent-centred occupancy map, dead-reckoned from the agent's own moves.
+
+    ``radius`` bounds how far the agent can get from where it started (the grid's
+    larger side is enough); cells are stored as minigrid encodings, ``unseen`` until
+    observed.
+    """
+
+    def __init__(self, radius: int) -> None:
+        self.size = 2 * int(radius) + 1
+        self.cells = np.zeros((self.size, self.size, 3), dtype=np.uint8)
+        self.reset_pose()
+
+    def reset_pose(self) -> None:
+        self.cells[:] = 0  # 0 is minigrid's "unseen"
+        self.x = self.y = self.size // 2
+        self.dir = 0
+
+    def reset(self, image: np.ndarray) -> None:
+        """Start a new episode from its first observation."""
+        self.reset_pose()
+        self.observe(image)
+
+    def observe(self, image: np.ndarray) -> None:
+        """Write the visible cells of one 7x7x3 observation at the current pose."""
+        dx, dy = _OFFSETS[self.dir]
+        xs, ys = dx + self.x, dy + self.y
+        cells = image.reshape(-1, 3)
+        seen = cells[:, 0] != _UNSEEN
+        # The agent's own cell shows what it carries; the cell itself is free.
+        seen[_AGENT_CELL] = False
+        inside = seen & (xs >= 0) & (xs < self.size) & (ys >= 0) & (ys < self.size)
+        self.cells[xs[inside], ys[inside]] = cells[inside]
+        self.cells[self.x, self.y] = (OBJECT_TO_IDX["empty"], 0, 0)
+
+    def step(self, image_before: np.ndarray, action: int, image_after: np.ndarray) -> None:
+        """Dead-reckon one low-level action, then observe its result."""
+        if action == LEFT:
+            self.dir = (self.dir - 1) % 4
+        elif action == RIGHT:
+            self.dir = (self.dir + 1) % 4
+        elif action == FORWARD and enterable(image_before[_FRONT]):
+            fx, fy = DIR_TO_VEC[self.dir]
+            self.x = min(max(self.x + int(fx), 0), self.size - 1)
+            self.y = min(max(self.y + int(fy), 0), self.size - 1)
+        self.observe(image_after)
+
+    def walkable(self, x: int, y: int) -> bool:
+        if not (0 <= x < self.size and 0 <= y < self.size):
+            return False
+        kind = int(self.cells[x, y, 0])
+        return kind in _WALKABLE or (kind == _DOOR and int(self.cells[x, y, 2]) == _OPEN)
+
+    def unseen(self, x: int, y: int) -> bool:
+        inside = 0 <= x < self.size and 0 <= y < self.size
+        return inside and int(self.cells[x, y, 0]) == _UNSEEN
+
+    def seen_fraction(self) -> float:
+        """Share of the map's cells observed at least once (for tests and traces)."""
+        return float((self.cells[:, :, 0] != _UNSEEN).mean())
+
+    def to_map(self, right: int, forward: int) -> tuple[int, int]:
+        """Map cell of an egocentric position (right, forward) of the current view."""
+        fx, fy = (int(v) for v in DIR_TO_VEC[self.dir])
+        return self.x + forward * fx - right * fy, self.y + forward * fy + right * fx
+
+    def approachable(self, x: int, y: int) -> bool:
+        """Can the agent walk, over cells it knows to be free, to a cell beside (x, y)?
+
+        False for an object walled in by what the agent has seen: a door whose only
+        near-side cell holds a ball, a key behind another object.
+        """
+        targets = {(x + dx, y + dy) for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1))}
+        start = (self.x, self.y)
+        if start in targets:
+            return True
+        seen = {start}
+        queue = deque([start])
+        while queue:
+            cx, cy = queue.popleft()
+            for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+                nxt = (cx + dx, cy + dy)
+                if nxt in seen or not self.walkable(*nxt):
+                    continue
+                if nxt in targets:
+                    return True
+                seen.add(nxt)
+                queue.append(nxt)
+        return False
+
+    def plan_frontier(self, max_actions: int = 64) -> list[int]:
+        """The fewest actions that end facing an unseen cell, over known free cells.
+
+        Breadth-first search over (x, y, heading); empty when no frontier is in reach
+        within ``max_actions`` (everything reachable is known, e.g. behind closed doors).
+        """
+        start = (self.x, self.y, self.dir)
+        parents: dict[tuple[int, int, int], tuple[tuple[int, int, int], int] | None] = {start: None}
+        queue = deque([(start, 0)])
+        while queue:
+            state, depth = queue.popleft()
+            x, y, d = state
+            fx, fy = DIR_TO_VEC[d]
+            if self.unseen(x + int(fx), y + int(fy)) and state != start:
+                actions = []
+                while parents[state] is not None:
+                    state, action = parents[state]
+                    actions.append(action)
+                return actions[::-1]
+            if depth >= max_actions:
+                continue
+            successors = [((x, y, (d - 1) % 4), LEFT), ((x, y, (d + 1) % 4), RIGHT)]
+            if self.walkable(x + int(fx), y + int(fy)):
+                successors.append(((x + int(fx), y + int(fy), d), FORWARD))
+            for nxt, action in successors:
+                if nxt not in parents:
+                    parents[nxt] = (state, action)
+                    queue.append((nxt, depth + 1))
+        return []

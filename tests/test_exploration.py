@@ -1,0 +1,223 @@
+"""The agent's own map, frontier exploration and failing fast (beyond the paper)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from kix_registry.manager import discover
+from minigrid.core.world_object import Ball, Door, Key, Wall
+
+from kix_cli.envs.catalog import make_env
+from kix_cli.execution.runner import KixRunner
+from kix_cli.fastobs import FastObservationWrapper, fast_graphs
+from kix_cli.interaction.recommender import EXPLORE, Recommender
+from kix_cli.knowledge.egomap import FORWARD, EgoMap
+from kix_cli.knowledge.metapolicy import MetaPolicy, MetaPolicyConfig
+from kix_cli.learning.config import TrainConfig, make_config
+from kix_cli.learning.kix import KixStats
+from kix_cli.train import meta_interactions
+from tests.scenes import Scene
+
+
+class FixedAction(torch.nn.Module):
+    """A stand-in skill policy that always takes one MiniGrid action."""
+
+    def __init__(self, action: int) -> None:
+        super().__init__()
+        self.action = action
+
+    def forward(self, obs: torch.Tensor):
+        logits = torch.full((obs.shape[0], 7), -30.0)
+        logits[:, self.action] = 30.0
+        return logits, torch.zeros(obs.shape[0])
+
+
+def _own_frame(base, start) -> tuple[int, int, int]:
+    """The true pose, expressed in the frame the map dead-reckons in."""
+    (x0, y0), d0 = start
+    dx, dy = int(base.agent_pos[0]) - x0, int(base.agent_pos[1]) - y0
+    for _ in range(d0):  # rotate the displacement back by the starting heading
+        dx, dy = dy, -dx
+    return dx, dy, (int(base.agent_dir) - d0) % 4
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_dead_reckoning_tracks_the_true_pose(seed: int) -> None:
+    """The map never reads the pose, yet after 1,500 random actions (bumping into
+    walls, doors and objects) it still knows exactly where the agent is."""
+    env = FastObservationWrapper(make_env("full"))
+    obs, _ = env.reset(seed=seed)
+    base = env.unwrapped
+    ego = EgoMap(max(base.width, base.height))
+    ego.reset(obs["image"])
+    start = (tuple(int(v) for v in base.agent_pos), int(base.agent_dir))
+    centre = ego.size // 2
+    rng = np.random.default_rng(seed)
+    for _ in range(1500):
+        action = int(rng.choice([0, 1, 2, 2, 2, 3, 4, 5]))
+        after, *_ = env.step(action)
+        ego.step(obs["image"], action, after["image"])
+        obs = after
+        x, y, d = _own_frame(base, start)
+        assert (ego.x - centre, ego.y - centre, ego.dir) == (x, y, d)
+    assert ego.seen_fraction() > 0.05
+
+
+def _walled_scene(build):
+    env = FastObservationWrapper(Scene(build))
+    obs, _ = env.reset(seed=0)
+    ego = EgoMap(11)
+    ego.reset(obs["image"])
+    return env, obs, ego
+
+
+def test_frontier_plan_ends_facing_a_cell_never_seen() -> None:
+    def build(env):
+        env.agent_pos, env.agent_dir = (5, 5), 0  # facing east; west of it is unseen
+
+    env, obs, ego = _walled_scene(build)
+    plan = ego.plan_frontier()
+    assert plan, "the room behind the agent is unseen, so there is a frontier"
+    # Where the plan ends, on the map it was planned on: facing an unseen cell.
+    vec = {0: (1, 0), 1: (0, 1), 2: (-1, 0), 3: (0, -1)}
+    x, y, d = ego.x, ego.y, ego.dir
+    for action in plan:
+        if action == FORWARD:
+            assert ego.walkable(x + vec[d][0], y + vec[d][1])  # only over known free cells
+            x, y = x + vec[d][0], y + vec[d][1]
+        else:
+            d = (d + (1 if action == 1 else -1)) % 4
+    faced = (x + vec[d][0], y + vec[d][1])
+    assert ego.unseen(*faced)
+    for action in plan:
+        after, *_ = env.step(action)
+        ego.step(obs["image"], action, after["image"])
+        obs = after
+    assert (ego.x, ego.y, ego.dir) == (x, y, d)
+    assert not ego.unseen(*faced)  # walking the plan brought it into view
+
+
+def test_no_frontier_inside_a_fully_seen_closed_room() -> None:
+    def build(env):
+        # A 3x3 closet around the agent, closed by a locked door: nothing to explore.
+        for x in range(3, 8):
+            for y in range(3, 8):
+                if x in (3, 7) or y in (3, 7):
+                    env.grid.set(x, y, Wall())
+        env.grid.set(7, 5, Door("red", is_locked=True))
+        env.agent_pos, env.agent_dir = (5, 5), 0
+
+    env, obs, ego = _walled_scene(build)
+    for action in (0, 0, 0):  # look all round
+        after, *_ = env.step(action)
+        ego.step(obs["image"], action, after["image"])
+        obs = after
+    assert ego.plan_frontier() == []
+
+
+def test_a_door_behind_its_blocking_ball_is_not_approachable() -> None:
+    def build(env):
+        # A wall across x = 8 with a door; the only near-side cell beside it holds a ball.
+        for y in range(1, 10):
+            env.grid.set(8, y, Wall())
+        env.grid.set(8, 5, Door("red", is_locked=True))
+        env.grid.set(7, 5, Ball("green"))
+        env.grid.set(5, 3, Key("red"))
+        env.agent_pos, env.agent_dir = (4, 5), 0
+
+    env, obs, ego = _walled_scene(build)
+    graph, _ = fast_graphs(obs)
+    nodes = {graph.node(k)["type"]: k for k in range(1, graph.num_nodes)}
+    door, ball, key = (graph.positions[nodes[t]] for t in ("door", "ball", "key"))
+    assert not ego.approachable(*ego.to_map(int(door[0]), int(door[1])))
+    assert ego.approachable(*ego.to_map(int(ball[0]), int(ball[1])))
+    assert ego.approachable(*ego.to_map(int(key[0]), int(key[1])))
+
+
+def _skills_and_policies():
+    registry = discover()
+    names = registry.interaction_names("kix-r")
+    skills = {n: registry.get(n).skill for n in names}
+    policies = {n: FixedAction(FORWARD) for n in names}
+    return skills, policies
+
+
+def _recommender(explore: bool) -> Recommender:
+    registry = discover()
+    names = meta_interactions(registry, "kix-r")
+    skills = {n: registry.get(n).skill for n in names}
+    torch.manual_seed(0)
+    interactions = [*names, EXPLORE] if explore else names
+    return Recommender.for_skills(MetaPolicy(MetaPolicyConfig(interactions=interactions)), skills)
+
+
+@pytest.mark.parametrize("fail_fast", [False, True])
+def test_fail_fast_ends_an_impossible_open_after_one_step(fail_fast: bool) -> None:
+    """Only a locked door is in view: ``open`` and ``open-with-key`` (no key in hand)
+    cannot succeed. Without fail-fast each attempt runs the skill's whole budget."""
+
+    def build(env):
+        for y in range(1, 10):
+            env.grid.set(7, y, Wall())
+        env.grid.set(7, 5, Door("red", is_locked=True))
+        env.agent_pos, env.agent_dir = (6, 5), 0  # right in front of the door
+
+    skills, policies = _skills_and_policies()
+    env = FastObservationWrapper(Scene(build))
+    runner = KixRunner(
+        [env], _recommender(False), skills, policies, "kix-r", seed=0, fail_fast=fail_fast
+    )
+    transitions = []
+    while len(transitions) < 6:
+        transitions += [t for _, t in runner.tick().transitions]
+    assert {t.interaction for t in transitions} <= {"open", "open-with-key"}
+    assert not any(t.success for t in transitions)
+    steps = {t.steps for t in transitions}
+    assert steps == ({1} if fail_fast else {8})
+    assert (runner.fast_failures > 0) == fail_fast
+    assert sum(runner.failed_attempts.values()) == len(transitions)
+
+
+def test_frontier_exploration_is_one_decision_of_many_steps() -> None:
+    def build(env):
+        env.agent_pos, env.agent_dir = (5, 5), 0
+        env.grid.set(6, 5, Key("red"))  # the one object in view; the room behind is unseen
+
+    skills, policies = _skills_and_policies()
+    env = FastObservationWrapper(Scene(build))
+    runner = KixRunner(
+        [env], _recommender(True), skills, policies, "kix-r", seed=0, explore_mode="frontier"
+    )
+    explores = []
+    for _ in range(300):
+        explores += [t for _, t in runner.tick().transitions if t.interaction == EXPLORE]
+    assert explores and max(t.steps for t in explores) > 1
+    assert runner.explore_steps >= sum(t.steps for t in explores)
+    assert runner.maps[0] is not None and runner.maps[0].seen_fraction() > 0.2
+
+
+def test_unknown_explore_mode_is_refused() -> None:
+    skills, policies = _skills_and_policies()
+    env = FastObservationWrapper(Scene(lambda env: None))
+    with pytest.raises(ValueError, match="explore mode"):
+        KixRunner([env], _recommender(True), skills, policies, "kix-r", 0, explore_mode="walk")
+
+
+def test_old_checkpoints_keep_random_step_exploration() -> None:
+    old = TrainConfig.from_dict({"agent": "kix-r"})
+    assert old.explore_mode == "step" and not old.fail_fast
+    assert make_config("paper").explore_mode == "step" and not make_config("paper").fail_fast
+
+
+def test_interaction_statistics_report_failures_and_their_steps() -> None:
+    stats = KixStats()
+    for success, steps in [(True, 3), (False, 1), (False, 9)]:
+        stats.add_decision("open", success, steps)
+    summary = stats.summary()
+    assert summary["interaction_failed/open"] == pytest.approx(2 / 3)
+    assert summary["failed_steps/open"] == pytest.approx(5.0)
+    assert summary["interaction_steps/open"] == pytest.approx(13 / 3)
+    copy = KixStats()
+    copy.replay(stats.drain())
+    assert copy.summary()["failed_steps/open"] == pytest.approx(5.0)
