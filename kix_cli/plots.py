@@ -135,17 +135,35 @@ def read_metrics(path: Path) -> dict[tuple[str, str], list[tuple[int, float]]]:
     return series
 
 
+_META_PANELS: tuple[tuple[str, str], ...] = (
+    ("charts/skill_success/", "skills in the task's episodes: success"),
+    ("charts/interaction_failed/", "meta decisions: share that failed"),
+    ("charts/failed_steps/", "low-level steps per failed decision"),
+)
+
+
 def plot_training_curves(csv_path: Path, path: Path) -> Path:
     """Learning curves like the paper's training figure: one panel per level.
 
-    Panels: the meta level's return and success rate over frames (or BASE's), and
-    each skill's success rate during its pretraining.
+    Panels: the meta level's return and success rate over frames (or BASE's), each
+    skill's success rate during its pretraining, and, for the meta stage, each
+    skill's success in the task's episodes, how often each interaction failed and
+    how many low-level steps its failures cost.
     """
     series = read_metrics(csv_path)
     plt = _pyplot()
     skills = sorted({stage.split("/", 1)[1] for stage, _ in series if stage.startswith("skills/")})
     task_stage = "meta" if any(stage == "meta" for stage, _ in series) else "base"
     panels = [("task", task_stage)] + [("skill", name) for name in skills]
+    # Meta-stage panels, one line per skill or interaction: in-situ skill success,
+    # the share of failed interactions, and the low-level steps a failure cost.
+    in_episode = [
+        (prefix, title)
+        for prefix, title in _META_PANELS
+        if any(stage == "meta" and m.startswith(prefix) for stage, m in series)
+    ]
+    panels += [("meta", prefix) for prefix, _ in in_episode]
+    titles = dict(in_episode)
     columns = min(3, len(panels))
     rows = (len(panels) + columns - 1) // columns
     fig, axes = plt.subplots(rows, columns, figsize=(4.2 * columns, 3.2 * rows), squeeze=False)
@@ -162,6 +180,15 @@ def plot_training_curves(csv_path: Path, path: Path) -> Path:
             ax.set_title(f"{name} stage")
             ax.legend(fontsize=7)
             ax.set_xlabel("frames (whole run)")
+        elif kind == "meta":
+            for stage, metric in sorted(series):
+                if stage == "meta" and metric.startswith(name):
+                    ax.plot(*zip(*series[(stage, metric)]), label=metric[len(name) :])
+            ax.set_title(titles[name], fontsize=9)
+            ax.legend(fontsize=6)
+            ax.set_xlabel("frames (whole run)")
+            if not name.startswith("charts/failed_steps/"):
+                ax.set_ylim(0, 1.02)
         else:
             points = series.get((f"skills/{name}", "charts/success_rate"), [])
             if points:

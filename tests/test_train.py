@@ -407,6 +407,16 @@ def test_plot_draws_the_training_curves(kix_r_run, tmp_path) -> None:
     assert png.read_bytes()[:8] == PNG_MAGIC
 
 
+def test_meta_stage_logs_failed_interactions_and_in_situ_skill_success(kix_r_run) -> None:
+    from kix_cli.plots import read_metrics
+
+    out, _ = kix_r_run
+    metrics = {m for stage, m in read_metrics(out.with_suffix(".csv")) if stage == "meta"}
+    for prefix in ("interaction_failed/", "failed_steps/", "interaction_steps/"):
+        assert any(m.startswith(f"charts/{prefix}") for m in metrics), prefix
+    assert any(m.startswith("charts/skill_success/") for m in metrics)
+
+
 def test_plot_refuses_a_file_that_is_not_kix_metrics(tmp_path) -> None:
     bad = tmp_path / "other.csv"
     bad.write_text("a,b\n1,2\n")
