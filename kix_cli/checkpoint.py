@@ -442,7 +442,14 @@ def _read_header(path: Path) -> tuple[dict[str, str], dict[str, Any]]:
     size = path.stat().st_size
     if size == 0:
         raise CorruptCheckpointError(f"{where}: empty file; re-save it or use another checkpoint")
-    with open(path, "rb") as handle:
+    try:
+        handle = open(path, "rb")  # noqa: SIM115 - closed by the with below
+    except OSError as error:
+        raise CheckpointError(
+            f"{where}: cannot read it ({error.strerror or type(error).__name__}); "
+            "check its permissions"
+        ) from None
+    with handle:
         head = handle.read(9)
         pickled = _looks_like_pickle(head)
         if pickled:
@@ -504,6 +511,11 @@ def _read_header(path: Path) -> tuple[dict[str, str], dict[str, Any]]:
         raise CorruptCheckpointError(
             f"{where}: metadata lacks {missing[0]}; re-save the checkpoint"
         )
+    if meta[PREFIX + "agent"] not in AGENTS:  # saving refuses these too
+        raise CorruptCheckpointError(
+            f"{where}: kix.agent is {meta[PREFIX + 'agent']!r}, not one of {', '.join(AGENTS)}; "
+            "the metadata was edited, use another copy"
+        )
 
     data_size = size - 8 - length
     for name, entry in header.items():
@@ -537,6 +549,16 @@ def _parse(meta: Mapping[str, str], where: str) -> dict[str, Any]:
     return parsed
 
 
+def _check_specs(specs: Mapping[str, Any], where: str) -> None:
+    for name, spec in specs.items():
+        if not isinstance(spec, dict) or not isinstance(spec.get("config", {}), dict):
+            raise CorruptCheckpointError(
+                f"{where}: kix.modules entry {name!r} is not an object with a config object; "
+                "use another copy"
+            )
+        _check_module_name(name, where)
+
+
 def read_checkpoint_info(path: str | Path) -> dict[str, Any]:
     """The checkpoint's metadata from its header alone: no tensor is read, torch not needed.
 
@@ -547,6 +569,7 @@ def read_checkpoint_info(path: str | Path) -> dict[str, Any]:
     path = Path(path)
     meta, header = _read_header(path)
     parsed = _parse(meta, f"checkpoint {path}")
+    _check_specs(parsed["modules"], f"checkpoint {path}")
     return {
         "path": str(path),
         "format_version": meta[PREFIX + "format_version"],
@@ -574,18 +597,42 @@ def _module_of(tensor: str, modules: list[str]) -> str | None:
     return best
 
 
+# What malformed metadata of the right JSON type raises while a checkpoint is assembled
+# (a list where a dict belongs, a string where a number does).
+_MALFORMED = (TypeError, ValueError, KeyError, AttributeError, IndexError, OverflowError)
+
+
+def _malformed(path: Path, error: Exception) -> CorruptCheckpointError:
+    text = str(error).strip().splitlines()
+    detail = f"{type(error).__name__}: {text[0]}" if text else type(error).__name__
+    return CorruptCheckpointError(
+        f"checkpoint {path}: its kix metadata is malformed ({detail}); use another copy"
+    )
+
+
 def load_checkpoint(path: str | Path, *, map_optimizers: bool = True) -> Checkpoint:
     """Read and verify a checkpoint (checksums included) into a :class:`Checkpoint`.
 
     ``map_optimizers=False`` leaves the ``optim/`` tensors unread and ``optimizers``
     empty, for evaluation and skill export; the tensors read are still verified.
+    Whatever is wrong with the file, the error is a :class:`CheckpointError`.
     """
+    path = Path(path)
+    try:
+        return _load_checkpoint(path, map_optimizers)
+    except CheckpointError:
+        raise
+    except _MALFORMED as error:
+        raise _malformed(path, error) from None
+
+
+def _load_checkpoint(path: Path, map_optimizers: bool) -> Checkpoint:
     from safetensors import SafetensorError, safe_open
 
-    path = Path(path)
     where = f"checkpoint {path}"
     meta, header = _read_header(path)
     parsed = _parse(meta, where)
+    _check_specs(parsed["modules"], where)
     module_names = list(parsed["modules"])
     wanted = [n for n in header if map_optimizers or not n.startswith(OPTIM_PREFIX)]
     try:

@@ -77,7 +77,12 @@ def eval_command(
         raise _error("give --ckpt, or --task/--env to use the bundled checkpoints", True)
     from rich.console import Console
 
+    from kix_cli import guards
+
+    if plot is not None:
+        guards.check_output(plot, "--plot")  # before minutes of evaluation, not after
     console = Console(stderr=True)
+    guards.load_registry(console)  # warns about broken plugins; a conflict is one line
     import os
 
     cores = workers or os.cpu_count() or 1
@@ -106,12 +111,16 @@ def eval_command(
     if plot is not None:
         from kix_cli.plots import plot_return_profiles, plot_task_comparison
 
-        if len(reports) == 1:
-            title = f"top-{min(top_k, episodes)} returns of {episodes} episodes on "
-            title += _short_name_of(reports[0]["env"])
-            written = plot_return_profiles(reports[0]["agents"], plot, title)
-        else:
-            written = plot_task_comparison(reports, plot, episodes, top_k)
+        try:
+            if len(reports) == 1:
+                title = f"top-{min(top_k, episodes)} returns of {episodes} episodes on "
+                title += _short_name_of(reports[0]["env"])
+                written = plot_return_profiles(reports[0]["agents"], plot, title)
+            else:
+                written = plot_task_comparison(reports, plot, episodes, top_k)
+        except OSError as error:
+            reason = error.strerror or type(error).__name__
+            raise _error(f"--plot {plot}: cannot write it ({reason})") from None
         console.print(f"wrote {written}")
     if as_json:
         out = reports[0] if len(reports) == 1 else {"tasks": reports}

@@ -94,13 +94,15 @@ class Evaluation:
 def _registry_skills(ckpt: Checkpoint, where: str) -> dict[str, Any]:
     from kix_registry.manager import discover
 
+    from kix_cli.guards import missing_skill_reason
+
     registry = discover()
     skills = {}
     for name in ckpt.skill_names():
         if name not in registry:
             raise EvaluationError(
                 f"{where} uses skill {name!r}, which is not installed "
-                f"(installed: {', '.join(e.skill.name for e in registry.ordered())})"
+                f"({missing_skill_reason(name, registry)})"
             )
         skills[name] = registry.get(name).skill
     return skills
@@ -125,7 +127,10 @@ def build_kix_agent(ckpt: Checkpoint, where: str) -> tuple[Any, dict[str, Any], 
     meta_spec = ckpt.module_specs.get("meta")
     if meta_spec is None or "meta" not in ckpt.modules:
         raise EvaluationError(f"{where} has no meta-policy (was its meta stage run?)")
-    meta = MetaPolicy(MetaPolicyConfig(**meta_spec["config"]))
+    try:
+        meta = MetaPolicy(MetaPolicyConfig(**meta_spec["config"]))
+    except (TypeError, ValueError) as error:
+        raise EvaluationError(f"{where}: the meta-policy's config is not valid ({error})") from None
     _load(meta, ckpt.modules["meta"], "the meta-policy", where)
     from kix_cli.interaction.recommender import EXPLORE
 
@@ -142,6 +147,12 @@ def _check_observations(ckpt: Checkpoint, where: str) -> None:
 
 
 def _load(module: torch.nn.Module, state: dict, what: str, where: str) -> None:
+    from kix_registry.weights import state_mismatch
+
+    # Name the tensor, its module and both shapes (torch's message lists them all).
+    mismatch = state_mismatch(module.state_dict(), state)
+    if mismatch:
+        raise EvaluationError(f"{where}: {what} does not fit its spec: {mismatch}")
     try:
         module.load_state_dict(state, strict=True)
     except RuntimeError as error:

@@ -9,6 +9,7 @@ that cannot be written, ``--resume`` flags that contradict the checkpoint.
 from __future__ import annotations
 
 import os
+import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -33,23 +34,36 @@ def check_seed(seed: int, flag: str = "--seed") -> None:
         raise _error(f"{flag} must be between 0 and {MAX_SEED}, got {seed}")
 
 
-def check_output(path: Path, flag: str = "--out") -> None:
-    """The folder of ``path`` exists or can be created, and is writable."""
-    parent = path.parent
-    for above in (parent, *parent.parents):
+def check_folder(folder: Path, flag: str, shown: Path | None = None) -> None:
+    """``folder`` exists or can be created, and a file can be written in it."""
+    shown = shown or folder
+    for above in (folder, *folder.parents):
         if above.exists():
             if not above.is_dir():
-                raise _error(f"{flag} {path}: {above} is a file, not a folder; choose another path")
+                raise _error(
+                    f"{flag} {shown}: {above} is a file, not a folder; choose another path"
+                )
             break
     try:
-        parent.mkdir(parents=True, exist_ok=True)
+        folder.mkdir(parents=True, exist_ok=True)
     except OSError as error:
         reason = error.strerror or type(error).__name__
         raise _error(
-            f"{flag} {path}: cannot create {parent} ({reason}); choose another path"
+            f"{flag} {shown}: cannot create {folder} ({reason}); choose another path"
         ) from None
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise _error(f"{flag} {path}: {parent} is not writable; choose another path")
+    try:  # the honest test: permissions, read-only mounts, /proc, full quotas
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError as error:
+        reason = error.strerror or type(error).__name__
+        raise _error(
+            f"{flag} {shown}: cannot write in {folder} ({reason}); choose another path"
+        ) from None
+
+
+def check_output(path: Path, flag: str = "--out") -> None:
+    """``path`` can be written: its folder exists or can be created and is writable."""
+    check_folder(path.parent, flag, shown=path)
     if path.is_dir():
         raise _error(f"{flag} {path} is a folder; give a file name")
 
@@ -165,18 +179,35 @@ def load_registry(console: Any | None = None) -> SkillRegistry:
         raise _error(str(error), usage=False) from None
     if console is not None:
         for problem in registry.problems:
-            console.print(f"[yellow]warning:[/] skipped {problem}", markup=True, highlight=False)
+            console.print(
+                f"[yellow]warning:[/] skipped {problem}",
+                markup=True,
+                highlight=False,
+                soft_wrap=True,
+            )
     return registry
 
 
 def missing_skill_reason(name: str, registry: SkillRegistry) -> str:
-    """Why skill ``name`` is not installed: the import error of a broken plugin that
-    would provide it, or the list of installed skills."""
-    for problem in registry.problems:
-        if problem.plugin == name or name in problem.message:
-            return f"its plugin failed to load: {problem}"
+    """Why skill ``name`` is not installed: the plugins that failed to load (one of
+    them may be the one providing it), or else the skills that are installed."""
+    broken = [p for p in registry.problems if p.kind == "import-error"]
+    named = [p for p in broken if p.plugin == name]  # entry points are named after skills
+    if named or broken:
+        return "a plugin failed to load: " + "; ".join(str(p) for p in (named or broken))
     installed = ", ".join(e.skill.name for e in registry.ordered()) or "none"
     return f"installed: {installed}"
+
+
+def check_skills_installed(names: list[str], registry: SkillRegistry, where: str) -> None:
+    """Every skill a checkpoint needs comes from an installed plugin."""
+    for name in names:
+        if name not in registry:
+            raise _error(
+                f"{where} needs skill {name!r}, which is not installed "
+                f"({missing_skill_reason(name, registry)})",
+                usage=False,
+            )
 
 
 def lock_output(context: Any, out: Path, what: str, new: bool) -> None:

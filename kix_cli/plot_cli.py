@@ -15,15 +15,19 @@ def plot_command(
     ] = None,
 ) -> None:
     """Plot a training run: meta-level (or BASE) return and success, and each skill."""
+    from kix_cli import guards
     from kix_cli.cli import KixError
     from kix_cli.plots import MetricsError, plot_training_curves
 
     csv_path = run.with_suffix(".csv") if run.suffix == ".ckpt" else run
     target = out or csv_path.with_suffix(".png")
+    guards.check_output(target)
     try:
         written = plot_training_curves(csv_path, target)
     except MetricsError as error:
         raise KixError(str(error)) from None
+    except OSError as error:
+        raise KixError(f"--out {target}: cannot write it ({error.strerror or error})") from None
     from rich.console import Console
 
     Console(stderr=True).print(f"wrote {written}")

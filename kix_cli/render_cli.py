@@ -26,6 +26,7 @@ def render_command(
     """Replay an episode with the meta level's recommendations drawn on every frame."""
     from rich.console import Console
 
+    from kix_cli import guards
     from kix_cli.checkpoint import CheckpointError, read_checkpoint_info
     from kix_cli.cli import EXIT_USAGE, KixError
     from kix_cli.envs.catalog import resolve_env
@@ -39,6 +40,7 @@ def render_command(
         raise KixError(f"--task must be 0, 1, 2 or 3, got {task}", EXIT_USAGE)
     if out.suffix.lower() not in (".gif", ".png"):
         raise KixError(f"--out must end in .gif or .png, got {out}", EXIT_USAGE)
+    guards.check_output(out)
     target = resolve_env("full" if task == 0 else f"task{task}" if task else env)
     if ckpt is None:
         bundled = [p for p in bundled_checkpoints(target) if _is_kix(p)]
@@ -53,7 +55,10 @@ def render_command(
     except (CheckpointError, EvaluationError) as error:
         raise KixError(str(error)) from None
     writer = write_gif if out.suffix.lower() == ".gif" else write_strip
-    written = writer(replay, out)
+    try:
+        written = writer(replay, out)
+    except OSError as error:
+        raise KixError(f"--out {out}: cannot write it ({error.strerror or error})") from None
     outcome = "reached the goal" if replay.success else "did not reach the goal"
     Console(stderr=True).print(
         f"wrote {written}: {ckpt} {outcome} in {replay.steps} steps ({len(replay.frames)} frames)"

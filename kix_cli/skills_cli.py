@@ -15,6 +15,9 @@ metadata is kept both ways.
 from __future__ import annotations
 
 import json
+import os
+import shutil
+import tempfile
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
@@ -158,27 +161,61 @@ def _export(
     found = {name: ckpt.skills[name]["variant"] for name in ckpt.skill_names()}
     chosen = _select(found, skills, variant, ckpt_path)
     builders = _registry().builders()
-    out.mkdir(parents=True, exist_ok=True)
+    from kix_cli.guards import check_folder
+
+    check_folder(out, "--out")
+    # All or nothing: every file is written and verified in a staging folder inside
+    # ``out`` first, and only then renamed into place, so a skill that fails leaves
+    # ``out`` as it was.
+    staging = Path(tempfile.mkdtemp(dir=out, prefix=".kix-export-"))
     written = []
-    for name in chosen:
-        try:
-            target = skill_weights_file_from_checkpoint(ckpt, name, out, architectures=builders)
-            metadata = read_metadata(target, skill=name)
-        except (CheckpointError, WeightsError) as error:
-            raise _error(f"checkpoint {ckpt_path}: {error}") from None
-        written.append(
-            {
-                "skill": name,
-                "variant": metadata.variant,
-                "from": str(ckpt_path),
-                "to": str(target),
-                "sha256": metadata.sha256,
-            }
-        )
+    try:
+        for name in chosen:
+            try:
+                staged = skill_weights_file_from_checkpoint(
+                    ckpt, name, staging, architectures=builders
+                )
+                metadata = read_metadata(staged, skill=name)
+            except (CheckpointError, WeightsError) as error:
+                raise _error(f"checkpoint {ckpt_path}: {error}; nothing was written") from None
+            written.append(
+                {
+                    "skill": name,
+                    "variant": metadata.variant,
+                    "from": str(ckpt_path),
+                    "to": str(out / staged.name),
+                    "sha256": metadata.sha256,
+                    "staged": staged,
+                }
+            )
+        for entry in written:
+            os.replace(entry.pop("staged"), entry["to"])
+    except OSError as error:
+        raise _error(
+            f"--out {out}: cannot write ({error.strerror or error}); choose another folder"
+        ) from None
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
     return written
 
 
 def _import(
+    files: list[Path], into: Path, skills: list[str], variant: str | None
+) -> list[dict[str, Any]]:
+    """:func:`_import_locked` holding the checkpoint's lock, so a run writing it meanwhile
+    (whose next save would undo the import) is refused instead."""
+    from kix_cli.runlock import OutputLockedError, output_lock
+
+    try:
+        with output_lock(into, "kix skills import"):
+            return _import_locked(files, into, skills, variant)
+    except OutputLockedError as error:
+        raise _error(str(error)) from None
+    except OSError as error:  # no lock file beside a checkpoint in a read-only folder
+        raise _error(f"cannot write checkpoint {into}: {error.strerror or error}") from None
+
+
+def _import_locked(
     files: list[Path], into: Path, skills: list[str], variant: str | None
 ) -> list[dict[str, Any]]:
     """Verify each weights file fully, swap it into the checkpoint, write that once."""

@@ -35,6 +35,7 @@ import torch
 from kix_registry import Skill
 from kix_registry.manager import SkillRegistry
 from kix_registry.policy import PolicySpec
+from kix_registry.weights import state_mismatch
 
 from kix_cli.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
 from kix_cli.learning.config import TrainConfig, runner_options
@@ -257,6 +258,11 @@ class TrainingRun:
         for name in self.skill_objects:
             if name not in ckpt.skills:
                 continue
+            mismatch = state_mismatch(
+                self.modules[f"skill/{name}"].state_dict(), ckpt.skill_state(name)
+            )
+            if mismatch:
+                raise TrainingError(f"skill {name!r} in {source} does not match: {mismatch}")
             try:
                 self.modules[f"skill/{name}"].load_state_dict(ckpt.skill_state(name), strict=True)
             except RuntimeError as error:
@@ -278,6 +284,10 @@ class TrainingRun:
         if missing:
             raise TrainingError(f"checkpoint lacks module {missing[0]!r}")
         for name, module in self.modules.items():
+            # Name the tensor and both shapes, not just torch's first line.
+            mismatch = state_mismatch(module.state_dict(), ckpt.modules[name])
+            if mismatch:
+                raise TrainingError(f"module {name!r} does not match: {mismatch}")
             try:
                 module.load_state_dict(ckpt.modules[name], strict=True)
             except RuntimeError as error:

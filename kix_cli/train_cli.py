@@ -331,6 +331,8 @@ def train_command(
     registry = guards.load_registry(console) if config.agent != "base" else None
     if ckpt is None:
         guards.check_env(config.env, config.agent, registry)
+    elif registry is not None:
+        guards.check_skills_installed(ckpt.skill_names(), registry, str(resume))
     # Held until the command ends; checks again that a new run's --out is still free.
     guards.lock_output(ctx, out, "kix train", new=ckpt is None)
     try:

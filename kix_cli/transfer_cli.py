@@ -23,6 +23,8 @@ from kix_cli.train_cli import (
     ThreadsOption,
 )
 
+KIX_AGENTS = ("kix-r", "kix-a")
+
 
 def _error(message: str, usage: bool = False) -> Exception:
     from kix_cli.cli import EXIT_USAGE, KixError
@@ -31,6 +33,7 @@ def _error(message: str, usage: bool = False) -> Exception:
 
 
 def transfer_command(
+    ctx: typer.Context,
     skills_from: Annotated[
         str,
         typer.Option("--skills-from", help="Checkpoint whose skills to reuse, or 'bundled'."),
@@ -62,6 +65,7 @@ def transfer_command(
     from kix_registry.weights import WeightsError, load_weights
     from rich.console import Console
 
+    from kix_cli import guards
     from kix_cli.checkpoint import (
         CheckpointError,
         checkpoint_with_skill,
@@ -75,17 +79,27 @@ def transfer_command(
 
     if preset not in PRESETS:
         raise _error(f"--preset must be one of {', '.join(PRESETS)}, got {preset!r}", True)
+    if agent is not None and agent not in KIX_AGENTS:
+        raise _error(
+            f"--agent must be one of {', '.join(KIX_AGENTS)} (transfer reuses KIX skills), "
+            f"got {agent!r}",
+            usage=True,
+        )
+    guards.check_seed(seed)
     console = Console(stderr=True)
+    registry = guards.load_registry(console)
     try:
         if skills_from == BUNDLED:
-            source = bundled_skills_checkpoint(agent or "kix-r")
+            source = bundled_skills_checkpoint(agent or "kix-r", registry)
         else:
             source = load_checkpoint(skills_from, map_optimizers=False)
     except (CheckpointError, WeightsError) as error:
         raise _error(f"cannot read --skills-from: {error}") from None
     agent = agent or source.agent
-    if agent not in ("kix-r", "kix-a"):
+    if agent not in KIX_AGENTS:
         raise _error(f"transfer needs KIX skills; {skills_from} holds a {agent} agent", True)
+    # A skill whose plugin is missing or broken would silently drop out of the run.
+    guards.check_skills_installed(source.skill_names(), registry, str(skills_from))
     for entry in skill or []:
         name, sep, path = entry.partition("=")
         if not sep or not name or not path:
@@ -102,6 +116,8 @@ def transfer_command(
         out = Path("runs") / f"transfer-{agent}-{env.lower().replace('/', '-')}.ckpt"
     if out.exists():
         raise _error(f"{out} exists; choose another --out", usage=True)
+    guards.check_output(out)
+    guards.check_env(env_id, agent, registry)
     config = make_config(
         preset,
         agent=agent,
@@ -113,8 +129,9 @@ def transfer_command(
         rollout_workers=rollout_workers,
         overlap_rollouts=overlap_rollouts,
     )
+    guards.lock_output(ctx, out, "kix transfer", new=True)
     try:
-        run = TrainingRun(config, out, save_every_s=save_every, threads=threads)
+        run = TrainingRun(config, out, registry=registry, save_every_s=save_every, threads=threads)
         adopted = run.adopt_skills(source, str(skills_from))
     except TrainingError as error:
         raise _error(str(error)) from None

@@ -19,14 +19,20 @@ Two ways to use them:
 ``fork`` rather than ``spawn``: the child inherits its environments, networks and
 generators as they are, with nothing to rebuild or pickle. Children run one torch
 thread (OpenMP thread pools do not survive a fork), ignore Ctrl-C (the trainer
-handles it and stops them) and die with the trainer. Results come back over a pipe.
+handles it and stops them) and die with the trainer, however it ends
+(:func:`die_with_parent`). Results come back over a pipe.
 """
 
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import multiprocessing
+import os
 import signal
+import sys
+import threading
+import time
 import traceback
 from collections.abc import Callable
 from typing import Any
@@ -43,7 +49,42 @@ class _Failure:
         self.text = text
 
 
-def _serve(connection: Any, collect: Callable[[], Any]) -> None:
+PR_SET_PDEATHSIG = 1  # from <linux/prctl.h>
+PARENT_POLL_S = 1.0
+
+
+def die_with_parent(parent: int) -> None:
+    """Make this (forked) process end when ``parent`` does, even by ``kill -9``.
+
+    On Linux the kernel sends SIGKILL at the parent's death (``PR_SET_PDEATHSIG``);
+    elsewhere a thread polls ``os.getppid()``. A parent already gone exits at once
+    (it may have died before the request was made).
+    """
+    armed = False
+    if sys.platform.startswith("linux"):
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            armed = libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0) == 0
+        except (OSError, AttributeError):
+            armed = False
+    if os.getppid() != parent:
+        os._exit(1)
+    if armed:
+        return
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(PARENT_POLL_S)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="kix-parent-watch", daemon=True).start()
+
+
+def _serve(connection: Any, collect: Callable[[], Any], parent: int, parent_end: Any) -> None:
+    die_with_parent(parent)
+    # The trainer's end of the pipe came along with the fork; holding it would keep
+    # the pipe open, so a dead trainer would never read as EOF here.
+    parent_end.close()
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     torch.set_num_threads(1)
@@ -68,7 +109,11 @@ class CollectorProcess:
     def __init__(self, collect: Callable[[], Any]) -> None:
         context = multiprocessing.get_context("fork")
         self._connection, child_end = context.Pipe()
-        self._process = context.Process(target=_serve, args=(child_end, collect), daemon=True)
+        self._process = context.Process(
+            target=_serve,
+            args=(child_end, collect, os.getpid(), self._connection),
+            daemon=True,
+        )
         self._process.start()
         child_end.close()
         self._pending = False

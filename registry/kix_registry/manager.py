@@ -1,9 +1,10 @@
 """Plugin discovery: the pluggy manager, the ``kix.skills`` entry points, the registry.
 
-Discovery never lets one broken plugin take kix down. A plugin that fails to import,
-whose hook has a bad signature, that implements a hook that does not exist (usually a
-misspelling), whose hook raises, or that registers an object breaking the Skill
-contract is recorded as a :class:`PluginProblem` (with its distribution) and skipped.
+Discovery never lets one broken plugin take kix down. A plugin that fails to import
+(``sys.exit()`` included), whose hook has a bad signature, that implements a hook that
+does not exist (usually a misspelling), whose hook raises (``SystemExit`` included: only
+Ctrl-C passes through), or that registers an object breaking the Skill contract is
+recorded as a :class:`PluginProblem` (with its distribution) and skipped.
 Two plugins registering the same skill name is an error naming both: kix never
 renames or silently prefers one.
 
@@ -197,7 +198,9 @@ class _Discovery:
 
             try:
                 impl.function(**{arg: register for arg in impl.argnames})
-            except Exception as error:  # a plugin's bug must not take kix down
+            except KeyboardInterrupt:
+                raise
+            except BaseException as error:  # a plugin's bug, even sys.exit(), must not end kix
                 self.problem(name, dist, "hook-error", f"{hook} raised {_one_line(error)}")
                 continue
             # Commit only after the hook finished, so a half-run hook adds nothing.
@@ -213,6 +216,11 @@ class _Discovery:
             check_skill(skill)
         except SkillContractError as error:
             self.problem(plugin, dist, "invalid-skill", error)
+            return
+        except KeyboardInterrupt:
+            raise
+        except BaseException as error:  # a property of the plugin's skill that raises
+            self.problem(plugin, dist, "invalid-skill", f"checking it raised {_one_line(error)}")
             return
         existing = self.registry.skills.get(skill.name)
         if existing is not None:
@@ -274,7 +282,9 @@ def discover(
                 continue
             try:
                 plugin = ep.load()
-            except Exception as error:  # ImportError, SyntaxError, anything at import time
+            except KeyboardInterrupt:
+                raise
+            except BaseException as error:  # ImportError, SyntaxError, even sys.exit()
                 found.problem(ep.name, dist, "import-error", error)
                 continue
             found.add(plugin, ep.name, dist)

@@ -341,6 +341,25 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
     atomic_write(path, lambda handle: handle.write(data))
 
 
+def state_mismatch(expected: Mapping[str, Any], found: Mapping[str, Any]) -> str | None:
+    """The first way ``found`` (tensors) cannot be loaded into a network whose
+    ``state_dict()`` is ``expected``: a missing or unexpected tensor, or one of another
+    shape or dtype, named with what was expected and what was found. None if it fits.
+    """
+    for name, tensor in expected.items():
+        if name not in found:
+            return f"tensor {name!r} is missing (expected shape {list(tensor.shape)})"
+        other = found[name]
+        if tuple(other.shape) != tuple(tensor.shape):
+            return f"tensor {name!r} has shape {list(other.shape)}, expected {list(tensor.shape)}"
+        if other.dtype != tensor.dtype:
+            return f"tensor {name!r} is {other.dtype}, expected {tensor.dtype}"
+    unexpected = sorted(set(found) - set(expected))
+    if unexpected:
+        return f"unexpected tensor {unexpected[0]!r}"
+    return None
+
+
 def write_weights(
     path: str | Path, tensors: Mapping[str, Any], metadata: WeightsMetadata
 ) -> WeightsMetadata:
@@ -392,7 +411,14 @@ def _read_header(path: Path) -> tuple[dict[str, str] | None, dict[str, Any]]:
     if not path.is_file():
         raise WeightsNotFoundError(f"{where}: no such weights file")
     size = path.stat().st_size
-    with open(path, "rb") as handle:
+    try:
+        handle = open(path, "rb")  # noqa: SIM115 - closed by the with below
+    except OSError as error:
+        raise WeightsError(
+            f"{where}: cannot read it ({error.strerror or type(error).__name__}); "
+            "check its permissions"
+        ) from None
+    with handle:
         head = handle.read(8)
         if len(head) < 8:
             raise TruncatedWeightsError(f"{where}: file is {size} bytes, shorter than a header")

@@ -1,0 +1,649 @@
+"""Nothing lost, nothing orphaned, nothing hangs: the promises of docs/reliability.md.
+
+Process tests run real ``kix`` processes and send real signals. Each test names the
+defect it guards against (the numbered items of the reliability issue).
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from kix_cli.checkpoint import load_checkpoint, save_checkpoint
+from tests.plugins.fakedist import write_dist
+
+BUNDLED = Path(__file__).resolve().parents[1] / "kix_cli" / "checkpoints"
+KIX_R = BUNDLED / "kix-r-1dlhb.ckpt"
+BASE = ["--agent", "base", "--envs", "2", "--save-every", "600"]
+ROOT = os.geteuid() == 0 if hasattr(os, "geteuid") else False
+LINUX = sys.platform.startswith("linux")
+
+
+def kix(*args: str, env: dict | None = None, timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "kix_cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env={**os.environ, **(env or {})},
+    )
+
+
+def one_line(result: subprocess.CompletedProcess) -> str:
+    """The single line a refused command prints (asserts it is one, not a traceback)."""
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1, result.stderr
+    assert "Traceback" not in result.stderr and "internal error" not in result.stderr
+    return lines[0]
+
+
+def popen_kix(*args: str) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "kix_cli", *args],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+def wait_for(condition, timeout: float, what: str) -> None:
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.1)
+
+
+@pytest.fixture(scope="module")
+def base_run(tmp_path_factory) -> Path:
+    """A finished 256-frame BASE run and its metrics."""
+    out = tmp_path_factory.mktemp("base") / "a.ckpt"
+    result = kix("train", *BASE, "--frames", "256", "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    return out
+
+
+def copy_run(source: Path, folder: Path, name: str = "r.ckpt") -> Path:
+    target = folder / name
+    shutil.copy(source, target)
+    if source.with_suffix(".csv").exists():
+        shutil.copy(source.with_suffix(".csv"), target.with_suffix(".csv"))
+    return target
+
+
+def metric_rows(path: Path) -> list[dict[str, str]]:
+    with path.open(newline="") as handle:
+        return list(csv.DictReader(handle))
+
+
+# --- 1. --resume never overwrites another file --------------------------------------
+
+
+def test_resume_refuses_to_overwrite_an_existing_other_out(base_run, tmp_path) -> None:
+    victim = tmp_path / "v.ckpt"
+    shutil.copy(KIX_R, victim)
+    before = victim.read_bytes()
+    result = kix("train", "--resume", str(base_run), "--frames", "512", "--out", str(victim))
+    assert result.returncode == 2
+    assert "v.ckpt exists" in one_line(result)
+    assert victim.read_bytes() == before
+
+
+# --- 2. one writer per output ----------------------------------------------------------
+
+
+def test_a_second_trainer_on_the_same_out_is_refused_naming_the_first(tmp_path) -> None:
+    out = tmp_path / "o.ckpt"
+    first = popen_kix("train", *BASE, "--frames", "100000000", "--out", str(out))
+    try:
+        lock = out.with_name("o.ckpt.lock")
+        wait_for(lambda: lock.exists() and lock.read_text().strip(), 60, "the first lock")
+        second = kix("train", *BASE, "--frames", "256", "--out", str(out))
+        assert second.returncode == 1
+        assert f"PID {first.pid}" in one_line(second)
+        assert first.poll() is None  # the first run goes on
+    finally:
+        first.send_signal(signal.SIGTERM)
+        first.communicate(timeout=60)
+    assert load_checkpoint(out).counters["frames"] > 0  # the first run's save
+    assert not out.with_name("o.ckpt.lock").exists()
+
+
+def test_a_lock_left_by_a_killed_holder_is_taken_over(tmp_path) -> None:
+    from kix_cli.runlock import OutputLockedError, lock_path, output_lock
+
+    out = tmp_path / "x.ckpt"
+    holder = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "import sys, time\nfrom kix_cli.runlock import output_lock\n"
+            f"with output_lock({str(out)!r}):\n    print('held', flush=True)\n    time.sleep(60)\n",
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    assert holder.stdout.readline().strip() == "held"
+    with pytest.raises(OutputLockedError, match=f"PID {holder.pid}"), output_lock(out):
+        pass
+    holder.send_signal(signal.SIGKILL)
+    holder.wait(timeout=10)
+    assert lock_path(out).exists()  # left behind by kill -9 ...
+    with output_lock(out):  # ... and simply taken over
+        assert lock_path(out).read_text().split()[0] == str(os.getpid())
+    assert not lock_path(out).exists()
+
+
+# --- 3. concurrent writers of one file ------------------------------------------------
+
+_SAVE_LOOP = """
+import sys
+import matplotlib
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+from kix_cli.plots import _save
+fig, ax = plt.subplots()
+ax.plot([0, 1], [int(sys.argv[2]), 1])
+for _ in range(int(sys.argv[3])):
+    _save(fig, sys.argv[1])
+"""
+
+
+def test_two_processes_saving_one_plot_in_a_loop_never_fail(tmp_path) -> None:
+    target = tmp_path / "same.png"
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", _SAVE_LOOP, str(target), str(i), "40"],
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for i in range(2)
+    ]
+    for proc in procs:
+        _, err = proc.communicate(timeout=120)
+        assert proc.returncode == 0, err
+    assert target.read_bytes().startswith(b"\x89PNG")
+    assert [p.name for p in tmp_path.iterdir()] == ["same.png"]  # no temporaries left
+
+
+@pytest.mark.parametrize("step", ["write", "fsync", "replace"])
+def test_a_write_failing_at_any_step_leaves_the_old_file(tmp_path, monkeypatch, step) -> None:
+    from kix_registry import weights
+
+    target = tmp_path / "w.safetensors"
+    target.write_bytes(b"old")
+
+    def fail(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    def write(handle) -> None:
+        handle.write(b"new")
+        if step == "write":
+            fail()
+
+    if step != "write":
+        monkeypatch.setattr(weights.os, step, fail)
+    with pytest.raises(OSError, match="No space"):
+        weights.atomic_write(target, write)
+    monkeypatch.undo()
+    assert target.read_bytes() == b"old"
+    assert [p.name for p in tmp_path.iterdir()] == ["w.safetensors"]
+
+
+# --- 4. metrics rows are never duplicated ---------------------------------------------
+
+
+def test_a_new_run_starts_a_new_metrics_file(tmp_path) -> None:
+    out = tmp_path / "n.ckpt"
+    out.with_suffix(".csv").write_text(
+        "wall_s,stage,frames,metric,value\n1.0,base,999999,charts/stale,1\n"
+    )
+    result = kix("train", *BASE, "--frames", "256", "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    rows = metric_rows(out.with_suffix(".csv"))
+    assert rows and all(row["metric"] != "charts/stale" for row in rows)
+    assert max(int(row["frames"]) for row in rows) == 256
+
+
+def test_resume_drops_metrics_rows_past_the_checkpoint(base_run, tmp_path) -> None:
+    run = copy_run(base_run, tmp_path)
+    frames = load_checkpoint(run).counters["frames"]
+    # What a crash after the last save leaves: rows the resumed run will log again,
+    # and a row cut off in the middle.
+    with run.with_suffix(".csv").open("a") as handle:
+        handle.write(f"9.9,base,{frames + 256},charts/fps,1\n9.9,base,{frames + 512},char")
+    result = kix("train", "--resume", str(run), "--frames", "512")
+    assert result.returncode == 0, result.stderr
+    rows = metric_rows(run.with_suffix(".csv"))
+    keys = [(row["stage"], row["frames"], row["metric"]) for row in rows]
+    assert len(keys) == len(set(keys)), "duplicated rows"
+    assert {int(row["frames"]) for row in rows} == {frames, 512}
+    assert all(row["value"] != "1" or row["wall_s"] != "9.9" for row in rows)
+
+
+def test_kill_9_loses_at_most_the_work_since_the_last_save(tmp_path) -> None:
+    out = tmp_path / "k.ckpt"
+    trainer = popen_kix(
+        "train",
+        "--agent",
+        "base",
+        "--envs",
+        "2",
+        "--save-every",
+        "1",
+        "--frames",
+        "100000000",
+        "--out",
+        str(out),
+    )
+    try:
+        wait_for(out.exists, 60, "the first save")
+        time.sleep(1.5)  # more rows and saves, then a kill mid-run
+    finally:
+        trainer.send_signal(signal.SIGKILL)
+        trainer.communicate(timeout=30)
+    saved = load_checkpoint(out).counters["frames"]
+    assert saved > 0
+    result = kix("train", "--resume", str(out), "--frames", str(saved + 256))
+    assert result.returncode == 0, result.stderr
+    rows = metric_rows(out.with_suffix(".csv"))
+    keys = [(row["stage"], row["frames"], row["metric"]) for row in rows]
+    assert len(keys) == len(set(keys)), "a frame count logged twice"
+    assert max(int(row["frames"]) for row in rows) == saved + 256
+
+
+# --- 5. a run that fails to start writes nothing ----------------------------------------
+
+
+def test_a_run_failing_before_its_first_update_writes_nothing(tmp_path, monkeypatch) -> None:
+    from kix_cli.learning.config import make_config
+    from kix_cli.train import TrainingRun
+
+    out = tmp_path / "f.ckpt"
+    run = TrainingRun(make_config("default", agent="base", envs=1), out)
+
+    def broken() -> None:
+        raise RuntimeError("the environment failed")
+
+    monkeypatch.setattr(run, "_run_base", broken)
+    with pytest.raises(RuntimeError):
+        run.run()
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_refused_start_leaves_nothing_and_the_rerun_works(tmp_path) -> None:
+    out = tmp_path / "out" / "cp.ckpt"
+    bad = kix("train", *BASE, "--env", "CartPole-v1", "--frames", "64", "--out", str(out))
+    assert bad.returncode == 2 and "not a MiniGrid environment" in one_line(bad)
+    assert list(out.parent.iterdir()) == []
+    good = kix("train", *BASE, "--frames", "64", "--out", str(out))
+    assert good.returncode == 0, good.stderr
+
+
+# --- 6. temporaries of crashed writes are cleaned up -----------------------------------
+
+_CRASHING_WRITE = """
+import os, signal, sys, time
+from kix_registry.weights import atomic_write
+
+def write(handle):
+    handle.write(b"half")
+    handle.flush()
+    if sys.argv[2] == "crash":
+        os.kill(os.getpid(), signal.SIGKILL)
+    print("writing", flush=True)
+    time.sleep(60)
+
+atomic_write(sys.argv[1], write)
+"""
+
+
+def test_the_next_save_removes_temporaries_of_crashed_saves_only(tmp_path) -> None:
+    from kix_registry.weights import atomic_write_bytes
+
+    target = tmp_path / "x.ckpt"
+    live = subprocess.Popen(
+        [sys.executable, "-c", _CRASHING_WRITE, str(target), "hold"],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert live.stdout.readline().strip() == "writing"
+        (writing,) = tmp_path.glob(".x.ckpt.*.tmp")
+        crashed = subprocess.run(
+            [sys.executable, "-c", _CRASHING_WRITE, str(target), "crash"], timeout=60
+        )
+        assert crashed.returncode == -signal.SIGKILL
+        assert len(list(tmp_path.glob(".x.ckpt.*.tmp"))) == 2  # the crash left its own
+        atomic_write_bytes(target, b"new")
+        assert target.read_bytes() == b"new"
+        assert list(tmp_path.glob(".x.ckpt.*.tmp")) == [writing]  # the live write is kept
+    finally:
+        live.kill()
+        live.wait(timeout=10)
+
+
+# --- 7. rollout processes die with the trainer ----------------------------------------
+
+
+def _children(pid: int) -> list[int]:
+    found = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            found.append(int(entry.name))
+    return found
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state not in ("Z", "X")
+
+
+@pytest.mark.skipif(not LINUX, reason="reads /proc")
+@pytest.mark.parametrize("mode", [["--rollout-workers", "2"], ["--overlap-rollouts"]])
+def test_rollout_processes_exit_when_the_trainer_is_killed(tmp_path, mode) -> None:
+    trainer = popen_kix(
+        "train", *BASE, *mode, "--frames", "100000000", "--out", str(tmp_path / "k.ckpt")
+    )
+    try:
+        wait_for(lambda: _children(trainer.pid), 60, "the rollout process")
+        (child,) = _children(trainer.pid)
+        time.sleep(0.5)  # let it get busy collecting
+        trainer.send_signal(signal.SIGKILL)
+        wait_for(lambda: not _alive(child), 5, f"rollout process {child} to exit")
+    finally:
+        trainer.kill()
+        trainer.communicate(timeout=30)
+
+
+# --- 8. --frames bounds every run: no skill can ever apply -> refused up front -----------
+
+
+def test_an_env_where_no_skill_can_apply_is_refused_not_hung(tmp_path) -> None:
+    result = kix(
+        "train", "--agent", "kix-r", "--skills-from", "bundled", "--env", "MiniGrid-Empty-5x5-v0",
+        "--frames", "64", "--envs", "1", "--out", str(tmp_path / "e.ckpt"), timeout=60,
+    )  # fmt: skip
+    assert result.returncode == 2
+    assert "no kix-r skill can ever apply" in one_line(result)
+    assert list(tmp_path.iterdir()) == []
+
+
+# --- 9 and 10. plugin faults --------------------------------------------------------------
+
+
+def _exiting_plugin(root: Path, at: str) -> dict:
+    """A plugin distribution that calls sys.exit(7) at import or in its hook."""
+    body = (
+        "import sys\nsys.exit(7)\n"
+        if at == "import"
+        else "from kix_registry import hookimpl\n\n@hookimpl\ndef register_skills(register):\n"
+        "    raise SystemExit(7)\n"
+    )
+    write_dist(
+        root, "kix-skill-exits", {"exits": "kix_exits_plugin"}, {"kix_exits_plugin.py": body}
+    )
+    return {"PYTHONPATH": f"{root}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+
+
+@pytest.mark.parametrize("at", ["import", "hook"])
+def test_a_plugin_calling_sys_exit_is_reported_and_skipped(tmp_path, at) -> None:
+    from kix_registry.manager import discover
+
+    env = _exiting_plugin(tmp_path, at)
+    listed = kix("skills", "list", env=env)
+    assert listed.returncode == 0, listed.stderr
+    assert "kix-skill-exits" in listed.stderr and "SystemExit" in listed.stderr
+    sys.path.insert(0, str(tmp_path))
+    try:
+        registry = discover()
+    finally:
+        sys.path.remove(str(tmp_path))
+        sys.modules.pop("kix_exits_plugin", None)
+    (problem,) = registry.problems
+    assert (problem.plugin, problem.distribution) == ("exits", "kix-skill-exits")
+
+
+def test_train_eval_and_transfer_warn_about_a_broken_plugin(tmp_path) -> None:
+    env = _exiting_plugin(tmp_path, "import")
+    warning = "skipped plugin 'exits' from kix-skill-exits (import-error): SystemExit: 7"
+    evaluated = kix("eval", "--ckpt", str(KIX_R), "--episodes", "1", "--workers", "1", env=env)
+    assert evaluated.returncode == 0, evaluated.stderr
+    assert warning in evaluated.stderr
+    # Both are refused afterwards for their environment, but warned first.
+    empty = ["--env", "MiniGrid-Empty-5x5-v0", "--out", str(tmp_path / "n.ckpt")]
+    for command in (
+        ["train", "--agent", "kix-r", *empty],
+        ["transfer", "--skills-from", "bundled", *empty],
+    ):
+        result = kix(*command, env=env)
+        assert result.returncode == 2 and warning in result.stderr, result.stderr
+        assert "exit code 7" not in result.stderr
+
+
+def _broken_open(root: Path) -> dict:
+    """The built-in 'open' deselected, and a broken plugin that would provide it."""
+    write_dist(
+        root,
+        "kix-skill-open2",
+        {"open": "kix_open2_plugin"},
+        {"kix_open2_plugin.py": "import kix_no_such_module_anywhere\n"},
+    )
+    only = "reach,open-with-key,reveal,pickup,drop,kix-skill-open2"
+    return {
+        "PYTHONPATH": f"{root}{os.pathsep}{os.environ.get('PYTHONPATH', '')}",
+        "KIX_PLUGINS": only,
+    }
+
+
+def test_a_needed_skill_whose_plugin_failed_names_the_import_error(tmp_path) -> None:
+    env = _broken_open(tmp_path)
+    reason = "kix_no_such_module_anywhere"
+    evaluated = kix("eval", "--ckpt", str(KIX_R), "--episodes", "1", "--workers", "1", env=env)
+    assert evaluated.returncode == 1
+    assert "'open', which is not installed" in evaluated.stderr and reason in evaluated.stderr
+    run = copy_run(KIX_R, tmp_path)
+    resumed = kix("train", "--resume", str(run), "--frames", "64", env=env)
+    assert resumed.returncode == 1 and reason in resumed.stderr, resumed.stderr
+    assert "state_dict" not in resumed.stderr
+    out = tmp_path / "t.ckpt"
+    transferred = kix(
+        "transfer", "--skills-from", str(KIX_R), "--frames", "64", "--out", str(out), env=env
+    )
+    assert transferred.returncode == 1 and reason in transferred.stderr, transferred.stderr
+    assert not out.exists()
+
+
+def test_a_plugin_duplicating_a_builtin_is_one_line_in_eval_and_train(tmp_path) -> None:
+    write_dist(
+        tmp_path,
+        "kix-skill-myopen",
+        {"myopen": "kix_myopen_plugin"},
+        {
+            "kix_myopen_plugin.py": """
+            from kix_registry import hookimpl
+            from kix_skills.open import Open
+
+            @hookimpl
+            def register_skills(register):
+                register(Open())
+            """
+        },
+    )
+    env = {"PYTHONPATH": f"{tmp_path}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+    for command in (
+        ["eval", "--ckpt", str(KIX_R), "--episodes", "1", "--workers", "1"],
+        ["train", "--agent", "kix-r", "--frames", "64", "--out", str(tmp_path / "d.ckpt")],
+    ):
+        result = kix(*command, env=env)
+        assert result.returncode == 1
+        assert "registered by both" in one_line(result) and "kix-skill-myopen" in result.stderr
+
+
+# --- 11. one clear line, exit 2 --------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("args", "expected"),
+    [
+        (["train", *BASE, "--seed", "-1"], "--seed must be between 0 and 4294967295, got -1"),
+        (["train", *BASE, "--seed", "99999999999999999999"], "--seed must be between 0 and"),
+        (["train", *BASE, "--env", "CartPole-v1"], "--env CartPole-v1 is not a MiniGrid"),
+        (["transfer", "--skills-from", "bundled", "--agent", "base"], "--agent must be one of"),
+        (["transfer", "--skills-from", "bundled", "--seed", "-3"], "--seed must be between"),
+    ],
+)
+def test_bad_values_are_one_line_usage_errors(args, expected, tmp_path) -> None:
+    result = kix(*args, "--out", str(tmp_path / "x.ckpt"))
+    assert result.returncode == 2
+    assert expected in one_line(result)
+    assert list(tmp_path.iterdir()) == []
+
+
+def _unwritable(tmp_path: Path, how: str) -> Path:
+    """A folder kix cannot write in."""
+    if how == "read-only":
+        folder = tmp_path / "ro"
+        folder.mkdir()
+        folder.chmod(0o500)
+        return folder
+    if how == "parent-is-a-file":
+        (tmp_path / "file").write_text("")
+        return tmp_path / "file" / "sub"
+    return Path("/proc")  # not writable, even by root
+
+
+WRITERS = {
+    "train": lambda d: ["train", *BASE, "--frames", "64", "--out", str(d / "x.ckpt")],
+    "transfer": lambda d: ["transfer", "--skills-from", "bundled", "--out", str(d / "x.ckpt")],
+    "export": lambda d: ["skills", "export", str(KIX_R), "--out", str(d / "w")],
+    "eval --plot": lambda d: [
+        "eval",
+        "--ckpt",
+        "planner",
+        "--env",
+        "1dlhb",
+        "--episodes",
+        "1",
+        "--plot",
+        str(d / "p.png"),
+    ],  # fmt: skip
+}
+
+
+@pytest.mark.parametrize("how", ["read-only", "parent-is-a-file", "proc"])
+@pytest.mark.parametrize("command", list(WRITERS))
+def test_an_unwritable_output_is_one_line_before_any_work(tmp_path, command, how) -> None:
+    if how == "read-only" and ROOT:
+        pytest.skip("root writes into read-only folders")
+    if how == "proc" and not LINUX:
+        pytest.skip("needs /proc")
+    folder = _unwritable(tmp_path, how)
+    try:
+        result = kix(*WRITERS[command](folder))
+    finally:
+        if how == "read-only":
+            folder.chmod(0o700)
+    assert result.returncode == 2
+    assert "choose another" in one_line(result)
+
+
+@pytest.mark.skipif(ROOT, reason="root reads unreadable files")
+def test_an_unreadable_skills_from_is_one_line(tmp_path) -> None:
+    source = copy_run(KIX_R, tmp_path, "u.ckpt")
+    source.chmod(0)
+    result = kix("transfer", "--skills-from", str(source), "--out", str(tmp_path / "t.ckpt"))
+    assert result.returncode == 1
+    assert "cannot read it" in one_line(result)
+
+
+def test_an_unknown_agent_in_a_checkpoint_is_refused_by_eval_and_resume(tmp_path) -> None:
+    from safetensors import safe_open
+    from safetensors.torch import save_file
+
+    with safe_open(str(KIX_R), framework="pt") as handle:
+        metadata = {**handle.metadata(), "kix.agent": "foo"}
+        tensors = {name: handle.get_tensor(name) for name in handle.keys()}  # noqa: SIM118
+    edited = tmp_path / "foo.ckpt"
+    save_file(tensors, str(edited), metadata=metadata)
+    before = edited.read_bytes()
+    for command in (
+        ["eval", "--ckpt", str(edited), "--episodes", "1", "--workers", "1"],
+        ["train", "--resume", str(edited), "--frames", "64"],
+    ):
+        result = kix(*command)
+        assert result.returncode == 1
+        assert "kix.agent is 'foo'" in one_line(result)
+    assert edited.read_bytes() == before  # resume did not rewrite it as kix-r
+
+
+# --- 12. wrong-shape tensors name the tensor, the module and both shapes -------------------
+
+
+def _reshaped(source: Path, out: Path, module: str) -> tuple[Path, str]:
+    ckpt = load_checkpoint(source)
+    state = ckpt.modules[module]
+    name = sorted(k for k in state if k.endswith("weight"))[-1]
+    state[name] = torch.zeros(*state[name].shape[:-1], state[name].shape[-1] + 1)
+    save_checkpoint(out, ckpt)
+    return out, name
+
+
+def test_a_wrong_shape_tensor_is_named_with_both_shapes(tmp_path, base_run) -> None:
+    ckpt, name = _reshaped(KIX_R, tmp_path / "m.ckpt", "meta")
+    result = kix("eval", "--ckpt", str(ckpt), "--episodes", "1", "--workers", "1")
+    line = one_line(result)
+    assert result.returncode == 1 and "the meta-policy" in line and repr(name) in line
+    assert "has shape [" in line and "expected [" in line
+    run, name = _reshaped(base_run, tmp_path / "b.ckpt", "base")
+    resumed = kix("train", "--resume", str(run), "--frames", "512")
+    line = one_line(resumed)
+    assert "module 'base'" in line and repr(name) in line and "expected [" in line
+
+
+# --- 13. export writes every file or none -------------------------------------------------
+
+
+def test_export_is_all_or_nothing(tmp_path) -> None:
+    last = load_checkpoint(KIX_R).skill_names()[-1]
+    ckpt, _ = _reshaped(KIX_R, tmp_path / "bad.ckpt", f"skill/{last}")
+    out = tmp_path / "weights"
+    result = kix("skills", "export", str(ckpt), "--out", str(out))
+    assert result.returncode == 1
+    assert f"skill {last!r}" in one_line(result) and "nothing was written" in result.stderr
+    assert list(out.iterdir()) == []  # not the skills before it, nor a staging folder
+
+
+# --- 14. --resume refuses flags that contradict the checkpoint ----------------------------
+
+
+def test_resume_refuses_contradicting_flags_listing_them(base_run, tmp_path) -> None:
+    run = copy_run(base_run, tmp_path)
+    before = run.read_bytes()
+    result = kix(
+        "train", "--resume", str(run), "--frames", "512", "--agent", "kix-r", "--envs", "8",
+        "--seed", "0", "--env", "1dlhb",
+    )  # fmt: skip
+    assert result.returncode == 2
+    line = one_line(result)
+    assert "--agent kix-r (checkpoint: base)" in line and "--envs 8 (checkpoint: 2)" in line
+    assert "--seed" not in line and "--env 1dlhb" not in line  # these agree
+    assert run.read_bytes() == before
