@@ -167,6 +167,15 @@ def train_command(
             rich_help_panel=Learning,
         ),
     ] = None,
+    interaction_reward: Annotated[
+        float | None,
+        typer.Option(
+            "--interaction-reward",
+            min=0.0,
+            help="Meta reward of a successful interaction (the paper's 0.1).",
+            rich_help_panel=Learning,
+        ),
+    ] = None,
     interaction_cost: Annotated[
         float | None,
         typer.Option(
@@ -299,6 +308,7 @@ def train_command(
             mask_preconditions=mask_preconditions,
             explore_mode=explore_mode,
             fail_fast=fail_fast,
+            interaction_reward=interaction_reward,
             interaction_cost=interaction_cost,
             relation_features=relation_features,
             explore_option=explore_option,

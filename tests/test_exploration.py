@@ -221,3 +221,8 @@ def test_interaction_statistics_report_failures_and_their_steps() -> None:
     copy = KixStats()
     copy.replay(stats.drain())
     assert copy.summary()["failed_steps/open"] == pytest.approx(5.0)
+    stats.add_decision(EXPLORE, False, 12)  # exploring has steps, no success to judge
+    summary = stats.summary()
+    assert (
+        summary["interaction_steps/explore"] == 12 and "interaction_failed/explore" not in summary
+    )

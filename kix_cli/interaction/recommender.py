@@ -20,8 +20,9 @@ grid). With ``requires`` given, a skill's declared preconditions must also visib
 hold (``pickup`` needs empty hands, ``open`` a closed unlocked door, ``open-with-key``
 a locked door and a carried key of its colour). :meth:`Recommender.preconditions_hold`
 checks them for one decision whether or not they mask (the runner's fail-fast). A
-candidate to which nothing applies is never chosen. With no candidate at all, :meth:`Recommender.recommend` returns ``None`` for that environment and the
-caller explores (see :mod:`kix_cli.execution.runner`).
+candidate to which nothing applies is never chosen. With no candidate at all,
+:meth:`Recommender.recommend` returns ``None`` for that environment and the caller
+explores (see :mod:`kix_cli.execution.runner`).
 
 The explore option (not in the paper): when the meta-policy's interaction list ends
 with :data:`EXPLORE`, the agent node itself is one more candidate, to which only

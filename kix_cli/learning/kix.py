@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from kix_cli.execution.runner import EpisodeRecord, KixRunner, MetaTransition, Segment
-from kix_cli.interaction.recommender import Decision, Recommender
+from kix_cli.interaction.recommender import EXPLORE, Decision, Recommender
 from kix_cli.learning.ppo import (
     PPOConfig,
     categorical_evaluate,
@@ -255,11 +255,14 @@ class KixStats:
             out[f"skill_success/{name}"] = mean(outcomes)
         # Per interaction over its recent meta decisions: how often it failed, the
         # low-level steps a failed one cost, and the steps per decision.
+        # (Exploring has no success to judge: only its steps are reported.)
         for name, made in sorted(self.decisions.items()):
+            out[f"interaction_steps/{name}"] = float(np.mean([steps for _, steps in made]))
+            if name == EXPLORE:
+                continue
             failed = [steps for ok, steps in made if not ok]
             out[f"interaction_failed/{name}"] = len(failed) / len(made)
             out[f"failed_steps/{name}"] = float(np.mean(failed)) if failed else 0.0
-            out[f"interaction_steps/{name}"] = float(np.mean([steps for _, steps in made]))
         return out
 
 
