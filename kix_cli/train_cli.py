@@ -357,11 +357,13 @@ def train_command(
 
             try:
                 if str(skills_from) == BUNDLED:
-                    source = bundled_skills_checkpoint(config.agent)
+                    source = bundled_skills_checkpoint(config.agent, registry)
                 else:
                     source = load_for_resume(skills_from)
             except (CheckpointError, WeightsError) as error:
                 raise _error(f"cannot read --skills-from: {error}") from None
+            # A skill whose plugin is missing or broken would silently be left out.
+            guards.check_skills_installed(source.skill_names(), registry, str(skills_from))
             adopted = run.adopt_skills(source, str(skills_from))
             console.print(f"skills from {skills_from}: {', '.join(adopted) or 'none'}")
     except TrainingError as error:

@@ -143,6 +143,26 @@ def test_a_lock_left_by_a_killed_holder_is_taken_over(tmp_path) -> None:
     assert not lock_path(out).exists()
 
 
+@pytest.mark.parametrize("command", ["transfer", "skills import"])
+def test_transfer_and_skills_import_take_the_lock_too(tmp_path, command) -> None:
+    from kix_cli.runlock import output_lock
+
+    target = copy_run(KIX_R, tmp_path, "held.ckpt")
+    before = target.read_bytes()
+    if command == "transfer":
+        target.unlink()
+        args = ["transfer", "--skills-from", "bundled", "--frames", "64", "--out", str(target)]
+    else:
+        weights = tmp_path / "w"
+        assert kix("skills", "export", str(KIX_R), "--out", str(weights)).returncode == 0
+        args = ["skills", "import", str(weights), "--into", str(target)]
+    with output_lock(target, "a test"):
+        result = kix(*args)
+    assert result.returncode == 1
+    assert f"a test (PID {os.getpid()})" in one_line(result)
+    assert (target.read_bytes() == before) if command != "transfer" else not target.exists()
+
+
 # --- 3. concurrent writers of one file ------------------------------------------------
 
 _SAVE_LOOP = """
@@ -422,21 +442,29 @@ def test_a_plugin_calling_sys_exit_is_reported_and_skipped(tmp_path, at) -> None
     assert (problem.plugin, problem.distribution) == ("exits", "kix-skill-exits")
 
 
-def test_train_eval_and_transfer_warn_about_a_broken_plugin(tmp_path) -> None:
+WARNED = {
+    "eval": lambda d: ["eval", "--ckpt", str(KIX_R), "--episodes", "1", "--workers", "1"],
+    # These two are refused afterwards for their environment, but warn first.
+    "train": lambda d: ["train", "--env", "MiniGrid-Empty-5x5-v0", "--out", str(d / "n.ckpt")],
+    "transfer": lambda d: [
+        "transfer",
+        "--skills-from",
+        "bundled",
+        "--env",
+        "MiniGrid-Empty-5x5-v0",
+        "--out",
+        str(d / "n.ckpt"),
+    ],  # fmt: skip
+}
+
+
+@pytest.mark.parametrize("command", list(WARNED))
+def test_train_eval_and_transfer_warn_about_a_broken_plugin(tmp_path, command) -> None:
     env = _exiting_plugin(tmp_path, "import")
+    result = kix(*WARNED[command](tmp_path), env=env)
+    assert result.returncode == (0 if command == "eval" else 2), result.stderr
     warning = "skipped plugin 'exits' from kix-skill-exits (import-error): SystemExit: 7"
-    evaluated = kix("eval", "--ckpt", str(KIX_R), "--episodes", "1", "--workers", "1", env=env)
-    assert evaluated.returncode == 0, evaluated.stderr
-    assert warning in evaluated.stderr
-    # Both are refused afterwards for their environment, but warned first.
-    empty = ["--env", "MiniGrid-Empty-5x5-v0", "--out", str(tmp_path / "n.ckpt")]
-    for command in (
-        ["train", "--agent", "kix-r", *empty],
-        ["transfer", "--skills-from", "bundled", *empty],
-    ):
-        result = kix(*command, env=env)
-        assert result.returncode == 2 and warning in result.stderr, result.stderr
-        assert "exit code 7" not in result.stderr
+    assert warning in result.stderr.splitlines()[0]
 
 
 def _broken_open(root: Path) -> dict:
@@ -454,22 +482,39 @@ def _broken_open(root: Path) -> dict:
     }
 
 
-def test_a_needed_skill_whose_plugin_failed_names_the_import_error(tmp_path) -> None:
+NEEDS_OPEN = {
+    "eval": lambda d: ["eval", "--ckpt", str(KIX_R), "--episodes", "1", "--workers", "1"],
+    "resume": lambda d: ["train", "--resume", str(copy_run(KIX_R, d)), "--frames", "64"],
+    "skills-from": lambda d: [
+        "train",
+        "--skills-from",
+        str(KIX_R),
+        "--frames",
+        "64",
+        "--out",
+        str(d / "s.ckpt"),
+    ],  # fmt: skip
+    "transfer": lambda d: [
+        "transfer",
+        "--skills-from",
+        str(KIX_R),
+        "--frames",
+        "64",
+        "--out",
+        str(d / "t.ckpt"),
+    ],  # fmt: skip
+}
+
+
+@pytest.mark.parametrize("command", list(NEEDS_OPEN))
+def test_a_needed_skill_whose_plugin_failed_names_the_import_error(tmp_path, command) -> None:
     env = _broken_open(tmp_path)
-    reason = "kix_no_such_module_anywhere"
-    evaluated = kix("eval", "--ckpt", str(KIX_R), "--episodes", "1", "--workers", "1", env=env)
-    assert evaluated.returncode == 1
-    assert "'open', which is not installed" in evaluated.stderr and reason in evaluated.stderr
-    run = copy_run(KIX_R, tmp_path)
-    resumed = kix("train", "--resume", str(run), "--frames", "64", env=env)
-    assert resumed.returncode == 1 and reason in resumed.stderr, resumed.stderr
-    assert "state_dict" not in resumed.stderr
-    out = tmp_path / "t.ckpt"
-    transferred = kix(
-        "transfer", "--skills-from", str(KIX_R), "--frames", "64", "--out", str(out), env=env
-    )
-    assert transferred.returncode == 1 and reason in transferred.stderr, transferred.stderr
-    assert not out.exists()
+    result = kix(*NEEDS_OPEN[command](tmp_path), env=env)
+    assert result.returncode == 1, result.stderr
+    line = result.stderr.strip().splitlines()[-1]  # after the warning about the plugin
+    assert "'open', which is not installed" in line and "kix_no_such_module_anywhere" in line
+    assert "state_dict" not in result.stderr and "Traceback" not in result.stderr
+    assert not (tmp_path / "s.ckpt").exists() and not (tmp_path / "t.ckpt").exists()
 
 
 def test_a_plugin_duplicating_a_builtin_is_one_line_in_eval_and_train(tmp_path) -> None:
