@@ -17,7 +17,8 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from kix_registry.manager import SkillRegistry
 
-MAX_SEED = 2**32 - 1  # numpy's and gymnasium's seeds are 32-bit
+# numpy seeds must stay below 2**32, and a run reseeds with seed + updates on resume.
+MAX_SEED = 2**31 - 1
 # Resets looked at before deciding that no skill can ever apply on an environment.
 PROBE_RESETS = 5
 

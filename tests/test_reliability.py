@@ -549,8 +549,9 @@ def test_a_plugin_duplicating_a_builtin_is_one_line_in_eval_and_train(tmp_path) 
 @pytest.mark.parametrize(
     ("args", "expected"),
     [
-        (["train", *BASE, "--seed", "-1"], "--seed must be between 0 and 4294967295, got -1"),
+        (["train", *BASE, "--seed", "-1"], "--seed must be between 0 and 2147483647, got -1"),
         (["train", *BASE, "--seed", "99999999999999999999"], "--seed must be between 0 and"),
+        (["train", *BASE, "--seed", "4294967295"], "--seed must be between 0 and"),  # + updates
         (["train", *BASE, "--env", "CartPole-v1"], "--env CartPole-v1 is not a MiniGrid"),
         (["transfer", "--skills-from", "bundled", "--agent", "base"], "--agent must be one of"),
         (["transfer", "--skills-from", "bundled", "--seed", "-3"], "--seed must be between"),
