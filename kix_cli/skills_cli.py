@@ -63,7 +63,9 @@ def _registry() -> SkillRegistry:
         raise _error(str(error)) from None
     console = _stderr()
     for problem in registry.problems:
-        console.print(f"[yellow]warning:[/] skipped {problem}", markup=True, highlight=False)
+        console.print(
+            f"[yellow]warning:[/] skipped {problem}", markup=True, highlight=False, soft_wrap=True
+        )
     return registry
 
 
