@@ -159,6 +159,14 @@ def train_command(
             rich_help_panel=Learning,
         ),
     ] = None,
+    mask_unreachable: Annotated[
+        bool | None,
+        typer.Option(
+            "--mask-unreachable/--no-mask-unreachable",
+            help="Do not offer targets the agent's own map knows no way to.",
+            rich_help_panel=Learning,
+        ),
+    ] = None,
     relation_features: Annotated[
         bool | None,
         typer.Option(
@@ -308,6 +316,7 @@ def train_command(
             mask_preconditions=mask_preconditions,
             explore_mode=explore_mode,
             fail_fast=fail_fast,
+            mask_unreachable=mask_unreachable,
             interaction_reward=interaction_reward,
             interaction_cost=interaction_cost,
             relation_features=relation_features,

@@ -226,3 +226,41 @@ def test_interaction_statistics_report_failures_and_their_steps() -> None:
     assert (
         summary["interaction_steps/explore"] == 12 and "interaction_failed/explore" not in summary
     )
+
+
+@pytest.mark.parametrize("masked", [False, True])
+def test_unreachable_targets_are_not_offered(masked: bool) -> None:
+    """A locked door behind its blocking ball, a key in reach: with the affordance mask
+    the door is never recommended (open-with-key would apply once the key is held)."""
+
+    def build(env):
+        for y in range(1, 10):
+            env.grid.set(8, y, Wall())
+        env.grid.set(8, 5, Door("red", is_locked=True))
+        env.grid.set(7, 5, Ball("green"))
+        env.grid.set(5, 4, Key("red"))
+        env.agent_pos, env.agent_dir = (4, 5), 0
+
+    registry = discover()
+    names = registry.interaction_names("kix-r")
+    skills = {n: registry.get(n).skill for n in names}
+    policies = {n: FixedAction(6) for n in names}  # "done": nothing ever changes
+    policies["pickup"] = FixedAction(3)
+    runner = KixRunner(
+        [FastObservationWrapper(Scene(build))],
+        _recommender(False),
+        skills,
+        policies,
+        "kix-r",
+        seed=0,
+        mask_unreachable=masked,
+    )
+    targets = []
+    for _ in range(400):
+        for _, t in runner.tick().transitions:
+            graph = t.decision
+            x = graph.type_graph.x[graph.target_node]
+            targets.append(int(np.argmax(x[:5])))
+    door = 1  # NODE_TYPES index of "door"
+    assert targets
+    assert (door in targets) != masked

@@ -43,7 +43,8 @@ preconditions visibly fail when it is recommended (``open`` on a locked door,
 target has no free cell beside it that the agent's own map knows a way to (a door
 behind its blocking ball), is not executed: the agent spends one no-op step and the
 meta level gets the failure at once, instead of after the reach and the skill's
-whole budget.
+whole budget. ``mask_unreachable=True`` goes further and does not offer such
+targets at all (an affordance read off the agent's own map).
 """
 
 from __future__ import annotations
@@ -171,6 +172,7 @@ class KixRunner:
         graphs: Callable[[dict[str, Any]], tuple[Any, Any]] | None = None,
         explore_mode: str = "step",
         fail_fast: bool = False,
+        mask_unreachable: bool = False,
     ) -> None:
         if variant not in ("kix-a", "kix-r"):
             raise ValueError(f"unknown KIX variant {variant!r}")
@@ -195,6 +197,7 @@ class KixRunner:
         self.greedy = greedy
         self.explore_mode = explore_mode
         self.fail_fast = fail_fast
+        self.mask_unreachable = mask_unreachable
         self.generator = torch.Generator().manual_seed(seed)
         self.rng = np.random.default_rng(seed)
         # With episode seeds every environment samples from its own generators,
@@ -218,7 +221,7 @@ class KixRunner:
         # The agent's own maps (frontier exploration only): a radius of the grid's
         # larger side holds any pose it can reach from where it starts.
         self.maps: list[EgoMap | None] = [None] * n
-        if explore_mode == "frontier" or fail_fast:
+        if explore_mode == "frontier" or fail_fast or mask_unreachable:
             for i, env in enumerate(self.envs):
                 base = env.unwrapped
                 self.maps[i] = EgoMap(max(base.width, base.height))
@@ -254,7 +257,14 @@ class KixRunner:
             generator = (
                 [self.generators[i] for i in deciding] if self.per_episode else self.generator
             )
-            decisions = self.recommender.recommend(graphs, generator, greedy=self.greedy)
+            allowed = (
+                [self._approachable(i, g) for i, (g, _) in zip(deciding, graphs)]
+                if self.mask_unreachable
+                else None
+            )
+            decisions = self.recommender.recommend(
+                graphs, generator, greedy=self.greedy, allowed=allowed
+            )
             for i, (instance, _), decision in zip(deciding, graphs, decisions):
                 if decision is None:
                     if not self._begin_exploration(i, None, result):
@@ -370,6 +380,20 @@ class KixRunner:
             return True
         ego = self.maps[i]
         return ego is None or ego.approachable(*ego.to_map(right, forward))
+
+    def _approachable(self, i: int, instance: Any) -> np.ndarray:
+        """(K,) bool over the recommender's candidates: carried, in front, the agent
+        itself (explore), or beside a free cell the agent's map knows a way to."""
+        ego = self.maps[i]
+        candidates = self.recommender.candidates(instance)
+        reachable = ego.reachable()
+        ok = np.ones(len(candidates), dtype=bool)
+        for k, node in enumerate(candidates.tolist()):
+            right, forward = (int(v) for v in instance.positions[node])
+            if node == 0 or node == instance.carried or (right, forward) == (0, 1):
+                continue
+            ok[k] = ego.approachable(*ego.to_map(right, forward), reachable)
+        return ok
 
     def _fail_fast(self, i: int, decision: Decision, result: TickResult) -> None:
         """An interaction whose preconditions visibly fail: one no-op step, failed."""

@@ -208,14 +208,19 @@ class Recommender:
         graphs: Sequence[tuple[InstanceGraph, TypeGraph]],
         generator: torch.Generator | Sequence[torch.Generator],
         greedy: bool = False,
+        allowed: Sequence[np.ndarray | None] | None = None,
     ) -> list[Decision | None]:
         """One decision per environment (``None`` where no candidate applies).
 
         ``generator`` may be one generator per environment (per-episode randomness,
         so a decision does not depend on which other environments are deciding).
+        ``allowed`` may rule candidates out per environment: a (K,) bool over
+        :meth:`candidates` (the runner's affordances from the agent's own map).
         """
         own = not isinstance(generator, torch.Generator)
         masks = [self.mask(g) for g, _ in graphs]
+        if allowed is not None:
+            masks = [m if a is None else m & a[:, None] for m, a in zip(masks, allowed)]
         active = [i for i, m in enumerate(masks) if self._decides(m)]
         candidates = [self.candidates(g) for g, _ in graphs]
         decisions: list[Decision | None] = [None] * len(graphs)

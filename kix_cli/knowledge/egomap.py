@@ -113,29 +113,29 @@ class EgoMap:
         fx, fy = (int(v) for v in DIR_TO_VEC[self.dir])
         return self.x + forward * fx - right * fy, self.y + forward * fy + right * fx
 
-    def approachable(self, x: int, y: int) -> bool:
-        """Can the agent walk, over cells it knows to be free, to a cell beside (x, y)?
-
-        False for an object walled in by what the agent has seen: a door whose only
-        near-side cell holds a ball, a key behind another object.
-        """
-        targets = {(x + dx, y + dy) for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1))}
+    def reachable(self) -> set[tuple[int, int]]:
+        """Cells the agent can walk to over cells it knows to be free (its own too)."""
         start = (self.x, self.y)
-        if start in targets:
-            return True
         seen = {start}
         queue = deque([start])
         while queue:
             cx, cy = queue.popleft()
             for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1)):
                 nxt = (cx + dx, cy + dy)
-                if nxt in seen or not self.walkable(*nxt):
-                    continue
-                if nxt in targets:
-                    return True
-                seen.add(nxt)
-                queue.append(nxt)
-        return False
+                if nxt not in seen and self.walkable(*nxt):
+                    seen.add(nxt)
+                    queue.append(nxt)
+        return seen
+
+    def approachable(self, x: int, y: int, reachable: set[tuple[int, int]] | None = None) -> bool:
+        """Can the agent walk, over cells it knows to be free, to a cell beside (x, y)?
+
+        False for an object walled in by what the agent has seen: a door whose only
+        near-side cell holds a ball, a key behind another object. ``reachable``
+        (from :meth:`reachable`) saves the search when many targets are checked.
+        """
+        cells = self.reachable() if reachable is None else reachable
+        return any((x + dx, y + dy) in cells for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1)))
 
     def plan_frontier(self, max_actions: int = 64) -> list[int]:
         """The fewest actions that end facing an unseen cell, over known free cells.

@@ -1,8 +1,10 @@
 """Training configuration and presets; a checkpoint stores the whole config as JSON.
 
 ``paper`` is Table 2 of the paper. ``default`` is what learns faster on a 2-core
-machine: larger learning rates and entropy bonus for both levels and longer skill
-rollouts (see the README's learning section for the comparison).
+machine: larger learning rates and entropy bonus for both levels, longer skill
+rollouts, and the helpers beyond the paper (the explore option, relation features,
+frontier exploration, fail-fast, precondition masks; see the README's learning
+section for the comparisons).
 """
 
 from __future__ import annotations
@@ -62,9 +64,10 @@ class TrainConfig:
     an interaction took, SMDP-style) or "decision" (gamma per recommendation)."""
     mask_preconditions: bool = False
     """Mask interactions whose declared preconditions visibly fail (pickup with full
-    hands, open-with-key without a key of the door's colour), instead of leaving the
-    meta-policy to learn them. Off by default: on 1Dlhb it learnt slower with it
-    (see the README's comparison)."""
+    hands, open on a locked door, open-with-key without a key of the door's colour),
+    instead of leaving the meta-policy to learn them. On in the default preset since
+    it, frontier exploration and fail-fast lifted Task 0; off in the paper preset (on
+    1Dlhb alone, without the other two, it learnt slower: see the README)."""
     explore_option: bool = True
     """Let the meta level choose one exploration step while objects are visible (the
     agent node becomes a candidate; see :mod:`kix_cli.interaction.recommender`). On by
@@ -77,6 +80,10 @@ class TrainConfig:
     fail_fast: bool = False
     """End an interaction whose declared preconditions visibly fail at once, after one
     no-op step, instead of running its reach and skill budget (not in the paper)."""
+    mask_unreachable: bool = False
+    """Do not offer interactions with targets that have no free cell beside them the
+    agent's own map knows a way to (a door behind its blocking ball); not in the
+    paper."""
     relation_features: bool = True
     """Give the meta-policy's nodes counts of their incoming and outgoing relations
     (see :class:`~kix_cli.knowledge.metapolicy.MetaPolicyConfig`). On by default with
@@ -127,6 +134,7 @@ ADDED_FIELDS: dict[str, Any] = {
     "explore_option": False,
     "explore_mode": "step",
     "fail_fast": False,
+    "mask_unreachable": False,
 }
 
 
@@ -147,6 +155,7 @@ def preset(name: str) -> dict[str, Any]:
             "relation_features": False,
             "explore_mode": "step",
             "fail_fast": False,
+            "mask_unreachable": False,
         }
     if name == "default":
         meta = PPOConfig(lr=3e-4, entropy_coef=0.01, value_coef=0.5, minibatch_size=64)
@@ -159,6 +168,11 @@ def preset(name: str) -> dict[str, Any]:
             "meta_discount": "steps",
             "explore_option": True,
             "relation_features": True,
+            # Measured on ObstructedMaze-Full (README, Task 0 ablation): 11% -> 28%
+            # training success at 0.77M meta frames, and no loss on 1Dlhb.
+            "explore_mode": "frontier",
+            "fail_fast": True,
+            "mask_preconditions": True,
         }
     raise ValueError(f"unknown preset {name!r} (known: {', '.join(PRESETS)})")
 
@@ -179,6 +193,7 @@ def runner_options(config: TrainConfig) -> dict[str, Any]:
         "interaction_cost": config.interaction_cost,
         "explore_mode": config.explore_mode,
         "fail_fast": config.fail_fast,
+        "mask_unreachable": config.mask_unreachable,
     }
 
 
