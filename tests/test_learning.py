@@ -487,7 +487,9 @@ def test_recommend_reuses_scores_until_the_weights_change(monkeypatch) -> None:
     passes = []
     original = recommender._scores
     monkeypatch.setattr(
-        recommender, "_scores", lambda g, c: passes.append(len(g)) or original(g, c)
+        recommender,
+        "_scores",
+        lambda g, c, acting=False: passes.append(len(g)) or original(g, c, acting),
     )
     first = recommender.recommend(graphs, torch.Generator().manual_seed(3))
     again = recommender.recommend(graphs, torch.Generator().manual_seed(3))
@@ -513,3 +515,35 @@ def test_configs_stored_before_an_option_existed_keep_it_off() -> None:
     new = make_config()
     assert new.explore_option and new.relation_features  # today's default preset
     assert not make_config("paper").explore_option
+
+
+@pytest.mark.parametrize("relation_features", [False, True])
+def test_numpy_meta_policy_matches_torch_on_real_graphs(relation_features: bool) -> None:
+    from kix_cli.envs.catalog import make_env
+    from kix_cli.knowledge.graphs import activation_batch
+    from kix_cli.knowledge.metapolicy_numpy import NumpyMetaPolicy, compatible
+
+    names = meta_interactions(discover(), "kix-r")
+    torch.manual_seed(1)
+    config = MetaPolicyConfig(interactions=[*names, "explore"], relation_features=relation_features)
+    policy = MetaPolicy(config)
+    with torch.no_grad():  # larger weights than at initialisation, so differences show
+        for p in policy.parameters():
+            p.mul_(3.0)
+    assert compatible(policy)
+    acting = NumpyMetaPolicy(policy)
+    env = FastObservationWrapper(make_env("full"))
+    obs, _ = env.reset(seed=5)
+    rng = np.random.default_rng(5)
+    checked = 0
+    for _ in range(200):
+        obs, *_ = env.step(int(rng.choice([0, 1, 2, 2, 3, 4, 5])))
+        graph, types = fast_graphs(obs)
+        b = activation_batch(types, np.arange(graph.num_nodes))  # node 0: explore's self-loop
+        logits, values = acting(b.x, b.edge_index, b.edge_attr, b.batch, b.num_graphs)
+        with torch.no_grad():
+            expected = policy(*b.to_torch(), b.num_graphs)
+        np.testing.assert_allclose(logits, expected[0].numpy(), atol=1e-4, rtol=1e-4)
+        np.testing.assert_allclose(values, expected[1].numpy(), atol=1e-4, rtol=1e-4)
+        checked += b.num_graphs
+    assert checked > 200

@@ -49,6 +49,8 @@ from kix_cli.knowledge.graphs import (
     activation_batch,
 )
 from kix_cli.knowledge.metapolicy import MetaPolicy
+from kix_cli.knowledge.metapolicy_numpy import NumpyMetaPolicy
+from kix_cli.knowledge.metapolicy_numpy import compatible as numpy_compatible
 
 _NEG = -1e9
 
@@ -114,6 +116,9 @@ class Recommender:
         self._grid_ok = np.isin(rules, ("no", "any"))
         self._cache: dict[bytes, tuple[torch.Tensor, torch.Tensor]] = {}
         self._cache_version: tuple[int, ...] | None = None
+        # Acting scores graphs in numpy (the same function, a few times faster on the
+        # small batches of a decision); PPO's re-evaluation uses the torch module.
+        self._acting = NumpyMetaPolicy(policy) if numpy_compatible(policy) else None
 
     @classmethod
     def for_skills(
@@ -165,9 +170,13 @@ class Recommender:
         return not needs or bool(_holds(graph, np.array([node]), needs)[0])
 
     def _scores(
-        self, graphs: Sequence[TypeGraph], candidates: Sequence[np.ndarray]
+        self,
+        graphs: Sequence[TypeGraph],
+        candidates: Sequence[np.ndarray],
+        acting: bool = False,
     ) -> tuple[torch.Tensor, torch.Tensor, list[int]]:
-        """Logits (sum K, P) and values (sum K,) of every activated graph, in one pass."""
+        """Logits (sum K, P) and values (sum K,) of every activated graph, in one pass
+        (``acting``: without gradients, in numpy when the network allows)."""
         batches = [activation_batch(g, c) for g, c in zip(graphs, candidates)]
         x = np.concatenate([b.x for b in batches])
         sizes = [b.num_graphs for b in batches]
@@ -177,6 +186,9 @@ class Recommender:
         edge_index = np.concatenate([b.edge_index + o for b, o in zip(batches, node_offsets)], 1)
         edge_attr = np.concatenate([b.edge_attr for b in batches])
         batch = np.concatenate([b.batch + o for b, o in zip(batches, graph_offsets)])
+        if acting and self._acting is not None:
+            logits_np, values_np = self._acting(x, edge_index, edge_attr, batch, int(sum(sizes)))
+            return torch.from_numpy(logits_np), torch.from_numpy(values_np), sizes
         logits, values = self.policy(
             torch.from_numpy(x),
             torch.from_numpy(edge_index),
@@ -296,7 +308,7 @@ class Recommender:
         if missing:
             rows = list(missing.values())
             logits, values, sizes = self._scores(
-                [graphs[j] for j in rows], [candidates[j] for j in rows]
+                [graphs[j] for j in rows], [candidates[j] for j in rows], acting=True
             )
             start = 0
             for key, size in zip(missing, sizes):

@@ -1,0 +1,133 @@
+"""The meta-policy's forward pass in numpy, for acting (no gradients).
+
+A recommendation scores a handful of small activated type graphs, where torch and
+torch-geometric spend most of the time in per-operator overhead (about 4 ms a call,
+the largest part of a rollout tick on Task 0). :class:`NumpyMetaPolicy` computes the
+same function from the module's parameters, read in place so an optimiser step is
+seen at once: GATv2 with shared source/target weights, self-loops whose attributes
+are the mean of the node's incoming edge attributes (torch-geometric's
+``fill_value="mean"``, after removing existing self-loops), leaky-ReLU attention
+with a softmax over each target's incoming edges, ELU, global add pool and the tanh
+actor and critic heads. PPO's re-evaluation keeps the torch module. A test checks
+both agree to float32 rounding on real graphs.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from torch import nn
+
+
+def _elu(x: np.ndarray) -> np.ndarray:
+    return np.where(x > 0, x, np.expm1(np.minimum(x, 0.0)))
+
+
+def compatible(module: Any) -> bool:
+    """Is this the MetaPolicy layout the numpy pass implements?"""
+    from kix_cli.knowledge.metapolicy import MetaPolicy
+
+    if type(module) is not MetaPolicy:
+        return False
+    for conv in (module.gat1, module.gat2):
+        if not (
+            conv.share_weights
+            and conv.concat
+            and conv.add_self_loops
+            and conv.fill_value == "mean"
+            and conv.lin_edge is not None
+            and conv.bias is not None
+            and getattr(conv, "res", None) is None
+            and conv.dropout == 0.0
+        ):
+            return False
+    return all(
+        type(head[1]) is nn.Tanh and len(head) == 3 for head in (module.actor, module.critic)
+    )
+
+
+class NumpyMetaPolicy:
+    """``(x, edge_index, edge_attr, batch, num_graphs) -> (logits, values)`` in numpy."""
+
+    def __init__(self, module: Any) -> None:
+        self.module = module
+        self.config = module.config
+        self._params = dict(module.named_parameters())
+        self._ptrs: tuple[int, ...] = ()
+        self._arrays: dict[str, np.ndarray] = {}
+
+    def _weights(self) -> dict[str, np.ndarray]:
+        ptrs = tuple(p.data_ptr() for p in self._params.values())
+        if ptrs != self._ptrs:  # storage moved (share_memory_, a reload): new views
+            self._arrays = {k: p.detach().numpy() for k, p in self._params.items()}
+            self._ptrs = ptrs
+        return self._arrays
+
+    def _gat(
+        self,
+        w: dict[str, np.ndarray],
+        name: str,
+        x: np.ndarray,
+        src: np.ndarray,
+        dst: np.ndarray,
+        attr: np.ndarray,
+        slope: float,
+    ) -> np.ndarray:
+        heads, dim = self.config.heads, self.config.head_dim
+        n = x.shape[0]
+        h = (x @ w[f"{name}.lin_l.weight"].T + w[f"{name}.lin_l.bias"]).reshape(n, heads, dim)
+        edge = (attr @ w[f"{name}.lin_edge.weight"].T).reshape(-1, heads, dim)
+        m = h[src] + h[dst] + edge
+        m = np.where(m > 0, m, slope * m)
+        score = (m * w[f"{name}.att"].reshape(1, heads, dim)).sum(-1)  # (E, H)
+        peak = np.full((n, heads), -np.inf, dtype=score.dtype)
+        np.maximum.at(peak, dst, score)
+        e = np.exp(score - peak[dst])
+        total = np.zeros((n, heads), dtype=score.dtype)
+        np.add.at(total, dst, e)
+        alpha = e / (total[dst] + 1e-16)  # torch-geometric's softmax adds the same 1e-16
+        out = np.zeros((n, heads, dim), dtype=h.dtype)
+        np.add.at(out, dst, h[src] * alpha[:, :, None])
+        return out.reshape(n, heads * dim) + w[f"{name}.bias"]
+
+    def __call__(
+        self,
+        x: np.ndarray,
+        edge_index: np.ndarray,
+        edge_attr: np.ndarray,
+        batch: np.ndarray,
+        num_graphs: int,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        w = self._weights()
+        n = x.shape[0]
+        src, dst = edge_index[0], edge_index[1]
+        attr = edge_attr.astype(np.float32, copy=False)
+        if self.config.relation_features:
+            incoming = np.zeros((n, attr.shape[1]), dtype=np.float32)
+            outgoing = np.zeros((n, attr.shape[1]), dtype=np.float32)
+            np.add.at(incoming, dst, attr)
+            np.add.at(outgoing, src, attr)
+            x = np.concatenate([x, incoming, outgoing], axis=1)
+        # remove_self_loops, then one self-loop per node with the mean incoming attribute
+        keep = src != dst
+        src, dst, attr = src[keep], dst[keep], attr[keep]
+        counts = np.bincount(dst, minlength=n).astype(np.float32)
+        loop_attr = np.zeros((n, attr.shape[1]), dtype=np.float32)
+        np.add.at(loop_attr, dst, attr)
+        loop_attr /= np.maximum(counts, 1.0)[:, None]
+        nodes = np.arange(n)
+        src = np.concatenate([src, nodes])
+        dst = np.concatenate([dst, nodes])
+        attr = np.concatenate([attr, loop_attr])
+        slope1 = float(self.module.gat1.negative_slope)
+        slope2 = float(self.module.gat2.negative_slope)
+        h = _elu(self._gat(w, "gat1", x.astype(np.float32, copy=False), src, dst, attr, slope1))
+        h = _elu(self._gat(w, "gat2", h, src, dst, attr, slope2))
+        pooled = np.zeros((num_graphs, h.shape[1]), dtype=h.dtype)
+        np.add.at(pooled, batch, h)
+        a = np.tanh(pooled @ w["actor.0.weight"].T + w["actor.0.bias"])
+        logits = a @ w["actor.2.weight"].T + w["actor.2.bias"]
+        c = np.tanh(pooled @ w["critic.0.weight"].T + w["critic.0.bias"])
+        values = (c @ w["critic.2.weight"].T + w["critic.2.bias"])[:, 0]
+        return logits, values
