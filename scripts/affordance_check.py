@@ -70,10 +70,10 @@ def main(argv: list[str]) -> None:
         front = tuple(int(v) for v in instance.positions[node]) == (0, 1)
         holds = runner.recommender.preconditions_hold(instance, node, decision.interaction)
         target = envs[i].object_of(decision.target_id)
-        if node != instance.carried and not front and holds and target is not None:
-            if target.cur_pos is not None:
-                x, y = (int(v) for v in target.cur_pos)
-                tally[(verdict, truly_approachable(envs[i].unwrapped, x, y))] += 1
+        placed = target is not None and target.cur_pos is not None
+        if node != instance.carried and not front and holds and placed:
+            x, y = (int(v) for v in target.cur_pos)
+            tally[(verdict, truly_approachable(envs[i].unwrapped, x, y))] += 1
         return verdict
 
     runner._feasible = checked  # type: ignore[method-assign]
