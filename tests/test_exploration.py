@@ -264,3 +264,27 @@ def test_unreachable_targets_are_not_offered(masked: bool) -> None:
     door = 1  # NODE_TYPES index of "door"
     assert targets
     assert (door in targets) != masked
+
+
+def test_a_batch_ending_mid_walk_bootstraps_from_the_walk_decision() -> None:
+    def build(env):
+        env.agent_pos, env.agent_dir = (5, 5), 0
+        env.grid.set(6, 5, Key("red"))
+
+    skills, policies = _skills_and_policies()
+    runner = KixRunner(
+        [FastObservationWrapper(Scene(build))],
+        _recommender(True),
+        skills,
+        policies,
+        "kix-r",
+        seed=0,
+        explore_mode="frontier",
+    )
+    for _ in range(300):
+        runner.tick()
+        walk = runner.explorations[0]
+        if walk is not None and walk.decision is not None:
+            break
+    assert walk is not None and walk.decision is not None, "no frontier walk chosen"
+    assert runner.attempts[0] is None and runner.in_progress(0) is walk.decision

@@ -330,6 +330,14 @@ class KixRunner:
         if ended:
             self._end_episode(i, goal, result)
 
+    def in_progress(self, i: int) -> Decision | None:
+        """The meta decision environment ``i`` is carrying out, if any (an
+        interaction, or a frontier walk the meta level chose)."""
+        attempt, walk = self.attempts[i], self.explorations[i]
+        if attempt is not None:
+            return attempt.decision
+        return walk.decision if walk is not None else None
+
     # ------------------------------------------------------------- exploration
     def _begin_exploration(self, i: int, decision: Decision | None, result: TickResult) -> bool:
         """Start a frontier walk and take its first step; False if there is none

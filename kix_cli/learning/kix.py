@@ -81,8 +81,9 @@ class MetaLearner:
         for i, sequence in enumerate(self.sequences):
             if not sequence:
                 continue
-            in_progress = runner.attempts[i]
-            last_value = in_progress.decision.value if in_progress is not None else 0.0
+            # Bootstrap from the decision under way: an interaction or a frontier walk.
+            in_progress = runner.in_progress(i)
+            last_value = in_progress.value if in_progress is not None else 0.0
             rewards = np.array([[t.reward] for t in sequence], dtype=np.float32)
             values = np.array([[t.decision.value] for t in sequence], dtype=np.float32)
             dones = np.array([[float(t.done)] for t in sequence], dtype=np.float32)
