@@ -13,15 +13,8 @@ from typing import Annotated
 
 import typer
 
-EXIT_USAGE = 2  # bad input and unknown names
-
-
-class KixError(Exception):
-    """An error a user can fix; printed as one line."""
-
-    def __init__(self, message: str, exit_code: int = 1) -> None:
-        super().__init__(message)
-        self.exit_code = exit_code
+from kix_cli.envs.catalog import short_name as _short_name
+from kix_cli.errors import EXIT_USAGE, KixError
 
 
 def _stderr():
@@ -53,12 +46,6 @@ def _progress():
         console=_stderr(),
         transient=True,
     )
-
-
-def _short_name(env_id: str) -> str:
-    from kix_cli.envs.catalog import ENVS
-
-    return next((spec.name for spec in ENVS if spec.id == env_id), env_id)
 
 
 def _plan_summary(env_id: str, runs: list[dict]) -> dict:

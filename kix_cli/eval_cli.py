@@ -11,7 +11,7 @@ import typer
 
 
 def _error(message: str, usage: bool = False) -> Exception:
-    from kix_cli.cli import EXIT_USAGE, KixError
+    from kix_cli.errors import EXIT_USAGE, KixError
 
     return KixError(message, EXIT_USAGE if usage else 1)
 
@@ -149,7 +149,7 @@ def _print_table(report: dict, episodes: int, seed: int) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    from kix_cli.cli import _short_name
+    from kix_cli.envs.catalog import short_name as _short_name
 
     title = f"{episodes} episodes each, seeds {seed}..{seed + episodes - 1}"
     if report["task"] is not None:
@@ -195,7 +195,7 @@ def bundled_checkpoints(env: str) -> list[Path]:
 
 
 def _short_name_of(env_id: str) -> str:
-    from kix_cli.cli import _short_name
+    from kix_cli.envs.catalog import short_name as _short_name
 
     return _short_name(env_id)
 

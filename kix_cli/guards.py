@@ -24,7 +24,7 @@ PROBE_RESETS = 5
 
 
 def _error(message: str, usage: bool = True) -> Exception:
-    from kix_cli.cli import EXIT_USAGE, KixError
+    from kix_cli.errors import EXIT_USAGE, KixError
 
     return KixError(message, EXIT_USAGE if usage else 1)
 

@@ -16,7 +16,7 @@ def plot_command(
 ) -> None:
     """Plot a training run: meta-level (or BASE) return and success, and each skill."""
     from kix_cli import guards
-    from kix_cli.cli import KixError
+    from kix_cli.errors import KixError
     from kix_cli.plots import MetricsError, plot_training_curves
 
     csv_path = run.with_suffix(".csv") if run.suffix == ".ckpt" else run

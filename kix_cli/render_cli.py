@@ -28,8 +28,8 @@ def render_command(
 
     from kix_cli import guards
     from kix_cli.checkpoint import CheckpointError, read_checkpoint_info
-    from kix_cli.cli import EXIT_USAGE, KixError
     from kix_cli.envs.catalog import resolve_env
+    from kix_cli.errors import EXIT_USAGE, KixError
     from kix_cli.eval_cli import bundled_checkpoints
     from kix_cli.evaluate import PLANNER, EvaluationError
     from kix_cli.render import replay_kix, replay_planner, write_gif, write_strip

@@ -43,7 +43,7 @@ JsonOption = Annotated[bool, typer.Option("--json", help="Print what was written
 
 
 def _error(message: str, usage: bool = False) -> Exception:
-    from kix_cli.cli import EXIT_USAGE, KixError  # lazy: cli.py imports this module
+    from kix_cli.errors import EXIT_USAGE, KixError
 
     return KixError(message, EXIT_USAGE if usage else 1)
 

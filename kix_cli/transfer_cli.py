@@ -27,7 +27,7 @@ KIX_AGENTS = ("kix-r", "kix-a")
 
 
 def _error(message: str, usage: bool = False) -> Exception:
-    from kix_cli.cli import EXIT_USAGE, KixError
+    from kix_cli.errors import EXIT_USAGE, KixError
 
     return KixError(message, EXIT_USAGE if usage else 1)
 

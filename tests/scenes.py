@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+import torch
 from minigrid.core.grid import Grid
 from minigrid.core.mission import MissionSpace
 from minigrid.core.world_object import WorldObj
@@ -45,3 +46,16 @@ def scene(
         env.unwrapped.carrying = carrying
         obs = env._add_ids(env.unwrapped.gen_obs())
     return env, obs
+
+
+class FixedAction(torch.nn.Module):
+    """A stand-in skill policy that always takes one MiniGrid action."""
+
+    def __init__(self, action: int) -> None:
+        super().__init__()
+        self.action = action
+
+    def forward(self, obs: torch.Tensor):
+        logits = torch.full((obs.shape[0], 7), -30.0)
+        logits[:, self.action] = 30.0
+        return logits, torch.zeros(obs.shape[0])

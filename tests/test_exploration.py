@@ -17,20 +17,7 @@ from kix_cli.knowledge.metapolicy import MetaPolicy, MetaPolicyConfig
 from kix_cli.learning.config import TrainConfig, make_config
 from kix_cli.learning.kix import KixStats
 from kix_cli.train import meta_interactions
-from tests.scenes import Scene
-
-
-class FixedAction(torch.nn.Module):
-    """A stand-in skill policy that always takes one MiniGrid action."""
-
-    def __init__(self, action: int) -> None:
-        super().__init__()
-        self.action = action
-
-    def forward(self, obs: torch.Tensor):
-        logits = torch.full((obs.shape[0], 7), -30.0)
-        logits[:, self.action] = 30.0
-        return logits, torch.zeros(obs.shape[0])
+from tests.scenes import FixedAction, Scene
 
 
 def _own_frame(base, start) -> tuple[int, int, int]:

@@ -16,7 +16,7 @@ from kix_cli.interaction.recommender import Recommender
 from kix_cli.knowledge.metapolicy import MetaPolicy, MetaPolicyConfig
 from kix_cli.learning.ppo import PPOConfig, compute_gae, explained_variance, ppo_update
 from kix_cli.train import meta_interactions
-from tests.scenes import Scene
+from tests.scenes import FixedAction, Scene
 
 # ------------------------------------------------------------------------ GAE / PPO
 
@@ -166,19 +166,6 @@ def test_no_candidate_means_no_decision() -> None:
 
 
 # ------------------------------------------------------------------------ runner
-
-
-class FixedAction(torch.nn.Module):
-    """A stand-in skill policy that always takes one MiniGrid action."""
-
-    def __init__(self, action: int) -> None:
-        super().__init__()
-        self.action = action
-
-    def forward(self, obs: torch.Tensor):
-        logits = torch.full((obs.shape[0], 7), -30.0)
-        logits[:, self.action] = 30.0
-        return logits, torch.zeros(obs.shape[0])
 
 
 def _key_runner(reward_repeats: bool) -> KixRunner:

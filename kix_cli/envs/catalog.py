@@ -108,3 +108,8 @@ def make_env(env: str | int, **kwargs: object) -> gym.Env:
 
     env_id = task_spec(env).id if isinstance(env, int) else resolve_env(env)
     return gym.make(env_id, **kwargs)
+
+
+def short_name(env_id: str) -> str:
+    """The short name of a gymnasium ID (the ID itself when it has none)."""
+    return next((spec.name for spec in ENVS if spec.id == env_id), env_id)

@@ -378,30 +378,32 @@ class KixRunner:
 
     def _feasible(self, i: int, instance: Any, decision: Decision) -> bool:
         """Could the recommended interaction succeed, as far as the agent can see?
-        Its preconditions hold, and the target is carried, in front, or has a free
-        cell beside it that the agent's map knows a way to."""
+        Its preconditions hold and its target is within reach (:meth:`_within_reach`)."""
         node = decision.target_node
         if not self.recommender.preconditions_hold(instance, node, decision.interaction):
             return False
-        right, forward = (int(v) for v in instance.positions[node])
-        if node == instance.carried or (right, forward) == (0, 1):
-            return True
         ego = self.maps[i]
-        return ego is None or ego.approachable(*ego.to_map(right, forward))
+        return ego is None or self._within_reach(ego, instance, node)
+
+    @staticmethod
+    def _within_reach(
+        ego: EgoMap, instance: Any, node: int, reachable: set[tuple[int, int]] | None = None
+    ) -> bool:
+        """The node is the agent (explore), carried, in front, or beside a free cell
+        the agent's map knows a way to."""
+        right, forward = (int(v) for v in instance.positions[node])
+        if node == 0 or node == instance.carried or (right, forward) == (0, 1):
+            return True
+        return ego.approachable(*ego.to_map(right, forward), reachable)
 
     def _approachable(self, i: int, instance: Any) -> np.ndarray:
-        """(K,) bool over the recommender's candidates: carried, in front, the agent
-        itself (explore), or beside a free cell the agent's map knows a way to."""
+        """(K,) bool over the recommender's candidates: :meth:`_within_reach`."""
         ego = self.maps[i]
-        candidates = self.recommender.candidates(instance)
         reachable = ego.reachable()
-        ok = np.ones(len(candidates), dtype=bool)
-        for k, node in enumerate(candidates.tolist()):
-            right, forward = (int(v) for v in instance.positions[node])
-            if node == 0 or node == instance.carried or (right, forward) == (0, 1):
-                continue
-            ok[k] = ego.approachable(*ego.to_map(right, forward), reachable)
-        return ok
+        candidates = self.recommender.candidates(instance).tolist()
+        return np.array(
+            [self._within_reach(ego, instance, n, reachable) for n in candidates], dtype=bool
+        )
 
     def _fail_fast(self, i: int, decision: Decision, result: TickResult) -> None:
         """An interaction whose preconditions visibly fail: one no-op step, failed."""

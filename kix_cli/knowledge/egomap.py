@@ -150,7 +150,7 @@ class EgoMap:
             state, depth = queue.popleft()
             x, y, d = state
             fx, fy = DIR_TO_VEC[d]
-            if self.unseen(x + int(fx), y + int(fy)) and state != start:
+            if self.unseen(x + int(fx), y + int(fy)):
                 actions = []
                 while parents[state] is not None:
                     state, action = parents[state]
