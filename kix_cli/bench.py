@@ -17,6 +17,12 @@ seeded stream of random actions, resetting when an episode ends:
 ``train_fps_overlap``  the same with ``--overlap-rollouts`` (a forked process collects
                        the next batch during the update)
 ``train_fps_two_threads`` the same with ``--threads 2``
+``workload_fps``       the runs users make, end to end (collection and updates):
+                       ``meta_1dlhb`` and ``meta_task0``, the meta stage with the
+                       bundled skills and a meta-policy that learns (Task 0 with
+                       ``--meta-discount decision``, as in the README's recipe);
+                       ``skill_pretraining``, PPO on the first skill's scenes; ``base``,
+                       the BASE line of ``train_fps`` (one measurement, two names)
 """
 
 from __future__ import annotations
@@ -103,6 +109,22 @@ def reference_env_sps(seconds: float, seed: int = 0) -> float:
     return measure_sps(ObjectViewWrapper(_make_raw()), seconds, lambda o: psi(phi(o)), seed)
 
 
+# The ``kix train`` runs behind ``workload_fps``: TrainConfig fields, plus ``skills``
+# ("bundled": start the meta stage from the installed skills' weights).
+WORKLOADS: dict[str, dict[str, Any]] = {
+    "meta_1dlhb": {"agent": "kix-r", "env": "1dlhb", "stage": "meta", "skills": "bundled"},
+    "meta_task0": {
+        "agent": "kix-r",
+        "env": "full",
+        "stage": "meta",
+        "skills": "bundled",
+        "meta_discount": "decision",
+    },
+    # Never stops early (target above 1), so the whole share is PPO on scenes.
+    "skill_pretraining": {"agent": "kix-r", "stage": "skills", "pretrain_target": 2.0},
+}
+
+
 def train_fps(
     agent: str,
     seconds: float,
@@ -111,27 +133,35 @@ def train_fps(
     threads: int = 1,
     workers: int = 1,
     overlap: bool = False,
+    env: str = "full",
+    stage: str = "meta",
+    skills: str | None = None,
+    **overrides: Any,
 ) -> float:
     """(c) frames/s of ``kix train`` (rollouts and updates) for about ``seconds``.
 
-    At least one full rollout and update always runs, so tiny budgets overrun.
+    ``skills="bundled"`` starts from the installed skills' weights, as
+    ``--skills-from bundled`` does; ``overrides`` are further config fields. At least
+    one full rollout and update always runs, so tiny budgets overrun.
     """
     import tempfile
     from pathlib import Path
 
     from kix_cli.envs.catalog import resolve_env
     from kix_cli.learning.config import make_config
-    from kix_cli.train import StageProgress, TrainingRun
+    from kix_cli.train import StageProgress, TrainingRun, bundled_skills_checkpoint
 
     config = make_config(
         agent=agent,
-        env=resolve_env("full"),
+        env=resolve_env(env),
         frames=10**12,
-        stage="meta",
+        pretrain_frames=10**12,
+        stage=stage,
         envs=envs,
         seed=seed,
         rollout_workers=workers,
         overlap_rollouts=overlap,
+        **overrides,
     )
     import torch
 
@@ -146,6 +176,10 @@ def train_fps(
             time_limit_s=seconds,
             threads=threads,
         )
+        if skills == "bundled":
+            run.adopt_skills(bundled_skills_checkpoint(agent), "bundled")
+        elif skills is not None:
+            raise ValueError(f"skills must be 'bundled' or None, got {skills!r}")
         try:
             run.run()
         finally:
@@ -156,14 +190,14 @@ def train_fps(
 def run_bench(seconds: float = 6.0, train_envs: int = 16) -> dict[str, Any]:
     """Run all measurements within about ``seconds`` in total.
 
-    The four environment paths get one share each and the eight training runs (BASE
+    The four environment paths get one share each; the eight training runs (BASE
     and KIX-R: as ``kix train`` runs by default, with two rollout workers, with
-    overlapped rollouts and with two torch threads) two shares each (a training
-    iteration is long, so a short share is noisier).
+    overlapped rollouts and with two torch threads) and the three further workloads
+    get two shares each (a training iteration is long, so a short share is noisier).
     """
     if seconds <= 0:
         raise ValueError("seconds must be positive")
-    share = seconds / 20
+    share = seconds / (4 + 2 * (8 + len(WORKLOADS)))
     raw = raw_minigrid_sps(share)
     kix, hit_rate = kix_env_sps(share)
     uncached, _ = kix_env_sps(share, cached=False)
@@ -174,6 +208,11 @@ def run_bench(seconds: float = 6.0, train_envs: int = 16) -> dict[str, Any]:
     two_workers = {agent: train_fps(agent, 2 * share, train_envs, workers=2) for agent in agents}
     overlap = {agent: train_fps(agent, 2 * share, train_envs, overlap=True) for agent in agents}
     two_threads = {agent: train_fps(agent, 2 * share, train_envs, threads=2) for agent in agents}
+    workloads = {
+        name: train_fps(seconds=2 * share, envs=train_envs, **spec)
+        for name, spec in WORKLOADS.items()
+    }
+    workloads["base"] = trained["base"]
     return {
         "env_id": ENV_ID,
         "seconds": seconds,
@@ -186,6 +225,7 @@ def run_bench(seconds: float = 6.0, train_envs: int = 16) -> dict[str, Any]:
         "train_fps_two_workers": two_workers,
         "train_fps_overlap": overlap,
         "train_fps_two_threads": two_threads,
+        "workload_fps": workloads,
         "ratios": {
             "kix_env_vs_raw": kix / raw,
             "kix_env_uncached_vs_raw": uncached / raw,
@@ -198,12 +238,14 @@ def run_bench(seconds: float = 6.0, train_envs: int = 16) -> dict[str, Any]:
             **{
                 f"train_{agent}_two_threads_vs_raw": fps / raw for agent, fps in two_threads.items()
             },
+            **{f"workload_{name}_vs_raw": fps / raw for name, fps in workloads.items()},
         },
     }
 
 
 __all__ = [
     "ENV_ID",
+    "WORKLOADS",
     "kix_env_sps",
     "measure_sps",
     "raw_minigrid_sps",

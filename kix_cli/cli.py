@@ -212,7 +212,7 @@ def build_app() -> typer.Typer:
         from rich.table import Table
 
         raw = result["raw_minigrid_sps"]
-        table = Table(title=f"kix bench on {result['env_id']}, random actions, one process")
+        table = Table(title=f"kix bench on {result['env_id']}, one process")
         for column in ("path", "steps/s", "vs raw minigrid"):
             table.add_column(column, justify="left" if column == "path" else "right")
         rows = [
@@ -231,6 +231,15 @@ def build_app() -> typer.Typer:
             ("kix train --agent kix-r --overlap-rollouts", result["train_fps_overlap"]["kix-r"]),
             ("kix train --agent base --threads 2", result["train_fps_two_threads"]["base"]),
             ("kix train --agent kix-r --threads 2", result["train_fps_two_threads"]["kix-r"]),
+            (
+                "meta stage, bundled skills: 1dlhb",
+                result["workload_fps"]["meta_1dlhb"],
+            ),
+            (
+                "meta stage, bundled skills: full, --meta-discount decision",
+                result["workload_fps"]["meta_task0"],
+            ),
+            ("skill pretraining (kix-r, first skill)", result["workload_fps"]["skill_pretraining"]),
         ]
         for name, sps in rows:
             table.add_row(name, f"{sps:,.0f}", f"{sps / raw:.2f}x")

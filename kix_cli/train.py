@@ -125,6 +125,8 @@ class TrainingRun:
         self._last_save = time.monotonic()
         self._wall_before = 0.0
         self._saves = 0
+        # Set when a stage loop stopped at the time limit: no later stage starts.
+        self.timed_out = False
         # The metrics file is started afresh by a new run's first row; resuming
         # carries over the rows of the checkpoint's frames first (carry_metrics).
         self._csv_started = False
@@ -240,7 +242,8 @@ class TrainingRun:
             self.save()
 
     def out_of_time(self) -> bool:
-        """The run's time limit (``kix bench`` measures this way) has passed."""
+        """The run's time limit (``kix bench`` measures this way) has passed. A stage
+        loop checks it after each update, so every stage that starts updates once."""
         limit = self.time_limit_s
         return limit is not None and time.monotonic() - self._started >= limit
 
@@ -359,7 +362,9 @@ class TrainingRun:
                 if config.stage in ("all", "skills"):
                     for name in self.skill_objects:
                         self._pretrain_skill(name)
-                if config.stage in ("all", "meta"):
+                        if self.timed_out:
+                            break
+                if config.stage in ("all", "meta") and not self.timed_out:
                     self._run_meta()
         finally:
             # A run that failed before its first update writes nothing, so the same
@@ -414,6 +419,8 @@ class TrainingRun:
             self._pretrain_loop(name, trainer, len(envs), done)
         finally:
             trainer.close()
+        if self.timed_out:  # a timed measurement, not a finished pretraining
+            return
         rate = evaluate_skill(
             module, skill, config.agent, config.pretrain_eval_episodes, config.seed
         )
@@ -440,6 +447,9 @@ class TrainingRun:
                 StageProgress(stage, done, config.pretrain_frames, fps, self.last_stats)
             )
             self.maybe_save()
+            if self.out_of_time():
+                self.timed_out = True
+                break
             window = trainer.stats
             if (
                 len(window.successes) == window.successes.maxlen

@@ -26,7 +26,16 @@ def test_run_bench_reports_every_measurement():
         "train_kix-r_overlap_vs_raw",
         "train_base_two_threads_vs_raw",
         "train_kix-r_two_threads_vs_raw",
+        "workload_meta_1dlhb_vs_raw",
+        "workload_meta_task0_vs_raw",
+        "workload_skill_pretraining_vs_raw",
+        "workload_base_vs_raw",
     }
+    workloads = result["workload_fps"]
+    assert set(workloads) == {"meta_1dlhb", "meta_task0", "skill_pretraining", "base"}
+    assert all(fps > 0 for fps in workloads.values())
+    # BASE is one measurement under two names.
+    assert workloads["base"] == result["train_fps"]["base"]
     for key in ("train_fps", "train_fps_two_workers", "train_fps_overlap", "train_fps_two_threads"):
         assert set(result[key]) == {"base", "kix-r"}
         assert all(fps > 0 for fps in result[key].values())
@@ -49,3 +58,20 @@ def test_run_bench_rejects_a_non_positive_budget():
 
     with pytest.raises(ValueError):
         run_bench(0)
+
+
+def test_a_timed_pretraining_stops_without_evaluating_or_moving_on(tmp_path):
+    """A time limit ends pretraining inside the loop: the skill is not evaluated (200
+    scene episodes), and neither the next skill nor the meta stage starts."""
+    from kix_cli.learning.config import make_config
+    from kix_cli.train import TrainingRun
+
+    config = make_config(
+        agent="kix-r", stage="all", envs=2, pretrain_frames=10**9, pretrain_target=2.0
+    )
+    run = TrainingRun(config, tmp_path / "t.ckpt", save_every_s=float("inf"), time_limit_s=0.1)
+    run.run()
+    trained = run.counters["stage_frames"]["skills"]
+    assert len(trained) == 1 and next(iter(trained.values())) > 0
+    assert run.counters["skill_success"] == {}
+    assert run.counters["stage_frames"]["meta"] == 0

@@ -158,6 +158,35 @@ def test_recommendation_logprob_is_reproduced_by_evaluate() -> None:
         assert float(entropy[row].detach()) == pytest.approx(brute, abs=1e-4)
 
 
+def test_evaluate_shares_one_pass_between_repeated_graphs() -> None:
+    """Decisions on the same activated graphs (keys equal) are scored once: the
+    outputs and the gradients equal those of scoring each decision on its own."""
+    from kix_cli.envs.catalog import make_env
+    from kix_cli.interaction.recommender import score_key
+    from kix_cli.knowledge.graphs import activation_batch
+
+    recommender = _recommender(temperature=0.5)
+    graphs = []
+    for seed in (0, 1, 0, 2, 1, 0):  # repeats, as rooms seen again give
+        env = FastObservationWrapper(make_env("full"))
+        obs, _ = env.reset(seed=seed)
+        graphs.append(fast_graphs(obs))
+    sampled = recommender.recommend(graphs, torch.Generator().manual_seed(3))
+    decisions = [d for d in sampled if d is not None]
+    keys = [score_key(d.type_graph, d.candidates) for d in decisions]
+    assert len(set(keys)) < len(keys)
+    batches = [activation_batch(d.type_graph, d.candidates) for d in decisions]
+    results = []
+    for shared in (False, True):
+        recommender.policy.zero_grad()
+        out = recommender.evaluate(decisions, batches, keys if shared else None)
+        sum(t.sum() for t in out).backward()
+        grads = [p.grad.clone() for p in recommender.policy.parameters()]
+        results.append(([t.detach() for t in out], grads))
+    for plain, shared in zip(results[0][0] + results[0][1], results[1][0] + results[1][1]):
+        torch.testing.assert_close(shared, plain, rtol=1e-5, atol=1e-6)
+
+
 def test_no_candidate_means_no_decision() -> None:
     env, obs = _room(lambda env: setattr(env, "agent_pos", (5, 5)) or setattr(env, "agent_dir", 0))
     graph = fast_graphs(obs)
@@ -518,6 +547,7 @@ def test_numpy_meta_policy_matches_torch_on_real_graphs(relation_features: bool)
         for p in policy.parameters():
             p.mul_(3.0)
     assert compatible(policy)
+    policy.fused = False  # compare with torch-geometric's own GATv2Conv
     acting = NumpyMetaPolicy(policy)
     env = FastObservationWrapper(make_env("full"))
     obs, _ = env.reset(seed=5)
@@ -534,3 +564,39 @@ def test_numpy_meta_policy_matches_torch_on_real_graphs(relation_features: bool)
         np.testing.assert_allclose(values, expected[1].numpy(), atol=1e-4, rtol=1e-4)
         checked += b.num_graphs
     assert checked > 200
+
+
+@pytest.mark.parametrize("relation_features", [False, True])
+def test_fused_gatv2_matches_torch_geometric_with_gradients(relation_features: bool) -> None:
+    """PPO trains through the fused layers: outputs and every parameter's gradient
+    equal torch-geometric's GATv2Conv on real activated graphs (explore's self-loop
+    on the agent included)."""
+    from kix_cli.envs.catalog import make_env
+    from kix_cli.knowledge.graphs import activation_batch
+
+    names = meta_interactions(discover(), "kix-r")
+    torch.manual_seed(2)
+    config = MetaPolicyConfig(interactions=[*names, "explore"], relation_features=relation_features)
+    policy = MetaPolicy(config)
+    with torch.no_grad():
+        for p in policy.parameters():
+            p.mul_(3.0)
+    env = FastObservationWrapper(make_env("full"))
+    obs, _ = env.reset(seed=7)
+    rng = np.random.default_rng(7)
+    batches = []
+    for _ in range(60):
+        obs, *_ = env.step(int(rng.choice([0, 1, 2, 2, 3, 4, 5])))
+        graph, types = fast_graphs(obs)
+        batches.append(activation_batch(types, np.arange(graph.num_nodes)))
+    results = []
+    for fused in (False, True):
+        policy.fused = fused
+        policy.zero_grad()
+        outputs = [policy(*b.to_torch(), b.num_graphs) for b in batches]
+        logits = torch.cat([out[0] for out in outputs])
+        values = torch.cat([out[1] for out in outputs])
+        (logits.square().sum() + values.sum()).backward()
+        results.append([logits.detach(), values.detach(), *(p.grad for p in policy.parameters())])
+    for reference, fused in zip(*results):
+        torch.testing.assert_close(fused, reference, rtol=1e-4, atol=1e-4)

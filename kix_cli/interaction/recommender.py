@@ -44,6 +44,7 @@ import torch
 from kix_cli.knowledge.graphs import (
     NODE_TYPES,
     STATES,
+    GraphBatch,
     InstanceGraph,
     TypeGraph,
     activation_batch,
@@ -174,10 +175,13 @@ class Recommender:
         graphs: Sequence[TypeGraph],
         candidates: Sequence[np.ndarray],
         acting: bool = False,
+        batches: Sequence[GraphBatch] | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, list[int]]:
         """Logits (sum K, P) and values (sum K,) of every activated graph, in one pass
-        (``acting``: without gradients, in numpy when the network allows)."""
-        batches = [activation_batch(g, c) for g, c in zip(graphs, candidates)]
+        (``acting``: without gradients, in numpy when the network allows). ``batches``
+        are the graphs' :func:`activation_batch` when the caller has them already."""
+        if batches is None:
+            batches = [activation_batch(g, c) for g, c in zip(graphs, candidates)]
         x = np.concatenate([b.x for b in batches])
         sizes = [b.num_graphs for b in batches]
         node_counts = [b.x.shape[0] for b in batches]
@@ -289,18 +293,7 @@ class Recommender:
         if version != self._cache_version or len(self._cache) > _CACHE_LIMIT:
             self._cache.clear()
             self._cache_version = version
-        keys = [
-            b"".join(
-                (
-                    np.array([*g.x.shape, g.edge_index.shape[1], len(c)]).tobytes(),
-                    g.x.tobytes(),
-                    g.edge_index.tobytes(),
-                    g.edge_attr.tobytes(),
-                    np.asarray(c).tobytes(),
-                )
-            )
-            for g, c in zip(graphs, candidates)
-        ]
+        keys = [score_key(g, c) for g, c in zip(graphs, candidates)]
         missing: dict[bytes, int] = {}
         for j, key in enumerate(keys):
             if key not in self._cache and key not in missing:
@@ -317,16 +310,43 @@ class Recommender:
         return [self._cache[key] for key in keys]
 
     def evaluate(
-        self, decisions: Sequence[Decision]
+        self,
+        decisions: Sequence[Decision],
+        batches: Sequence[GraphBatch] | None = None,
+        keys: Sequence[bytes] | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """(logprob, entropy, chosen V_k, state value) of each decision, with gradients.
 
         Vectorised over all candidates of all decisions: per-decision softmaxes are
-        segment operations over the candidates' decision index.
+        segment operations over the candidates' decision index. ``batches`` may give
+        each decision's :func:`activation_batch` (PPO builds them once per update, not
+        once per epoch). ``keys`` (:func:`score_key` of each decision) lets decisions
+        on the same activated graphs share one forward pass: a third to a half of a
+        batch repeats a graph on 1Dlhb and Task 0.
         """
-        logits, values, sizes = self._scores(
-            [d.type_graph for d in decisions], [d.candidates for d in decisions]
-        )
+        first: dict[bytes, int] = {}
+        if keys is not None:
+            for j, key in enumerate(keys):
+                first.setdefault(key, j)
+        if keys is None or len(first) == len(decisions):
+            logits, values, sizes = self._scores(
+                [d.type_graph for d in decisions],
+                [d.candidates for d in decisions],
+                batches=batches,
+            )
+        else:
+            unique = list(first.values())
+            logits, values, unique_sizes = self._scores(
+                [decisions[j].type_graph for j in unique],
+                [decisions[j].candidates for j in unique],
+                batches=None if batches is None else [batches[j] for j in unique],
+            )
+            starts = np.cumsum([0, *unique_sizes[:-1]])
+            where = {key: (int(starts[u]), unique_sizes[u]) for u, key in enumerate(first)}
+            spans = [where[key] for key in keys]
+            rows = torch.from_numpy(np.concatenate([np.arange(a, a + n) for a, n in spans]))
+            logits, values = logits.index_select(0, rows), values.index_select(0, rows)
+            sizes = [n for _, n in spans]
         count = len(decisions)
         group = torch.repeat_interleave(torch.arange(count), torch.tensor(sizes))
         mask = torch.from_numpy(np.concatenate([d.mask for d in decisions]))
@@ -350,6 +370,19 @@ class Recommender:
         entropy = torch.zeros(count).index_add(0, group, per_candidate)
         state = torch.zeros(count).index_add(0, group, p_object.detach() * values)
         return logprob, entropy, values[chosen], state
+
+
+def score_key(graph: TypeGraph, candidates: np.ndarray) -> bytes:
+    """Bytes that are equal exactly when two decisions score the same activated graphs."""
+    return b"".join(
+        (
+            np.array([*graph.x.shape, graph.edge_index.shape[1], len(candidates)]).tobytes(),
+            graph.x.tobytes(),
+            graph.edge_index.tobytes(),
+            graph.edge_attr.tobytes(),
+            np.asarray(candidates).tobytes(),
+        )
+    )
 
 
 _STATE_CLOSED = STATES.index("closed")

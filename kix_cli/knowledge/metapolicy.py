@@ -90,6 +90,11 @@ class MetaPolicy(nn.Module):
             _orthogonal(nn.Linear(config.hidden, 1), 1.0),
         )
 
+    #: Compute each GATv2 layer with :func:`fused_gatv2` (the same function of the same
+    #: parameters) instead of torch-geometric's message passing. False runs the
+    #: reference, which a test compares it with.
+    fused: bool = True
+
     def forward(
         self,
         x: torch.Tensor,
@@ -100,10 +105,56 @@ class MetaPolicy(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         if self.config.relation_features:
             x = torch.cat([x, *_relation_counts(x.shape[0], edge_index, edge_attr)], dim=1)
-        h = nn.functional.elu(self.gat1(x, edge_index, edge_attr))
-        h = nn.functional.elu(self.gat2(h, edge_index, edge_attr))
+        if self.fused:
+            edges = _with_mean_self_loops(x.shape[0], edge_index, edge_attr)
+            h = nn.functional.elu(fused_gatv2(self.gat1, x, *edges))
+            h = nn.functional.elu(fused_gatv2(self.gat2, h, *edges))
+        else:
+            h = nn.functional.elu(self.gat1(x, edge_index, edge_attr))
+            h = nn.functional.elu(self.gat2(h, edge_index, edge_attr))
         pooled = global_add_pool(h, batch, size=num_graphs)
         return self.actor(pooled), self.critic(pooled).squeeze(-1)
+
+
+def _with_mean_self_loops(
+    nodes: int, edge_index: torch.Tensor, edge_attr: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(sources, targets, attributes) as ``GATv2Conv`` sees them: existing self-loops
+    removed, then one per node whose attribute is the mean over its incoming edges
+    (torch-geometric's ``fill_value="mean"``). Both layers share them."""
+    keep = edge_index[0] != edge_index[1]
+    src, dst, attr = edge_index[0][keep], edge_index[1][keep], edge_attr[keep]
+    counts = torch.bincount(dst, minlength=nodes).clamp_(min=1).to(attr.dtype)
+    loop_attr = attr.new_zeros(nodes, attr.shape[1]).index_add_(0, dst, attr) / counts[:, None]
+    every = torch.arange(nodes, dtype=src.dtype)
+    return torch.cat([src, every]), torch.cat([dst, every]), torch.cat([attr, loop_attr])
+
+
+def fused_gatv2(
+    conv: GATv2Conv, x: torch.Tensor, src: torch.Tensor, dst: torch.Tensor, attr: torch.Tensor
+) -> torch.Tensor:
+    """``conv(x, edge_index, edge_attr)`` for the layout :class:`MetaPolicy` builds
+    (shared weights, concatenated heads, edge attributes, no dropout), on edges that
+    already carry their self-loops. On graphs this small torch-geometric's per-call
+    Python dominates; this is a dozen tensor operations. Gathers use ``index_select``,
+    whose backward is an ``index_add`` (plain indexing's is a slower ``index_put``).
+    The softmax is torch-geometric's: shifted by the per-target maximum (no gradient
+    through it), 1e-16 added to the denominator."""
+    n, heads, dim = x.shape[0], conv.heads, conv.out_channels
+    h = conv.lin_l(x)
+    h_src = h.index_select(0, src).view(-1, heads, dim)
+    h_dst = h.index_select(0, dst).view(-1, heads, dim)
+    message = h_src + h_dst + conv.lin_edge(attr).view(-1, heads, dim)
+    message = nn.functional.leaky_relu(message, conv.negative_slope)
+    score = (message * conv.att).sum(-1)  # (edges, heads)
+    with torch.no_grad():
+        peak = score.new_full((n, heads), -math.inf)
+        peak = peak.scatter_reduce_(0, dst[:, None].expand(-1, heads), score, "amax")
+    weight = (score - peak.index_select(0, dst)).exp()
+    total = score.new_zeros(n, heads).index_add_(0, dst, weight)
+    alpha = weight / (total.index_select(0, dst) + 1e-16)
+    weighted = (h_src * alpha[:, :, None]).view(-1, heads * dim)
+    return h.new_zeros(n, heads * dim).index_add_(0, dst, weighted) + conv.bias
 
 
 def _relation_counts(

@@ -17,7 +17,8 @@ import numpy as np
 import torch
 
 from kix_cli.execution.runner import EpisodeRecord, KixRunner, MetaTransition, Segment
-from kix_cli.interaction.recommender import EXPLORE, Decision, Recommender
+from kix_cli.interaction.recommender import EXPLORE, Decision, Recommender, score_key
+from kix_cli.knowledge.graphs import activation_batch
 from kix_cli.learning.ppo import (
     PPOConfig,
     categorical_evaluate,
@@ -111,10 +112,15 @@ class MetaLearner:
         advantages = [a for share_ in shares for a in share_[1]]
         returns = [r for share_ in shares for r in share_[2]]
         old_logprobs = torch.tensor([d.logprob for d in decisions], dtype=torch.float32)
+        # Every epoch scores the same activated graphs: build them (and the keys that
+        # find repeats) once.
+        batches = [activation_batch(d.type_graph, d.candidates) for d in decisions]
+        keys = [score_key(d.type_graph, d.candidates) for d in decisions]
 
         def evaluate(idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+            rows = idx.tolist()
             logprob, entropy, chosen_value, _ = self.recommender.evaluate(
-                [decisions[int(j)] for j in idx]
+                [decisions[j] for j in rows], [batches[j] for j in rows], [keys[j] for j in rows]
             )
             return logprob, entropy, chosen_value
 
