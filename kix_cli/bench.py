@@ -92,7 +92,8 @@ def kix_env_sps(seconds: float, seed: int = 0, cached: bool = True) -> tuple[flo
 
     Returns (steps/s, fraction of graphs found in the cache; 0 when not ``cached``).
     """
-    from kix_cli.fastobs import FastObservationWrapper, GraphCache, fast_graphs
+    from kix_cli.envs.fast_view import FastObservationWrapper
+    from kix_cli.knowledge.fast_graphs import GraphCache, fast_graphs
 
     env = FastObservationWrapper(_make_raw())
     if not cached:

@@ -70,7 +70,7 @@ def seed_everything(seed: int) -> None:
 def make_task_envs(config: TrainConfig, count: int) -> list[Any]:
     """Task environments with kix's observations (fast path unless reference_obs)."""
     from kix_cli.envs.catalog import make_env
-    from kix_cli.fastobs import FastObservationWrapper
+    from kix_cli.envs.fast_view import FastObservationWrapper
     from kix_cli.knowledge import ObjectViewWrapper
 
     wrap = ObjectViewWrapper if config.reference_obs else FastObservationWrapper

@@ -9,10 +9,11 @@ from kix_registry.manager import discover
 from minigrid.core.world_object import Ball, Door, Key, Wall
 
 from kix_cli.envs.catalog import make_env
+from kix_cli.envs.fast_view import FastObservationWrapper
 from kix_cli.execution.runner import KixRunner
-from kix_cli.fastobs import FastObservationWrapper, fast_graphs
 from kix_cli.interaction.recommender import EXPLORE, Recommender
 from kix_cli.knowledge.egomap import FORWARD, EgoMap
+from kix_cli.knowledge.fast_graphs import fast_graphs
 from kix_cli.knowledge.metapolicy import MetaPolicy, MetaPolicyConfig
 from kix_cli.learning.config import TrainConfig, make_config
 from kix_cli.learning.kix import KixStats

@@ -8,16 +8,11 @@ from minigrid.core.grid import Grid
 from minigrid.core.world_object import Ball, Box, Door, Key, Wall
 
 from kix_cli.envs import make_env
+from kix_cli.envs.fast_view import FastObservationWrapper, visibility
 from kix_cli.envs.planner import PlannerError, PrivilegedPlanner
 from kix_cli.envs.tasks import locate
-from kix_cli.fastobs import (
-    FastObservationWrapper,
-    GraphCache,
-    fast_graphs,
-    fast_phi,
-    visibility,
-)
 from kix_cli.knowledge import ObjectViewWrapper, phi, psi
+from kix_cli.knowledge.fast_graphs import GraphCache, fast_graphs, fast_phi
 
 TASKS = [0, 1, 2, 3, "1dlhb"]
 N_ACTIONS = 6  # left, right, forward, pickup, drop, toggle ("done" is a no-op)
@@ -347,7 +342,7 @@ def test_cached_graphs_are_shared_read_only():
 def test_identity_lookup_matches_reference_wrapper() -> None:
     """identity_of/object_of agree between the fast and the reference wrapper."""
     from kix_cli.envs.catalog import make_env
-    from kix_cli.fastobs import FastObservationWrapper
+    from kix_cli.envs.fast_view import FastObservationWrapper
     from kix_cli.knowledge import ObjectViewWrapper
 
     fast = FastObservationWrapper(make_env(0))

@@ -10,9 +10,10 @@ import torch
 from kix_registry.manager import discover
 from minigrid.core.world_object import Ball, Box, Door, Key
 
+from kix_cli.envs.fast_view import FastObservationWrapper
 from kix_cli.execution.runner import KixRunner
-from kix_cli.fastobs import FastObservationWrapper, fast_graphs
 from kix_cli.interaction.recommender import Recommender
+from kix_cli.knowledge.fast_graphs import fast_graphs
 from kix_cli.knowledge.metapolicy import MetaPolicy, MetaPolicyConfig
 from kix_cli.learning.ppo import PPOConfig, compute_gae, explained_variance, ppo_update
 from kix_cli.train import meta_interactions

@@ -181,7 +181,7 @@ def test_bad_flags_are_one_line_usage_errors(args, message, tmp_path) -> None:
 
 
 def test_fast_observations_are_the_default() -> None:
-    from kix_cli.fastobs import FastObservationWrapper
+    from kix_cli.envs.fast_view import FastObservationWrapper
     from kix_cli.knowledge import ObjectViewWrapper
     from kix_cli.learning.config import make_config
     from kix_cli.train import make_task_envs
@@ -364,8 +364,8 @@ def test_eval_reference_path_gives_the_same_result(kix_r_run) -> None:
 
 def test_eval_uses_the_fast_path_unless_asked(kix_r_run, monkeypatch) -> None:
     import kix_cli.train as train
+    from kix_cli.envs.fast_view import FastObservationWrapper
     from kix_cli.evaluate import evaluate_checkpoint
-    from kix_cli.fastobs import FastObservationWrapper
     from kix_cli.knowledge import ObjectViewWrapper
 
     out, _ = kix_r_run

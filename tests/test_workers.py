@@ -17,7 +17,7 @@ from kix_cli.learning.workers import CollectorError, CollectorProcess, split_eve
 
 def _flat_envs(count: int) -> list:
     from kix_cli.envs.catalog import make_env
-    from kix_cli.fastobs import FastObservationWrapper
+    from kix_cli.envs.fast_view import FastObservationWrapper
     from kix_cli.learning.flat import ImageObservation
 
     return [ImageObservation(FastObservationWrapper(make_env("1dlhb"))) for _ in range(count)]

@@ -13,7 +13,7 @@ starts:
 
 The scene is generated entirely in ``_gen_grid`` (plus the carried object, which
 MiniGrid's ``reset`` clears after ``_gen_grid`` and is therefore restored in
-:meth:`SkillScene.reset`), so a :class:`~kix_cli.fastobs.FastObservationWrapper`
+:meth:`SkillScene.reset`), so a :class:`~kix_cli.envs.fast_view.FastObservationWrapper`
 around it sees the final scene. :class:`SkillSceneEnv` turns a scene into a gymnasium
 env whose reward is the paper's interaction reward, judged by the skill's own
 ``succeeded``/``failed`` predicates.
@@ -34,7 +34,7 @@ from minigrid.core.mission import MissionSpace
 from minigrid.core.roomgrid import Room, RoomGrid
 from minigrid.core.world_object import Ball, Box, Door, Key, Wall, WorldObj
 
-from kix_cli.fastobs import FastObservationWrapper, visibility
+from kix_cli.envs.fast_view import FastObservationWrapper, visibility
 
 #: Skills with a dedicated scene builder; any other name gets a generic scene.
 SCENE_SKILLS: tuple[str, ...] = ("reach", "open", "open-with-key", "reveal", "pickup", "drop")
@@ -485,7 +485,7 @@ class SkillScene(RoomGrid):
         self, opaque: np.ndarray, pos: tuple[int, int], d: int, target_pos: tuple[int, int]
     ) -> bool:
         """Would the target be in the observation from pose (pos, d)? MiniGrid's own
-        ``process_vis`` rules, via :func:`kix_cli.fastobs.visibility`.
+        ``process_vis`` rules, via :func:`kix_cli.envs.fast_view.visibility`.
         """
         fx, fy = DIR_TO_VEC[d]
         wx = pos[0] + _FORWARD * fx - _RIGHT * fy

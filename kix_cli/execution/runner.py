@@ -59,9 +59,9 @@ from kix_registry import InteractionState, Skill
 from kix_registry.policy import encode_observation
 
 from kix_cli.execution.inference import log_softmax, policy_forward
-from kix_cli.fastobs import GraphCache
 from kix_cli.interaction.recommender import EXPLORE, Decision, Recommender
 from kix_cli.knowledge.egomap import EgoMap
+from kix_cli.knowledge.fast_graphs import GraphCache
 
 _EXPLORE_ACTIONS = (0, 1, 2)  # MiniGrid: left, right, forward
 _NOOP = 6  # MiniGrid's "done": changes nothing, costs one step

@@ -1,47 +1,27 @@
-"""A fast, bit-identical replacement for minigrid's observation and for Φ/Ψ.
+"""The fast twin of minigrid's observation plus ObjectViewWrapper's identities.
 
-MiniGrid spends almost all of a step in ``gen_obs``: it builds a 7x7 ``Grid`` of
-Python objects (``slice``), rotates it object by object (``rotate_left``), sweeps it
-for visibility (``process_vis``) and encodes it cell by cell (``encode``).
-:class:`FastObservationWrapper` keeps the full grid's encoding as a numpy array padded
-with walls, so one fancy-index gathers the rotated 7x7 window for any pose, and
-computes ``process_vis`` with a table over one row of the view at a time. It also
-adds ``object_ids``/``carried_id`` exactly as
-:class:`~kix_cli.knowledge.view.ObjectViewWrapper` does, in the same pass.
-
-:func:`fast_phi` and :func:`fast_graphs` build the same :class:`InstanceGraph` and
-:class:`TypeGraph` as :func:`~kix_cli.knowledge.graphs.phi` and ``psi``, from plain
-Python lists instead of many tiny numpy operations.
+:class:`FastObservationWrapper` returns the same observation dict as
+:class:`~kix_cli.knowledge.view.ObjectViewWrapper` around minigrid's ``gen_obs`` (the
+7x7x3 ``image``, ``object_ids``, ``carried_id``, ...), bit for bit, without building a
+7x7 ``Grid`` of Python objects per step: it keeps the grid's encoding as a numpy array
+padded with walls, gathers the rotated view with one fancy-index and computes
+``process_vis`` with a per-row table (:func:`visibility`). ``tests/test_fastobs.py``
+checks every observation against the reference wrapper.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from minigrid.core.constants import COLOR_TO_IDX, DIR_TO_VEC, OBJECT_TO_IDX, STATE_TO_IDX
+from minigrid.core.constants import COLOR_TO_IDX, DIR_TO_VEC, OBJECT_TO_IDX
 
-from kix_cli.knowledge.graphs import (
-    ADJACENT,
-    CARRYING,
-    COLORS,
-    NO_COLOR,
-    NODE_TYPES,
-    RELATIONS,
-    STATES,
-    TYPE_FEATURES,
-    VISIBLE,
-    InstanceGraph,
-    TypeGraph,
-)
 from kix_cli.knowledge.view import AGENT_VIEW_POS, OBJECT_TYPE_IDS, VIEW_SIZE
 
 PAD = VIEW_SIZE - 1  # enough wall padding for any 7x7 window around an in-grid agent
 _WALL = (OBJECT_TO_IDX["wall"], COLOR_TO_IDX["grey"], 0)
 _EMPTY = (OBJECT_TO_IDX["empty"], 0, 0)
-_DOOR_IDX = OBJECT_TO_IDX["door"]
 
 
 # ---------------------------------------------------------------- visibility table
@@ -137,8 +117,6 @@ def _placeholder_obs(env: Any) -> dict[str, Any]:
     return {"image": image, "direction": env.agent_dir, "mission": env.mission}
 
 
-_IS_OBJECT_TYPE = np.zeros(256, dtype=bool)
-_IS_OBJECT_TYPE[list(OBJECT_TYPE_IDS)] = True
 # Actions that can change the cell in front of the agent (pickup, drop, toggle).
 _CHANGING_ACTIONS = frozenset({3, 4, 5})
 
@@ -335,202 +313,4 @@ class FastObservationWrapper(gym.Wrapper):
         }
 
 
-# ------------------------------------------------------------------- Φ and Ψ
-_TYPE_OF = {i: NODE_TYPES.index(name) for name, i in OBJECT_TO_IDX.items() if i in OBJECT_TYPE_IDS}
-_STATE_OF_DOOR = {STATE_TO_IDX[s]: STATES.index(s) for s in ("open", "closed", "locked")}
-_AX, _AY = AGENT_VIEW_POS
-_AGENT_CELL = _AX * VIEW_SIZE + _AY  # flat index of the agent's view cell
-_STATE_BASE = len(NODE_TYPES) + len(COLORS)
-_EYE_RELATIONS = np.eye(len(RELATIONS), dtype=np.float32)
-
-
-def _type_row(node_type: int, color: int, state: int) -> np.ndarray:
-    row = np.zeros(TYPE_FEATURES, dtype=np.float32)
-    row[node_type] = 1.0
-    if color != NO_COLOR:
-        row[len(NODE_TYPES) + color] = 1.0
-    row[_STATE_BASE + state] = 1.0
-    return row
-
-
-# Every encoded object cell (type, colour, state) -> (node type, colour, state, row of
-# _TYPE_ROWS), as phi and psi compute them; row 0 is the agent.
-_NODE_OF: dict[tuple[int, int, int], tuple[int, int, int, int]] = {}
-_rows = [_type_row(0, NO_COLOR, 0)]
-for _t in sorted(OBJECT_TYPE_IDS):
-    for _c in range(len(COLORS)):
-        for _s in range(3):
-            if _t == _DOOR_IDX:
-                _attrs = (_TYPE_OF[_t], _c, _STATE_OF_DOOR[_s])
-            else:
-                _attrs = (_TYPE_OF[_t], _c, 0)
-            _NODE_OF[(_t, _c, _s)] = (*_attrs, len(_rows))
-            _rows.append(_type_row(*_attrs))
-_TYPE_ROWS = np.stack(_rows)
-del _rows
-
-
-def _node_of(t: int, c: int, s: int) -> tuple[int, int, int, int]:
-    node = _NODE_OF.get((t, c, s))
-    if node is None:  # an encoding minigrid never produces here; phi would fail too
-        raise KeyError(f"no node attributes for encoded object cell {(t, c, s)}")
-    return node
-
-
-def _graphs(obs: Mapping[str, Any], with_types: bool) -> tuple[InstanceGraph, TypeGraph | None]:
-    if "object_ids" not in obs:
-        raise KeyError(
-            "observation has no 'object_ids': wrap the environment in "
-            "kix_cli.knowledge.ObjectViewWrapper so objects carry identities"
-        )
-    image = np.asarray(obs["image"]).reshape(VIEW_SIZE * VIEW_SIZE, 3)
-    cells = np.flatnonzero(_IS_OBJECT_TYPE[image[:, 0]]).tolist()
-    if _AGENT_CELL in cells:  # that cell shows what the agent carries
-        cells.remove(_AGENT_CELL)
-    vids = np.asarray(obs["object_ids"]).reshape(-1)[cells].tolist()
-    encs = image[cells].tolist()
-    # phi orders visible objects by identity (a stable sort over np.nonzero order).
-    visible = sorted(zip(vids, range(len(cells)), cells, encs))
-
-    ids, types, colors, states, rows = [0], [0], [NO_COLOR], [0], [0]
-    positions = [(0, 0)]
-    carried_node = None
-    carried_id = int(obs.get("carried_id", 0))
-    if carried_id:
-        t, c, s, row = _node_of(*image[_AGENT_CELL].tolist())
-        ids.append(carried_id)
-        types.append(t)
-        colors.append(c)
-        states.append(s)
-        rows.append(row)
-        positions.append((0, 0))
-        carried_node = 1
-    first = len(ids)
-    for vid, _, cell, enc in visible:
-        t, c, s, row = _node_of(*enc)
-        ids.append(vid)
-        types.append(t)
-        colors.append(c)
-        states.append(s)
-        rows.append(row)
-        positions.append((cell // VIEW_SIZE - _AX, _AY - cell % VIEW_SIZE))
-    n = len(ids)
-
-    sources = [0] * (n - first)
-    targets = list(range(first, n))
-    relation = [VISIBLE] * (n - first)
-    if carried_node is not None:
-        sources.append(0)
-        targets.append(carried_node)
-        relation.append(CARRYING)
-    # Adjacency among the agent and the visible objects, in phi's (source, target)
-    # row-major order over [agent, *visible].
-    placed = [0, *range(first, n)]
-    where = {positions[node]: node for node in placed}
-    for node in placed:
-        px, py = positions[node]
-        near = [
-            where[q] for q in ((px + 1, py), (px - 1, py), (px, py + 1), (px, py - 1)) if q in where
-        ]
-        near.sort()
-        for other in near:
-            sources.append(node)
-            targets.append(other)
-            relation.append(ADJACENT)
-
-    attrs = np.array([ids, types, colors, states], dtype=np.int64)
-    edges = np.array([sources, targets, relation], dtype=np.int64).reshape(3, -1)
-    graph = InstanceGraph(
-        ids=attrs[0],
-        types=attrs[1],
-        colors=attrs[2],
-        states=attrs[3],
-        positions=np.array(positions, dtype=np.int64),
-        edge_index=edges[:2],
-        edge_type=edges[2],
-        carried=carried_node,
-    )
-    if not with_types:
-        return graph, None
-    return graph, TypeGraph(_TYPE_ROWS[rows], edges[:2].copy(), _EYE_RELATIONS[relation])
-
-
-def fast_phi(obs: Mapping[str, Any]) -> InstanceGraph:
-    """Φ, identical to :func:`kix_cli.knowledge.graphs.phi` (same arrays, same order)."""
-    return _graphs(obs, with_types=False)[0]
-
-
-def fast_psi(graph: InstanceGraph) -> TypeGraph:
-    """Ψ, identical to :func:`kix_cli.knowledge.graphs.psi`."""
-    x = np.zeros((graph.num_nodes, TYPE_FEATURES), dtype=np.float32)
-    rows = np.arange(graph.num_nodes)
-    x[rows, graph.types] = 1.0
-    colored = graph.colors != NO_COLOR
-    x[rows[colored], len(NODE_TYPES) + graph.colors[colored]] = 1.0
-    x[rows, _STATE_BASE + graph.states] = 1.0
-    return TypeGraph(x, graph.edge_index.copy(), _EYE_RELATIONS[graph.edge_type])
-
-
-def fast_graphs(obs: Mapping[str, Any]) -> tuple[InstanceGraph, TypeGraph]:
-    """``(phi(obs), psi(phi(obs)))``, identical to the reference, built in one pass."""
-    graph, types = _graphs(obs, with_types=True)
-    assert types is not None
-    return graph, types
-
-
-class GraphCache:
-    """:func:`fast_graphs` memoised on the observation's content.
-
-    Φ and Ψ are pure functions of ``image``, ``object_ids`` and ``carried_id``, and an
-    agent sees the same view again whenever it turns back or waits, so repeated views
-    are looked up instead of rebuilt. Cached graphs are shared between calls: their
-    arrays are made read-only, so a caller cannot corrupt later results (the graph
-    operations that add edges or batch graphs copy anyway). When ``max_entries`` is
-    reached the cache starts over, which bounds its memory (a few KiB per entry).
-    """
-
-    def __init__(self, max_entries: int = 20_000) -> None:
-        self.max_entries = max_entries
-        self._graphs: dict[bytes, tuple[InstanceGraph, TypeGraph]] = {}
-        self.hits = 0
-        self.misses = 0
-
-    def __call__(self, obs: Mapping[str, Any]) -> tuple[InstanceGraph, TypeGraph]:
-        key = (
-            np.asarray(obs["image"]).tobytes()
-            + np.asarray(obs["object_ids"], dtype=np.int32).tobytes()
-            + int(obs.get("carried_id", 0)).to_bytes(4, "little")
-        )
-        found = self._graphs.get(key)
-        if found is not None:
-            self.hits += 1
-            return found
-        self.misses += 1
-        graph, types = fast_graphs(obs)
-        for array in (
-            graph.ids,
-            graph.types,
-            graph.colors,
-            graph.states,
-            graph.positions,
-            graph.edge_index,
-            graph.edge_type,
-            types.x,
-            types.edge_index,
-            types.edge_attr,
-        ):
-            array.flags.writeable = False
-        if len(self._graphs) >= self.max_entries:
-            self._graphs.clear()
-        self._graphs[key] = (graph, types)
-        return graph, types
-
-
-__all__ = [
-    "FastObservationWrapper",
-    "GraphCache",
-    "fast_graphs",
-    "fast_phi",
-    "fast_psi",
-    "visibility",
-]
+__all__ = ["FastObservationWrapper", "visibility"]
