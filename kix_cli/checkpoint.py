@@ -51,6 +51,8 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from kix_registry.errors import UserError
+from kix_registry.safetensors_header import HeaderError, Reason, read_header
 from kix_registry.skill import weights_filename
 from kix_registry.weights import (
     PREFIX,
@@ -69,13 +71,12 @@ KIND = "checkpoint"
 AGENTS = ("kix-r", "kix-a", "base")
 SKILL_PREFIX = "skill/"
 OPTIM_PREFIX = "optim/"
-_MAX_HEADER = 100 * 1024 * 1024  # safetensors' own limit
 _JSON_KEYS = ("config", "counters", "modules", "skills", "optimizers", "extra")
 _REQUIRED = ("agent", "env", *_JSON_KEYS, "created", "sha256")
 _SKILL_REQUIRED = ("version", "variant", "arch", "config")
 
 
-class CheckpointError(ValueError):
+class CheckpointError(UserError, ValueError):
     """Any problem with a run checkpoint; the message is one line."""
 
 
@@ -421,72 +422,54 @@ def save_checkpoint(path: str | Path, ckpt: Checkpoint) -> None:
 # --- reading ------------------------------------------------------------------------------
 
 
-def _looks_like_pickle(head: bytes) -> str | None:
-    """What kind of pickle ``head`` starts, or None."""
-    if head.startswith(b"PK\x03\x04"):
-        return "a zip archive, as torch.save writes"
-    if len(head) >= 2 and head[0] == 0x80 and 2 <= head[1] <= 5:
-        if len(head) > 8 and head[8:9] == b"{":  # a safetensors header length can start 0x80
-            return None
-        return f"a pickle (protocol {head[1]})"
-    return None
+_TRUNCATED = "the file is truncated, copy it again"
+_NOT_SAFETENSORS = "not a safetensors file; give a .ckpt written by kix"
+# Per reason, the error class and its wording: "{message}" is the reader's own, the
+# other fields are its facts.
+_HEADER_ERRORS: dict[Reason, tuple[type[CheckpointError], str]] = {
+    "missing": (CheckpointNotFoundError, "no such file; check the path"),
+    "not_file": (CheckpointNotFoundError, "not a file; give the .ckpt file itself"),
+    "empty": (CorruptCheckpointError, "empty file; re-save it or use another checkpoint"),
+    "unreadable": (CheckpointError, "{message}"),
+    "pickle": (
+        PickleCheckpointError,
+        "{pickled}; pickle files are never loaded; re-save as a kix checkpoint",
+    ),
+    "short": (TruncatedCheckpointError, "{message}; copy it again"),
+    "too_long": (CorruptCheckpointError, _NOT_SAFETENSORS),
+    "bad_start": (CorruptCheckpointError, _NOT_SAFETENSORS),
+    "header_cut": (TruncatedCheckpointError, "{message}; " + _TRUNCATED),
+    "not_json": (
+        CorruptCheckpointError,
+        "header is not JSON, not a safetensors file; give a .ckpt written by kix",
+    ),
+    "bad_metadata": (CorruptCheckpointError, "{message}"),
+    "bad_offsets": (CorruptCheckpointError, "{message}; re-save the checkpoint"),
+    "bad_range": (  # a start after the end reads as a cut file
+        TruncatedCheckpointError,
+        "tensor {tensor!r} ends at byte {end}, the data section has {data_size}; " + _TRUNCATED,
+    ),
+    "past_end": (TruncatedCheckpointError, "{message}; " + _TRUNCATED),
+    "bad_tensor": (CorruptCheckpointError, "{message}; re-save the checkpoint"),
+}
+
+
+def _checkpoint_error(error: HeaderError, where: str) -> CheckpointError:
+    kind, wording = _HEADER_ERRORS[error.reason]
+    return kind(f"{where}: " + wording.format(message=error, **error.facts))
 
 
 def _read_header(path: Path) -> tuple[dict[str, str], dict[str, Any]]:
     """Check the file's structure and kind: (kix metadata, tensor entries). No torch."""
     where = f"checkpoint {path}"
-    if not path.exists():
-        raise CheckpointNotFoundError(f"{where}: no such file; check the path")
-    if not path.is_file():
-        raise CheckpointNotFoundError(f"{where}: not a file; give the .ckpt file itself")
-    size = path.stat().st_size
-    if size == 0:
-        raise CorruptCheckpointError(f"{where}: empty file; re-save it or use another checkpoint")
     try:
-        handle = open(path, "rb")  # noqa: SIM115 - closed by the with below
-    except OSError as error:
-        raise CheckpointError(
-            f"{where}: cannot read it ({error.strerror or type(error).__name__}); "
-            "check its permissions"
-        ) from None
-    with handle:
-        head = handle.read(9)
-        pickled = _looks_like_pickle(head)
-        if pickled:
-            raise PickleCheckpointError(
-                f"{where}: {pickled}; pickle files are never loaded; re-save as a kix checkpoint"
-            )
-        if len(head) < 9:
-            raise TruncatedCheckpointError(
-                f"{where}: file is {size} bytes, shorter than a header; copy it again"
-            )
-        length = int.from_bytes(head[:8], "little")
-        if length > _MAX_HEADER or head[8:9] != b"{":
-            raise CorruptCheckpointError(
-                f"{where}: not a safetensors file; give a .ckpt written by kix"
-            )
-        if 8 + length > size:
-            raise TruncatedCheckpointError(
-                f"{where}: header needs {length} bytes, file has {size - 8} after the length; "
-                "the file is truncated, copy it again"
-            )
-        handle.seek(8)
-        raw = handle.read(length)
-    try:
-        header = json.loads(raw.decode("utf-8"))
-    except (UnicodeDecodeError, ValueError):
-        raise CorruptCheckpointError(
-            f"{where}: header is not JSON, not a safetensors file; give a .ckpt written by kix"
-        ) from None
-    if not isinstance(header, dict):
-        raise CorruptCheckpointError(
-            f"{where}: header is not a JSON object; not a safetensors file"
-        )
-    metadata = header.pop("__metadata__", None) or {}
-    if not isinstance(metadata, dict):
-        raise CorruptCheckpointError(f"{where}: __metadata__ is not an object")
-    meta = {k: v for k, v in metadata.items() if isinstance(k, str) and isinstance(v, str)}
+        header = read_header(path)
+    except HeaderError as error:
+        raise _checkpoint_error(error, where) from None
+    meta = header.metadata
 
+    # The kind comes before the tensors: a skill weights file is named as one even when
+    # it is also truncated.
     kind = meta.get(PREFIX + "kind")
     if kind != KIND:
         if kind is None and PREFIX + "skill" in meta:
@@ -517,20 +500,11 @@ def _read_header(path: Path) -> tuple[dict[str, str], dict[str, Any]]:
             "the metadata was edited, use another copy"
         )
 
-    data_size = size - 8 - length
-    for name, entry in header.items():
-        try:
-            start, end = (int(v) for v in entry["data_offsets"])
-        except (KeyError, TypeError, ValueError):
-            raise CorruptCheckpointError(
-                f"{where}: tensor {name!r} has no valid data_offsets; re-save the checkpoint"
-            ) from None
-        if end > data_size or start > end:
-            raise TruncatedCheckpointError(
-                f"{where}: tensor {name!r} ends at byte {end}, the data section has {data_size}; "
-                "the file is truncated, copy it again"
-            )
-    return meta, header
+    try:
+        header.check_tensors()
+    except HeaderError as error:
+        raise _checkpoint_error(error, where) from None
+    return meta, header.tensors
 
 
 def _parse(meta: Mapping[str, str], where: str) -> dict[str, Any]:

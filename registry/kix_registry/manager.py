@@ -24,6 +24,7 @@ from typing import Any
 import pluggy
 
 from kix_registry import hookspecs
+from kix_registry.errors import UserError
 from kix_registry.hookspecs import ENTRY_POINT_GROUP, PROJECT_NAME
 from kix_registry.policy import BUILTIN_ARCHITECTURES, Builder
 from kix_registry.skill import VARIANTS, Skill, SkillContractError, check_skill
@@ -32,7 +33,7 @@ PLUGINS_ENV = "KIX_PLUGINS"
 REGISTRY_DISTRIBUTION = "kix-registry"
 
 
-class PluginError(Exception):
+class PluginError(UserError):
     """A plugin configuration kix cannot resolve on its own."""
 
 
@@ -44,7 +45,7 @@ class DuplicateArchitectureError(PluginError):
     """Two plugins registered the same architecture name."""
 
 
-class UnknownSkillError(KeyError):
+class UnknownSkillError(UserError, KeyError):
     """No installed plugin provides this skill."""
 
     def __str__(self) -> str:  # KeyError would quote the whole message

@@ -15,6 +15,8 @@ from typing import Any
 
 import numpy as np
 
+from kix_registry.errors import UserError
+
 DEFAULT_ARCH = "kix-cnn"
 VIEW_SIZE = 7
 # MiniGrid's actions: left, right, forward, pickup, drop, toggle, done.
@@ -34,7 +36,7 @@ KIX_CNN_DEFAULTS: dict[str, Any] = {
 Builder = Callable[[dict], Any]
 
 
-class ArchitectureError(ValueError):
+class ArchitectureError(UserError, ValueError):
     """An unknown architecture or a config it cannot build."""
 
 

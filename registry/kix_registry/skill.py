@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar, Literal
 
+from kix_registry.errors import UserError
 from kix_registry.policy import PolicySpec
 from kix_registry.state import OBJECT_TYPES, InteractionState
 
@@ -50,7 +51,7 @@ class WeightsRef:
     path: Path | None = None
 
 
-class SkillContractError(ValueError):
+class SkillContractError(UserError, ValueError):
     """A skill object that does not satisfy the contract."""
 
 

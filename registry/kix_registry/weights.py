@@ -19,8 +19,9 @@ keys; structured values are JSON strings:
 ``kix.versions``            JSON: library versions that wrote the file
 ==========================  =========================================================
 
-Reading validates the file structure itself before handing it to safetensors, so a
-truncated file and a corrupt one give different errors. Loading reads the metadata
+Reading validates the file structure itself (:mod:`kix_registry.safetensors_header`)
+before handing it to safetensors, so a truncated file and a corrupt one give different
+errors. Loading reads the metadata
 first, builds the network from it, then loads the tensors with ``strict=True``. Writes
 are atomic (temporary file in the same folder, fsync, ``os.replace``). Nothing is ever
 pickled or passed to ``torch.load``.
@@ -39,7 +40,9 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, BinaryIO
 
+from kix_registry.errors import UserError
 from kix_registry.policy import ArchitectureError, Builder, PolicySpec
+from kix_registry.safetensors_header import HeaderError, read_header
 
 try:
     import fcntl
@@ -48,7 +51,6 @@ except ImportError:  # Windows: writes stay atomic, stale temporaries stay
 
 FORMAT_VERSION = "1"
 PREFIX = "kix."
-_MAX_HEADER = 100 * 1024 * 1024  # safetensors' own limit
 _REQUIRED = (
     "format_version",
     "skill",
@@ -64,7 +66,7 @@ _REQUIRED = (
 )
 
 
-class WeightsError(ValueError):
+class WeightsError(UserError, ValueError):
     """Any problem with a skill weights file; the message is one line."""
 
 
@@ -405,55 +407,30 @@ def save_weights(
     return write_weights(path, state, metadata)
 
 
-def _read_header(path: Path) -> tuple[dict[str, str] | None, dict[str, Any]]:
-    """Parse and check the safetensors header: (``__metadata__``, tensor entries)."""
-    where = _label(path)
-    if not path.is_file():
-        raise WeightsNotFoundError(f"{where}: no such weights file")
-    size = path.stat().st_size
+def _weights_error(error: HeaderError, where: str) -> WeightsError:
+    """The weights error for a structural problem, in the reader's own words."""
+    if error.reason in ("missing", "not_file"):
+        return WeightsNotFoundError(f"{where}: no such weights file")
+    if error.reason == "unreadable":
+        return WeightsError(f"{where}: {error}")
+    truncated = error.reason in ("empty", "short", "header_cut", "past_end")
+    kind = TruncatedWeightsError if truncated else CorruptWeightsError
+    return kind(f"{where}: {error}")
+
+
+def _read_header(path: Path) -> dict[str, str]:
+    """Check the safetensors structure; returns the file's string metadata."""
     try:
-        handle = open(path, "rb")  # noqa: SIM115 - closed by the with below
-    except OSError as error:
-        raise WeightsError(
-            f"{where}: cannot read it ({error.strerror or type(error).__name__}); "
-            "check its permissions"
-        ) from None
-    with handle:
-        head = handle.read(8)
-        if len(head) < 8:
-            raise TruncatedWeightsError(f"{where}: file is {size} bytes, shorter than a header")
-        length = int.from_bytes(head, "little")
-        if length > _MAX_HEADER:
-            raise CorruptWeightsError(f"{where}: not a safetensors file (header length {length})")
-        if 8 + length > size:
-            raise TruncatedWeightsError(
-                f"{where}: header needs {length} bytes, file has {size - 8} after the length"
-            )
-        raw = handle.read(length)
+        header = read_header(path)
+    except HeaderError as error:
+        raise _weights_error(error, _label(path)) from None
+    meta = header.metadata
     try:
-        header = json.loads(raw.decode("utf-8"))
-    except (UnicodeDecodeError, ValueError):
-        raise CorruptWeightsError(f"{where}: not a safetensors file (header is not JSON)") from None
-    if not isinstance(header, dict):
-        raise CorruptWeightsError(f"{where}: not a safetensors file (header is not an object)")
-    metadata = header.pop("__metadata__", None)
-    if metadata is not None and not isinstance(metadata, dict):
-        raise CorruptWeightsError(f"{where}: __metadata__ is not an object")
-    meta = {k: v for k, v in (metadata or {}).items() if isinstance(v, str)}
-    where = _label(path, meta.get(PREFIX + "skill"), meta.get(PREFIX + "variant"))
-    data_size = size - 8 - length
-    for name, entry in header.items():
-        try:
-            start, end = (int(v) for v in entry["data_offsets"])
-        except (KeyError, TypeError, ValueError):
-            raise CorruptWeightsError(
-                f"{where}: tensor {name!r} has no valid data_offsets"
-            ) from None
-        if end > data_size:
-            raise TruncatedWeightsError(
-                f"{where}: tensor {name!r} ends at byte {end}, the data section has {data_size}"
-            )
-    return metadata, header
+        header.check_tensors()
+    except HeaderError as error:
+        where = _label(path, meta.get(PREFIX + "skill"), meta.get(PREFIX + "variant"))
+        raise _weights_error(error, where) from None
+    return meta
 
 
 def read_metadata(path: str | Path, *, skill: str | None = None) -> WeightsMetadata:
@@ -462,8 +439,8 @@ def read_metadata(path: str | Path, *, skill: str | None = None) -> WeightsMetad
     With ``skill`` set, a file for another skill raises :class:`SkillMismatchError`.
     """
     path = Path(path)
-    raw, _ = _read_header(path)
-    where = _label(path, (raw or {}).get(PREFIX + "skill"), (raw or {}).get(PREFIX + "variant"))
+    raw = _read_header(path)
+    where = _label(path, raw.get(PREFIX + "skill"), raw.get(PREFIX + "variant"))
     metadata = WeightsMetadata.from_strings(raw, where)
     if skill is not None and metadata.skill != skill:
         raise SkillMismatchError(
