@@ -445,10 +445,8 @@ _HEADER_ERRORS: dict[Reason, tuple[type[CheckpointError], str]] = {
     ),
     "bad_metadata": (CorruptCheckpointError, "{message}"),
     "bad_offsets": (CorruptCheckpointError, "{message}; re-save the checkpoint"),
-    "bad_range": (  # a start after the end reads as a cut file
-        TruncatedCheckpointError,
-        "tensor {tensor!r} ends at byte {end}, the data section has {data_size}; " + _TRUNCATED,
-    ),
+    # A start after the end is a damaged header, not a cut file (weights say the same).
+    "bad_range": (CorruptCheckpointError, "{message}; re-save the checkpoint"),
     "past_end": (TruncatedCheckpointError, "{message}; " + _TRUNCATED),
     "bad_tensor": (CorruptCheckpointError, "{message}; re-save the checkpoint"),
 }

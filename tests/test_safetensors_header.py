@@ -306,15 +306,9 @@ def test_non_string_metadata_values_are_left_out(tmp_path: Path) -> None:
     assert read_header(write(tmp_path, frame(header))).metadata == {"kix.skill": "open"}
 
 
-# --- known gaps in the reader ----------------------------------------------------------------
+# --- values safetensors refuses that int() and json.loads would not ----------------------
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=pytest.fail.Exception,  # "DID NOT RAISE": the file is accepted
-    reason="check_tensors converts data_offsets with int(), so strings, a two-digit "
-    "string and floats pass as 'two integers'; safetensors refuses them",
-)
 @pytest.mark.parametrize("offsets", [["0", "4"], "04", [0, 4.5]], ids=["strings", "str", "float"])
 def test_offsets_that_are_not_integers(tmp_path: Path, offsets: Any) -> None:
     entry = {"dtype": "U8", "shape": [4], "data_offsets": offsets}
@@ -322,12 +316,6 @@ def test_offsets_that_are_not_integers(tmp_path: Path, offsets: Any) -> None:
     assert error.reason == "bad_offsets"
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=OverflowError,
-    reason="an infinite data_offset (1e400 or Infinity in the JSON) makes int() raise "
-    "OverflowError, which check_tensors does not turn into a HeaderError",
-)
 @pytest.mark.parametrize("end", [b"1e400", b"Infinity"])
 def test_infinite_offset(tmp_path: Path, end: bytes) -> None:
     raw = b'{"x": {"dtype": "U8", "shape": [4], "data_offsets": [0, ' + end + b"]}}"
@@ -335,12 +323,6 @@ def test_infinite_offset(tmp_path: Path, end: bytes) -> None:
     assert error.reason == "bad_offsets"
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=RecursionError,
-    reason="a deeply nested JSON header makes json.loads raise RecursionError, which "
-    "read_header does not turn into a HeaderError",
-)
 def test_deeply_nested_header(tmp_path: Path) -> None:
     depth = 100_000
     raw = b'{"x": ' + b"[" * depth + b"]" * depth + b"}"

@@ -104,10 +104,16 @@ class SafetensorsHeader:
         # Offsets first, over all tensors: a truncated file says so whichever tensor
         # is also odd.
         for name, entry in self.tensors.items():
-            try:
-                start, end = (int(v) for v in entry["data_offsets"])
-            except (KeyError, TypeError, ValueError):
-                raise _bad_offsets("bad_offsets", name) from None
+            offsets = entry.get("data_offsets") if isinstance(entry, dict) else None
+            # Two JSON integers, as safetensors itself requires: int() would take "04",
+            # 4.5 or "4", and overflow on 1e400.
+            if not (
+                isinstance(offsets, list)
+                and len(offsets) == 2
+                and all(isinstance(v, int) and not isinstance(v, bool) for v in offsets)
+            ):
+                raise _bad_offsets("bad_offsets", name)
+            start, end = offsets
             if start < 0:
                 raise _bad_offsets("bad_offsets", name)
             if start > end:
@@ -213,7 +219,7 @@ def read_header(path: str | Path) -> SafetensorsHeader:
     try:
         # A header that starts with "{" and parses is always a JSON object.
         header = json.loads(raw.decode("utf-8"))
-    except (UnicodeDecodeError, ValueError):
+    except (UnicodeDecodeError, ValueError, RecursionError):  # nested past Python's stack
         raise HeaderError("not_json", "not a safetensors file (header is not JSON)") from None
     metadata = header.pop("__metadata__", None)
     if metadata is not None and not isinstance(metadata, dict):
