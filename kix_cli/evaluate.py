@@ -18,11 +18,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from kix_cli.agent import check_observations, load_state
 from kix_cli.checkpoint import Checkpoint, load_checkpoint
-
-
-class EvaluationError(ValueError):
-    """A checkpoint that cannot be evaluated as asked (one line)."""
 
 
 @dataclass
@@ -91,75 +88,6 @@ class Evaluation:
         return out
 
 
-def _registry_skills(ckpt: Checkpoint, where: str) -> dict[str, Any]:
-    from kix_registry.manager import discover
-
-    from kix_cli.guards import missing_skill_reason
-
-    registry = discover()
-    skills = {}
-    for name in ckpt.skill_names():
-        if name not in registry:
-            raise EvaluationError(
-                f"{where} uses skill {name!r}, which is not installed "
-                f"({missing_skill_reason(name, registry)})"
-            )
-        skills[name] = registry.get(name).skill
-    return skills
-
-
-def build_kix_agent(ckpt: Checkpoint, where: str) -> tuple[Any, dict[str, Any], dict[str, Any]]:
-    """(meta-policy, skill predicates, skill policies), rebuilt from the checkpoint."""
-    from kix_registry.manager import discover
-    from kix_registry.policy import PolicySpec
-
-    from kix_cli.knowledge.metapolicy import MetaPolicy, MetaPolicyConfig
-
-    _check_observations(ckpt, where)
-    skills = _registry_skills(ckpt, where)
-    builders = discover().builders()
-    policies = {}
-    for name in ckpt.skill_names():
-        spec = ckpt.module_specs.get(f"skill/{name}") or ckpt.skills[name]
-        module = PolicySpec(spec["arch"], spec["config"]).build(builders)
-        _load(module, ckpt.skill_state(name), f"skill {name!r}", where)
-        policies[name] = module
-    meta_spec = ckpt.module_specs.get("meta")
-    if meta_spec is None or "meta" not in ckpt.modules:
-        raise EvaluationError(f"{where} has no meta-policy (was its meta stage run?)")
-    try:
-        meta = MetaPolicy(MetaPolicyConfig(**meta_spec["config"]))
-    except (TypeError, ValueError) as error:
-        raise EvaluationError(f"{where}: the meta-policy's config is not valid ({error})") from None
-    _load(meta, ckpt.modules["meta"], "the meta-policy", where)
-    from kix_cli.interaction.recommender import EXPLORE
-
-    missing = [n for n in meta.config.interactions if n not in skills and n != EXPLORE]
-    if missing:
-        raise EvaluationError(f"{where}: the meta-policy acts with {missing[0]!r}, not stored")
-    return meta, skills, policies
-
-
-def _check_observations(ckpt: Checkpoint, where: str) -> None:
-    mismatch = ckpt.observation_mismatch()
-    if mismatch:
-        raise EvaluationError(f"{where}: {mismatch}; retrain it with this version of kix")
-
-
-def _load(module: torch.nn.Module, state: dict, what: str, where: str) -> None:
-    from kix_registry.weights import state_mismatch
-
-    # Name the tensor, its module and both shapes (torch's message lists them all).
-    mismatch = state_mismatch(module.state_dict(), state)
-    if mismatch:
-        raise EvaluationError(f"{where}: {what} does not fit its spec: {mismatch}")
-    try:
-        module.load_state_dict(state, strict=True)
-    except RuntimeError as error:
-        first = str(error).strip().splitlines()[0]
-        raise EvaluationError(f"{where}: {what} does not match its spec ({first})") from None
-
-
 PLANNER = "planner"
 
 
@@ -197,9 +125,8 @@ def evaluate_checkpoint(
     the same for any number of workers and environments."""
     if workers > 1 and episodes > 1:
         return _evaluate_parallel(path, env, episodes, seed, envs, reference_obs, workers)
-    from kix_cli.envs.catalog import resolve_env
+    from kix_cli.envs.catalog import make_task_envs, resolve_env
     from kix_cli.learning.config import TrainConfig
-    from kix_cli.train import make_task_envs
 
     where = str(path)
     ckpt = load_checkpoint(path, map_optimizers=False)
@@ -209,9 +136,13 @@ def evaluate_checkpoint(
     n = max(1, min(envs, episodes))
     result = Evaluation(ckpt=where, agent=ckpt.agent, env=env_id)
     if ckpt.agent == "base":
-        _evaluate_base(ckpt, make_task_envs(config, n), episodes, seed, result, where)
+        _evaluate_base(
+            ckpt, make_task_envs(env_id, n, reference_obs), episodes, seed, result, where
+        )
     else:
-        _evaluate_kix(ckpt, config, make_task_envs(config, n), episodes, seed, result, where)
+        _evaluate_kix(
+            ckpt, config, make_task_envs(env_id, n, reference_obs), episodes, seed, result, where
+        )
     return merge_evaluations([result])  # episodes in seed order
 
 
@@ -279,25 +210,12 @@ def evaluation_runner(
 ) -> Any:
     """A :class:`~kix_cli.execution.runner.KixRunner` of the checkpoint's agent that
     plays the episodes seeded ``seed`` .. ``seed + episodes - 1``."""
-    from kix_cli.execution.runner import KixRunner, reference_graphs
-    from kix_cli.interaction.recommender import Recommender
-    from kix_cli.learning.config import runner_options
+    from kix_cli.agent import KixAgent
 
-    meta, skills, policies = build_kix_agent(ckpt, where)
-    recommender = Recommender.for_skills(
-        meta, skills, config.object_temperature, config.mask_preconditions
+    agent = KixAgent.from_checkpoint(
+        ckpt, env=config.env, reference_obs=config.reference_obs, where=where
     )
-    return KixRunner(
-        envs,
-        recommender,
-        skills,
-        policies,
-        ckpt.agent,
-        seed,
-        **runner_options(config),
-        episode_seeds=iter(range(seed, seed + episodes)),
-        graphs=reference_graphs if config.reference_obs else None,
-    )
+    return agent.runner(envs, seed, episode_seeds=iter(range(seed, seed + episodes)))
 
 
 def _evaluate_kix(
@@ -349,10 +267,10 @@ def _evaluate_base(
     from kix_cli.execution.inference import policy_forward
     from kix_cli.learning.flat import ImageObservation
 
-    _check_observations(ckpt, where)
+    check_observations(ckpt, where)
     spec = ckpt.module_specs["base"]
     policy = PolicySpec(spec["arch"], spec["config"]).build()
-    _load(policy, ckpt.modules["base"], "the BASE policy", where)
+    load_state(policy, ckpt.modules["base"], "the BASE policy", where)
     forward = policy_forward(policy)
     wrapped = [ImageObservation(env) for env in envs]
     # One generator per environment, reseeded from each episode's seed: an episode

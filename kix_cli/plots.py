@@ -12,6 +12,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from kix_registry.errors import UserError
+
 
 def _pyplot() -> Any:
     import matplotlib
@@ -114,7 +116,7 @@ def plot_task_comparison(
         plt.close(fig)
 
 
-class MetricsError(ValueError):
+class MetricsError(UserError, ValueError):
     """A metrics CSV that is missing or not kix's format."""
 
 

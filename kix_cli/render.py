@@ -46,31 +46,13 @@ def _frame(env: Any, target: Any = None) -> np.ndarray:
 
 def replay_kix(ckpt_path: str | Path, env: str, seed: int, max_steps: int | None = None) -> Replay:
     """Play one episode of a KIX checkpoint on ``env`` (reset seed ``seed``)."""
-    from kix_cli.checkpoint import load_checkpoint
-    from kix_cli.evaluate import build_kix_agent
-    from kix_cli.execution.runner import KixRunner
-    from kix_cli.interaction.recommender import EXPLORE, Recommender
-    from kix_cli.learning.config import TrainConfig, runner_options
-    from kix_cli.train import make_task_envs
+    from kix_cli.agent import KixAgent
+    from kix_cli.interaction.recommender import EXPLORE
 
-    ckpt = load_checkpoint(ckpt_path, map_optimizers=False)
-    config = TrainConfig.from_dict({**ckpt.config, "env": env})
-    meta, skills, policies = build_kix_agent(ckpt, str(ckpt_path))
-    names = meta.config.interactions
-    recommender = Recommender.for_skills(
-        meta, skills, config.object_temperature, config.mask_preconditions
-    )
-    (instance,) = make_task_envs(config, 1)
-    runner = KixRunner(
-        [instance],
-        recommender,
-        skills,
-        policies,
-        ckpt.agent,
-        seed,
-        **runner_options(config),
-        episode_seeds=iter([seed]),
-    )
+    agent = KixAgent.from_checkpoint(ckpt_path, env)
+    names = agent.meta.config.interactions
+    (instance,) = agent.task_envs(1)
+    runner = agent.runner([instance], seed, episode_seeds=iter([seed]))
     replay = Replay()
     replay.frames.append(_frame(instance))
     replay.captions.append("start")

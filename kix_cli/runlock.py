@@ -16,13 +16,15 @@ import os
 from collections.abc import Iterator
 from pathlib import Path
 
+from kix_registry.errors import UserError
+
 try:
     import fcntl
 except ImportError:  # Windows: no locking, as before
     fcntl = None  # type: ignore[assignment]
 
 
-class OutputLockedError(RuntimeError):
+class OutputLockedError(UserError, RuntimeError):
     """Another process holds the output's lock (the message is one line)."""
 
 

@@ -38,8 +38,10 @@ from kix_registry.policy import PolicySpec
 from kix_registry.weights import state_mismatch
 
 from kix_cli.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
-from kix_cli.learning.config import TrainConfig, runner_options
-from kix_cli.learning.workers import OverlappedRollouts, split_evenly, usable_workers
+from kix_cli.envs.catalog import make_task_envs
+from kix_cli.learning.config import TrainConfig
+from kix_cli.learning.rollouts import OverlappedRollouts
+from kix_cli.learning.workers import split_evenly, usable_workers
 
 Logger = Callable[[str, dict[str, Any]], None]
 
@@ -65,16 +67,6 @@ def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed)
     torch.manual_seed(seed)
-
-
-def make_task_envs(config: TrainConfig, count: int) -> list[Any]:
-    """Task environments with kix's observations (fast path unless reference_obs)."""
-    from kix_cli.envs.catalog import make_env
-    from kix_cli.envs.fast_view import FastObservationWrapper
-    from kix_cli.knowledge import ObjectViewWrapper
-
-    wrap = ObjectViewWrapper if config.reference_obs else FastObservationWrapper
-    return [wrap(make_env(config.env)) for _ in range(count)]
 
 
 @dataclass
@@ -416,7 +408,7 @@ class TrainingRun:
             overlap=config.overlap_rollouts,
         )
         try:
-            self._pretrain_loop(name, trainer, len(envs), done)
+            self._pretrain_loop(name, trainer, done)
         finally:
             trainer.close()
         if self.timed_out:  # a timed measurement, not a finished pretraining
@@ -428,37 +420,64 @@ class TrainingRun:
         self.log(f"skills/{name}", self.counters["frames"], {"eval/success_rate": rate})
         self.save()
 
-    def _pretrain_loop(self, name: str, trainer: Any, n_envs: int, done: int) -> None:
+    def _pretrain_loop(self, name: str, trainer: Any, done: int) -> None:
         config = self.config
-        stage = f"skills/{name}"
+
+        def record(total: int, step: int) -> None:
+            self.counters["stage_frames"]["skills"][name] = total
+
+        def reached_target() -> bool:
+            window = trainer.stats
+            return (
+                len(window.successes) == window.successes.maxlen
+                and self.last_stats["success_rate"] >= config.pretrain_target
+            )
+
+        # Scene episodes are not the task's: they do not count as the run's episodes.
+        self._stage_loop(
+            f"skills/{name}", trainer, config.pretrain_frames, done, record, reached_target, False
+        )
+
+    def _stage_loop(
+        self,
+        stage: str,
+        trainer: Any,
+        total: int,
+        done: int,
+        record: Callable[[int, int], None],
+        finished: Callable[[], bool] = lambda: False,
+        count_episodes: bool = True,
+    ) -> None:
+        """Train ``trainer`` (``train_iteration()``, ``frames``, ``stats``) from ``done``
+        to ``total`` frames: counters, the CSV row and progress after every update, a
+        checkpoint when due; stop early at the time limit or when ``finished()``.
+        ``record(done, step)`` keeps the stage's own counters."""
         start = time.monotonic()
         frames0 = done
-        while done < config.pretrain_frames:
+        while done < total:
+            frames_before = trainer.frames
+            episodes_before = trainer.stats.episodes
             logs = trainer.train_iteration()
-            step = trainer.rollout_steps * n_envs
+            step = trainer.frames - frames_before
             done += step
             self.counters["frames"] += step
+            if count_episodes:
+                self.counters["episodes"] += trainer.stats.episodes - episodes_before
             self.counters["updates"] += 1
-            self.counters["stage_frames"]["skills"][name] = done
+            record(done, step)
             self.last_stats = {k.split("/", 1)[1]: v for k, v in logs.items() if "charts/" in k}
             fps = (done - frames0) / max(time.monotonic() - start, 1e-9)
             self.log(stage, self.counters["frames"], {**logs, "charts/fps": fps})
-            self.on_progress(
-                StageProgress(stage, done, config.pretrain_frames, fps, self.last_stats)
-            )
+            self.on_progress(StageProgress(stage, done, total, fps, self.last_stats))
             self.maybe_save()
             if self.out_of_time():
                 self.timed_out = True
                 break
-            window = trainer.stats
-            if (
-                len(window.successes) == window.successes.maxlen
-                and self.last_stats["success_rate"] >= config.pretrain_target
-            ):
+            if finished():
                 break
 
     def _run_meta(self) -> None:
-        from kix_cli.execution.runner import KixRunner, reference_graphs
+        from kix_cli.agent import KixAgent
         from kix_cli.interaction.recommender import Recommender
         from kix_cli.learning.kix import KixTrainer, MetaLearner, SkillLearner
 
@@ -468,12 +487,10 @@ class TrainingRun:
             return
         skills = self.skill_objects
         policies = {name: self.modules[f"skill/{name}"] for name in skills}
-        envs = make_task_envs(config, config.envs)
+        envs = make_task_envs(config.env, config.envs, config.reference_obs)
 
-        def recommender_for(meta_module: torch.nn.Module) -> Recommender:
-            return Recommender.for_skills(
-                meta_module, skills, config.object_temperature, config.mask_preconditions
-            )
+        agent = KixAgent(config.agent, config, self.modules["meta"], skills, policies)
+        recommender_for = agent.recommender
 
         def learners_for(
             recommender: Recommender, acting: dict[str, torch.nn.Module], n_envs: int
@@ -510,16 +527,12 @@ class TrainingRun:
         ) -> KixTrainer:
             # Stream 0 is this process's share; the others run in rollout processes
             # (their learners only gather; this process's optimisers update).
-            runner = KixRunner(
+            runner = agent.runner(
                 part,
-                recommender,
-                skills,
-                acting,
-                config.agent,
                 self._seed(2) + 104_729 * stream,
-                **runner_options(config),
+                recommender=recommender,
+                policies=acting,
                 record_segments=lambda name: config.finetune_skills,
-                graphs=reference_graphs if config.reference_obs else None,
             )
             return KixTrainer(runner, *learners_for(recommender, acting, len(part)), helpers)
 
@@ -532,7 +545,7 @@ class TrainingRun:
             helper = trainer_for(envs, 0, recommender_for(acting_meta), acting)
             pairs = [(self.modules["meta"], acting_meta)]
             pairs += [(policies[name], acting[name]) for name in policies]
-            overlapped = OverlappedRollouts(pairs, helper._collect_for_parent)
+            overlapped = OverlappedRollouts(pairs, helper.collect_share)
             meta, learners = learners_for(recommender, policies, len(envs))
             trainer = KixTrainer(None, meta, learners, overlapped=overlapped)
         else:
@@ -549,30 +562,15 @@ class TrainingRun:
 
     def _meta_loop(self, trainer: Any, done: int) -> None:
         config = self.config
-        skills = self.skill_objects
-        start = time.monotonic()
-        frames0 = done
         finetune = self.counters.setdefault("finetune_frames", {})
-        while done < config.frames:
-            before = trainer.frames
-            episodes_before = trainer.stats.episodes
-            logs = trainer.train_iteration()
-            step = trainer.frames - before
-            done += step
-            self.counters["frames"] += step
-            self.counters["episodes"] += trainer.stats.episodes - episodes_before
-            self.counters["updates"] += 1
-            self.counters["stage_frames"]["meta"] = done
+
+        def record(total: int, step: int) -> None:
+            self.counters["stage_frames"]["meta"] = total
             if config.finetune_skills:
-                for name in skills:
+                for name in self.skill_objects:
                     finetune[name] = finetune.get(name, 0) + step
-            self.last_stats = {k.split("/", 1)[1]: v for k, v in logs.items() if "charts/" in k}
-            fps = (done - frames0) / max(time.monotonic() - start, 1e-9)
-            self.log("meta", self.counters["frames"], {**logs, "charts/fps": fps})
-            self.on_progress(StageProgress("meta", done, config.frames, fps, self.last_stats))
-            self.maybe_save()
-            if self.out_of_time():
-                break
+
+        self._stage_loop("meta", trainer, config.frames, done, record)
 
     def _run_base(self) -> None:
         from kix_cli.learning.flat import FlatPPO, ImageObservation
@@ -581,7 +579,8 @@ class TrainingRun:
         done = self.counters["stage_frames"]["base"]
         if done >= config.frames:
             return
-        envs = [ImageObservation(env) for env in make_task_envs(config, config.envs)]
+        tasks = make_task_envs(config.env, config.envs, config.reference_obs)
+        envs = [ImageObservation(env) for env in tasks]
         trainer = FlatPPO(
             envs,
             self.modules["base"],
@@ -593,30 +592,15 @@ class TrainingRun:
             overlap=config.overlap_rollouts,
         )
         try:
-            self._base_loop(trainer, len(envs), done)
+            self._base_loop(trainer, done)
         finally:
             trainer.close()
 
-    def _base_loop(self, trainer: Any, n_envs: int, done: int) -> None:
-        config = self.config
-        start = time.monotonic()
-        frames0 = done
-        while done < config.frames:
-            episodes_before = trainer.stats.episodes
-            logs = trainer.train_iteration()
-            step = trainer.rollout_steps * n_envs
-            done += step
-            self.counters["frames"] += step
-            self.counters["episodes"] += trainer.stats.episodes - episodes_before
-            self.counters["updates"] += 1
-            self.counters["stage_frames"]["base"] = done
-            self.last_stats = {k.split("/", 1)[1]: v for k, v in logs.items() if "charts/" in k}
-            fps = (done - frames0) / max(time.monotonic() - start, 1e-9)
-            self.log("base", self.counters["frames"], {**logs, "charts/fps": fps})
-            self.on_progress(StageProgress("base", done, config.frames, fps, self.last_stats))
-            self.maybe_save()
-            if self.out_of_time():
-                break
+    def _base_loop(self, trainer: Any, done: int) -> None:
+        def record(total: int, step: int) -> None:
+            self.counters["stage_frames"]["base"] = total
+
+        self._stage_loop("base", trainer, self.config.frames, done, record)
 
 
 def _finite(value: float | None) -> float | None:

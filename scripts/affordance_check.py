@@ -19,10 +19,7 @@ from typing import Any
 
 import torch
 
-from kix_cli.checkpoint import load_checkpoint
-from kix_cli.evaluate import evaluation_runner
-from kix_cli.learning.config import TrainConfig
-from kix_cli.train import make_task_envs
+from kix_cli.agent import KixAgent
 
 VALIDATION_SEED = 2_000_000
 _NEIGHBOURS = ((1, 0), (-1, 0), (0, 1), (0, -1))
@@ -57,10 +54,10 @@ def main(argv: list[str]) -> None:
         sys.exit(__doc__.strip().splitlines()[2])
     path, episodes = argv[0], int(argv[1]) if len(argv) > 1 else 8
     torch.set_num_threads(1)
-    ckpt = load_checkpoint(path, map_optimizers=False)
-    config = TrainConfig.from_dict({**ckpt.config, "fail_fast": True})
-    envs = make_task_envs(config, 16)
-    runner = evaluation_runner(ckpt, config, envs, VALIDATION_SEED, episodes, path)
+    agent = KixAgent.from_checkpoint(path, fail_fast=True)
+    seeds = iter(range(VALIDATION_SEED, VALIDATION_SEED + episodes))
+    envs = agent.task_envs(16)
+    runner = agent.runner(envs, VALIDATION_SEED, episode_seeds=seeds)
     tally: Counter = Counter()
     judge = runner._feasible
 

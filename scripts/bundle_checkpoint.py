@@ -16,7 +16,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from kix_cli.checkpoint import load_checkpoint, save_checkpoint
-from kix_cli.eval_cli import BUNDLED_DIR
+from kix_cli.checkpoints import BUNDLED_DIR
 
 
 def main() -> None:

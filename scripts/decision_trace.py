@@ -17,12 +17,9 @@ from collections import Counter
 import numpy as np
 import torch
 
-from kix_cli.checkpoint import load_checkpoint
+from kix_cli.agent import KixAgent
 from kix_cli.envs.catalog import resolve_env
-from kix_cli.evaluate import evaluation_runner
 from kix_cli.knowledge.graphs import NODE_TYPES
-from kix_cli.learning.config import TrainConfig
-from kix_cli.train import make_task_envs
 
 SEED = 1_000_000
 
@@ -38,10 +35,10 @@ def main(argv: list[str]) -> None:
     if not argv:
         sys.exit(__doc__.strip().splitlines()[2])
     path, episodes = argv[0], int(argv[1]) if len(argv) > 1 else 50
-    ckpt = load_checkpoint(path, map_optimizers=False)
-    config = TrainConfig.from_dict({**ckpt.config, **({"env": env} if env else {})})
     torch.set_num_threads(1)
-    runner = evaluation_runner(ckpt, config, make_task_envs(config, 16), SEED, episodes, path)
+    agent = KixAgent.from_checkpoint(path, env)
+    seeds = iter(range(SEED, SEED + episodes))
+    runner = agent.runner(agent.task_envs(16), SEED, episode_seeds=seeds)
     counts: dict[bool, Counter] = {True: Counter(), False: Counter()}
     played: dict[int, list[tuple[str, str, bool, bool]]] = {}
     done = 0

@@ -20,11 +20,8 @@ import time
 import numpy as np
 import torch
 
-from kix_cli.checkpoint import load_checkpoint
+from kix_cli.agent import KixAgent
 from kix_cli.envs.catalog import resolve_env
-from kix_cli.evaluate import evaluation_runner
-from kix_cli.learning.config import TrainConfig
-from kix_cli.train import make_task_envs
 
 VALIDATION_SEED = 2_000_000
 
@@ -44,10 +41,9 @@ def main(argv: list[str]) -> None:
     if "env" in overrides:
         overrides["env"] = resolve_env(str(overrides["env"]))
     torch.set_num_threads(1)
-    ckpt = load_checkpoint(path, map_optimizers=False)
-    config = TrainConfig.from_dict({**ckpt.config, **overrides})
-    envs = make_task_envs(config, 16)
-    runner = evaluation_runner(ckpt, config, envs, VALIDATION_SEED, episodes, path)
+    agent = KixAgent.from_checkpoint(path, **overrides)
+    seeds = iter(range(VALIDATION_SEED, VALIDATION_SEED + episodes))
+    runner = agent.runner(agent.task_envs(16), VALIDATION_SEED, episode_seeds=seeds)
     played, frames, start = [], 0, time.perf_counter()
     while len(played) < episodes:
         out = runner.tick()

@@ -31,7 +31,8 @@ from kix_cli.checkpoint import (
     save_checkpoint,
     skill_weights_file_from_checkpoint,
 )
-from kix_cli.cli import KixError, build_app
+from kix_cli.cli import build_app
+from kix_cli.cli.errors import KixError
 
 SKILLS = ("open", "pickup")
 SPEC = PolicySpec()

@@ -8,11 +8,7 @@ import sys
 
 import pytest
 
-
-def kix(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "kix_cli", *args], capture_output=True, text=True, timeout=300
-    )
+from tests.conftest import kix
 
 
 def test_help_lists_every_command():

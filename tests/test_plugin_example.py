@@ -20,7 +20,7 @@ from kix_registry.hookspecs import ENTRY_POINT_GROUP
 from kix_registry.manager import discover, interaction_names
 from typer.testing import CliRunner
 
-from kix_cli.skills_cli import build_skills_app
+from kix_cli.cli.skills import build_skills_app
 
 from .plugins.fakedist import on_sys_path, write_dist
 
@@ -132,7 +132,7 @@ def test_cli_warns_about_a_broken_plugin_and_lists_the_rest(tmp_path, monkeypatc
 
 
 def test_cli_duplicate_skill_is_a_one_line_user_error(tmp_path, monkeypatch):
-    from kix_cli.cli import KixError
+    from kix_cli.cli.errors import KixError
 
     monkeypatch.setenv("KIX_PLUGINS", "kix-skills,kix-skill-pickup2")
     write_dist(

@@ -19,6 +19,7 @@ import pytest
 import torch
 
 from kix_cli.checkpoint import load_checkpoint, save_checkpoint
+from tests.conftest import kix, one_line, popen_kix
 from tests.plugins.fakedist import write_dist
 
 BUNDLED = Path(__file__).resolve().parents[1] / "kix_cli" / "checkpoints"
@@ -26,33 +27,6 @@ KIX_R = BUNDLED / "kix-r-1dlhb.ckpt"
 BASE = ["--agent", "base", "--envs", "2", "--save-every", "600"]
 ROOT = os.geteuid() == 0 if hasattr(os, "geteuid") else False
 LINUX = sys.platform.startswith("linux")
-
-
-def kix(*args: str, env: dict | None = None, timeout: float = 120) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "kix_cli", *args],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        env={**os.environ, **(env or {})},
-    )
-
-
-def one_line(result: subprocess.CompletedProcess) -> str:
-    """The single line a refused command prints (asserts it is one, not a traceback)."""
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1, result.stderr
-    assert "Traceback" not in result.stderr and "internal error" not in result.stderr
-    return lines[0]
-
-
-def popen_kix(*args: str) -> subprocess.Popen:
-    return subprocess.Popen(
-        [sys.executable, "-m", "kix_cli", *args],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
 
 
 def wait_for(condition, timeout: float, what: str) -> None:

@@ -212,8 +212,8 @@ import json  # noqa: E402
 import pytest  # noqa: E402
 from typer.testing import CliRunner  # noqa: E402
 
-from kix_cli.cli import KixError  # noqa: E402
-from kix_cli.skills_cli import build_skills_app  # noqa: E402
+from kix_cli.cli.errors import KixError  # noqa: E402
+from kix_cli.cli.skills import build_skills_app  # noqa: E402
 
 BUILTINS = ["reach", "open", "open-with-key", "reveal", "pickup", "drop"]
 

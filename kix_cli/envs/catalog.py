@@ -7,12 +7,16 @@ classes until an environment is actually made.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import gymnasium as gym
+from kix_registry.errors import UserError
 
 
-class UnknownEnvError(ValueError):
+class UnknownEnvError(UserError, ValueError):
     """An --env or --task value that names no environment."""
+
+    exit_code = 2  # bad input
 
 
 @dataclass(frozen=True)
@@ -113,3 +117,13 @@ def make_env(env: str | int, **kwargs: object) -> gym.Env:
 def short_name(env_id: str) -> str:
     """The short name of a gymnasium ID (the ID itself when it has none)."""
     return next((spec.name for spec in ENVS if spec.id == env_id), env_id)
+
+
+def make_task_envs(env: str, count: int, reference_obs: bool = False) -> list[Any]:
+    """``count`` environments of ``env`` with kix's observations (the view plus object
+    identities): the fast path, or minigrid's own with ``reference_obs`` (slow)."""
+    if reference_obs:
+        from kix_cli.knowledge import ObjectViewWrapper as wrap
+    else:
+        from kix_cli.envs.fast_view import FastObservationWrapper as wrap
+    return [wrap(make_env(env)) for _ in range(count)]

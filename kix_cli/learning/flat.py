@@ -19,14 +19,14 @@ from torch import nn
 
 from kix_cli.execution.inference import log_softmax, policy_forward
 from kix_cli.learning.ppo import PPOConfig, categorical_evaluate, compute_gae, ppo_update
-from kix_cli.learning.workers import (
-    CollectorProcess,
+from kix_cli.learning.rollouts import (
+    ForkedRollouts,
+    LocalRollouts,
     OverlappedRollouts,
-    close_rollouts,
-    share,
-    split_evenly,
-    usable_workers,
+    Rollouts,
+    Share,
 )
+from kix_cli.learning.workers import share, split_evenly, usable_workers
 
 
 class ImageObservation(gym.ObservationWrapper):
@@ -106,41 +106,39 @@ class FlatPPO:
         # A rollout process's share samples from its own stream.
         self.generator = torch.Generator().manual_seed(seed + 104_729 * stream)
         self.stats = EpisodeStats()
+        # Episodes this process's share finished since its last collect_share().
+        self._share_stats = EpisodeStats()
         self.frames = 0
         self.updates = 0
-        self._collectors: list[CollectorProcess] = []
-        self._overlapped: OverlappedRollouts | None = None
+        self.rollouts: Rollouts
         if overlap:
             # The rollout process acts with a copy of the policy, refreshed between
             # batches.
             acting = copy.deepcopy(policy)
             helper = FlatPPO(list(envs), acting, config, rollout_steps, seed, self.optimizer)
-            self._overlapped = OverlappedRollouts([(policy, acting)], helper._collect_for_parent)
+            self.rollouts = OverlappedRollouts([(policy, acting)], helper.collect_share)
             return
         # Environment i resets with seed + i however the environments are shared out.
         obs = [env.reset(seed=seed + first_env + i)[0] for i, env in enumerate(self.envs)]
         self._obs = np.stack(obs)
         self._episode_return = np.zeros(len(self.envs), dtype=np.float64)
         self._episode_length = np.zeros(len(self.envs), dtype=np.int64)
-        if len(shares) > 1:
-            share([policy])
-            start = len(self.envs)
-            for index, part in enumerate(shares[1:], start=1):
-                helper = FlatPPO(
-                    part, policy, config, rollout_steps, seed, self.optimizer, 1, start, index
-                )
-                self._collectors.append(CollectorProcess(helper._collect_for_parent))
-                start += len(part)
+        if len(shares) == 1:
+            self.rollouts = LocalRollouts(self.collect_share)
+            return
+        share([policy])
+        others, start = [], len(self.envs)
+        for index, part in enumerate(shares[1:], start=1):
+            helper = FlatPPO(
+                part, policy, config, rollout_steps, seed, self.optimizer, 1, start, index
+            )
+            others.append(helper.collect_share)
+            start += len(part)
+        self.rollouts = ForkedRollouts(self.collect_share, others)
 
     def close(self) -> None:
         """Stop the rollout processes (a no-op with one worker and no overlap)."""
-        close_rollouts(self._collectors, self._overlapped)
-        self._collectors, self._overlapped = [], None
-
-    def _collect_for_parent(self) -> tuple[dict[str, np.ndarray], list, int]:
-        frames = self.frames
-        batch = self._collect_own()
-        return {k: v.numpy() for k, v in batch.items()}, self.stats.drain(), self.frames - frames
+        self.rollouts.close()
 
     def _success(self, info: dict[str, Any], reward: float, terminated: bool) -> bool:
         if "success" in info:
@@ -152,31 +150,20 @@ class FlatPPO:
 
         With ``overlap`` it is the rollout the process collected during the last
         update, and the next one starts with the current weights."""
-        if self._overlapped is not None:
-            arrays, episodes, frames = self._overlapped.next()
-            for episode in episodes:
-                self.stats.add(*episode)
-            self.stats.drain()
-            self.frames += frames
-            return {k: torch.from_numpy(v) for k, v in arrays.items()}
-        for collector in self._collectors:
-            collector.start()
-        batch = self._collect_own()
-        if not self._collectors:
-            self.stats.drain()
-            return batch
-        parts = [batch]
-        for collector in self._collectors:
-            arrays, episodes, frames = collector.result()
+        parts = []
+        for arrays, episodes, frames in self.rollouts.collect():
             parts.append({k: torch.from_numpy(v) for k, v in arrays.items()})
             for episode in episodes:
                 self.stats.add(*episode)
             self.frames += frames
         self.stats.drain()
-        return {key: torch.cat([part[key] for part in parts]) for key in batch}
+        if len(parts) == 1:
+            return parts[0]
+        return {key: torch.cat([part[key] for part in parts]) for key in parts[0]}
 
-    def _collect_own(self) -> dict[str, torch.Tensor]:
-        """One rollout of this process's environments."""
+    def collect_share(self) -> Share:
+        """One rollout of this collector's environments: (arrays, finished episodes,
+        frames), what :meth:`collect` merges from every share."""
         steps, n = self.rollout_steps, len(self.envs)
         obs_buf = np.zeros((steps, n, *self._obs.shape[1:]), dtype=np.float32)
         actions = np.zeros((steps, n), dtype=np.int64)
@@ -195,7 +182,7 @@ class FlatPPO:
                 self._episode_return[i] += reward
                 self._episode_length[i] += 1
                 if terminated or truncated:
-                    self.stats.add(
+                    self._share_stats.add(
                         self._episode_return[i],
                         self._success(info, reward, terminated),
                         int(self._episode_length[i]),
@@ -211,14 +198,14 @@ class FlatPPO:
         advantages, returns = compute_gae(
             rewards, values, dones, last_values, self.config.gamma, self.config.gae_lambda
         )
-        self.frames += steps * n
-        return {
-            "obs": torch.from_numpy(obs_buf.reshape(steps * n, *obs_buf.shape[2:])),
-            "actions": torch.from_numpy(actions.reshape(-1)),
-            "logprobs": torch.from_numpy(logprobs.reshape(-1)),
-            "advantages": torch.from_numpy(advantages.reshape(-1)),
-            "returns": torch.from_numpy(returns.reshape(-1)),
+        arrays = {
+            "obs": obs_buf.reshape(steps * n, *obs_buf.shape[2:]),
+            "actions": actions.reshape(-1),
+            "logprobs": logprobs.reshape(-1),
+            "advantages": advantages.reshape(-1),
+            "returns": returns.reshape(-1),
         }
+        return arrays, self._share_stats.drain(), steps * n
 
     def update(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
         """The PPO update on one collected batch."""

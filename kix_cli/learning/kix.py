@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -26,12 +27,14 @@ from kix_cli.learning.ppo import (
     ppo_update,
     segment_gae,
 )
-from kix_cli.learning.workers import (
-    CollectorProcess,
+from kix_cli.learning.rollouts import (
+    ForkedRollouts,
+    LocalRollouts,
     OverlappedRollouts,
-    close_rollouts,
-    share,
+    Rollouts,
+    Share,
 )
+from kix_cli.learning.workers import share
 
 # What a rollout process's share of a meta batch is: the decisions with their
 # advantages and returns (GAE runs per environment, so it runs where they were played).
@@ -124,17 +127,7 @@ class MetaLearner:
             )
             return logprob, entropy, chosen_value
 
-        logs = ppo_update(
-            evaluate,
-            self.optimizer,
-            self.recommender.policy.parameters(),
-            old_logprobs,
-            torch.tensor(np.array(advantages, dtype=np.float32)),
-            torch.tensor(np.array(returns, dtype=np.float32)),
-            self.config,
-            self.generator,
-        )
-        self.updates += 1
+        logs = _ppo(self, evaluate, self.recommender.policy, old_logprobs, advantages, returns)
         return {f"meta/{k}": v for k, v in logs.items()}
 
 
@@ -184,18 +177,36 @@ class SkillLearner:
         evaluate = categorical_evaluate(
             self.policy, torch.from_numpy(np.stack(obs)), torch.tensor(actions)
         )
-        logs = ppo_update(
-            evaluate,
-            self.optimizer,
-            self.policy.parameters(),
-            torch.tensor(logprobs, dtype=torch.float32),
-            torch.tensor(np.array(advantages, dtype=np.float32)),
-            torch.tensor(np.array(returns, dtype=np.float32)),
-            self.config,
-            self.generator,
-        )
-        self.updates += 1
+        logs = _ppo(self, evaluate, self.policy, logprobs, advantages, returns)
         return {f"skill/{self.name}/{k}": v for k, v in logs.items()}
+
+
+def _ppo(
+    learner: MetaLearner | SkillLearner,
+    evaluate: Any,
+    module: torch.nn.Module,
+    logprobs: Any,
+    advantages: Any,
+    returns: Any,
+) -> dict[str, float]:
+    """One PPO update of ``module`` with the learner's optimiser, config and generator
+    (sampled log-probabilities, advantages and returns as float32 sequences)."""
+
+    def floats(values: Any) -> torch.Tensor:
+        return torch.as_tensor(np.asarray(values, dtype=np.float32))
+
+    logs = ppo_update(
+        evaluate,
+        learner.optimizer,
+        module.parameters(),
+        floats(logprobs),
+        floats(advantages),
+        floats(returns),
+        learner.config,
+        learner.generator,
+    )
+    learner.updates += 1
+    return logs
 
 
 @dataclass
@@ -276,10 +287,11 @@ class KixStats:
 class KixTrainer:
     """Meta-policy (and optionally skill) learning on N environments.
 
-    ``helpers`` are trainers over other shares of the environments (their own
-    runners, learners that only gather); each runs in a forked rollout process
-    (:mod:`kix_cli.learning.workers`) and collects while this one does. Call
-    :meth:`close` when done to stop them.
+    Experience comes from :attr:`rollouts` (:mod:`kix_cli.learning.rollouts`): this
+    trainer's own runner collects in-process; ``helpers`` (trainers over other shares
+    of the environments, with learners that only gather) collect beside it in forked
+    processes; ``overlapped`` collects every environment in one process while this
+    trainer updates. Call :meth:`close` when done to stop them.
     """
 
     def __init__(
@@ -296,53 +308,52 @@ class KixTrainer:
         self.meta = meta
         self.skills = skills
         self.stats = KixStats()
+        # What this trainer's own share recorded since its last collect_share().
+        self._share_stats = KixStats()
         self.frames = 0
-        self._collectors: list[CollectorProcess] = []
-        self._overlapped = overlapped
-        if helpers:
-            if runner is None:
-                raise ValueError("helpers collect beside this trainer's runner; it has none")
+        self.rollouts: Rollouts
+        if overlapped is not None:
+            self.rollouts = overlapped
+        elif helpers:
             modules = [runner.recommender.policy, *runner.policies.values()]
             share(list({id(m): m for m in modules}.values()))
-            for helper in helpers:
-                self._collectors.append(CollectorProcess(helper._collect_for_parent))
+            self.rollouts = ForkedRollouts(self.collect_share, [h.collect_share for h in helpers])
+        else:
+            self.rollouts = LocalRollouts(self.collect_share)
 
     def close(self) -> None:
         """Stop the rollout processes (a no-op without helpers or overlap)."""
-        close_rollouts(self._collectors, self._overlapped)
-        self._collectors, self._overlapped = [], None
+        self.rollouts.close()
 
-    def _collect_for_parent(self) -> tuple[Prepared | None, dict[str, list[Segment]], list, int]:
+    def collect_share(self) -> Share:
+        """Tick this trainer's runner until its meta learner has a full batch share:
+        (prepared decisions, skill segments, statistics events, frames)."""
+        # Scores cached before an update are stale; in a rollout process no version
+        # counter tells (the weights change in another process).
         self.runner.recommender.clear_cache()
-        frames = self.frames
-        self.collect()
-        prepared = self.meta.prepare(self.runner) if self.meta is not None else None
-        segments = {name: learner.take_segments() for name, learner in self.skills.items()}
-        return prepared, segments, self.stats.drain(), self.frames - frames
-
-    def collect(self) -> None:
-        """Tick the runner until the meta learner has a full batch."""
         target = self.meta.batch_decisions if self.meta is not None else 1
-        gathered = 0
+        gathered = frames = 0
+        stats = self._share_stats
         while gathered < target:
             result = self.runner.tick()
-            self.frames += result.frames
+            frames += result.frames
             for i, transition in result.transitions:
                 gathered += 1
-                self.stats.add_decision(
-                    transition.interaction, transition.success, transition.steps
-                )
+                stats.add_decision(transition.interaction, transition.success, transition.steps)
                 if self.meta is not None:
                     self.meta.add(i, transition)
             for segment in result.segments:
-                self.stats.add_outcome(segment.skill, segment.success)
+                stats.add_outcome(segment.skill, segment.success)
                 if segment.skill in self.skills:
                     self.skills[segment.skill].add(segment)
             for episode in result.episodes:
-                self.stats.add_episode(episode)
+                stats.add_episode(episode)
+        prepared = self.meta.prepare(self.runner) if self.meta is not None else None
+        segments = {name: learner.take_segments() for name, learner in self.skills.items()}
+        return prepared, segments, stats.drain(), frames
 
-    def _take(self, result: tuple, prepared: list[Prepared]) -> None:
-        """Merge what a rollout process collected."""
+    def _take(self, result: Share, prepared: list[Prepared]) -> None:
+        """Merge one share of the batch."""
         share_, segments, events, frames = result
         if share_ is not None:
             prepared.append(share_)
@@ -354,16 +365,8 @@ class KixTrainer:
 
     def train_iteration(self) -> dict[str, float]:
         prepared: list[Prepared] = []
-        if self._overlapped is not None:
-            self._take(self._overlapped.next(), prepared)
-        else:
-            for collector in self._collectors:
-                collector.start()
-            self.collect()
-            if self.meta is not None:
-                prepared.append(self.meta.prepare(self.runner))
-            for collector in self._collectors:
-                self._take(collector.result(), prepared)
+        for result in self.rollouts.collect():
+            self._take(result, prepared)
         self.stats.drain()
         logs: dict[str, float] = {}
         if self.meta is not None:

@@ -1,4 +1,4 @@
-"""Rollouts on several cores: forked processes that collect experience.
+"""Forked rollout processes: the process mechanics behind :mod:`kix_cli.learning.rollouts`.
 
 Two ways to use them:
 
@@ -9,12 +9,12 @@ Two ways to use them:
   memory (``Module.share_memory``) before the fork, so a child always acts with the
   trainer's current weights without copying them, and because updates only run while
   the children wait, nobody reads weights that are being written.
-* **Overlap** (``--overlap-rollouts``, :class:`OverlappedRollouts`): one process
-  collects every environment's next batch while the trainer updates on the last
-  one. It acts with its own copy of the networks in shared memory, which the trainer
-  refreshes between two batches, so each batch comes from the weights one update
-  before those it updates (the policy lag of asynchronous PPO; the clipped ratio
-  corrects for it).
+* **Overlap** (``--overlap-rollouts``,
+  :class:`~kix_cli.learning.rollouts.OverlappedRollouts`): one process collects
+  every environment's next batch while the trainer updates on the last one. It acts
+  with its own copy of the networks in shared memory, which the trainer refreshes
+  between two batches, so each batch comes from the weights one update before those
+  it updates (the policy lag of asynchronous PPO; the clipped ratio corrects for it).
 
 ``fork`` rather than ``spawn``: the child inherits its environments, networks and
 generators as they are, with nothing to rebuild or pickle. Children run one torch
@@ -155,53 +155,6 @@ class CollectorProcess:
         self._connection.close()
 
 
-class OverlappedRollouts:
-    """A rollout process that collects the next batch while the trainer updates.
-
-    ``pairs`` are (trainer's module, acting copy) pairs; the copies are what the
-    process's ``collect`` acts with. :meth:`next` returns the batch collected since
-    the last call (the first call collects one first) and starts the next one with
-    the trainer's weights as they are now.
-    """
-
-    def __init__(
-        self, pairs: list[tuple[torch.nn.Module, torch.nn.Module]], collect: Callable[[], Any]
-    ) -> None:
-        self.pairs = pairs
-        share([acting for _, acting in pairs])
-        self._sync()
-        self.process = CollectorProcess(collect)
-
-    def _sync(self) -> None:
-        with torch.no_grad():
-            for module, acting in self.pairs:
-                for target, source in zip(
-                    acting.state_dict().values(), module.state_dict().values()
-                ):
-                    target.copy_(source)
-
-    def next(self) -> Any:
-        if not self.process.pending:
-            self.process.start()
-        result = self.process.result()
-        self._sync()  # the process is idle: safe to write its weights
-        self.process.start()
-        return result
-
-    def close(self) -> None:
-        self.process.close()
-
-
-def close_rollouts(
-    collectors: list[CollectorProcess], overlapped: OverlappedRollouts | None
-) -> None:
-    """Stop a trainer's rollout processes, whichever kind it has."""
-    for collector in collectors:
-        collector.close()
-    if overlapped is not None:
-        overlapped.close()
-
-
 def split_evenly(items: list[Any], parts: int) -> list[list[Any]]:
     """``items`` in ``parts`` contiguous slices whose sizes differ by at most one."""
     if parts < 1:
@@ -230,8 +183,6 @@ def usable_workers(requested: int, envs: int) -> int:
 __all__ = [
     "CollectorError",
     "CollectorProcess",
-    "OverlappedRollouts",
-    "close_rollouts",
     "share",
     "split_evenly",
     "usable_workers",

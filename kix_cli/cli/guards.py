@@ -14,6 +14,8 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from kix_cli.cli.errors import fail
+
 if TYPE_CHECKING:
     from kix_registry.manager import SkillRegistry
 
@@ -23,16 +25,10 @@ MAX_SEED = 2**31 - 1
 PROBE_RESETS = 5
 
 
-def _error(message: str, usage: bool = True) -> Exception:
-    from kix_cli.errors import EXIT_USAGE, KixError
-
-    return KixError(message, EXIT_USAGE if usage else 1)
-
-
 def check_seed(seed: int, flag: str = "--seed") -> None:
     """Seeds must fit numpy's 32-bit generators."""
     if not 0 <= seed <= MAX_SEED:
-        raise _error(f"{flag} must be between 0 and {MAX_SEED}, got {seed}")
+        raise fail(f"{flag} must be between 0 and {MAX_SEED}, got {seed}", usage=True)
 
 
 def check_folder(folder: Path, flag: str, shown: Path | None = None) -> None:
@@ -41,24 +37,25 @@ def check_folder(folder: Path, flag: str, shown: Path | None = None) -> None:
     for above in (folder, *folder.parents):
         if above.exists():
             if not above.is_dir():
-                raise _error(
-                    f"{flag} {shown}: {above} is a file, not a folder; choose another path"
+                raise fail(
+                    f"{flag} {shown}: {above} is a file, not a folder; choose another path",
+                    usage=True,
                 )
             break
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as error:
         reason = error.strerror or type(error).__name__
-        raise _error(
-            f"{flag} {shown}: cannot create {folder} ({reason}); choose another path"
+        raise fail(
+            f"{flag} {shown}: cannot create {folder} ({reason}); choose another path", usage=True
         ) from None
     try:  # the honest test: permissions, read-only mounts, /proc, full quotas
         with tempfile.TemporaryFile(dir=folder):
             pass
     except OSError as error:
         reason = error.strerror or type(error).__name__
-        raise _error(
-            f"{flag} {shown}: cannot write in {folder} ({reason}); choose another path"
+        raise fail(
+            f"{flag} {shown}: cannot write in {folder} ({reason}); choose another path", usage=True
         ) from None
 
 
@@ -66,7 +63,7 @@ def check_output(path: Path, flag: str = "--out") -> None:
     """``path`` can be written: its folder exists or can be created and is writable."""
     check_folder(path.parent, flag, shown=path)
     if path.is_dir():
-        raise _error(f"{flag} {path} is a folder; give a file name")
+        raise fail(f"{flag} {path} is a folder; give a file name", usage=True)
 
 
 def _environment(env_id: str) -> Any:
@@ -77,11 +74,12 @@ def _environment(env_id: str) -> Any:
     try:
         env = make_env(env_id)
     except Exception as error:  # gymnasium raises many kinds for an unusable ID
-        raise _error(f"--env {env_id}: cannot be created ({error})") from None
+        raise fail(f"--env {env_id}: cannot be created ({error})", usage=True) from None
     if not isinstance(env.unwrapped, MiniGridEnv):
-        raise _error(
+        raise fail(
             f"--env {env_id} is not a MiniGrid environment; kix trains on MiniGrid "
-            "tasks (see `kix envs`, or give a MiniGrid-* ID)"
+            "tasks (see `kix envs`, or give a MiniGrid-* ID)",
+            usage=True,
         )
     return env
 
@@ -111,9 +109,10 @@ def check_env(env_id: str, agent: str, registry: SkillRegistry | None) -> None:
     present = object_types(env) - {"wall", "floor", "empty", "unseen"}
     if not present & targets:
         have = ", ".join(sorted(present)) or "none"
-        raise _error(
+        raise fail(
             f"--env {env_id}: no {agent} skill can ever apply there (its objects: {have}; "
-            f"the skills target {', '.join(sorted(targets))}); train --agent base on it"
+            f"the skills target {', '.join(sorted(targets))}); train --agent base on it",
+            usage=True,
         )
 
 
@@ -163,9 +162,10 @@ def given_on_command_line(context: Any) -> dict[str, Any]:
 def check_resume_target(resume: Path, out: Path) -> None:
     """``--resume A --out B`` may write B only when B is A or does not exist yet."""
     if out.exists() and not (resume.exists() and os.path.samefile(resume, out)):
-        raise _error(
+        raise fail(
             f"{out} exists; --resume {resume} writes to --out, so give a new file "
-            f"or leave --out out to continue in {resume}"
+            f"or leave --out out to continue in {resume}",
+            usage=True,
         )
 
 
@@ -177,7 +177,7 @@ def load_registry(console: Any | None = None) -> SkillRegistry:
     try:
         registry = discover()
     except PluginError as error:
-        raise _error(str(error), usage=False) from None
+        raise fail(str(error)) from None
     if console is not None:
         for problem in registry.problems:
             console.print(
@@ -189,25 +189,15 @@ def load_registry(console: Any | None = None) -> SkillRegistry:
     return registry
 
 
-def missing_skill_reason(name: str, registry: SkillRegistry) -> str:
-    """Why skill ``name`` is not installed: the plugins that failed to load (one of
-    them may be the one providing it), or else the skills that are installed."""
-    broken = [p for p in registry.problems if p.kind == "import-error"]
-    named = [p for p in broken if p.plugin == name]  # entry points are named after skills
-    if named or broken:
-        return "a plugin failed to load: " + "; ".join(str(p) for p in (named or broken))
-    installed = ", ".join(e.skill.name for e in registry.ordered()) or "none"
-    return f"installed: {installed}"
-
-
 def check_skills_installed(names: list[str], registry: SkillRegistry, where: str) -> None:
     """Every skill a checkpoint needs comes from an installed plugin."""
+    from kix_cli.agent import missing_skill_reason
+
     for name in names:
         if name not in registry:
-            raise _error(
+            raise fail(
                 f"{where} needs skill {name!r}, which is not installed "
                 f"({missing_skill_reason(name, registry)})",
-                usage=False,
             )
 
 
@@ -224,12 +214,14 @@ def lock_output(context: Any, out: Path, what: str, new: bool) -> None:
     try:
         lock.__enter__()
     except OutputLockedError as error:
-        raise _error(str(error), usage=False) from None
+        raise fail(str(error)) from None
     except OSError as error:
         reason = error.strerror or type(error).__name__
-        raise _error(
-            f"--out {out}: cannot create its lock file ({reason}); choose another path"
+        raise fail(
+            f"--out {out}: cannot create its lock file ({reason}); choose another path", usage=True
         ) from None
     context.call_on_close(lambda: lock.__exit__(None, None, None))
     if new and out.exists():
-        raise _error(f"{out} exists; pass --resume {out} to continue it or --out for a new file")
+        raise fail(
+            f"{out} exists; pass --resume {out} to continue it or --out for a new file", usage=True
+        )

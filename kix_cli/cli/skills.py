@@ -23,6 +23,10 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
+from kix_cli.cli.display import stderr
+from kix_cli.cli.errors import fail
+from kix_cli.cli.options import command_group
+
 if TYPE_CHECKING:
     from kix_registry.manager import SkillEntry, SkillRegistry
 
@@ -42,26 +46,14 @@ VariantFilter = Annotated[
 JsonOption = Annotated[bool, typer.Option("--json", help="Print what was written as JSON.")]
 
 
-def _error(message: str, usage: bool = False) -> Exception:
-    from kix_cli.errors import EXIT_USAGE, KixError
-
-    return KixError(message, EXIT_USAGE if usage else 1)
-
-
-def _stderr():
-    from rich.console import Console
-
-    return Console(stderr=True)
-
-
 def _registry() -> SkillRegistry:
     from kix_registry.manager import PluginError, discover
 
     try:
         registry = discover()
     except PluginError as error:
-        raise _error(str(error)) from None
-    console = _stderr()
+        raise fail(str(error)) from None
+    console = stderr()
     for problem in registry.problems:
         console.print(
             f"[yellow]warning:[/] skipped {problem}", markup=True, highlight=False, soft_wrap=True
@@ -73,7 +65,7 @@ def _check_variant(variant: str) -> None:
     from kix_registry import VARIANTS
 
     if variant not in VARIANTS:
-        raise _error(f"--variant must be one of {', '.join(VARIANTS)}, got {variant!r}", True)
+        raise fail(f"--variant must be one of {', '.join(VARIANTS)}, got {variant!r}", True)
 
 
 def _weights_summary(entry: SkillEntry, variant: str) -> dict[str, Any]:
@@ -113,17 +105,17 @@ def _weight_files(source: Path) -> list[Path]:
     if source.is_file():
         return [source]
     if not source.is_dir():
-        raise _error(f"no such weights file or folder: {source}", True)
+        raise fail(f"no such weights file or folder: {source}", True)
     files = sorted(source.glob(f"*{WEIGHTS_SUFFIX}"))
     if not files:
-        raise _error(f"no *{WEIGHTS_SUFFIX} skill weights files in {source}", True)
+        raise fail(f"no *{WEIGHTS_SUFFIX} skill weights files in {source}", True)
     return files
 
 
 def _checkpoint_error(error: Exception) -> Exception:
     from kix_cli.checkpoint import CheckpointNotFoundError
 
-    return _error(str(error), isinstance(error, CheckpointNotFoundError))
+    return fail(str(error), isinstance(error, CheckpointNotFoundError))
 
 
 def _select(
@@ -133,14 +125,14 @@ def _select(
     missing = sorted(set(skills) - set(found))
     if missing:
         have = ", ".join(sorted(found)) or "none"
-        raise _error(f"no weights for skill {missing[0]!r} in {where} (it has: {have})", True)
+        raise fail(f"no weights for skill {missing[0]!r} in {where} (it has: {have})", True)
     chosen = [
         name
         for name in sorted(found)
         if (not skills or name in skills) and (not variant or found[name] == variant)
     ]
     if not chosen:
-        raise _error(f"no skill weights to copy from {where} with these filters", True)
+        raise fail(f"no skill weights to copy from {where} with these filters", True)
     return chosen
 
 
@@ -163,7 +155,7 @@ def _export(
     found = {name: ckpt.skills[name]["variant"] for name in ckpt.skill_names()}
     chosen = _select(found, skills, variant, ckpt_path)
     builders = _registry().builders()
-    from kix_cli.guards import check_folder
+    from kix_cli.cli.guards import check_folder
 
     check_folder(out, "--out")
     # All or nothing: every file is written and verified in a staging folder inside
@@ -179,7 +171,7 @@ def _export(
                 )
                 metadata = read_metadata(staged, skill=name)
             except (CheckpointError, WeightsError) as error:
-                raise _error(f"checkpoint {ckpt_path}: {error}; nothing was written") from None
+                raise fail(f"checkpoint {ckpt_path}: {error}; nothing was written") from None
             written.append(
                 {
                     "skill": name,
@@ -193,7 +185,7 @@ def _export(
         for entry in written:
             os.replace(entry.pop("staged"), entry["to"])
     except OSError as error:
-        raise _error(
+        raise fail(
             f"--out {out}: cannot write ({error.strerror or error}); choose another folder"
         ) from None
     finally:
@@ -212,9 +204,9 @@ def _import(
         with output_lock(into, "kix skills import"):
             return _import_locked(files, into, skills, variant)
     except OutputLockedError as error:
-        raise _error(str(error)) from None
+        raise fail(str(error)) from None
     except OSError as error:  # no lock file beside a checkpoint in a read-only folder
-        raise _error(f"cannot write checkpoint {into}: {error.strerror or error}") from None
+        raise fail(f"cannot write checkpoint {into}: {error.strerror or error}") from None
 
 
 def _import_locked(
@@ -236,16 +228,16 @@ def _import_locked(
             metadata = read_metadata(path)
         except WeightsError as error:
             if _is_checkpoint(path):
-                raise _error(
+                raise fail(
                     f"{path} is a run checkpoint, not a skill weights file; "
                     "write its skills out with `kix skills export` first",
                     True,
                 ) from None
-            raise _error(str(error)) from None
+            raise fail(str(error)) from None
         if variant and metadata.variant != variant:
             continue
         if metadata.skill in by_skill:
-            raise _error(
+            raise fail(
                 f"both {by_skill[metadata.skill][0]} and {path} hold skill "
                 f"{metadata.skill!r}; pass --variant or --skill",
                 True,
@@ -267,7 +259,7 @@ def _import_locked(
             loaded = load_weights(path, skill=name, architectures=builders)
             ckpt = checkpoint_with_skill(ckpt, name, loaded.module.state_dict(), loaded.metadata)
         except (WeightsError, CheckpointError) as error:
-            raise _error(f"cannot import {path} into {into}: {error}") from None
+            raise fail(f"cannot import {path} into {into}: {error}") from None
         written.append(
             {
                 "skill": name,
@@ -280,7 +272,7 @@ def _import_locked(
     try:
         save_checkpoint(into, ckpt)  # atomic: the old file stays intact if this fails
     except (CheckpointError, OSError) as error:
-        raise _error(f"cannot write checkpoint {into}: {error}") from None
+        raise fail(f"cannot write checkpoint {into}: {error}") from None
     return written
 
 
@@ -298,19 +290,15 @@ def _report_copies(written: list[dict[str, Any]], as_json: bool) -> None:
     if as_json:
         print(json.dumps(written, indent=2))
         return
-    console = _stderr()
+    console = stderr()
     for item in written:
         console.print(f"{item['skill']} ({item['variant']}) -> {item['to']}", highlight=False)
 
 
 def build_skills_app() -> typer.Typer:
     """The ``kix skills`` sub-app."""
-    app = typer.Typer(
-        name="skills",
-        help="List, show, export and import interaction skills and their weights.",
-        no_args_is_help=True,
-        add_completion=False,
-        pretty_exceptions_enable=False,
+    app = command_group(
+        "skills", "List, show, export and import interaction skills and their weights."
     )
 
     @app.command("list")
@@ -362,7 +350,7 @@ def build_skills_app() -> typer.Typer:
         try:
             entry = registry.get(name)
         except UnknownSkillError as error:
-            raise _error(str(error), True) from None
+            raise fail(str(error), True) from None
         skill = entry.skill
         weights = {}
         for variant in skill.variants:

@@ -3,65 +3,23 @@
 from __future__ import annotations
 
 import json
-import signal
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated
 
 import typer
 
+from kix_cli.cli.display import run_with_progress, stderr
+from kix_cli.cli.errors import fail
+from kix_cli.cli.options import (
+    JsonSummaryOption,
+    OverlapRolloutsOption,
+    RolloutWorkersOption,
+    SaveEveryOption,
+    ThreadsOption,
+)
+
 Panel = "Run"
 Learning = "Learning"
-
-# Options kix train and kix transfer share.
-SaveEveryOption = Annotated[
-    float, typer.Option("--save-every", min=1.0, help="Seconds between checkpoints.")
-]
-JsonSummaryOption = Annotated[bool, typer.Option("--json", help="Print a JSON summary on stdout.")]
-ThreadsOption = Annotated[
-    int,
-    typer.Option("--threads", min=1, help="torch threads (kix bench compares 1 and 2)."),
-]
-RolloutWorkersOption = Annotated[
-    int | None,
-    typer.Option(
-        "--rollout-workers",
-        min=1,
-        help="Processes collecting experience, each with a share of the environments "
-        "(default 1; kix bench compares 1 and 2).",
-    ),
-]
-OverlapRolloutsOption = Annotated[
-    bool | None,
-    typer.Option(
-        "--overlap-rollouts/--no-overlap-rollouts",
-        help="Collect the next batch in a rollout process while updating on the last "
-        "(asynchronous PPO, one update of policy lag; default off).",
-    ),
-]
-
-
-def _error(message: str, usage: bool = False) -> Exception:
-    from kix_cli.errors import EXIT_USAGE, KixError
-
-    return KixError(message, EXIT_USAGE if usage else 1)
-
-
-def _stats_line(stats: dict[str, float], episodes: int) -> str:
-    def pct(key: str) -> str:
-        value = stats.get(key)
-        return "-" if value is None or value != value else f"{value:.0%}"
-
-    parts = [f"{episodes:,} episodes", f"success {pct('success_rate')}"]
-    if stats.get("mean_return") == stats.get("mean_return") and "mean_return" in stats:
-        parts.append(f"return {stats['mean_return']:.3f}")
-    if "meta_return" in stats and stats["meta_return"] == stats["meta_return"]:
-        parts.append(f"meta {stats['meta_return']:.2f}")
-    skills = [
-        f"{key.split('/', 1)[1]} {pct(key)}" for key in sorted(stats) if key.startswith("skill_")
-    ]
-    if skills:
-        parts.append("skills: " + ", ".join(skills))
-    return " · ".join(parts)
 
 
 def train_command(
@@ -240,20 +198,20 @@ def train_command(
     )
 
     if agent not in AGENTS:
-        raise _error(f"--agent must be one of {', '.join(AGENTS)}, got {agent!r}", usage=True)
+        raise fail(f"--agent must be one of {', '.join(AGENTS)}, got {agent!r}", usage=True)
     if stage not in STAGES:
-        raise _error(f"--stage must be one of {', '.join(STAGES)}, got {stage!r}", usage=True)
+        raise fail(f"--stage must be one of {', '.join(STAGES)}, got {stage!r}", usage=True)
     if preset not in PRESETS:
-        raise _error(f"--preset must be one of {', '.join(PRESETS)}, got {preset!r}", usage=True)
+        raise fail(f"--preset must be one of {', '.join(PRESETS)}, got {preset!r}", usage=True)
     if meta_discount is not None and meta_discount not in META_DISCOUNTS:
-        raise _error(f"--meta-discount must be one of {', '.join(META_DISCOUNTS)}", usage=True)
+        raise fail(f"--meta-discount must be one of {', '.join(META_DISCOUNTS)}", usage=True)
     if explore_mode is not None and explore_mode not in EXPLORE_MODES:
-        raise _error(
+        raise fail(
             f"--explore-mode must be one of {', '.join(EXPLORE_MODES)}, got {explore_mode!r}",
             usage=True,
         )
 
-    from kix_cli import guards
+    import kix_cli.cli.guards as guards
     from kix_cli.train import load_for_resume
 
     guards.check_seed(seed)
@@ -262,13 +220,13 @@ def train_command(
         try:
             ckpt = load_for_resume(resume)
         except CheckpointError as error:
-            raise _error(f"cannot resume: {error}") from None
+            raise fail(f"cannot resume: {error}") from None
         try:
             config = TrainConfig.from_dict(ckpt.config)
         except (TypeError, ValueError) as error:
-            raise _error(f"cannot resume {resume}: its config is not valid ({error})") from None
+            raise fail(f"cannot resume {resume}: its config is not valid ({error})") from None
         if ckpt.agent not in AGENTS or config.agent != ckpt.agent:
-            raise _error(
+            raise fail(
                 f"cannot resume {resume}: its agent is {ckpt.agent!r}, not one of "
                 f"{', '.join(AGENTS)}; it was not written by kix train"
             )
@@ -277,7 +235,7 @@ def train_command(
             guards.given_on_command_line(ctx), config.to_dict(), {"env": resolve_env}
         )
         if conflicts:
-            raise _error(
+            raise fail(
                 f"--resume {resume} keeps its run's settings; these contradict it: "
                 + "; ".join(conflicts)
                 + " (only --frames and --pretrain-frames may change)",
@@ -285,14 +243,14 @@ def train_command(
             )
         # Only the length of the run may change when resuming.
         if rollout_workers is not None and rollout_workers != config.rollout_workers:
-            raise _error(
+            raise fail(
                 f"{resume} runs with --rollout-workers {config.rollout_workers}; "
                 "a resumed run keeps it",
                 usage=True,
             )
         if overlap_rollouts is not None and overlap_rollouts != config.overlap_rollouts:
             flag = "--overlap-rollouts" if config.overlap_rollouts else "--no-overlap-rollouts"
-            raise _error(f"{resume} runs with {flag}; a resumed run keeps it", usage=True)
+            raise fail(f"{resume} runs with {flag}; a resumed run keeps it", usage=True)
         if frames is not None:
             config.frames = frames
         if pretrain_frames is not None:
@@ -328,25 +286,21 @@ def train_command(
             short = env.lower().replace("/", "-")
             out = Path("runs") / f"{agent}-{short}.ckpt"
         if out.exists():
-            raise _error(
+            raise fail(
                 f"{out} exists; pass --resume {out} to continue it or --out for a new file",
                 usage=True,
             )
     if out.suffix != ".ckpt":
-        raise _error(f"--out must end in .ckpt, got {out}", usage=True)
+        raise fail(f"--out must end in .ckpt, got {out}", usage=True)
     guards.check_output(out)
-
-    from rich.console import Console
 
     from kix_cli.train import TrainingError, TrainingRun
 
-    console = Console(stderr=True)
-
-    console = Console(stderr=True)
+    console = stderr()
     if skills_from is not None and resume is not None:
-        raise _error("--skills-from starts a new run; it cannot be combined with --resume", True)
+        raise fail("--skills-from starts a new run; it cannot be combined with --resume", True)
     if skills_from is not None and agent == "base":
-        raise _error("--skills-from needs a KIX agent (kix-r or kix-a)", usage=True)
+        raise fail("--skills-from needs a KIX agent (kix-r or kix-a)", usage=True)
     registry = guards.load_registry(console) if config.agent != "base" else None
     if ckpt is None:
         guards.check_env(config.env, config.agent, registry)
@@ -370,13 +324,13 @@ def train_command(
                 else:
                     source = load_for_resume(skills_from)
             except (CheckpointError, WeightsError) as error:
-                raise _error(f"cannot read --skills-from: {error}") from None
+                raise fail(f"cannot read --skills-from: {error}") from None
             # A skill whose plugin is missing or broken would silently be left out.
             guards.check_skills_installed(source.skill_names(), registry, str(skills_from))
             adopted = run.adopt_skills(source, str(skills_from))
             console.print(f"skills from {skills_from}: {', '.join(adopted) or 'none'}")
     except TrainingError as error:
-        raise _error(str(error)) from None
+        raise fail(str(error)) from None
 
     summary = run_with_progress(run, out, console)
     rates = {k: v for k, v in summary["skill_success"].items() if v == v}  # drop NaN
@@ -392,55 +346,3 @@ def train_command(
     if as_json:
         keys = ("ckpt", "agent", "env", "frames", "episodes", "success_rate", "mean_return")
         print(json.dumps({**{k: summary[k] for k in keys}, "wall_s": summary["wall_s"]}))
-
-
-def run_with_progress(run: Any, out: Path, console: Any) -> dict[str, Any]:
-    """Run a :class:`~kix_cli.train.TrainingRun` under a rich progress display;
-    Ctrl-C and SIGTERM save the checkpoint and say how to resume."""
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
-
-    from kix_cli.learning.workers import CollectorError
-    from kix_cli.train import StageProgress, TrainingError
-
-    progress = Progress(
-        TextColumn("[bold]{task.description}"),
-        BarColumn(),
-        TextColumn("{task.completed:,.0f}/{task.total:,.0f} frames"),
-        TextColumn("{task.fields[fps]:,.0f} fps"),
-        TimeElapsedColumn(),
-        TextColumn("{task.fields[stats]}"),
-        console=console,
-    )
-    tasks: dict[str, Any] = {}
-
-    def on_progress(p: StageProgress) -> None:
-        if p.stage not in tasks:
-            tasks[p.stage] = progress.add_task(p.stage, total=p.total, fps=0.0, stats="")
-        progress.update(
-            tasks[p.stage],
-            completed=p.frames,
-            fps=p.fps,
-            stats=_stats_line(p.stats, int(run.counters["episodes"])),
-        )
-
-    run.on_progress = on_progress
-    # SIGTERM saves like Ctrl-C does: the run is killed between two updates at worst.
-    previous = signal.signal(signal.SIGTERM, signal.default_int_handler)
-    try:
-        with progress:
-            summary = run.run()
-    except KeyboardInterrupt:
-        if run.counters["updates"] or out.exists():
-            console.print(f"interrupted: checkpoint saved to {out}; continue with --resume {out}")
-        else:
-            console.print("interrupted before the first update: nothing was saved")
-        raise
-    except TrainingError as error:
-        raise _error(str(error)) from None
-    except CollectorError as error:
-        if not out.exists():
-            raise _error(f"{error}; nothing was saved") from None
-        raise _error(f"{error}; checkpoint saved to {out}, continue with --resume {out}") from None
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-    return summary

@@ -15,7 +15,8 @@ from typing import Annotated
 
 import typer
 
-from kix_cli.train_cli import (
+from kix_cli.cli.errors import fail
+from kix_cli.cli.options import (
     JsonSummaryOption,
     OverlapRolloutsOption,
     RolloutWorkersOption,
@@ -24,12 +25,6 @@ from kix_cli.train_cli import (
 )
 
 KIX_AGENTS = ("kix-r", "kix-a")
-
-
-def _error(message: str, usage: bool = False) -> Exception:
-    from kix_cli.errors import EXIT_USAGE, KixError
-
-    return KixError(message, EXIT_USAGE if usage else 1)
 
 
 def transfer_command(
@@ -63,30 +58,29 @@ def transfer_command(
 ) -> None:
     """Train a new meta-policy on ENV over frozen skills from another run."""
     from kix_registry.weights import WeightsError, load_weights
-    from rich.console import Console
 
-    from kix_cli import guards
+    import kix_cli.cli.guards as guards
     from kix_cli.checkpoint import (
         CheckpointError,
         checkpoint_with_skill,
         load_checkpoint,
         skill_metadata,
     )
+    from kix_cli.cli.display import run_with_progress, stderr
     from kix_cli.envs.catalog import resolve_env
     from kix_cli.learning.config import PRESETS, make_config
     from kix_cli.train import BUNDLED, TrainingError, TrainingRun, bundled_skills_checkpoint
-    from kix_cli.train_cli import run_with_progress
 
     if preset not in PRESETS:
-        raise _error(f"--preset must be one of {', '.join(PRESETS)}, got {preset!r}", True)
+        raise fail(f"--preset must be one of {', '.join(PRESETS)}, got {preset!r}", True)
     if agent is not None and agent not in KIX_AGENTS:
-        raise _error(
+        raise fail(
             f"--agent must be one of {', '.join(KIX_AGENTS)} (transfer reuses KIX skills), "
             f"got {agent!r}",
             usage=True,
         )
     guards.check_seed(seed)
-    console = Console(stderr=True)
+    console = stderr()
     registry = guards.load_registry(console)
     try:
         if skills_from == BUNDLED:
@@ -94,28 +88,28 @@ def transfer_command(
         else:
             source = load_checkpoint(skills_from, map_optimizers=False)
     except (CheckpointError, WeightsError) as error:
-        raise _error(f"cannot read --skills-from: {error}") from None
+        raise fail(f"cannot read --skills-from: {error}") from None
     agent = agent or source.agent
     if agent not in KIX_AGENTS:
-        raise _error(f"transfer needs KIX skills; {skills_from} holds a {agent} agent", True)
+        raise fail(f"transfer needs KIX skills; {skills_from} holds a {agent} agent", True)
     # A skill whose plugin is missing or broken would silently drop out of the run.
     guards.check_skills_installed(source.skill_names(), registry, str(skills_from))
     for entry in skill or []:
         name, sep, path = entry.partition("=")
         if not sep or not name or not path:
-            raise _error(f"--skill must be NAME=PATH, got {entry!r}", usage=True)
+            raise fail(f"--skill must be NAME=PATH, got {entry!r}", usage=True)
         try:
             loaded = load_weights(path, skill=name, variant=agent)
             source = checkpoint_with_skill(
                 source, name, loaded.module.state_dict(), skill_metadata(loaded.metadata)
             )
         except (WeightsError, CheckpointError) as error:
-            raise _error(f"--skill {name}: {error}") from None
+            raise fail(f"--skill {name}: {error}") from None
     env_id = resolve_env(env)
     if out is None:
         out = Path("runs") / f"transfer-{agent}-{env.lower().replace('/', '-')}.ckpt"
     if out.exists():
-        raise _error(f"{out} exists; choose another --out", usage=True)
+        raise fail(f"{out} exists; choose another --out", usage=True)
     guards.check_output(out)
     guards.check_env(env_id, agent, registry)
     config = make_config(
@@ -134,10 +128,10 @@ def transfer_command(
         run = TrainingRun(config, out, registry=registry, save_every_s=save_every, threads=threads)
         adopted = run.adopt_skills(source, str(skills_from))
     except TrainingError as error:
-        raise _error(str(error)) from None
+        raise fail(str(error)) from None
     missing = sorted(set(run.skill_objects) - set(adopted))
     if missing:
-        raise _error(
+        raise fail(
             f"{skills_from} has no {agent} weights for {', '.join(missing)}; "
             "give them with --skill NAME=PATH"
         )

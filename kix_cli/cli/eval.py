@@ -9,11 +9,11 @@ from typing import Annotated
 
 import typer
 
-
-def _error(message: str, usage: bool = False) -> Exception:
-    from kix_cli.errors import EXIT_USAGE, KixError
-
-    return KixError(message, EXIT_USAGE if usage else 1)
+from kix_cli.checkpoints import bundled_checkpoints
+from kix_cli.cli.display import stderr
+from kix_cli.cli.errors import fail
+from kix_cli.cli.options import parse_tasks, task_env
+from kix_cli.envs.catalog import short_name
 
 
 def eval_command(
@@ -66,22 +66,24 @@ def eval_command(
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON on stdout.")] = False,
 ) -> None:
     """Evaluate trained agents: success rate (95% Wilson interval), returns, steps."""
+    from kix_cli.agent import AgentError
     from kix_cli.checkpoint import CheckpointError
-    from kix_cli.evaluate import PLANNER, EvaluationError, evaluate_checkpoint, evaluate_planner
+    from kix_cli.evaluate import PLANNER, evaluate_checkpoint, evaluate_planner
 
     if task is not None and env is not None:
-        raise _error("give --task or --env, not both", usage=True)
-    tasks = _parse_tasks(task)
-    targets: list[str | None] = [_task_env(t) for t in tasks] if tasks else [env]
+        raise fail("give --task or --env, not both", usage=True)
+    tasks = parse_tasks(task)
+    targets: list[str | None] = [task_env(t) for t in tasks] if tasks else [env]
     if not ckpt and targets == [None]:
-        raise _error("give --ckpt, or --task/--env to use the bundled checkpoints", True)
-    from rich.console import Console
+        raise fail("give --ckpt, or --task/--env to use the bundled checkpoints", True)
 
-    from kix_cli import guards
+    import kix_cli.cli.guards as guards
 
+    guards.check_seed(seed)
+    guards.check_seed(seed + episodes - 1, "--seed + --episodes")
     if plot is not None:
         guards.check_output(plot, "--plot")  # before minutes of evaluation, not after
-    console = Console(stderr=True)
+    console = stderr()
     guards.load_registry(console)  # warns about broken plugins; a conflict is one line
     import os
 
@@ -96,7 +98,7 @@ def eval_command(
                 with console.status(f"evaluating {path}{where} for {episodes} episodes"):
                     if str(path) == PLANNER:
                         if target is None:
-                            raise _error("the planner needs --task or --env", usage=True)
+                            raise fail("the planner needs --task or --env", usage=True)
                         results.append(evaluate_planner(target, episodes, seed))
                     else:
                         results.append(
@@ -104,8 +106,8 @@ def eval_command(
                                 path, target, episodes, seed, envs, reference_obs, cores
                             )
                         )
-            except (CheckpointError, EvaluationError) as error:
-                raise _error(str(error)) from None
+            except (CheckpointError, AgentError) as error:
+                raise fail(str(error)) from None
         summaries = [r.summary(top_k) for r in results]
         reports.append({"task": number, "env": summaries[0]["env"], "agents": summaries})
     if plot is not None:
@@ -114,13 +116,13 @@ def eval_command(
         try:
             if len(reports) == 1:
                 title = f"top-{min(top_k, episodes)} returns of {episodes} episodes on "
-                title += _short_name_of(reports[0]["env"])
+                title += short_name(reports[0]["env"])
                 written = plot_return_profiles(reports[0]["agents"], plot, title)
             else:
                 written = plot_task_comparison(reports, plot, episodes, top_k)
         except OSError as error:
             reason = error.strerror or type(error).__name__
-            raise _error(f"--plot {plot}: cannot write it ({reason})") from None
+            raise fail(f"--plot {plot}: cannot write it ({reason})") from None
         console.print(f"wrote {written}")
     if as_json:
         out = reports[0] if len(reports) == 1 else {"tasks": reports}
@@ -130,26 +132,9 @@ def eval_command(
         _print_table(report, episodes, seed)
 
 
-def _parse_tasks(task: str | None) -> list[int]:
-    """``--task``: nothing, one of 0-3, or ``all``."""
-    if task is None:
-        return []
-    if task.strip().lower() == "all":
-        return [0, 1, 2, 3]
-    if task.strip() not in ("0", "1", "2", "3"):
-        raise _error(f"--task must be 0, 1, 2, 3 or all, got {task}", usage=True)
-    return [int(task)]
-
-
-def _task_env(task: int) -> str:
-    return "full" if task == 0 else f"task{task}"
-
-
 def _print_table(report: dict, episodes: int, seed: int) -> None:
     from rich.console import Console
     from rich.table import Table
-
-    from kix_cli.envs.catalog import short_name as _short_name
 
     title = f"{episodes} episodes each, seeds {seed}..{seed + episodes - 1}"
     if report["task"] is not None:
@@ -163,41 +148,13 @@ def _print_table(report: dict, episodes: int, seed: int) -> None:
         table.add_row(
             Path(str(s["ckpt"])).name,
             s["agent"],
-            _short_name(s["env"]),
+            short_name(s["env"]),
             f"{s['success_rate']:.1%}",
             f"{low:.1%}–{high:.1%}",
             f"{s['mean_return']:.3f}",
             f"{s['mean_steps']:.1f}",
         )
     Console().print(table)
-
-
-BUNDLED_DIR = Path(__file__).parent / "checkpoints"
-
-
-def bundled_checkpoints(env: str) -> list[Path]:
-    """Shipped checkpoints trained on ``env``'s maze (any of Tasks 0-3 means Task 0,
-    the only one agents train on)."""
-    from kix_cli.checkpoint import CheckpointError, read_checkpoint_info
-    from kix_cli.envs.catalog import resolve_env, task_spec
-
-    env_id = resolve_env(env)
-    tasks = {task_spec(t).id for t in range(4)}
-    trained_on = task_spec(0).id if env_id in tasks else env_id
-    found = []
-    for path in sorted(BUNDLED_DIR.glob("*.ckpt")):
-        try:
-            if read_checkpoint_info(path)["env"] == trained_on:
-                found.append(path)
-        except CheckpointError:
-            continue
-    return found
-
-
-def _short_name_of(env_id: str) -> str:
-    from kix_cli.envs.catalog import short_name as _short_name
-
-    return _short_name(env_id)
 
 
 def _nan(value: object) -> object:

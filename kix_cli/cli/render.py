@@ -7,10 +7,14 @@ from typing import Annotated
 
 import typer
 
+from kix_cli.cli.display import stderr
+from kix_cli.cli.errors import fail
+from kix_cli.cli.options import parse_tasks, task_env
+
 
 def render_command(
     out: Annotated[Path, typer.Option("--out", help="episode.gif, or a .png strip of frames.")],
-    task: Annotated[int | None, typer.Option("--task", help="Task 0-3.")] = None,
+    task: Annotated[str | None, typer.Option("--task", help="Task 0, 1, 2 or 3.")] = None,
     env: Annotated[str | None, typer.Option("--env", help="Environment instead of --task.")] = None,
     ckpt: Annotated[
         str | None,
@@ -24,24 +28,23 @@ def render_command(
     ] = None,
 ) -> None:
     """Replay an episode with the meta level's recommendations drawn on every frame."""
-    from rich.console import Console
 
-    from kix_cli import guards
+    import kix_cli.cli.guards as guards
+    from kix_cli.agent import AgentError
     from kix_cli.checkpoint import CheckpointError, read_checkpoint_info
+    from kix_cli.checkpoints import bundled_checkpoints
     from kix_cli.envs.catalog import resolve_env
-    from kix_cli.errors import EXIT_USAGE, KixError
-    from kix_cli.eval_cli import bundled_checkpoints
-    from kix_cli.evaluate import PLANNER, EvaluationError
+    from kix_cli.evaluate import PLANNER
     from kix_cli.render import replay_kix, replay_planner, write_gif, write_strip
 
     if (task is None) == (env is None):
-        raise KixError("give exactly one of --task or --env", EXIT_USAGE)
-    if task is not None and task not in (0, 1, 2, 3):
-        raise KixError(f"--task must be 0, 1, 2 or 3, got {task}", EXIT_USAGE)
+        raise fail("give exactly one of --task or --env", usage=True)
+    tasks = parse_tasks(task, allow_all=False)
     if out.suffix.lower() not in (".gif", ".png"):
-        raise KixError(f"--out must end in .gif or .png, got {out}", EXIT_USAGE)
+        raise fail(f"--out must end in .gif or .png, got {out}", usage=True)
     guards.check_output(out)
-    target = resolve_env("full" if task == 0 else f"task{task}" if task else env)
+    guards.check_seed(seed)
+    target = resolve_env(task_env(tasks[0]) if tasks else env)
     if ckpt is None:
         bundled = [p for p in bundled_checkpoints(target) if _is_kix(p)]
         ckpt = str(bundled[0]) if bundled else PLANNER
@@ -50,17 +53,17 @@ def render_command(
             replay = replay_planner(target, seed)
         else:
             if read_checkpoint_info(ckpt)["agent"] == "base":
-                raise KixError("kix render shows KIX agents and the planner, not BASE", 2)
+                raise fail("kix render shows KIX agents and the planner, not BASE", usage=True)
             replay = replay_kix(ckpt, target, seed, max_steps)
-    except (CheckpointError, EvaluationError) as error:
-        raise KixError(str(error)) from None
+    except (CheckpointError, AgentError) as error:
+        raise fail(str(error)) from None
     writer = write_gif if out.suffix.lower() == ".gif" else write_strip
     try:
         written = writer(replay, out)
     except OSError as error:
-        raise KixError(f"--out {out}: cannot write it ({error.strerror or error})") from None
+        raise fail(f"--out {out}: cannot write it ({error.strerror or error})") from None
     outcome = "reached the goal" if replay.success else "did not reach the goal"
-    Console(stderr=True).print(
+    stderr().print(
         f"wrote {written}: {ckpt} {outcome} in {replay.steps} steps ({len(replay.frames)} frames)"
     )
 

@@ -7,6 +7,9 @@ from typing import Annotated
 
 import typer
 
+from kix_cli.cli.display import stderr
+from kix_cli.cli.errors import fail
+
 
 def plot_command(
     run: Annotated[Path, typer.Argument(help="A run's checkpoint (.ckpt) or its metrics CSV.")],
@@ -15,8 +18,7 @@ def plot_command(
     ] = None,
 ) -> None:
     """Plot a training run: meta-level (or BASE) return and success, and each skill."""
-    from kix_cli import guards
-    from kix_cli.errors import KixError
+    import kix_cli.cli.guards as guards
     from kix_cli.plots import MetricsError, plot_training_curves
 
     csv_path = run.with_suffix(".csv") if run.suffix == ".ckpt" else run
@@ -25,9 +27,8 @@ def plot_command(
     try:
         written = plot_training_curves(csv_path, target)
     except MetricsError as error:
-        raise KixError(str(error)) from None
+        raise fail(str(error)) from None
     except OSError as error:
-        raise KixError(f"--out {target}: cannot write it ({error.strerror or error})") from None
-    from rich.console import Console
+        raise fail(f"--out {target}: cannot write it ({error.strerror or error})") from None
 
-    Console(stderr=True).print(f"wrote {written}")
+    stderr().print(f"wrote {written}")

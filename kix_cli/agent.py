@@ -1,0 +1,219 @@
+"""One KIX agent: the three levels put together, from a checkpoint or from a run.
+
+:class:`KixAgent` holds what acting needs: the meta-policy (knowledge), the skills'
+interaction rules and policies (interaction), and the config that says how the
+runner executes them (execution: exploration mode, fail-fast, rewards). Training,
+``kix eval``, ``kix render``, ``kix transfer`` and the scripts all build their
+:class:`~kix_cli.execution.runner.KixRunner` through :meth:`KixAgent.runner`, so a
+switch added to the config reaches every one of them.
+
+Acting needs the environment, not only its observation: a skill's end is judged on
+the environment's interaction state (as the paper's interaction policies are), so
+the agent acts through a runner that steps the environments itself.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import torch
+from kix_registry.errors import UserError
+
+if TYPE_CHECKING:
+    from kix_registry.manager import SkillRegistry
+    from kix_registry.skill import Skill
+
+    from kix_cli.checkpoint import Checkpoint
+    from kix_cli.execution.runner import KixRunner
+    from kix_cli.interaction.recommender import Recommender
+    from kix_cli.learning.config import TrainConfig
+
+
+class AgentError(UserError, ValueError):
+    """A checkpoint that cannot be made into an agent here (one line): no meta stage,
+    a skill that is not installed, weights that do not fit their specs."""
+
+
+def missing_skill_reason(name: str, registry: SkillRegistry) -> str:
+    """Why skill ``name`` is not installed: the plugins that failed to load (one of
+    them may be the one providing it), or else the skills that are installed."""
+    broken = [p for p in registry.problems if p.kind == "import-error"]
+    named = [p for p in broken if p.plugin == name]  # entry points are named after skills
+    if named or broken:
+        return "a plugin failed to load: " + "; ".join(str(p) for p in (named or broken))
+    installed = ", ".join(e.skill.name for e in registry.ordered()) or "none"
+    return f"installed: {installed}"
+
+
+def _registry_skills(ckpt: Checkpoint, where: str) -> dict[str, Any]:
+    from kix_registry.manager import discover
+
+    registry = discover()
+    skills = {}
+    for name in ckpt.skill_names():
+        if name not in registry:
+            raise AgentError(
+                f"{where} uses skill {name!r}, which is not installed "
+                f"({missing_skill_reason(name, registry)})"
+            )
+        skills[name] = registry.get(name).skill
+    return skills
+
+
+def _build_from_checkpoint(
+    ckpt: Checkpoint, where: str
+) -> tuple[Any, dict[str, Any], dict[str, Any]]:
+    """(meta-policy, skill predicates, skill policies), rebuilt from the checkpoint."""
+    from kix_registry.manager import discover
+    from kix_registry.policy import PolicySpec
+
+    from kix_cli.knowledge.metapolicy import MetaPolicy, MetaPolicyConfig
+
+    check_observations(ckpt, where)
+    skills = _registry_skills(ckpt, where)
+    builders = discover().builders()
+    policies = {}
+    for name in ckpt.skill_names():
+        spec = ckpt.module_specs.get(f"skill/{name}") or ckpt.skills[name]
+        module = PolicySpec(spec["arch"], spec["config"]).build(builders)
+        load_state(module, ckpt.skill_state(name), f"skill {name!r}", where)
+        policies[name] = module
+    meta_spec = ckpt.module_specs.get("meta")
+    if meta_spec is None or "meta" not in ckpt.modules:
+        raise AgentError(f"{where} has no meta-policy (was its meta stage run?)")
+    try:
+        meta = MetaPolicy(MetaPolicyConfig(**meta_spec["config"]))
+    except (TypeError, ValueError) as error:
+        raise AgentError(f"{where}: the meta-policy's config is not valid ({error})") from None
+    load_state(meta, ckpt.modules["meta"], "the meta-policy", where)
+    from kix_cli.interaction.recommender import EXPLORE
+
+    missing = [n for n in meta.config.interactions if n not in skills and n != EXPLORE]
+    if missing:
+        raise AgentError(f"{where}: the meta-policy acts with {missing[0]!r}, not stored")
+    return meta, skills, policies
+
+
+def check_observations(ckpt: Checkpoint, where: str) -> None:
+    """Refuse a checkpoint whose networks read observations of another shape."""
+    mismatch = ckpt.observation_mismatch()
+    if mismatch:
+        raise AgentError(f"{where}: {mismatch}; retrain it with this version of kix")
+
+
+def load_state(module: torch.nn.Module, state: dict, what: str, where: str) -> None:
+    """Load ``state`` into ``module`` strictly, or refuse in one line naming the tensor."""
+    from kix_registry.weights import state_mismatch
+
+    # Name the tensor, its module and both shapes (torch's message lists them all).
+    mismatch = state_mismatch(module.state_dict(), state)
+    if mismatch:
+        raise AgentError(f"{where}: {what} does not fit its spec: {mismatch}")
+    try:
+        module.load_state_dict(state, strict=True)
+    except RuntimeError as error:
+        first = str(error).strip().splitlines()[0]
+        raise AgentError(f"{where}: {what} does not match its spec ({first})") from None
+
+
+@dataclass
+class KixAgent:
+    """A KIX-R or KIX-A agent ready to act."""
+
+    variant: str
+    """kix-r (a separate reach skill) or kix-a (reaching inside every skill)."""
+    config: TrainConfig
+    """The run's config: how the recommender masks and how the runner executes."""
+    meta: torch.nn.Module
+    """The meta-policy over type graphs."""
+    skills: Mapping[str, Skill]
+    """Each interaction's skill: what it applies to, its success and failure rules."""
+    policies: Mapping[str, torch.nn.Module]
+    """Each skill's interaction policy."""
+
+    @classmethod
+    def from_checkpoint(
+        cls,
+        ckpt: Checkpoint | str | Path,
+        env: str | None = None,
+        reference_obs: bool = False,
+        where: str | None = None,
+        **overrides: Any,
+    ) -> KixAgent:
+        """Rebuild the agent a checkpoint holds, every network from its stored spec
+        (errors are one-line :class:`AgentError`). ``env``
+        replaces the environment the config names (what :meth:`task_envs` makes);
+        ``overrides`` replace further config fields (``fail_fast=False``: how a lever
+        changes a trained agent)."""
+        from kix_cli.checkpoint import Checkpoint, load_checkpoint
+        from kix_cli.learning.config import TrainConfig
+
+        if not isinstance(ckpt, Checkpoint):
+            where = where or str(ckpt)
+            ckpt = load_checkpoint(ckpt, map_optimizers=False)
+        where = where or "the checkpoint"
+        if ckpt.agent not in ("kix-r", "kix-a"):
+            raise AgentError(f"{where} holds a {ckpt.agent} agent, not a KIX one")
+        overrides["reference_obs"] = reference_obs
+        if env is not None:
+            overrides["env"] = env
+        config = TrainConfig.from_dict({**ckpt.config, **overrides})
+        meta, skills, policies = _build_from_checkpoint(ckpt, where)
+        return cls(ckpt.agent, config, meta, skills, policies)
+
+    def recommender(self, meta: torch.nn.Module | None = None) -> Recommender:
+        """The meta level's recommender over ``meta`` (default: the agent's own; a
+        rollout process passes its acting copy)."""
+        from kix_cli.interaction.recommender import Recommender
+
+        return Recommender.for_skills(
+            meta if meta is not None else self.meta,
+            self.skills,
+            self.config.object_temperature,
+            self.config.mask_preconditions,
+        )
+
+    def runner(
+        self,
+        envs: Sequence[Any],
+        seed: int,
+        *,
+        episode_seeds: Iterator[int] | None = None,
+        recommender: Recommender | None = None,
+        policies: Mapping[str, torch.nn.Module] | None = None,
+        record_segments: Callable[[str], bool] | None = None,
+    ) -> KixRunner:
+        """A runner that plays ``envs`` with this agent, as the config says.
+
+        ``episode_seeds`` gives every episode its own seed (evaluation); without it
+        each environment is seeded once and continues its stream (training).
+        ``recommender``/``policies`` replace the agent's own (acting copies in a
+        rollout process); ``record_segments`` says which skills' steps to keep for
+        fine-tuning."""
+        from kix_cli.execution.runner import KixRunner, reference_graphs
+        from kix_cli.learning.config import runner_options
+
+        return KixRunner(
+            list(envs),
+            recommender or self.recommender(),
+            dict(self.skills),
+            dict(policies if policies is not None else self.policies),
+            self.variant,
+            seed,
+            **runner_options(self.config),
+            record_segments=record_segments or (lambda name: False),
+            episode_seeds=episode_seeds,
+            graphs=reference_graphs if self.config.reference_obs else None,
+        )
+
+    def task_envs(self, count: int) -> list[Any]:
+        """``count`` environments of the config's task, wrapped as the runner wants."""
+        from kix_cli.envs.catalog import make_task_envs
+
+        return make_task_envs(self.config.env, count, self.config.reference_obs)
+
+
+__all__ = ["KixAgent"]

@@ -1,0 +1,98 @@
+"""The ``kix`` command line: the app, its commands, and how errors end.
+
+One module per command (``train``, ``eval``, ``transfer``, ``skills``, ``plan``,
+``envs``, ``bench``, ``plot``, ``render``); what several share is in
+:mod:`~kix_cli.cli.options` (options, the ``--task`` parser),
+:mod:`~kix_cli.cli.display` (stderr, progress bars) and :mod:`~kix_cli.cli.guards`
+(checks before anything is written). Commands import those, never each other, and
+nothing outside this package imports it.
+
+Nothing heavy (torch, minigrid) is imported until a command runs, so ``kix --help``
+stays fast: command modules import the library inside their functions for that
+reason. Every error a user can cause is a :class:`~kix_registry.errors.UserError`
+and ends as one line on stderr with its exit code; ``--debug`` shows the traceback.
+"""
+
+from __future__ import annotations
+
+import sys
+from typing import Annotated
+
+import typer
+from kix_registry.errors import UserError
+
+from kix_cli.cli.bench import bench_command
+from kix_cli.cli.display import stderr
+from kix_cli.cli.envs import envs_command
+from kix_cli.cli.eval import eval_command
+from kix_cli.cli.options import command_group
+from kix_cli.cli.plan import plan_command
+from kix_cli.cli.plot import plot_command
+from kix_cli.cli.render import render_command
+from kix_cli.cli.skills import build_skills_app
+from kix_cli.cli.train import train_command
+from kix_cli.cli.transfer import transfer_command
+
+
+class _State:
+    debug = False
+
+
+def build_app() -> typer.Typer:
+    app = command_group(
+        "kix", "KIX: knowledge-centric metacognitive agents for MiniGrid ObstructedMaze."
+    )
+
+    @app.callback()
+    def main_options(
+        debug: Annotated[
+            bool, typer.Option("--debug", help="Show full tracebacks on errors.")
+        ] = False,
+    ) -> None:
+        _State.debug = debug
+
+    app.command(name="envs")(envs_command)
+    app.command(name="plan")(plan_command)
+    app.command(name="train")(train_command)
+    app.command(name="eval")(eval_command)
+    app.command(name="plot")(plot_command)
+    app.command(name="render")(render_command)
+    app.command(name="transfer")(transfer_command)
+    app.command(name="bench")(bench_command)
+    app.add_typer(build_skills_app(), name="skills")
+    return app
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Console entry point: run the app, turning user errors into one line."""
+    app = build_app()
+    try:
+        # Standalone mode: typer reports its own usage errors (exit code 2).
+        app(args=argv)
+    except UserError as err:
+        _report(err, err.exit_code)
+    except KeyboardInterrupt:
+        stderr().print("interrupted", style="yellow")
+        sys.exit(130)
+    except Exception as err:
+        _report(err, 1, unexpected=True)
+
+
+def _report(err: Exception, code: int, unexpected: bool = False) -> None:
+    if _State.debug:
+        import traceback
+
+        traceback.print_exception(err)
+    prefix = "internal error" if unexpected else "error"
+    hint = " (run with --debug for the traceback)" if unexpected and not _State.debug else ""
+    from rich.text import Text
+
+    # soft_wrap: the message stays one line however narrow the terminal.
+    stderr().print(
+        Text.assemble((f"{prefix}: ", "bold red"), f"{err}{hint}"), highlight=False, soft_wrap=True
+    )
+    sys.exit(code)
+
+
+if __name__ == "__main__":
+    main()

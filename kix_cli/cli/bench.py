@@ -1,0 +1,63 @@
+"""``kix bench``: environment and training throughput against raw minigrid, one run."""
+
+from __future__ import annotations
+
+import json
+from typing import Annotated
+
+import typer
+
+from kix_cli.cli.display import stderr
+
+
+def bench_command(
+    seconds: Annotated[
+        float, typer.Option("--seconds", min=1.0, help="Total measuring time, split evenly.")
+    ] = 20.0,
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON on stdout.")] = False,
+) -> None:
+    """Measure environment and training throughput against raw minigrid, in one run."""
+    from kix_cli.bench import run_bench
+
+    with stderr().status(f"measuring for about {seconds:.0f} s"):
+        result = run_bench(seconds)
+    if as_json:
+        print(json.dumps(result, indent=2))
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    raw = result["raw_minigrid_sps"]
+    table = Table(title=f"kix bench on {result['env_id']}, one process")
+    for column in ("path", "steps/s", "vs raw minigrid"):
+        table.add_column(column, justify="left" if column == "path" else "right")
+    rows = [
+        ("raw minigrid step (reference)", raw),
+        ("kix env path: fast obs + cached Φ/Ψ", result["kix_env_sps"]),
+        ("kix env path: fast obs + uncached Φ/Ψ", result["kix_env_uncached_sps"]),
+        ("minigrid obs + ObjectViewWrapper + Φ/Ψ", result["reference_env_sps"]),
+        ("kix train --agent base (frames/s)", result["train_fps"]["base"]),
+        ("kix train --agent kix-r (frames/s)", result["train_fps"]["kix-r"]),
+        ("kix train --agent base --rollout-workers 2", result["train_fps_two_workers"]["base"]),
+        (
+            "kix train --agent kix-r --rollout-workers 2",
+            result["train_fps_two_workers"]["kix-r"],
+        ),
+        ("kix train --agent base --overlap-rollouts", result["train_fps_overlap"]["base"]),
+        ("kix train --agent kix-r --overlap-rollouts", result["train_fps_overlap"]["kix-r"]),
+        ("kix train --agent base --threads 2", result["train_fps_two_threads"]["base"]),
+        ("kix train --agent kix-r --threads 2", result["train_fps_two_threads"]["kix-r"]),
+        (
+            "meta stage, bundled skills: 1dlhb",
+            result["workload_fps"]["meta_1dlhb"],
+        ),
+        (
+            "meta stage, bundled skills: full, --meta-discount decision",
+            result["workload_fps"]["meta_task0"],
+        ),
+        ("skill pretraining (kix-r, first skill)", result["workload_fps"]["skill_pretraining"]),
+    ]
+    for name, sps in rows:
+        table.add_row(name, f"{sps:,.0f}", f"{sps / raw:.2f}x")
+    Console().print(table)
+    stderr().print(f"graph cache hit rate {result['graph_cache_hit_rate']:.0%}")

@@ -1,0 +1,71 @@
+"""What several commands share: options and the one ``--task`` parser.
+
+Commands import this, never each other; nothing outside :mod:`kix_cli.cli` does.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import typer
+
+from kix_cli.cli.errors import fail
+
+TASKS = (0, 1, 2, 3)
+
+# kix train and kix transfer
+SaveEveryOption = Annotated[
+    float, typer.Option("--save-every", min=1.0, help="Seconds between checkpoints.")
+]
+JsonSummaryOption = Annotated[bool, typer.Option("--json", help="Print a JSON summary on stdout.")]
+ThreadsOption = Annotated[
+    int,
+    typer.Option("--threads", min=1, help="torch threads (kix bench compares 1 and 2)."),
+]
+RolloutWorkersOption = Annotated[
+    int | None,
+    typer.Option(
+        "--rollout-workers",
+        min=1,
+        help="Processes collecting experience, each with a share of the environments "
+        "(default 1; kix bench compares 1 and 2).",
+    ),
+]
+OverlapRolloutsOption = Annotated[
+    bool | None,
+    typer.Option(
+        "--overlap-rollouts/--no-overlap-rollouts",
+        help="Collect the next batch in a rollout process while updating on the last "
+        "(asynchronous PPO, one update of policy lag; default off).",
+    ),
+]
+
+
+def parse_tasks(task: str | None, allow_all: bool = True) -> list[int]:
+    """``--task``: nothing (``[]``), one of 0-3, or ``all`` (when ``allow_all``)."""
+    if task is None:
+        return []
+    text = task.strip().lower()
+    if allow_all and text == "all":
+        return list(TASKS)
+    if text not in {str(t) for t in TASKS}:
+        choices = "0, 1, 2, 3 or all" if allow_all else "0, 1, 2 or 3"
+        raise fail(f"--task must be {choices}, got {task!r}", usage=True)
+    return [int(text)]
+
+
+def task_env(task: int) -> str:
+    """The environment name of Task ``task`` (Task 0 is ObstructedMaze-Full)."""
+    return "full" if task == 0 else f"task{task}"
+
+
+def command_group(name: str, help_text: str) -> typer.Typer:
+    """A typer app as every kix command group is made: help when called bare, no
+    completion commands, errors left to :func:`kix_cli.cli.main`."""
+    return typer.Typer(
+        name=name,
+        help=help_text,
+        no_args_is_help=True,
+        add_completion=False,
+        pretty_exceptions_enable=False,
+    )

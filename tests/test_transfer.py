@@ -1,0 +1,48 @@
+"""`kix transfer`: a new meta-policy over frozen skills, whole or with one swapped in."""
+
+from __future__ import annotations
+
+import json
+
+import torch
+
+from kix_cli.checkpoint import load_checkpoint
+from tests.conftest import kix
+
+
+def test_transfer_trains_a_new_meta_policy_over_frozen_skills(kix_r_run, tmp_path) -> None:
+    source, _ = kix_r_run
+    out = tmp_path / "t.ckpt"
+    result = kix(
+        "transfer", "--skills-from", str(source), "--env", "full", "--frames", "200",
+        "--envs", "2", "--episodes", "2", "--out", str(out), "--json",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout)
+    assert report["env"] == "KIX/ObstructedMaze-Full-Task0-v0" and report["eval"]["episodes"] == 2
+    before, after = load_checkpoint(source), load_checkpoint(out)
+    assert after.extra["skills_from"] == str(source)
+    for name in before.skill_names():  # the skills are bit-identical to the source
+        for key, tensor in before.skill_state(name).items():
+            assert torch.equal(tensor, after.skill_state(name)[key])
+    assert after.counters["stage_frames"]["skills"] == {}
+
+
+def test_transfer_swaps_in_one_exported_skill(kix_r_run, tmp_path) -> None:
+    from kix_registry.weights import load_weights
+
+    source, _ = kix_r_run
+    exported = tmp_path / "exported"
+    assert kix("skills", "export", str(source), "--out", str(exported)).returncode == 0
+    swap = exported / "open.kix-r.safetensors"
+    out = tmp_path / "swapped.ckpt"
+    result = kix(
+        "transfer", "--skills-from", "bundled", "--skill", f"open={swap}", "--frames", "100",
+        "--envs", "2", "--episodes", "0", "--out", str(out),
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    after = load_checkpoint(out)
+    for key, tensor in load_weights(swap).module.state_dict().items():
+        assert torch.equal(tensor, after.skill_state("open")[key])
+    bad = kix("transfer", "--skills-from", "bundled", "--skill", "open", "--out", str(out))
+    assert bad.returncode == 2 and "NAME=PATH" in bad.stderr
