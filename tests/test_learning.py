@@ -601,3 +601,16 @@ def test_fused_gatv2_matches_torch_geometric_with_gradients(relation_features: b
         results.append([logits.detach(), values.detach(), *(p.grad for p in policy.parameters())])
     for reference, fused in zip(*results):
         torch.testing.assert_close(fused, reference, rtol=1e-4, atol=1e-4)
+
+
+def test_every_setting_has_one_help_string() -> None:
+    """--print-config documents each setting from the docstring under its field."""
+    from kix_cli.learning.config import TrainConfig
+    from kix_cli.learning.ppo import PPOConfig
+    from kix_cli.learning.settings import field_docs, setting_names, to_toml
+
+    docs = {**field_docs(TrainConfig), **{f"ppo.{k}": v for k, v in field_docs(PPOConfig).items()}}
+    for name in setting_names():
+        key = f"ppo.{name.split('.', 1)[1]}" if "." in name else name
+        assert docs.get(key), name
+    assert to_toml(TrainConfig()).count("\n# ") >= len(setting_names()) - 2

@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from kix_cli.checkpoint import load_checkpoint
-from tests.conftest import TINY, kix, metrics
+from tests.conftest import TINY, kix, metrics, one_line
 
 
 def test_kix_r_runs_both_stages_and_saves_everything(kix_r_run) -> None:
@@ -269,3 +269,59 @@ def test_explore_option_and_relation_features_can_be_turned_off(tmp_path) -> Non
     evaluated = kix("eval", "--ckpt", str(out), "--episodes", "2", "--workers", "1", "--json")
     assert evaluated.returncode == 0, evaluated.stderr
     assert json.loads(evaluated.stdout)["agents"][0]["episodes"] == 2
+
+
+def test_print_config_round_trips_and_set_reaches_the_checkpoint(tmp_path) -> None:
+    """--print-config writes TOML that --config reads back; --set and typed flags win
+    over the file; the run's checkpoint holds exactly the settings chosen."""
+    from kix_cli.learning.config import TrainConfig
+
+    printed = kix("train", "--env", "full", "--set", "meta_ppo.lr=1e-4", "--print-config")
+    assert printed.returncode == 0 and not printed.stderr.strip(), printed.stderr
+    assert 'env = "KIX/ObstructedMaze-Full-Task0-v0"' in printed.stdout
+    edited = printed.stdout.replace("\nenvs = 16\n", "\nenvs = 3\n")
+    edited = edited.replace('agent = "kix-r"', 'agent = "base"')
+    config_file = tmp_path / "run.toml"
+    config_file.write_text(edited)
+    again = kix("train", "--config", str(config_file), "--print-config")
+    assert again.stdout == edited  # nothing lost on the way back
+    out = tmp_path / "b.ckpt"
+    result = kix(
+        "train", "--config", str(config_file), "--envs", "2", "--frames", "256",
+        "--set", "skill_ppo.epochs=1", "--set", "exp_size=64", "--out", str(out),
+        "--save-every", "600",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    config = TrainConfig.from_dict(load_checkpoint(out).config)
+    assert config.agent == "base" and config.env == "KIX/ObstructedMaze-Full-Task0-v0"
+    assert config.envs == 2  # the typed flag beats the file's 3
+    assert config.meta_ppo.lr == 1e-4 and config.skill_ppo.epochs == 1 and config.exp_size == 64
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (("--set", "metappo.lr=1"), "unknown setting 'metappo.lr': did you mean meta_ppo.lr"),
+        (("--set", "envs=x"), "envs takes an integer, got 'x'"),
+        (("--set", "explore_mode=walk"), "explore_mode must be one of step, frontier"),
+        (("--set", "envs"), "--set takes KEY=VALUE"),
+        (("--config", "no-such.toml"), "--config no-such.toml: no such file"),
+    ],
+)
+def test_bad_settings_are_one_line_usage_errors(args, message, tmp_path) -> None:
+    result = kix("train", *args, "--out", str(tmp_path / "x.ckpt"))
+    assert result.returncode == 2 and message in one_line(result), result.stderr
+    assert not list(tmp_path.iterdir())
+
+
+def test_resume_refuses_settings_that_contradict_the_run(kix_r_run, tmp_path) -> None:
+    out, _ = kix_r_run
+    before = out.read_bytes()
+    result = kix(
+        "train", "--resume", str(out), "--set", "meta_ppo.lr=1", "--out", str(tmp_path / "r.ckpt")
+    )
+    assert result.returncode == 2
+    assert "meta_ppo.lr=1.0 (checkpoint: " in one_line(result)
+    printed = kix("train", "--resume", str(out), "--set", "frames=9999", "--print-config")
+    assert printed.returncode == 0 and "\nframes = 9999\n" in printed.stdout  # may change
+    assert out.read_bytes() == before

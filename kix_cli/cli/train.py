@@ -182,11 +182,38 @@ def train_command(
     threads: ThreadsOption = 1,
     rollout_workers: RolloutWorkersOption = None,
     overlap_rollouts: OverlapRolloutsOption = None,
+    config_file: Annotated[
+        Path | None,
+        typer.Option(
+            "--config",
+            help="TOML file of settings (as --print-config writes); flags typed win.",
+            rich_help_panel=Learning,
+        ),
+    ] = None,
+    assignments: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--set",
+            help="Any setting, KEY=VALUE (meta_ppo.lr=1e-4, exp_size=64; repeatable; "
+            "names: kix train --print-config).",
+            rich_help_panel=Learning,
+        ),
+    ] = None,
+    print_config: Annotated[
+        bool,
+        typer.Option(
+            "--print-config",
+            help="Print the effective settings as TOML (with --resume: the run's) and exit.",
+            rich_help_panel=Learning,
+        ),
+    ] = False,
     as_json: JsonSummaryOption = False,
 ) -> None:
     """Train a KIX-R, KIX-A or BASE agent: skill pretraining, then the meta stage."""
+    from dataclasses import replace
+
     from kix_cli.checkpoint import CheckpointError
-    from kix_cli.envs.catalog import resolve_env
+    from kix_cli.envs.catalog import resolve_env, short_name
     from kix_cli.learning.config import (
         AGENTS,
         EXPLORE_MODES,
@@ -212,9 +239,13 @@ def train_command(
         )
 
     import kix_cli.cli.guards as guards
+    from kix_cli.learning import settings as run_settings
     from kix_cli.train import load_for_resume
 
     guards.check_seed(seed)
+    from_file = run_settings.read_config_file(config_file) if config_file is not None else {}
+    assigned = dict(run_settings.parse_assignment(text) for text in assignments or [])
+    chosen = {**from_file, **assigned}
     ckpt = None
     if resume is not None:
         try:
@@ -251,40 +282,72 @@ def train_command(
         if overlap_rollouts is not None and overlap_rollouts != config.overlap_rollouts:
             flag = "--overlap-rollouts" if config.overlap_rollouts else "--no-overlap-rollouts"
             raise fail(f"{resume} runs with {flag}; a resumed run keeps it", usage=True)
+        changing = {k: v for k, v in chosen.items() if k in ("frames", "pretrain_frames")}
+        kept = {k: v for k, v in chosen.items() if k not in changing}
+        contradicting = run_settings.differences(config, kept)
+        if contradicting:
+            raise fail(
+                f"--resume {resume} keeps its run's settings; these contradict it: "
+                + "; ".join(contradicting)
+                + " (only frames and pretrain_frames may change)",
+                usage=True,
+            )
+        config = run_settings.apply_settings(config, changing)
         if frames is not None:
             config.frames = frames
         if pretrain_frames is not None:
             config.pretrain_frames = pretrain_frames
+        if print_config:
+            print(run_settings.to_toml(config), end="")
+            return
         out = out or resume
         guards.check_resume_target(resume, out)
     else:
-        config = make_config(
-            preset,
-            agent=agent,
-            env=resolve_env(env),
-            frames=frames,
-            pretrain_frames=pretrain_frames,
-            pretrain_eval_episodes=skill_eval_episodes,
-            envs=envs,
-            seed=seed,
-            stage=stage,
-            finetune_skills=finetune_skills,
-            reference_obs=reference_obs,
-            meta_discount=meta_discount,
-            mask_preconditions=mask_preconditions,
-            explore_mode=explore_mode,
-            fail_fast=fail_fast,
-            mask_unreachable=mask_unreachable,
-            interaction_reward=interaction_reward,
-            interaction_cost=interaction_cost,
-            relation_features=relation_features,
-            explore_option=explore_option,
-            rollout_workers=rollout_workers,
-            overlap_rollouts=overlap_rollouts,
-        )
+        flags = {
+            "agent": agent,
+            "env": resolve_env(env),
+            "frames": frames,
+            "pretrain_frames": pretrain_frames,
+            "pretrain_eval_episodes": skill_eval_episodes,
+            "envs": envs,
+            "seed": seed,
+            "stage": stage,
+            "finetune_skills": finetune_skills,
+            "reference_obs": reference_obs,
+            "meta_discount": meta_discount,
+            "mask_preconditions": mask_preconditions,
+            "explore_mode": explore_mode,
+            "fail_fast": fail_fast,
+            "mask_unreachable": mask_unreachable,
+            "interaction_reward": interaction_reward,
+            "interaction_cost": interaction_cost,
+            "relation_features": relation_features,
+            "explore_option": explore_option,
+            "rollout_workers": rollout_workers,
+            "overlap_rollouts": overlap_rollouts,
+        }
+        typed = guards.given_on_command_line(ctx)
+        if config_file is not None:
+            # The file decides what no typed flag does (flags' defaults do not count).
+            flags = {
+                field: value
+                for field, value in flags.items()
+                if {v: k for k, v in guards.CONFIG_FIELDS.items()}.get(field, field) in typed
+            }
+            if "preset" not in typed:
+                preset = from_file.get("preset", preset)
+        # preset < --config < flags typed < --set
+        config = run_settings.apply_settings(make_config(preset), from_file)
+        config = replace(config, **{k: v for k, v in flags.items() if v is not None})
+        config = run_settings.apply_settings(config, assigned)
+        config = replace(config, env=resolve_env(config.env))
+        if print_config:
+            print(run_settings.to_toml(config), end="")
+            return
         if out is None:
-            short = env.lower().replace("/", "-")
-            out = Path("runs") / f"{agent}-{short}.ckpt"
+            shown_env = env if config_file is None or "env" in typed else short_name(config.env)
+            short = shown_env.lower().replace("/", "-")
+            out = Path("runs") / f"{config.agent}-{short}.ckpt"
         if out.exists():
             raise fail(
                 f"{out} exists; pass --resume {out} to continue it or --out for a new file",

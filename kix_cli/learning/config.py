@@ -38,7 +38,10 @@ class TrainConfig:
     """Collect the next batch in a rollout process while the trainer updates on the
     last (asynchronous PPO: each batch comes from the weights one update back)."""
     seed: int = 0
+    """Seeds every generator: networks, environments, sampling."""
     preset: str = "default"
+    """default (what learns fastest here) or paper (the paper's Table 2); the fields a
+    preset sets are the starting point that settings given explicitly override."""
     stage: str = "all"
     """all: skill pretraining then the meta stage; skills or meta: that stage alone."""
     pretrain_frames: int = 1_000_000
