@@ -150,7 +150,7 @@ def train_fps(
 
     from kix_cli.envs.catalog import resolve_env
     from kix_cli.learning.config import make_config
-    from kix_cli.train import StageProgress, TrainingRun, bundled_skills_checkpoint
+    from kix_cli.training import StageProgress, TrainingRun, bundled_skills_checkpoint
 
     config = make_config(
         agent=agent,

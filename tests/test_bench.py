@@ -64,14 +64,14 @@ def test_a_timed_pretraining_stops_without_evaluating_or_moving_on(tmp_path):
     """A time limit ends pretraining inside the loop: the skill is not evaluated (200
     scene episodes), and neither the next skill nor the meta stage starts."""
     from kix_cli.learning.config import make_config
-    from kix_cli.train import TrainingRun
+    from kix_cli.training import TrainingRun
 
     config = make_config(
         agent="kix-r", stage="all", envs=2, pretrain_frames=10**9, pretrain_target=2.0
     )
     run = TrainingRun(config, tmp_path / "t.ckpt", save_every_s=float("inf"), time_limit_s=0.1)
     run.run()
-    trained = run.counters["stage_frames"]["skills"]
+    trained = run.counters.stage_frames["skills"]
     assert len(trained) == 1 and next(iter(trained.values())) > 0
-    assert run.counters["skill_success"] == {}
-    assert run.counters["stage_frames"]["meta"] == 0
+    assert run.counters.skill_success == {}
+    assert run.counters.stage_frames["meta"] == 0

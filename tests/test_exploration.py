@@ -16,8 +16,8 @@ from kix_cli.knowledge.egomap import FORWARD, EgoMap
 from kix_cli.knowledge.fast_graphs import fast_graphs
 from kix_cli.knowledge.metapolicy import MetaPolicy, MetaPolicyConfig
 from kix_cli.learning.config import TrainConfig, make_config
-from kix_cli.learning.kix import KixStats
-from kix_cli.train import meta_interactions
+from kix_cli.learning.stats import RunStats
+from kix_cli.training import meta_interactions
 from tests.scenes import FixedAction, Scene
 
 
@@ -199,14 +199,14 @@ def test_old_checkpoints_keep_random_step_exploration() -> None:
 
 
 def test_interaction_statistics_report_failures_and_their_steps() -> None:
-    stats = KixStats()
+    stats = RunStats()
     for success, steps in [(True, 3), (False, 1), (False, 9)]:
         stats.add_decision("open", success, steps)
     summary = stats.summary()
     assert summary["interaction_failed/open"] == pytest.approx(2 / 3)
     assert summary["failed_steps/open"] == pytest.approx(5.0)
     assert summary["interaction_steps/open"] == pytest.approx(13 / 3)
-    copy = KixStats()
+    copy = RunStats()
     copy.replay(stats.drain())
     assert copy.summary()["failed_steps/open"] == pytest.approx(5.0)
     stats.add_decision(EXPLORE, False, 12)  # exploring has steps, no success to judge

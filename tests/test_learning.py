@@ -16,7 +16,7 @@ from kix_cli.interaction.recommender import Recommender
 from kix_cli.knowledge.fast_graphs import fast_graphs
 from kix_cli.knowledge.metapolicy import MetaPolicy, MetaPolicyConfig
 from kix_cli.learning.ppo import PPOConfig, compute_gae, explained_variance, ppo_update
-from kix_cli.train import meta_interactions
+from kix_cli.training import meta_interactions
 from tests.scenes import FixedAction, Scene
 
 # ------------------------------------------------------------------------ GAE / PPO
@@ -295,7 +295,7 @@ def test_pretraining_learns_a_toggle_skill(name: str, frames: int, overlap: bool
     from kix_cli.envs.scenes import SkillSceneEnv
     from kix_cli.learning.config import make_config
     from kix_cli.learning.flat import FlatPPO
-    from kix_cli.train import evaluate_skill, seed_everything
+    from kix_cli.training import evaluate_skill, seed_everything
 
     config = make_config()
     seed_everything(0)

@@ -260,15 +260,15 @@ def test_kill_9_loses_at_most_the_work_since_the_last_save(tmp_path) -> None:
 
 def test_a_run_failing_before_its_first_update_writes_nothing(tmp_path, monkeypatch) -> None:
     from kix_cli.learning.config import make_config
-    from kix_cli.train import TrainingRun
+    from kix_cli.training import TrainingRun, stages
 
     out = tmp_path / "f.ckpt"
     run = TrainingRun(make_config("default", agent="base", envs=1), out)
 
-    def broken() -> None:
+    def broken(run: TrainingRun) -> None:
         raise RuntimeError("the environment failed")
 
-    monkeypatch.setattr(run, "_run_base", broken)
+    monkeypatch.setattr(stages, "run_base", broken)
     with pytest.raises(RuntimeError):
         run.run()
     assert list(tmp_path.iterdir()) == []

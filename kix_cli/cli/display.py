@@ -52,12 +52,12 @@ def _stats_line(stats: dict[str, float], episodes: int) -> str:
 
 
 def run_with_progress(run: Any, out: Path, console: Any) -> dict[str, Any]:
-    """Run a :class:`~kix_cli.train.TrainingRun` under a rich progress display;
+    """Run a :class:`~kix_cli.training.TrainingRun` under a rich progress display;
     Ctrl-C and SIGTERM save the checkpoint and say how to resume."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     from kix_cli.learning.workers import CollectorError
-    from kix_cli.train import StageProgress, TrainingError
+    from kix_cli.training import StageProgress, TrainingError
 
     progress = Progress(
         TextColumn("[bold]{task.description}"),
@@ -77,7 +77,7 @@ def run_with_progress(run: Any, out: Path, console: Any) -> dict[str, Any]:
             tasks[p.stage],
             completed=p.frames,
             fps=p.fps,
-            stats=_stats_line(p.stats, int(run.counters["episodes"])),
+            stats=_stats_line(p.stats, int(run.counters.episodes)),
         )
 
     run.on_progress = on_progress
@@ -87,7 +87,7 @@ def run_with_progress(run: Any, out: Path, console: Any) -> dict[str, Any]:
         with progress:
             summary = run.run()
     except KeyboardInterrupt:
-        if run.counters["updates"] or out.exists():
+        if run.counters.updates or out.exists():
             console.print(f"interrupted: checkpoint saved to {out}; continue with --resume {out}")
         else:
             console.print("interrupted before the first update: nothing was saved")

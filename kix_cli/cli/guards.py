@@ -99,7 +99,7 @@ def check_env(env_id: str, agent: str, registry: SkillRegistry | None) -> None:
     env = _environment(env_id)
     if agent == "base" or registry is None:
         return
-    from kix_cli.train import variant_skills
+    from kix_cli.training import variant_skills
 
     targets = {
         kind

@@ -240,7 +240,7 @@ def train_command(
 
     import kix_cli.cli.guards as guards
     from kix_cli.learning import settings as run_settings
-    from kix_cli.train import load_for_resume
+    from kix_cli.training import load_for_resume
 
     guards.check_seed(seed)
     from_file = run_settings.read_config_file(config_file) if config_file is not None else {}
@@ -357,7 +357,7 @@ def train_command(
         raise fail(f"--out must end in .ckpt, got {out}", usage=True)
     guards.check_output(out)
 
-    from kix_cli.train import TrainingError, TrainingRun
+    from kix_cli.training import TrainingError, TrainingRun
 
     console = stderr()
     if skills_from is not None and resume is not None:
@@ -379,7 +379,7 @@ def train_command(
         if skills_from is not None:
             from kix_registry.weights import WeightsError
 
-            from kix_cli.train import BUNDLED, bundled_skills_checkpoint
+            from kix_cli.training import BUNDLED, bundled_skills_checkpoint
 
             try:
                 if str(skills_from) == BUNDLED:

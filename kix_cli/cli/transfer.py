@@ -69,7 +69,7 @@ def transfer_command(
     from kix_cli.cli.display import run_with_progress, stderr
     from kix_cli.envs.catalog import resolve_env
     from kix_cli.learning.config import PRESETS, make_config
-    from kix_cli.train import BUNDLED, TrainingError, TrainingRun, bundled_skills_checkpoint
+    from kix_cli.training import BUNDLED, TrainingError, TrainingRun, bundled_skills_checkpoint
 
     if preset not in PRESETS:
         raise fail(f"--preset must be one of {', '.join(PRESETS)}, got {preset!r}", True)

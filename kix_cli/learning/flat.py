@@ -9,7 +9,6 @@ one batched forward pass per step, then runs the shared PPO update.
 from __future__ import annotations
 
 import copy
-from collections import deque
 from typing import Any
 
 import gymnasium as gym
@@ -26,6 +25,7 @@ from kix_cli.learning.rollouts import (
     Rollouts,
     Share,
 )
+from kix_cli.learning.stats import RunStats
 from kix_cli.learning.workers import share, split_evenly, usable_workers
 
 
@@ -38,38 +38,6 @@ class ImageObservation(gym.ObservationWrapper):
 
     def observation(self, observation: dict[str, Any]) -> np.ndarray:
         return np.ascontiguousarray(observation["image"].transpose(2, 0, 1), dtype=np.float32)
-
-
-class EpisodeStats:
-    """Running statistics of the most recent finished episodes."""
-
-    def __init__(self, window: int = 200) -> None:
-        self.returns: deque[float] = deque(maxlen=window)
-        self.successes: deque[float] = deque(maxlen=window)
-        self.lengths: deque[int] = deque(maxlen=window)
-        self.episodes = 0
-        # Episodes added since the last drain() (a rollout process sends them on).
-        self.finished: list[tuple[float, bool, int]] = []
-
-    def drain(self) -> list[tuple[float, bool, int]]:
-        finished, self.finished = self.finished, []
-        return finished
-
-    def add(self, episode_return: float, success: bool, length: int) -> None:
-        self.finished.append((float(episode_return), bool(success), int(length)))
-        self.returns.append(episode_return)
-        self.successes.append(float(success))
-        self.lengths.append(length)
-        self.episodes += 1
-
-    def summary(self) -> dict[str, float]:
-        if not self.returns:
-            return {"success_rate": float("nan"), "mean_return": float("nan"), "mean_length": 0.0}
-        return {
-            "success_rate": float(np.mean(self.successes)),
-            "mean_return": float(np.mean(self.returns)),
-            "mean_length": float(np.mean(self.lengths)),
-        }
 
 
 class FlatPPO:
@@ -105,9 +73,9 @@ class FlatPPO:
         self.optimizer = optimizer or torch.optim.Adam(policy.parameters(), lr=config.lr, eps=1e-5)
         # A rollout process's share samples from its own stream.
         self.generator = torch.Generator().manual_seed(seed + 104_729 * stream)
-        self.stats = EpisodeStats()
+        self.stats = RunStats()
         # Episodes this process's share finished since its last collect_share().
-        self._share_stats = EpisodeStats()
+        self._share_stats = RunStats()
         self.frames = 0
         self.updates = 0
         self.rollouts: Rollouts
@@ -151,10 +119,9 @@ class FlatPPO:
         With ``overlap`` it is the rollout the process collected during the last
         update, and the next one starts with the current weights."""
         parts = []
-        for arrays, episodes, frames in self.rollouts.collect():
+        for arrays, events, frames in self.rollouts.collect():
             parts.append({k: torch.from_numpy(v) for k, v in arrays.items()})
-            for episode in episodes:
-                self.stats.add(*episode)
+            self.stats.replay(events)
             self.frames += frames
         self.stats.drain()
         if len(parts) == 1:
@@ -162,7 +129,7 @@ class FlatPPO:
         return {key: torch.cat([part[key] for part in parts]) for key in parts[0]}
 
     def collect_share(self) -> Share:
-        """One rollout of this collector's environments: (arrays, finished episodes,
+        """One rollout of this collector's environments: (arrays, statistics events,
         frames), what :meth:`collect` merges from every share."""
         steps, n = self.rollout_steps, len(self.envs)
         obs_buf = np.zeros((steps, n, *self._obs.shape[1:]), dtype=np.float32)
@@ -182,7 +149,7 @@ class FlatPPO:
                 self._episode_return[i] += reward
                 self._episode_length[i] += 1
                 if terminated or truncated:
-                    self._share_stats.add(
+                    self._share_stats.add_episode(
                         self._episode_return[i],
                         self._success(info, reward, terminated),
                         int(self._episode_length[i]),

@@ -10,15 +10,13 @@ optimiser, and updates when it has gathered enough steps (or never, when frozen)
 
 from __future__ import annotations
 
-from collections import deque
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import torch
 
-from kix_cli.execution.runner import EpisodeRecord, KixRunner, MetaTransition, Segment
-from kix_cli.interaction.recommender import EXPLORE, Decision, Recommender, score_key
+from kix_cli.execution.runner import KixRunner, MetaTransition, Segment
+from kix_cli.interaction.recommender import Decision, Recommender, score_key
 from kix_cli.knowledge.graphs import activation_batch
 from kix_cli.learning.ppo import (
     PPOConfig,
@@ -34,6 +32,7 @@ from kix_cli.learning.rollouts import (
     Rollouts,
     Share,
 )
+from kix_cli.learning.stats import RunStats
 from kix_cli.learning.workers import share
 
 # What a rollout process's share of a meta batch is: the decisions with their
@@ -209,81 +208,6 @@ def _ppo(
     return logs
 
 
-@dataclass
-class KixStats:
-    """Running statistics over the most recent episodes and attempts."""
-
-    window: int = 200
-
-    def __post_init__(self) -> None:
-        self.returns: deque[float] = deque(maxlen=self.window)
-        self.successes: deque[float] = deque(maxlen=self.window)
-        self.meta_returns: deque[float] = deque(maxlen=self.window)
-        self.lengths: deque[int] = deque(maxlen=self.window)
-        self.skill_outcomes: dict[str, deque[float]] = {}
-        # Meta decisions per interaction: (succeeded, low-level steps it took).
-        self.decisions: dict[str, deque[tuple[bool, int]]] = {}
-        self.episodes = 0
-        # What was added since the last drain() (a rollout process sends it on).
-        self.finished: list[tuple[str, object]] = []
-
-    def add_episode(self, episode: EpisodeRecord) -> None:
-        self.finished.append(("episode", episode))
-        self.episodes += 1
-        self.returns.append(episode.env_return)
-        self.successes.append(float(episode.success))
-        self.meta_returns.append(episode.meta_return)
-        self.lengths.append(episode.length)
-
-    def add_outcome(self, skill: str, success: bool) -> None:
-        self.finished.append(("outcome", (skill, success)))
-        outcomes = self.skill_outcomes.setdefault(skill, deque(maxlen=self.window))
-        outcomes.append(float(success))
-
-    def add_decision(self, interaction: str, success: bool, steps: int) -> None:
-        self.finished.append(("decision", (interaction, success, steps)))
-        made = self.decisions.setdefault(interaction, deque(maxlen=self.window))
-        made.append((bool(success), int(steps)))
-
-    def drain(self) -> list[tuple[str, object]]:
-        finished, self.finished = self.finished, []
-        return finished
-
-    def replay(self, events: list[tuple[str, object]]) -> None:
-        """Add what another process's statistics drained."""
-        for kind, item in events:
-            if kind == "episode":
-                self.add_episode(item)  # type: ignore[arg-type]
-            elif kind == "decision":
-                self.add_decision(*item)  # type: ignore[misc]
-            else:
-                self.add_outcome(*item)  # type: ignore[misc]
-
-    def summary(self) -> dict[str, float]:
-        def mean(values: deque) -> float:
-            return float(np.mean(values)) if values else float("nan")
-
-        out = {
-            "success_rate": mean(self.successes),
-            "mean_return": mean(self.returns),
-            "meta_return": mean(self.meta_returns),
-            "mean_length": mean(self.lengths),
-        }
-        for name, outcomes in sorted(self.skill_outcomes.items()):
-            out[f"skill_success/{name}"] = mean(outcomes)
-        # Per interaction over its recent meta decisions: how often it failed, the
-        # low-level steps a failed one cost, and the steps per decision.
-        # (Exploring has no success to judge: only its steps are reported.)
-        for name, made in sorted(self.decisions.items()):
-            out[f"interaction_steps/{name}"] = float(np.mean([steps for _, steps in made]))
-            if name == EXPLORE:
-                continue
-            failed = [steps for ok, steps in made if not ok]
-            out[f"interaction_failed/{name}"] = len(failed) / len(made)
-            out[f"failed_steps/{name}"] = float(np.mean(failed)) if failed else 0.0
-        return out
-
-
 class KixTrainer:
     """Meta-policy (and optionally skill) learning on N environments.
 
@@ -307,9 +231,9 @@ class KixTrainer:
         self.runner = runner
         self.meta = meta
         self.skills = skills
-        self.stats = KixStats()
+        self.stats = RunStats()
         # What this trainer's own share recorded since its last collect_share().
-        self._share_stats = KixStats()
+        self._share_stats = RunStats()
         self.frames = 0
         self.rollouts: Rollouts
         if overlapped is not None:
@@ -347,7 +271,9 @@ class KixTrainer:
                 if segment.skill in self.skills:
                     self.skills[segment.skill].add(segment)
             for episode in result.episodes:
-                stats.add_episode(episode)
+                stats.add_episode(
+                    episode.env_return, episode.success, episode.length, episode.meta_return
+                )
         prepared = self.meta.prepare(self.runner) if self.meta is not None else None
         segments = {name: learner.take_segments() for name, learner in self.skills.items()}
         return prepared, segments, stats.drain(), frames

@@ -1,0 +1,405 @@
+"""A ``kix train`` run: networks, optimisers, counters, checkpoints, resume.
+
+:class:`TrainingRun` builds the networks from the config (the installed skills'
+policies and the meta-policy, or BASE's CNN), runs the stages
+(:mod:`kix_cli.training.stages`) and writes a checkpoint atomically every
+``save_every_s`` seconds, at the end of every stage, at the end of the run and on
+Ctrl-C. Resuming loads networks, optimisers and :class:`RunCounters` and carries on
+where the counters say; environments restart with seeds derived from the run seed
+and the update count, so a resumed run is reproducible, though not bit-identical to
+one that never stopped. Metrics go to ``<checkpoint stem>.csv`` beside the checkpoint
+(:mod:`kix_cli.training.metrics`).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from kix_registry import Skill
+from kix_registry.manager import SkillRegistry
+from kix_registry.policy import PolicySpec
+from kix_registry.weights import state_mismatch
+
+from kix_cli.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
+from kix_cli.learning.config import TrainConfig
+from kix_cli.training import stages
+from kix_cli.training.metrics import MetricsFile
+from kix_cli.training.stages import StageProgress
+
+Logger = Callable[[str, dict[str, Any]], None]
+
+
+class TrainingError(RuntimeError):
+    """A run that cannot start or continue (reported as one line)."""
+
+
+def meta_interactions(registry: SkillRegistry, variant: str) -> list[str]:
+    """The meta level's action set: the variant's interactions, reach excluded (KIX-R
+    runs reach before every interaction rather than as a choice of its own)."""
+    return [name for name in registry.interaction_names(variant) if name != "reach"]
+
+
+def variant_skills(registry: SkillRegistry, variant: str) -> list[str]:
+    """Every skill a variant executes (KIX-R includes reach)."""
+    return list(registry.interaction_names(variant))
+
+
+def seed_everything(seed: int) -> None:
+    import random
+
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def _stage_frames() -> dict[str, Any]:
+    return {"skills": {}, "meta": 0, "base": 0}
+
+
+@dataclass
+class RunCounters:
+    """How far a run has got; stored in its checkpoint as a JSON object."""
+
+    frames: int = 0
+    """Environment frames of every stage together."""
+    episodes: int = 0
+    """Task episodes finished (skill scenes not counted)."""
+    updates: int = 0
+    """PPO updates of every learner together (reseeds the streams on resume)."""
+    wall_s: float = 0.0
+    """Wall time spent, across resumes."""
+    stage_frames: dict[str, Any] = field(default_factory=_stage_frames)
+    """Frames per stage: ``skills`` (per skill), ``meta``, ``base``."""
+    skill_success: dict[str, float] = field(default_factory=dict)
+    """Each skill's success on fresh scenes after pretraining (or its source's)."""
+    inherited_skill_frames: dict[str, int] = field(default_factory=dict)
+    """Pretraining frames of skills adopted from another run (``--skills-from``)."""
+    inherited_trained_on: dict[str, str] = field(default_factory=dict)
+    """Where adopted skills were trained."""
+    finetune_frames: dict[str, int] = field(default_factory=dict)
+    """Meta-stage frames each skill was fine-tuned for (``finetune_skills``)."""
+
+    # Written only once used, as the checkpoints before this class wrote them.
+    _OPTIONAL = ("inherited_skill_frames", "inherited_trained_on", "finetune_frames")
+
+    def to_dict(self) -> dict[str, Any]:
+        out = copy.deepcopy(asdict(self))
+        for key in self._OPTIONAL:
+            if not out[key]:
+                del out[key]
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> RunCounters:
+        known = {f.name for f in fields(cls)}
+        return cls(**copy.deepcopy({k: v for k, v in data.items() if k in known}))
+
+
+class TrainingRun:
+    """One ``kix train`` run: networks, optimisers, counters and the stage loops."""
+
+    def __init__(
+        self,
+        config: TrainConfig,
+        out: Path,
+        registry: SkillRegistry | None = None,
+        on_progress: Callable[[StageProgress], None] | None = None,
+        save_every_s: float = 120.0,
+        time_limit_s: float | None = None,
+        threads: int = 1,
+    ) -> None:
+        self.config = config
+        self.time_limit_s = time_limit_s
+        # torch's intra-op threads (``kix bench`` measures one against two). Not part
+        # of the config: a run resumed with another count continues the same
+        # experiment, only not bit for bit.
+        self.threads = threads
+        self.out = Path(out)
+        self.on_progress = on_progress or (lambda progress: None)
+        self.save_every_s = save_every_s
+        self.csv_path = self.out.with_suffix(".csv")
+        self.metrics = MetricsFile(self.csv_path)
+        self.counters = RunCounters()
+        self.optimizers: dict[str, torch.optim.Optimizer] = {}
+        self.last_stats: dict[str, float] = {}
+        self._started = time.monotonic()
+        self._last_save = time.monotonic()
+        self._wall_before = 0.0
+        self._saves = 0
+        # Set when a stage loop stopped at the time limit: no later stage starts.
+        self.timed_out = False
+        self.modules: dict[str, torch.nn.Module] = {}
+        self.specs: dict[str, dict[str, Any]] = {}
+        self.skill_objects: dict[str, Skill] = {}
+        self.skills_from: str | None = None
+        seed_everything(config.seed)  # before any network is initialised
+        if config.agent == "base":
+            spec = PolicySpec(config={"in_channels": 3})
+            self.modules["base"] = spec.build()
+            self.specs["base"] = {"arch": spec.arch, "config": spec.resolved_config()}
+            self.meta_names: list[str] = []
+        else:
+            if registry is None:
+                from kix_registry.manager import discover
+
+                registry = discover()
+            variant = config.agent
+            names = variant_skills(registry, variant)
+            if variant == "kix-r" and "reach" not in names:
+                raise TrainingError("kix-r needs a 'reach' skill; none is installed")
+            builders = registry.builders()
+            for name in names:
+                skill = registry.get(name).skill
+                self.skill_objects[name] = skill
+                self.modules[f"skill/{name}"] = skill.policy.build(builders)
+                self.specs[f"skill/{name}"] = {
+                    "arch": skill.policy.arch,
+                    "config": skill.policy.resolved_config(),
+                }
+            from kix_cli.interaction.recommender import EXPLORE
+            from kix_cli.knowledge.metapolicy import META_ARCH, MetaPolicy, MetaPolicyConfig
+
+            self.meta_names = meta_interactions(registry, variant)
+            if config.explore_option:
+                if EXPLORE in self.meta_names:
+                    raise TrainingError(
+                        f"a skill plugin is named {EXPLORE!r}, the meta level's own explore "
+                        "option; train without --explore-option or rename the skill"
+                    )
+                self.meta_names = [*self.meta_names, EXPLORE]
+            meta_config = MetaPolicyConfig(
+                interactions=self.meta_names, relation_features=config.relation_features
+            )
+            self.modules["meta"] = MetaPolicy(meta_config)
+            self.specs["meta"] = {"arch": META_ARCH, "config": meta_config.to_dict()}
+
+    # ----------------------------------------------------------- checkpoints
+    def optimizer(self, module: str, lr: float) -> torch.optim.Optimizer:
+        """The Adam optimiser of one module, created on first use (or restored).
+
+        Optimisers are keyed ``meta``, ``base`` or ``skill:<name>`` in the checkpoint.
+        """
+        key = module.replace("/", ":")
+        if key not in self.optimizers:
+            params = self.modules[module].parameters()
+            self.optimizers[key] = torch.optim.Adam(params, lr=lr, eps=1e-5)
+        return self.optimizers[key]
+
+    def to_checkpoint(self) -> Checkpoint:
+        self.counters.wall_s = self._wall_before + time.monotonic() - self._started
+        skills = {}
+        for name, skill in self.skill_objects.items():
+            spec = self.specs[f"skill/{name}"]
+            skills[name] = {
+                "version": skill.version,
+                "variant": self.config.agent,
+                "arch": spec["arch"],
+                "config": spec["config"],
+                "obs_spec": skill.policy.obs_spec(),
+                "trained_on": self._trained_on(name),
+                "frames": int(self._skill_frames(name)),
+            }
+        extra = {"skills_from": self.skills_from} if self.skills_from else {}
+        return Checkpoint(
+            extra=extra,
+            agent=self.config.agent,
+            env=self.config.env,
+            config=self.config.to_dict(),
+            counters=self.counters.to_dict(),
+            modules={k: m.state_dict() for k, m in self.modules.items()},
+            module_specs=self.specs,
+            skills=skills,
+            optimizers={k: o.state_dict() for k, o in self.optimizers.items()},
+        )
+
+    def _skill_frames(self, name: str) -> int:
+        frames = self.counters.stage_frames["skills"].get(name, 0)
+        frames += self.counters.inherited_skill_frames.get(name, 0)
+        if self.config.finetune_skills:
+            frames += self.counters.finetune_frames.get(name, 0)
+        return frames
+
+    def _trained_on(self, name: str) -> str:
+        parts = []
+        origin = self.counters.inherited_trained_on.get(name)
+        if origin:
+            parts.append(f"{origin} (from {Path(self.skills_from or '').name})")
+        if self.counters.stage_frames["skills"].get(name):
+            parts.append("kix scenes")
+        if self.config.finetune_skills and self.counters.finetune_frames.get(name):
+            parts.append(self.config.env)
+        return " + ".join(parts)
+
+    def save(self) -> None:
+        save_checkpoint(self.out, self.to_checkpoint())
+        self._last_save = time.monotonic()
+        self._saves += 1
+
+    def maybe_save(self) -> None:
+        if time.monotonic() - self._last_save >= self.save_every_s:
+            self.save()
+
+    def out_of_time(self) -> bool:
+        """The run's time limit (``kix bench`` measures this way) has passed. A stage
+        loop checks it after each update, so every stage that starts updates once."""
+        limit = self.time_limit_s
+        return limit is not None and time.monotonic() - self._started >= limit
+
+    def adopt_skills(self, ckpt: Checkpoint, source: str) -> list[str]:
+        """Start from another run's skills (same variant): load their weights and skip
+        their pretraining. Returns the skills adopted; the others are pretrained."""
+        if ckpt.agent != self.config.agent:
+            raise TrainingError(
+                f"{source} holds {ckpt.agent} skills; this run is {self.config.agent}"
+            )
+        mismatch = ckpt.observation_mismatch()
+        if mismatch:
+            raise TrainingError(f"{source}: {mismatch}")
+        adopted = []
+        for name in self.skill_objects:
+            if name not in ckpt.skills:
+                continue
+            mismatch = state_mismatch(
+                self.modules[f"skill/{name}"].state_dict(), ckpt.skill_state(name)
+            )
+            if mismatch:
+                raise TrainingError(f"skill {name!r} in {source} does not match: {mismatch}")
+            try:
+                self.modules[f"skill/{name}"].load_state_dict(ckpt.skill_state(name), strict=True)
+            except RuntimeError as error:
+                first = str(error).strip().splitlines()[0]
+                raise TrainingError(f"skill {name!r} in {source} does not match: {first}") from None
+            inherited = self.counters.inherited_skill_frames
+            inherited[name] = int(ckpt.skills[name].get("frames", 0))
+            origin = self.counters.inherited_trained_on
+            origin[name] = ckpt.skills[name].get("trained_on") or "unknown"
+            rate = ckpt.counters.get("skill_success", {}).get(name)
+            self.counters.skill_success[name] = rate if rate is not None else float("nan")
+            adopted.append(name)
+        self.skills_from = source
+        return adopted
+
+    def restore(self, ckpt: Checkpoint) -> None:
+        """Load networks, optimisers and counters from a checkpoint of this config."""
+        missing = sorted(set(self.modules) - set(ckpt.modules))
+        if missing:
+            raise TrainingError(f"checkpoint lacks module {missing[0]!r}")
+        for name, module in self.modules.items():
+            # Name the tensor and both shapes, not just torch's first line.
+            mismatch = state_mismatch(module.state_dict(), ckpt.modules[name])
+            if mismatch:
+                raise TrainingError(f"module {name!r} does not match: {mismatch}")
+            try:
+                module.load_state_dict(ckpt.modules[name], strict=True)
+            except RuntimeError as error:
+                first = str(error).strip().splitlines()[0]
+                raise TrainingError(f"module {name!r} does not match: {first}") from None
+        for key, state in ckpt.optimizers.items():
+            module = key.replace(":", "/")
+            if module in self.modules:
+                lr = self.config.meta_ppo.lr if module == "meta" else self.config.skill_ppo.lr
+                self.optimizer(module, lr).load_state_dict(state)
+        self.counters = RunCounters.from_dict(ckpt.counters)
+        self.skills_from = ckpt.extra.get("skills_from")
+        self._wall_before = float(self.counters.wall_s)
+
+    # --------------------------------------------------------------- metrics
+    def carry_metrics(self, source: Path) -> None:
+        """Start the metrics file from ``source``'s rows (the resumed run's) up to the
+        checkpoint's frames (:meth:`MetricsFile.carry`)."""
+        self.metrics.carry(source, int(self.counters.frames))
+
+    def log(self, stage: str, frames: int, metrics: dict[str, float]) -> None:
+        """One CSV row per metric, stamped with the run's wall time."""
+        wall = round(self._wall_before + time.monotonic() - self._started, 2)
+        self.metrics.log(wall, stage, frames, metrics)
+
+    # ---------------------------------------------------------------- stages
+    def run(self) -> dict[str, Any]:
+        config = self.config
+        seed_everything(config.seed + int(self.counters.updates))
+        torch.set_num_threads(self.threads)
+        updates = int(self.counters.updates)
+        try:
+            if config.agent == "base":
+                stages.run_base(self)
+            else:
+                if config.stage in ("all", "skills"):
+                    for name in self.skill_objects:
+                        stages.pretrain_skill(self, name)
+                        if self.timed_out:
+                            break
+                if config.stage in ("all", "meta") and not self.timed_out:
+                    stages.run_meta(self)
+        finally:
+            # A run that failed before its first update writes nothing, so the same
+            # command can simply be run again.
+            if self.counters.updates > updates or self._saves:
+                self.save()
+        return self.summary()
+
+    def summary(self) -> dict[str, Any]:
+        stats = self.last_stats
+        return {
+            "ckpt": str(self.out),
+            "agent": self.config.agent,
+            "env": self.config.env,
+            "frames": int(self.counters.frames),
+            "episodes": int(self.counters.episodes),
+            "success_rate": _finite(stats.get("success_rate")),
+            "mean_return": _finite(stats.get("mean_return")),
+            "wall_s": round(float(self.counters.wall_s), 1),
+            "stage_frames": self.counters.stage_frames,
+            "skill_success": self.counters.skill_success,
+        }
+
+    def stream_seed(self, offset: int) -> int:
+        """A seed for one of the run's random streams (``offset`` tells them apart),
+        new after every update so a resumed run does not replay its streams."""
+        return self.config.seed * 1_000_003 + 7919 * int(self.counters.updates) + offset
+
+
+def _finite(value: float | None) -> float | None:
+    if value is None or not math.isfinite(value):
+        return None
+    return round(float(value), 4)
+
+
+BUNDLED = "bundled"
+
+
+def bundled_skills_checkpoint(agent: str, registry: SkillRegistry | None = None) -> Checkpoint:
+    """The installed skills' own weights (``$KIX_SKILL_WEIGHTS``, a plugin's folder or
+    its bundled files) as a checkpoint that :meth:`TrainingRun.adopt_skills` accepts.
+    Skills without weights for ``agent`` are left out (and so get pretrained)."""
+    from kix_registry.manager import discover
+    from kix_registry.weights import load_weights
+
+    from kix_cli.checkpoint import skill_metadata
+
+    registry = registry or discover()
+    ckpt = Checkpoint(agent=agent, env="")
+    for name in variant_skills(registry, agent):
+        skill = registry.get(name).skill
+        ref = skill.weights(agent)
+        if ref.path is None:
+            continue
+        loaded = load_weights(
+            ref.path, skill=name, variant=agent, architectures=registry.builders()
+        )
+        ckpt.modules[f"skill/{name}"] = loaded.module.state_dict()
+        ckpt.skills[name] = skill_metadata(loaded.metadata)
+    return ckpt
+
+
+def load_for_resume(path: Path) -> Checkpoint:
+    """The checkpoint ``--resume`` names (errors are :class:`CheckpointError`)."""
+    return load_checkpoint(path)
