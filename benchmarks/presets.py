@@ -17,7 +17,7 @@ import torch
 from kix_cli.envs.scenes import SkillSceneEnv
 from kix_cli.learning.config import make_config
 from kix_cli.learning.flat import FlatPPO
-from kix_cli.train import evaluate_skill, seed_everything
+from kix_cli.training import evaluate_skill, seed_everything
 
 
 def main() -> None:
