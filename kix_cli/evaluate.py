@@ -264,6 +264,7 @@ def _evaluate_base(
 ) -> None:
     from kix_registry.policy import PolicySpec
 
+    from kix_cli.execution.episodes import PlayedEpisode, play_episodes
     from kix_cli.execution.inference import policy_forward
     from kix_cli.learning.flat import ImageObservation
 
@@ -272,43 +273,14 @@ def _evaluate_base(
     policy = PolicySpec(spec["arch"], spec["config"]).build()
     load_state(policy, ckpt.modules["base"], "the BASE policy", where)
     forward = policy_forward(policy)
+
+    def on_end(episode: PlayedEpisode) -> None:
+        result.seeds.append(episode.seed)
+        result.successes.append(episode.terminated and episode.last_reward > 0)
+        result.returns.append(episode.episode_return)
+        result.lengths.append(episode.length)
+
+    # Each episode samples from its own generator, reseeded from its seed: it plays
+    # the same whichever environment or worker runs it.
     wrapped = [ImageObservation(env) for env in envs]
-    # One generator per environment, reseeded from each episode's seed: an episode
-    # plays the same whichever environment or worker runs it.
-    generators = [torch.Generator() for _ in wrapped]
-    seeds = iter(range(seed, seed + episodes))
-    slots: list[int | None] = []
-    obs = []
-    for env, generator in zip(wrapped, generators):
-        s = next(seeds, None)
-        slots.append(s)
-        obs.append(env.reset(seed=s)[0] if s is not None else None)
-        if s is not None:
-            generator.manual_seed(s)
-    ret = [0.0] * len(wrapped)
-    length = [0] * len(wrapped)
-    while any(s is not None for s in slots):
-        active = [i for i, s in enumerate(slots) if s is not None]
-        logits, _ = forward(np.stack([obs[i] for i in active]))
-        probs = torch.from_numpy(logits).softmax(-1)
-        actions = torch.cat(
-            [
-                torch.multinomial(probs[row], 1, generator=generators[i])
-                for row, i in enumerate(active)
-            ]
-        )
-        for row, i in enumerate(active):
-            o, reward, terminated, truncated, _ = wrapped[i].step(int(actions[row]))
-            obs[i] = o
-            ret[i] += reward
-            length[i] += 1
-            if terminated or truncated:
-                result.seeds.append(int(slots[i]))
-                result.successes.append(bool(terminated and reward > 0))
-                result.returns.append(ret[i])
-                result.lengths.append(length[i])
-                ret[i], length[i] = 0.0, 0
-                slots[i] = next(seeds, None)
-                if slots[i] is not None:
-                    obs[i] = wrapped[i].reset(seed=slots[i])[0]
-                    generators[i].manual_seed(slots[i])
+    play_episodes(wrapped, lambda obs: forward(obs)[0], range(seed, seed + episodes), on_end)

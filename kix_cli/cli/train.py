@@ -214,29 +214,18 @@ def train_command(
 
     from kix_cli.checkpoint import CheckpointError
     from kix_cli.envs.catalog import resolve_env, short_name
-    from kix_cli.learning.config import (
-        AGENTS,
-        EXPLORE_MODES,
-        META_DISCOUNTS,
-        PRESETS,
-        STAGES,
-        TrainConfig,
-        make_config,
-    )
+    from kix_cli.learning.config import TrainConfig, make_config
+    from kix_cli.learning.settings import CHOICES
 
-    if agent not in AGENTS:
-        raise fail(f"--agent must be one of {', '.join(AGENTS)}, got {agent!r}", usage=True)
-    if stage not in STAGES:
-        raise fail(f"--stage must be one of {', '.join(STAGES)}, got {stage!r}", usage=True)
-    if preset not in PRESETS:
-        raise fail(f"--preset must be one of {', '.join(PRESETS)}, got {preset!r}", usage=True)
-    if meta_discount is not None and meta_discount not in META_DISCOUNTS:
-        raise fail(f"--meta-discount must be one of {', '.join(META_DISCOUNTS)}", usage=True)
-    if explore_mode is not None and explore_mode not in EXPLORE_MODES:
-        raise fail(
-            f"--explore-mode must be one of {', '.join(EXPLORE_MODES)}, got {explore_mode!r}",
-            usage=True,
-        )
+    named = {"agent": agent, "stage": stage, "preset": preset}
+    for name, value in {
+        **named,
+        "meta_discount": meta_discount,
+        "explore_mode": explore_mode,
+    }.items():
+        if value is not None and value not in CHOICES[name]:
+            flag = "--" + name.replace("_", "-")
+            raise fail(f"{flag} must be one of {', '.join(CHOICES[name])}, got {value!r}", True)
 
     import kix_cli.cli.guards as guards
     from kix_cli.learning import settings as run_settings
@@ -256,10 +245,10 @@ def train_command(
             config = TrainConfig.from_dict(ckpt.config)
         except (TypeError, ValueError) as error:
             raise fail(f"cannot resume {resume}: its config is not valid ({error})") from None
-        if ckpt.agent not in AGENTS or config.agent != ckpt.agent:
+        if ckpt.agent not in CHOICES["agent"] or config.agent != ckpt.agent:
             raise fail(
                 f"cannot resume {resume}: its agent is {ckpt.agent!r}, not one of "
-                f"{', '.join(AGENTS)}; it was not written by kix train"
+                f"{', '.join(CHOICES['agent'])}; it was not written by kix train"
             )
         # Every option typed must agree with the run being continued.
         conflicts = guards.resume_conflicts(

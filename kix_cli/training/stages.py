@@ -287,31 +287,21 @@ def evaluate_skill(
 ) -> float:
     """Success rate of a skill policy (sampling its actions) on fresh scenes."""
     from kix_cli.envs.scenes import SkillSceneEnv
+    from kix_cli.execution.episodes import PlayedEpisode, play_episodes
 
     if episodes <= 0:
         return float("nan")
-    generator = torch.Generator().manual_seed(seed + 99_991)
-    batch = min(16, episodes)
-    envs = [SkillSceneEnv(skill, variant) for _ in range(batch)]
-    obs = [env.reset(seed=10_000_000 + seed * 10_007 + i)[0] for i, env in enumerate(envs)]
-    started, successes, finished = batch, 0, 0
-    active = list(range(batch))
-    while active:
+    envs = [SkillSceneEnv(skill, variant) for _ in range(min(16, episodes))]
+    first = 10_000_000 + seed * 10_007
+    outcomes: list[bool] = []
+
+    def logits_of(obs: np.ndarray) -> np.ndarray:
         with torch.no_grad():
-            logits, _ = policy(torch.from_numpy(np.stack([obs[i] for i in active])))
-            actions = torch.multinomial(logits.softmax(-1), 1, generator=generator).squeeze(-1)
-        still = []
-        for row, i in enumerate(active):
-            o, _, terminated, truncated, info = envs[i].step(int(actions[row]))
-            obs[i] = o
-            if terminated or truncated:
-                finished += 1
-                successes += bool(info.get("success"))
-                if started < episodes:
-                    obs[i] = envs[i].reset(seed=10_000_000 + seed * 10_007 + started)[0]
-                    started += 1
-                    still.append(i)
-            else:
-                still.append(i)
-        active = still
-    return successes / finished
+            return policy(torch.from_numpy(obs))[0].numpy()
+
+    def on_end(episode: PlayedEpisode) -> None:
+        outcomes.append(bool(episode.info.get("success")))
+
+    generator = torch.Generator().manual_seed(seed + 99_991)
+    play_episodes(envs, logits_of, range(first, first + episodes), on_end, generator)
+    return sum(outcomes) / len(outcomes)
