@@ -1,12 +1,13 @@
 """Trace a KIX checkpoint's meta decisions on fixed-seed episodes.
 
-Usage: .venv/bin/python scripts/decision_trace.py CKPT [EPISODES] [--env NAME] [--failures]
+Usage: .venv/bin/python scripts/decision_trace.py CKPT [N] [--env E] [--seed S] [--failures]
 
 Prints, for every episode (or only the failed ones with --failures), its
 recommendations in order as ``interaction:object+`` (succeeded) or ``-`` (failed),
 then, over successful and failed episodes apart, how many decisions were taken with
 a door in view, and the counts of each (interaction, outcome, door in view or not).
-Seeds are eval's: 1,000,000 onwards.
+Seeds are eval's, 1,000,000 onwards, unless ``--seed`` gives the first (use the
+validation seeds, 2,000,000 onwards, to diagnose without tuning on evaluation).
 """
 
 from __future__ import annotations
@@ -27,6 +28,11 @@ SEED = 1_000_000
 def main(argv: list[str]) -> None:
     failures_only = "--failures" in argv
     argv = [a for a in argv if a != "--failures"]
+    global SEED
+    if "--seed" in argv:  # validation seeds (2,000,000 onwards) for diagnosis
+        at = argv.index("--seed")
+        SEED = int(argv[at + 1])
+        del argv[at : at + 2]
     env = None
     if "--env" in argv:
         at = argv.index("--env")
