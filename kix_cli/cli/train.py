@@ -1,4 +1,4 @@
-"""``kix train``: options, resume checks, the progress display and the JSON summary."""
+"""``kix train``: its options, settings by name, resume checks and the JSON summary."""
 
 from __future__ import annotations
 
