@@ -48,6 +48,7 @@ def test_envs_table():
     [
         (("plan", "--task", "7"), "--task must be 0, 1, 2, 3 or all"),
         (("plan", "--env", "no-such-env"), "unknown environment 'no-such-env'"),
+        (("plan", "--seed", "2147483647", "--episodes", "2"), "--seed + --episodes must be"),
     ],
 )
 def test_bad_input_is_one_line_and_exit_2(args, message):
@@ -93,7 +94,7 @@ def test_unknown_skill_is_one_line_and_exit_2():
 
 
 def test_bench_json_has_the_measurements_and_their_ratios():
-    result = kix("bench", "--seconds", "1", "--json")
+    result = kix("bench", "--seconds", "1", "--envs", "2", "--json")
     assert result.returncode == 0, result.stderr
     report = json.loads(result.stdout)
     assert report["raw_minigrid_sps"] > 0 and report["kix_env_sps"] > 0

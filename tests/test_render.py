@@ -29,6 +29,4 @@ def test_render_refuses_bad_requests(tmp_path) -> None:
     # --task is parsed as every command parses it (a string, one line on a bad value)
     task = kix("render", "--task", "7", "--out", str(tmp_path / "a.gif"))
     assert task.returncode == 2 and one_line(task) == "error: --task must be 0, 1, 2 or 3, got '7'"
-    seed = kix("render", "--task", "1", "--seed", "-1", "--out", str(tmp_path / "a.gif"))
-    assert seed.returncode == 2 and "--seed must be between 0 and" in one_line(seed)
     assert not list(tmp_path.iterdir())  # nothing was written

@@ -283,8 +283,11 @@ def test_print_config_round_trips_and_set_reaches_the_checkpoint(tmp_path) -> No
     edited = edited.replace('agent = "kix-r"', 'agent = "base"')
     config_file = tmp_path / "run.toml"
     config_file.write_text(edited)
-    again = kix("train", "--config", str(config_file), "--print-config")
-    assert again.stdout == edited  # nothing lost on the way back
+    from kix_cli.learning.config import make_config
+    from kix_cli.learning.settings import apply_settings, read_config_file, to_toml
+
+    read_back = apply_settings(make_config(), read_config_file(config_file))
+    assert to_toml(read_back) == edited  # nothing lost on the way back
     out = tmp_path / "b.ckpt"
     result = kix(
         "train", "--config", str(config_file), "--envs", "2", "--frames", "256",
@@ -299,18 +302,30 @@ def test_print_config_round_trips_and_set_reaches_the_checkpoint(tmp_path) -> No
 
 
 @pytest.mark.parametrize(
-    ("args", "message"),
+    ("assignment", "message"),
     [
-        (("--set", "metappo.lr=1"), "unknown setting 'metappo.lr': did you mean meta_ppo.lr"),
-        (("--set", "envs=x"), "envs takes an integer, got 'x'"),
-        (("--set", "explore_mode=walk"), "explore_mode must be one of step, frontier"),
-        (("--set", "envs"), "--set takes KEY=VALUE"),
-        (("--config", "no-such.toml"), "--config no-such.toml: no such file"),
+        ("metappo.lr=1", "unknown setting 'metappo.lr': did you mean meta_ppo.lr"),
+        ("envs=x", "envs takes an integer, got 'x'"),
+        ("explore_mode=walk", "explore_mode must be one of step, frontier"),
+        ("fail_fast=3", "fail_fast takes true or false, got 3"),
+        ("envs", "--set takes KEY=VALUE"),
     ],
 )
-def test_bad_settings_are_one_line_usage_errors(args, message, tmp_path) -> None:
-    result = kix("train", *args, "--out", str(tmp_path / "x.ckpt"))
-    assert result.returncode == 2 and message in one_line(result), result.stderr
+def test_bad_settings_are_refused_with_the_fix(assignment, message) -> None:
+    from kix_cli.learning.settings import SettingsError, parse_assignment
+
+    with pytest.raises(SettingsError) as refused:
+        parse_assignment(assignment)
+    assert message in str(refused.value)
+    assert refused.value.exit_code == 2
+
+
+def test_bad_settings_are_one_line_usage_errors(tmp_path) -> None:
+    result = kix("train", "--set", "metappo.lr=1", "--out", str(tmp_path / "x.ckpt"))
+    assert result.returncode == 2
+    assert "unknown setting 'metappo.lr': did you mean meta_ppo.lr" in one_line(result)
+    missing = kix("train", "--config", "no-such.toml", "--out", str(tmp_path / "x.ckpt"))
+    assert missing.returncode == 2 and "--config no-such.toml: no such file" in one_line(missing)
     assert not list(tmp_path.iterdir())
 
 

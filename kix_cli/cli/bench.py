@@ -14,13 +14,17 @@ def bench_command(
     seconds: Annotated[
         float, typer.Option("--seconds", min=1.0, help="Total measuring time, split evenly.")
     ] = 20.0,
+    envs: Annotated[
+        int,
+        typer.Option("--envs", min=1, help="Environments of each training measurement."),
+    ] = 16,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON on stdout.")] = False,
 ) -> None:
     """Measure environment and training throughput against raw minigrid, in one run."""
     from kix_cli.bench import run_bench
 
     with stderr().status(f"measuring for about {seconds:.0f} s"):
-        result = run_bench(seconds)
+        result = run_bench(seconds, train_envs=envs)
     if as_json:
         print(json.dumps(result, indent=2))
         return
