@@ -48,10 +48,7 @@ def missing_skill_reason(name: str, registry: SkillRegistry) -> str:
     return f"installed: {installed}"
 
 
-def _registry_skills(ckpt: Checkpoint, where: str) -> dict[str, Any]:
-    from kix_registry.manager import discover
-
-    registry = discover()
+def _registry_skills(ckpt: Checkpoint, registry: SkillRegistry, where: str) -> dict[str, Any]:
     skills = {}
     for name in ckpt.skill_names():
         if name not in registry:
@@ -73,8 +70,9 @@ def _build_from_checkpoint(
     from kix_cli.knowledge.metapolicy import MetaPolicy, MetaPolicyConfig
 
     check_observations(ckpt, where)
-    skills = _registry_skills(ckpt, where)
-    builders = discover().builders()
+    registry = discover()  # once: it loads every plugin's entry point
+    skills = _registry_skills(ckpt, registry, where)
+    builders = registry.builders()
     policies = {}
     for name in ckpt.skill_names():
         spec = ckpt.module_specs.get(f"skill/{name}") or ckpt.skills[name]

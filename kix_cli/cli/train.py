@@ -318,11 +318,8 @@ def train_command(
         typed = guards.given_on_command_line(ctx)
         if config_file is not None:
             # The file decides what no typed flag does (flags' defaults do not count).
-            flags = {
-                field: value
-                for field, value in flags.items()
-                if {v: k for k, v in guards.CONFIG_FIELDS.items()}.get(field, field) in typed
-            }
+            option_of = {field: option for option, field in guards.CONFIG_FIELDS.items()}
+            flags = {f: v for f, v in flags.items() if option_of.get(f, f) in typed}
             if "preset" not in typed:
                 preset = from_file.get("preset", preset)
         # preset < --config < flags typed < --set

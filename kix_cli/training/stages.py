@@ -28,7 +28,7 @@ from kix_cli.learning.rollouts import OverlappedRollouts
 from kix_cli.learning.workers import split_evenly, usable_workers
 
 
-class TrainingRun(Protocol):
+class StageHost(Protocol):
     """What a stage needs of its run (:class:`kix_cli.training.run.TrainingRun`)."""
 
     config: Any
@@ -58,7 +58,7 @@ class StageProgress:
     stats: dict[str, float]
 
 
-def pretrain_skill(run: TrainingRun, name: str) -> None:
+def pretrain_skill(run: StageHost, name: str) -> None:
     from kix_cli.envs.scenes import SkillSceneEnv
     from kix_cli.learning.flat import FlatPPO
 
@@ -94,7 +94,7 @@ def pretrain_skill(run: TrainingRun, name: str) -> None:
     run.save()
 
 
-def _pretrain_loop(run: TrainingRun, name: str, trainer: Any, done: int) -> None:
+def _pretrain_loop(run: StageHost, name: str, trainer: Any, done: int) -> None:
     config = run.config
 
     def record(total: int, step: int) -> None:
@@ -114,7 +114,7 @@ def _pretrain_loop(run: TrainingRun, name: str, trainer: Any, done: int) -> None
 
 
 def stage_loop(
-    run: TrainingRun,
+    run: StageHost,
     stage: str,
     trainer: Any,
     total: int,
@@ -152,7 +152,7 @@ def stage_loop(
             break
 
 
-def run_meta(run: TrainingRun) -> None:
+def run_meta(run: StageHost) -> None:
     from kix_cli.agent import KixAgent
     from kix_cli.interaction.recommender import Recommender
     from kix_cli.learning.kix import KixTrainer, MetaLearner, SkillLearner
@@ -237,7 +237,7 @@ def run_meta(run: TrainingRun) -> None:
         trainer.close()
 
 
-def _meta_loop(run: TrainingRun, trainer: Any, done: int) -> None:
+def _meta_loop(run: StageHost, trainer: Any, done: int) -> None:
     config = run.config
     finetune = run.counters.finetune_frames
 
@@ -250,7 +250,7 @@ def _meta_loop(run: TrainingRun, trainer: Any, done: int) -> None:
     stage_loop(run, "meta", trainer, config.frames, done, record)
 
 
-def run_base(run: TrainingRun) -> None:
+def run_base(run: StageHost) -> None:
     from kix_cli.learning.flat import FlatPPO, ImageObservation
 
     config = run.config
@@ -275,7 +275,7 @@ def run_base(run: TrainingRun) -> None:
         trainer.close()
 
 
-def _base_loop(run: TrainingRun, trainer: Any, done: int) -> None:
+def _base_loop(run: StageHost, trainer: Any, done: int) -> None:
     def record(total: int, step: int) -> None:
         run.counters.stage_frames["base"] = total
 
