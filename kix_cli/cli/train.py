@@ -271,7 +271,8 @@ def train_command(
         if overlap_rollouts is not None and overlap_rollouts != config.overlap_rollouts:
             flag = "--overlap-rollouts" if config.overlap_rollouts else "--no-overlap-rollouts"
             raise fail(f"{resume} runs with {flag}; a resumed run keeps it", usage=True)
-        changing = {k: v for k, v in chosen.items() if k in ("frames", "pretrain_frames")}
+        # The same rule as for flags: only the run's length may change.
+        changing = {k: v for k, v in chosen.items() if k in guards.RESUME_MAY_CHANGE}
         kept = {k: v for k, v in chosen.items() if k not in changing}
         contradicting = run_settings.differences(config, kept)
         if contradicting:
