@@ -133,6 +133,15 @@ def train_command(
             rich_help_panel=Learning,
         ),
     ] = None,
+    history_features: Annotated[
+        bool | None,
+        typer.Option(
+            "--history-features/--no-history-features",
+            help="Give the meta-policy each object's failed and successful interactions "
+            "so far in the episode (its own decisions).",
+            rich_help_panel=Learning,
+        ),
+    ] = None,
     interaction_reward: Annotated[
         float | None,
         typer.Option(
@@ -312,6 +321,7 @@ def train_command(
             "interaction_reward": interaction_reward,
             "interaction_cost": interaction_cost,
             "relation_features": relation_features,
+            "history_features": history_features,
             "explore_option": explore_option,
             "rollout_workers": rollout_workers,
             "overlap_rollouts": overlap_rollouts,

@@ -45,6 +45,11 @@ behind its blocking ball), is not executed: the agent spends one no-op step and 
 meta level gets the failure at once, instead of after the reach and the skill's
 whole budget. ``mask_unreachable=True`` goes further and does not offer such
 targets at all (an affordance read off the agent's own map).
+
+Decision history (the meta-policy's ``history_features``, beyond the paper): the
+runner counts, per object identity it has seen, how often each interaction failed and
+succeeded in this episode, and appends those counts to the object's node in G_K
+(:func:`~kix_cli.knowledge.graphs.with_history`) before the meta level scores it.
 """
 
 from __future__ import annotations
@@ -62,6 +67,7 @@ from kix_cli.execution.inference import log_softmax, policy_forward
 from kix_cli.interaction.recommender import EXPLORE, Decision, Recommender
 from kix_cli.knowledge.egomap import EgoMap
 from kix_cli.knowledge.fast_graphs import GraphCache
+from kix_cli.knowledge.graphs import with_history
 
 _EXPLORE_ACTIONS = (0, 1, 2)  # MiniGrid: left, right, forward
 _NOOP = 6  # MiniGrid's "done": changes nothing, costs one step
@@ -233,6 +239,10 @@ class KixRunner:
         self._length = np.zeros(n, dtype=np.int64)
         self._interactions = np.zeros(n, dtype=np.int64)
         self._succeeded: list[set[tuple[int, str]]] = [set() for _ in range(n)]
+        # The decision history the meta-policy reads (with history_features): per
+        # environment, object identity -> (failures, successes) x interaction counts.
+        self.history_features = bool(getattr(recommender.policy.config, "history_features", False))
+        self._history: list[dict[int, np.ndarray]] = [{} for _ in range(n)]
         # Per-skill counters over the whole run: attempts and successes.
         self.skill_attempts: dict[str, int] = {name: 0 for name in policies}
         self.skill_successes: dict[str, int] = {name: 0 for name in policies}
@@ -254,6 +264,11 @@ class KixRunner:
         deciding = [i for i, a in enumerate(self.attempts) if a is None and i not in busy]
         if deciding:
             graphs = [self.graphs(self.obs[i]) for i in deciding]
+            if self.history_features:
+                graphs = [
+                    (g, with_history(t, g.ids, self._history[i], len(self.interactions)))
+                    for i, (g, t) in zip(deciding, graphs)
+                ]
             generator = (
                 [self.generators[i] for i in deciding] if self.per_episode else self.generator
             )
@@ -326,7 +341,7 @@ class KixRunner:
         self._meta_return[i] += meta_reward
         ended = bool(terminated or truncated)
         transition = MetaTransition(decision, meta_reward, ended, False, EXPLORE, 1)
-        result.transitions.append((i, transition))
+        self._conclude(i, transition, result)
         if ended:
             self._end_episode(i, goal, result)
 
@@ -370,8 +385,10 @@ class KixRunner:
         if walk.decision is not None:
             meta_reward = -self.interaction_cost + (1.0 + float(reward) if goal else 0.0)
             self._meta_return[i] += meta_reward
-            result.transitions.append(
-                (i, MetaTransition(walk.decision, meta_reward, ended, False, EXPLORE, walk.steps))
+            self._conclude(
+                i,
+                MetaTransition(walk.decision, meta_reward, ended, False, EXPLORE, walk.steps),
+                result,
             )
         if ended:
             self._end_episode(i, goal, result)
@@ -415,11 +432,22 @@ class KixRunner:
         self._interactions[i] += 1
         self.fast_failures += 1
         self._count_failure(interaction, 1)
-        result.transitions.append(
-            (i, MetaTransition(decision, meta_reward, ended, False, interaction, 1))
+        self._conclude(
+            i, MetaTransition(decision, meta_reward, ended, False, interaction, 1), result
         )
         if ended:
             self._end_episode(i, False, result)
+
+    def _conclude(self, i: int, transition: MetaTransition, result: TickResult) -> None:
+        """Hand a finished recommendation to the meta level, and remember it in the
+        episode's decision history."""
+        result.transitions.append((i, transition))
+        if self.history_features:
+            decision = transition.decision
+            counts = self._history[i].setdefault(
+                decision.target_id, np.zeros((2, len(self.interactions)), dtype=np.float32)
+            )
+            counts[int(transition.success), decision.interaction] += 1
 
     def _count_failure(self, interaction: str, steps: int) -> None:
         self.failed_attempts[interaction] = self.failed_attempts.get(interaction, 0) + 1
@@ -522,13 +550,12 @@ class KixRunner:
             meta_reward += 1.0 + float(reward)
         self._meta_return[i] += meta_reward
         self._interactions[i] += 1
-        result.transitions.append(
-            (
-                i,
-                MetaTransition(
-                    attempt.decision, meta_reward, ended, success, interaction, attempt.total_steps
-                ),
-            )
+        self._conclude(
+            i,
+            MetaTransition(
+                attempt.decision, meta_reward, ended, success, interaction, attempt.total_steps
+            ),
+            result,
         )
         self.attempts[i] = None
         if ended:
@@ -565,6 +592,7 @@ class KixRunner:
         self._length[i] = 0
         self._interactions[i] = 0
         self._succeeded[i].clear()
+        self._history[i].clear()
         self.seed_of[i] = self._next_seed(None)
         self.obs[i], _ = self.envs[i].reset(seed=self.seed_of[i])
         if self.maps[i] is not None:

@@ -134,6 +134,29 @@ class TypeGraph:
 
 _ACTIVATED_ATTR = np.eye(len(RELATIONS), dtype=np.float32)[[ACTIVATED]]
 
+#: Counts of the decision history saturate here: 0, 1, 2 and "3 or more" times.
+HISTORY_CAP = 3
+
+
+def with_history(
+    graph: TypeGraph, ids: np.ndarray, counts: Mapping[int, np.ndarray], interactions: int
+) -> TypeGraph:
+    """G_K with the agent's own decision history appended to each node's features.
+
+    ``counts`` maps an object identity (0: the agent, whose interaction is exploring)
+    to a (2, P) array: how often each of the P interactions failed (row 0) and
+    succeeded (row 1) on it this episode. Each count is capped at :data:`HISTORY_CAP`
+    and scaled to [0, 1], giving 2P features per node. Identities come from the
+    agent's own view and the history from its own decisions, so no hidden state
+    enters; like the type features, the result names no identity.
+    """
+    extra = np.zeros((graph.num_nodes, 2 * interactions), dtype=np.float32)
+    for node, identity in enumerate(ids.tolist()):
+        seen = counts.get(identity)
+        if seen is not None:
+            extra[node] = np.minimum(seen, HISTORY_CAP).reshape(-1) / HISTORY_CAP
+    return TypeGraph(np.concatenate([graph.x, extra], axis=1), graph.edge_index, graph.edge_attr)
+
 
 def _type_features(graph: InstanceGraph) -> np.ndarray:
     n = graph.num_nodes

@@ -46,11 +46,23 @@ class MetaPolicyConfig:
     False (what checkpoints without this key were trained with) keeps the plain type
     features."""
 
+    history_features: bool = False
+    """Each node also carries the agent's own record of this episode: how often each
+    interaction failed and succeeded on that object (:func:`~kix_cli.knowledge.graphs.
+    with_history`, beyond the paper). Without it a failed interaction leaves the graph
+    as it was, so the meta-policy cannot tell its tenth try from its first. False (what
+    checkpoints without this key were trained with) keeps the type features alone."""
+
+    @property
+    def history_width(self) -> int:
+        """Node features the runner appends to each type graph (0 without history)."""
+        return 2 * len(self.interactions) if self.history_features else 0
+
     @property
     def input_features(self) -> int:
         """Width of the first layer's node input."""
         extra = 2 * self.edge_features if self.relation_features else 0
-        return self.node_features + extra
+        return self.node_features + self.history_width + extra
 
     def to_dict(self) -> dict:
         return asdict(self)

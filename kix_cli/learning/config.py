@@ -91,6 +91,10 @@ class TrainConfig:
     """Give the meta-policy's nodes counts of their incoming and outgoing relations
     (see :class:`~kix_cli.knowledge.metapolicy.MetaPolicyConfig`). On by default with
     the explore option, the pair measured best; off in the paper preset."""
+    history_features: bool = False
+    """Give each node of the meta-policy's type graph the agent's own record of this
+    episode: how often each interaction failed and succeeded on that object (see
+    :class:`~kix_cli.knowledge.metapolicy.MetaPolicyConfig`; not in the paper)."""
     object_temperature: float = 1.0
     """Temperature of the softmax over candidate activation values."""
     shaped_skill_reward: bool = False
@@ -138,6 +142,7 @@ ADDED_FIELDS: dict[str, Any] = {
     "explore_mode": "step",
     "fail_fast": False,
     "mask_unreachable": False,
+    "history_features": False,
 }
 
 
@@ -156,6 +161,7 @@ def preset(name: str) -> dict[str, Any]:
             "interaction_cost": 0.0,
             "explore_option": False,
             "relation_features": False,
+            "history_features": False,
             "explore_mode": "step",
             "fail_fast": False,
             "mask_unreachable": False,

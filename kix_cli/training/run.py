@@ -176,7 +176,9 @@ class TrainingRun:
                     )
                 self.meta_names = [*self.meta_names, EXPLORE]
             meta_config = MetaPolicyConfig(
-                interactions=self.meta_names, relation_features=config.relation_features
+                interactions=self.meta_names,
+                relation_features=config.relation_features,
+                history_features=config.history_features,
             )
             self.modules["meta"] = MetaPolicy(meta_config)
             self.specs["meta"] = {"arch": META_ARCH, "config": meta_config.to_dict()}
