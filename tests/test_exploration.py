@@ -276,3 +276,68 @@ def test_a_batch_ending_mid_walk_bootstraps_from_the_walk_decision() -> None:
             break
     assert walk is not None and walk.decision is not None, "no frontier walk chosen"
     assert runner.attempts[0] is None and runner.in_progress(0) is walk.decision
+
+
+def test_history_counts_are_per_object_capped_and_nameless() -> None:
+    from kix_cli.knowledge.graphs import HISTORY_CAP, TypeGraph, with_history
+
+    graph = TypeGraph(
+        np.ones((3, 4), dtype=np.float32),
+        np.zeros((2, 0), dtype=np.int64),
+        np.zeros((0, 4), dtype=np.float32),
+    )
+    counts = {7: np.array([[5, 0], [1, 0]], dtype=np.float32)}  # object 7: 5 failures, 1 success
+    wide = with_history(graph, np.array([0, 7, 9]), counts, interactions=2)
+    assert wide.x.shape == (3, 4 + 4)
+    np.testing.assert_array_equal(wide.x[:, :4], graph.x)  # the type features are kept
+    np.testing.assert_allclose(wide.x[1, 4:], [1.0, 0.0, 1 / HISTORY_CAP, 0.0])
+    assert not wide.x[[0, 2], 4:].any()  # the agent and object 9 have no history yet
+
+
+@pytest.mark.parametrize("history", [False, True])
+def test_failures_on_an_object_show_in_its_node(history: bool) -> None:
+    """A locked door and no key: every recommendation fails fast. With history
+    features the door's node records the failures, so the meta-policy's input changes
+    from one try to the next; without them every decision sees the same graph."""
+    from kix_cli.knowledge.graphs import HISTORY_CAP
+
+    def build(env):
+        for y in range(1, 10):
+            env.grid.set(7, y, Wall())
+        env.grid.set(7, 5, Door("red", is_locked=True))
+        env.agent_pos, env.agent_dir = (6, 5), 0
+
+    skills, policies = _skills_and_policies()
+    registry = discover()
+    names = meta_interactions(registry, "kix-r")
+    torch.manual_seed(0)
+    config = MetaPolicyConfig(interactions=names, history_features=history)
+    recommender = Recommender.for_skills(MetaPolicy(config), skills)
+    runner = KixRunner(
+        [FastObservationWrapper(Scene(build))],
+        recommender,
+        skills,
+        policies,
+        "kix-r",
+        0,
+        fail_fast=True,
+    )
+    decisions = []
+    while len(decisions) < 8:
+        decisions += [t.decision for _, t in runner.tick().transitions]
+    widths = {d.type_graph.x.shape[1] for d in decisions}
+    assert widths == {config.node_features + config.history_width}
+    graphs = {d.type_graph.x.tobytes() for d in decisions}
+    if not history:
+        assert len(graphs) == 1 and config.history_width == 0
+        return
+    door = decisions[-1].target_node
+    seen = decisions[-1].type_graph.x[door, config.node_features :]
+    earlier = [d.interaction for d in decisions[:-1]]
+    expected = [min(earlier.count(p), HISTORY_CAP) / HISTORY_CAP for p in range(len(names))]
+    np.testing.assert_allclose(seen[: len(names)], expected)  # failures, capped
+    assert not seen[len(names) :].any()  # and no success
+    assert len(graphs) > 1
+    # The policy reads the wider graphs, in numpy (acting) as in torch (PPO).
+    logprob, *_ = recommender.evaluate(decisions)
+    assert torch.isfinite(logprob).all()
