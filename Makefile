@@ -16,7 +16,7 @@ $(PY):
 	$(PY) -m pip install --quiet "torch==$(TORCH_VERSION)"
 
 $(STAMP): $(PY) pyproject.toml registry/pyproject.toml skills/pyproject.toml
-	$(PY) -m pip install --quiet -e ./registry -e ./skills -e ".[dev]"
+	$(PY) -m pip install --quiet -e ./registry -e ./skills -e ".[dev,tensorboard,ray]"
 	touch $(STAMP)
 
 lint: $(STAMP)

@@ -105,3 +105,16 @@ def test_bench_json_has_the_measurements_and_their_ratios():
     assert report["ratios"]["train_kix-r_vs_raw"] == pytest.approx(
         report["train_fps"]["kix-r"] / report["raw_minigrid_sps"], rel=1e-6
     )
+
+
+def test_version_and_shell_completion() -> None:
+    from typer.testing import CliRunner
+
+    import kix_cli
+    from kix_cli.cli import build_app
+
+    runner = CliRunner()
+    result = runner.invoke(build_app(), ["--version"])
+    assert result.exit_code == 0 and result.output.startswith(f"kix {kix_cli.__version__}")
+    help_text = runner.invoke(build_app(), ["--help"]).output
+    assert "--install-completion" in help_text and "--show-completion" in help_text

@@ -40,13 +40,24 @@ class _State:
 
 def build_app() -> typer.Typer:
     app = command_group(
-        "kix", "KIX: knowledge-centric metacognitive agents for MiniGrid ObstructedMaze."
+        "kix",
+        "KIX: knowledge-centric metacognitive agents for MiniGrid ObstructedMaze.",
+        completion=True,
     )
 
     @app.callback()
     def main_options(
         debug: Annotated[
             bool, typer.Option("--debug", help="Show full tracebacks on errors.")
+        ] = False,
+        version: Annotated[
+            bool,
+            typer.Option(
+                "--version",
+                help="Print the versions of kix and its plugin SDK, and exit.",
+                callback=_print_version,
+                is_eager=True,
+            ),
         ] = False,
     ) -> None:
         _State.debug = debug
@@ -61,6 +72,17 @@ def build_app() -> typer.Typer:
     app.command(name="bench")(bench_command)
     app.add_typer(build_skills_app(), name="skills")
     return app
+
+
+def _print_version(value: bool) -> None:
+    if not value:
+        return
+    import kix_registry
+
+    import kix_cli
+
+    print(f"kix {kix_cli.__version__} (kix-registry {kix_registry.__version__})")
+    raise typer.Exit()
 
 
 def main(argv: list[str] | None = None) -> None:

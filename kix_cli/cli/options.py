@@ -59,13 +59,14 @@ def task_env(task: int) -> str:
     return "full" if task == 0 else f"task{task}"
 
 
-def command_group(name: str, help_text: str) -> typer.Typer:
-    """A typer app as every kix command group is made: help when called bare, no
-    completion commands, errors left to :func:`kix_cli.cli.main`."""
+def command_group(name: str, help_text: str, completion: bool = False) -> typer.Typer:
+    """A typer app as every kix command group is made: help when called bare, errors
+    left to :func:`kix_cli.cli.main`. ``completion`` adds typer's
+    ``--install-completion``/``--show-completion`` (the top-level app only)."""
     return typer.Typer(
         name=name,
         help=help_text,
         no_args_is_help=True,
-        add_completion=False,
+        add_completion=completion,
         pretty_exceptions_enable=False,
     )
