@@ -56,9 +56,10 @@ def install_example(root: Path) -> Path:
 
 
 @pytest.fixture(autouse=True)
-def builtins_and_example_only(monkeypatch):
-    # Whatever else is installed on this machine, count only these two distributions.
-    monkeypatch.setenv("KIX_PLUGINS", "kix-skills,kix-skill-unblock")
+def builtins_only(monkeypatch):
+    # Whatever else is installed on this machine, count only the built-ins (and the
+    # example where a test installs it: KIX_PLUGINS may name only installed plugins).
+    monkeypatch.setenv("KIX_PLUGINS", "kix-skills")
 
 
 def list_json() -> list[dict]:
@@ -67,11 +68,14 @@ def list_json() -> list[dict]:
     return json.loads(result.stdout)
 
 
-def test_installing_the_example_adds_a_seventh_skill_and_removing_it_restores_six(tmp_path):
+def test_installing_the_example_adds_a_seventh_skill_and_removing_it_restores_six(
+    tmp_path, monkeypatch
+):
     assert [row["name"] for row in list_json()] == BUILTINS
     assert interaction_names("kix-r") == BUILTINS
 
     with on_sys_path(install_example(tmp_path)):
+        monkeypatch.setenv("KIX_PLUGINS", "kix-skills,kix-skill-unblock")
         rows = list_json()
         assert [row["name"] for row in rows] == [*BUILTINS, "unblock"]
         assert rows[-1] == {
@@ -85,6 +89,7 @@ def test_installing_the_example_adds_a_seventh_skill_and_removing_it_restores_si
         assert interaction_names("kix-r") == [*BUILTINS, "unblock"]
         assert interaction_names("kix-a") == [*BUILTINS[1:], "unblock"]
         assert discover().problems == []
+        monkeypatch.setenv("KIX_PLUGINS", "kix-skills")
 
     assert [row["name"] for row in list_json()] == BUILTINS
     assert interaction_names("kix-r") == BUILTINS

@@ -15,6 +15,7 @@ from kix_registry import PolicySpec, Skill, hookimpl, hookspecs
 from kix_registry.manager import (
     DuplicateArchitectureError,
     DuplicateSkillError,
+    UnknownPluginError,
     UnknownSkillError,
     discover,
     interaction_names,
@@ -79,6 +80,38 @@ def test_kix_plugins_limits_by_entry_point_or_distribution(monkeypatch):
     monkeypatch.setenv("KIX_PLUGINS", "")
     assert plugin_filter() is None
     assert plugin_filter("a,,B_c") == {"a", "b-c"}
+
+
+def test_kix_plugins_naming_an_unknown_plugin_is_an_error(monkeypatch):
+    monkeypatch.setenv("KIX_PLUGINS", "kix-skills,opne")
+    with pytest.raises(
+        UnknownPluginError, match=r"KIX_PLUGINS names 'opne'.*installed plugins: drop"
+    ):
+        discover()
+    # A plugin given directly (embedding code, tests) counts as installed.
+    registry = discover(only=["w"], entry_points=False, plugins=[(skills_plugin(Wave()), "w", "d")])
+    assert [e.skill.name for e in registry] == ["wave"]
+
+
+def test_hooks_run_inside_pluggys_wrappers_one_plugin_at_a_time():
+    """Hooks are called by pluggy (so a hookwrapper sees each plugin's call), and the
+    registry records which hooks each plugin implements."""
+    seen = []
+
+    def wrapper(register):
+        seen.append("before")
+        result = yield
+        seen.append("after")
+        return result
+
+    wrapping = SimpleNamespace(register_skills=hookimpl(wrapper=True)(wrapper))
+    registry = discover(
+        entry_points=False,
+        plugins=[(wrapping, "wrap", "kix-wrap"), (skills_plugin(Wave()), "w", "kix-w")],
+    )
+    assert [e.skill.name for e in registry] == ["wave"]
+    assert seen == ["before", "after"]  # once, around the one plugin that registers skills
+    assert registry.hooks == {"wrap": ["register_skills"], "w": ["register_skills"]}
 
 
 def test_unknown_skill_lists_the_installed_ones():

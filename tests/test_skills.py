@@ -266,6 +266,18 @@ def test_cli_list_table(run):
     for name in BUILTINS:
         assert name in result.stdout
     assert "bundled" in result.stdout and "kix-skills" in result.stdout
+    # and the plugins with their hooks, and the policy architectures
+    assert "register_skills" in result.stdout and "kix-cnn" in result.stdout
+
+
+def test_cli_plugins_json_lists_hooks_versions_and_registrations(run):
+    result = run("plugins")
+    assert result.exit_code == 0, result.output
+    rows = json.loads(result.stdout)
+    assert sorted(r["name"] for r in rows) == sorted(BUILTINS)  # one plugin per built-in
+    for row in rows:
+        assert row["distribution"] == "kix-skills" and row["version"]
+        assert row["hooks"] == ["register_skills"] and row["skills"] == [row["name"]]
 
 
 def test_cli_show(run):

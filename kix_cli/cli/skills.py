@@ -61,6 +61,31 @@ def _registry() -> SkillRegistry:
     return registry
 
 
+def _plugin_rows(registry: SkillRegistry) -> list[dict[str, Any]]:
+    """One row per loaded plugin: name, distribution, its version, hooks, registrations."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    rows = []
+    for name, dist in registry.plugins:
+        try:
+            dist_version: str | None = version(dist)
+        except PackageNotFoundError:  # a plugin registered directly, not installed
+            dist_version = None
+        rows.append(
+            {
+                "name": name,
+                "distribution": dist,
+                "version": dist_version,
+                "hooks": registry.hooks.get(name, []),
+                "skills": [e.skill.name for e in registry if e.plugin == name],
+                "architectures": [
+                    a.name for a in registry.architectures.values() if a.plugin == name
+                ],
+            }
+        )
+    return rows
+
+
 def _check_variant(variant: str) -> None:
     from kix_registry import VARIANTS
 
@@ -335,7 +360,32 @@ def build_skills_app() -> typer.Typer:
             table.add_row(
                 row["name"], row["version"], row["distribution"], ", ".join(row["applies_to"]), text
             )
-        Console().print(table)
+        console = Console()
+        console.print(table)
+        plugins = Table(title="plugins")
+        for column in ("plugin", "distribution", "version", "hooks", "registers"):
+            plugins.add_column(column)
+        for row in _plugin_rows(registry):
+            registers = [*row["skills"], *(f"arch {a}" for a in row["architectures"])]
+            plugins.add_row(
+                row["name"],
+                row["distribution"],
+                row["version"] or "?",
+                ", ".join(row["hooks"]),
+                ", ".join(registers),
+            )
+        console.print(plugins)
+        architectures = Table(title="policy architectures")
+        for column in ("name", "distribution", "plugin"):
+            architectures.add_column(column)
+        for entry in registry.architectures.values():
+            architectures.add_row(entry.name, entry.distribution, entry.plugin)
+        console.print(architectures)
+
+    @app.command("plugins")
+    def list_plugins() -> None:
+        """Installed plugins as JSON: hooks, version, what each registers (as ``llm plugins``)."""
+        print(json.dumps(_plugin_rows(_registry()), indent=2))
 
     @app.command()
     def show(

@@ -10,7 +10,12 @@ renames or silently prefers one.
 
 ``KIX_PLUGINS=a,b`` limits which plugins load; each item matches an entry-point name
 (``open``) or a distribution name (``kix-skills``), case-insensitively, with ``_`` and
-``-`` treated alike. Unset or empty loads every plugin.
+``-`` treated alike. Unset or empty loads every plugin; an item that matches no
+installed plugin is an error (:class:`UnknownPluginError`), not a silent empty set.
+
+Hooks run through pluggy's own hook executor, one plugin's implementation at a time
+(inside every hookwrapper), so wrappers and pluggy's tracing see every call while a
+plugin that raises still only loses its own registrations.
 """
 
 from __future__ import annotations
@@ -43,6 +48,10 @@ class DuplicateSkillError(PluginError):
 
 class DuplicateArchitectureError(PluginError):
     """Two plugins registered the same architecture name."""
+
+
+class UnknownPluginError(PluginError):
+    """``KIX_PLUGINS`` names a plugin that is not installed."""
 
 
 class UnknownSkillError(UserError, KeyError):
@@ -93,6 +102,7 @@ class SkillRegistry:
     architectures: dict[str, ArchitectureEntry] = field(default_factory=dict)
     plugins: list[tuple[str, str]] = field(default_factory=list)  # (plugin, distribution)
     problems: list[PluginProblem] = field(default_factory=list)
+    hooks: dict[str, list[str]] = field(default_factory=dict)  # plugin -> hooks it implements
 
     def __iter__(self) -> Iterator[SkillEntry]:
         return iter(self.ordered())
@@ -182,6 +192,8 @@ class _Discovery:
             return
         self.loaded.append((plugin, name, dist))
         self.registry.plugins.append((name, dist))
+        callers = self.pm.get_hookcallers(plugin) or []
+        self.registry.hooks[name] = sorted(caller.name for caller in callers)
 
     def run_hooks(self) -> None:
         for plugin, name, dist in self.loaded:
@@ -190,23 +202,28 @@ class _Discovery:
             self._call(plugin, name, dist, "register_skills", self._collect_skill)
 
     def _call(self, plugin: Any, name: str, dist: str, hook: str, collect: Callable) -> None:
-        impls = [i for i in getattr(self.pm.hook, hook).get_hookimpls() if i.plugin is plugin]
-        for impl in impls:
-            pending: list[tuple] = []
+        impls = getattr(self.pm.hook, hook).get_hookimpls()
+        if not any(i.plugin is plugin and not _wraps(i) for i in impls):
+            return
+        # This plugin's implementation alone, inside every wrapper, run by pluggy's own
+        # executor (what ``pm.hook.<name>(...)`` runs, so tracing and wrappers see it).
+        # ``subset_hook_caller`` would do the same but needs hashable plugin objects.
+        selected = [i for i in impls if i.plugin is plugin or _wraps(i)]
+        pending: list[tuple] = []
 
-            def register(*args: Any, _pending: list = pending) -> None:
-                _pending.append(args)
+        def register(*args: Any) -> None:
+            pending.append(args)
 
-            try:
-                impl.function(**{arg: register for arg in impl.argnames})
-            except KeyboardInterrupt:
-                raise
-            except BaseException as error:  # a plugin's bug, even sys.exit(), must not end kix
-                self.problem(name, dist, "hook-error", f"{hook} raised {_one_line(error)}")
-                continue
-            # Commit only after the hook finished, so a half-run hook adds nothing.
-            for args in pending:
-                collect(name, dist, *args)
+        try:
+            self.pm._hookexec(hook, selected, {"register": register}, False)
+        except KeyboardInterrupt:
+            raise
+        except BaseException as error:  # a plugin's bug, even sys.exit(), must not end kix
+            self.problem(name, dist, "hook-error", f"{hook} raised {_one_line(error)}")
+            return
+        # Commit only after the hook finished, so a half-run hook adds nothing.
+        for args in pending:
+            collect(name, dist, *args)
 
     def _collect_skill(self, plugin: str, dist: str, *args: Any) -> None:
         if len(args) != 1:
@@ -246,6 +263,11 @@ class _Discovery:
         self.registry.architectures[name] = ArchitectureEntry(name, builder, dist, plugin)
 
 
+def _wraps(impl: Any) -> bool:
+    """A hookwrapper (old or new style) runs around the others; it registers nothing."""
+    return bool(getattr(impl, "hookwrapper", False) or getattr(impl, "wrapper", False))
+
+
 def _one_line(error: BaseException) -> str:
     text = str(error).strip().splitlines()
     return f"{type(error).__name__}: {text[0]}" if text else type(error).__name__
@@ -277,8 +299,20 @@ def discover(
     def wanted(name: str, dist: str) -> bool:
         return allowed is None or _norm(name) in allowed or _norm(dist) in allowed
 
+    installed = skill_entry_points() if entry_points else []
+    if allowed is not None:
+        known = {_norm(n) for ep, dist in installed for n in (ep.name, dist)}
+        known |= {_norm(n) for _, name, dist in plugins for n in (name, dist)}
+        unknown = sorted(allowed - known)
+        if unknown:
+            have = ", ".join(sorted({ep.name for ep, _ in installed})) or "none"
+            raise UnknownPluginError(
+                f"{PLUGINS_ENV} names {', '.join(repr(n) for n in unknown)}, which no installed "
+                f"plugin or distribution is called (installed plugins: {have}); fix or unset "
+                f"{PLUGINS_ENV}"
+            )
     if entry_points:
-        for ep, dist in skill_entry_points():
+        for ep, dist in installed:
             if not wanted(ep.name, dist):
                 continue
             try:
