@@ -198,3 +198,22 @@ def test_episode_ends_only_when_the_blue_ball_is_picked_up():
     _obs, reward, terminated, _t, _i = env.step(base.actions.pickup)
     assert isinstance(key, Key)
     assert base.carrying is key and reward == 0 and not terminated
+
+
+@pytest.mark.parametrize("wrapper", ["ObjectViewWrapper", "FastObservationWrapper"])
+def test_wrapped_envs_pass_gymnasiums_check_env(wrapper):
+    """The observation wrappers record their constructor arguments, so gymnasium can
+    rebuild a wrapped env from its spec, and check_env accepts it."""
+    import warnings
+
+    from gymnasium.utils.env_checker import check_env
+
+    from kix_cli.envs.fast_view import FastObservationWrapper
+    from kix_cli.knowledge.view import ObjectViewWrapper
+
+    cls = {"ObjectViewWrapper": ObjectViewWrapper, "FastObservationWrapper": FastObservationWrapper}
+    env = cls[wrapper](make_env("1dlhb"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # minigrid's own space warnings
+        check_env(env, skip_render_check=True)
+    assert env.spec.additional_wrappers[-1].name == wrapper

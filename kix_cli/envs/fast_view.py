@@ -121,7 +121,7 @@ def _placeholder_obs(env: Any) -> dict[str, Any]:
 _CHANGING_ACTIONS = frozenset({3, 4, 5})
 
 
-class FastObservationWrapper(gym.Wrapper):
+class FastObservationWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """``ObjectViewWrapper``'s observations without calling minigrid's ``gen_obs``.
 
     The observation dict has the same keys and values: ``image`` (bit-identical to
@@ -145,7 +145,9 @@ class FastObservationWrapper(gym.Wrapper):
     """
 
     def __init__(self, env: gym.Env) -> None:
-        super().__init__(env)
+        # Recorded so gymnasium can rebuild the wrapped env from its spec (check_env).
+        gym.utils.RecordConstructorArgs.__init__(self)
+        gym.Wrapper.__init__(self, env)
         base = env.unwrapped
         if getattr(base, "agent_view_size", VIEW_SIZE) != VIEW_SIZE:
             raise ValueError(f"only agent_view_size={VIEW_SIZE} is supported")

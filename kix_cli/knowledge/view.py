@@ -64,14 +64,16 @@ class ObjectIdentities:
         return entry[1]
 
 
-class ObjectViewWrapper(gym.Wrapper):
+class ObjectViewWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Adds ``object_ids`` (7x7 int32, 0 = no object) and ``carried_id`` to observations.
 
     Other keys are minigrid's own, so ``obs["image"]`` is exactly ``gen_obs()``'s.
     """
 
     def __init__(self, env: gym.Env) -> None:
-        super().__init__(env)
+        # Recorded so gymnasium can rebuild the wrapped env from its spec (check_env).
+        gym.utils.RecordConstructorArgs.__init__(self)
+        gym.Wrapper.__init__(self, env)
         self.identities = ObjectIdentities()
         spaces = dict(env.observation_space.spaces)
         spaces["object_ids"] = gym.spaces.Box(0, 2**31 - 1, (VIEW_SIZE, VIEW_SIZE), np.int32)
