@@ -7,7 +7,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.kix-installed
 TORCH_VERSION ?= 2.13.0
 
-.PHONY: setup test test-slow lint format demo clean
+.PHONY: setup test test-slow test-install lint format demo clean
 
 setup: $(STAMP)
 
@@ -34,6 +34,10 @@ test: lint
 # Long tests (marked slow) are deselected by default.
 test-slow: $(STAMP)
 	$(VENV)/bin/pytest -m slow
+
+# pip install ./registry ./skills . in a fresh venv, without this Makefile (about a minute).
+test-install: $(STAMP)
+	$(VENV)/bin/pytest -m slow tests/test_install.py
 
 # The environments, the planner, the shipped skills, and the bundled checkpoints
 # evaluated against BASE and the planner on 1Dlhb (with the return-profile plot).
