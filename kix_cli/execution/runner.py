@@ -54,9 +54,9 @@ succeeded in this episode, and appends those counts to the object's node in G_K
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Generator, Iterator, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import torch
@@ -73,6 +73,13 @@ _EXPLORE_ACTIONS = (0, 1, 2)  # MiniGrid: left, right, forward
 _NOOP = 6  # MiniGrid's "done": changes nothing, costs one step
 #: How exploring moves: one random step, or a walk to the nearest unseen cell.
 EXPLORE_MODES: tuple[str, ...] = ("step", "frontier")
+
+#: What ``env.step`` returns: observation, reward, terminated, truncated, info.
+StepOutcome = tuple[dict[str, Any], float, bool, bool, dict[str, Any]]
+_T = TypeVar("_T")
+#: A generator that yields ``(environment index, action)`` before each low-level step,
+#: is sent that step's :data:`StepOutcome` and returns ``T`` (see :meth:`KixRunner.steps`).
+Steps = Generator[tuple[int, int], StepOutcome, _T]
 
 
 @dataclass
@@ -256,10 +263,28 @@ class KixRunner:
     # ------------------------------------------------------------------ ticks
     def tick(self) -> TickResult:
         """One recommendation round for deciding environments, one step for the rest."""
+        ticking = self.steps()
+        try:
+            i, action = next(ticking)
+            while True:
+                i, action = ticking.send(self.envs[i].step(action))
+        except StopIteration as done:
+            return done.value
+
+    def steps(self) -> Generator[tuple[int, int], StepOutcome, TickResult]:
+        """:meth:`tick` with the stepping left to the caller, who can then act in an
+        environment it steps itself (``kix_cli.api``'s ``Agent.act``).
+
+        The generator yields ``(i, action)`` where the tick would call
+        ``envs[i].step(action)``, expects what that step returned back through
+        ``send()`` and returns the :class:`TickResult` (``StopIteration.value``).
+        Each environment takes at most one step per tick, none when an interaction
+        has just been recommended (its skill acts from the next tick). Driven by
+        ``envs[i].step`` it is exactly :meth:`tick`."""
         result = TickResult()
         walking = [i for i, e in enumerate(self.explorations) if e is not None]
         for i in walking:
-            self._continue_exploration(i, result)
+            yield from self._continue_exploration(i, result)
         busy = set(walking)
         deciding = [i for i, a in enumerate(self.attempts) if a is None and i not in busy]
         if deciding:
@@ -282,13 +307,13 @@ class KixRunner:
             )
             for i, (instance, _), decision in zip(deciding, graphs, decisions):
                 if decision is None:
-                    if not self._begin_exploration(i, None, result):
-                        self._step(i, self._explore_action(i), result)
+                    if not (yield from self._begin_exploration(i, None, result)):
+                        yield from self._step(i, self._explore_action(i), result)
                 elif self.interactions[decision.interaction] == EXPLORE:
-                    if not self._begin_exploration(i, decision, result):
-                        self._explore(i, decision, result)
+                    if not (yield from self._begin_exploration(i, decision, result)):
+                        yield from self._explore(i, decision, result)
                 elif self.fail_fast and not self._feasible(i, instance, decision):
-                    self._fail_fast(i, decision, result)
+                    yield from self._fail_fast(i, decision, result)
                 else:
                     self._start(i, decision)
         just_decided = set(deciding)
@@ -325,17 +350,18 @@ class KixRunner:
                     segment.actions.append(int(actions[row]))
                     segment.logprobs.append(float(logprobs[row]))
                     segment.values.append(float(values[row]))
-                self._execute(i, int(actions[row]), result)
+                yield from self._execute(i, int(actions[row]), result)
         return result
 
     def _explore_action(self, i: int) -> int:
         rng = self.rngs[i] if self.per_episode else self.rng
         return int(rng.choice(_EXPLORE_ACTIONS))
 
-    def _explore(self, i: int, decision: Decision, result: TickResult) -> None:
+    def _explore(self, i: int, decision: Decision, result: TickResult) -> Steps[None]:
         """The explore option: one exploration step, then straight back to the meta
         level with the goal reward (if the step ended the episode) as its reward."""
-        reward, terminated, truncated, _ = self._advance(i, self._explore_action(i), result)
+        action = self._explore_action(i)
+        reward, terminated, truncated, _ = yield from self._advance(i, action, result)
         goal = bool(terminated and reward > 0)
         meta_reward = -self.interaction_cost + (1.0 + float(reward) if goal else 0.0)
         self._meta_return[i] += meta_reward
@@ -354,7 +380,9 @@ class KixRunner:
         return walk.decision if walk is not None else None
 
     # ------------------------------------------------------------- exploration
-    def _begin_exploration(self, i: int, decision: Decision | None, result: TickResult) -> bool:
+    def _begin_exploration(
+        self, i: int, decision: Decision | None, result: TickResult
+    ) -> Steps[bool]:
         """Start a frontier walk and take its first step; False if there is none
         (random-step mode, or nothing left to explore)."""
         ego = self.maps[i]
@@ -365,13 +393,13 @@ class KixRunner:
             return False
         known = frozenset(int(v) for v in np.unique(self.obs[i]["object_ids"]))
         self.explorations[i] = Exploration(actions, decision, known)
-        self._continue_exploration(i, result)
+        yield from self._continue_exploration(i, result)
         return True
 
-    def _continue_exploration(self, i: int, result: TickResult) -> None:
+    def _continue_exploration(self, i: int, result: TickResult) -> Steps[None]:
         walk = self.explorations[i]
         action = walk.actions.pop(0)
-        reward, terminated, truncated, _ = self._advance(i, action, result)
+        reward, terminated, truncated, _ = yield from self._advance(i, action, result)
         walk.steps += 1
         self.explore_steps += 1
         ended = bool(terminated or truncated)
@@ -422,10 +450,10 @@ class KixRunner:
             [self._within_reach(ego, instance, n, reachable) for n in candidates], dtype=bool
         )
 
-    def _fail_fast(self, i: int, decision: Decision, result: TickResult) -> None:
+    def _fail_fast(self, i: int, decision: Decision, result: TickResult) -> Steps[None]:
         """An interaction whose preconditions visibly fail: one no-op step, failed."""
         interaction = self.interactions[decision.interaction]
-        reward, terminated, truncated, _ = self._advance(i, _NOOP, result)
+        reward, terminated, truncated, _ = yield from self._advance(i, _NOOP, result)
         ended = bool(terminated or truncated)
         meta_reward = -self.interaction_cost
         self._meta_return[i] += meta_reward
@@ -483,10 +511,11 @@ class KixRunner:
     # ---------------------------------------------------------------- stepping
     def _advance(
         self, i: int, action: int, result: TickResult
-    ) -> tuple[float, bool, bool, dict[str, Any]]:
-        """One low-level step and its bookkeeping; the caller ends the episode."""
+    ) -> Steps[tuple[float, bool, bool, dict[str, Any]]]:
+        """One low-level step (``envs[i].step(action)``, taken by whoever drives
+        :meth:`steps`) and its bookkeeping; the caller ends the episode."""
         before = self.obs[i]
-        obs, reward, terminated, truncated, info = self.envs[i].step(action)
+        obs, reward, terminated, truncated, info = yield (i, action)
         if self.maps[i] is not None:
             self.maps[i].step(before["image"], action, obs["image"])
         self.obs[i] = obs
@@ -497,19 +526,19 @@ class KixRunner:
 
     def _step(
         self, i: int, action: int, result: TickResult
-    ) -> tuple[float, bool, bool, dict[str, Any]]:
+    ) -> Steps[tuple[float, bool, bool, dict[str, Any]]]:
         """One step; outside an attempt an episode that ends here is closed at once."""
-        reward, terminated, truncated, info = self._advance(i, action, result)
+        reward, terminated, truncated, info = yield from self._advance(i, action, result)
         if (terminated or truncated) and self.attempts[i] is None:
             self._end_episode(i, bool(terminated and reward > 0), result)
         return reward, terminated, truncated, info
 
-    def _execute(self, i: int, action: int, result: TickResult) -> None:
+    def _execute(self, i: int, action: int, result: TickResult) -> Steps[None]:
         attempt = self.attempts[i]
         env = self.envs[i]
         name = attempt.phases[attempt.phase]
         skill = self.skills[name]
-        reward, terminated, truncated, _ = self._step(i, action, result)
+        reward, terminated, truncated, _ = yield from self._step(i, action, result)
         attempt.steps += 1
         attempt.total_steps += 1
         after = InteractionState.from_env(env, attempt.target, previous=attempt.before)
