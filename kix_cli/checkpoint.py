@@ -28,7 +28,10 @@ Metadata values are strings (safetensors allows nothing else); structured ones a
 ``kix.created``             ISO-8601 UTC time the file was written
 ``kix.sha256``              sha256 over all tensors (:func:`~kix_registry.weights.tensor_sha256`)
 ``kix.tensor_sha256``       JSON: per-tensor sha256, so a mismatch names its tensor
-``kix.versions``            JSON: library versions that wrote the file
+``kix.versions``            JSON: python's and the libraries' versions and kix's git
+                            commit when the file was written
+                            (:func:`~kix_cli.provenance.runtime_versions`; older files
+                            have fewer keys)
 ==========================  =========================================================
 
 A skill's metadata is what :func:`~kix_registry.weights.save_weights` needs to write it
@@ -58,9 +61,10 @@ from kix_registry.weights import (
     PREFIX,
     WeightsMetadata,
     atomic_write_bytes,
-    library_versions,
     tensor_sha256,
 )
+
+from kix_cli.provenance import runtime_versions
 
 if TYPE_CHECKING:
     import torch
@@ -390,13 +394,7 @@ def save_checkpoint(path: str | Path, ckpt: Checkpoint) -> None:
     # Fresh, contiguous CPU storage per tensor: safetensors refuses shared storage.
     tensors = {n: t.detach().to("cpu").contiguous().clone() for n, t in tensors.items()}
     overall, per_tensor = tensor_sha256(tensors)
-    versions = library_versions()
-    try:
-        from importlib.metadata import version
-
-        versions["kix-cli"] = version("kix-cli")
-    except Exception:  # noqa: BLE001 - an uninstalled tree still writes checkpoints
-        pass
+    versions = runtime_versions()  # None for what is missing; never raises
     values = {
         "format_version": FORMAT_VERSION,
         "kind": KIND,

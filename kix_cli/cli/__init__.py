@@ -22,6 +22,7 @@ import typer
 from kix_registry.errors import UserError
 
 from kix_cli.cli.bench import bench_command
+from kix_cli.cli.ckpt import build_ckpt_app
 from kix_cli.cli.display import stderr
 from kix_cli.cli.envs import envs_command
 from kix_cli.cli.eval import eval_command
@@ -71,6 +72,7 @@ def build_app() -> typer.Typer:
     app.command(name="transfer")(transfer_command)
     app.command(name="bench")(bench_command)
     app.add_typer(build_skills_app(), name="skills")
+    app.add_typer(build_ckpt_app(), name="ckpt")
     return app
 
 
