@@ -5,12 +5,18 @@ skills' success predicates come from the installed plugins, and a checkpoint who
 skills are not installed is refused. Episode ``i`` always uses reset seed
 ``seed + i``, so two evaluations with the same seed play the same layouts. Actions
 are sampled from the policies (as in training).
+
+Every evaluation takes an optional ``on_episode`` callback, called with an
+:class:`EpisodeDone` as each evaluated episode ends (in the order they end; from the
+worker processes through a queue when the episodes are split over processes). It
+only watches: the episodes and the result are the same with it or without.
 """
 
 from __future__ import annotations
 
 import math
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -20,6 +26,19 @@ import torch
 
 from kix_cli.agent import check_observations, load_state
 from kix_cli.checkpoint import Checkpoint, load_checkpoint
+
+
+@dataclass(frozen=True)
+class EpisodeDone:
+    """One evaluated episode, as an ``on_episode`` callback gets it."""
+
+    seed: int
+    success: bool
+    episode_return: float
+    length: int
+
+
+OnEpisode = Callable[[EpisodeDone], None]
 
 
 @dataclass
@@ -91,7 +110,9 @@ class Evaluation:
 PLANNER = "planner"
 
 
-def evaluate_planner(env: str, episodes: int = 200, seed: int = 1_000_000) -> Evaluation:
+def evaluate_planner(
+    env: str, episodes: int = 200, seed: int = 1_000_000, on_episode: OnEpisode | None = None
+) -> Evaluation:
     """The privileged planner as a reference agent (the upper bound of every table)."""
     from kix_cli.envs.catalog import make_env, resolve_env
     from kix_cli.envs.planner import run_planner_episode
@@ -106,6 +127,10 @@ def evaluate_planner(env: str, episodes: int = 200, seed: int = 1_000_000) -> Ev
         result.returns.append(played.episode_return)
         result.lengths.append(played.steps)
         result.interactions.append(len(played.interactions))
+        if on_episode is not None:
+            on_episode(
+                EpisodeDone(episode_seed, played.success, played.episode_return, played.steps)
+            )
     return result
 
 
@@ -117,14 +142,18 @@ def evaluate_checkpoint(
     envs: int = 64,
     reference_obs: bool = False,
     workers: int = 1,
+    on_episode: OnEpisode | None = None,
 ) -> Evaluation:
     """Run ``episodes`` episodes of the checkpoint's agent on ``env`` (default: the
-    env it was trained on), split over ``workers`` processes by seed ranges.
+    env it was trained on), split over ``workers`` processes by seed ranges;
+    ``on_episode`` is called as each one ends.
 
     Every episode samples from generators seeded by its own seed, so the result is
     the same for any number of workers and environments."""
     if workers > 1 and episodes > 1:
-        return _evaluate_parallel(path, env, episodes, seed, envs, reference_obs, workers)
+        return _evaluate_parallel(
+            path, env, episodes, seed, envs, reference_obs, workers, on_episode
+        )
     from kix_cli.envs.catalog import make_task_envs, resolve_env
     from kix_cli.learning.config import TrainConfig
 
@@ -135,14 +164,11 @@ def evaluate_checkpoint(
     torch.set_num_threads(1)
     n = max(1, min(envs, episodes))
     result = Evaluation(ckpt=where, agent=ckpt.agent, env=env_id)
+    tasks = make_task_envs(env_id, n, reference_obs)
     if ckpt.agent == "base":
-        _evaluate_base(
-            ckpt, make_task_envs(env_id, n, reference_obs), episodes, seed, result, where
-        )
+        _evaluate_base(ckpt, tasks, episodes, seed, result, where, on_episode)
     else:
-        _evaluate_kix(
-            ckpt, config, make_task_envs(env_id, n, reference_obs), episodes, seed, result, where
-        )
+        _evaluate_kix(ckpt, config, tasks, episodes, seed, result, where, on_episode)
     return merge_evaluations([result])  # episodes in seed order
 
 
@@ -154,21 +180,62 @@ def _evaluate_parallel(
     envs: int,
     reference_obs: bool,
     workers: int,
+    on_episode: OnEpisode | None = None,
 ) -> Evaluation:
     import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures import ProcessPoolExecutor, wait
 
     workers = min(workers, episodes)
     bounds = np.linspace(0, episodes, workers + 1).astype(int)
     chunks = [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
     context = multiprocessing.get_context("spawn")  # no forked torch state
-    with ProcessPoolExecutor(max_workers=len(chunks), mp_context=context) as pool:
-        futures = [
-            pool.submit(evaluate_checkpoint, path, env, b - a, seed + a, envs, reference_obs, 1)
-            for a, b in chunks
-        ]
-        parts = [future.result() for future in futures]
+    # The workers put each finished episode on this queue (handed to them as they
+    # start); this process passes them on to on_episode while it waits.
+    queue = context.SimpleQueue() if on_episode is not None else None
+    try:
+        with ProcessPoolExecutor(
+            max_workers=len(chunks),
+            mp_context=context,
+            initializer=_set_episode_queue if queue is not None else None,
+            initargs=(queue,) if queue is not None else (),
+        ) as pool:
+            futures = [
+                pool.submit(_evaluate_share, path, env, b - a, seed + a, envs, reference_obs)
+                for a, b in chunks
+            ]
+            if queue is not None and on_episode is not None:
+                waiting = set(futures)
+                while waiting:
+                    _, waiting = wait(waiting, timeout=0.1)
+                    _drain(queue, on_episode)
+                _drain(queue, on_episode)  # a put is written before its worker returns
+            parts = [future.result() for future in futures]
+    finally:
+        if queue is not None:
+            queue.close()
     return merge_evaluations(parts)
+
+
+# A worker process's queue of finished episodes (set as it starts), or None.
+_episode_queue: Any = None
+
+
+def _set_episode_queue(queue: Any) -> None:
+    global _episode_queue
+    _episode_queue = queue
+
+
+def _evaluate_share(
+    path: str | Path, env: str | None, episodes: int, seed: int, envs: int, reference_obs: bool
+) -> Evaluation:
+    """One worker's seed range, reporting its episodes on the queue if it has one."""
+    report = _episode_queue.put if _episode_queue is not None else None
+    return evaluate_checkpoint(path, env, episodes, seed, envs, reference_obs, 1, report)
+
+
+def _drain(queue: Any, on_episode: OnEpisode) -> None:
+    while not queue.empty():
+        on_episode(queue.get())
 
 
 def merge_evaluations(parts: list[Evaluation]) -> Evaluation:
@@ -226,6 +293,7 @@ def _evaluate_kix(
     seed: int,
     result: Evaluation,
     where: str,
+    on_episode: OnEpisode | None = None,
 ) -> None:
     from kix_cli.knowledge.graphs import NODE_TYPES
 
@@ -257,10 +325,22 @@ def _evaluate_kix(
                 for skill, success in ran:
                     result.skill_attempts[skill] = result.skill_attempts.get(skill, 0) + 1
                     result.skill_successes[skill] = result.skill_successes.get(skill, 0) + success
+                if on_episode is not None:
+                    on_episode(
+                        EpisodeDone(
+                            int(episode.seed), episode.success, episode.env_return, episode.length
+                        )
+                    )
 
 
 def _evaluate_base(
-    ckpt: Checkpoint, envs: list[Any], episodes: int, seed: int, result: Evaluation, where: str
+    ckpt: Checkpoint,
+    envs: list[Any],
+    episodes: int,
+    seed: int,
+    result: Evaluation,
+    where: str,
+    on_episode: OnEpisode | None = None,
 ) -> None:
     from kix_registry.policy import PolicySpec
 
@@ -275,10 +355,13 @@ def _evaluate_base(
     forward = policy_forward(policy)
 
     def on_end(episode: PlayedEpisode) -> None:
+        success = episode.terminated and episode.last_reward > 0
         result.seeds.append(episode.seed)
-        result.successes.append(episode.terminated and episode.last_reward > 0)
+        result.successes.append(success)
         result.returns.append(episode.episode_return)
         result.lengths.append(episode.length)
+        if on_episode is not None:
+            on_episode(EpisodeDone(episode.seed, success, episode.episode_return, episode.length))
 
     # Each episode samples from its own generator, reseeded from its seed: it plays
     # the same whichever environment or worker runs it.

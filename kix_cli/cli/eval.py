@@ -10,7 +10,7 @@ from typing import Annotated
 import typer
 
 from kix_cli.checkpoints import bundled_checkpoints
-from kix_cli.cli.display import stderr
+from kix_cli.cli.display import progress, stderr
 from kix_cli.cli.errors import fail
 from kix_cli.cli.options import parse_tasks, task_env
 from kix_cli.envs.catalog import short_name
@@ -65,7 +65,10 @@ def eval_command(
     ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON on stdout.")] = False,
 ) -> None:
-    """Evaluate trained agents: success rate (95% Wilson interval), returns, steps."""
+    """Evaluate trained agents: success rate (95% Wilson interval), returns, steps.
+
+    Progress (episodes done, success so far, time left) goes to stderr: a live bar on
+    a terminal, else a plain line every $KIX_PROGRESS_INTERVAL seconds (default 30)."""
     from kix_cli.agent import AgentError
     from kix_cli.checkpoint import CheckpointError
     from kix_cli.evaluate import PLANNER, evaluate_checkpoint, evaluate_planner
@@ -89,27 +92,30 @@ def eval_command(
 
     cores = workers or os.cpu_count() or 1
     reports = []
-    for number, target in zip(tasks or [None], targets):
-        paths = ckpt or [*bundled_checkpoints(str(target)), Path(PLANNER)]
-        results = []
-        for path in paths:
-            where = f" on task {number}" if number is not None else ""
-            try:
-                with console.status(f"evaluating {path}{where} for {episodes} episodes"):
+    bars = progress(console, unit="episodes")
+    with bars:
+        for number, target in zip(tasks or [None], targets):
+            paths = ckpt or [*bundled_checkpoints(str(target)), Path(PLANNER)]
+            results = []
+            for path in paths:
+                if str(path) == PLANNER and target is None:
+                    raise fail("the planner needs --task or --env", usage=True)
+                where = f" on task {number}" if number is not None else ""
+                on_episode = bars.episodes(f"{path.name}{where}", episodes)
+                try:
                     if str(path) == PLANNER:
-                        if target is None:
-                            raise fail("the planner needs --task or --env", usage=True)
-                        results.append(evaluate_planner(target, episodes, seed))
+                        assert target is not None
+                        results.append(evaluate_planner(target, episodes, seed, on_episode))
                     else:
                         results.append(
                             evaluate_checkpoint(
-                                path, target, episodes, seed, envs, reference_obs, cores
+                                path, target, episodes, seed, envs, reference_obs, cores, on_episode
                             )
                         )
-            except (CheckpointError, AgentError) as error:
-                raise fail(str(error)) from None
-        summaries = [r.summary(top_k) for r in results]
-        reports.append({"task": number, "env": summaries[0]["env"], "agents": summaries})
+                except (CheckpointError, AgentError) as error:
+                    raise fail(str(error)) from None
+            summaries = [r.summary(top_k) for r in results]
+            reports.append({"task": number, "env": summaries[0]["env"], "agents": summaries})
     if plot is not None:
         from kix_cli.plots import plot_return_profiles, plot_task_comparison
 

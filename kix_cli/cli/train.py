@@ -216,6 +216,15 @@ def train_command(
             rich_help_panel=Learning,
         ),
     ] = False,
+    tensorboard: Annotated[
+        Path | None,
+        typer.Option(
+            "--tensorboard",
+            metavar="DIR",
+            help="Also write the metrics as TensorBoard events under DIR, one run per "
+            "stage (needs the tensorboard package; keep DIR when resuming).",
+        ),
+    ] = None,
     as_json: JsonSummaryOption = False,
 ) -> None:
     """Train a KIX-R, KIX-A or BASE agent: skill pretraining, then the meta stage."""
@@ -226,6 +235,13 @@ def train_command(
     from kix_cli.learning.config import TrainConfig, make_config
     from kix_cli.learning.settings import CHOICES
 
+    if tensorboard is not None:
+        from kix_cli.training.metrics import MetricsError, require_tensorboard
+
+        try:
+            require_tensorboard()  # before anything is read or written
+        except MetricsError as error:
+            raise fail(f"--tensorboard: {error}") from None
     named = {"agent": agent, "stage": stage, "preset": preset}
     for name, value in {
         **named,
@@ -373,6 +389,8 @@ def train_command(
         if ckpt is not None:
             run.restore(ckpt)
             run.carry_metrics(resume.with_suffix(".csv"))
+        if tensorboard is not None:
+            run.metrics.add_tensorboard(tensorboard)
         if skills_from is not None:
             from kix_registry.weights import WeightsError
 
@@ -401,7 +419,7 @@ def train_command(
         )
     console.print(
         f"saved {out} · {summary['frames']:,} frames · {summary['episodes']:,} episodes · "
-        f"metrics in {out.with_suffix('.csv')}"
+        f"metrics in {out.with_suffix('.csv')}" + (f" and {tensorboard}" if tensorboard else "")
     )
     if as_json:
         keys = ("ckpt", "agent", "env", "frames", "episodes", "success_rate", "mean_return")

@@ -66,7 +66,7 @@ def transfer_command(
         load_checkpoint,
         skill_metadata,
     )
-    from kix_cli.cli.display import run_with_progress, stderr
+    from kix_cli.cli.display import progress, run_with_progress, stderr
     from kix_cli.envs.catalog import resolve_env
     from kix_cli.learning.config import PRESETS, make_config
     from kix_cli.training import BUNDLED, TrainingError, TrainingRun, bundled_skills_checkpoint
@@ -147,8 +147,12 @@ def transfer_command(
     if episodes:
         from kix_cli.evaluate import evaluate_checkpoint
 
-        with console.status(f"evaluating {out} for {episodes} episodes"):
-            result["eval"] = evaluate_checkpoint(out, episodes=episodes, envs=envs).summary()
+        with progress(console, unit="episodes") as bars:
+            on_episode = bars.episodes(f"evaluating {out.name} on {env}", episodes)
+            evaluation = evaluate_checkpoint(
+                out, episodes=episodes, envs=envs, on_episode=on_episode
+            )
+        result["eval"] = evaluation.summary()
         rate = result["eval"]["success_rate"]
         console.print(f"{out}: {rate:.1%} success over {episodes} episodes on {env}")
     if as_json:
