@@ -143,13 +143,21 @@ def evaluate_checkpoint(
     reference_obs: bool = False,
     workers: int = 1,
     on_episode: OnEpisode | None = None,
+    backend: str = "local",
+    ray_address: str | None = None,
 ) -> Evaluation:
     """Run ``episodes`` episodes of the checkpoint's agent on ``env`` (default: the
     env it was trained on), split over ``workers`` processes by seed ranges;
-    ``on_episode`` is called as each one ends.
+    ``on_episode`` is called as each one ends. ``backend="ray"`` spreads the seed
+    ranges over Ray tasks instead (this machine's cores, or the cluster at
+    ``ray_address``).
 
     Every episode samples from generators seeded by its own seed, so the result is
-    the same for any number of workers and environments."""
+    the same for any number of workers and environments, and on either backend."""
+    if backend == "ray":
+        return _evaluate_ray(
+            path, env, episodes, seed, envs, reference_obs, workers, on_episode, ray_address
+        )
     if workers > 1 and episodes > 1:
         return _evaluate_parallel(
             path, env, episodes, seed, envs, reference_obs, workers, on_episode
@@ -214,6 +222,65 @@ def _evaluate_parallel(
         if queue is not None:
             queue.close()
     return merge_evaluations(parts)
+
+
+#: Episodes per Ray evaluation task: small enough for progress to move, large enough
+#: that a task's start-up (loading the checkpoint) stays a small part of it.
+RAY_EPISODES_PER_TASK = 25
+
+
+def _evaluate_ray(
+    path: str | Path,
+    env: str | None,
+    episodes: int,
+    seed: int,
+    envs: int,
+    reference_obs: bool,
+    workers: int,
+    on_episode: OnEpisode | None,
+    address: str | None,
+) -> Evaluation:
+    """Seed ranges as Ray tasks. The checkpoint travels as bytes through the object
+    store (once), so the cluster's machines need no shared filesystem; each finished
+    range reports its episodes to ``on_episode``."""
+    from kix_cli.learning.ray_rollouts import start_ray
+
+    load_checkpoint(path, map_optimizers=False)  # a bad file fails here, in one line
+    ray = start_ray(address, num_cpus=None if address else max(1, workers))
+    blob = ray.put(Path(path).read_bytes())
+    task = ray.remote(num_cpus=1)(_ray_evaluate_share)
+    size = max(1, min(RAY_EPISODES_PER_TASK, -(-episodes // max(1, workers))))
+    starts = range(0, episodes, size)
+    futures = {
+        task.remote(blob, env, min(size, episodes - a), seed + a, envs, reference_obs): a
+        for a in starts
+    }
+    parts = []
+    waiting = list(futures)
+    while waiting:
+        done, waiting = ray.wait(waiting, num_returns=1)
+        part = ray.get(done[0])
+        parts.append(part)
+        if on_episode is not None:
+            for j, episode_seed in enumerate(part.seeds):
+                on_episode(
+                    EpisodeDone(episode_seed, part.successes[j], part.returns[j], part.lengths[j])
+                )
+    merged = merge_evaluations(parts)
+    merged.ckpt = str(path)
+    return merged
+
+
+def _ray_evaluate_share(
+    blob: bytes, env: str | None, episodes: int, seed: int, envs: int, reference_obs: bool
+) -> Evaluation:
+    """One Ray task's seed range, on a private copy of the checkpoint."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="kix-eval-") as folder:
+        copy = Path(folder) / "agent.ckpt"
+        copy.write_bytes(blob)
+        return evaluate_checkpoint(copy, env, episodes, seed, envs, reference_obs, 1)
 
 
 # A worker process's queue of finished episodes (set as it starts), or None.

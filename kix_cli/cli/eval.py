@@ -12,7 +12,14 @@ import typer
 from kix_cli.checkpoints import bundled_checkpoints
 from kix_cli.cli.display import progress, stderr
 from kix_cli.cli.errors import fail
-from kix_cli.cli.options import parse_tasks, task_env
+from kix_cli.cli.options import (
+    Backend,
+    BackendOption,
+    RayAddressOption,
+    check_backend,
+    parse_tasks,
+    task_env,
+)
 from kix_cli.envs.catalog import short_name
 
 
@@ -64,6 +71,8 @@ def eval_command(
         Path | None, typer.Option("--plot", help="Draw the top-k return profiles to this PNG.")
     ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON on stdout.")] = False,
+    backend: BackendOption = Backend.local,
+    ray_address: RayAddressOption = None,
 ) -> None:
     """Evaluate trained agents: success rate (95% Wilson interval), returns, steps.
 
@@ -84,6 +93,7 @@ def eval_command(
 
     guards.check_seed(seed)
     guards.check_seed(seed + episodes - 1, "--seed + --episodes")
+    check_backend(backend, ray_address)
     if plot is not None:
         guards.check_output(plot, "--plot")  # before minutes of evaluation, not after
     console = stderr()
@@ -109,7 +119,16 @@ def eval_command(
                     else:
                         results.append(
                             evaluate_checkpoint(
-                                path, target, episodes, seed, envs, reference_obs, cores, on_episode
+                                path,
+                                target,
+                                episodes,
+                                seed,
+                                envs,
+                                reference_obs,
+                                cores,
+                                on_episode,
+                                backend=backend.value,
+                                ray_address=ray_address,
                             )
                         )
                 except (CheckpointError, AgentError) as error:

@@ -5,6 +5,7 @@ Commands import this, never each other; nothing outside :mod:`kix_cli.cli` does.
 
 from __future__ import annotations
 
+from enum import Enum
 from typing import Annotated
 
 import typer
@@ -22,6 +23,44 @@ ThreadsOption = Annotated[
     int,
     typer.Option("--threads", min=1, help="torch threads (kix bench compares 1 and 2)."),
 ]
+
+
+class Backend(str, Enum):
+    """Where experience is collected and episodes are played."""
+
+    local = "local"
+    ray = "ray"
+
+
+BackendOption = Annotated[
+    Backend,
+    typer.Option(
+        "--backend",
+        help="local (this machine's processes) or ray (Ray actors: this machine's cores, "
+        "or a cluster with --ray-address; needs the ray extra).",
+    ),
+]
+RayAddressOption = Annotated[
+    str | None,
+    typer.Option(
+        "--ray-address",
+        metavar="ADDR",
+        help="Join this Ray cluster (auto, or ray://host:port) instead of starting Ray "
+        "locally (with --backend ray).",
+    ),
+]
+
+
+def check_backend(backend: Backend, ray_address: str | None) -> None:
+    """Refuse an address without Ray, and Ray without the package, before any work."""
+    if ray_address is not None and backend is not Backend.ray:
+        raise fail("--ray-address needs --backend ray", True)
+    if backend is Backend.ray:
+        from kix_cli.learning.ray_rollouts import require_ray
+
+        require_ray()
+
+
 RolloutWorkersOption = Annotated[
     int | None,
     typer.Option(

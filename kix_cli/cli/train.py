@@ -11,11 +11,15 @@ import typer
 from kix_cli.cli.display import run_with_progress, stderr
 from kix_cli.cli.errors import fail
 from kix_cli.cli.options import (
+    Backend,
+    BackendOption,
     JsonSummaryOption,
     OverlapRolloutsOption,
+    RayAddressOption,
     RolloutWorkersOption,
     SaveEveryOption,
     ThreadsOption,
+    check_backend,
 )
 
 Panel = "Run"
@@ -191,6 +195,8 @@ def train_command(
     threads: ThreadsOption = 1,
     rollout_workers: RolloutWorkersOption = None,
     overlap_rollouts: OverlapRolloutsOption = None,
+    backend: BackendOption = Backend.local,
+    ray_address: RayAddressOption = None,
     config_file: Annotated[
         Path | None,
         typer.Option(
@@ -235,6 +241,7 @@ def train_command(
     from kix_cli.learning.config import TrainConfig, make_config
     from kix_cli.learning.settings import CHOICES
 
+    check_backend(backend, ray_address)
     if tensorboard is not None:
         from kix_cli.training.metrics import MetricsError, require_tensorboard
 
@@ -377,6 +384,8 @@ def train_command(
         raise fail("--skills-from starts a new run; it cannot be combined with --resume", True)
     if skills_from is not None and agent == "base":
         raise fail("--skills-from needs a KIX agent (kix-r or kix-a)", usage=True)
+    if backend is Backend.ray and config.overlap_rollouts:
+        raise fail("--overlap-rollouts runs on the local backend; drop it or --backend ray", True)
     registry = guards.load_registry(console) if config.agent != "base" else None
     if ckpt is None:
         guards.check_env(config.env, config.agent, registry)
@@ -385,7 +394,15 @@ def train_command(
     # Held until the command ends; checks again that a new run's --out is still free.
     guards.lock_output(ctx, out, "kix train", new=ckpt is None)
     try:
-        run = TrainingRun(config, out, registry=registry, save_every_s=save_every, threads=threads)
+        run = TrainingRun(
+            config,
+            out,
+            registry=registry,
+            save_every_s=save_every,
+            threads=threads,
+            backend=backend.value,
+            ray_address=ray_address,
+        )
         if ckpt is not None:
             run.restore(ckpt)
             run.carry_metrics(resume.with_suffix(".csv"))

@@ -62,10 +62,12 @@ class FlatPPO:
         first_env: int = 0,
         stream: int = 0,
         overlap: bool = False,
+        rollouts: Rollouts | None = None,
     ) -> None:
-        # With overlap every environment steps in the rollout process, none here.
+        # With overlap every environment steps in the rollout process, none here; with
+        # ``rollouts`` (Ray actors) every environment is elsewhere and ``envs`` is empty.
         shares = split_evenly(list(envs), 1 if overlap else usable_workers(workers, len(envs)))
-        self.envs = [] if overlap else shares[0]
+        self.envs = [] if overlap or rollouts is not None else shares[0]
         self.policy = policy
         self._forward = policy_forward(policy)  # numpy for the paper's CNN
         self.config = config
@@ -79,6 +81,9 @@ class FlatPPO:
         self.frames = 0
         self.updates = 0
         self.rollouts: Rollouts
+        if rollouts is not None:
+            self.rollouts = rollouts
+            return
         if overlap:
             # The rollout process acts with a copy of the policy, refreshed between
             # batches.

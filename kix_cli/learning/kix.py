@@ -25,13 +25,7 @@ from kix_cli.learning.ppo import (
     ppo_update,
     segment_gae,
 )
-from kix_cli.learning.rollouts import (
-    ForkedRollouts,
-    LocalRollouts,
-    OverlappedRollouts,
-    Rollouts,
-    Share,
-)
+from kix_cli.learning.rollouts import ForkedRollouts, LocalRollouts, Rollouts, Share
 from kix_cli.learning.stats import RunStats
 from kix_cli.learning.workers import share
 
@@ -214,8 +208,9 @@ class KixTrainer:
     Experience comes from :attr:`rollouts` (:mod:`kix_cli.learning.rollouts`): this
     trainer's own runner collects in-process; ``helpers`` (trainers over other shares
     of the environments, with learners that only gather) collect beside it in forked
-    processes; ``overlapped`` collects every environment in one process while this
-    trainer updates. Call :meth:`close` when done to stop them.
+    processes; or ``rollouts`` collects every environment elsewhere (a rollout
+    process while this trainer updates, Ray actors) and ``runner`` is ``None``. Call
+    :meth:`close` when done to stop them.
     """
 
     def __init__(
@@ -224,10 +219,10 @@ class KixTrainer:
         meta: MetaLearner | None,
         skills: dict[str, SkillLearner],
         helpers: list[KixTrainer] | None = None,
-        overlapped: OverlappedRollouts | None = None,
+        rollouts: Rollouts | None = None,
     ) -> None:
-        if (runner is None) == (overlapped is None):
-            raise ValueError("a KixTrainer collects with its runner or overlapped, not both")
+        if (runner is None) == (rollouts is None):
+            raise ValueError("a KixTrainer collects with its runner or its rollouts, not both")
         self.runner = runner
         self.meta = meta
         self.skills = skills
@@ -236,8 +231,8 @@ class KixTrainer:
         self._share_stats = RunStats()
         self.frames = 0
         self.rollouts: Rollouts
-        if overlapped is not None:
-            self.rollouts = overlapped
+        if rollouts is not None:
+            self.rollouts = rollouts
         elif helpers:
             modules = [runner.recommender.policy, *runner.policies.values()]
             share(list({id(m): m for m in modules}.values()))

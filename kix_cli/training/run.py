@@ -115,8 +115,15 @@ class TrainingRun:
         save_every_s: float = 120.0,
         time_limit_s: float | None = None,
         threads: int = 1,
+        backend: str = "local",
+        ray_address: str | None = None,
     ) -> None:
         self.config = config
+        # Where experience is collected (``--backend``): this machine's processes, or
+        # Ray actors (on this machine, or the cluster at ``ray_address``). Like the
+        # thread count, not part of the config: a run may resume on another backend.
+        self.backend = backend
+        self.ray_address = ray_address
         self.time_limit_s = time_limit_s
         # torch's intra-op threads (``kix bench`` measures one against two). Not part
         # of the config: a run resumed with another count continues the same

@@ -33,7 +33,10 @@ class StageHost(Protocol):
 
     config: Any
     counters: Any
+    backend: str
+    ray_address: str | None
     modules: dict[str, torch.nn.Module]
+    specs: dict[str, dict[str, Any]]
     skill_objects: dict[str, Skill]
     last_stats: dict[str, float]
     timed_out: bool
@@ -68,19 +71,26 @@ def pretrain_skill(run: StageHost, name: str) -> None:
         return
     skill = run.skill_objects[name]
     module = run.modules[f"skill/{name}"]
-    envs = [
-        SkillSceneEnv(skill, config.agent, shaped=config.shaped_skill_reward)
-        for _ in range(config.envs)
-    ]
+    seed = run.stream_seed(1)
+    if run.backend == "ray":
+        envs = []
+        rollouts = _ray_flat_rollouts(run, f"skill/{name}", seed)
+    else:
+        envs = [
+            SkillSceneEnv(skill, config.agent, shaped=config.shaped_skill_reward)
+            for _ in range(config.envs)
+        ]
+        rollouts = None
     trainer = FlatPPO(
         envs,
         module,
         config.skill_ppo,
         config.exp_size,
-        run.stream_seed(1),
+        seed,
         optimizer=run.optimizer(f"skill/{name}", config.skill_ppo.lr),
         workers=config.rollout_workers,
         overlap=config.overlap_rollouts,
+        rollouts=rollouts,
     )
     try:
         _pretrain_loop(run, name, trainer, done)
@@ -152,10 +162,163 @@ def stage_loop(
             break
 
 
+def share_learners(
+    config: Any,
+    recommender: Any,
+    acting: dict[str, torch.nn.Module],
+    n_envs: int,
+    meta_seed: int,
+    skill_seed: int,
+    optimizer: Callable[[str, float], torch.optim.Optimizer | None] = lambda module, lr: None,
+) -> tuple[Any, dict[str, Any]]:
+    """The meta learner (and, fine-tuning, the skill learners) of one share of
+    ``n_envs`` of the run's environments. In a rollout process or actor they only
+    gather; ``optimizer`` gives the driver's optimisers to the learners that update."""
+    from kix_cli.learning.kix import MetaLearner, SkillLearner
+
+    meta = MetaLearner(
+        recommender,
+        config.meta_ppo,
+        n_envs,
+        # The batch is shared out like the environments.
+        round(config.meta_exp_size * n_envs),
+        meta_seed,
+        optimizer=optimizer("meta", config.meta_ppo.lr),
+        discount_per_step=config.meta_discount == "steps",
+    )
+    learners = {}
+    if config.finetune_skills:
+        for name in acting:
+            learners[name] = SkillLearner(
+                name,
+                acting[name],
+                config.skill_ppo,
+                config.exp_size * config.envs,
+                skill_seed,
+                optimizer=optimizer(f"skill/{name}", config.skill_ppo.lr),
+            )
+    return meta, learners
+
+
+def ray_meta_share(
+    config: dict[str, Any],
+    specs: dict[str, dict[str, Any]],
+    count: int,
+    runner_seed: int,
+    meta_seed: int,
+    skill_seed: int,
+) -> tuple[Callable[[], Any], dict[str, torch.nn.Module]]:
+    """Build one Ray actor's share of the meta stage (``--backend ray``): ``count``
+    environments, the skills from the installed plugins, networks from ``specs``
+    (their weights arrive with every collection). Module-level, so Ray sends it by
+    name and only plain data travels."""
+    from kix_registry.manager import discover
+    from kix_registry.policy import PolicySpec
+
+    from kix_cli.agent import KixAgent
+    from kix_cli.knowledge.metapolicy import MetaPolicy, MetaPolicyConfig
+    from kix_cli.learning.config import TrainConfig
+    from kix_cli.learning.kix import KixTrainer
+
+    run_config = TrainConfig.from_dict(config)
+    registry = discover()
+    builders = registry.builders()
+    modules: dict[str, torch.nn.Module] = {
+        "meta": MetaPolicy(MetaPolicyConfig(**specs["meta"]["config"]))
+    }
+    names = [key.split("/", 1)[1] for key in specs if key.startswith("skill/")]
+    for name in names:
+        spec = specs[f"skill/{name}"]
+        modules[f"skill/{name}"] = PolicySpec(spec["arch"], spec["config"]).build(builders)
+    skills = {name: registry.get(name).skill for name in names}
+    policies = {name: modules[f"skill/{name}"] for name in names}
+    agent = KixAgent(run_config.agent, run_config, modules["meta"], skills, policies)
+    recommender = agent.recommender(modules["meta"])
+    runner = agent.runner(
+        make_task_envs(run_config.env, count, run_config.reference_obs),
+        runner_seed,
+        recommender=recommender,
+        policies=policies,
+        record_segments=lambda name: run_config.finetune_skills,
+    )
+    meta, learners = share_learners(run_config, recommender, policies, count, meta_seed, skill_seed)
+    return KixTrainer(runner, meta, learners).collect_share, modules
+
+
+def _reseed_share(kwargs: dict[str, Any], restart: int) -> dict[str, Any]:
+    """A replacement actor's share: new environment seeds, so it does not replay."""
+    key = "runner_seed" if "runner_seed" in kwargs else "seed"
+    return {**kwargs, key: kwargs[key] + 15_485_863 * restart}
+
+
+def ray_flat_share(
+    config: dict[str, Any],
+    specs: dict[str, dict[str, Any]],
+    module: str,
+    count: int,
+    first_env: int,
+    stream: int,
+    seed: int,
+) -> tuple[Callable[[], Any], dict[str, torch.nn.Module]]:
+    """One Ray actor's share of skill pretraining (``module`` ``skill/<name>``, on
+    scenes) or of BASE (``module`` ``base``, on the task): the same
+    :class:`~kix_cli.learning.flat.FlatPPO` share a forked rollout process collects,
+    environments ``first_env`` onwards, sampling from stream ``stream``."""
+    from kix_registry.manager import discover
+    from kix_registry.policy import PolicySpec
+
+    from kix_cli.learning.config import TrainConfig
+    from kix_cli.learning.flat import FlatPPO, ImageObservation
+
+    run_config = TrainConfig.from_dict(config)
+    registry = discover()
+    spec = specs[module]
+    policy = PolicySpec(spec["arch"], spec["config"]).build(registry.builders())
+    if module == "base":
+        tasks = make_task_envs(run_config.env, count, run_config.reference_obs)
+        envs = [ImageObservation(env) for env in tasks]
+        ppo = run_config.skill_ppo
+    else:
+        from kix_cli.envs.scenes import SkillSceneEnv
+
+        skill = registry.get(module.split("/", 1)[1]).skill
+        shaped = run_config.shaped_skill_reward
+        envs = [SkillSceneEnv(skill, run_config.agent, shaped=shaped) for _ in range(count)]
+        ppo = run_config.skill_ppo
+    share = FlatPPO(
+        envs, policy, ppo, run_config.exp_size, seed, first_env=first_env, stream=stream
+    )
+    return share.collect_share, {module: policy}
+
+
+def _ray_flat_rollouts(run: StageHost, module: str, seed: int) -> Any:
+    """Ray actors collecting a FlatPPO stage's environments, shared out as
+    ``--rollout-workers`` would share them among forked processes."""
+    from kix_cli.learning.ray_rollouts import RayRollouts
+
+    config = run.config
+    counts = [len(part) for part in split_evenly(list(range(config.envs)), _actors(config))]
+    firsts = np.cumsum([0, *counts[:-1]]).tolist()
+    shares = [
+        {
+            "config": config.to_dict(),
+            "specs": run.specs,
+            "module": module,
+            "count": count,
+            "first_env": int(first),
+            "stream": stream,
+            "seed": seed,
+        }
+        for stream, (count, first) in enumerate(zip(counts, firsts))
+    ]
+    learner = {module: run.modules[module]}
+    return RayRollouts(learner, ray_flat_share, shares, _reseed_share, address=run.ray_address)
+
+
 def run_meta(run: StageHost) -> None:
     from kix_cli.agent import KixAgent
     from kix_cli.interaction.recommender import Recommender
-    from kix_cli.learning.kix import KixTrainer, MetaLearner, SkillLearner
+    from kix_cli.learning.kix import KixTrainer
 
     config = run.config
     done = run.counters.stage_frames["meta"]
@@ -163,78 +326,114 @@ def run_meta(run: StageHost) -> None:
         return
     skills = run.skill_objects
     policies = {name: run.modules[f"skill/{name}"] for name in skills}
-    envs = make_task_envs(config.env, config.envs, config.reference_obs)
-
     agent = KixAgent(config.agent, config, run.modules["meta"], skills, policies)
     recommender_for = agent.recommender
 
     def learners_for(
         recommender: Recommender, acting: dict[str, torch.nn.Module], n_envs: int
-    ) -> tuple[MetaLearner, dict[str, SkillLearner]]:
-        meta = MetaLearner(
+    ) -> tuple[Any, dict[str, Any]]:
+        return share_learners(
+            config,
             recommender,
-            config.meta_ppo,
+            acting,
             n_envs,
-            # The batch is shared out like the environments.
-            round(config.meta_exp_size * config.envs * n_envs / len(envs)),
             run.stream_seed(3),
-            optimizer=run.optimizer("meta", config.meta_ppo.lr),
-            discount_per_step=config.meta_discount == "steps",
+            run.stream_seed(4),
+            optimizer=run.optimizer,
         )
-        learners = {}
-        if config.finetune_skills:
-            for name in skills:
-                learners[name] = SkillLearner(
-                    name,
-                    acting[name],
-                    config.skill_ppo,
-                    config.exp_size * config.envs,
-                    run.stream_seed(4),
-                    optimizer=run.optimizer(f"skill/{name}", config.skill_ppo.lr),
-                )
-        return meta, learners
 
-    def trainer_for(
-        part: list[Any],
-        stream: int,
-        recommender: Recommender,
-        acting: dict[str, torch.nn.Module],
-        helpers: list[KixTrainer] | None = None,
-    ) -> KixTrainer:
-        # Stream 0 is this process's share; the others run in rollout processes
-        # (their learners only gather; this process's optimisers update).
-        runner = agent.runner(
-            part,
-            run.stream_seed(2) + 104_729 * stream,
-            recommender=recommender,
-            policies=acting,
-            record_segments=lambda name: config.finetune_skills,
-        )
-        return KixTrainer(runner, *learners_for(recommender, acting, len(part)), helpers)
+    def runner_seed(stream: int) -> int:
+        return run.stream_seed(2) + 104_729 * stream
 
     recommender = recommender_for(run.modules["meta"])
-    if config.overlap_rollouts:
+    if run.backend == "ray":
+        # Every environment runs in an actor; the driver only learns.
+        rollouts = ray_meta_rollouts(run)
+        trainer = KixTrainer(
+            None, *learners_for(recommender, policies, config.envs), rollouts=rollouts
+        )
+    elif config.overlap_rollouts:
+        envs = make_task_envs(config.env, config.envs, config.reference_obs)
         # Every environment runs in the rollout process, with copies of the
         # networks that the trainer refreshes between batches.
         acting_meta = copy.deepcopy(run.modules["meta"])
         acting = {name: copy.deepcopy(module) for name, module in policies.items()}
-        helper = trainer_for(envs, 0, recommender_for(acting_meta), acting)
+        helper = _share_trainer(
+            agent, envs, runner_seed(0), recommender_for(acting_meta), acting, learners_for
+        )
         pairs = [(run.modules["meta"], acting_meta)]
         pairs += [(policies[name], acting[name]) for name in policies]
         overlapped = OverlappedRollouts(pairs, helper.collect_share)
-        meta, learners = learners_for(recommender, policies, len(envs))
-        trainer = KixTrainer(None, meta, learners, overlapped=overlapped)
+        trainer = KixTrainer(
+            None, *learners_for(recommender, policies, len(envs)), rollouts=overlapped
+        )
     else:
+        envs = make_task_envs(config.env, config.envs, config.reference_obs)
         shares = split_evenly(envs, usable_workers(config.rollout_workers, len(envs)))
+        # Stream 0 is this process's share; the others run in rollout processes
+        # (their learners only gather; this process's optimisers update).
         helpers = [
-            trainer_for(part, index, recommender, policies)
+            _share_trainer(agent, part, runner_seed(index), recommender, policies, learners_for)
             for index, part in enumerate(shares[1:], start=1)
         ]
-        trainer = trainer_for(shares[0], 0, recommender, policies, helpers)
+        trainer = _share_trainer(
+            agent, shares[0], runner_seed(0), recommender, policies, learners_for, helpers
+        )
     try:
         _meta_loop(run, trainer, done)
     finally:
         trainer.close()
+
+
+def ray_meta_rollouts(run: StageHost) -> Any:
+    """The meta stage's Ray actors: ``--rollout-workers`` shares of the environments,
+    seeded as the forked processes' shares are (the same run, bit for bit)."""
+    from kix_cli.learning.ray_rollouts import RayRollouts
+
+    config = run.config
+    counts = [len(part) for part in split_evenly(list(range(config.envs)), _actors(config))]
+    shares = [
+        {
+            "config": config.to_dict(),
+            "specs": run.specs,
+            "count": count,
+            "runner_seed": run.stream_seed(2) + 104_729 * stream,
+            "meta_seed": run.stream_seed(3),
+            "skill_seed": run.stream_seed(4),
+        }
+        for stream, count in enumerate(counts)
+    ]
+    learner = {"meta": run.modules["meta"]}
+    learner.update({f"skill/{name}": run.modules[f"skill/{name}"] for name in run.skill_objects})
+    return RayRollouts(learner, ray_meta_share, shares, _reseed_share, address=run.ray_address)
+
+
+def _actors(config: Any) -> int:
+    """Ray actors of a run: ``--rollout-workers`` of them, at most one per environment."""
+    return usable_workers(config.rollout_workers, config.envs)
+
+
+def _share_trainer(
+    agent: Any,
+    part: list[Any],
+    seed: int,
+    recommender: Any,
+    acting: dict[str, torch.nn.Module],
+    learners_for: Callable[..., tuple[Any, dict[str, Any]]],
+    helpers: list[Any] | None = None,
+) -> Any:
+    """A trainer collecting ``part`` of the environments in this process (or, as a
+    helper, in a forked one)."""
+    from kix_cli.learning.kix import KixTrainer
+
+    runner = agent.runner(
+        part,
+        seed,
+        recommender=recommender,
+        policies=acting,
+        record_segments=lambda name: agent.config.finetune_skills,
+    )
+    return KixTrainer(runner, *learners_for(recommender, acting, len(part)), helpers)
 
 
 def _meta_loop(run: StageHost, trainer: Any, done: int) -> None:
@@ -257,17 +456,22 @@ def run_base(run: StageHost) -> None:
     done = run.counters.stage_frames["base"]
     if done >= config.frames:
         return
-    tasks = make_task_envs(config.env, config.envs, config.reference_obs)
-    envs = [ImageObservation(env) for env in tasks]
+    seed = run.stream_seed(5)
+    if run.backend == "ray":
+        envs, rollouts = [], _ray_flat_rollouts(run, "base", seed)
+    else:
+        tasks = make_task_envs(config.env, config.envs, config.reference_obs)
+        envs, rollouts = [ImageObservation(env) for env in tasks], None
     trainer = FlatPPO(
         envs,
         run.modules["base"],
         config.skill_ppo,
         config.exp_size,
-        run.stream_seed(5),
+        seed,
         optimizer=run.optimizer("base", config.skill_ppo.lr),
         workers=config.rollout_workers,
         overlap=config.overlap_rollouts,
+        rollouts=rollouts,
     )
     try:
         _base_loop(run, trainer, done)

@@ -1,0 +1,218 @@
+"""Ray actors as a :class:`~kix_cli.learning.rollouts.Rollouts`: ``--backend ray``.
+
+Each actor owns a share of the environments, the skills and acting copies of the
+networks, built inside the actor by a *share builder*: a module-level function
+(picklable by reference, so nothing of the driver's state travels) that returns the
+share's ``collect_share`` and the modules it acts with. The learner stays in the
+driver and PPO stays synchronous: every :meth:`RayRollouts.collect` sends the
+learner's current weights once through the object store (one ``ray.put`` of their
+safetensors bytes, whatever the number of actors), every actor loads them and
+collects its share, and the driver merges the shares as it would its own.
+
+Without an address Ray starts on this machine's cores; ``--ray-address auto`` or
+``ray://host:port`` joins a running cluster (docs/cluster.md). An actor that dies is
+recreated with fresh environments (its share's seeds moved on, so it does not replay
+its first episodes) and asked again; after :data:`MAX_RESTARTS` deaths in one run the
+run stops with a :class:`~kix_cli.learning.workers.CollectorError`, which the
+training loop turns into a saved checkpoint and one line. Nothing waits forever: a
+share that takes longer than ``timeout_s`` counts as a dead actor.
+
+Ray is an optional extra (``pip install -e ".[ray]"``); :func:`require_ray` says so
+in one line when it is missing.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from collections.abc import Callable
+from typing import Any
+
+import torch
+from kix_registry.errors import UserError
+
+from kix_cli.learning.rollouts import Share
+from kix_cli.learning.workers import CollectorError
+
+INSTALL_HINT = 'pip install -e ".[ray]" (or: pip install ray)'
+BACKENDS: tuple[str, ...] = ("local", "ray")
+#: Actor deaths a run survives before it stops.
+MAX_RESTARTS = 3
+#: Seconds a share may take before its actor counts as lost.
+DEFAULT_TIMEOUT_S = 1800.0
+
+ShareBuilder = Callable[..., tuple[Callable[[], Share], dict[str, torch.nn.Module]]]
+
+
+class RayUnavailableError(UserError):
+    """``--backend ray`` without Ray installed, or a cluster that cannot be joined."""
+
+
+def require_ray() -> Any:
+    """The ``ray`` module, or one line saying how to install it."""
+    try:
+        import ray
+    except ImportError:
+        raise RayUnavailableError(f"--backend ray needs Ray: {INSTALL_HINT}") from None
+    return ray
+
+
+def start_ray(address: str | None = None, num_cpus: int | None = None) -> Any:
+    """Join the cluster at ``address`` (``auto``, ``ray://...``), or start Ray on this
+    machine's cores. Idempotent: a process that already joined keeps its cluster."""
+    ray = require_ray()
+    if ray.is_initialized():
+        return ray
+    options: dict[str, Any] = {
+        "include_dashboard": False,
+        "configure_logging": False,
+        "log_to_driver": False,
+    }
+    if address:
+        options["address"] = address
+    else:
+        options["num_cpus"] = num_cpus or os.cpu_count() or 1
+    try:
+        ray.init(**options)
+    except (ConnectionError, RuntimeError, ValueError) as error:
+        where = f"the Ray cluster at {address}" if address else "a local Ray instance"
+        first = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        raise RayUnavailableError(f"cannot start or join {where}: {first}") from None
+    return ray
+
+
+def weights_blob(modules: dict[str, torch.nn.Module]) -> bytes:
+    """Every module's parameters and buffers as one safetensors payload."""
+    from safetensors.torch import save
+
+    tensors = {
+        f"{name}/{key}": tensor.detach().contiguous()
+        for name, module in modules.items()
+        for key, tensor in _tensors(module)
+    }
+    return save(tensors)
+
+
+def _tensors(module: torch.nn.Module) -> list[tuple[str, torch.Tensor]]:
+    """Parameters (a tied one once: GATv2's shared source/target weights) and buffers."""
+    return [*module.named_parameters(), *module.named_buffers()]
+
+
+def load_weights_blob(modules: dict[str, torch.nn.Module], blob: bytes) -> None:
+    """Copy a :func:`weights_blob` into ``modules`` in place (names must match)."""
+    from safetensors.torch import load
+
+    tensors = load(blob)
+    with torch.no_grad():
+        for name, module in modules.items():
+            for key, target in _tensors(module):
+                target.copy_(tensors[f"{name}/{key}"])
+
+
+class _ShareActor:
+    """The body of one Ray actor: a share built by ``builder(**kwargs)``."""
+
+    def __init__(self, builder: ShareBuilder, kwargs: dict[str, Any]) -> None:
+        torch.set_num_threads(1)  # one core per actor, as the forked processes
+        self._collect_share, self._modules = builder(**kwargs)
+
+    def collect(self, blob: bytes) -> Share:
+        load_weights_blob(self._modules, blob)
+        return self._collect_share()
+
+    def pid(self) -> int:
+        return os.getpid()
+
+
+class RayRollouts:
+    """Shares collected by Ray actors, one per ``builder`` keyword set.
+
+    ``learner`` are the driver's modules whose weights the actors act with (sent each
+    :meth:`collect`); ``shares`` the keyword arguments of ``builder`` for each actor.
+    ``reseed(kwargs, restart)`` returns the keywords of a replacement actor.
+    """
+
+    def __init__(
+        self,
+        learner: dict[str, torch.nn.Module],
+        builder: ShareBuilder,
+        shares: list[dict[str, Any]],
+        reseed: Callable[[dict[str, Any], int], dict[str, Any]] = lambda kwargs, n: kwargs,
+        address: str | None = None,
+        timeout_s: float = DEFAULT_TIMEOUT_S,
+    ) -> None:
+        self._ray = start_ray(address, num_cpus=None if address else max(len(shares), 1))
+        self.learner = learner
+        self._builder = builder
+        self._shares = list(shares)
+        self._reseed = reseed
+        self._timeout_s = timeout_s
+        self._remote = self._ray.remote(num_cpus=1)(_ShareActor)
+        self.actors = [self._spawn(kwargs) for kwargs in self._shares]
+        self.restarts = 0
+        self.bytes_per_update = 0
+
+    def _spawn(self, kwargs: dict[str, Any]) -> Any:
+        return self._remote.remote(self._builder, kwargs)
+
+    def collect(self) -> list[Share]:
+        ray = self._ray
+        blob = weights_blob(self.learner)
+        self.bytes_per_update = len(blob)
+        ref = ray.put(blob)  # once per update, however many actors read it
+        pending = {index: actor.collect.remote(ref) for index, actor in enumerate(self.actors)}
+        results: dict[int, Share] = {}
+        while pending:
+            index, future = next(iter(pending.items()))
+            try:
+                results[index] = ray.get(future, timeout=self._timeout_s)
+                del pending[index]
+            except (ray.exceptions.RayActorError, ray.exceptions.GetTimeoutError) as error:
+                pending[index] = self._replace(index, error).collect.remote(ref)
+            except ray.exceptions.RayTaskError as error:
+                raise CollectorError(f"a Ray rollout actor failed: {_last_line(error)}") from None
+        return [results[index] for index in range(len(self.actors))]
+
+    def _replace(self, index: int, error: Exception) -> Any:
+        """A fresh actor for share ``index`` after its actor died (or hung)."""
+        self.restarts += 1
+        if self.restarts > MAX_RESTARTS:
+            raise CollectorError(
+                f"Ray rollout actors died {self.restarts} times ({_last_line(error)}); "
+                "check the cluster's logs"
+            )
+        self._kill(self.actors[index])
+        self._shares[index] = self._reseed(self._shares[index], self.restarts)
+        self.actors[index] = self._spawn(self._shares[index])
+        return self.actors[index]
+
+    def _kill(self, actor: Any) -> None:
+        with contextlib.suppress(Exception):  # already gone
+            self._ray.kill(actor, no_restart=True)
+
+    def pids(self) -> list[int]:
+        """The actors' process ids (tests kill one)."""
+        return self._ray.get([actor.pid.remote() for actor in self.actors])
+
+    def close(self) -> None:
+        for actor in self.actors:
+            self._kill(actor)
+        self.actors = []
+
+
+def _last_line(error: BaseException) -> str:
+    lines = [line for line in str(error).strip().splitlines() if line.strip()]
+    return lines[-1].strip() if lines else type(error).__name__
+
+
+__all__ = [
+    "BACKENDS",
+    "INSTALL_HINT",
+    "MAX_RESTARTS",
+    "RayRollouts",
+    "RayUnavailableError",
+    "load_weights_blob",
+    "require_ray",
+    "start_ray",
+    "weights_blob",
+]
