@@ -1,0 +1,132 @@
+"""The Ray backend on a real local Ray instance (``ray.init(num_cpus=2)``), no mocks:
+training equals the forked workers, resume and evaluation through the command line,
+an actor killed mid-run, and the one line without Ray."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from typer.testing import CliRunner
+
+ray = pytest.importorskip("ray", reason='the ray extra (pip install -e ".[ray]")')
+
+from kix_cli.learning.config import make_config  # noqa: E402
+from kix_cli.training import TrainingRun  # noqa: E402
+
+TINY_META = {
+    "agent": "kix-r",
+    "env": "KIX/ObstructedMaze-1Dlhb-v0",
+    "frames": 600,
+    "envs": 4,
+    "rollout_workers": 2,
+    "pretrain_frames": 0,
+    "pretrain_eval_episodes": 0,
+    "exp_size": 64,
+}
+
+
+@pytest.fixture(scope="module", autouse=True)
+def local_ray():
+    ray.init(num_cpus=2, include_dashboard=False, configure_logging=False, log_to_driver=False)
+    yield
+    ray.shutdown()
+
+
+def _weights(run: TrainingRun) -> dict[str, torch.Tensor]:
+    return {
+        f"{name}.{key}": tensor.clone()
+        for name, module in run.modules.items()
+        for key, tensor in module.state_dict().items()
+    }
+
+
+def test_the_meta_stage_on_two_actors_equals_two_forked_workers(tmp_path: Path) -> None:
+    """Same seeds per share, weights sent exactly: the same run, bit for bit."""
+    torch.set_num_threads(1)  # initialisation depends on the thread count
+    results = {}
+    for backend in ("local", "ray"):
+        run = TrainingRun(make_config(**TINY_META), tmp_path / f"{backend}.ckpt", backend=backend)
+        summary = run.run()
+        results[backend] = (summary["frames"], _weights(run))
+    (frames_local, local), (frames_ray, remote) = results["local"], results["ray"]
+    assert frames_local == frames_ray >= TINY_META["frames"]
+    assert local.keys() == remote.keys()
+    assert all(torch.equal(local[key], remote[key]) for key in local)
+
+
+def _kix(*args: str):
+    from kix_cli.cli import build_app
+
+    return CliRunner().invoke(build_app(), list(args))
+
+
+def test_train_resume_and_evaluate_through_the_command_line(tmp_path: Path) -> None:
+    out = tmp_path / "r.ckpt"
+    common = ["--backend", "ray", "--json"]
+    first = _kix(
+        "train", "--agent", "kix-r", "--env", "1dlhb", "--skills-from", "bundled",
+        "--frames", "400", "--envs", "4", "--rollout-workers", "2", "--out", str(out), *common,
+    )  # fmt: skip
+    assert first.exit_code == 0, first.output
+    assert json.loads(first.stdout)["frames"] >= 400
+    resumed = _kix("train", "--resume", str(out), "--frames", "800", *common)
+    assert resumed.exit_code == 0, resumed.output
+    assert json.loads(resumed.stdout)["frames"] >= 800
+    csv_frames = [
+        int(line.split(",")[2]) for line in out.with_suffix(".csv").read_text().splitlines()[1:]
+    ]
+    assert csv_frames == sorted(csv_frames) and csv_frames[-1] >= 800  # one continued log
+
+    episodes = ["--ckpt", str(out), "--env", "1dlhb", "--episodes", "6", "--envs", "2", "--json"]
+    on_ray = _kix("eval", *episodes, "--backend", "ray", "--workers", "2")
+    local = _kix("eval", *episodes, "--workers", "1")
+    assert on_ray.exit_code == 0 and local.exit_code == 0, on_ray.output + local.output
+    assert json.loads(on_ray.stdout) == json.loads(local.stdout)  # identical to a local run
+
+
+def test_a_killed_actor_is_replaced_and_collection_goes_on(tmp_path: Path) -> None:
+    from kix_cli.learning import ray_rollouts
+    from kix_cli.training.stages import ray_meta_rollouts
+
+    run = TrainingRun(make_config(**TINY_META), tmp_path / "k.ckpt", backend="ray")
+    rollouts = ray_meta_rollouts(run)
+    try:
+        assert len(rollouts.collect()) == 2
+        assert rollouts.bytes_per_update > 0
+        before = rollouts.pids()
+        os.kill(before[0], signal.SIGKILL)
+        shares = rollouts.collect()  # the dead actor's share comes from a new one
+        assert len(shares) == 2 and all(share[3] > 0 for share in shares)  # frames
+        assert rollouts.restarts == 1
+        after = rollouts.pids()
+        assert after[0] != before[0] and after[1] == before[1]
+        # Past the limit the run stops with one clear error, and never hangs.
+        os.kill(after[1], signal.SIGKILL)
+        with pytest.MonkeyPatch.context() as patch:
+            patch.setattr(ray_rollouts, "MAX_RESTARTS", 1)
+            with pytest.raises(ray_rollouts.CollectorError, match="died 2 times"):
+                rollouts.collect()
+    finally:
+        rollouts.close()
+
+
+def test_without_ray_the_backend_says_how_to_install_it(tmp_path: Path, monkeypatch) -> None:
+    from kix_registry.errors import UserError
+
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray now raises ImportError
+    out = tmp_path / "none.ckpt"
+    result = _kix(
+        "train", "--env", "1dlhb", "--frames", "64", "--backend", "ray", "--out", str(out)
+    )
+    assert isinstance(result.exception, UserError)
+    message = str(result.exception)
+    assert "\n" not in message and 'pip install -e ".[ray]"' in message
+    assert not out.exists()
+    address = _kix("eval", "--env", "1dlhb", "--ray-address", "auto")
+    assert "--ray-address needs --backend ray" in str(address.exception)
