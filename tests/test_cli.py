@@ -118,3 +118,8 @@ def test_version_and_shell_completion() -> None:
     assert result.exit_code == 0 and result.output.startswith(f"kix {kix_cli.__version__}")
     help_text = runner.invoke(build_app(), ["--help"]).output
     assert "--install-completion" in help_text and "--show-completion" in help_text
+    train_help = runner.invoke(build_app(), ["train", "--help"], terminal_width=200).output
+    assert "kix-r|kix-a|base" in train_help and "local|ray" in train_help  # choices listed
+    from kix_cli.cli.options import choices
+
+    assert choices("steps", "decision")["autocompletion"]("de") == ["decision"]

@@ -6,7 +6,7 @@ Commands import this, never each other; nothing outside :mod:`kix_cli.cli` does.
 from __future__ import annotations
 
 from enum import Enum
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
@@ -23,6 +23,17 @@ ThreadsOption = Annotated[
     int,
     typer.Option("--threads", min=1, help="torch threads (kix bench compares 1 and 2)."),
 ]
+
+
+def choices(*values: str) -> dict[str, Any]:
+    """``typer.Option`` keywords for a text option with fixed choices: ``--help`` lists
+    them and shell completion offers them, while a wrong value still gets the
+    command's own one-line message (an Enum would turn it into a usage panel)."""
+
+    def complete(incomplete: str) -> list[str]:
+        return [value for value in values if value.startswith(incomplete)]
+
+    return {"metavar": "|".join(values), "autocompletion": complete}
 
 
 class Backend(str, Enum):

@@ -20,7 +20,9 @@ from kix_cli.cli.options import (
     SaveEveryOption,
     ThreadsOption,
     check_backend,
+    choices,
 )
+from kix_cli.learning.choices import AGENTS, EXPLORE_MODES, META_DISCOUNTS, PRESETS, STAGES
 
 Panel = "Run"
 Learning = "Learning"
@@ -29,7 +31,13 @@ Learning = "Learning"
 def train_command(
     ctx: typer.Context,
     agent: Annotated[
-        str, typer.Option("--agent", help="kix-r, kix-a or base.", rich_help_panel=Panel)
+        str,
+        typer.Option(
+            "--agent",
+            help="kix-r, kix-a or base.",
+            rich_help_panel=Panel,
+            **choices(*AGENTS),
+        ),
     ] = "kix-r",
     env: Annotated[
         str,
@@ -67,7 +75,10 @@ def train_command(
     stage: Annotated[
         str,
         typer.Option(
-            "--stage", help="all, skills (pretraining only) or meta.", rich_help_panel=Learning
+            "--stage",
+            help="all, skills (pretraining only) or meta.",
+            rich_help_panel=Learning,
+            **choices(*STAGES),
         ),
     ] = "all",
     skills_from: Annotated[
@@ -83,6 +94,7 @@ def train_command(
         str | None,
         typer.Option(
             "--meta-discount",
+            **choices(*META_DISCOUNTS),
             help="steps (gamma per low-level step, the default preset) or decision "
             "(gamma per recommendation, the paper's).",
             rich_help_panel=Learning,
@@ -108,6 +120,7 @@ def train_command(
         str | None,
         typer.Option(
             "--explore-mode",
+            **choices(*EXPLORE_MODES),
             help="How exploring moves: step (one random step, the paper-era default) or "
             "frontier (walk to the nearest cell never seen, on the agent's own map).",
             rich_help_panel=Learning,
@@ -177,7 +190,10 @@ def train_command(
     ] = 16,
     seed: Annotated[int, typer.Option("--seed", help="Run seed.", rich_help_panel=Panel)] = 0,
     preset: Annotated[
-        str, typer.Option("--preset", help="default or paper.", rich_help_panel=Learning)
+        str,
+        typer.Option(
+            "--preset", help="default or paper.", rich_help_panel=Learning, **choices(*PRESETS)
+        ),
     ] = "default",
     out: Annotated[
         Path | None,

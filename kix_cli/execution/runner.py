@@ -68,11 +68,10 @@ from kix_cli.interaction.recommender import EXPLORE, Decision, Recommender
 from kix_cli.knowledge.egomap import EgoMap
 from kix_cli.knowledge.fast_graphs import GraphCache
 from kix_cli.knowledge.graphs import with_history
+from kix_cli.learning.choices import EXPLORE_MODES
 
 _EXPLORE_ACTIONS = (0, 1, 2)  # MiniGrid: left, right, forward
 _NOOP = 6  # MiniGrid's "done": changes nothing, costs one step
-#: How exploring moves: one random step, or a walk to the nearest unseen cell.
-EXPLORE_MODES: tuple[str, ...] = ("step", "frontier")
 
 #: What ``env.step`` returns: observation, reward, terminated, truncated, info.
 StepOutcome = tuple[dict[str, Any], float, bool, bool, dict[str, Any]]

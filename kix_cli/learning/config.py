@@ -12,10 +12,8 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
+from kix_cli.learning.choices import PRESETS
 from kix_cli.learning.ppo import PPOConfig
-
-AGENTS: tuple[str, ...] = ("kix-r", "kix-a", "base")
-STAGES: tuple[str, ...] = ("all", "skills", "meta")
 
 
 @dataclass
@@ -184,13 +182,6 @@ def preset(name: str) -> dict[str, Any]:
             "mask_preconditions": True,
         }
     raise ValueError(f"unknown preset {name!r} (known: {', '.join(PRESETS)})")
-
-
-PRESETS: tuple[str, ...] = ("default", "paper")
-
-
-META_DISCOUNTS: tuple[str, ...] = ("steps", "decision")
-EXPLORE_MODES: tuple[str, ...] = ("step", "frontier")
 
 
 def runner_options(config: TrainConfig) -> dict[str, Any]:

@@ -1,0 +1,10 @@
+"""The fixed choices of a run's text settings, in a module that imports nothing, so
+the command line can list them in ``--help`` without importing torch."""
+
+from __future__ import annotations
+
+AGENTS: tuple[str, ...] = ("kix-r", "kix-a", "base")
+STAGES: tuple[str, ...] = ("all", "skills", "meta")
+PRESETS: tuple[str, ...] = ("default", "paper")
+META_DISCOUNTS: tuple[str, ...] = ("steps", "decision")
+EXPLORE_MODES: tuple[str, ...] = ("step", "frontier")
