@@ -46,8 +46,9 @@ def _weights(run: TrainingRun) -> dict[str, torch.Tensor]:
     }
 
 
-def test_the_meta_stage_on_two_actors_equals_two_forked_workers(tmp_path: Path) -> None:
-    """Same seeds per share, weights sent exactly: the same run, bit for bit."""
+def test_the_meta_stage_on_ray_equals_two_forked_workers(tmp_path: Path) -> None:
+    """Same seeds per share, weights sent exactly: the same run, bit for bit (this
+    process collects the first share on both backends; one actor the second)."""
     torch.set_num_threads(1)  # initialisation depends on the thread count
     results = {}
     for backend in ("local", "ray"):
@@ -94,14 +95,16 @@ def test_a_killed_actor_is_replaced_and_collection_goes_on(tmp_path: Path) -> No
     from kix_cli.learning import ray_rollouts
     from kix_cli.training.stages import ray_meta_rollouts
 
-    run = TrainingRun(make_config(**TINY_META), tmp_path / "k.ckpt", backend="ray")
-    rollouts = ray_meta_rollouts(run)
+    config = make_config(**{**TINY_META, "rollout_workers": 3})  # this process + 2 actors
+    run = TrainingRun(config, tmp_path / "k.ckpt", backend="ray")
+    rollouts = ray_meta_rollouts(run, local=lambda: "this process's share")
     try:
-        assert len(rollouts.collect()) == 2
+        first = rollouts.collect()
+        assert len(first) == 3 and first[0] == "this process's share"
         assert rollouts.bytes_per_update > 0
         before = rollouts.pids()
         os.kill(before[0], signal.SIGKILL)
-        shares = rollouts.collect()  # the dead actor's share comes from a new one
+        shares = rollouts.collect()[1:]  # the dead actor's share comes from a new one
         assert len(shares) == 2 and all(share[3] > 0 for share in shares)  # frames
         assert rollouts.restarts == 1
         after = rollouts.pids()

@@ -68,7 +68,8 @@ def transfer_command(
     )
     from kix_cli.cli.display import progress, run_with_progress, stderr
     from kix_cli.envs.catalog import resolve_env
-    from kix_cli.learning.config import PRESETS, make_config
+    from kix_cli.learning.choices import PRESETS
+    from kix_cli.learning.config import make_config
     from kix_cli.training import BUNDLED, TrainingError, TrainingRun, bundled_skills_checkpoint
 
     if preset not in PRESETS:

@@ -9,6 +9,7 @@ one batched forward pass per step, then runs the shared PPO update.
 from __future__ import annotations
 
 import copy
+from collections.abc import Callable
 from typing import Any
 
 import gymnasium as gym
@@ -62,12 +63,13 @@ class FlatPPO:
         first_env: int = 0,
         stream: int = 0,
         overlap: bool = False,
-        rollouts: Rollouts | None = None,
+        remote: Callable[[Callable[[], Share]], Rollouts] | None = None,
     ) -> None:
-        # With overlap every environment steps in the rollout process, none here; with
-        # ``rollouts`` (Ray actors) every environment is elsewhere and ``envs`` is empty.
+        # With overlap every environment steps in the rollout process, none here.
+        # ``remote(collect_share)`` builds collectors (Ray actors) for the shares after
+        # this process's first, instead of forking processes for them.
         shares = split_evenly(list(envs), 1 if overlap else usable_workers(workers, len(envs)))
-        self.envs = [] if overlap or rollouts is not None else shares[0]
+        self.envs = [] if overlap else shares[0]
         self.policy = policy
         self._forward = policy_forward(policy)  # numpy for the paper's CNN
         self.config = config
@@ -81,9 +83,6 @@ class FlatPPO:
         self.frames = 0
         self.updates = 0
         self.rollouts: Rollouts
-        if rollouts is not None:
-            self.rollouts = rollouts
-            return
         if overlap:
             # The rollout process acts with a copy of the policy, refreshed between
             # batches.
@@ -96,6 +95,9 @@ class FlatPPO:
         self._obs = np.stack(obs)
         self._episode_return = np.zeros(len(self.envs), dtype=np.float64)
         self._episode_length = np.zeros(len(self.envs), dtype=np.int64)
+        if remote is not None:
+            self.rollouts = remote(self.collect_share)
+            return
         if len(shares) == 1:
             self.rollouts = LocalRollouts(self.collect_share)
             return

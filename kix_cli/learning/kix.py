@@ -10,6 +10,7 @@ optimiser, and updates when it has gathered enough steps (or never, when frozen)
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -208,9 +209,10 @@ class KixTrainer:
     Experience comes from :attr:`rollouts` (:mod:`kix_cli.learning.rollouts`): this
     trainer's own runner collects in-process; ``helpers`` (trainers over other shares
     of the environments, with learners that only gather) collect beside it in forked
-    processes; or ``rollouts`` collects every environment elsewhere (a rollout
-    process while this trainer updates, Ray actors) and ``runner`` is ``None``. Call
-    :meth:`close` when done to stop them.
+    processes, or ``remote(collect_share)`` builds the collectors of the other shares
+    (Ray actors); or ``rollouts`` collects every environment elsewhere (a rollout
+    process while this trainer updates) and ``runner`` is ``None``. Call :meth:`close`
+    when done to stop them.
     """
 
     def __init__(
@@ -220,6 +222,7 @@ class KixTrainer:
         skills: dict[str, SkillLearner],
         helpers: list[KixTrainer] | None = None,
         rollouts: Rollouts | None = None,
+        remote: Callable[[Callable[[], Share]], Rollouts] | None = None,
     ) -> None:
         if (runner is None) == (rollouts is None):
             raise ValueError("a KixTrainer collects with its runner or its rollouts, not both")
@@ -233,6 +236,8 @@ class KixTrainer:
         self.rollouts: Rollouts
         if rollouts is not None:
             self.rollouts = rollouts
+        elif remote is not None:  # other shares collected remotely, beside this one
+            self.rollouts = remote(self.collect_share)
         elif helpers:
             modules = [runner.recommender.policy, *runner.policies.values()]
             share(list({id(m): m for m in modules}.values()))

@@ -1,7 +1,11 @@
 """Ray actors as a :class:`~kix_cli.learning.rollouts.Rollouts`: ``--backend ray``.
 
-Each actor owns a share of the environments, the skills and acting copies of the
-networks, built inside the actor by a *share builder*: a module-level function
+``--rollout-workers N`` means N collectors on either backend: this process collects
+the first share of the environments, as with forked processes, and N - 1 actors the
+others (so N actors' worth of work runs on N cores, and the run is the same, bit for
+bit, as with N forked workers). Each actor owns a share of the environments, the
+skills and acting copies of the networks, built inside the actor by a *share
+builder*: a module-level function
 (picklable by reference, so nothing of the driver's state travels) that returns the
 share's ``collect_share`` and the modules it acts with. The learner stays in the
 driver and PPO stays synchronous: every :meth:`RayRollouts.collect` sends the
@@ -129,7 +133,9 @@ class RayRollouts:
 
     ``learner`` are the driver's modules whose weights the actors act with (sent each
     :meth:`collect`); ``shares`` the keyword arguments of ``builder`` for each actor.
-    ``reseed(kwargs, restart)`` returns the keywords of a replacement actor.
+    ``reseed(kwargs, restart)`` returns the keywords of a replacement actor. With
+    ``local`` the driver collects its own share (the first) while the actors collect
+    theirs, as :class:`~kix_cli.learning.rollouts.ForkedRollouts` does.
     """
 
     def __init__(
@@ -140,27 +146,43 @@ class RayRollouts:
         reseed: Callable[[dict[str, Any], int], dict[str, Any]] = lambda kwargs, n: kwargs,
         address: str | None = None,
         timeout_s: float = DEFAULT_TIMEOUT_S,
+        local: Callable[[], Share] | None = None,
     ) -> None:
-        self._ray = start_ray(address, num_cpus=None if address else max(len(shares), 1))
+        self._local = local
         self.learner = learner
+        self.actors: list[Any] = []
+        self.restarts = 0
+        self.bytes_per_update = 0
+        if not shares:  # one collector in all: this process (Ray is not started)
+            return
+        # Locally, room for every actor even beyond the cores (they then share them).
+        local_cpus = max(len(shares), os.cpu_count() or 1)
+        self._ray = start_ray(address, num_cpus=None if address else local_cpus)
+        cpus = self._ray.cluster_resources().get("CPU", 0)
+        if len(shares) > cpus:  # the missing actors would wait for a core forever
+            raise RayUnavailableError(
+                f"the Ray cluster has {cpus:g} CPUs and the run asks for {len(shares)} "
+                "actors of one CPU each; lower --rollout-workers or add machines"
+            )
         self._builder = builder
         self._shares = list(shares)
         self._reseed = reseed
         self._timeout_s = timeout_s
         self._remote = self._ray.remote(num_cpus=1)(_ShareActor)
         self.actors = [self._spawn(kwargs) for kwargs in self._shares]
-        self.restarts = 0
-        self.bytes_per_update = 0
 
     def _spawn(self, kwargs: dict[str, Any]) -> Any:
         return self._remote.remote(self._builder, kwargs)
 
     def collect(self) -> list[Share]:
+        if not self.actors:
+            return [self._local()] if self._local is not None else []
         ray = self._ray
         blob = weights_blob(self.learner)
         self.bytes_per_update = len(blob)
         ref = ray.put(blob)  # once per update, however many actors read it
         pending = {index: actor.collect.remote(ref) for index, actor in enumerate(self.actors)}
+        own = [self._local()] if self._local is not None else []
         results: dict[int, Share] = {}
         while pending:
             index, future = next(iter(pending.items()))
@@ -171,7 +193,7 @@ class RayRollouts:
                 pending[index] = self._replace(index, error).collect.remote(ref)
             except ray.exceptions.RayTaskError as error:
                 raise CollectorError(f"a Ray rollout actor failed: {_last_line(error)}") from None
-        return [results[index] for index in range(len(self.actors))]
+        return [*own, *(results[index] for index in range(len(self.actors)))]
 
     def _replace(self, index: int, error: Exception) -> Any:
         """A fresh actor for share ``index`` after its actor died (or hung)."""

@@ -27,14 +27,8 @@ from typing import Any
 import tomllib
 from kix_registry.errors import UserError
 
-from kix_cli.learning.config import (
-    AGENTS,
-    EXPLORE_MODES,
-    META_DISCOUNTS,
-    PRESETS,
-    STAGES,
-    TrainConfig,
-)
+from kix_cli.learning.choices import AGENTS, EXPLORE_MODES, META_DISCOUNTS, PRESETS, STAGES
+from kix_cli.learning.config import TrainConfig
 from kix_cli.learning.ppo import PPOConfig
 
 PPO_GROUPS = ("meta_ppo", "skill_ppo")

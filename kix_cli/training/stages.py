@@ -72,15 +72,10 @@ def pretrain_skill(run: StageHost, name: str) -> None:
     skill = run.skill_objects[name]
     module = run.modules[f"skill/{name}"]
     seed = run.stream_seed(1)
-    if run.backend == "ray":
-        envs = []
-        rollouts = _ray_flat_rollouts(run, f"skill/{name}", seed)
-    else:
-        envs = [
-            SkillSceneEnv(skill, config.agent, shaped=config.shaped_skill_reward)
-            for _ in range(config.envs)
-        ]
-        rollouts = None
+    envs = [
+        SkillSceneEnv(skill, config.agent, shaped=config.shaped_skill_reward)
+        for _ in range(config.envs)
+    ]
     trainer = FlatPPO(
         envs,
         module,
@@ -90,7 +85,7 @@ def pretrain_skill(run: StageHost, name: str) -> None:
         optimizer=run.optimizer(f"skill/{name}", config.skill_ppo.lr),
         workers=config.rollout_workers,
         overlap=config.overlap_rollouts,
-        rollouts=rollouts,
+        remote=_ray_flat_rollouts(run, f"skill/{name}", seed),
     )
     try:
         _pretrain_loop(run, name, trainer, done)
@@ -292,8 +287,11 @@ def ray_flat_share(
 
 
 def _ray_flat_rollouts(run: StageHost, module: str, seed: int) -> Any:
-    """Ray actors collecting a FlatPPO stage's environments, shared out as
-    ``--rollout-workers`` would share them among forked processes."""
+    """With ``--backend ray``, a factory of a FlatPPO stage's collectors: the trainer's
+    own share (the first) and Ray actors for the others, shared out and seeded as
+    ``--rollout-workers`` shares them among forked processes. ``None`` locally."""
+    if run.backend != "ray":
+        return None
     from kix_cli.learning.ray_rollouts import RayRollouts
 
     config = run.config
@@ -310,9 +308,16 @@ def _ray_flat_rollouts(run: StageHost, module: str, seed: int) -> Any:
             "seed": seed,
         }
         for stream, (count, first) in enumerate(zip(counts, firsts))
+        if stream > 0
     ]
     learner = {module: run.modules[module]}
-    return RayRollouts(learner, ray_flat_share, shares, _reseed_share, address=run.ray_address)
+
+    def remote(local: Callable[[], Any]) -> Any:
+        return RayRollouts(
+            learner, ray_flat_share, shares, _reseed_share, address=run.ray_address, local=local
+        )
+
+    return remote
 
 
 def run_meta(run: StageHost) -> None:
@@ -347,10 +352,20 @@ def run_meta(run: StageHost) -> None:
 
     recommender = recommender_for(run.modules["meta"])
     if run.backend == "ray":
-        # Every environment runs in an actor; the driver only learns.
-        rollouts = ray_meta_rollouts(run)
+        # This process collects the first share, Ray actors the others.
+        first = split_evenly(list(range(config.envs)), _actors(config))[0]
+        envs = make_task_envs(config.env, len(first), config.reference_obs)
+        runner = agent.runner(
+            envs,
+            runner_seed(0),
+            recommender=recommender,
+            policies=policies,
+            record_segments=lambda name: config.finetune_skills,
+        )
         trainer = KixTrainer(
-            None, *learners_for(recommender, policies, config.envs), rollouts=rollouts
+            runner,
+            *learners_for(recommender, policies, len(envs)),
+            remote=lambda collect_share: ray_meta_rollouts(run, collect_share),
         )
     elif config.overlap_rollouts:
         envs = make_task_envs(config.env, config.envs, config.reference_obs)
@@ -385,9 +400,10 @@ def run_meta(run: StageHost) -> None:
         trainer.close()
 
 
-def ray_meta_rollouts(run: StageHost) -> Any:
-    """The meta stage's Ray actors: ``--rollout-workers`` shares of the environments,
-    seeded as the forked processes' shares are (the same run, bit for bit)."""
+def ray_meta_rollouts(run: StageHost, local: Callable[[], Any]) -> Any:
+    """The meta stage's collectors on Ray: ``local`` (this process's share, the first
+    of ``--rollout-workers``) and one actor per other share, each seeded as the forked
+    processes' shares are (the same run, bit for bit)."""
     from kix_cli.learning.ray_rollouts import RayRollouts
 
     config = run.config
@@ -402,10 +418,13 @@ def ray_meta_rollouts(run: StageHost) -> Any:
             "skill_seed": run.stream_seed(4),
         }
         for stream, count in enumerate(counts)
+        if stream > 0
     ]
     learner = {"meta": run.modules["meta"]}
     learner.update({f"skill/{name}": run.modules[f"skill/{name}"] for name in run.skill_objects})
-    return RayRollouts(learner, ray_meta_share, shares, _reseed_share, address=run.ray_address)
+    return RayRollouts(
+        learner, ray_meta_share, shares, _reseed_share, address=run.ray_address, local=local
+    )
 
 
 def _actors(config: Any) -> int:
@@ -457,11 +476,8 @@ def run_base(run: StageHost) -> None:
     if done >= config.frames:
         return
     seed = run.stream_seed(5)
-    if run.backend == "ray":
-        envs, rollouts = [], _ray_flat_rollouts(run, "base", seed)
-    else:
-        tasks = make_task_envs(config.env, config.envs, config.reference_obs)
-        envs, rollouts = [ImageObservation(env) for env in tasks], None
+    tasks = make_task_envs(config.env, config.envs, config.reference_obs)
+    envs = [ImageObservation(env) for env in tasks]
     trainer = FlatPPO(
         envs,
         run.modules["base"],
@@ -471,7 +487,7 @@ def run_base(run: StageHost) -> None:
         optimizer=run.optimizer("base", config.skill_ppo.lr),
         workers=config.rollout_workers,
         overlap=config.overlap_rollouts,
-        rollouts=rollouts,
+        remote=_ray_flat_rollouts(run, "base", seed),
     )
     try:
         _base_loop(run, trainer, done)
