@@ -3,7 +3,8 @@
     .venv/bin/python benchmarks/ray_scaling.py [--seconds 60] [--envs 16] [--json]
 
 Rows: the local backend with 1 and 2 rollout workers (this process plus forked
-processes), then Ray with 1, 2 and 4 actors (the driver only learns). For each: the
+processes), then Ray with 2, 3 and 5 workers: this process's share plus 1, 2 and 4
+actors. For each: the
 stage's frames/s once running (frames after the first batch over the time after it),
 the seconds until the first batch was in (start-up: Ray's start, the actors' imports
 and environments, one batch), and the bytes of weights sent per update. Run it on a
@@ -25,7 +26,7 @@ from kix_cli.envs.catalog import resolve_env
 from kix_cli.learning.config import make_config
 from kix_cli.training import StageProgress, TrainingRun, bundled_skills_checkpoint
 
-ROWS = [("local", 1), ("local", 2), ("ray", 1), ("ray", 2), ("ray", 4)]
+ROWS = [("local", 1), ("local", 2), ("ray", 2), ("ray", 3), ("ray", 5)]
 
 
 def measure(backend: str, workers: int, seconds: float, envs: int) -> dict[str, Any]:
@@ -79,6 +80,7 @@ def measure(backend: str, workers: int, seconds: float, envs: int) -> dict[str, 
     return {
         "backend": backend,
         "workers": workers,
+        "actors": workers - 1 if backend == "ray" else 0,
         "fps": (f1 - f0) / (t1 - t0) if t1 > t0 else float("nan"),
         "first_batch_s": t0 - started,
         "frames": f1,
@@ -100,7 +102,7 @@ def main() -> None:
     for r in rows:
         versus = r["fps"] / base[2] if 2 in base else float("nan")
         print(
-            f"{r['backend']:5} x{r['workers']}  {r['fps']:8,.0f} frames/s  "
+            f"{r['backend']:5} x{r['workers']} ({r['actors']} actors)  {r['fps']:8,.0f} frames/s  "
             f"({versus:4.2f}x local x2)  first batch {r['first_batch_s']:5.1f} s  "
             f"{r['bytes_per_update']:,} B/update"
         )

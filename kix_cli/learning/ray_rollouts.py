@@ -9,9 +9,10 @@ builder*: a module-level function
 (picklable by reference, so nothing of the driver's state travels) that returns the
 share's ``collect_share`` and the modules it acts with. The learner stays in the
 driver and PPO stays synchronous: every :meth:`RayRollouts.collect` sends the
-learner's current weights once through the object store (one ``ray.put`` of their
-safetensors bytes, whatever the number of actors), every actor loads them and
-collects its share, and the driver merges the shares as it would its own.
+learner's weights that changed since the last one (frozen skills travel once)
+through the object store (one ``ray.put`` of their safetensors bytes, whatever the
+number of actors), every actor loads them and collects its share, and the driver
+merges the shares as it would its own.
 
 Without an address Ray starts on this machine's cores; ``--ray-address auto`` or
 ``ray://host:port`` joins a running cluster (docs/cluster.md). An actor that dies is
@@ -103,14 +104,23 @@ def _tensors(module: torch.nn.Module) -> list[tuple[str, torch.Tensor]]:
 
 
 def load_weights_blob(modules: dict[str, torch.nn.Module], blob: bytes) -> None:
-    """Copy a :func:`weights_blob` into ``modules`` in place (names must match)."""
+    """Copy a :func:`weights_blob` into ``modules`` in place; modules it does not
+    hold keep their weights (only changed modules are sent)."""
     from safetensors.torch import load
 
     tensors = load(blob)
     with torch.no_grad():
         for name, module in modules.items():
             for key, target in _tensors(module):
-                target.copy_(tensors[f"{name}/{key}"])
+                source = tensors.get(f"{name}/{key}")
+                if source is not None:
+                    target.copy_(source)
+
+
+def _versions(module: torch.nn.Module) -> tuple[int, ...]:
+    """Changes whenever a tensor of the module is written in place (an optimiser
+    step, a load): torch's version counters, as the recommender's score cache uses."""
+    return tuple(tensor._version for _, tensor in _tensors(module))
 
 
 class _ShareActor:
@@ -153,6 +163,7 @@ class RayRollouts:
         self.actors: list[Any] = []
         self.restarts = 0
         self.bytes_per_update = 0
+        self._sent: dict[str, tuple[int, ...]] = {}  # module versions the actors have
         if not shares:  # one collector in all: this process (Ray is not started)
             return
         # Locally, room for every actor even beyond the cores (they then share them).
@@ -178,9 +189,14 @@ class RayRollouts:
         if not self.actors:
             return [self._local()] if self._local is not None else []
         ray = self._ray
-        blob = weights_blob(self.learner)
+        # Only the modules written since the last collection (frozen skills travel
+        # once), in one put however many actors read it.
+        versions = {name: _versions(module) for name, module in self.learner.items()}
+        changed = {n: m for n, m in self.learner.items() if versions[n] != self._sent.get(n)}
+        blob = weights_blob(changed)
+        self._sent = versions
         self.bytes_per_update = len(blob)
-        ref = ray.put(blob)  # once per update, however many actors read it
+        ref = ray.put(blob)
         pending = {index: actor.collect.remote(ref) for index, actor in enumerate(self.actors)}
         own = [self._local()] if self._local is not None else []
         results: dict[int, Share] = {}
@@ -190,7 +206,9 @@ class RayRollouts:
                 results[index] = ray.get(future, timeout=self._timeout_s)
                 del pending[index]
             except (ray.exceptions.RayActorError, ray.exceptions.GetTimeoutError) as error:
-                pending[index] = self._replace(index, error).collect.remote(ref)
+                # A new actor has none of the weights yet: all of them.
+                everything = ray.put(weights_blob(self.learner))
+                pending[index] = self._replace(index, error).collect.remote(everything)
             except ray.exceptions.RayTaskError as error:
                 raise CollectorError(f"a Ray rollout actor failed: {_last_line(error)}") from None
         return [*own, *(results[index] for index in range(len(self.actors)))]
