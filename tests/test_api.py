@@ -40,10 +40,11 @@ def _python_blocks() -> list[str]:
 
 
 def test_the_docs_example_runs_as_written() -> None:
-    example = _python_blocks()[0]
+    example, by_action = _python_blocks()[:2]
     assert len(example.strip().splitlines()) == 5  # the five-line example
     namespace: dict = {}
     exec(compile(example, str(DOCS), "exec"), namespace)
+    exec(compile(by_action, str(DOCS), "exec"), namespace)  # continues the first
     assert namespace["done"] and (namespace["term"] or namespace["trunc"])
     assert namespace["agent"].seed == 0
 
@@ -51,7 +52,7 @@ def test_the_docs_example_runs_as_written() -> None:
 def test_the_docs_training_example_writes_a_loadable_checkpoint(tmp_path, monkeypatch) -> None:
     monkeypatch.chdir(tmp_path)
     namespace: dict = {"api": api}
-    exec(compile(_python_blocks()[1], str(DOCS), "exec"), namespace)
+    exec(compile(_python_blocks()[2], str(DOCS), "exec"), namespace)
     ckpt = namespace["ckpt"]
     assert ckpt == Path("runs/tiny.ckpt") and ckpt.is_file()
     assert ckpt.with_suffix(".csv").is_file()
