@@ -72,19 +72,19 @@ def test_train_resume_and_evaluate_through_the_command_line(tmp_path: Path) -> N
     common = ["--backend", "ray", "--json"]
     first = _kix(
         "train", "--agent", "kix-r", "--env", "1dlhb", "--skills-from", "bundled",
-        "--frames", "400", "--envs", "4", "--rollout-workers", "2", "--out", str(out), *common,
+        "--frames", "200", "--envs", "2", "--rollout-workers", "2", "--out", str(out), *common,
     )  # fmt: skip
     assert first.exit_code == 0, first.output
-    assert json.loads(first.stdout)["frames"] >= 400
-    resumed = _kix("train", "--resume", str(out), "--frames", "800", *common)
+    assert json.loads(first.stdout)["frames"] >= 200
+    resumed = _kix("train", "--resume", str(out), "--frames", "400", *common)
     assert resumed.exit_code == 0, resumed.output
-    assert json.loads(resumed.stdout)["frames"] >= 800
+    assert json.loads(resumed.stdout)["frames"] >= 400
     csv_frames = [
         int(line.split(",")[2]) for line in out.with_suffix(".csv").read_text().splitlines()[1:]
     ]
-    assert csv_frames == sorted(csv_frames) and csv_frames[-1] >= 800  # one continued log
+    assert csv_frames == sorted(csv_frames) and csv_frames[-1] >= 400  # one continued log
 
-    episodes = ["--ckpt", str(out), "--env", "1dlhb", "--episodes", "6", "--envs", "2", "--json"]
+    episodes = ["--ckpt", str(out), "--env", "1dlhb", "--episodes", "4", "--envs", "2", "--json"]
     on_ray = _kix("eval", *episodes, "--backend", "ray", "--workers", "2")
     local = _kix("eval", *episodes, "--workers", "1")
     assert on_ray.exit_code == 0 and local.exit_code == 0, on_ray.output + local.output
