@@ -16,6 +16,8 @@ from pathlib import Path
 
 import pytest
 
+from tests.test_registry import BUILTINS
+
 ROOT = Path(__file__).resolve().parents[1]
 TORCH = "torch==2.13.0"  # the CPU build; a bare "torch" would pull CUDA wheels
 # What a source checkout holds that an install must not depend on.
@@ -47,14 +49,7 @@ def test_pip_install_of_the_three_packages_gives_a_working_kix(tmp_path: Path) -
     kix = bin_dir / "kix"
     assert _run(kix, "--version").stdout.startswith("kix ")
     skills = json.loads(_run(kix, "skills", "list", "--json").stdout)
-    assert [s["name"] for s in skills] == [
-        "reach",
-        "open",
-        "open-with-key",
-        "reveal",
-        "pickup",
-        "drop",
-    ]
+    assert [s["name"] for s in skills] == BUILTINS
     assert all(s["weights"]["source"] == "bundled" for s in skills)  # package data installed
     # The bundled checkpoints came too: with no --ckpt, eval runs them (two episodes).
     result = json.loads(_run(kix, "eval", "--env", "1dlhb", "--episodes", "2", "--json").stdout)
