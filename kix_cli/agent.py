@@ -37,6 +37,17 @@ class AgentError(UserError, ValueError):
     a skill that is not installed, weights that do not fit their specs."""
 
 
+def require_skills(names: list[str], registry: SkillRegistry, where: str) -> None:
+    """Every skill ``where`` needs comes from an installed plugin: a missing one would
+    silently be left out of the run."""
+    for name in names:
+        if name not in registry:
+            raise AgentError(
+                f"{where} needs skill {name!r}, which is not installed "
+                f"({missing_skill_reason(name, registry)})"
+            )
+
+
 def missing_skill_reason(name: str, registry: SkillRegistry) -> str:
     """Why skill ``name`` is not installed: the plugins that failed to load (one of
     them may be the one providing it), or else the skills that are installed."""

@@ -176,7 +176,9 @@ def train(
                 source = bundled_skills_checkpoint(config.agent, registry)
             else:
                 source = load_for_resume(resolve_checkpoint(skills_from))
-            _check_installed(source.skill_names(), registry, str(skills_from))
+            from kix_cli.agent import require_skills
+
+            require_skills(source.skill_names(), registry, str(skills_from))
             run.adopt_skills(source, str(skills_from))
         with _progress_bars(run) if progress else contextlib.nullcontext():
             run.run()
@@ -191,18 +193,6 @@ def _registry() -> Any:
     for problem in registry.problems:
         warnings.warn(f"skipped {problem}", stacklevel=3)
     return registry
-
-
-def _check_installed(names: list[str], registry: Any, where: str) -> None:
-    """A skill whose plugin is missing would silently be left out of the run."""
-    from kix_cli.agent import missing_skill_reason
-
-    for name in names:
-        if name not in registry:
-            raise AgentError(
-                f"{where} needs skill {name!r}, which is not installed "
-                f"({missing_skill_reason(name, registry)})"
-            )
 
 
 @contextlib.contextmanager

@@ -191,14 +191,12 @@ def load_registry(console: Any | None = None) -> SkillRegistry:
 
 def check_skills_installed(names: list[str], registry: SkillRegistry, where: str) -> None:
     """Every skill a checkpoint needs comes from an installed plugin."""
-    from kix_cli.agent import missing_skill_reason
+    from kix_cli.agent import AgentError, require_skills
 
-    for name in names:
-        if name not in registry:
-            raise fail(
-                f"{where} needs skill {name!r}, which is not installed "
-                f"({missing_skill_reason(name, registry)})",
-            )
+    try:
+        require_skills(names, registry, where)
+    except AgentError as error:
+        raise fail(str(error)) from None
 
 
 def lock_output(context: Any, out: Path, what: str, new: bool) -> None:

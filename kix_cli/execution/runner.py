@@ -247,7 +247,7 @@ class KixRunner:
         self._succeeded: list[set[tuple[int, str]]] = [set() for _ in range(n)]
         # The decision history the meta-policy reads (with history_features): per
         # environment, object identity -> (failures, successes) x interaction counts.
-        self.history_features = bool(getattr(recommender.policy.config, "history_features", False))
+        self.history_features = recommender.policy.config.history_features
         self._history: list[dict[int, np.ndarray]] = [{} for _ in range(n)]
         # Per-skill counters over the whole run: attempts and successes.
         self.skill_attempts: dict[str, int] = {name: 0 for name in policies}

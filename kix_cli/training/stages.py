@@ -272,16 +272,21 @@ def ray_flat_share(
     if module == "base":
         tasks = make_task_envs(run_config.env, count, run_config.reference_obs)
         envs = [ImageObservation(env) for env in tasks]
-        ppo = run_config.skill_ppo
     else:
         from kix_cli.envs.scenes import SkillSceneEnv
 
         skill = registry.get(module.split("/", 1)[1]).skill
         shaped = run_config.shaped_skill_reward
         envs = [SkillSceneEnv(skill, run_config.agent, shaped=shaped) for _ in range(count)]
-        ppo = run_config.skill_ppo
+    # BASE and skill pretraining both train with skill_ppo, as in run_base/pretrain_skill.
     share = FlatPPO(
-        envs, policy, ppo, run_config.exp_size, seed, first_env=first_env, stream=stream
+        envs,
+        policy,
+        run_config.skill_ppo,
+        run_config.exp_size,
+        seed,
+        first_env=first_env,
+        stream=stream,
     )
     return share.collect_share, {module: policy}
 
