@@ -245,7 +245,12 @@ class Recommender:
         scored = self._cached_scores(
             [graphs[i][1] for i in active], [candidates[i] for i in active]
         )
-        for i, (logits, values) in zip(active, scored):
+        noise: list[tuple[np.ndarray, np.ndarray]] = []
+        if not greedy:
+            sizes = [(len(candidates[i]), masks[i].shape[1]) for i in active]
+            rngs = [generator[i] for i in active] if own else generator
+            noise = exponential_noise(sizes, rngs)
+        for j, (i, (logits, values)) in enumerate(zip(active, scored)):
             instance, types = graphs[i]
             mask = torch.from_numpy(masks[i])
             log_object, log_interaction = self._distributions(logits, values, mask)
@@ -254,10 +259,10 @@ class Recommender:
             if greedy:
                 k = int(object_probs.argmax())
                 p = int(log_interaction[k].argmax())
-            else:
-                rng = generator[i] if own else generator
-                k = int(torch.multinomial(object_probs, 1, generator=rng))
-                p = int(torch.multinomial(log_interaction[k].exp(), 1, generator=rng))
+            else:  # torch.multinomial's draws, from noise drawn for all decisions at once
+                object_noise, interaction_noise = noise[j]
+                k = int(np.argmax(object_probs.numpy() / object_noise))
+                p = int(np.argmax(log_interaction[k].exp().numpy() / interaction_noise))
             node = int(candidates[i][k])
             decisions[i] = Decision(
                 type_graph=types,
@@ -387,6 +392,31 @@ def score_key(graph: TypeGraph, candidates: np.ndarray) -> bytes:
 
 _STATE_CLOSED = STATES.index("closed")
 _STATE_LOCKED = STATES.index("locked")
+
+
+def exponential_noise(
+    sizes: Sequence[tuple[int, int]], generator: torch.Generator | Sequence[torch.Generator]
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Exp(1) noise for sampling decisions as ``torch.multinomial`` would, in fewer calls.
+
+    For one sample, ``torch.multinomial(p, 1, generator=g)`` is ``argmax(p / q)`` with
+    ``q = torch.empty_like(p).exponential_(1, generator=g)``, and consecutive
+    ``exponential_`` calls on a generator give the same stream as one call of their
+    total size. So one draw per generator gives every decision's two samples (object
+    from K candidates, then interaction from P) exactly as the per-decision calls
+    did. ``sizes`` are each decision's (K, P); ``generator`` is one shared generator
+    or one per decision. ``tests/test_interaction.py`` checks the equivalence.
+    """
+    if isinstance(generator, torch.Generator):
+        total = sum(k + p for k, p in sizes)
+        flat = torch.empty(total).exponential_(1, generator=generator).numpy()
+        streams = np.split(flat, np.cumsum([k + p for k, p in sizes])[:-1])
+    else:
+        streams = [
+            torch.empty(k + p).exponential_(1, generator=g).numpy()
+            for (k, p), g in zip(sizes, generator)
+        ]
+    return [(stream[:k], stream[k:]) for (k, _), stream in zip(sizes, streams)]
 
 
 def _holds(graph: InstanceGraph, candidates: np.ndarray, needs: Sequence[str]) -> np.ndarray:
