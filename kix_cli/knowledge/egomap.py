@@ -39,6 +39,9 @@ _VI, _VJ = np.meshgrid(np.arange(VIEW_SIZE), np.arange(VIEW_SIZE), indexing="ij"
 _VI, _VJ = _VI.ravel(), _VJ.ravel()
 _OFFSETS = [view_to_world((0, 0), d, _VI, _VJ) for d in range(4)]
 _AGENT_CELL = AGENT_VIEW_POS[0] * VIEW_SIZE + AGENT_VIEW_POS[1]
+_HEADINGS = [(int(v[0]), int(v[1])) for v in DIR_TO_VEC]  # plain ints for the searches
+_WALKABLE_KIND = np.zeros(256, dtype=bool)
+_WALKABLE_KIND[list(_WALKABLE)] = True
 
 
 def enterable(cell: np.ndarray) -> bool:
@@ -58,6 +61,9 @@ class EgoMap:
     def __init__(self, radius: int) -> None:
         self.size = 2 * int(radius) + 1
         self.cells = np.zeros((self.size, self.size, 3), dtype=np.uint8)
+        # Scratch grids of the searches, one cell of border (always False) around the map.
+        self._walkable = np.zeros((self.size + 2, self.size + 2), dtype=bool)
+        self._unseen = np.zeros((self.size + 2, self.size + 2), dtype=bool)
         self.reset_pose()
 
     def reset_pose(self) -> None:
@@ -113,8 +119,19 @@ class EgoMap:
         fx, fy = (int(v) for v in DIR_TO_VEC[self.dir])
         return self.x + forward * fx - right * fy, self.y + forward * fy + right * fx
 
+    def _padded(self) -> tuple[list[list[bool]], list[list[bool]]]:
+        """(walkable, unseen) of every cell as nested lists with a border of False, so
+        cell (x, y) is ``[x + 1][y + 1]``: the searches below read them thousands of
+        times, and a list lookup costs a fraction of a numpy scalar read."""
+        kind, state = self.cells[:, :, 0], self.cells[:, :, 2]
+        inner = slice(1, self.size + 1)
+        self._walkable[inner, inner] = _WALKABLE_KIND[kind] | ((kind == _DOOR) & (state == _OPEN))
+        self._unseen[inner, inner] = kind == _UNSEEN
+        return self._walkable.tolist(), self._unseen.tolist()
+
     def reachable(self) -> set[tuple[int, int]]:
         """Cells the agent can walk to over cells it knows to be free (its own too)."""
+        walkable, _ = self._padded()
         start = (self.x, self.y)
         seen = {start}
         queue = deque([start])
@@ -122,7 +139,7 @@ class EgoMap:
             cx, cy = queue.popleft()
             for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1)):
                 nxt = (cx + dx, cy + dy)
-                if nxt not in seen and self.walkable(*nxt):
+                if nxt not in seen and walkable[nxt[0] + 1][nxt[1] + 1]:
                     seen.add(nxt)
                     queue.append(nxt)
         return seen
@@ -143,14 +160,16 @@ class EgoMap:
         Breadth-first search over (x, y, heading); empty when no frontier is in reach
         within ``max_actions`` (everything reachable is known, e.g. behind closed doors).
         """
+        walkable, unseen = self._padded()
         start = (self.x, self.y, self.dir)
         parents: dict[tuple[int, int, int], tuple[tuple[int, int, int], int] | None] = {start: None}
         queue = deque([(start, 0)])
         while queue:
             state, depth = queue.popleft()
             x, y, d = state
-            fx, fy = DIR_TO_VEC[d]
-            if self.unseen(x + int(fx), y + int(fy)):
+            fx, fy = _HEADINGS[d]
+            # The padded grids' border stands for "off the map": neither unseen nor free.
+            if unseen[x + fx + 1][y + fy + 1]:
                 actions = []
                 while parents[state] is not None:
                     state, action = parents[state]
@@ -159,8 +178,8 @@ class EgoMap:
             if depth >= max_actions:
                 continue
             successors = [((x, y, (d - 1) % 4), LEFT), ((x, y, (d + 1) % 4), RIGHT)]
-            if self.walkable(x + int(fx), y + int(fy)):
-                successors.append(((x + int(fx), y + int(fy), d), FORWARD))
+            if walkable[x + fx + 1][y + fy + 1]:
+                successors.append(((x + fx, y + fy, d), FORWARD))
             for nxt, action in successors:
                 if nxt not in parents:
                     parents[nxt] = (state, action)
