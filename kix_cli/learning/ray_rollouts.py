@@ -53,12 +53,13 @@ class RayUnavailableError(UserError):
     """``--backend ray`` without Ray installed, or a cluster that cannot be joined."""
 
 
-def require_ray() -> Any:
-    """The ``ray`` module, or one line saying how to install it."""
+def require_ray(needed_by: str = "--backend ray") -> Any:
+    """The ``ray`` module, or one line saying that ``needed_by`` (the option asking
+    for Ray) needs it and how to install it."""
     try:
         import ray
     except ImportError:
-        raise RayUnavailableError(f"--backend ray needs Ray: {INSTALL_HINT}") from None
+        raise RayUnavailableError(f"{needed_by} needs Ray: {INSTALL_HINT}") from None
     return ray
 
 
@@ -181,6 +182,14 @@ class RayRollouts:
         self._timeout_s = timeout_s
         self._remote = self._ray.remote(num_cpus=1)(_ShareActor)
         self.actors = [self._spawn(kwargs) for kwargs in self._shares]
+        # Wait until the actors are built (imports, environments): start-up belongs to
+        # the run's start, not to its first update. An actor that failed to build
+        # reads as ready here and is dealt with by the first collection.
+        self._ray.wait(
+            [actor.pid.remote() for actor in self.actors],
+            num_returns=len(self.actors),
+            timeout=timeout_s,
+        )
 
     def _spawn(self, kwargs: dict[str, Any]) -> Any:
         return self._remote.remote(self._builder, kwargs)
@@ -188,17 +197,27 @@ class RayRollouts:
     def collect(self) -> list[Share]:
         if not self.actors:
             return [self._local()] if self._local is not None else []
-        ray = self._ray
+        pending = self._start()
+        own = [self._local()] if self._local is not None else []
+        return [*own, *self._gather(pending)]
+
+    def _start(self) -> dict[int, Any]:
+        """Ask every actor for its share with the learner's weights as they are now."""
         # Only the modules written since the last collection (frozen skills travel
-        # once), in one put however many actors read it.
+        # once), in one put however many actors read it. The bytes are copied into the
+        # object store here, so the learner may update while the actors collect.
         versions = {name: _versions(module) for name, module in self.learner.items()}
         changed = {n: m for n, m in self.learner.items() if versions[n] != self._sent.get(n)}
         blob = weights_blob(changed)
         self._sent = versions
         self.bytes_per_update = len(blob)
-        ref = ray.put(blob)
-        pending = {index: actor.collect.remote(ref) for index, actor in enumerate(self.actors)}
-        own = [self._local()] if self._local is not None else []
+        ref = self._ray.put(blob)
+        return {index: actor.collect.remote(ref) for index, actor in enumerate(self.actors)}
+
+    def _gather(self, pending: dict[int, Any]) -> list[Share]:
+        """Every asked actor's share, in order; a dead or silent actor is replaced and
+        asked again (with all the weights: a new actor has none)."""
+        ray = self._ray
         results: dict[int, Share] = {}
         while pending:
             index, future = next(iter(pending.items()))
@@ -206,12 +225,11 @@ class RayRollouts:
                 results[index] = ray.get(future, timeout=self._timeout_s)
                 del pending[index]
             except (ray.exceptions.RayActorError, ray.exceptions.GetTimeoutError) as error:
-                # A new actor has none of the weights yet: all of them.
                 everything = ray.put(weights_blob(self.learner))
                 pending[index] = self._replace(index, error).collect.remote(everything)
             except ray.exceptions.RayTaskError as error:
                 raise CollectorError(f"a Ray rollout actor failed: {_last_line(error)}") from None
-        return [*own, *(results[index] for index in range(len(self.actors)))]
+        return [results[index] for index in range(len(self.actors))]
 
     def _replace(self, index: int, error: Exception) -> Any:
         """A fresh actor for share ``index`` after its actor died (or hung)."""
@@ -240,6 +258,44 @@ class RayRollouts:
         self.actors = []
 
 
+class OverlappedRayRollouts(RayRollouts):
+    """Ray actors that collect the next batch while the learner updates on the last
+    (``--overlap-rollouts``): asynchronous PPO with one update of policy lag.
+
+    The actors own every environment (with ``--rollout-workers 1``, one actor owns
+    them all); this process collects nothing. :meth:`collect` returns the batch
+    collected since the last call (the first call collects one first) and starts the
+    next one with the learner's weights as they are now. The weights travel as bytes
+    in the object store, so the update that follows cannot change what the actors act
+    with: each batch comes from the weights one update before those it updates.
+    """
+
+    def __init__(
+        self,
+        learner: dict[str, torch.nn.Module],
+        builder: ShareBuilder,
+        shares: list[dict[str, Any]],
+        reseed: Callable[[dict[str, Any], int], dict[str, Any]] = lambda kwargs, n: kwargs,
+        address: str | None = None,
+        timeout_s: float = DEFAULT_TIMEOUT_S,
+    ) -> None:
+        if not shares:
+            raise ValueError("overlapped rollouts need at least one actor's share")
+        super().__init__(learner, builder, shares, reseed, address, timeout_s)
+        self._pending: dict[int, Any] | None = None  # the batch being collected
+
+    def collect(self) -> list[Share]:
+        pending = self._pending if self._pending is not None else self._start()
+        self._pending = None  # taken, even if gathering it fails
+        shares = self._gather(pending)
+        self._pending = self._start()
+        return shares
+
+    def close(self) -> None:
+        self._pending = None  # a batch nobody will read: its actors are killed
+        super().close()
+
+
 def _last_line(error: BaseException) -> str:
     lines = [line for line in str(error).strip().splitlines() if line.strip()]
     return lines[-1].strip() if lines else type(error).__name__
@@ -249,6 +305,7 @@ __all__ = [
     "BACKENDS",
     "INSTALL_HINT",
     "MAX_RESTARTS",
+    "OverlappedRayRollouts",
     "RayRollouts",
     "RayUnavailableError",
     "load_weights_blob",
