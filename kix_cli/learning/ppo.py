@@ -155,7 +155,9 @@ def ppo_update(
             loss = surrogate + config.value_coef * value_loss - config.entropy_coef * entropy_mean
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
-            torch.nn.utils.clip_grad_norm_(parameters, config.max_grad_norm)
+            # foreach: one fused pass over the gradients instead of a Python loop over
+            # them (torch picks it only on GPUs by default); the same numbers (tested).
+            torch.nn.utils.clip_grad_norm_(parameters, config.max_grad_norm, foreach=True)
             optimizer.step()
             with torch.no_grad():
                 sums["policy_loss"] += float(surrogate)
@@ -170,6 +172,22 @@ def ppo_update(
     logs["losses/clipfrac"] = clipped / updates
     logs["losses/explained_variance"] = explained_variance(final_values, returns)
     return logs
+
+
+def adam(parameters: Iterable[torch.nn.Parameter], lr: float) -> torch.optim.Adam:
+    """Adam as every learner here uses it: CleanRL's eps of 1e-5, and torch's foreach
+    implementation, which torch picks only on GPUs by default. On CPU it takes about
+    half the time of the per-tensor loop on these networks' many small tensors, with
+    the same numbers (``tests/test_optim.py``)."""
+    return torch.optim.Adam(parameters, lr=lr, eps=1e-5, foreach=True)
+
+
+def use_foreach(optimizer: torch.optim.Optimizer) -> None:
+    """Switch a restored optimiser to the foreach implementation: a checkpoint written
+    before :func:`adam` chose it brings back its own setting in ``param_groups``."""
+    for group in optimizer.param_groups:
+        if "foreach" in group:
+            group["foreach"] = True
 
 
 def explained_variance(predicted: torch.Tensor, target: torch.Tensor) -> float:

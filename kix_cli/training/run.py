@@ -30,6 +30,7 @@ from kix_registry.weights import state_mismatch
 
 from kix_cli.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
 from kix_cli.learning.config import TrainConfig
+from kix_cli.learning.ppo import adam, use_foreach
 from kix_cli.training import stages
 from kix_cli.training.metrics import MetricsFile
 from kix_cli.training.stages import StageProgress
@@ -199,7 +200,7 @@ class TrainingRun:
         key = module.replace("/", ":")
         if key not in self.optimizers:
             params = self.modules[module].parameters()
-            self.optimizers[key] = torch.optim.Adam(params, lr=lr, eps=1e-5)
+            self.optimizers[key] = adam(params, lr)
         return self.optimizers[key]
 
     def to_checkpoint(self) -> Checkpoint:
@@ -315,7 +316,9 @@ class TrainingRun:
             module = key.replace(":", "/")
             if module in self.modules:
                 lr = self.config.meta_ppo.lr if module == "meta" else self.config.skill_ppo.lr
-                self.optimizer(module, lr).load_state_dict(state)
+                optimizer = self.optimizer(module, lr)
+                optimizer.load_state_dict(state)
+                use_foreach(optimizer)
         self.counters = RunCounters.from_dict(ckpt.counters)
         self.skills_from = ckpt.extra.get("skills_from")
         self._wall_before = float(self.counters.wall_s)

@@ -1,0 +1,52 @@
+"""The optimiser settings every learner shares: foreach Adam and gradient clipping give
+the per-tensor loop's numbers, so choosing the faster implementation changes no run."""
+
+from __future__ import annotations
+
+import torch
+from kix_registry.nets import KixCNNPolicy
+
+from kix_cli.knowledge.metapolicy import MetaPolicy, MetaPolicyConfig
+from kix_cli.learning.ppo import adam, use_foreach
+
+
+def _networks() -> list[torch.nn.Module]:
+    torch.manual_seed(0)
+    meta = MetaPolicy(
+        MetaPolicyConfig(
+            interactions=list("abcdefg"), relation_features=True, history_features=True
+        )
+    )
+    return [meta, KixCNNPolicy()]
+
+
+def _train(module: torch.nn.Module, foreach: bool) -> list[torch.Tensor]:
+    params = [p.detach().clone().requires_grad_(True) for p in module.parameters()]
+    if foreach:
+        optimizer = adam(params, lr=1e-3)
+    else:
+        optimizer = torch.optim.Adam(params, lr=1e-3, eps=1e-5, foreach=False)
+    generator = torch.Generator().manual_seed(1)
+    for step in range(30):
+        for p in params:
+            p.grad = torch.randn(p.shape, generator=generator) * (0.2 + step % 5)
+        torch.nn.utils.clip_grad_norm_(params, 0.5, foreach=foreach)
+        optimizer.step()
+    return params
+
+
+def test_foreach_adam_and_clipping_match_the_per_tensor_loop() -> None:
+    for module in _networks():
+        loop, fused = _train(module, False), _train(module, True)
+        assert all(torch.equal(a, b) for a, b in zip(loop, fused))
+        assert not all(torch.equal(a, b) for a, b in zip(loop, module.parameters()))
+
+
+def test_a_restored_optimiser_is_switched_to_foreach() -> None:
+    params = [torch.nn.Parameter(torch.zeros(3))]
+    old = torch.optim.Adam(params, lr=1e-3)  # what older checkpoints saved: foreach None
+    restored = adam(params, lr=1e-3)
+    restored.load_state_dict(old.state_dict())
+    assert restored.param_groups[0]["foreach"] is None
+    use_foreach(restored)
+    assert restored.param_groups[0]["foreach"] is True
