@@ -28,8 +28,8 @@ from typing import Any
 
 from kix_registry.errors import UserError
 
-from kix_cli.checkpoint import CheckpointNotFoundError, read_checkpoint_info
-from kix_cli.checkpoints import BUNDLED_DIR
+from kix_cli.checkpoint import read_checkpoint_info
+from kix_cli.checkpoints import BUNDLED_DIR, bundled_names, resolve_checkpoint
 from kix_cli.provenance import COMMIT, RECORDED
 
 MODEL_FILE = "model.safetensors"
@@ -106,33 +106,6 @@ Step = Callable[[str], AbstractContextManager[Any]]
 
 class ModelCardError(UserError, ValueError):
     """A model card that cannot be written as asked (the message is one line)."""
-
-
-# --- naming a checkpoint ------------------------------------------------------------------
-
-
-def bundled_names() -> list[str]:
-    """The names of the shipped checkpoints (``kix-r-task0``, ...), sorted."""
-    return sorted(path.stem for path in BUNDLED_DIR.glob("*.ckpt"))
-
-
-def resolve_checkpoint(name: str | Path) -> Path:
-    """The file ``name`` means: an existing path, else a bundled checkpoint's name
-    (``kix-r-task0`` or ``kix-r-task0.ckpt``), so a fresh clone can inspect what it
-    ships without knowing where the package lives. Neither is a
-    :class:`CheckpointNotFoundError` that lists the bundled names."""
-    path = Path(name)
-    if path.exists():
-        return path
-    text = str(name)
-    if "/" not in text and os.sep not in text:
-        bundled = BUNDLED_DIR / (text if text.endswith(".ckpt") else f"{text}.ckpt")
-        if bundled.is_file():
-            return bundled
-    names = ", ".join(bundled_names()) or "none"
-    raise CheckpointNotFoundError(
-        f"checkpoint {text}: no such file or bundled checkpoint; check the path (bundled: {names})"
-    )
 
 
 # --- the header, summarised ---------------------------------------------------------------

@@ -199,3 +199,21 @@ def test_bundled_task0_checkpoint_is_found_for_every_task() -> None:
     for task in ("full", "task1", "task2", "task3"):
         names = [p.name for p in bundled_checkpoints(task)]
         assert names == ["base-task0.ckpt", "kix-a-task0.ckpt", "kix-r-task0.ckpt"]
+
+
+def test_eval_and_render_take_bundled_checkpoints_by_name(tmp_path) -> None:
+    """`--ckpt kix-r-1dlhb` names the shipped checkpoint, as `kix ckpt info` does; a
+    name that is neither a file nor bundled is one line listing the bundled ones."""
+    result = kix("eval", "--ckpt", "kix-r-1dlhb", "--env", "1dlhb", "--episodes", "1",
+                 "--workers", "1", "--json")  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert Path(json.loads(result.stdout)["agents"][0]["ckpt"]).name == "kix-r-1dlhb.ckpt"
+    strip = tmp_path / "bundled.png"
+    result = kix("render", "--env", "1dlhb", "--ckpt", "kix-r-1dlhb.ckpt", "--max-steps", "4",
+                 "--out", str(strip))  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert strip.read_bytes()[:8] == PNG_MAGIC
+    missing = kix("eval", "--ckpt", "kix-r-nowhere", "--env", "1dlhb", "--episodes", "1")
+    assert missing.returncode != 0
+    lines = missing.stderr.strip().splitlines()
+    assert len(lines) == 1 and "kix-r-nowhere" in lines[0] and "kix-r-task0" in lines[0]

@@ -1,11 +1,39 @@
 """The checkpoints shipped with kix: what ``kix eval`` and ``kix render`` use by
-default, and what ``scripts/bundle_checkpoint.py`` writes here."""
+default, and what ``scripts/bundle_checkpoint.py`` writes here. Every command that
+takes a checkpoint also takes a bundled one by name (:func:`resolve_checkpoint`)."""
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 BUNDLED_DIR = Path(__file__).parent
+
+
+def bundled_names() -> list[str]:
+    """The names of the shipped checkpoints (``kix-r-task0``, ...), sorted."""
+    return sorted(path.stem for path in BUNDLED_DIR.glob("*.ckpt"))
+
+
+def resolve_checkpoint(name: str | Path) -> Path:
+    """The file ``name`` means: an existing path, else a bundled checkpoint's name
+    (``kix-r-task0`` or ``kix-r-task0.ckpt``), so a fresh clone can use what it ships
+    without knowing where the package lives. Neither is a
+    :class:`~kix_cli.checkpoint.CheckpointNotFoundError` that lists the bundled names."""
+    from kix_cli.checkpoint import CheckpointNotFoundError
+
+    path = Path(name)
+    if path.exists():
+        return path
+    text = str(name)
+    if "/" not in text and os.sep not in text:
+        bundled = BUNDLED_DIR / (text if text.endswith(".ckpt") else f"{text}.ckpt")
+        if bundled.is_file():
+            return bundled
+    names = ", ".join(bundled_names()) or "none"
+    raise CheckpointNotFoundError(
+        f"checkpoint {text}: no such file or bundled checkpoint; check the path (bundled: {names})"
+    )
 
 
 def bundled_checkpoints(env: str) -> list[Path]:

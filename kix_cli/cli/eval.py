@@ -9,7 +9,7 @@ from typing import Annotated
 
 import typer
 
-from kix_cli.checkpoints import bundled_checkpoints
+from kix_cli.checkpoints import bundled_checkpoints, resolve_checkpoint
 from kix_cli.cli.display import progress, stderr
 from kix_cli.cli.errors import fail
 from kix_cli.cli.options import (
@@ -28,9 +28,10 @@ def eval_command(
         list[Path] | None,
         typer.Option(
             "--ckpt",
-            help="Checkpoint to evaluate, or 'planner' for the privileged planner "
-            "(repeatable: one row each). Default: the bundled checkpoints trained on "
-            "the task's environment, and the planner.",
+            help="Checkpoint to evaluate (a path or a bundled name such as kix-r-task0), "
+            "or 'planner' for the privileged planner (repeatable: one row each). "
+            "Default: the bundled checkpoints trained on the task's environment, and the "
+            "planner.",
         ),
     ] = None,
     task: Annotated[
@@ -119,7 +120,7 @@ def eval_command(
                     else:
                         results.append(
                             evaluate_checkpoint(
-                                path,
+                                resolve_checkpoint(path),
                                 target,
                                 episodes,
                                 seed,

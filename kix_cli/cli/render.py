@@ -19,7 +19,9 @@ def render_command(
     ckpt: Annotated[
         str | None,
         typer.Option(
-            "--ckpt", help="KIX checkpoint or 'planner' (default: bundled, else planner)."
+            "--ckpt",
+            help="KIX checkpoint (a path or a bundled name) or 'planner' "
+            "(default: bundled, else planner).",
         ),
     ] = None,
     seed: Annotated[int, typer.Option("--seed", help="Reset seed of the episode.")] = 1_000_000,
@@ -32,7 +34,7 @@ def render_command(
     import kix_cli.cli.guards as guards
     from kix_cli.agent import AgentError
     from kix_cli.checkpoint import CheckpointError, read_checkpoint_info
-    from kix_cli.checkpoints import bundled_checkpoints
+    from kix_cli.checkpoints import bundled_checkpoints, resolve_checkpoint
     from kix_cli.envs.catalog import resolve_env
     from kix_cli.evaluate import PLANNER
     from kix_cli.render import replay_kix, replay_planner, write_gif, write_strip
@@ -52,6 +54,7 @@ def render_command(
         if ckpt == PLANNER:
             replay = replay_planner(target, seed)
         else:
+            ckpt = str(resolve_checkpoint(ckpt))
             if read_checkpoint_info(ckpt)["agent"] == "base":
                 raise fail("kix render shows KIX agents and the planner, not BASE", usage=True)
             replay = replay_kix(ckpt, target, seed, max_steps)
