@@ -1,5 +1,5 @@
 """Where a `kix bench`-style training run spends its time: collecting, waiting for
-rollout workers, and updating.
+rollout actors, and updating.
 
     .venv/bin/python scripts/profile_training.py [AGENT] [SECONDS] [--workers N] [--threads N]
 
@@ -16,9 +16,9 @@ from collections.abc import Callable
 from typing import Any
 
 from kix_cli.bench import train_fps
-from kix_cli.learning import flat, kix, workers
+from kix_cli.learning import flat, kix, ray_rollouts
 
-SPENT = {"collect": 0.0, "wait for workers": 0.0, "update": 0.0}
+SPENT = {"collect": 0.0, "wait for actors": 0.0, "update": 0.0}
 
 
 def _timed(owner: Any, name: str, part: str) -> None:
@@ -41,11 +41,11 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
-    _timed(flat.FlatPPO, "_collect_own", "collect")
+    _timed(flat.FlatPPO, "collect_share", "collect")
     _timed(flat.FlatPPO, "update", "update")
-    _timed(kix.KixTrainer, "collect", "collect")
+    _timed(kix.KixTrainer, "collect_share", "collect")
     _timed(kix.MetaLearner, "optimize", "update")
-    _timed(workers.CollectorProcess, "result", "wait for workers")
+    _timed(ray_rollouts.RayRollouts, "_gather", "wait for actors")
     start = time.perf_counter()
     fps = train_fps(args.agent, args.seconds, workers=args.workers, threads=args.threads)
     total = time.perf_counter() - start

@@ -303,12 +303,33 @@ def test_pretraining_learns_a_toggle_skill(name: str, frames: int, overlap: bool
     policy = skill.policy.build()
     envs = [SkillSceneEnv(skill, "kix-r") for _ in range(16)]
     untrained = evaluate_skill(policy, skill, "kix-r", 100, seed=1)
-    trainer = FlatPPO(envs, policy, config.skill_ppo, config.exp_size, seed=0, overlap=overlap)
+    if overlap:  # a Ray actor builds the same 16 scenes and collects while we update
+        from kix_cli.learning.ray_rollouts import OverlappedRayRollouts
+        from kix_cli.training.stages import ray_flat_share
+
+        spec = skill.policy
+        share = {
+            "config": config.to_dict(),
+            "specs": {f"skill/{name}": {"arch": spec.arch, "config": spec.resolved_config()}},
+            "module": f"skill/{name}",
+            "count": len(envs),
+            "first_env": 0,
+            "stream": 0,
+            "seed": 0,
+        }
+        rollouts = OverlappedRayRollouts({f"skill/{name}": policy}, ray_flat_share, [share])
+        trainer = FlatPPO([], policy, config.skill_ppo, config.exp_size, 0, rollouts=rollouts)
+    else:
+        trainer = FlatPPO(envs, policy, config.skill_ppo, config.exp_size, seed=0)
     try:
         while trainer.frames < frames:
             trainer.train_iteration()
     finally:
         trainer.close()
+        if overlap:  # the Ray this test started: later tests start their own
+            import ray
+
+            ray.shutdown()
     trained = evaluate_skill(policy, skill, "kix-r", 100, seed=1)
     assert trained >= 0.9 and trained > untrained + 0.3, (untrained, trained)
 

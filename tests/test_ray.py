@@ -1,6 +1,7 @@
 """The Ray backend on a real local Ray instance (``ray.init(num_cpus=2)``), no mocks:
-training equals the forked workers, resume and evaluation through the command line,
-an actor killed mid-run, and the one line without Ray."""
+overlapped training, resume and evaluation through the command line, an actor killed
+mid-run, and the one line without Ray. tests/test_workers.py checks that Ray's shares
+equal the same shares collected in this process."""
 
 from __future__ import annotations
 
@@ -11,7 +12,6 @@ import sys
 from pathlib import Path
 
 import pytest
-import torch
 from typer.testing import CliRunner
 
 ray = pytest.importorskip("ray", reason='the ray extra (pip install -e ".[ray]")')
@@ -33,32 +33,12 @@ TINY_META = {
 
 @pytest.fixture(scope="module", autouse=True)
 def local_ray():
-    ray.init(num_cpus=2, include_dashboard=False, configure_logging=False, log_to_driver=False)
+    started = not ray.is_initialized()  # else kept as an earlier test left it
+    if started:
+        ray.init(num_cpus=2, include_dashboard=False, configure_logging=False, log_to_driver=False)
     yield
-    ray.shutdown()
-
-
-def _weights(run: TrainingRun) -> dict[str, torch.Tensor]:
-    return {
-        f"{name}.{key}": tensor.clone()
-        for name, module in run.modules.items()
-        for key, tensor in module.state_dict().items()
-    }
-
-
-def test_the_meta_stage_on_ray_equals_two_forked_workers(tmp_path: Path) -> None:
-    """Same seeds per share, weights sent exactly: the same run, bit for bit (this
-    process collects the first share on both backends; one actor the second)."""
-    torch.set_num_threads(1)  # initialisation depends on the thread count
-    results = {}
-    for backend in ("local", "ray"):
-        run = TrainingRun(make_config(**TINY_META), tmp_path / f"{backend}.ckpt", backend=backend)
-        summary = run.run()
-        results[backend] = (summary["frames"], _weights(run))
-    (frames_local, local), (frames_ray, remote) = results["local"], results["ray"]
-    assert frames_local == frames_ray >= TINY_META["frames"]
-    assert local.keys() == remote.keys()
-    assert all(torch.equal(local[key], remote[key]) for key in local)
+    if started:
+        ray.shutdown()
 
 
 def _kix(*args: str):
@@ -68,11 +48,13 @@ def _kix(*args: str):
 
 
 def test_train_resume_and_evaluate_through_the_command_line(tmp_path: Path) -> None:
+    """Overlapped rollouts on --backend ray: an actor collects while this process
+    updates; the checkpoint keeps the setting and the resumed run overlaps again."""
     out = tmp_path / "r.ckpt"
     common = ["--backend", "ray", "--json"]
     first = _kix(
         "train", "--agent", "kix-r", "--env", "1dlhb", "--skills-from", "bundled",
-        "--frames", "200", "--envs", "2", "--rollout-workers", "2", "--out", str(out), *common,
+        "--frames", "200", "--envs", "2", "--overlap-rollouts", "--out", str(out), *common,
     )  # fmt: skip
     assert first.exit_code == 0, first.output
     assert json.loads(first.stdout)["frames"] >= 200
@@ -96,7 +78,7 @@ def test_a_killed_actor_is_replaced_and_collection_goes_on(tmp_path: Path) -> No
     from kix_cli.training.stages import ray_meta_rollouts
 
     config = make_config(**{**TINY_META, "rollout_workers": 3})  # this process + 2 actors
-    run = TrainingRun(config, tmp_path / "k.ckpt", backend="ray")
+    run = TrainingRun(config, tmp_path / "k.ckpt")
     rollouts = ray_meta_rollouts(run, local=lambda: "this process's share")
     try:
         first = rollouts.collect()
@@ -122,14 +104,28 @@ def test_a_killed_actor_is_replaced_and_collection_goes_on(tmp_path: Path) -> No
 def test_without_ray_the_backend_says_how_to_install_it(tmp_path: Path, monkeypatch) -> None:
     from kix_registry.errors import UserError
 
+    # A run saved with two rollout workers, before Ray goes missing.
+    old = tmp_path / "old.ckpt"
+    config = make_config(agent="base", frames=64, envs=2, rollout_workers=2)
+    TrainingRun(config, old).save()
     monkeypatch.setitem(sys.modules, "ray", None)  # import ray now raises ImportError
     out = tmp_path / "none.ckpt"
-    result = _kix(
-        "train", "--env", "1dlhb", "--frames", "64", "--backend", "ray", "--out", str(out)
-    )
-    assert isinstance(result.exception, UserError)
-    message = str(result.exception)
-    assert "\n" not in message and 'pip install -e ".[ray]"' in message
-    assert not out.exists()
+    train = ["train", "--env", "1dlhb", "--frames", "64", "--out", str(out)]
+    for asked, line in [
+        (["--backend", "ray"], "--backend ray needs Ray"),
+        (["--rollout-workers", "2"], "--rollout-workers 2 collects in Ray actors and needs Ray"),
+        (["--overlap-rollouts"], "--overlap-rollouts collects in Ray actors and needs Ray"),
+    ]:
+        result = _kix(*train, *asked)
+        assert isinstance(result.exception, UserError), result.output
+        message = str(result.exception)
+        assert message.startswith(line) and "\n" not in message, message
+        assert 'pip install -e ".[ray]"' in message
+        assert not out.exists()
+    transfer = ["transfer", "--skills-from", "bundled", "--out", str(out), "--overlap-rollouts"]
+    message = str(_kix(*transfer).exception)
+    assert message.startswith("--overlap-rollouts collects in Ray actors") and not out.exists()
+    resumed = _kix("train", "--resume", str(old), "--frames", "128")
+    assert str(resumed.exception).startswith(f"{old} runs with --rollout-workers 2, which")
     address = _kix("eval", "--env", "1dlhb", "--ray-address", "auto")
     assert "--ray-address needs --backend ray" in str(address.exception)

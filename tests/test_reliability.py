@@ -326,11 +326,11 @@ def test_the_next_save_removes_temporaries_of_crashed_saves_only(tmp_path) -> No
         live.wait(timeout=10)
 
 
-# --- 7. rollout processes die with the trainer ----------------------------------------
+# --- 7. rollout actors die with the trainer ---------------------------------------------
 
 
-def _children(pid: int) -> list[int]:
-    found = []
+def _descendants(pid: int) -> list[int]:
+    children: dict[int, list[int]] = {}
     for entry in Path("/proc").iterdir():
         if not entry.name.isdigit():
             continue
@@ -338,8 +338,25 @@ def _children(pid: int) -> list[int]:
             fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
         except OSError:
             continue
-        if int(fields[1]) == pid:
-            found.append(int(entry.name))
+        children.setdefault(int(fields[1]), []).append(int(entry.name))
+    found, todo = [], [pid]
+    while todo:
+        for child in children.get(todo.pop(), []):
+            found.append(child)
+            todo.append(child)
+    return found
+
+
+def _actors(pid: int) -> list[int]:
+    """The Ray rollout actors among ``pid``'s descendants (Ray names their processes)."""
+    found = []
+    for child in _descendants(pid):
+        try:
+            command = Path(f"/proc/{child}/cmdline").read_bytes()
+        except OSError:
+            continue
+        if b"_ShareActor" in command:
+            found.append(child)
     return found
 
 
@@ -354,15 +371,17 @@ def _alive(pid: int) -> bool:
 @pytest.mark.skipif(not LINUX, reason="reads /proc")
 @pytest.mark.parametrize("mode", [["--rollout-workers", "2"], ["--overlap-rollouts"]])
 def test_rollout_processes_exit_when_the_trainer_is_killed(tmp_path, mode) -> None:
+    pytest.importorskip("ray", reason="rollout actors run on Ray")
     trainer = popen_kix(
         "train", *BASE, *mode, "--frames", "100000000", "--out", str(tmp_path / "k.ckpt")
     )
     try:
-        wait_for(lambda: _children(trainer.pid), 60, "the rollout process")
-        (child,) = _children(trainer.pid)
+        wait_for(lambda: _actors(trainer.pid), 90, "the rollout actor")
+        (actor,) = _actors(trainer.pid)
         time.sleep(0.5)  # let it get busy collecting
         trainer.send_signal(signal.SIGKILL)
-        wait_for(lambda: not _alive(child), 5, f"rollout process {child} to exit")
+        # The Ray instance the run started shares its fate, and its actors with it.
+        wait_for(lambda: not _alive(actor), 10, f"rollout actor {actor} to exit")
     finally:
         trainer.kill()
         trainer.communicate(timeout=30)

@@ -258,7 +258,7 @@ def run_with_progress(run: Any, out: Path, console: Any) -> dict[str, Any]:
     per stage: frames, fps, time left, the recent episodes' success); Ctrl-C and
     SIGTERM save the checkpoint and say how to resume. However the run ends, its
     metrics' writers (TensorBoard) are flushed and closed."""
-    from kix_cli.learning.workers import CollectorError
+    from kix_cli.learning.rollouts import CollectorError
     from kix_cli.training import StageProgress, TrainingError
 
     bars = progress(console, unit="frames", transient=False)

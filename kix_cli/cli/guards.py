@@ -159,6 +159,24 @@ def given_on_command_line(context: Any) -> dict[str, Any]:
     }
 
 
+def check_ray_collectors(config: Any, resumed: Path | None = None) -> None:
+    """A run that collects in Ray actors (``--rollout-workers N`` > 1,
+    ``--overlap-rollouts``) needs Ray: without it, one line saying how to install it,
+    before anything is written. ``resumed``: the checkpoint the setting comes from."""
+    from kix_cli.learning.rollouts import ray_collectors
+
+    option = ray_collectors(config)
+    if option is None:
+        return
+    from kix_cli.learning.ray_rollouts import INSTALL_HINT, RayUnavailableError, require_ray
+
+    try:
+        require_ray(option)
+    except RayUnavailableError:
+        asked = f"{resumed} runs with {option}, which" if resumed is not None else option
+        raise fail(f"{asked} collects in Ray actors and needs Ray: {INSTALL_HINT}") from None
+
+
 def check_resume_target(resume: Path, out: Path) -> None:
     """``--resume A --out B`` may write B only when B is A or does not exist yet."""
     if out.exists() and not (resume.exists() and os.path.samefile(resume, out)):

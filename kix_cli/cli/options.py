@@ -47,8 +47,8 @@ BackendOption = Annotated[
     Backend,
     typer.Option(
         "--backend",
-        help="local (this machine's processes) or ray (Ray actors: this machine's cores, "
-        "or a cluster with --ray-address; needs the ray extra).",
+        help="local (this machine) or ray (Ray: this machine's cores, or a cluster with "
+        "--ray-address; needs the ray extra).",
     ),
 ]
 RayAddressOption = Annotated[
@@ -77,16 +77,17 @@ RolloutWorkersOption = Annotated[
     typer.Option(
         "--rollout-workers",
         min=1,
-        help="Processes collecting experience, each with a share of the environments "
-        "(default 1; kix bench compares 1 and 2).",
+        help="Collectors, each with a share of the environments (default 1: this process "
+        "alone). N > 1: this process and N - 1 Ray actors, on this machine's cores unless "
+        "--backend ray --ray-address (needs the ray extra).",
     ),
 ]
 OverlapRolloutsOption = Annotated[
     bool | None,
     typer.Option(
         "--overlap-rollouts/--no-overlap-rollouts",
-        help="Collect the next batch in a rollout process while updating on the last "
-        "(asynchronous PPO, one update of policy lag; default off).",
+        help="Ray actors collect the next batch while this process updates on the last "
+        "(asynchronous PPO, one update of policy lag; needs the ray extra; default off).",
     ),
 ]
 

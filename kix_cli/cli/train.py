@@ -391,6 +391,7 @@ def train_command(
             )
     if out.suffix != ".ckpt":
         raise fail(f"--out must end in .ckpt, got {out}", usage=True)
+    guards.check_ray_collectors(config, resume)
     guards.check_output(out)
 
     from kix_cli.training import TrainingError, TrainingRun
@@ -400,8 +401,6 @@ def train_command(
         raise fail("--skills-from starts a new run; it cannot be combined with --resume", True)
     if skills_from is not None and agent == "base":
         raise fail("--skills-from needs a KIX agent (kix-r or kix-a)", usage=True)
-    if backend is Backend.ray and config.overlap_rollouts:
-        raise fail("--overlap-rollouts runs on the local backend; drop it or --backend ray", True)
     registry = guards.load_registry(console) if config.agent != "base" else None
     if ckpt is None:
         guards.check_env(config.env, config.agent, registry)

@@ -111,8 +111,6 @@ def transfer_command(
         out = Path("runs") / f"transfer-{agent}-{env.lower().replace('/', '-')}.ckpt"
     if out.exists():
         raise fail(f"{out} exists; choose another --out", usage=True)
-    guards.check_output(out)
-    guards.check_env(env_id, agent, registry)
     config = make_config(
         preset,
         agent=agent,
@@ -124,6 +122,9 @@ def transfer_command(
         rollout_workers=rollout_workers,
         overlap_rollouts=overlap_rollouts,
     )
+    guards.check_ray_collectors(config)
+    guards.check_output(out)
+    guards.check_env(env_id, agent, registry)
     guards.lock_output(ctx, out, "kix transfer", new=True)
     try:
         run = TrainingRun(config, out, registry=registry, save_every_s=save_every, threads=threads)

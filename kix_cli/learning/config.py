@@ -29,12 +29,12 @@ class TrainConfig:
     envs: int = 16
     """Environments stepped in lockstep."""
     rollout_workers: int = 1
-    """Processes collecting experience: the environments are shared out among them
-    and the trainer's process (see :mod:`kix_cli.learning.workers`). The same seed
-    with the same count reproduces a run; another count samples other streams."""
+    """Collectors of experience: the environments are shared out among the trainer's
+    process and N - 1 Ray actors (see :mod:`kix_cli.learning.ray_rollouts`). The same
+    seed with the same count reproduces a run; another count samples other streams."""
     overlap_rollouts: bool = False
-    """Collect the next batch in a rollout process while the trainer updates on the
-    last (asynchronous PPO: each batch comes from the weights one update back)."""
+    """Ray actors collect the next batch while the trainer updates on the last
+    (asynchronous PPO: each batch comes from the weights one update back)."""
     seed: int = 0
     """Seeds every generator: networks, environments, sampling."""
     preset: str = "default"

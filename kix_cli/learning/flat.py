@@ -8,7 +8,6 @@ one batched forward pass per step, then runs the shared PPO update.
 
 from __future__ import annotations
 
-import copy
 from collections.abc import Callable
 from typing import Any
 
@@ -19,15 +18,8 @@ from torch import nn
 
 from kix_cli.execution.inference import log_softmax, policy_forward
 from kix_cli.learning.ppo import PPOConfig, categorical_evaluate, compute_gae, ppo_update
-from kix_cli.learning.rollouts import (
-    ForkedRollouts,
-    LocalRollouts,
-    OverlappedRollouts,
-    Rollouts,
-    Share,
-)
+from kix_cli.learning.rollouts import LocalRollouts, Rollouts, Share
 from kix_cli.learning.stats import RunStats
-from kix_cli.learning.workers import share, split_evenly, usable_workers
 
 
 class ImageObservation(gym.ObservationWrapper):
@@ -44,11 +36,12 @@ class ImageObservation(gym.ObservationWrapper):
 class FlatPPO:
     """A CNN actor-critic trained with PPO on a list of environments.
 
-    With ``workers`` > 1 the environments are split into that many contiguous shares;
-    this process collects the first and forked rollout processes the others
-    (:mod:`kix_cli.learning.workers`), each sampling with its own generator; with
-    one worker the run is what it always was. Call
-    :meth:`close` when done to stop them.
+    This process steps ``envs`` (environments ``first_env`` onwards of the run,
+    sampling from stream ``stream``). ``remote(collect_share)`` builds the collectors
+    of the run's other shares (Ray actors, :mod:`kix_cli.learning.ray_rollouts`),
+    which collect beside this one; ``rollouts`` collects every environment elsewhere
+    (overlapped actors) and ``envs`` is then empty. Call :meth:`close` when done to
+    stop them.
     """
 
     def __init__(
@@ -59,23 +52,20 @@ class FlatPPO:
         rollout_steps: int,
         seed: int,
         optimizer: torch.optim.Optimizer | None = None,
-        workers: int = 1,
         first_env: int = 0,
         stream: int = 0,
-        overlap: bool = False,
         remote: Callable[[Callable[[], Share]], Rollouts] | None = None,
+        rollouts: Rollouts | None = None,
     ) -> None:
-        # With overlap every environment steps in the rollout process, none here.
-        # ``remote(collect_share)`` builds collectors (Ray actors) for the shares after
-        # this process's first, instead of forking processes for them.
-        shares = split_evenly(list(envs), 1 if overlap else usable_workers(workers, len(envs)))
-        self.envs = [] if overlap else shares[0]
+        if rollouts is not None and (envs or remote is not None):
+            raise ValueError("a FlatPPO collects with its environments or its rollouts, not both")
+        self.envs = list(envs)
         self.policy = policy
         self._forward = policy_forward(policy)  # numpy for the paper's CNN
         self.config = config
         self.rollout_steps = rollout_steps
         self.optimizer = optimizer or torch.optim.Adam(policy.parameters(), lr=config.lr, eps=1e-5)
-        # A rollout process's share samples from its own stream.
+        # Each share of the environments samples from its own stream.
         self.generator = torch.Generator().manual_seed(seed + 104_729 * stream)
         self.stats = RunStats()
         # Episodes this process's share finished since its last collect_share().
@@ -83,12 +73,8 @@ class FlatPPO:
         self.frames = 0
         self.updates = 0
         self.rollouts: Rollouts
-        if overlap:
-            # The rollout process acts with a copy of the policy, refreshed between
-            # batches.
-            acting = copy.deepcopy(policy)
-            helper = FlatPPO(list(envs), acting, config, rollout_steps, seed, self.optimizer)
-            self.rollouts = OverlappedRollouts([(policy, acting)], helper.collect_share)
+        if rollouts is not None:
+            self.rollouts = rollouts
             return
         # Environment i resets with seed + i however the environments are shared out.
         obs = [env.reset(seed=seed + first_env + i)[0] for i, env in enumerate(self.envs)]
@@ -97,22 +83,11 @@ class FlatPPO:
         self._episode_length = np.zeros(len(self.envs), dtype=np.int64)
         if remote is not None:
             self.rollouts = remote(self.collect_share)
-            return
-        if len(shares) == 1:
+        else:
             self.rollouts = LocalRollouts(self.collect_share)
-            return
-        share([policy])
-        others, start = [], len(self.envs)
-        for index, part in enumerate(shares[1:], start=1):
-            helper = FlatPPO(
-                part, policy, config, rollout_steps, seed, self.optimizer, 1, start, index
-            )
-            others.append(helper.collect_share)
-            start += len(part)
-        self.rollouts = ForkedRollouts(self.collect_share, others)
 
     def close(self) -> None:
-        """Stop the rollout processes (a no-op with one worker and no overlap)."""
+        """Stop the collectors that are not this process (a no-op in-process)."""
         self.rollouts.close()
 
     def _success(self, info: dict[str, Any], reward: float, terminated: bool) -> bool:
@@ -123,11 +98,15 @@ class FlatPPO:
     def collect(self) -> dict[str, torch.Tensor]:
         """One rollout of ``rollout_steps`` steps from every environment (all shares).
 
-        With ``overlap`` it is the rollout the process collected during the last
-        update, and the next one starts with the current weights."""
+        With overlapped rollouts it is the rollout collected during the last update,
+        and the next one starts with the current weights."""
         parts = []
         for arrays, events, frames in self.rollouts.collect():
-            parts.append({k: torch.from_numpy(v) for k, v in arrays.items()})
+            # An actor's arrays arrive read-only (Ray maps them from its object
+            # store): those are copied, this process's own are used as they are.
+            parts.append(
+                {k: torch.from_numpy(np.require(v, requirements="W")) for k, v in arrays.items()}
+            )
             self.stats.replay(events)
             self.frames += frames
         self.stats.drain()

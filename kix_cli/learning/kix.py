@@ -26,11 +26,10 @@ from kix_cli.learning.ppo import (
     ppo_update,
     segment_gae,
 )
-from kix_cli.learning.rollouts import ForkedRollouts, LocalRollouts, Rollouts, Share
+from kix_cli.learning.rollouts import LocalRollouts, Rollouts, Share
 from kix_cli.learning.stats import RunStats
-from kix_cli.learning.workers import share
 
-# What a rollout process's share of a meta batch is: the decisions with their
+# What a collector's share of a meta batch is: the decisions with their
 # advantages and returns (GAE runs per environment, so it runs where they were played).
 Prepared = tuple[list[Decision], list[float], list[float]]
 
@@ -151,7 +150,7 @@ class SkillLearner:
             self.segments.append(segment)
 
     def take_segments(self) -> list[Segment]:
-        """Hand the gathered segments over (a rollout process sends them to its trainer)."""
+        """Hand the gathered segments over (a collector sends them to its trainer)."""
         segments, self.segments = self.segments, []
         return segments
 
@@ -207,12 +206,11 @@ class KixTrainer:
     """Meta-policy (and optionally skill) learning on N environments.
 
     Experience comes from :attr:`rollouts` (:mod:`kix_cli.learning.rollouts`): this
-    trainer's own runner collects in-process; ``helpers`` (trainers over other shares
-    of the environments, with learners that only gather) collect beside it in forked
-    processes, or ``remote(collect_share)`` builds the collectors of the other shares
-    (Ray actors); or ``rollouts`` collects every environment elsewhere (a rollout
-    process while this trainer updates) and ``runner`` is ``None``. Call :meth:`close`
-    when done to stop them.
+    trainer's own runner collects in-process, and ``remote(collect_share)`` may build
+    the collectors of the run's other shares (Ray actors,
+    :mod:`kix_cli.learning.ray_rollouts`), which collect beside it; or ``rollouts``
+    collects every environment elsewhere (overlapped actors, while this trainer
+    updates) and ``runner`` is ``None``. Call :meth:`close` when done to stop them.
     """
 
     def __init__(
@@ -220,7 +218,6 @@ class KixTrainer:
         runner: KixRunner | None,
         meta: MetaLearner | None,
         skills: dict[str, SkillLearner],
-        helpers: list[KixTrainer] | None = None,
         rollouts: Rollouts | None = None,
         remote: Callable[[Callable[[], Share]], Rollouts] | None = None,
     ) -> None:
@@ -238,22 +235,18 @@ class KixTrainer:
             self.rollouts = rollouts
         elif remote is not None:  # other shares collected remotely, beside this one
             self.rollouts = remote(self.collect_share)
-        elif helpers:
-            modules = [runner.recommender.policy, *runner.policies.values()]
-            share(list({id(m): m for m in modules}.values()))
-            self.rollouts = ForkedRollouts(self.collect_share, [h.collect_share for h in helpers])
         else:
             self.rollouts = LocalRollouts(self.collect_share)
 
     def close(self) -> None:
-        """Stop the rollout processes (a no-op without helpers or overlap)."""
+        """Stop the collectors that are not this process (a no-op in-process)."""
         self.rollouts.close()
 
     def collect_share(self) -> Share:
         """Tick this trainer's runner until its meta learner has a full batch share:
         (prepared decisions, skill segments, statistics events, frames)."""
-        # Scores cached before an update are stale; in a rollout process no version
-        # counter tells (the weights change in another process).
+        # Scores cached before the weights changed (an update here, weights loaded in
+        # an actor) are stale.
         self.runner.recommender.clear_cache()
         target = self.meta.batch_decisions if self.meta is not None else 1
         gathered = frames = 0

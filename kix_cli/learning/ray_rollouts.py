@@ -1,24 +1,27 @@
-"""Ray actors as a :class:`~kix_cli.learning.rollouts.Rollouts`: ``--backend ray``.
+"""Ray actors as :class:`~kix_cli.learning.rollouts.Rollouts`: every collector
+beyond this process (``--rollout-workers N``, ``--overlap-rollouts``).
 
-``--rollout-workers N`` means N collectors on either backend: this process collects
-the first share of the environments, as with forked processes, and N - 1 actors the
-others (so N actors' worth of work runs on N cores, and the run is the same, bit for
-bit, as with N forked workers). Each actor owns a share of the environments, the
+``--rollout-workers N`` means N collectors: this process collects the first share of
+the environments and N - 1 actors the others (so N collectors' worth of work runs on
+N cores), :class:`RayRollouts`. With ``--overlap-rollouts`` one actor per share
+collects the next batch while this process updates on the last,
+:class:`OverlappedRayRollouts`. Each actor owns a share of the environments, the
 skills and acting copies of the networks, built inside the actor by a *share
-builder*: a module-level function
-(picklable by reference, so nothing of the driver's state travels) that returns the
-share's ``collect_share`` and the modules it acts with. The learner stays in the
-driver and PPO stays synchronous: every :meth:`RayRollouts.collect` sends the
-learner's weights that changed since the last one (frozen skills travel once)
-through the object store (one ``ray.put`` of their safetensors bytes, whatever the
-number of actors), every actor loads them and collects its share, and the driver
-merges the shares as it would its own.
+builder*: a module-level function (picklable by reference, so nothing of the
+driver's state travels) that returns the share's ``collect_share`` and the modules it
+acts with. The learner stays in the driver: every collection sends the learner's
+weights that changed since the last one (frozen skills travel once) through the
+object store (one ``ray.put`` of their safetensors bytes, whatever the number of
+actors), every actor loads them and collects its share, and the driver merges the
+shares as it would its own. A share is seeded by its place among the shares, not by
+who collects it: an actor's share is, bit for bit, what this process would collect in
+its place.
 
 Without an address Ray starts on this machine's cores; ``--ray-address auto`` or
 ``ray://host:port`` joins a running cluster (docs/cluster.md). An actor that dies is
 recreated with fresh environments (its share's seeds moved on, so it does not replay
 its first episodes) and asked again; after :data:`MAX_RESTARTS` deaths in one run the
-run stops with a :class:`~kix_cli.learning.workers.CollectorError`, which the
+run stops with a :class:`~kix_cli.learning.rollouts.CollectorError`, which the
 training loop turns into a saved checkpoint and one line. Nothing waits forever: a
 share that takes longer than ``timeout_s`` counts as a dead actor.
 
@@ -36,8 +39,7 @@ from typing import Any
 import torch
 from kix_registry.errors import UserError
 
-from kix_cli.learning.rollouts import Share
-from kix_cli.learning.workers import CollectorError
+from kix_cli.learning.rollouts import CollectorError, Share
 
 INSTALL_HINT = 'pip install -e ".[ray]" (or: pip install ray)'
 BACKENDS: tuple[str, ...] = ("local", "ray")
@@ -128,7 +130,7 @@ class _ShareActor:
     """The body of one Ray actor: a share built by ``builder(**kwargs)``."""
 
     def __init__(self, builder: ShareBuilder, kwargs: dict[str, Any]) -> None:
-        torch.set_num_threads(1)  # one core per actor, as the forked processes
+        torch.set_num_threads(1)  # one core per actor
         self._collect_share, self._modules = builder(**kwargs)
 
     def collect(self, blob: bytes) -> Share:
@@ -146,7 +148,7 @@ class RayRollouts:
     :meth:`collect`); ``shares`` the keyword arguments of ``builder`` for each actor.
     ``reseed(kwargs, restart)`` returns the keywords of a replacement actor. With
     ``local`` the driver collects its own share (the first) while the actors collect
-    theirs, as :class:`~kix_cli.learning.rollouts.ForkedRollouts` does.
+    theirs.
     """
 
     def __init__(
@@ -235,9 +237,9 @@ class RayRollouts:
         """A fresh actor for share ``index`` after its actor died (or hung)."""
         self.restarts += 1
         if self.restarts > MAX_RESTARTS:
+            times = "1 time" if self.restarts == 1 else f"{self.restarts} times"
             raise CollectorError(
-                f"Ray rollout actors died {self.restarts} times ({_last_line(error)}); "
-                "check the cluster's logs"
+                f"Ray rollout actors died {times} ({_last_line(error)}); check the cluster's logs"
             )
         self._kill(self.actors[index])
         self._shares[index] = self._reseed(self._shares[index], self.restarts)

@@ -1,4 +1,4 @@
-"""Where a learner's experience comes from: one protocol, three collectors.
+"""Where a learner's experience comes from: one protocol, two kinds of collector.
 
 A learner (:class:`~kix_cli.learning.flat.FlatPPO` for BASE and skill pretraining,
 :class:`~kix_cli.learning.kix.KixTrainer` for the meta stage) owns its update and its
@@ -8,12 +8,15 @@ what one collector's ``collect_share()`` returns for its slice of the environmen
 them in order, its own first, and does not know which collector produced them.
 
 * :class:`LocalRollouts`: this process collects every environment (the default).
-* :class:`ForkedRollouts`: this process collects its share while forked processes
-  collect theirs (``--rollout-workers N``; synchronous PPO).
-* :class:`OverlappedRollouts`: one forked process collects the next batch while the
-  learner updates on the last (``--overlap-rollouts``; one update of policy lag).
+* :class:`~kix_cli.learning.ray_rollouts.RayRollouts`: this process collects its
+  share while Ray actors collect the others (``--rollout-workers N``; synchronous PPO).
+* :class:`~kix_cli.learning.ray_rollouts.OverlappedRayRollouts`: Ray actors collect
+  the next batch while the learner updates on the last (``--overlap-rollouts``; one
+  update of policy lag).
 
-A distributed collector (Ray actors, say) implements the same two methods.
+The shares are cut by :func:`split_evenly`, the same way for every collector, so a
+share's seeds do not depend on where it is collected. A run collects in this process
+alone unless :func:`ray_collectors` names the option that asks for actors.
 """
 
 from __future__ import annotations
@@ -21,12 +24,12 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any, Protocol
 
-import torch
-
-from kix_cli.learning.workers import CollectorProcess, share
-
 Share = Any
 """One collector's batch share: what its ``collect_share()`` returns."""
+
+
+class CollectorError(RuntimeError):
+    """A collector failed or died for good; the message is one line saying why."""
 
 
 class Rollouts(Protocol):
@@ -37,7 +40,7 @@ class Rollouts(Protocol):
         ...
 
     def close(self) -> None:
-        """Stop whatever processes collect (a no-op in-process)."""
+        """Stop whatever collects elsewhere (a no-op in-process)."""
         ...
 
 
@@ -54,67 +57,42 @@ class LocalRollouts:
         pass
 
 
-class ForkedRollouts:
-    """This process's share and forked processes' shares, collected at the same time.
-
-    The networks must already be in shared memory (:func:`~kix_cli.learning.workers.share`)
-    so the children act with the learner's current weights; updates run only while they
-    wait, so nobody reads weights being written."""
-
-    def __init__(
-        self, collect_share: Callable[[], Share], others: list[Callable[[], Share]]
-    ) -> None:
-        self._collect_share = collect_share
-        self._collectors = [CollectorProcess(collect) for collect in others]
-
-    def collect(self) -> list[Share]:
-        for collector in self._collectors:
-            collector.start()
-        shares = [self._collect_share()]
-        shares.extend(collector.result() for collector in self._collectors)
-        return shares
-
-    def close(self) -> None:
-        for collector in self._collectors:
-            collector.close()
-        self._collectors = []
+def split_evenly(items: list[Any], parts: int) -> list[list[Any]]:
+    """``items`` in ``parts`` contiguous slices whose sizes differ by at most one."""
+    if parts < 1:
+        raise ValueError("parts must be at least 1")
+    size, extra = divmod(len(items), parts)
+    slices, start = [], 0
+    for part in range(parts):
+        end = start + size + (1 if part < extra else 0)
+        slices.append(items[start:end])
+        start = end
+    return slices
 
 
-class OverlappedRollouts:
-    """A rollout process that collects the next batch while the learner updates.
-
-    ``pairs`` are (learner's module, acting copy) pairs; the copies are what the
-    process's ``collect_share`` acts with. :meth:`collect` returns the batch collected
-    since the last call (the first call collects one first) and starts the next one
-    with the learner's weights as they are now.
-    """
-
-    def __init__(
-        self, pairs: list[tuple[torch.nn.Module, torch.nn.Module]], collect: Callable[[], Share]
-    ) -> None:
-        self.pairs = pairs
-        share([acting for _, acting in pairs])
-        self._sync()
-        self.process = CollectorProcess(collect)
-
-    def _sync(self) -> None:
-        with torch.no_grad():
-            for module, acting in self.pairs:
-                for target, source in zip(
-                    acting.state_dict().values(), module.state_dict().values()
-                ):
-                    target.copy_(source)
-
-    def collect(self) -> list[Share]:
-        if not self.process.pending:
-            self.process.start()
-        result = self.process.result()
-        self._sync()  # the process is idle: safe to write its weights
-        self.process.start()
-        return [result]
-
-    def close(self) -> None:
-        self.process.close()
+def usable_workers(requested: int, envs: int) -> int:
+    """Collectors that make sense: at most one per environment."""
+    return max(1, min(int(requested), envs))
 
 
-__all__ = ["ForkedRollouts", "LocalRollouts", "OverlappedRollouts", "Rollouts", "Share"]
+def ray_collectors(config: Any) -> str | None:
+    """The option that makes a run (a :class:`~kix_cli.learning.config.TrainConfig`)
+    collect in Ray actors, as it is typed (for messages), or ``None`` when the run
+    collects in this process alone: overlapped rollouts always use actors, and more
+    than one usable collector does."""
+    if config.overlap_rollouts:
+        return "--overlap-rollouts"
+    if usable_workers(config.rollout_workers, config.envs) > 1:
+        return f"--rollout-workers {config.rollout_workers}"
+    return None
+
+
+__all__ = [
+    "CollectorError",
+    "LocalRollouts",
+    "Rollouts",
+    "Share",
+    "ray_collectors",
+    "split_evenly",
+    "usable_workers",
+]

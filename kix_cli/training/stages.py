@@ -13,7 +13,6 @@ Each runs :func:`stage_loop`: train, count, log, report progress, checkpoint whe
 
 from __future__ import annotations
 
-import copy
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -24,8 +23,7 @@ import torch
 from kix_registry import Skill
 
 from kix_cli.envs.catalog import make_task_envs
-from kix_cli.learning.rollouts import OverlappedRollouts
-from kix_cli.learning.workers import split_evenly, usable_workers
+from kix_cli.learning.rollouts import ray_collectors, split_evenly, usable_workers
 
 
 class StageHost(Protocol):
@@ -33,7 +31,6 @@ class StageHost(Protocol):
 
     config: Any
     counters: Any
-    backend: str
     ray_address: str | None
     modules: dict[str, torch.nn.Module]
     specs: dict[str, dict[str, Any]]
@@ -72,9 +69,9 @@ def pretrain_skill(run: StageHost, name: str) -> None:
     skill = run.skill_objects[name]
     module = run.modules[f"skill/{name}"]
     seed = run.stream_seed(1)
+    count = _own_envs(config)
     envs = [
-        SkillSceneEnv(skill, config.agent, shaped=config.shaped_skill_reward)
-        for _ in range(config.envs)
+        SkillSceneEnv(skill, config.agent, shaped=config.shaped_skill_reward) for _ in range(count)
     ]
     trainer = FlatPPO(
         envs,
@@ -83,9 +80,7 @@ def pretrain_skill(run: StageHost, name: str) -> None:
         config.exp_size,
         seed,
         optimizer=run.optimizer(f"skill/{name}", config.skill_ppo.lr),
-        workers=config.rollout_workers,
-        overlap=config.overlap_rollouts,
-        remote=_ray_flat_rollouts(run, f"skill/{name}", seed),
+        **_ray_flat_rollouts(run, f"skill/{name}", seed),
     )
     try:
         _pretrain_loop(run, name, trainer, done)
@@ -167,8 +162,8 @@ def share_learners(
     optimizer: Callable[[str, float], torch.optim.Optimizer | None] = lambda module, lr: None,
 ) -> tuple[Any, dict[str, Any]]:
     """The meta learner (and, fine-tuning, the skill learners) of one share of
-    ``n_envs`` of the run's environments. In a rollout process or actor they only
-    gather; ``optimizer`` gives the driver's optimisers to the learners that update."""
+    ``n_envs`` of the run's environments. In an actor they only gather; ``optimizer``
+    gives the driver's optimisers to the learners that update."""
     from kix_cli.learning.kix import MetaLearner, SkillLearner
 
     meta = MetaLearner(
@@ -203,10 +198,10 @@ def ray_meta_share(
     meta_seed: int,
     skill_seed: int,
 ) -> tuple[Callable[[], Any], dict[str, torch.nn.Module]]:
-    """Build one Ray actor's share of the meta stage (``--backend ray``): ``count``
-    environments, the skills from the installed plugins, networks from ``specs``
-    (their weights arrive with every collection). Module-level, so Ray sends it by
-    name and only plain data travels."""
+    """Build one Ray actor's share of the meta stage: ``count`` environments, the
+    skills from the installed plugins, networks from ``specs`` (their weights arrive
+    with every collection). Module-level, so Ray sends it by name and only plain data
+    travels."""
     from kix_registry.manager import discover
     from kix_registry.policy import PolicySpec
 
@@ -256,9 +251,9 @@ def ray_flat_share(
     seed: int,
 ) -> tuple[Callable[[], Any], dict[str, torch.nn.Module]]:
     """One Ray actor's share of skill pretraining (``module`` ``skill/<name>``, on
-    scenes) or of BASE (``module`` ``base``, on the task): the same
-    :class:`~kix_cli.learning.flat.FlatPPO` share a forked rollout process collects,
-    environments ``first_env`` onwards, sampling from stream ``stream``."""
+    scenes) or of BASE (``module`` ``base``, on the task): the
+    :class:`~kix_cli.learning.flat.FlatPPO` share this process would collect as
+    share ``stream``, environments ``first_env`` onwards."""
     from kix_registry.manager import discover
     from kix_registry.policy import PolicySpec
 
@@ -291,15 +286,18 @@ def ray_flat_share(
     return share.collect_share, {module: policy}
 
 
-def _ray_flat_rollouts(run: StageHost, module: str, seed: int) -> Any:
-    """With ``--backend ray``, a factory of a FlatPPO stage's collectors: the trainer's
-    own share (the first) and Ray actors for the others, shared out and seeded as
-    ``--rollout-workers`` shares them among forked processes. ``None`` locally."""
-    if run.backend != "ray":
-        return None
-    from kix_cli.learning.ray_rollouts import RayRollouts
-
+def _ray_flat_rollouts(run: StageHost, module: str, seed: int) -> dict[str, Any]:
+    """A FlatPPO stage's collectors beyond this process, as FlatPPO keywords: with
+    ``--rollout-workers N`` Ray actors for the shares after this process's first
+    (``remote``), with ``--overlap-rollouts`` overlapped actors for every share
+    (``rollouts``), none with one collector. Shares are cut and seeded the same way
+    whichever collects them."""
     config = run.config
+    if ray_collectors(config) is None:
+        return {}
+    from kix_cli.learning.ray_rollouts import OverlappedRayRollouts, RayRollouts, require_ray
+
+    require_ray(ray_collectors(config) or "--backend ray")
     counts = [len(part) for part in split_evenly(list(range(config.envs)), _actors(config))]
     firsts = np.cumsum([0, *counts[:-1]]).tolist()
     shares = [
@@ -313,21 +311,24 @@ def _ray_flat_rollouts(run: StageHost, module: str, seed: int) -> Any:
             "seed": seed,
         }
         for stream, (count, first) in enumerate(zip(counts, firsts))
-        if stream > 0
     ]
     learner = {module: run.modules[module]}
+    if config.overlap_rollouts:
+        rollouts = OverlappedRayRollouts(
+            learner, ray_flat_share, shares, _reseed_share, address=run.ray_address
+        )
+        return {"rollouts": rollouts}
 
     def remote(local: Callable[[], Any]) -> Any:
         return RayRollouts(
-            learner, ray_flat_share, shares, _reseed_share, address=run.ray_address, local=local
+            learner, ray_flat_share, shares[1:], _reseed_share, address=run.ray_address, local=local
         )
 
-    return remote
+    return {"remote": remote}
 
 
 def run_meta(run: StageHost) -> None:
     from kix_cli.agent import KixAgent
-    from kix_cli.interaction.recommender import Recommender
     from kix_cli.learning.kix import KixTrainer
 
     config = run.config
@@ -337,67 +338,39 @@ def run_meta(run: StageHost) -> None:
     skills = run.skill_objects
     policies = {name: run.modules[f"skill/{name}"] for name in skills}
     agent = KixAgent(config.agent, config, run.modules["meta"], skills, policies)
-    recommender_for = agent.recommender
+    recommender = agent.recommender(run.modules["meta"])
 
-    def learners_for(
-        recommender: Recommender, acting: dict[str, torch.nn.Module], n_envs: int
-    ) -> tuple[Any, dict[str, Any]]:
+    def learners(n_envs: int) -> tuple[Any, dict[str, Any]]:
+        """This process's learners, the ones that update (with the run's optimisers)."""
         return share_learners(
             config,
             recommender,
-            acting,
+            policies,
             n_envs,
             run.stream_seed(3),
             run.stream_seed(4),
             optimizer=run.optimizer,
         )
 
-    def runner_seed(stream: int) -> int:
-        return run.stream_seed(2) + 104_729 * stream
-
-    recommender = recommender_for(run.modules["meta"])
-    if run.backend == "ray":
-        # This process collects the first share, Ray actors the others.
-        first = split_evenly(list(range(config.envs)), _actors(config))[0]
-        envs = make_task_envs(config.env, len(first), config.reference_obs)
+    if config.overlap_rollouts:  # every environment in actors, none here
+        trainer = KixTrainer(None, *learners(config.envs), rollouts=ray_meta_rollouts(run, None))
+    else:
+        # This process collects the first share; with --rollout-workers N, Ray actors
+        # the others.
+        envs = make_task_envs(config.env, _own_envs(config), config.reference_obs)
         runner = agent.runner(
             envs,
-            runner_seed(0),
+            run.stream_seed(2),  # share 0's seed, as in ray_meta_rollouts
             recommender=recommender,
             policies=policies,
             record_segments=lambda name: config.finetune_skills,
         )
+
+        def remote(collect_share: Callable[[], Any]) -> Any:
+            return ray_meta_rollouts(run, collect_share)
+
         trainer = KixTrainer(
-            runner,
-            *learners_for(recommender, policies, len(envs)),
-            remote=lambda collect_share: ray_meta_rollouts(run, collect_share),
-        )
-    elif config.overlap_rollouts:
-        envs = make_task_envs(config.env, config.envs, config.reference_obs)
-        # Every environment runs in the rollout process, with copies of the
-        # networks that the trainer refreshes between batches.
-        acting_meta = copy.deepcopy(run.modules["meta"])
-        acting = {name: copy.deepcopy(module) for name, module in policies.items()}
-        helper = _share_trainer(
-            agent, envs, runner_seed(0), recommender_for(acting_meta), acting, learners_for
-        )
-        pairs = [(run.modules["meta"], acting_meta)]
-        pairs += [(policies[name], acting[name]) for name in policies]
-        overlapped = OverlappedRollouts(pairs, helper.collect_share)
-        trainer = KixTrainer(
-            None, *learners_for(recommender, policies, len(envs)), rollouts=overlapped
-        )
-    else:
-        envs = make_task_envs(config.env, config.envs, config.reference_obs)
-        shares = split_evenly(envs, usable_workers(config.rollout_workers, len(envs)))
-        # Stream 0 is this process's share; the others run in rollout processes
-        # (their learners only gather; this process's optimisers update).
-        helpers = [
-            _share_trainer(agent, part, runner_seed(index), recommender, policies, learners_for)
-            for index, part in enumerate(shares[1:], start=1)
-        ]
-        trainer = _share_trainer(
-            agent, shares[0], runner_seed(0), recommender, policies, learners_for, helpers
+            runner, *learners(len(envs)), remote=remote if ray_collectors(config) else None
         )
     try:
         _meta_loop(run, trainer, done)
@@ -405,13 +378,16 @@ def run_meta(run: StageHost) -> None:
         trainer.close()
 
 
-def ray_meta_rollouts(run: StageHost, local: Callable[[], Any]) -> Any:
-    """The meta stage's collectors on Ray: ``local`` (this process's share, the first
-    of ``--rollout-workers``) and one actor per other share, each seeded as the forked
-    processes' shares are (the same run, bit for bit)."""
-    from kix_cli.learning.ray_rollouts import RayRollouts
+def ray_meta_rollouts(run: StageHost, local: Callable[[], Any] | None) -> Any:
+    """The meta stage's collectors on Ray. Synchronous: ``local`` (this process's
+    share, the first of ``--rollout-workers``) and one actor per other share.
+    Overlapped (``--overlap-rollouts``; ``local`` is not used): one actor per share,
+    every share included. Each share is seeded by its place among them, wherever it
+    is collected."""
+    from kix_cli.learning.ray_rollouts import OverlappedRayRollouts, RayRollouts, require_ray
 
     config = run.config
+    require_ray(ray_collectors(config) or "--backend ray")
     counts = [len(part) for part in split_evenly(list(range(config.envs)), _actors(config))]
     shares = [
         {
@@ -423,41 +399,28 @@ def ray_meta_rollouts(run: StageHost, local: Callable[[], Any]) -> Any:
             "skill_seed": run.stream_seed(4),
         }
         for stream, count in enumerate(counts)
-        if stream > 0
     ]
     learner = {"meta": run.modules["meta"]}
     learner.update({f"skill/{name}": run.modules[f"skill/{name}"] for name in run.skill_objects})
+    if config.overlap_rollouts:
+        return OverlappedRayRollouts(
+            learner, ray_meta_share, shares, _reseed_share, address=run.ray_address
+        )
     return RayRollouts(
-        learner, ray_meta_share, shares, _reseed_share, address=run.ray_address, local=local
+        learner, ray_meta_share, shares[1:], _reseed_share, address=run.ray_address, local=local
     )
 
 
 def _actors(config: Any) -> int:
-    """Ray actors of a run: ``--rollout-workers`` of them, at most one per environment."""
+    """Collectors of a run: ``--rollout-workers`` of them, at most one per environment."""
     return usable_workers(config.rollout_workers, config.envs)
 
 
-def _share_trainer(
-    agent: Any,
-    part: list[Any],
-    seed: int,
-    recommender: Any,
-    acting: dict[str, torch.nn.Module],
-    learners_for: Callable[..., tuple[Any, dict[str, Any]]],
-    helpers: list[Any] | None = None,
-) -> Any:
-    """A trainer collecting ``part`` of the environments in this process (or, as a
-    helper, in a forked one)."""
-    from kix_cli.learning.kix import KixTrainer
-
-    runner = agent.runner(
-        part,
-        seed,
-        recommender=recommender,
-        policies=acting,
-        record_segments=lambda name: agent.config.finetune_skills,
-    )
-    return KixTrainer(runner, *learners_for(recommender, acting, len(part)), helpers)
+def _own_envs(config: Any) -> int:
+    """Environments this process steps: none when overlapped, else the first share."""
+    if config.overlap_rollouts:
+        return 0
+    return len(split_evenly(list(range(config.envs)), _actors(config))[0])
 
 
 def _meta_loop(run: StageHost, trainer: Any, done: int) -> None:
@@ -481,7 +444,7 @@ def run_base(run: StageHost) -> None:
     if done >= config.frames:
         return
     seed = run.stream_seed(5)
-    tasks = make_task_envs(config.env, config.envs, config.reference_obs)
+    tasks = make_task_envs(config.env, _own_envs(config), config.reference_obs)
     envs = [ImageObservation(env) for env in tasks]
     trainer = FlatPPO(
         envs,
@@ -490,9 +453,7 @@ def run_base(run: StageHost) -> None:
         config.exp_size,
         seed,
         optimizer=run.optimizer("base", config.skill_ppo.lr),
-        workers=config.rollout_workers,
-        overlap=config.overlap_rollouts,
-        remote=_ray_flat_rollouts(run, "base", seed),
+        **_ray_flat_rollouts(run, "base", seed),
     )
     try:
         _base_loop(run, trainer, done)
