@@ -1,14 +1,17 @@
-"""The meta stage on 1Dlhb (bundled skills, a learning meta-policy) on each backend.
+"""The meta stage on 1Dlhb (bundled skills, a learning meta-policy) with more collectors.
 
     .venv/bin/python benchmarks/ray_scaling.py [--seconds 60] [--envs 16] [--json]
 
-Rows: the local backend with 1 and 2 rollout workers (this process plus forked
-processes), then Ray with 2, 3 and 5 workers: this process's share plus 1, 2 and 4
-actors. For each: the
-stage's frames/s once running (frames after the first batch over the time after it),
-the seconds until the first batch was in (start-up: Ray's start, the actors' imports
-and environments, one batch), and the bytes of weights sent per update. Run it on a
-quiet machine: every row shares the same cores.
+Rows: one collector (this process alone), then 2, 3 and 5 rollout workers (this
+process's share plus 1, 2 and 4 Ray actors), then overlapped rollouts (one actor
+collecting while this process updates). For each: the stage's frames/s once running
+(frames after the first batch over the time after it), the seconds until the first
+batch was in (start-up: Ray's start, the actors' imports and environments, one
+batch), and the bytes of weights sent per update. Run it on a quiet machine: every
+row shares the same cores.
+
+The forked rollout processes that ran beside Ray until they were retired measured
+1,455 / 1,632 frames/s with 2 workers, against Ray's 1,586 / 1,571 (docs/cluster.md).
 """
 
 from __future__ import annotations
@@ -26,10 +29,11 @@ from kix_cli.envs.catalog import resolve_env
 from kix_cli.learning.config import make_config
 from kix_cli.training import StageProgress, TrainingRun, bundled_skills_checkpoint
 
-ROWS = [("local", 1), ("local", 2), ("ray", 2), ("ray", 3), ("ray", 5)]
+# (rollout workers, overlapped)
+ROWS = [(1, False), (2, False), (3, False), (5, False), (1, True)]
 
 
-def measure(backend: str, workers: int, seconds: float, envs: int) -> dict[str, Any]:
+def measure(workers: int, overlap: bool, seconds: float, envs: int) -> dict[str, Any]:
     config = make_config(
         agent="kix-r",
         env=resolve_env("1dlhb"),
@@ -37,7 +41,9 @@ def measure(backend: str, workers: int, seconds: float, envs: int) -> dict[str, 
         stage="meta",
         envs=envs,
         rollout_workers=workers,
+        overlap_rollouts=overlap,
     )
+    on_ray = overlap or workers > 1
     stamps: list[tuple[float, int]] = []
     sent: list[int] = []
 
@@ -53,24 +59,23 @@ def measure(backend: str, workers: int, seconds: float, envs: int) -> dict[str, 
             on_progress=on_progress,
             save_every_s=float("inf"),
             time_limit_s=seconds,
-            backend=backend,
         )
         run.adopt_skills(bundled_skills_checkpoint("kix-r"), "bundled")
-        if backend == "ray":
+        if on_ray:
             from kix_cli.learning import ray_rollouts
 
-            collect = ray_rollouts.RayRollouts.collect
+            start = ray_rollouts.RayRollouts._start
 
-            def counting(self: Any) -> list[Any]:
-                shares = collect(self)
+            def counting(self: Any) -> dict[int, Any]:
+                pending = start(self)
                 sent.append(self.bytes_per_update)
-                return shares
+                return pending
 
-            ray_rollouts.RayRollouts.collect = counting  # type: ignore[method-assign]
+            ray_rollouts.RayRollouts._start = counting  # type: ignore[method-assign]
             try:
                 run.run()
             finally:
-                ray_rollouts.RayRollouts.collect = collect  # type: ignore[method-assign]
+                ray_rollouts.RayRollouts._start = start  # type: ignore[method-assign]
                 import ray
 
                 ray.shutdown()  # each row starts Ray afresh: its start-up is in the row
@@ -78,9 +83,9 @@ def measure(backend: str, workers: int, seconds: float, envs: int) -> dict[str, 
             run.run()
     (t0, f0), (t1, f1) = stamps[0], stamps[-1]
     return {
-        "backend": backend,
         "workers": workers,
-        "actors": workers - 1 if backend == "ray" else 0,
+        "overlap": overlap,
+        "actors": workers if overlap else workers - 1,
         "fps": (f1 - f0) / (t1 - t0) if t1 > t0 else float("nan"),
         "first_batch_s": t0 - started,
         "frames": f1,
@@ -94,16 +99,16 @@ def main() -> None:
     parser.add_argument("--envs", type=int, default=16)
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
-    rows = [measure(b, w, args.seconds, args.envs) for b, w in ROWS]
+    rows = [measure(w, o, args.seconds, args.envs) for w, o in ROWS]
     if args.json:
         print(json.dumps(rows, indent=2))
         return
-    base = {r["workers"]: r["fps"] for r in rows if r["backend"] == "local"}
+    alone = next(r["fps"] for r in rows if r["workers"] == 1 and not r["overlap"])
     for r in rows:
-        versus = r["fps"] / base[2] if 2 in base else float("nan")
+        name = f"{'overlap' if r['overlap'] else 'workers'} x{r['workers']}"
         print(
-            f"{r['backend']:5} x{r['workers']} ({r['actors']} actors)  {r['fps']:8,.0f} frames/s  "
-            f"({versus:4.2f}x local x2)  first batch {r['first_batch_s']:5.1f} s  "
+            f"{name:11} ({r['actors']} actors)  {r['fps']:8,.0f} frames/s  "
+            f"({r['fps'] / alone:4.2f}x one process)  first batch {r['first_batch_s']:5.1f} s  "
             f"{r['bytes_per_update']:,} B/update"
         )
 

@@ -12,11 +12,14 @@ seeded stream of random actions, resetting when an episode ends:
                        for BASE and KIX-R: collection and PPO updates together. KIX-R
                        runs its meta stage with untrained skills (throughput does not
                        need trained ones).
-``train_fps_two_workers`` the same with ``--rollout-workers 2`` (a forked process
-                       collects half the environments)
-``train_fps_overlap``  the same with ``--overlap-rollouts`` (a forked process collects
-                       the next batch during the update)
+``train_fps_two_workers`` the same with ``--rollout-workers 2`` (a Ray actor collects
+                       half the environments while this process collects the other)
+``train_fps_overlap``  the same with ``--overlap-rollouts`` (a Ray actor collects the
+                       next batch during the update)
 ``train_fps_two_threads`` the same with ``--threads 2``
+                       These two rows need the ray extra (``None`` without it). Ray
+                       starts once, before the rows, and each row's clock starts
+                       when its actors are ready: start-up is not in the frames/s.
 ``workload_fps``       the runs users make, end to end (collection and updates):
                        ``meta_1dlhb`` and ``meta_task0``, the meta stage with the
                        bundled skills and a meta-policy that learns (Task 0 with
@@ -139,7 +142,8 @@ def train_fps(
     skills: str | None = None,
     **overrides: Any,
 ) -> float:
-    """(c) frames/s of ``kix train`` (rollouts and updates) for about ``seconds``.
+    """(c) frames/s of ``kix train`` (rollouts and updates) for about ``seconds`` of
+    its stage loop (the collectors' start-up excluded).
 
     ``skills="bundled"`` starts from the installed skills' weights, as
     ``--skills-from bundled`` does; ``overrides`` are further config fields. At least
@@ -168,15 +172,21 @@ def train_fps(
 
     before = torch.get_num_threads()
     seen: list[StageProgress] = []
+
+    def out_of_time() -> bool:
+        # The stage loop's own clock (its frames over its frames/s): it starts once the
+        # collectors are built, so Ray actors' start-up does not use up the budget.
+        return bool(seen) and seen[-1].frames / max(seen[-1].fps, 1e-9) >= seconds
+
     with tempfile.TemporaryDirectory() as folder:
         run = TrainingRun(
             config,
             Path(folder) / "bench.ckpt",
             on_progress=seen.append,
             save_every_s=float("inf"),
-            time_limit_s=seconds,
             threads=threads,
         )
+        run.out_of_time = out_of_time  # type: ignore[method-assign]
         if skills == "bundled":
             run.adopt_skills(bundled_skills_checkpoint(agent), "bundled")
         elif skills is not None:
@@ -195,6 +205,8 @@ def run_bench(seconds: float = 6.0, train_envs: int = 16) -> dict[str, Any]:
     and KIX-R: as ``kix train`` runs by default, with two rollout workers, with
     overlapped rollouts and with two torch threads) and the three further workloads
     get two shares each (a training iteration is long, so a short share is noisier).
+    The two-worker and overlapped rows collect in Ray actors; a Ray this process has
+    not already joined is started for them and shut down after them.
     """
     if seconds <= 0:
         raise ValueError("seconds must be positive")
@@ -205,9 +217,16 @@ def run_bench(seconds: float = 6.0, train_envs: int = 16) -> dict[str, Any]:
     reference = reference_env_sps(share)
     agents = ("base", "kix-r")
     trained = {agent: train_fps(agent, 2 * share, train_envs) for agent in agents}
-    # Forked rollout workers before two threads: a child inherits no OpenMP pool.
-    two_workers = {agent: train_fps(agent, 2 * share, train_envs, workers=2) for agent in agents}
-    overlap = {agent: train_fps(agent, 2 * share, train_envs, overlap=True) for agent in agents}
+    ray = _start_ray()
+    try:
+        if ray is None:  # no ray extra: these two rows are not measured
+            two_workers = overlap = dict.fromkeys(agents)
+        else:
+            two_workers = {a: train_fps(a, 2 * share, train_envs, workers=2) for a in agents}
+            overlap = {a: train_fps(a, 2 * share, train_envs, overlap=True) for a in agents}
+    finally:
+        if ray is not None and ray.started_here:
+            ray.module.shutdown()
     two_threads = {agent: train_fps(agent, 2 * share, train_envs, threads=2) for agent in agents}
     workloads = {
         name: train_fps(seconds=2 * share, envs=train_envs, **spec)
@@ -233,15 +252,41 @@ def run_bench(seconds: float = 6.0, train_envs: int = 16) -> dict[str, Any]:
             "reference_env_vs_raw": reference / raw,
             **{f"train_{agent}_vs_raw": fps / raw for agent, fps in trained.items()},
             **{
-                f"train_{agent}_two_workers_vs_raw": fps / raw for agent, fps in two_workers.items()
+                f"train_{agent}_two_workers_vs_raw": _ratio(fps, raw)
+                for agent, fps in two_workers.items()
             },
-            **{f"train_{agent}_overlap_vs_raw": fps / raw for agent, fps in overlap.items()},
+            **{f"train_{agent}_overlap_vs_raw": _ratio(fps, raw) for agent, fps in overlap.items()},
             **{
                 f"train_{agent}_two_threads_vs_raw": fps / raw for agent, fps in two_threads.items()
             },
             **{f"workload_{name}_vs_raw": fps / raw for name, fps in workloads.items()},
         },
     }
+
+
+class _Ray:
+    """Ray as the bench started (or found) it."""
+
+    def __init__(self, module: Any, started_here: bool) -> None:
+        self.module = module
+        self.started_here = started_here
+
+
+def _start_ray() -> _Ray | None:
+    """Ray on this machine's cores, started once for every row that uses actors (its
+    start-up is no row's); ``None`` without the ray extra."""
+    from kix_cli.learning.ray_rollouts import RayUnavailableError, require_ray, start_ray
+
+    try:
+        ray = require_ray()
+    except RayUnavailableError:
+        return None
+    started_here = not ray.is_initialized()
+    return _Ray(start_ray(), started_here)
+
+
+def _ratio(fps: float | None, raw: float) -> float | None:
+    return None if fps is None else fps / raw
 
 
 __all__ = [

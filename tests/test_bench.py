@@ -1,4 +1,5 @@
-"""run_bench with a tiny budget: every measurement is present and positive (no speed asserts)."""
+"""run_bench with a tiny budget: every measurement is present and positive (no speed asserts);
+the Ray rows without the ray extra."""
 
 from __future__ import annotations
 
@@ -36,6 +37,7 @@ def test_run_bench_reports_every_measurement():
     assert all(fps > 0 for fps in workloads.values())
     # BASE is one measurement under two names.
     assert workloads["base"] == result["train_fps"]["base"]
+    # The two-worker and overlapped rows ran on Ray actors (the ray extra is installed).
     for key in ("train_fps", "train_fps_two_workers", "train_fps_overlap", "train_fps_two_threads"):
         assert set(result[key]) == {"base", "kix-r"}
         assert all(fps > 0 for fps in result[key].values())
@@ -75,3 +77,35 @@ def test_a_timed_pretraining_stops_without_evaluating_or_moving_on(tmp_path):
     assert len(trained) == 1 and next(iter(trained.values())) > 0
     assert run.counters.skill_success == {}
     assert run.counters.stage_frames["meta"] == 0
+
+
+def test_without_ray_the_actor_rows_are_not_measured(monkeypatch):
+    """The two Ray rows need the ray extra: without it they are None in the JSON and
+    say so in the table, and everything else is measured as usual."""
+    import sys
+
+    from typer.testing import CliRunner
+
+    import kix_cli.bench as bench
+    from kix_cli.cli import build_app
+
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray now raises ImportError
+    assert bench._start_ray() is None
+    result = {
+        "env_id": ENV_ID,
+        "raw_minigrid_sps": 100.0,
+        "kix_env_sps": 50.0,
+        "kix_env_uncached_sps": 40.0,
+        "reference_env_sps": 10.0,
+        "graph_cache_hit_rate": 0.5,
+        "train_fps": {"base": 80.0, "kix-r": 60.0},
+        "train_fps_two_workers": {"base": None, "kix-r": None},
+        "train_fps_overlap": {"base": None, "kix-r": None},
+        "train_fps_two_threads": {"base": 70.0, "kix-r": 50.0},
+        "workload_fps": {"meta_1dlhb": 1.0, "meta_task0": 1.0, "skill_pretraining": 1.0},
+    }
+    monkeypatch.setattr(bench, "run_bench", lambda seconds, train_envs: result)
+    shown = CliRunner().invoke(build_app(), ["bench", "--seconds", "1"], env={"COLUMNS": "200"})
+    assert shown.exit_code == 0, shown.output
+    rows = [line for line in shown.stdout.splitlines() if "Ray actor" in line]
+    assert len(rows) == 4 and all("needs the ray extra" in row for row in rows)

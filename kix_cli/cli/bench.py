@@ -1,4 +1,8 @@
-"""``kix bench``: environment and training throughput against raw minigrid, one run."""
+"""``kix bench``: environment and training throughput against raw minigrid, one run.
+
+The rows with rollout workers and overlapped rollouts collect in Ray actors (Ray is
+started once, before them); without the ray extra they say so instead of a number.
+"""
 
 from __future__ import annotations
 
@@ -32,7 +36,7 @@ def bench_command(
     from rich.table import Table
 
     raw = result["raw_minigrid_sps"]
-    table = Table(title=f"kix bench on {result['env_id']}, one process")
+    table = Table(title=f"kix bench on {result['env_id']}, one process unless a row says")
     for column in ("path", "steps/s", "vs raw minigrid"):
         table.add_column(column, justify="left" if column == "path" else "right")
     rows = [
@@ -42,13 +46,22 @@ def bench_command(
         ("minigrid obs + ObjectViewWrapper + Φ/Ψ", result["reference_env_sps"]),
         ("kix train --agent base (frames/s)", result["train_fps"]["base"]),
         ("kix train --agent kix-r (frames/s)", result["train_fps"]["kix-r"]),
-        ("kix train --agent base --rollout-workers 2", result["train_fps_two_workers"]["base"]),
         (
-            "kix train --agent kix-r --rollout-workers 2",
+            "kix train --agent base --rollout-workers 2 (+1 Ray actor)",
+            result["train_fps_two_workers"]["base"],
+        ),
+        (
+            "kix train --agent kix-r --rollout-workers 2 (+1 Ray actor)",
             result["train_fps_two_workers"]["kix-r"],
         ),
-        ("kix train --agent base --overlap-rollouts", result["train_fps_overlap"]["base"]),
-        ("kix train --agent kix-r --overlap-rollouts", result["train_fps_overlap"]["kix-r"]),
+        (
+            "kix train --agent base --overlap-rollouts (1 Ray actor)",
+            result["train_fps_overlap"]["base"],
+        ),
+        (
+            "kix train --agent kix-r --overlap-rollouts (1 Ray actor)",
+            result["train_fps_overlap"]["kix-r"],
+        ),
         ("kix train --agent base --threads 2", result["train_fps_two_threads"]["base"]),
         ("kix train --agent kix-r --threads 2", result["train_fps_two_threads"]["kix-r"]),
         (
@@ -62,6 +75,9 @@ def bench_command(
         ("skill pretraining (kix-r, first skill)", result["workload_fps"]["skill_pretraining"]),
     ]
     for name, sps in rows:
-        table.add_row(name, f"{sps:,.0f}", f"{sps / raw:.2f}x")
+        if sps is None:  # a Ray row without the ray extra
+            table.add_row(name, "needs the ray extra", "")
+        else:
+            table.add_row(name, f"{sps:,.0f}", f"{sps / raw:.2f}x")
     Console().print(table)
     stderr().print(f"graph cache hit rate {result['graph_cache_hit_rate']:.0%}")
