@@ -120,8 +120,9 @@ class TrainingRun:
         ray_address: str | None = None,
     ) -> None:
         self.config = config
-        # Where experience is collected (``--backend``): this machine's processes, or
-        # Ray actors (on this machine, or the cluster at ``ray_address``). Like the
+        # ``--backend`` as asked. The stages do not branch on it: one collector runs
+        # in this process, more (``--rollout-workers``, ``--overlap-rollouts``) are
+        # Ray actors on this machine or on the cluster at ``ray_address``. Like the
         # thread count, not part of the config: a run may resume on another backend.
         self.backend = backend
         self.ray_address = ray_address
