@@ -46,3 +46,19 @@ def test_transfer_swaps_in_one_exported_skill(kix_r_run, tmp_path) -> None:
         assert torch.equal(tensor, after.skill_state("open")[key])
     bad = kix("transfer", "--skills-from", "bundled", "--skill", "open", "--out", str(out))
     assert bad.returncode == 2 and "NAME=PATH" in bad.stderr
+
+
+def test_transfer_takes_a_bundled_checkpoint_by_name(tmp_path) -> None:
+    """`--skills-from kix-r-task0` is the shipped Task 0 checkpoint, as in the README."""
+    from kix_cli.checkpoints import BUNDLED_DIR
+
+    out = tmp_path / "named.ckpt"
+    result = kix(
+        "transfer", "--skills-from", "kix-r-task0", "--env", "1dlhb", "--frames", "100",
+        "--envs", "2", "--episodes", "0", "--out", str(out),
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    source, after = load_checkpoint(BUNDLED_DIR / "kix-r-task0.ckpt"), load_checkpoint(out)
+    for name in source.skill_names():
+        for key, tensor in source.skill_state(name).items():
+            assert torch.equal(tensor, after.skill_state(name)[key])

@@ -85,8 +85,9 @@ def train_command(
         Path | None,
         typer.Option(
             "--skills-from",
-            help="Start from the skills of this checkpoint (same agent), or 'bundled' for "
-            "the installed skills' weights, and skip their pretraining.",
+            help="Start from the skills of this checkpoint (a path or a bundled name, same "
+            "agent), or 'bundled' for the installed skills' weights, and skip their "
+            "pretraining.",
             rich_help_panel=Learning,
         ),
     ] = None,
@@ -426,13 +427,14 @@ def train_command(
         if skills_from is not None:
             from kix_registry.weights import WeightsError
 
+            from kix_cli.checkpoints import resolve_checkpoint
             from kix_cli.training import BUNDLED, bundled_skills_checkpoint
 
             try:
                 if str(skills_from) == BUNDLED:
                     source = bundled_skills_checkpoint(config.agent, registry)
                 else:
-                    source = load_for_resume(skills_from)
+                    source = load_for_resume(resolve_checkpoint(skills_from))
             except (CheckpointError, WeightsError) as error:
                 raise fail(f"cannot read --skills-from: {error}") from None
             # A skill whose plugin is missing or broken would silently be left out.

@@ -31,7 +31,11 @@ def transfer_command(
     ctx: typer.Context,
     skills_from: Annotated[
         str,
-        typer.Option("--skills-from", help="Checkpoint whose skills to reuse, or 'bundled'."),
+        typer.Option(
+            "--skills-from",
+            help="Checkpoint whose skills to reuse (a path or a bundled name such as "
+            "kix-r-task0), or 'bundled' for the installed skills.",
+        ),
     ],
     env: Annotated[str, typer.Option("--env", help="Target environment.")] = "1dlhb",
     agent: Annotated[
@@ -66,6 +70,7 @@ def transfer_command(
         load_checkpoint,
         skill_metadata,
     )
+    from kix_cli.checkpoints import resolve_checkpoint
     from kix_cli.cli.display import progress, run_with_progress, stderr
     from kix_cli.envs.catalog import resolve_env
     from kix_cli.learning.choices import PRESETS
@@ -87,7 +92,7 @@ def transfer_command(
         if skills_from == BUNDLED:
             source = bundled_skills_checkpoint(agent or "kix-r", registry)
         else:
-            source = load_checkpoint(skills_from, map_optimizers=False)
+            source = load_checkpoint(resolve_checkpoint(skills_from), map_optimizers=False)
     except (CheckpointError, WeightsError) as error:
         raise fail(f"cannot read --skills-from: {error}") from None
     agent = agent or source.agent
