@@ -198,8 +198,19 @@ def train_fps(
     return seen[-1].fps
 
 
-def run_bench(seconds: float = 6.0, train_envs: int = 16) -> dict[str, Any]:
+#: How many measurements :func:`run_bench` makes (what ``on_measure`` counts up to).
+MEASUREMENTS = 4 + 8 + len(WORKLOADS)
+
+
+def run_bench(
+    seconds: float = 6.0,
+    train_envs: int = 16,
+    on_measure: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
     """Run all measurements within about ``seconds`` in total.
+
+    ``on_measure(name)`` is called as each of the :data:`MEASUREMENTS` measurements
+    starts (``kix bench`` shows it as progress).
 
     The four environment paths get one share each; the eight training runs (BASE
     and KIX-R: as ``kix train`` runs by default, with two rollout workers, with
@@ -211,25 +222,44 @@ def run_bench(seconds: float = 6.0, train_envs: int = 16) -> dict[str, Any]:
     if seconds <= 0:
         raise ValueError("seconds must be positive")
     share = seconds / (4 + 2 * (8 + len(WORKLOADS)))
-    raw = raw_minigrid_sps(share)
-    kix, hit_rate = kix_env_sps(share)
-    uncached, _ = kix_env_sps(share, cached=False)
-    reference = reference_env_sps(share)
+
+    def measure(name: str, run: Callable[[], Any]) -> Any:
+        if on_measure is not None:
+            on_measure(name)
+        return run()
+
+    raw = measure("raw minigrid", lambda: raw_minigrid_sps(share))
+    kix, hit_rate = measure("kix env path, cached", lambda: kix_env_sps(share))
+    uncached, _ = measure("kix env path, uncached", lambda: kix_env_sps(share, cached=False))
+    reference = measure("reference env path", lambda: reference_env_sps(share))
     agents = ("base", "kix-r")
-    trained = {agent: train_fps(agent, 2 * share, train_envs) for agent in agents}
+
+    def rows(label: str, **options: Any) -> dict[str, float | None]:
+        return {
+            agent: measure(
+                f"train {agent}{label}",
+                lambda a=agent: train_fps(a, 2 * share, train_envs, **options),
+            )
+            for agent in agents
+        }
+
+    trained = rows("")
     ray = _start_ray()
     try:
         if ray is None:  # no ray extra: these two rows are not measured
+            for name in ("two workers", "overlap"):
+                for agent in agents:
+                    measure(f"train {agent}, {name}: needs the ray extra", lambda: None)
             two_workers = overlap = dict.fromkeys(agents)
         else:
-            two_workers = {a: train_fps(a, 2 * share, train_envs, workers=2) for a in agents}
-            overlap = {a: train_fps(a, 2 * share, train_envs, overlap=True) for a in agents}
+            two_workers = rows(", 2 rollout workers", workers=2)
+            overlap = rows(", overlapped rollouts", overlap=True)
     finally:
         if ray is not None and ray.started_here:
             ray.module.shutdown()
-    two_threads = {agent: train_fps(agent, 2 * share, train_envs, threads=2) for agent in agents}
+    two_threads = rows(", 2 threads", threads=2)
     workloads = {
-        name: train_fps(seconds=2 * share, envs=train_envs, **spec)
+        name: measure(name, lambda s=spec: train_fps(seconds=2 * share, envs=train_envs, **s))
         for name, spec in WORKLOADS.items()
     }
     workloads["base"] = trained["base"]
@@ -291,6 +321,7 @@ def _ratio(fps: float | None, raw: float) -> float | None:
 
 __all__ = [
     "ENV_ID",
+    "MEASUREMENTS",
     "WORKLOADS",
     "kix_env_sps",
     "measure_sps",

@@ -5,11 +5,14 @@ from __future__ import annotations
 
 import math
 
-from kix_cli.bench import ENV_ID, measure_sps, run_bench
+from kix_cli.bench import ENV_ID, MEASUREMENTS, measure_sps, run_bench
 
 
 def test_run_bench_reports_every_measurement():
-    result = run_bench(seconds=0.4, train_envs=2)
+    started: list[str] = []
+    result = run_bench(seconds=0.4, train_envs=2, on_measure=started.append)
+    # kix bench's progress: one call as each measurement starts, each with its own name
+    assert len(started) == MEASUREMENTS == len(set(started))
     assert result["env_id"] == ENV_ID
     for key in ("raw_minigrid_sps", "kix_env_sps", "kix_env_uncached_sps", "reference_env_sps"):
         assert math.isfinite(result[key]) and result[key] > 0, key
@@ -104,8 +107,20 @@ def test_without_ray_the_actor_rows_are_not_measured(monkeypatch):
         "train_fps_two_threads": {"base": 70.0, "kix-r": 50.0},
         "workload_fps": {"meta_1dlhb": 1.0, "meta_task0": 1.0, "skill_pretraining": 1.0},
     }
-    monkeypatch.setattr(bench, "run_bench", lambda seconds, train_envs: result)
-    shown = CliRunner().invoke(build_app(), ["bench", "--seconds", "1"], env={"COLUMNS": "200"})
+
+    def fake_bench(seconds, train_envs, on_measure):
+        for number in range(bench.MEASUREMENTS):
+            on_measure(f"measurement {number}")
+        return result
+
+    monkeypatch.setattr(bench, "run_bench", fake_bench)
+    shown = CliRunner().invoke(
+        build_app(),
+        ["bench", "--seconds", "1"],
+        env={"COLUMNS": "200", "KIX_PROGRESS_INTERVAL": "0"},
+    )
     assert shown.exit_code == 0, shown.output
+    # off a terminal the progress is plain lines on stderr, ending at every measurement
+    assert f"{bench.MEASUREMENTS}/{bench.MEASUREMENTS} measurements" in shown.stderr
     rows = [line for line in shown.stdout.splitlines() if "Ray actor" in line]
     assert len(rows) == 4 and all("needs the ray extra" in row for row in rows)

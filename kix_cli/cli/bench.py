@@ -25,10 +25,20 @@ def bench_command(
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON on stdout.")] = False,
 ) -> None:
     """Measure environment and training throughput against raw minigrid, in one run."""
-    from kix_cli.bench import run_bench
+    from kix_cli.bench import MEASUREMENTS, run_bench
+    from kix_cli.cli.display import progress
 
-    with stderr().status(f"measuring for about {seconds:.0f} s"):
-        result = run_bench(seconds, train_envs=envs)
+    # Progress like every long command: a live bar on a terminal, plain lines otherwise.
+    with progress(stderr(), unit="measurements") as bars:
+        task = bars.add_task(f"kix bench, about {seconds:.0f} s", total=MEASUREMENTS)
+        started = [False]
+
+        def on_measure(name: str) -> None:
+            bars.update(task, advance=1 if started[0] else 0, info=name)
+            started[0] = True
+
+        result = run_bench(seconds, train_envs=envs, on_measure=on_measure)
+        bars.update(task, completed=MEASUREMENTS, info="done")
     if as_json:
         print(json.dumps(result, indent=2))
         return
