@@ -165,6 +165,12 @@ def train(
     if not 0 <= config.seed <= _MAX_RUN_SEED:
         raise ValueError(f"seed must be between 0 and {_MAX_RUN_SEED}, got {config.seed}")
     _check_minigrid(gym.make(config.env))  # before any file is written
+    from kix_cli.learning.rollouts import ray_collectors
+
+    if ray_collectors(config) is not None:  # Ray actors collect: no Ray, one line now
+        from kix_cli.learning.ray_rollouts import require_ray
+
+        require_ray(ray_collectors(config))
     registry = _registry() if config.agent != "base" else None
     out.parent.mkdir(parents=True, exist_ok=True)
     with output_lock(out, "kix_cli.api.train"):

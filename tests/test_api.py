@@ -181,3 +181,15 @@ def test_the_api_does_not_import_the_command_line() -> None:
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip() == "[]"
+
+
+def test_train_without_ray_refuses_ray_collectors_before_writing(tmp_path, monkeypatch) -> None:
+    """`rollout_workers=2` collects in Ray actors: without Ray, train says so in one
+    line up front, as `kix train` does, before even creating the output folder."""
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray now raises ImportError
+    out = tmp_path / "runs" / "workers.ckpt"
+    with pytest.raises(UserError) as refused:
+        api.train(agent="base", env="1dlhb", frames=64, rollout_workers=2, out=out)
+    message = str(refused.value)
+    assert "\n" not in message and "--rollout-workers 2" in message and "pip install" in message
+    assert not list(tmp_path.iterdir())
