@@ -14,7 +14,13 @@ only watches: the episodes and the result are the same with it or without.
 
 from __future__ import annotations
 
+import ctypes
 import math
+import os
+import signal
+import sys
+import threading
+import time
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -204,8 +210,8 @@ def _evaluate_parallel(
         with ProcessPoolExecutor(
             max_workers=len(chunks),
             mp_context=context,
-            initializer=_set_episode_queue if queue is not None else None,
-            initargs=(queue,) if queue is not None else (),
+            initializer=_start_worker,
+            initargs=(queue, os.getpid()),
         ) as pool:
             futures = [
                 pool.submit(_evaluate_share, path, env, b - a, seed + a, envs, reference_obs)
@@ -287,9 +293,39 @@ def _ray_evaluate_share(
 _episode_queue: Any = None
 
 
-def _set_episode_queue(queue: Any) -> None:
+def _start_worker(queue: Any, parent: int) -> None:
+    """An evaluation process's set-up: its episode queue, and an end with its parent."""
     global _episode_queue
     _episode_queue = queue
+    die_with_parent(parent)
+
+
+PR_SET_PDEATHSIG = 1  # from <linux/prctl.h>
+
+
+def die_with_parent(parent: int) -> None:
+    """End this process when ``parent`` ends, however it ends (``kill``, ``kill -9``):
+    a stopped ``kix eval`` must not leave its workers computing episodes nobody reads.
+    On Linux the kernel sends SIGKILL at the parent's death; elsewhere a thread polls
+    ``os.getppid()``. A parent already gone ends this process at once."""
+    armed = False
+    if sys.platform.startswith("linux"):
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            armed = libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0) == 0
+        except (OSError, AttributeError):
+            armed = False
+    if os.getppid() != parent:
+        os._exit(1)
+    if armed:
+        return
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="kix-parent-watch", daemon=True).start()
 
 
 def _evaluate_share(

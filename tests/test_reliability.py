@@ -387,6 +387,24 @@ def test_rollout_processes_exit_when_the_trainer_is_killed(tmp_path, mode) -> No
         trainer.communicate(timeout=30)
 
 
+@pytest.mark.skipif(not LINUX, reason="reads /proc")
+@pytest.mark.parametrize("how", [signal.SIGTERM, signal.SIGKILL])
+def test_evaluation_workers_exit_when_kix_eval_is_stopped(how) -> None:
+    """A stopped `kix eval --workers 2` must not leave its worker processes computing
+    episodes nobody will read (they used to run on, orphaned, to the end)."""
+    evaluation = popen_kix("eval", "--task", "0", "--ckpt", "base-task0", "--episodes",
+                           "400", "--workers", "2")  # fmt: skip
+    try:
+        wait_for(lambda: len(_descendants(evaluation.pid)) >= 2, 60, "the evaluation workers")
+        time.sleep(3.0)  # let them get busy with episodes
+        workers = _descendants(evaluation.pid)
+        evaluation.send_signal(how)
+        wait_for(lambda: not any(_alive(w) for w in workers), 15, "the workers to exit")
+    finally:
+        evaluation.kill()
+        evaluation.communicate(timeout=30)
+
+
 # --- 8. --frames bounds every run: no skill can ever apply -> refused up front -----------
 
 
