@@ -129,3 +129,23 @@ def test_without_ray_the_backend_says_how_to_install_it(tmp_path: Path, monkeypa
     assert str(resumed.exception).startswith(f"{old} runs with --rollout-workers 2, which")
     address = _kix("eval", "--env", "1dlhb", "--ray-address", "auto")
     assert "--ray-address needs --backend ray" in str(address.exception)
+
+
+def test_local_ray_workers_run_at_the_drivers_priority() -> None:
+    """Ray starts workers 15 nice levels down by default; kix's collectors are half of
+    a run and must not lose their core to whatever else runs on the machine."""
+    import subprocess
+
+    script = (
+        "import os\n"
+        "from kix_cli.learning.ray_rollouts import start_ray\n"
+        "ray = start_ray(num_cpus=1)\n"
+        "niceness = ray.get(ray.remote(lambda: os.nice(0)).remote())\n"
+        "print(os.nice(0), niceness)\n"
+        "ray.shutdown()\n"
+    )
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          timeout=180)  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    driver, worker = done.stdout.split()[-2:]
+    assert worker == driver

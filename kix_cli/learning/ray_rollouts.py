@@ -80,6 +80,10 @@ def start_ray(address: str | None = None, num_cpus: int | None = None) -> Any:
         options["address"] = address
     else:
         options["num_cpus"] = num_cpus or os.cpu_count() or 1
+        # Ray starts its workers 15 nice levels below the driver; a collector is half
+        # of the run, not background work, and would otherwise lose its core to any
+        # other process on the machine. (A cluster keeps its own setting.)
+        options["_system_config"] = {"worker_niceness": 0}
     try:
         ray.init(**options)
     except (ConnectionError, RuntimeError, ValueError) as error:
