@@ -167,10 +167,11 @@ def train(
     _check_minigrid(gym.make(config.env))  # before any file is written
     from kix_cli.learning.rollouts import ray_collectors
 
-    if ray_collectors(config) is not None:  # Ray actors collect: no Ray, one line now
+    option = ray_collectors(config)
+    if option is not None:  # Ray actors collect: without Ray, one line now
         from kix_cli.learning.ray_rollouts import require_ray
 
-        require_ray(ray_collectors(config))
+        require_ray(option)
     registry = _registry() if config.agent != "base" else None
     out.parent.mkdir(parents=True, exist_ok=True)
     with output_lock(out, "kix_cli.api.train"):

@@ -119,19 +119,23 @@ class EgoMap:
         fx, fy = (int(v) for v in DIR_TO_VEC[self.dir])
         return self.x + forward * fx - right * fy, self.y + forward * fy + right * fx
 
-    def _padded(self) -> tuple[list[list[bool]], list[list[bool]]]:
-        """(walkable, unseen) of every cell as nested lists with a border of False, so
-        cell (x, y) is ``[x + 1][y + 1]``: the searches below read them thousands of
-        times, and a list lookup costs a fraction of a numpy scalar read."""
+    # The searches below read cells thousands of times, and a list lookup costs a
+    # fraction of a numpy scalar read: they take these nested lists, with a border of
+    # False around the map, so cell (x, y) is ``[x + 1][y + 1]``.
+    def _walkable_lists(self) -> list[list[bool]]:
         kind, state = self.cells[:, :, 0], self.cells[:, :, 2]
         inner = slice(1, self.size + 1)
         self._walkable[inner, inner] = _WALKABLE_KIND[kind] | ((kind == _DOOR) & (state == _OPEN))
-        self._unseen[inner, inner] = kind == _UNSEEN
-        return self._walkable.tolist(), self._unseen.tolist()
+        return self._walkable.tolist()
+
+    def _unseen_lists(self) -> list[list[bool]]:
+        inner = slice(1, self.size + 1)
+        self._unseen[inner, inner] = self.cells[:, :, 0] == _UNSEEN
+        return self._unseen.tolist()
 
     def reachable(self) -> set[tuple[int, int]]:
         """Cells the agent can walk to over cells it knows to be free (its own too)."""
-        walkable, _ = self._padded()
+        walkable = self._walkable_lists()
         start = (self.x, self.y)
         seen = {start}
         queue = deque([start])
@@ -160,7 +164,7 @@ class EgoMap:
         Breadth-first search over (x, y, heading); empty when no frontier is in reach
         within ``max_actions`` (everything reachable is known, e.g. behind closed doors).
         """
-        walkable, unseen = self._padded()
+        walkable, unseen = self._walkable_lists(), self._unseen_lists()
         start = (self.x, self.y, self.dir)
         parents: dict[tuple[int, int, int], tuple[tuple[int, int, int], int] | None] = {start: None}
         queue = deque([(start, 0)])

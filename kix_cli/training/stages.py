@@ -293,11 +293,12 @@ def _ray_flat_rollouts(run: StageHost, module: str, seed: int) -> dict[str, Any]
     (``rollouts``), none with one collector. Shares are cut and seeded the same way
     whichever collects them."""
     config = run.config
-    if ray_collectors(config) is None:
+    option = ray_collectors(config)
+    if option is None:
         return {}
     from kix_cli.learning.ray_rollouts import OverlappedRayRollouts, RayRollouts, require_ray
 
-    require_ray(ray_collectors(config) or "--backend ray")
+    require_ray(option)
     counts = [len(part) for part in split_evenly(list(range(config.envs)), _actors(config))]
     firsts = np.cumsum([0, *counts[:-1]]).tolist()
     shares = [
