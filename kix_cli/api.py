@@ -130,6 +130,7 @@ def train(
     *,
     out: str | Path | None = None,
     skills_from: str | Path | None = None,
+    init_from: str | Path | None = None,
     progress: bool = False,
     save_every: float = 120.0,
     threads: int = 1,
@@ -143,7 +144,8 @@ def train(
     CLI) must not exist yet; it is locked for the run and written atomically every
     ``save_every`` seconds, after each stage, at the end and on Ctrl-C (which then
     propagates), metrics in ``<out>.csv``. ``skills_from`` (a checkpoint or
-    ``"bundled"``) starts from those skills and skips their pretraining.
+    ``"bundled"``) starts from those skills and skips their pretraining; ``init_from``
+    (a checkpoint of the same agent) starts from all its networks, meta-policy too.
     ``progress=True`` shows a progress bar per stage on stderr."""
     from kix_cli.runlock import output_lock
     from kix_cli.training import (
@@ -162,6 +164,8 @@ def train(
         raise ValueError(f"out must end in .ckpt, got {out}")
     if skills_from is not None and config.agent == "base":
         raise ValueError("skills_from needs a KIX agent (kix-r or kix-a)")
+    if init_from is not None and (config.agent == "base" or skills_from is not None):
+        raise ValueError("init_from needs a KIX agent and brings its own skills")
     if not 0 <= config.seed <= _MAX_RUN_SEED:
         raise ValueError(f"seed must be between 0 and {_MAX_RUN_SEED}, got {config.seed}")
     _check_minigrid(gym.make(config.env))  # before any file is written
@@ -187,6 +191,12 @@ def train(
 
             require_skills(source.skill_names(), registry, str(skills_from))
             run.adopt_skills(source, str(skills_from))
+        if init_from is not None:
+            from kix_cli.agent import require_skills
+
+            source = load_for_resume(resolve_checkpoint(init_from))
+            require_skills(source.skill_names(), registry, str(init_from))
+            run.adopt_networks(source, str(init_from))
         with _progress_bars(run) if progress else contextlib.nullcontext():
             run.run()
     return out

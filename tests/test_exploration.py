@@ -104,6 +104,78 @@ def test_no_frontier_inside_a_fully_seen_closed_room() -> None:
     assert ego.plan_frontier() == []
 
 
+def _walk(ego: EgoMap, plan: list[int]) -> tuple[int, int, int]:
+    """Where a plan ends on the map it was planned on (only over known free cells)."""
+    vec = {0: (1, 0), 1: (0, 1), 2: (-1, 0), 3: (0, -1)}
+    x, y, d = ego.x, ego.y, ego.dir
+    for action in plan:
+        if action == FORWARD:
+            assert ego.walkable(x + vec[d][0], y + vec[d][1])
+            x, y = x + vec[d][0], y + vec[d][1]
+        else:
+            d = (d + (1 if action == 1 else -1)) % 4
+    return x, y, d
+
+
+def test_revisit_walks_back_to_the_cell_seen_longest_ago() -> None:
+    """In a closed room with nothing left unseen, the revisiting walk ends on the
+    free cell whose last sighting is the oldest: the one behind the agent."""
+
+    def build(env):
+        for x in range(2, 9):
+            for y in range(3, 8):
+                if x in (2, 8) or y in (3, 7):
+                    env.grid.set(x, y, Wall())
+        env.agent_pos, env.agent_dir = (5, 5), 0
+
+    env, obs, ego = _walled_scene(build)
+    for action in (0, 0, 0, 0, FORWARD, FORWARD):  # look all round, then go east
+        after, *_ = env.step(action)
+        ego.step(obs["image"], action, after["image"])
+        obs = after
+    assert ego.plan_frontier() == []
+    plan = ego.plan_revisit()
+    x, y, _ = _walk(ego, plan)
+    free = [(cx, cy) for cx in range(ego.size) for cy in range(ego.size) if ego.walkable(cx, cy)]
+    oldest = min(int(ego.seen_at[c]) for c in free)
+    assert int(ego.seen_at[x, y]) == oldest
+    assert x < ego.x  # back west, where the agent stood looking round
+    # Once there and looking, that part of the map is fresh again.
+    for action in plan:
+        after, *_ = env.step(action)
+        ego.step(obs["image"], action, after["image"])
+        obs = after
+    assert int(ego.seen_at[x, y]) == ego.clock
+
+
+@pytest.mark.parametrize("mode", ["step", "frontier", "revisit"])
+def test_explore_modes_walk_only_where_they_say(mode: str) -> None:
+    """Nothing to explore in a closed room: step and frontier take single random
+    steps (step mode keeps to them even with fail-fast's map), revisit walks."""
+
+    def build(env):
+        for x in range(2, 9):
+            for y in range(3, 8):
+                if x in (2, 8) or y in (3, 7):
+                    env.grid.set(x, y, Wall())
+        env.agent_pos, env.agent_dir = (5, 5), 0
+
+    skills, policies = _skills_and_policies()
+    env = FastObservationWrapper(Scene(build))
+    runner = KixRunner(
+        [env], _recommender(True), skills, policies, "kix-r", 0, explore_mode=mode, fail_fast=True
+    )
+    for _ in range(200):
+        runner.tick()
+    walked = runner.explore_steps
+    if mode == "step":
+        assert walked == 0
+    elif mode == "frontier":
+        assert 0 < walked < 20  # the few steps to look round, then nothing left unseen
+    else:
+        assert walked > 100
+
+
 def test_a_door_behind_its_blocking_ball_is_not_approachable() -> None:
     def build(env):
         # A wall across x = 8 with a door; the only near-side cell beside it holds a ball.

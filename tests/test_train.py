@@ -192,6 +192,43 @@ def test_skills_from_refuses_another_variant(kix_r_run, tmp_path) -> None:
     assert "holds kix-r skills" in result.stderr and len(result.stderr.strip().splitlines()) == 1
 
 
+def test_init_from_starts_from_every_network_under_new_settings(kix_r_run, tmp_path) -> None:
+    """A warm start: the meta-policy and the skills are the source's, the new run's
+    settings (another explore mode) apply, and the source's frames stay on record."""
+    source, _ = kix_r_run
+    out = tmp_path / "warm.ckpt"
+    result = kix(
+        "train", "--agent", "kix-r", "--env", "1dlhb", "--frames", "64", "--init-from",
+        str(source), "--explore-mode", "revisit", "--out", str(out), *TINY,
+        # Learning rate 0: the networks after training are those it started from.
+        "--set", "meta_ppo.lr=0", "--set", "skill_ppo.lr=0", "--finetune-skills",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    before, after = load_checkpoint(source), load_checkpoint(out)
+    assert after.extra["init_from"] == str(source)
+    assert after.config["explore_mode"] == "revisit"
+    assert after.counters["stage_frames"]["skills"] == {}
+    assert after.counters["stage_frames"]["meta"] >= 64
+    assert after.counters["inherited_meta_frames"] == before.counters["stage_frames"]["meta"] > 0
+    for key, tensor in before.modules["meta"].items():
+        assert torch.equal(tensor, after.modules["meta"][key])
+    for name in before.skill_names():
+        for key, tensor in before.skill_state(name).items():
+            assert torch.equal(tensor, after.skill_state(name)[key])
+
+
+def test_init_from_refuses_a_meta_policy_of_other_features(kix_r_run, tmp_path) -> None:
+    source, _ = kix_r_run
+    result = kix(
+        "train", "--agent", "kix-r", "--frames", "64", "--init-from", str(source),
+        "--history-features", "--out", str(tmp_path / "w.ckpt"), *TINY,
+    )  # fmt: skip
+    assert result.returncode == 1
+    assert "meta-policy in" in result.stderr and "does not match" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "w.ckpt").exists()
+
+
 def test_ctrl_c_saves_a_resumable_checkpoint(tmp_path) -> None:
     import signal
     import time

@@ -91,6 +91,16 @@ def train_command(
             rich_help_panel=Learning,
         ),
     ] = None,
+    init_from: Annotated[
+        Path | None,
+        typer.Option(
+            "--init-from",
+            help="Start from every network of this checkpoint (a path or a bundled name, "
+            "same agent): its meta-policy and skills go on training under this run's "
+            "settings; optimisers and counters start afresh.",
+            rich_help_panel=Learning,
+        ),
+    ] = None,
     meta_discount: Annotated[
         str | None,
         typer.Option(
@@ -122,8 +132,10 @@ def train_command(
         typer.Option(
             "--explore-mode",
             **choices(*EXPLORE_MODES),
-            help="How exploring moves: step (one random step, the paper-era default) or "
-            "frontier (walk to the nearest cell never seen, on the agent's own map).",
+            help="How exploring moves: step (one random step, the paper-era default), "
+            "frontier (walk to the nearest cell never seen, on the agent's own map) or "
+            "revisit (frontier, then, with nothing left unseen, walk back to the cell "
+            "seen longest ago).",
             rich_help_panel=Learning,
         ),
     ] = None,
@@ -402,6 +414,12 @@ def train_command(
         raise fail("--skills-from starts a new run; it cannot be combined with --resume", True)
     if skills_from is not None and agent == "base":
         raise fail("--skills-from needs a KIX agent (kix-r or kix-a)", usage=True)
+    if init_from is not None and resume is not None:
+        raise fail("--init-from starts a new run; it cannot be combined with --resume", True)
+    if init_from is not None and skills_from is not None:
+        raise fail("--init-from already brings the skills; drop --skills-from", usage=True)
+    if init_from is not None and config.agent == "base":
+        raise fail("--init-from needs a KIX agent (kix-r or kix-a)", usage=True)
     registry = guards.load_registry(console) if config.agent != "base" else None
     if ckpt is None:
         guards.check_env(config.env, config.agent, registry)
@@ -441,6 +459,16 @@ def train_command(
             guards.check_skills_installed(source.skill_names(), registry, str(skills_from))
             adopted = run.adopt_skills(source, str(skills_from))
             console.print(f"skills from {skills_from}: {', '.join(adopted) or 'none'}")
+        if init_from is not None:
+            from kix_cli.checkpoints import resolve_checkpoint
+
+            try:
+                source = load_for_resume(resolve_checkpoint(init_from))
+            except CheckpointError as error:
+                raise fail(f"cannot read --init-from: {error}") from None
+            guards.check_skills_installed(source.skill_names(), registry, str(init_from))
+            adopted = run.adopt_networks(source, str(init_from))
+            console.print(f"meta-policy and skills ({', '.join(adopted)}) from {init_from}")
     except TrainingError as error:
         raise fail(str(error)) from None
 

@@ -35,7 +35,9 @@ agent has never seen, planned on its own dead-reckoned map
 (:class:`~kix_cli.knowledge.egomap.EgoMap`, built from its observations and moves
 only). The walk ends when it faces that cell, when an object it had not seen comes
 into view, or when the episode ends; chosen by the meta level it is one decision.
-With nothing left to explore it falls back to the random step.
+With nothing left to explore it falls back to the random step, or, with
+``explore_mode="revisit"``, walks to the known free cell it saw longest ago, so that
+what it saw there (a locked door for the key now in hand) comes back into view.
 
 Failing fast (``fail_fast=True``, beyond the paper): an interaction whose declared
 preconditions visibly fail when it is recommended (``open`` on a locked door,
@@ -233,7 +235,7 @@ class KixRunner:
         # The agent's own maps (frontier exploration only): a radius of the grid's
         # larger side holds any pose it can reach from where it starts.
         self.maps: list[EgoMap | None] = [None] * n
-        if explore_mode == "frontier" or fail_fast or mask_unreachable:
+        if explore_mode != "step" or fail_fast or mask_unreachable:
             for i, env in enumerate(self.envs):
                 base = env.unwrapped
                 self.maps[i] = EgoMap(max(base.width, base.height))
@@ -385,9 +387,13 @@ class KixRunner:
         """Start a frontier walk and take its first step; False if there is none
         (random-step mode, or nothing left to explore)."""
         ego = self.maps[i]
-        if ego is None:
+        # Fail-fast and the reachability mask keep a map in step mode too; it still
+        # explores by random steps.
+        if ego is None or self.explore_mode == "step":
             return False
         actions = ego.plan_frontier()
+        if not actions and self.explore_mode == "revisit":
+            actions = ego.plan_revisit()
         if not actions:
             return False
         known = frozenset(int(v) for v in np.unique(self.obs[i]["object_ids"]))

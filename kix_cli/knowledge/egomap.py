@@ -11,7 +11,9 @@ The map answers one question for the explore option: the shortest sequence of
 low-level actions (left, right, forward over cells it knows to be free) that ends
 facing a cell it has never seen (:meth:`EgoMap.plan_frontier`). That is a frontier in
 the sense of frontier-based exploration, the idea behind the "explore" subgoal of
-minigrid's ``baby_ai_bot``: walk to the nearest edge of what is known.
+minigrid's ``baby_ai_bot``: walk to the nearest edge of what is known. Once nothing
+reachable is unseen, :meth:`EgoMap.plan_revisit` walks to the known free cell that
+was last in view longest ago.
 """
 
 from __future__ import annotations
@@ -64,10 +66,16 @@ class EgoMap:
         # Scratch grids of the searches, one cell of border (always False) around the map.
         self._walkable = np.zeros((self.size + 2, self.size + 2), dtype=bool)
         self._unseen = np.zeros((self.size + 2, self.size + 2), dtype=bool)
+        # When each cell was last in view (observations since the episode began; 0:
+        # never), for the revisiting walk.
+        self.seen_at = np.zeros((self.size, self.size), dtype=np.int64)
+        self.clock = 0
         self.reset_pose()
 
     def reset_pose(self) -> None:
         self.cells[:] = 0  # 0 is minigrid's "unseen"
+        self.seen_at[:] = 0
+        self.clock = 0
         self.x = self.y = self.size // 2
         self.dir = 0
 
@@ -87,6 +95,9 @@ class EgoMap:
         inside = seen & (xs >= 0) & (xs < self.size) & (ys >= 0) & (ys < self.size)
         self.cells[xs[inside], ys[inside]] = cells[inside]
         self.cells[self.x, self.y] = (OBJECT_TO_IDX["empty"], 0, 0)
+        self.clock += 1
+        self.seen_at[xs[inside], ys[inside]] = self.clock
+        self.seen_at[self.x, self.y] = self.clock
 
     def step(self, image_before: np.ndarray, action: int, image_after: np.ndarray) -> None:
         """Dead-reckon one low-level action, then observe its result."""
@@ -189,3 +200,39 @@ class EgoMap:
                     parents[nxt] = (state, action)
                     queue.append((nxt, depth + 1))
         return []
+
+    def plan_revisit(self, max_actions: int = 64) -> list[int]:
+        """The fewest actions that end on the known free cell seen longest ago.
+
+        For when nothing reachable is unseen (:meth:`plan_frontier` is empty): the
+        agent goes back to the part of its map it has not looked at for longest, so
+        that what it saw there (a locked door, a key) comes back into view. Ties go to
+        the nearest; empty when the agent already stands on the stalest cell.
+        """
+        walkable = self._walkable_lists()
+        stamps = self.seen_at.tolist()
+        start = (self.x, self.y, self.dir)
+        parents: dict[tuple[int, int, int], tuple[tuple[int, int, int], int] | None] = {start: None}
+        queue = deque([(start, 0)])
+        best, oldest = start, stamps[self.x][self.y]
+        while queue:
+            state, depth = queue.popleft()
+            x, y, d = state
+            if stamps[x][y] < oldest:
+                best, oldest = state, stamps[x][y]
+            if depth >= max_actions:
+                continue
+            fx, fy = _HEADINGS[d]
+            successors = [((x, y, (d - 1) % 4), LEFT), ((x, y, (d + 1) % 4), RIGHT)]
+            if walkable[x + fx + 1][y + fy + 1]:
+                successors.append(((x + fx, y + fy, d), FORWARD))
+            for nxt, action in successors:
+                if nxt not in parents:
+                    parents[nxt] = (state, action)
+                    queue.append((nxt, depth + 1))
+        actions = []
+        state = best
+        while parents[state] is not None:
+            state, action = parents[state]
+            actions.append(action)
+        return actions[::-1]

@@ -77,7 +77,8 @@ class TrainConfig:
     explore_mode: str = "step"
     """How exploring moves (see :mod:`kix_cli.execution.runner`): "step", one uniformly
     random turn-or-forward step; "frontier", a walk to the nearest cell the agent has
-    never seen, planned on its own dead-reckoned map (not in the paper)."""
+    never seen, planned on its own dead-reckoned map (not in the paper); "revisit",
+    frontier, and with nothing left unseen a walk back to the cell seen longest ago."""
     fail_fast: bool = False
     """End an interaction whose declared preconditions visibly fail at once, after one
     no-op step, instead of running its reach and skill budget (not in the paper)."""

@@ -87,9 +87,17 @@ class RunCounters:
     """Where adopted skills were trained."""
     finetune_frames: dict[str, int] = field(default_factory=dict)
     """Meta-stage frames each skill was fine-tuned for (``finetune_skills``)."""
+    inherited_meta_frames: int = 0
+    """Meta-stage frames of a meta-policy adopted from another run (``--init-from``),
+    its own inherited ones included."""
 
     # Written only once used, as the checkpoints before this class wrote them.
-    _OPTIONAL = ("inherited_skill_frames", "inherited_trained_on", "finetune_frames")
+    _OPTIONAL = (
+        "inherited_skill_frames",
+        "inherited_trained_on",
+        "finetune_frames",
+        "inherited_meta_frames",
+    )
 
     def to_dict(self) -> dict[str, Any]:
         out = copy.deepcopy(asdict(self))
@@ -149,6 +157,7 @@ class TrainingRun:
         self.specs: dict[str, dict[str, Any]] = {}
         self.skill_objects: dict[str, Skill] = {}
         self.skills_from: str | None = None
+        self.init_from: str | None = None
         seed_everything(config.seed)  # before any network is initialised
         if config.agent == "base":
             spec = PolicySpec(config={"in_channels": 3})
@@ -218,7 +227,9 @@ class TrainingRun:
                 "trained_on": self._trained_on(name),
                 "frames": int(self._skill_frames(name)),
             }
-        extra = {"skills_from": self.skills_from} if self.skills_from else {}
+        extra: dict[str, Any] = {"skills_from": self.skills_from} if self.skills_from else {}
+        if self.init_from:
+            extra["init_from"] = self.init_from
         return Checkpoint(
             extra=extra,
             agent=self.config.agent,
@@ -298,6 +309,29 @@ class TrainingRun:
         self.skills_from = source
         return adopted
 
+    def adopt_networks(self, ckpt: Checkpoint, source: str) -> list[str]:
+        """Warm start (``--init-from``): the meta-policy and the skills of another run
+        of the same agent, to go on training under this run's settings (an explore
+        mode, a lever switched on). Optimisers and counters start afresh; the frames
+        behind the adopted networks are kept as inherited. Returns the skills adopted."""
+        if self.config.agent == "base" or "meta" not in ckpt.modules:
+            raise TrainingError(f"{source} has no meta-policy; --init-from needs a KIX run")
+        adopted = self.adopt_skills(ckpt, source)
+        meta = self.modules["meta"]
+        mismatch = state_mismatch(meta.state_dict(), ckpt.modules["meta"])
+        if mismatch:
+            raise TrainingError(
+                f"the meta-policy in {source} does not match this run's: {mismatch} "
+                "(its relation and history features must be set as in that run)"
+            )
+        meta.load_state_dict(ckpt.modules["meta"], strict=True)
+        counters = ckpt.counters
+        self.counters.inherited_meta_frames = int(
+            counters.get("stage_frames", {}).get("meta", 0)
+        ) + int(counters.get("inherited_meta_frames", 0))
+        self.init_from = source
+        return adopted
+
     def restore(self, ckpt: Checkpoint) -> None:
         """Load networks, optimisers and counters from a checkpoint of this config."""
         missing = sorted(set(self.modules) - set(ckpt.modules))
@@ -322,6 +356,7 @@ class TrainingRun:
                 use_foreach(optimizer)
         self.counters = RunCounters.from_dict(ckpt.counters)
         self.skills_from = ckpt.extra.get("skills_from")
+        self.init_from = ckpt.extra.get("init_from")
         self._wall_before = float(self.counters.wall_s)
 
     # --------------------------------------------------------------- metrics
