@@ -148,7 +148,39 @@ def test_revisit_walks_back_to_the_cell_seen_longest_ago() -> None:
     assert int(ego.seen_at[x, y]) == ego.clock
 
 
-@pytest.mark.parametrize("mode", ["step", "frontier", "revisit"])
+@pytest.mark.parametrize("carried", ["red", "blue", None])
+def test_directed_walk_faces_the_locked_door_of_the_key_in_hand(carried) -> None:
+    """The agent saw a locked red door, turned away and walked off; with the red key
+    in hand the walk leads back to face it, with another key or none there is none."""
+
+    def build(env):
+        for y in range(1, 10):
+            env.grid.set(7, y, Wall())
+        env.grid.set(7, 5, Door("red", is_locked=True))
+        env.agent_pos, env.agent_dir = (5, 5), 0  # facing the door
+
+    env, obs, ego = _walled_scene(build)
+    env.unwrapped.carrying = Key(carried) if carried else None  # reset() empties the hands
+    for action in (0, 0, FORWARD, FORWARD, 0):  # turn round, walk west, look north
+        after, *_ = env.step(action)
+        ego.step(obs["image"], action, after["image"])
+        obs = after
+    plan = ego.plan_to_unlock(obs["image"])
+    if carried != "red":
+        assert plan == []
+        return
+    x, y, d = _walk(ego, plan)
+    vec = {0: (1, 0), 1: (0, 1), 2: (-1, 0), 3: (0, -1)}
+    faced = ego.cells[x + vec[d][0], y + vec[d][1]]
+    assert tuple(int(v) for v in faced) == (4, 0, 2)  # door, red, locked
+    for action in plan:  # and in the world: the door is in front
+        obs, *_ = env.step(action)
+    base = env.unwrapped
+    front = base.grid.get(*base.front_pos)
+    assert front is not None and front.type == "door" and front.is_locked
+
+
+@pytest.mark.parametrize("mode", ["step", "frontier", "revisit", "directed"])
 def test_explore_modes_walk_only_where_they_say(mode: str) -> None:
     """Nothing to explore in a closed room: step and frontier take single random
     steps (step mode keeps to them even with fail-fast's map), revisit walks."""
@@ -172,7 +204,7 @@ def test_explore_modes_walk_only_where_they_say(mode: str) -> None:
         assert walked == 0
     elif mode == "frontier":
         assert 0 < walked < 20  # the few steps to look round, then nothing left unseen
-    else:
+    else:  # revisit, and directed with no key in hand
         assert walked > 100
 
 

@@ -38,6 +38,9 @@ into view, or when the episode ends; chosen by the meta level it is one decision
 With nothing left to explore it falls back to the random step, or, with
 ``explore_mode="revisit"``, walks to the known free cell it saw longest ago, so that
 what it saw there (a locked door for the key now in hand) comes back into view.
+``explore_mode="directed"`` adds one more walk, before the others: with a key in
+hand and a locked door of its colour on the map, to face that door (not ended by
+objects coming into view on the way).
 
 Failing fast (``fail_fast=True``, beyond the paper): an interaction whose declared
 preconditions visibly fail when it is recommended (``open`` on a locked door,
@@ -92,6 +95,9 @@ class Exploration:
     decision: Decision | None
     known_ids: frozenset[int]
     steps: int = 0
+    # False for a walk to a known place (the carried key's door): objects coming
+    # into view on the way do not end it.
+    interruptible: bool = True
 
 
 @dataclass
@@ -391,13 +397,18 @@ class KixRunner:
         # explores by random steps.
         if ego is None or self.explore_mode == "step":
             return False
-        actions = ego.plan_frontier()
-        if not actions and self.explore_mode == "revisit":
+        actions = []
+        if self.explore_mode == "directed":
+            actions = ego.plan_to_unlock(self.obs[i]["image"])
+        interruptible = not actions
+        if not actions:
+            actions = ego.plan_frontier()
+        if not actions and self.explore_mode in ("revisit", "directed"):
             actions = ego.plan_revisit()
         if not actions:
             return False
         known = frozenset(int(v) for v in np.unique(self.obs[i]["object_ids"]))
-        self.explorations[i] = Exploration(actions, decision, known)
+        self.explorations[i] = Exploration(actions, decision, known, interruptible=interruptible)
         yield from self._continue_exploration(i, result)
         return True
 
@@ -411,7 +422,9 @@ class KixRunner:
         goal = bool(terminated and reward > 0)
         # A new object in view is something the meta level may want to act on.
         ids = self.obs[i]["object_ids"]
-        new_object = bool(np.any((ids != 0) & ~np.isin(ids, list(walk.known_ids))))
+        new_object = walk.interruptible and bool(
+            np.any((ids != 0) & ~np.isin(ids, list(walk.known_ids)))
+        )
         if not (ended or new_object or not walk.actions):
             return
         self.explorations[i] = None

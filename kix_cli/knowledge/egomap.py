@@ -29,7 +29,9 @@ LEFT, RIGHT, FORWARD = 0, 1, 2
 
 _UNSEEN = OBJECT_TO_IDX["unseen"]
 _DOOR = OBJECT_TO_IDX["door"]
+_KEY = OBJECT_TO_IDX["key"]
 _OPEN = STATE_TO_IDX["open"]
+_LOCKED = STATE_TO_IDX["locked"]
 # Cells the agent can walk onto (minigrid: empty, or an object that can_overlap).
 # Lava can be entered but ends the episode, so planning never walks onto it.
 _ENTERABLE = frozenset(OBJECT_TO_IDX[t] for t in ("empty", "floor", "goal", "lava"))
@@ -236,3 +238,47 @@ class EgoMap:
             state, action = parents[state]
             actions.append(action)
         return actions[::-1]
+
+    def plan_to_face(self, cell: tuple[int, int, int], max_actions: int = 256) -> list[int]:
+        """The fewest actions, over known free cells, that end facing a cell of the map
+        encoded ``cell`` (type, colour, state); empty if none is in reach or the agent
+        already faces one."""
+        walkable = self._walkable_lists()
+        wanted = np.all(self.cells == np.array(cell, dtype=np.uint8), axis=-1)
+        if not wanted.any():
+            return []
+        targets = np.zeros((self.size + 2, self.size + 2), dtype=bool)
+        targets[1:-1, 1:-1] = wanted
+        target = targets.tolist()
+        start = (self.x, self.y, self.dir)
+        parents: dict[tuple[int, int, int], tuple[tuple[int, int, int], int] | None] = {start: None}
+        queue = deque([(start, 0)])
+        while queue:
+            state, depth = queue.popleft()
+            x, y, d = state
+            fx, fy = _HEADINGS[d]
+            if target[x + fx + 1][y + fy + 1]:
+                actions = []
+                while parents[state] is not None:
+                    state, action = parents[state]
+                    actions.append(action)
+                return actions[::-1]
+            if depth >= max_actions:
+                continue
+            successors = [((x, y, (d - 1) % 4), LEFT), ((x, y, (d + 1) % 4), RIGHT)]
+            if walkable[x + fx + 1][y + fy + 1]:
+                successors.append(((x + fx, y + fy, d), FORWARD))
+            for nxt, action in successors:
+                if nxt not in parents:
+                    parents[nxt] = (state, action)
+                    queue.append((nxt, depth + 1))
+        return []
+
+    def plan_to_unlock(self, image: np.ndarray) -> list[int]:
+        """With a key in hand (the agent's own cell of its view shows what it carries),
+        the walk to face a locked door of the key's colour that the map holds; empty
+        when it carries no key, knows no such door, or already faces it."""
+        kind, colour, _ = (int(v) for v in image[AGENT_VIEW_POS[0], AGENT_VIEW_POS[1]])
+        if kind != _KEY:
+            return []
+        return self.plan_to_face((_DOOR, colour, _LOCKED))
