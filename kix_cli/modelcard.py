@@ -259,6 +259,7 @@ def checkpoint_summary(path: str | Path) -> dict[str, Any]:
                 "base": _int(stage.get("base")),
                 "pretraining": pretraining,
                 "pretraining_inherited": inherited,
+                "meta_inherited": _int(counters.get("inherited_meta_frames")),
             },
             "episodes": _int(counters.get("episodes")),
             "updates": _int(counters.get("updates")),
@@ -368,8 +369,11 @@ def reproduce_command(summary: Mapping[str, Any], out: str | None = None) -> lis
     argv += ["--frames", str(config.frames), "--seed", str(config.seed), "--preset", config.preset]
     for key, value in settings.items():
         argv += ["--set", f"{key}={_setting_text(value)}"]
+    init_from = summary["extra"].get("init_from")
     skills_from = summary["extra"].get("skills_from")
-    if skills_from:
+    if init_from:  # it brought the skills too
+        argv += ["--init-from", str(init_from)]
+    elif skills_from:
         argv += ["--skills-from", str(skills_from)]
     if out:
         argv += ["--out", out]
@@ -517,6 +521,8 @@ def card_markdown(
             ["skill pretraining frames (this run)", f"{frames['pretraining']:,}"],
             ["skill pretraining frames (adopted skills)", f"{frames['pretraining_inherited']:,}"],
         ]
+        if frames["meta_inherited"]:
+            rows.append(["meta frames of the adopted meta-policy", f"{frames['meta_inherited']:,}"])
     rows += [
         ["task episodes", f"{summary['episodes']:,}"],
         ["PPO updates", f"{summary['updates']:,}"],
@@ -524,7 +530,9 @@ def card_markdown(
         ["checkpoint written", summary["created"]],
         ["sha256 (tensors)", f"`{summary['sha256']}`"],
     ]
-    if summary["extra"].get("skills_from"):
+    if summary["extra"].get("init_from"):
+        rows.append(["started from (every network)", f"`{summary['extra']['init_from']}`"])
+    elif summary["extra"].get("skills_from"):
         rows.append(["skills from", f"`{summary['extra']['skills_from']}`"])
     lines += _table(["", ""], rows)
     if summary["skills"]:

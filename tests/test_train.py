@@ -212,6 +212,8 @@ def test_init_from_starts_from_every_network_under_new_settings(kix_r_run, tmp_p
     assert after.counters["inherited_meta_frames"] == before.counters["stage_frames"]["meta"] > 0
     for key, tensor in before.modules["meta"].items():
         assert torch.equal(tensor, after.modules["meta"][key])
+    info = json.loads(kix("ckpt", "info", str(out), "--json").stdout)
+    assert info["frames"]["meta_inherited"] == before.counters["stage_frames"]["meta"]
     for name in before.skill_names():
         for key, tensor in before.skill_state(name).items():
             assert torch.equal(tensor, after.skill_state(name)[key])

@@ -84,11 +84,15 @@ def _print_info(summary: dict[str, Any], console: Console) -> None:
         head.add_row("", f"{frames['pretraining']:,} skill pretraining in this run")
         if frames["pretraining_inherited"]:
             head.add_row("", f"{frames['pretraining_inherited']:,} pretraining of adopted skills")
+        if frames.get("meta_inherited"):
+            head.add_row("", f"{frames['meta_inherited']:,} meta stage of the adopted meta-policy")
     head.add_row("episodes", f"{summary['episodes']:,} task episodes")
     head.add_row("updates", f"{summary['updates']:,}")
     head.add_row("wall time", _hours(summary["wall_s"]))
     head.add_row("written", summary["created"])
-    if summary["extra"].get("skills_from"):
+    if summary["extra"].get("init_from"):
+        head.add_row("started from", str(summary["extra"]["init_from"]))
+    elif summary["extra"].get("skills_from"):
         head.add_row("skills from", str(summary["extra"]["skills_from"]))
     head.add_row("sha256", summary["sha256"])
     console.print(Panel(head, title=summary["name"], title_align="left", expand=False))
