@@ -19,6 +19,7 @@ was last in view longest ago.
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Iterator
 
 import numpy as np
 from minigrid.core.constants import DIR_TO_VEC, OBJECT_TO_IDX, STATE_TO_IDX
@@ -37,6 +38,21 @@ _LOCKED = STATE_TO_IDX["locked"]
 _ENTERABLE = frozenset(OBJECT_TO_IDX[t] for t in ("empty", "floor", "goal", "lava"))
 _WALKABLE = frozenset(OBJECT_TO_IDX[t] for t in ("empty", "floor", "goal"))
 _FRONT = (AGENT_VIEW_POS[0], AGENT_VIEW_POS[1] - 1)  # the view cell in front of the agent
+
+Pose = tuple[int, int, int]  # x, y, heading on the map
+Step = tuple[Pose, int]  # the pose before, and the action that left it
+
+
+def _actions_to(parents: dict[Pose, Step | None], pose: Pose) -> list[int]:
+    """The actions from the search's start to ``pose``, following its parent links."""
+    actions = []
+    link = parents[pose]
+    while link is not None:
+        pose, action = link
+        actions.append(action)
+        link = parents[pose]
+    return actions[::-1]
+
 
 # View cells (i, j) in a fixed order, and their offsets from the agent per heading.
 _VI, _VJ = np.meshgrid(np.arange(VIEW_SIZE), np.arange(VIEW_SIZE), indexing="ij")
@@ -171,37 +187,45 @@ class EgoMap:
         cells = self.reachable() if reachable is None else reachable
         return any((x + dx, y + dy) in cells for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1)))
 
-    def plan_frontier(self, max_actions: int = 64) -> list[int]:
-        """The fewest actions that end facing an unseen cell, over known free cells.
-
-        Breadth-first search over (x, y, heading); empty when no frontier is in reach
-        within ``max_actions`` (everything reachable is known, e.g. behind closed doors).
-        """
-        walkable, unseen = self._walkable_lists(), self._unseen_lists()
+    def _poses(self, max_actions: int) -> Iterator[tuple[Pose, dict[Pose, Step | None]]]:
+        """Breadth-first over poses (x, y, heading) the agent can take by turning and
+        walking over known free cells, nearest first, up to ``max_actions`` actions
+        away; each comes with the search's parent links (:func:`_actions_to`)."""
+        walkable = self._walkable_lists()
         start = (self.x, self.y, self.dir)
-        parents: dict[tuple[int, int, int], tuple[tuple[int, int, int], int] | None] = {start: None}
+        parents: dict[Pose, Step | None] = {start: None}
         queue = deque([(start, 0)])
         while queue:
             state, depth = queue.popleft()
-            x, y, d = state
-            fx, fy = _HEADINGS[d]
-            # The padded grids' border stands for "off the map": neither unseen nor free.
-            if unseen[x + fx + 1][y + fy + 1]:
-                actions = []
-                while parents[state] is not None:
-                    state, action = parents[state]
-                    actions.append(action)
-                return actions[::-1]
+            yield state, parents
             if depth >= max_actions:
                 continue
+            x, y, d = state
+            fx, fy = _HEADINGS[d]
             successors = [((x, y, (d - 1) % 4), LEFT), ((x, y, (d + 1) % 4), RIGHT)]
+            # The padded grid's border stands for "off the map": never free.
             if walkable[x + fx + 1][y + fy + 1]:
                 successors.append(((x + fx, y + fy, d), FORWARD))
             for nxt, action in successors:
                 if nxt not in parents:
                     parents[nxt] = (state, action)
                     queue.append((nxt, depth + 1))
+
+    def _plan_to_face(self, wanted: list[list[bool]], max_actions: int) -> list[int]:
+        """The fewest actions that end facing a cell ``wanted`` marks (padded lists)."""
+        for (x, y, d), parents in self._poses(max_actions):
+            fx, fy = _HEADINGS[d]
+            if wanted[x + fx + 1][y + fy + 1]:
+                return _actions_to(parents, (x, y, d))
         return []
+
+    def plan_frontier(self, max_actions: int = 64) -> list[int]:
+        """The fewest actions that end facing an unseen cell, over known free cells.
+
+        Empty when no frontier is in reach within ``max_actions`` (everything
+        reachable is known, e.g. behind closed doors).
+        """
+        return self._plan_to_face(self._unseen_lists(), max_actions)
 
     def plan_revisit(self, max_actions: int = 64) -> list[int]:
         """The fewest actions that end on the known free cell seen longest ago.
@@ -211,68 +235,23 @@ class EgoMap:
         that what it saw there (a locked door, a key) comes back into view. Ties go to
         the nearest; empty when the agent already stands on the stalest cell.
         """
-        walkable = self._walkable_lists()
         stamps = self.seen_at.tolist()
-        start = (self.x, self.y, self.dir)
-        parents: dict[tuple[int, int, int], tuple[tuple[int, int, int], int] | None] = {start: None}
-        queue = deque([(start, 0)])
-        best, oldest = start, stamps[self.x][self.y]
-        while queue:
-            state, depth = queue.popleft()
-            x, y, d = state
+        best, oldest, links = None, stamps[self.x][self.y], None
+        for (x, y, d), parents in self._poses(max_actions):
             if stamps[x][y] < oldest:
-                best, oldest = state, stamps[x][y]
-            if depth >= max_actions:
-                continue
-            fx, fy = _HEADINGS[d]
-            successors = [((x, y, (d - 1) % 4), LEFT), ((x, y, (d + 1) % 4), RIGHT)]
-            if walkable[x + fx + 1][y + fy + 1]:
-                successors.append(((x + fx, y + fy, d), FORWARD))
-            for nxt, action in successors:
-                if nxt not in parents:
-                    parents[nxt] = (state, action)
-                    queue.append((nxt, depth + 1))
-        actions = []
-        state = best
-        while parents[state] is not None:
-            state, action = parents[state]
-            actions.append(action)
-        return actions[::-1]
+                best, oldest, links = (x, y, d), stamps[x][y], parents
+        return [] if best is None or links is None else _actions_to(links, best)
 
     def plan_to_face(self, cell: tuple[int, int, int], max_actions: int = 256) -> list[int]:
         """The fewest actions, over known free cells, that end facing a cell of the map
         encoded ``cell`` (type, colour, state); empty if none is in reach or the agent
         already faces one."""
-        walkable = self._walkable_lists()
         wanted = np.all(self.cells == np.array(cell, dtype=np.uint8), axis=-1)
         if not wanted.any():
             return []
-        targets = np.zeros((self.size + 2, self.size + 2), dtype=bool)
-        targets[1:-1, 1:-1] = wanted
-        target = targets.tolist()
-        start = (self.x, self.y, self.dir)
-        parents: dict[tuple[int, int, int], tuple[tuple[int, int, int], int] | None] = {start: None}
-        queue = deque([(start, 0)])
-        while queue:
-            state, depth = queue.popleft()
-            x, y, d = state
-            fx, fy = _HEADINGS[d]
-            if target[x + fx + 1][y + fy + 1]:
-                actions = []
-                while parents[state] is not None:
-                    state, action = parents[state]
-                    actions.append(action)
-                return actions[::-1]
-            if depth >= max_actions:
-                continue
-            successors = [((x, y, (d - 1) % 4), LEFT), ((x, y, (d + 1) % 4), RIGHT)]
-            if walkable[x + fx + 1][y + fy + 1]:
-                successors.append(((x + fx, y + fy, d), FORWARD))
-            for nxt, action in successors:
-                if nxt not in parents:
-                    parents[nxt] = (state, action)
-                    queue.append((nxt, depth + 1))
-        return []
+        padded = np.zeros((self.size + 2, self.size + 2), dtype=bool)
+        padded[1:-1, 1:-1] = wanted
+        return self._plan_to_face(padded.tolist(), max_actions)
 
     def plan_to_unlock(self, image: np.ndarray) -> list[int]:
         """With a key in hand (the agent's own cell of its view shows what it carries),
