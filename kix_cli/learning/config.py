@@ -176,9 +176,12 @@ def preset(name: str) -> dict[str, Any]:
             "meta_discount": "steps",
             "explore_option": True,
             "relation_features": True,
-            # Measured on ObstructedMaze-Full (README, Task 0 ablation): 11% -> 28%
-            # training success at 0.77M meta frames, and no loss on 1Dlhb.
-            "explore_mode": "frontier",
+            # Measured on ObstructedMaze-Full (README, Task 0 ablation): frontier took
+            # training success from 11% to 28% at 0.77M meta frames; directed (frontier,
+            # revisits, walks to the carried key's door) took the bundled KIX-R from
+            # 89.0% to 97.4% on 500 validation episodes with no retraining, and left
+            # 1Dlhb at 99.0%.
+            "explore_mode": "directed",
             "fail_fast": True,
             "mask_preconditions": True,
         }
