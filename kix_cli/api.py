@@ -182,18 +182,16 @@ def train(
         if out.exists():
             raise FileExistsError(f"{out} exists; choose another out (resume with kix train)")
         run = TrainingRun(config, out, registry=registry, save_every_s=save_every, threads=threads)
+        from kix_cli.agent import require_skills
+
         if skills_from is not None:
             if str(skills_from) == BUNDLED:
                 source = bundled_skills_checkpoint(config.agent, registry)
             else:
                 source = load_for_resume(resolve_checkpoint(skills_from))
-            from kix_cli.agent import require_skills
-
             require_skills(source.skill_names(), registry, str(skills_from))
             run.adopt_skills(source, str(skills_from))
         if init_from is not None:
-            from kix_cli.agent import require_skills
-
             source = load_for_resume(resolve_checkpoint(init_from))
             require_skills(source.skill_names(), registry, str(init_from))
             run.adopt_networks(source, str(init_from))

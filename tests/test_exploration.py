@@ -117,22 +117,30 @@ def _walk(ego: EgoMap, plan: list[int]) -> tuple[int, int, int]:
     return x, y, d
 
 
+def _closed_room(env) -> None:
+    """A 5x3 room with the agent in its middle, facing east: nothing beyond it to see."""
+    for x in range(2, 9):
+        for y in range(3, 8):
+            if x in (2, 8) or y in (3, 7):
+                env.grid.set(x, y, Wall())
+    env.agent_pos, env.agent_dir = (5, 5), 0
+
+
+def _play(env, ego: EgoMap, obs, actions) -> dict:
+    """Step the world and the agent's map together; the last observation."""
+    for action in actions:
+        after, *_ = env.step(action)
+        ego.step(obs["image"], action, after["image"])
+        obs = after
+    return obs
+
+
 def test_revisit_walks_back_to_the_cell_seen_longest_ago() -> None:
     """In a closed room with nothing left unseen, the revisiting walk ends on the
     free cell whose last sighting is the oldest: the one behind the agent."""
 
-    def build(env):
-        for x in range(2, 9):
-            for y in range(3, 8):
-                if x in (2, 8) or y in (3, 7):
-                    env.grid.set(x, y, Wall())
-        env.agent_pos, env.agent_dir = (5, 5), 0
-
-    env, obs, ego = _walled_scene(build)
-    for action in (0, 0, 0, 0, FORWARD, FORWARD):  # look all round, then go east
-        after, *_ = env.step(action)
-        ego.step(obs["image"], action, after["image"])
-        obs = after
+    env, obs, ego = _walled_scene(_closed_room)
+    obs = _play(env, ego, obs, (0, 0, 0, 0, FORWARD, FORWARD))  # look all round, go east
     assert ego.plan_frontier() == []
     plan = ego.plan_revisit()
     x, y, _ = _walk(ego, plan)
@@ -141,10 +149,7 @@ def test_revisit_walks_back_to_the_cell_seen_longest_ago() -> None:
     assert int(ego.seen_at[x, y]) == oldest
     assert x < ego.x  # back west, where the agent stood looking round
     # Once there and looking, that part of the map is fresh again.
-    for action in plan:
-        after, *_ = env.step(action)
-        ego.step(obs["image"], action, after["image"])
-        obs = after
+    _play(env, ego, obs, plan)
     assert int(ego.seen_at[x, y]) == ego.clock
 
 
@@ -161,10 +166,7 @@ def test_directed_walk_faces_the_locked_door_of_the_key_in_hand(carried) -> None
 
     env, obs, ego = _walled_scene(build)
     env.unwrapped.carrying = Key(carried) if carried else None  # reset() empties the hands
-    for action in (0, 0, FORWARD, FORWARD, 0):  # turn round, walk west, look north
-        after, *_ = env.step(action)
-        ego.step(obs["image"], action, after["image"])
-        obs = after
+    obs = _play(env, ego, obs, (0, 0, FORWARD, FORWARD, 0))  # turn round, west, look north
     plan = ego.plan_to_unlock(obs["image"])
     if carried != "red":
         assert plan == []
@@ -185,15 +187,8 @@ def test_explore_modes_walk_only_where_they_say(mode: str) -> None:
     """Nothing to explore in a closed room: step and frontier take single random
     steps (step mode keeps to them even with fail-fast's map), revisit walks."""
 
-    def build(env):
-        for x in range(2, 9):
-            for y in range(3, 8):
-                if x in (2, 8) or y in (3, 7):
-                    env.grid.set(x, y, Wall())
-        env.agent_pos, env.agent_dir = (5, 5), 0
-
     skills, policies = _skills_and_policies()
-    env = FastObservationWrapper(Scene(build))
+    env = FastObservationWrapper(Scene(_closed_room))
     runner = KixRunner(
         [env], _recommender(True), skills, policies, "kix-r", 0, explore_mode=mode, fail_fast=True
     )

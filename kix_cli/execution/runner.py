@@ -238,7 +238,8 @@ class KixRunner:
         ]
         for i, s in enumerate(self.seed_of):
             self._reseed(i, s)
-        # The agent's own maps (frontier exploration only): a radius of the grid's
+        # The agent's own maps (every explore mode but step, fail-fast, the
+        # reachability mask): a radius of the grid's
         # larger side holds any pose it can reach from where it starts.
         self.maps: list[EgoMap | None] = [None] * n
         if explore_mode != "step" or fail_fast or mask_unreachable:

@@ -236,11 +236,11 @@ class EgoMap:
         the nearest; empty when the agent already stands on the stalest cell.
         """
         stamps = self.seen_at.tolist()
-        best, oldest, links = None, stamps[self.x][self.y], None
+        best, oldest, links = (self.x, self.y, self.dir), stamps[self.x][self.y], None
         for (x, y, d), parents in self._poses(max_actions):
             if stamps[x][y] < oldest:
                 best, oldest, links = (x, y, d), stamps[x][y], parents
-        return [] if best is None or links is None else _actions_to(links, best)
+        return [] if links is None else _actions_to(links, best)
 
     def plan_to_face(self, cell: tuple[int, int, int], max_actions: int = 256) -> list[int]:
         """The fewest actions, over known free cells, that end facing a cell of the map
