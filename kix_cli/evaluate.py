@@ -172,10 +172,10 @@ def evaluate_checkpoint(
     from kix_cli.learning.config import TrainConfig
 
     where = str(path)
+    torch.set_num_threads(1)  # before loading: building the networks runs their init's QR
     ckpt = load_checkpoint(path, map_optimizers=False)
     env_id = resolve_env(env) if env else ckpt.env
     config = TrainConfig.from_dict({**ckpt.config, "env": env_id, "reference_obs": reference_obs})
-    torch.set_num_threads(1)
     n = max(1, min(envs, episodes))
     result = Evaluation(ckpt=where, agent=ckpt.agent, env=env_id)
     tasks = make_task_envs(env_id, n, reference_obs)

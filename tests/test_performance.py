@@ -11,6 +11,8 @@ import os
 import subprocess
 import sys
 
+import torch
+
 # ------------------------------------------------------------- thread counts
 
 
@@ -43,3 +45,23 @@ def test_an_explicit_openblas_thread_count_is_kept() -> None:
     variable, threads = _blas_threads_in_child({"OPENBLAS_NUM_THREADS": "2"})
     assert variable == "2"
     assert threads in ("2", "unknown")
+
+
+def test_a_training_run_builds_its_networks_on_one_thread(tmp_path) -> None:
+    """The initial weights do not depend on --threads (nor on the machine's cores)."""
+    from kix_cli.learning.config import make_config
+    from kix_cli.training import TrainingRun
+
+    before = torch.get_num_threads()
+    try:
+        weights = []
+        for threads in (1, 2):
+            torch.set_num_threads(2)
+            config = make_config(agent="base", seed=4)
+            run = TrainingRun(config, tmp_path / "a.ckpt", threads=threads)
+            assert torch.get_num_threads() == 1
+            weights.append(run.modules["base"].state_dict())
+    finally:
+        torch.set_num_threads(before)
+    for key, tensor in weights[0].items():
+        assert torch.equal(tensor, weights[1][key]), key

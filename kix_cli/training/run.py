@@ -158,6 +158,13 @@ class TrainingRun:
         self.skill_objects: dict[str, Skill] = {}
         self.skills_from: str | None = None
         self.init_from: str | None = None
+        # Networks are built on one torch thread whatever ``threads`` says: the
+        # orthogonal initialisation's QR takes about 250 ms a matrix on two threads
+        # against 0.25 ms on one, and its result depends on the thread count, so a
+        # seed now gives the same initial weights on any machine and for any
+        # ``--threads`` (as the Ray actors, which build on one thread, always did).
+        # :meth:`run` sets ``threads`` for the updates.
+        torch.set_num_threads(1)
         seed_everything(config.seed)  # before any network is initialised
         if config.agent == "base":
             spec = PolicySpec(config={"in_channels": 3})
