@@ -11,7 +11,18 @@ import os
 import subprocess
 import sys
 
+import numpy as np
+import pytest
 import torch
+from kix_registry.manager import discover
+
+from kix_cli.envs.catalog import make_env
+from kix_cli.envs.fast_view import FastObservationWrapper
+from kix_cli.knowledge.fast_graphs import fast_graphs
+from kix_cli.knowledge.graphs import activation_batch
+from kix_cli.knowledge.metapolicy import MetaPolicy, MetaPolicyConfig
+from kix_cli.knowledge.metapolicy_numpy import NumpyMetaPolicy, Segments
+from kix_cli.training import meta_interactions
 
 # ------------------------------------------------------------- thread counts
 
@@ -65,3 +76,114 @@ def test_a_training_run_builds_its_networks_on_one_thread(tmp_path) -> None:
         torch.set_num_threads(before)
     for key, tensor in weights[0].items():
         assert torch.equal(tensor, weights[1][key]), key
+
+
+# ------------------------------------------------------- the numpy GATv2's sums
+
+
+@pytest.mark.parametrize("trailing", [(), (1,), (4,), (4, 16)])
+def test_segment_sums_are_np_add_at_bit_for_bit(trailing: tuple[int, ...]) -> None:
+    rng = np.random.default_rng(len(trailing))
+    for _ in range(200):
+        n = int(rng.integers(1, 30))
+        count = int(rng.integers(0, 200))
+        index = rng.integers(0, n, count)
+        index[rng.random(count) < 0.3] = 0  # a hub: one long segment
+        scale = 10.0 ** rng.uniform(-4, 4, (count, *[1] * len(trailing)))
+        values = (rng.standard_normal((count, *trailing)) * scale).astype(np.float32)
+        values[rng.random(count) < 0.05] = -0.0
+        expected = np.zeros((n, *trailing), dtype=np.float32)
+        np.add.at(expected, index, values)
+        got = Segments(index, n).sum(values)
+        assert got.dtype == expected.dtype
+        assert np.array_equal(got, expected)
+        assert not np.signbit(got[got == 0]).any()  # no -0.0 where np.add.at has +0.0
+
+
+def _reference_forward(acting: NumpyMetaPolicy, x, edge_index, edge_attr, batch, num_graphs):
+    """The numpy GATv2 as it was with ``np.add.at`` (the reference for bit-identity)."""
+    w = acting._weights()
+    config = acting.config
+    heads, dim = config.heads, config.head_dim
+    n = x.shape[0]
+    src, dst = edge_index[0], edge_index[1]
+    attr = edge_attr.astype(np.float32, copy=False)
+    if config.relation_features:
+        incoming = np.zeros((n, attr.shape[1]), dtype=np.float32)
+        outgoing = np.zeros((n, attr.shape[1]), dtype=np.float32)
+        np.add.at(incoming, dst, attr)
+        np.add.at(outgoing, src, attr)
+        x = np.concatenate([x, incoming, outgoing], axis=1)
+    keep = src != dst
+    src, dst, attr = src[keep], dst[keep], attr[keep]
+    counts = np.bincount(dst, minlength=n).astype(np.float32)
+    loop_attr = np.zeros((n, attr.shape[1]), dtype=np.float32)
+    np.add.at(loop_attr, dst, attr)
+    loop_attr /= np.maximum(counts, 1.0)[:, None]
+    nodes = np.arange(n)
+    src = np.concatenate([src, nodes])
+    dst = np.concatenate([dst, nodes])
+    attr = np.concatenate([attr, loop_attr])
+
+    def gat(name, x, slope):
+        h = (x @ w[f"{name}.lin_l.weight"].T + w[f"{name}.lin_l.bias"]).reshape(n, heads, dim)
+        edge = (attr @ w[f"{name}.lin_edge.weight"].T).reshape(-1, heads, dim)
+        m = h[src] + h[dst] + edge
+        m = np.where(m > 0, m, slope * m)
+        score = (m * w[f"{name}.att"].reshape(1, heads, dim)).sum(-1)
+        peak = np.full((n, heads), -np.inf, dtype=score.dtype)
+        np.maximum.at(peak, dst, score)
+        e = np.exp(score - peak[dst])
+        total = np.zeros((n, heads), dtype=score.dtype)
+        np.add.at(total, dst, e)
+        alpha = e / (total[dst] + 1e-16)
+        out = np.zeros((n, heads, dim), dtype=h.dtype)
+        np.add.at(out, dst, h[src] * alpha[:, :, None])
+        return out.reshape(n, heads * dim) + w[f"{name}.bias"]
+
+    def elu(v):
+        return np.where(v > 0, v, np.expm1(np.minimum(v, 0.0)))
+
+    module = acting.module
+    h = elu(gat("gat1", x.astype(np.float32, copy=False), float(module.gat1.negative_slope)))
+    h = elu(gat("gat2", h, float(module.gat2.negative_slope)))
+    pooled = np.zeros((num_graphs, h.shape[1]), dtype=h.dtype)
+    np.add.at(pooled, batch, h)
+    a = np.tanh(pooled @ w["actor.0.weight"].T + w["actor.0.bias"])
+    logits = a @ w["actor.2.weight"].T + w["actor.2.bias"]
+    c = np.tanh(pooled @ w["critic.0.weight"].T + w["critic.0.bias"])
+    values = (c @ w["critic.2.weight"].T + w["critic.2.bias"])[:, 0]
+    return logits, values
+
+
+@pytest.mark.parametrize("relation_features", [False, True])
+def test_numpy_meta_policy_is_its_add_at_version_bit_for_bit(relation_features: bool) -> None:
+    """On a tick's worth of real activated graphs at once (several environments)."""
+    names = meta_interactions(discover(), "kix-r")
+    torch.manual_seed(3)
+    config = MetaPolicyConfig(interactions=[*names, "explore"], relation_features=relation_features)
+    policy = MetaPolicy(config)
+    with torch.no_grad():
+        for p in policy.parameters():
+            p.mul_(3.0)
+    acting = NumpyMetaPolicy(policy)
+    envs = [FastObservationWrapper(make_env(env)) for env in ("full", "1dlhb", "full")]
+    observations = [env.reset(seed=10 + i)[0] for i, env in enumerate(envs)]
+    rng = np.random.default_rng(7)
+    for _ in range(60):
+        parts = []
+        for i, env in enumerate(envs):
+            observations[i], *_ = env.step(int(rng.choice([0, 1, 2, 2, 3, 4, 5])))
+            graph, types = fast_graphs(observations[i])
+            parts.append(activation_batch(types, np.arange(graph.num_nodes)))
+        offsets = np.cumsum([0, *[b.x.shape[0] for b in parts[:-1]]])
+        graph_offsets = np.cumsum([0, *[b.num_graphs for b in parts[:-1]]])
+        args = (
+            np.concatenate([b.x for b in parts]),
+            np.concatenate([b.edge_index + o for b, o in zip(parts, offsets)], 1),
+            np.concatenate([b.edge_attr for b in parts]),
+            np.concatenate([b.batch + o for b, o in zip(parts, graph_offsets)]),
+            sum(b.num_graphs for b in parts),
+        )
+        for got, expected in zip(acting(*args), _reference_forward(acting, *args)):
+            assert np.array_equal(got, expected)

@@ -10,6 +10,14 @@ are the mean of the node's incoming edge attributes (torch-geometric's
 with a softmax over each target's incoming edges, ELU, global add pool and the tanh
 actor and critic heads. PPO's re-evaluation keeps the torch module. A test checks
 both agree to float32 rounding on real graphs.
+
+Sums over edges (a node's incoming messages, the self-loops' mean attribute, the
+pool) are :class:`Segments` sums: each node's terms are added one after another in
+edge order, as ``np.add.at`` adds them, but for all nodes at once, one vectorised
+addition per position in the longest segment (an in-degree of about 6 on kix's
+graphs). The result is bit for bit ``np.add.at``'s (a test checks), at a fraction
+of its cost; ``np.add.reduceat`` and a one-hot matmul would be faster still, but they
+add in another order (pairwise, or BLAS's blocks) and so round differently.
 """
 
 from __future__ import annotations
@@ -47,6 +55,37 @@ def compatible(module: Any) -> bool:
     )
 
 
+class Segments:
+    """Where each of ``n`` segments' terms lie, for summing terms grouped by ``index``.
+
+    ``rows[k]`` holds, for every segment, the position of its ``k``-th term in
+    ``index`` order (stable), or ``len(index)``, a zero row, once the segment has
+    run out. :meth:`sum` adds the rows one after another: each segment's terms in
+    their order, from zero, exactly as ``np.add.at(out, index, values)`` does (the
+    trailing ``+ 0.0`` changes no sum: a sum from ``+0.0`` is never ``-0.0``).
+    """
+
+    def __init__(self, index: np.ndarray, n: int) -> None:
+        counts = np.bincount(index, minlength=n)
+        order = np.argsort(index, kind="stable")
+        starts = np.cumsum(counts) - counts
+        self.n = n
+        self.count = len(index)
+        self.counts = counts
+        width = int(counts.max()) if n and len(index) else 0
+        rows = starts[None, :] + np.arange(width)[:, None]  # (width, n) into order
+        inside = np.arange(width)[:, None] < counts[None, :]
+        self.rows = np.where(inside, order[np.minimum(rows, max(len(order) - 1, 0))], len(index))
+
+    def sum(self, values: np.ndarray) -> np.ndarray:
+        """``out[i] = sum of values[j] over j with index[j] == i``, in ``np.add.at``'s order."""
+        padded = np.concatenate([values, np.zeros((1, *values.shape[1:]), dtype=values.dtype)])
+        out = np.zeros((self.n, *values.shape[1:]), dtype=values.dtype)
+        for row in self.rows:
+            out += padded[row]
+        return out
+
+
 class NumpyMetaPolicy:
     """``(x, edge_index, edge_attr, batch, num_graphs) -> (logits, values)`` in numpy."""
 
@@ -73,7 +112,12 @@ class NumpyMetaPolicy:
         dst: np.ndarray,
         attr: np.ndarray,
         slope: float,
+        incoming: Segments,
+        starts: np.ndarray,
     ) -> np.ndarray:
+        """One GATv2 layer; ``incoming`` groups the edges by target, ``starts`` are
+        each target's first edge (the edges are sorted by target: every node has one,
+        its self-loop)."""
         heads, dim = self.config.heads, self.config.head_dim
         n = x.shape[0]
         h = (x @ w[f"{name}.lin_l.weight"].T + w[f"{name}.lin_l.bias"]).reshape(n, heads, dim)
@@ -81,14 +125,11 @@ class NumpyMetaPolicy:
         m = h[src] + h[dst] + edge
         m = np.where(m > 0, m, slope * m)
         score = (m * w[f"{name}.att"].reshape(1, heads, dim)).sum(-1)  # (E, H)
-        peak = np.full((n, heads), -np.inf, dtype=score.dtype)
-        np.maximum.at(peak, dst, score)
+        peak = np.maximum.reduceat(score, starts, axis=0)  # a maximum, in any order
         e = np.exp(score - peak[dst])
-        total = np.zeros((n, heads), dtype=score.dtype)
-        np.add.at(total, dst, e)
+        total = incoming.sum(e)
         alpha = e / (total[dst] + 1e-16)  # torch-geometric's softmax adds the same 1e-16
-        out = np.zeros((n, heads, dim), dtype=h.dtype)
-        np.add.at(out, dst, h[src] * alpha[:, :, None])
+        out = incoming.sum(h[src] * alpha[:, :, None])
         return out.reshape(n, heads * dim) + w[f"{name}.bias"]
 
     def __call__(
@@ -104,28 +145,31 @@ class NumpyMetaPolicy:
         src, dst = edge_index[0], edge_index[1]
         attr = edge_attr.astype(np.float32, copy=False)
         if self.config.relation_features:
-            incoming = np.zeros((n, attr.shape[1]), dtype=np.float32)
-            outgoing = np.zeros((n, attr.shape[1]), dtype=np.float32)
-            np.add.at(incoming, dst, attr)
-            np.add.at(outgoing, src, attr)
+            incoming = Segments(dst, n).sum(attr)
+            outgoing = Segments(src, n).sum(attr)
             x = np.concatenate([x, incoming, outgoing], axis=1)
         # remove_self_loops, then one self-loop per node with the mean incoming attribute
         keep = src != dst
         src, dst, attr = src[keep], dst[keep], attr[keep]
-        counts = np.bincount(dst, minlength=n).astype(np.float32)
-        loop_attr = np.zeros((n, attr.shape[1]), dtype=np.float32)
-        np.add.at(loop_attr, dst, attr)
-        loop_attr /= np.maximum(counts, 1.0)[:, None]
+        into = Segments(dst, n)
+        loop_attr = into.sum(attr)
+        loop_attr /= np.maximum(into.counts.astype(np.float32), 1.0)[:, None]
         nodes = np.arange(n)
         src = np.concatenate([src, nodes])
         dst = np.concatenate([dst, nodes])
         attr = np.concatenate([attr, loop_attr])
+        # Sorted by target (stably: each node's edges in their order, its self-loop
+        # last, the order np.add.at summed them in), so a target's edges are one run.
+        order = np.argsort(dst, kind="stable")
+        src, dst, attr = src[order], dst[order], attr[order]
+        targets = Segments(dst, n)
+        starts = np.cumsum(targets.counts) - targets.counts
         slope1 = float(self.module.gat1.negative_slope)
         slope2 = float(self.module.gat2.negative_slope)
-        h = _elu(self._gat(w, "gat1", x.astype(np.float32, copy=False), src, dst, attr, slope1))
-        h = _elu(self._gat(w, "gat2", h, src, dst, attr, slope2))
-        pooled = np.zeros((num_graphs, h.shape[1]), dtype=h.dtype)
-        np.add.at(pooled, batch, h)
+        x = x.astype(np.float32, copy=False)
+        h = _elu(self._gat(w, "gat1", x, src, dst, attr, slope1, targets, starts))
+        h = _elu(self._gat(w, "gat2", h, src, dst, attr, slope2, targets, starts))
+        pooled = Segments(batch, num_graphs).sum(h)
         a = np.tanh(pooled @ w["actor.0.weight"].T + w["actor.0.bias"])
         logits = a @ w["actor.2.weight"].T + w["actor.2.bias"]
         c = np.tanh(pooled @ w["critic.0.weight"].T + w["critic.0.bias"])
