@@ -187,3 +187,30 @@ def test_numpy_meta_policy_is_its_add_at_version_bit_for_bit(relation_features: 
         )
         for got, expected in zip(acting(*args), _reference_forward(acting, *args)):
             assert np.array_equal(got, expected)
+
+
+# ------------------------------------------------------- the recommender's cache
+
+
+def test_the_score_cache_sees_a_change_to_any_parameter() -> None:
+    """The cached parameter list is the module's, so every in-place write (any
+    parameter's, the last one's too) still empties the cache."""
+    from kix_cli.interaction.recommender import Recommender
+
+    names = meta_interactions(discover(), "kix-r")
+    torch.manual_seed(5)
+    policy = MetaPolicy(MetaPolicyConfig(interactions=names))
+    registry = discover()
+    recommender = Recommender.for_skills(policy, {n: registry.get(n).skill for n in names})
+    assert [id(p) for p in recommender._params] == [id(p) for p in policy.parameters()]
+    env = FastObservationWrapper(make_env("full"))
+    obs, _ = env.reset(seed=3)
+    graphs = [fast_graphs(obs)]
+    first = recommender.recommend(graphs, torch.Generator().manual_seed(1), greedy=True)
+    assert first[0] is not None and len(recommender._cache) == 1
+    version = recommender._cache_version
+    with torch.no_grad():
+        list(policy.parameters())[-1].add_(1.0)  # the critic's last bias
+    again = recommender.recommend(graphs, torch.Generator().manual_seed(1), greedy=True)
+    assert recommender._cache_version != version
+    assert again[0] is not None and again[0].value != first[0].value

@@ -117,6 +117,10 @@ class Recommender:
         self._grid_ok = np.isin(rules, ("no", "any"))
         self._cache: dict[bytes, tuple[torch.Tensor, torch.Tensor]] = {}
         self._cache_version: tuple[int, ...] | None = None
+        # The Parameter objects stay the same for the module's life (optimiser steps,
+        # load_state_dict and share_memory_ change their data, not them): walking
+        # policy.parameters() for every decision's version check cost 20x more.
+        self._params = list(policy.parameters())
         # Acting scores graphs in numpy (the same function, a few times faster on the
         # small batches of a decision); PPO's re-evaluation uses the torch module.
         self._acting = NumpyMetaPolicy(policy) if numpy_compatible(policy) else None
@@ -294,7 +298,7 @@ class Recommender:
         their scores do too. Any in-place change of a parameter (an optimiser step,
         ``load_state_dict``) bumps its version counter and empties the cache.
         """
-        version = tuple(p._version for p in self.policy.parameters())
+        version = tuple(p._version for p in self._params)
         if version != self._cache_version or len(self._cache) > _CACHE_LIMIT:
             self._cache.clear()
             self._cache_version = version
