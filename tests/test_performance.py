@@ -214,3 +214,68 @@ def test_the_score_cache_sees_a_change_to_any_parameter() -> None:
     again = recommender.recommend(graphs, torch.Generator().manual_seed(1), greedy=True)
     assert recommender._cache_version != version
     assert again[0] is not None and again[0].value != first[0].value
+
+
+# ------------------------------------------------------ skill action sampling
+
+
+def _multinomial_actions(runner, groups, logits):
+    """The skill groups' actions as the runner drew them before: one
+    ``torch.multinomial`` per group (or per row with episode generators)."""
+    out = []
+    for indices, group in zip(groups, logits):
+        scores = torch.from_numpy(group)
+        if runner.greedy:
+            out.append(scores.argmax(-1).numpy())
+            continue
+        probs = scores.softmax(-1)
+        if runner.per_episode:
+            rows = [
+                torch.multinomial(probs[row], 1, generator=runner.generators[i])
+                for row, i in enumerate(indices)
+            ]
+            out.append(torch.cat(rows).numpy())
+        else:
+            out.append(torch.multinomial(probs, 1, generator=runner.generator).squeeze(-1).numpy())
+    return out
+
+
+def _played(runner, ticks: int) -> list:
+    """Every step a runner asks for, and every transition's and segment's numbers."""
+    played: list = []
+    for _ in range(ticks):
+        stepping = runner.steps()
+        try:
+            i, action = next(stepping)
+            while True:
+                played.append((i, action))
+                i, action = stepping.send(runner.envs[i].step(action))
+        except StopIteration as done:
+            result = done.value
+        played += [(i, t.decision.logprob, t.reward, t.steps) for i, t in result.transitions]
+        played += [(s.env, s.skill, tuple(s.actions), tuple(s.logprobs)) for s in result.segments]
+    return played
+
+
+@pytest.mark.parametrize("per_episode", [False, True])
+def test_skill_actions_are_torch_multinomials_draws(per_episode: bool) -> None:
+    """The bundled KIX-R on Task 0, four environments, as evaluation (episode
+    generators) and as training (one generator, segments recorded) run it."""
+    import types
+
+    from kix_cli.agent import KixAgent
+    from kix_cli.checkpoint import load_checkpoint
+    from kix_cli.checkpoints import resolve_checkpoint
+    from kix_cli.envs.catalog import make_task_envs
+
+    agent = KixAgent.from_checkpoint(load_checkpoint(resolve_checkpoint("kix-r-task0")))
+    runs = []
+    for reference in (False, True):
+        envs = make_task_envs(agent.config.env, 4, False)
+        seeds = iter(range(500, 600)) if per_episode else None
+        runner = agent.runner(envs, 7, episode_seeds=seeds, record_segments=lambda name: True)
+        if reference:
+            runner._skill_actions = types.MethodType(_multinomial_actions, runner)
+        runs.append(_played(runner, 150))
+    assert len(runs[0]) > 500
+    assert runs[0] == runs[1]

@@ -332,24 +332,15 @@ class KixRunner:
         for i in executing:
             attempt = self.attempts[i]
             by_skill.setdefault(attempt.phases[attempt.phase], []).append(i)
+        # Every group's forward pass first (a group's steps change only its own
+        # environments), then all its actions from one draw of noise for the tick.
+        groups = []
         for name, indices in by_skill.items():
             obs4 = np.stack([self._skill_obs(i) for i in indices])
-            logits_np, values = self._forwards[name](obs4)
-            logits = torch.from_numpy(logits_np)
-            if self.greedy:
-                actions = logits.argmax(-1)
-            else:
-                probs = logits.softmax(-1)
-                if self.per_episode:
-                    actions = torch.cat(
-                        [
-                            torch.multinomial(probs[row], 1, generator=self.generators[i])
-                            for row, i in enumerate(indices)
-                        ]
-                    )
-                else:
-                    actions = torch.multinomial(probs, 1, generator=self.generator).squeeze(-1)
-            logprobs = log_softmax(logits_np)[np.arange(len(indices)), actions.numpy()]
+            groups.append((indices, obs4, *self._forwards[name](obs4)))
+        sampled = self._skill_actions([g[0] for g in groups], [g[2] for g in groups])
+        for (indices, obs4, logits_np, values), actions in zip(groups, sampled):
+            logprobs = log_softmax(logits_np)[np.arange(len(indices)), actions]
             for row, i in enumerate(indices):
                 attempt = self.attempts[i]
                 segment = attempt.segment
@@ -360,6 +351,35 @@ class KixRunner:
                     segment.values.append(float(values[row]))
                 yield from self._execute(i, int(actions[row]), result)
         return result
+
+    def _skill_actions(
+        self, groups: Sequence[Sequence[int]], logits: Sequence[np.ndarray]
+    ) -> list[np.ndarray]:
+        """Each skill group's actions: the logits' argmax when greedy, else exactly
+        ``torch.multinomial(softmax(logits), 1)``'s draws, group after group from the
+        tick's generator (or row by row from each episode's), made as
+        :func:`~kix_cli.interaction.recommender.exponential_noise` makes a decision's:
+        ``argmax(p / q)`` with ``q`` one ``Exp(1)`` draw for the whole tick."""
+        if self.greedy:
+            return [np.argmax(group, axis=-1) for group in logits]
+        probs = [torch.from_numpy(group).softmax(-1).numpy() for group in logits]
+        if self.per_episode:
+            noise = [
+                np.stack(
+                    [
+                        torch.empty(p.shape[1])
+                        .exponential_(1, generator=self.generators[i])
+                        .numpy()
+                        for i in indices
+                    ]
+                )
+                for indices, p in zip(groups, probs)
+            ]
+        else:
+            flat = torch.empty(sum(p.size for p in probs)).exponential_(1, generator=self.generator)
+            ends = np.cumsum([p.size for p in probs])[:-1]
+            noise = [q.reshape(p.shape) for q, p in zip(np.split(flat.numpy(), ends), probs)]
+        return [np.argmax(p / q, axis=1) for p, q in zip(probs, noise)]
 
     def _explore_action(self, i: int) -> int:
         rng = self.rngs[i] if self.per_episode else self.rng
