@@ -279,3 +279,108 @@ def test_skill_actions_are_torch_multinomials_draws(per_episode: bool) -> None:
         runs.append(_played(runner, 150))
     assert len(runs[0]) > 500
     assert runs[0] == runs[1]
+
+
+# ------------------------------------------------------- InteractionState
+
+
+def _reference_info(obj):
+    """ObjectInfo.of as it was: a new description every time."""
+    from kix_registry import ObjectInfo
+
+    if obj is None:
+        return None
+    state = "none"
+    if obj.type == "door":
+        state = "open" if obj.is_open else ("locked" if obj.is_locked else "closed")
+    contains = _reference_info(getattr(obj, "contains", None)) if obj.type == "box" else None
+    return ObjectInfo(type=obj.type, color=obj.color, state=state, contains=contains)
+
+
+def _reference_state(env, target, previous=None):
+    """InteractionState.from_env as it was, through Grid.get."""
+    from kix_registry import InteractionState
+
+    vectors = ((1, 0), (0, 1), (-1, 0), (0, -1))
+    base = env.unwrapped
+    grid = base.grid
+    ax, ay = (int(v) for v in base.agent_pos)
+    direction = int(base.agent_dir)
+    fx, fy = ax + vectors[direction][0], ay + vectors[direction][1]
+    front = grid.get(fx, fy) if 0 <= fx < grid.width and 0 <= fy < grid.height else None
+    target_pos = None
+    known = getattr(target, "cur_pos", None)
+    if (
+        known is not None
+        and 0 <= known[0] < grid.width
+        and 0 <= known[1] < grid.height
+        and grid.get(int(known[0]), int(known[1])) is target
+    ):
+        target_pos = (int(known[0]), int(known[1]))
+    for index, obj in enumerate(grid.grid if target_pos is None else ()):
+        if obj is target:
+            target_pos = (index % grid.width, index // grid.width)
+            break
+    cell_pos = target_pos if target_pos is not None else (previous and previous.cell_pos)
+    cell = _reference_info(grid.get(*cell_pos)) if cell_pos is not None else None
+    next_to_door = False
+    for dx, dy in vectors:
+        nx, ny = fx + dx, fy + dy
+        if 0 <= nx < grid.width and 0 <= ny < grid.height:
+            neighbour = grid.get(nx, ny)
+            if neighbour is not None and neighbour.type == "door":
+                next_to_door = True
+                break
+    return InteractionState(
+        agent_pos=(ax, ay),
+        agent_dir=direction,
+        front_pos=(fx, fy),
+        front=_reference_info(front),
+        carrying=_reference_info(base.carrying),
+        target=_reference_info(target),
+        target_pos=target_pos,
+        target_carried=base.carrying is target and target is not None,
+        target_in_front=front is target and target is not None,
+        cell_pos=cell_pos,
+        cell=cell,
+        front_next_to_door=next_to_door,
+    )
+
+
+def _interaction_states_match(steps: int) -> int:
+    """Random play on every environment; every object's snapshot, chained through
+    ``previous`` as a skill's are, equals the reference's. Returns the snapshots."""
+    from kix_registry import InteractionState
+
+    from kix_cli.envs.catalog import ENVS
+
+    checked = 0
+    for n, spec in enumerate(ENVS):
+        env = make_env(spec.name)
+        env.reset(seed=n)
+        rng = np.random.default_rng(n)
+        objects = [o for o in env.unwrapped.grid.grid if o is not None and o.type != "wall"]
+        previous: dict[int, tuple] = {}
+        for step in range(steps):
+            _, _, terminated, truncated, _ = env.step(int(rng.integers(0, 6)))
+            if terminated or truncated:
+                env.reset(seed=n + 1000 * step)
+                objects = [o for o in env.unwrapped.grid.grid if o is not None and o.type != "wall"]
+                previous = {}
+            for target in objects:
+                new_before, old_before = previous.get(id(target), (None, None))
+                new = InteractionState.from_env(env, target, previous=new_before)
+                old = _reference_state(env, target, previous=old_before)
+                assert new == old, (spec.name, step)
+                previous[id(target)] = (new, old)
+                checked += 1
+    return checked
+
+
+def test_interaction_state_is_the_reference_snapshot() -> None:
+    assert _interaction_states_match(300) > 10_000
+
+
+@pytest.mark.slow
+def test_interaction_state_is_the_reference_snapshot_long() -> None:
+    assert _interaction_states_match(5000) > 100_000

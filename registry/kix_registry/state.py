@@ -31,14 +31,30 @@ class ObjectInfo:
 
     @classmethod
     def of(cls, obj: Any) -> ObjectInfo | None:
-        """Describe a MiniGrid ``WorldObj`` (``None`` stays ``None``)."""
+        """Describe a MiniGrid ``WorldObj`` (``None`` stays ``None``).
+
+        Descriptions are immutable and few (type, colour, state, content), so equal
+        ones are one shared instance: a skill's predicates read several per step."""
         if obj is None:
             return None
+        kind = obj.type
         state = "none"
-        if obj.type == "door":
+        if kind == "door":
             state = "open" if obj.is_open else ("locked" if obj.is_locked else "closed")
-        contains = cls.of(getattr(obj, "contains", None)) if obj.type == "box" else None
-        return cls(type=obj.type, color=obj.color, state=state, contains=contains)
+        contains = cls.of(getattr(obj, "contains", None)) if kind == "box" else None
+        key = (cls, kind, obj.color, state, contains)
+        info = _DESCRIPTIONS.get(key)
+        if info is None:
+            if len(_DESCRIPTIONS) >= _MAX_DESCRIPTIONS:
+                _DESCRIPTIONS.clear()
+            info = _DESCRIPTIONS[key] = cls(
+                type=kind, color=obj.color, state=state, contains=contains
+            )
+        return info
+
+
+_DESCRIPTIONS: dict[tuple[Any, ...], ObjectInfo] = {}
+_MAX_DESCRIPTIONS = 4096  # far more than MiniGrid's types x colours x states
 
 
 @dataclass(frozen=True)
@@ -84,34 +100,38 @@ class InteractionState:
         """Snapshot ``env`` (a MiniGrid env or a wrapper) around the ``target`` object."""
         base = getattr(env, "unwrapped", env)
         grid = base.grid
+        # The grid's cells read directly (row-major, as Grid.get reads them): a
+        # skill's predicates take this snapshot once or twice per step.
+        cells, width, height = grid.grid, grid.width, grid.height
         ax, ay = (int(v) for v in base.agent_pos)
         direction = int(base.agent_dir)
         dx, dy = _DIR_TO_VEC[direction]
         fx, fy = ax + dx, ay + dy
-        front_obj = grid.get(fx, fy) if 0 <= fx < grid.width and 0 <= fy < grid.height else None
+        front_obj = cells[fy * width + fx] if 0 <= fx < width and 0 <= fy < height else None
 
         target_pos = None
         # MiniGrid keeps an object's cur_pos up to date; trust it when the grid agrees,
         # else scan (an object someone moved by hand).
         known = getattr(target, "cur_pos", None)
-        if (
-            known is not None
-            and 0 <= known[0] < grid.width
-            and 0 <= known[1] < grid.height
-            and grid.get(int(known[0]), int(known[1])) is target
-        ):
-            target_pos = (int(known[0]), int(known[1]))
-        for index, obj in enumerate(grid.grid if target_pos is None else ()):
+        if known is not None:
+            kx, ky = int(known[0]), int(known[1])
+            if 0 <= kx < width and 0 <= ky < height and cells[ky * width + kx] is target:
+                target_pos = (kx, ky)
+        for index, obj in enumerate(cells if target_pos is None else ()):
             if obj is target:  # identity, not equality: same-looking objects differ
-                target_pos = (index % grid.width, index // grid.width)
+                target_pos = (index % width, index // width)
                 break
         cell_pos = target_pos if target_pos is not None else (previous and previous.cell_pos)
-        cell = ObjectInfo.of(grid.get(*cell_pos)) if cell_pos is not None else None
+        cell = (
+            ObjectInfo.of(cells[cell_pos[1] * width + cell_pos[0]])
+            if cell_pos is not None
+            else None
+        )
         next_to_door = False
         for ddx, ddy in _DIR_TO_VEC:
             nx, ny = fx + ddx, fy + ddy
-            if 0 <= nx < grid.width and 0 <= ny < grid.height:
-                neighbour = grid.get(nx, ny)
+            if 0 <= nx < width and 0 <= ny < height:
+                neighbour = cells[ny * width + nx]
                 if neighbour is not None and neighbour.type == "door":
                     next_to_door = True
                     break
