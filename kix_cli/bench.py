@@ -20,6 +20,10 @@ seeded stream of random actions, resetting when an episode ends:
                        These two rows need the ray extra (``None`` without it). Ray
                        starts once, before the rows, and each row's clock starts
                        when its actors are ready: start-up is not in the frames/s.
+``eval_sps``           ``kix eval`` of the bundled KIX-R (``kix-r-task0``) on Task 0, in this
+                       process: its low-level steps per second over 64 environments in
+                       lockstep (``kix eval``'s default per worker), every episode seeded
+                       as ``kix eval`` seeds them; loading the checkpoint is not timed
 ``workload_fps``       the runs users make, end to end (collection and updates):
                        ``meta_1dlhb`` and ``meta_task0``, the meta stage with the
                        bundled skills and a meta-policy that learns (Task 0 with
@@ -198,8 +202,50 @@ def train_fps(
     return seen[-1].fps
 
 
+#: The checkpoint, environment and seed of the evaluation row (``kix eval``'s defaults).
+EVAL_CKPT, EVAL_ENV, EVAL_SEED = "kix-r-task0", "full", 1_000_000
+
+
+def eval_sps(seconds: float, envs: int = 64, seed: int = EVAL_SEED) -> float:
+    """Low-level steps per second of ``kix eval --ckpt kix-r-task0 --task 0`` in one
+    process (``--workers 1``), for about ``seconds`` after the checkpoint is loaded.
+
+    The same runner ``kix eval`` plays with: ``envs`` environments in lockstep, episode
+    ``i`` seeded ``seed + i`` with its own generators. At least one tick runs."""
+    import itertools
+
+    import torch
+
+    from kix_cli.agent import KixAgent
+    from kix_cli.checkpoint import load_checkpoint
+    from kix_cli.checkpoints import resolve_checkpoint
+    from kix_cli.envs.catalog import make_task_envs, resolve_env
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)  # as kix eval runs
+    try:
+        path = resolve_checkpoint(EVAL_CKPT)
+        env_id = resolve_env(EVAL_ENV)
+        agent = KixAgent.from_checkpoint(
+            load_checkpoint(path, map_optimizers=False), env=env_id, where=str(path)
+        )
+        tasks = make_task_envs(env_id, envs, False)
+        # as kix eval's runner, with episodes that never run out
+        runner = agent.runner(tasks, seed, episode_seeds=itertools.count(seed))
+        frames = 0
+        start = time.perf_counter()
+        deadline = start + seconds
+        while True:
+            frames += runner.tick().frames
+            now = time.perf_counter()
+            if now >= deadline:
+                return frames / (now - start)
+    finally:
+        torch.set_num_threads(before)
+
+
 #: How many measurements :func:`run_bench` makes (what ``on_measure`` counts up to).
-MEASUREMENTS = 4 + 8 + len(WORKLOADS)
+MEASUREMENTS = 4 + 8 + len(WORKLOADS) + 1
 
 
 def run_bench(
@@ -214,14 +260,15 @@ def run_bench(
 
     The four environment paths get one share each; the eight training runs (BASE
     and KIX-R: as ``kix train`` runs by default, with two rollout workers, with
-    overlapped rollouts and with two torch threads) and the three further workloads
-    get two shares each (a training iteration is long, so a short share is noisier).
+    overlapped rollouts and with two torch threads), the three further workloads
+    and the evaluation get two shares each (a training iteration is long, so a short
+    share is noisier).
     The two-worker and overlapped rows collect in Ray actors; a Ray this process has
     not already joined is started for them and shut down after them.
     """
     if seconds <= 0:
         raise ValueError("seconds must be positive")
-    share = seconds / (4 + 2 * (8 + len(WORKLOADS)))
+    share = seconds / (4 + 2 * (8 + len(WORKLOADS) + 1))
 
     def measure(name: str, run: Callable[[], Any]) -> Any:
         if on_measure is not None:
@@ -263,6 +310,7 @@ def run_bench(
         for name, spec in WORKLOADS.items()
     }
     workloads["base"] = trained["base"]
+    evaluation = measure(f"kix eval {EVAL_CKPT}", lambda: eval_sps(2 * share))
     return {
         "env_id": ENV_ID,
         "seconds": seconds,
@@ -276,6 +324,7 @@ def run_bench(
         "train_fps_overlap": overlap,
         "train_fps_two_threads": two_threads,
         "workload_fps": workloads,
+        "eval_sps": evaluation,
         "ratios": {
             "kix_env_vs_raw": kix / raw,
             "kix_env_uncached_vs_raw": uncached / raw,
@@ -290,6 +339,7 @@ def run_bench(
                 f"train_{agent}_two_threads_vs_raw": fps / raw for agent, fps in two_threads.items()
             },
             **{f"workload_{name}_vs_raw": fps / raw for name, fps in workloads.items()},
+            "eval_kix-r_task0_vs_raw": evaluation / raw,
         },
     }
 
@@ -323,6 +373,7 @@ __all__ = [
     "ENV_ID",
     "MEASUREMENTS",
     "WORKLOADS",
+    "eval_sps",
     "kix_env_sps",
     "measure_sps",
     "raw_minigrid_sps",

@@ -34,7 +34,9 @@ def test_run_bench_reports_every_measurement():
         "workload_meta_task0_vs_raw",
         "workload_skill_pretraining_vs_raw",
         "workload_base_vs_raw",
+        "eval_kix-r_task0_vs_raw",
     }
+    assert result["eval_sps"] > 0
     workloads = result["workload_fps"]
     assert set(workloads) == {"meta_1dlhb", "meta_task0", "skill_pretraining", "base"}
     assert all(fps > 0 for fps in workloads.values())
@@ -124,3 +126,9 @@ def test_without_ray_the_actor_rows_are_not_measured(monkeypatch):
     assert f"{bench.MEASUREMENTS}/{bench.MEASUREMENTS} measurements" in shown.stderr
     rows = [line for line in shown.stdout.splitlines() if "Ray actor" in line]
     assert len(rows) == 4 and all("needs the ray extra" in row for row in rows)
+
+
+def test_the_evaluation_row_plays_the_bundled_agent():
+    from kix_cli.bench import eval_sps
+
+    assert eval_sps(0.05, envs=2) > 0  # at least one tick, even past the budget

@@ -83,6 +83,7 @@ def bench_command(
             result["workload_fps"]["meta_task0"],
         ),
         ("skill pretraining (kix-r, first skill)", result["workload_fps"]["skill_pretraining"]),
+        ("kix eval --ckpt kix-r-task0 --task 0 --workers 1 (steps/s)", result["eval_sps"]),
     ]
     for name, sps in rows:
         if sps is None:  # a Ray row without the ray extra
