@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import types
 
 import numpy as np
 import pytest
@@ -261,8 +262,6 @@ def _played(runner, ticks: int) -> list:
 def test_skill_actions_are_torch_multinomials_draws(per_episode: bool) -> None:
     """The bundled KIX-R on Task 0, four environments, as evaluation (episode
     generators) and as training (one generator, segments recorded) run it."""
-    import types
-
     from kix_cli.agent import KixAgent
     from kix_cli.checkpoint import load_checkpoint
     from kix_cli.checkpoints import resolve_checkpoint
@@ -384,3 +383,31 @@ def test_interaction_state_is_the_reference_snapshot() -> None:
 @pytest.mark.slow
 def test_interaction_state_is_the_reference_snapshot_long() -> None:
     assert _interaction_states_match(5000) > 100_000
+
+
+@pytest.mark.parametrize("per_episode", [False, True])
+@pytest.mark.parametrize("dtypes", [("float32",), ("float64",), ("float32", "float64")])
+def test_skill_actions_match_multinomial_for_any_logits_dtype(per_episode, dtypes) -> None:
+    """A plugin's torch policy may act in float64: the draws follow its dtype too."""
+    from kix_cli.execution.runner import KixRunner
+
+    def runner(seed: int):
+        state = types.SimpleNamespace(greedy=False, per_episode=per_episode)
+        state.generator = torch.Generator().manual_seed(seed)
+        state.generators = [torch.Generator().manual_seed(seed + i) for i in range(12)]
+        return state
+
+    rng = np.random.default_rng(len(dtypes))
+    for seed in range(100):
+        groups = [[0, 1, 2], [3, 4, 5, 6], [7, 8, 9, 10, 11]][: int(rng.integers(1, 4))]
+        logits = [
+            (rng.standard_normal((len(g), 7)) * rng.uniform(0.1, 20)).astype(
+                dtypes[k % len(dtypes)]
+            )
+            for k, g in enumerate(groups)
+        ]
+        ours, theirs = runner(seed), runner(seed)
+        got = KixRunner._skill_actions(ours, groups, logits)
+        expected = _multinomial_actions(theirs, groups, logits)
+        assert all(np.array_equal(a, b) for a, b in zip(got, expected))
+        assert torch.equal(ours.generator.get_state(), theirs.generator.get_state())

@@ -172,6 +172,13 @@ def reference_graphs(obs: dict[str, Any]) -> tuple[Any, Any]:
     return graph, psi(graph)
 
 
+def _exponential(n: int, like: np.ndarray, generator: torch.Generator) -> np.ndarray:
+    """``n`` Exp(1) draws in ``like``'s dtype (``torch.multinomial`` draws in the
+    probabilities' dtype, and the stream depends on it)."""
+    dtype = torch.from_numpy(like).dtype
+    return torch.empty(n, dtype=dtype).exponential_(1, generator=generator).numpy()
+
+
 class KixRunner:
     """N environments driven by a recommender and a set of skill policies."""
 
@@ -365,20 +372,15 @@ class KixRunner:
         probs = [torch.from_numpy(group).softmax(-1).numpy() for group in logits]
         if self.per_episode:
             noise = [
-                np.stack(
-                    [
-                        torch.empty(p.shape[1])
-                        .exponential_(1, generator=self.generators[i])
-                        .numpy()
-                        for i in indices
-                    ]
-                )
+                np.stack([_exponential(p.shape[1], p, self.generators[i]) for i in indices])
                 for indices, p in zip(groups, probs)
             ]
-        else:
-            flat = torch.empty(sum(p.size for p in probs)).exponential_(1, generator=self.generator)
+        elif len({p.dtype for p in probs}) == 1:
+            flat = _exponential(sum(p.size for p in probs), probs[0], self.generator)
             ends = np.cumsum([p.size for p in probs])[:-1]
-            noise = [q.reshape(p.shape) for q, p in zip(np.split(flat.numpy(), ends), probs)]
+            noise = [q.reshape(p.shape) for q, p in zip(np.split(flat, ends), probs)]
+        else:  # a plugin's float64 policy beside float32 ones: one draw per group
+            noise = [_exponential(p.size, p, self.generator).reshape(p.shape) for p in probs]
         return [np.argmax(p / q, axis=1) for p, q in zip(probs, noise)]
 
     def _explore_action(self, i: int) -> int:
