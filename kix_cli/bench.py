@@ -211,7 +211,8 @@ def eval_sps(seconds: float, envs: int = 64, seed: int = EVAL_SEED) -> float:
     process (``--workers 1``), for about ``seconds`` after the checkpoint is loaded.
 
     The same runner ``kix eval`` plays with: ``envs`` environments in lockstep, episode
-    ``i`` seeded ``seed + i`` with its own generators. At least one tick runs."""
+    ``i`` seeded ``seed + i`` with its own generators. It runs until at least one
+    step is taken (the first tick only decides)."""
     import itertools
 
     import torch
@@ -238,7 +239,7 @@ def eval_sps(seconds: float, envs: int = 64, seed: int = EVAL_SEED) -> float:
         while True:
             frames += runner.tick().frames
             now = time.perf_counter()
-            if now >= deadline:
+            if now >= deadline and frames:
                 return frames / (now - start)
     finally:
         torch.set_num_threads(before)

@@ -108,6 +108,7 @@ def test_without_ray_the_actor_rows_are_not_measured(monkeypatch):
         "train_fps_overlap": {"base": None, "kix-r": None},
         "train_fps_two_threads": {"base": 70.0, "kix-r": 50.0},
         "workload_fps": {"meta_1dlhb": 1.0, "meta_task0": 1.0, "skill_pretraining": 1.0},
+        "eval_sps": 20.0,
     }
 
     def fake_bench(seconds, train_envs, on_measure):
@@ -126,9 +127,11 @@ def test_without_ray_the_actor_rows_are_not_measured(monkeypatch):
     assert f"{bench.MEASUREMENTS}/{bench.MEASUREMENTS} measurements" in shown.stderr
     rows = [line for line in shown.stdout.splitlines() if "Ray actor" in line]
     assert len(rows) == 4 and all("needs the ray extra" in row for row in rows)
+    evaluation = [line for line in shown.stdout.splitlines() if "kix eval" in line]
+    assert len(evaluation) == 1 and "0.20x" in evaluation[0]
 
 
 def test_the_evaluation_row_plays_the_bundled_agent():
     from kix_cli.bench import eval_sps
 
-    assert eval_sps(0.05, envs=2) > 0  # at least one tick, even past the budget
+    assert eval_sps(0.0, envs=2) > 0  # at least one step, even past the budget
