@@ -1,0 +1,144 @@
+"""minigrid's observation image for many environments in one compiled call.
+
+The first kernel of the compiled collection engine (issue #25, docs/performance.md):
+:func:`observe_images` computes ``gen_obs()["image"]`` for every environment of a
+batch at once, in numba, from the grid arrays each environment's
+:class:`~kix_cli.envs.fast_view.FastObservationWrapper` already keeps in sync (the
+wall-padded encoding and opacity of every cell). The view's geometry is
+``get_view_exts`` + ``slice`` + ``rotate_left``, its visibility ``Grid.process_vis``
+verbatim (both sweeps, diagonal leaks included), the agent's cell what it carries.
+``tests/test_compiled_view.py`` checks it bit for bit against minigrid's own
+``gen_obs`` over random play on every task. Collection does not use it yet.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numba
+import numpy as np
+from minigrid.core.constants import DIR_TO_VEC
+from numba.typed import List
+
+from kix_cli.envs.fast_view import PAD, FastObservationWrapper
+from kix_cli.knowledge.view import AGENT_VIEW_POS, VIEW_SIZE
+
+_DIRS = np.asarray(DIR_TO_VEC, dtype=np.int64)  # (4, 2): east, south, west, north
+_EMPTY = np.array([1, 0, 0], dtype=np.uint8)  # OBJECT_TO_IDX["empty"]
+
+
+@numba.njit(cache=True, nogil=True)
+def _process_vis(opaque: np.ndarray, mask: np.ndarray) -> None:
+    """``Grid.process_vis`` on a (7, 7) [column, row] opacity array, into ``mask``."""
+    size = opaque.shape[0]
+    mask[:, :] = False
+    mask[size // 2, size - 1] = True
+    for j in range(size - 1, -1, -1):
+        for i in range(0, size - 1):
+            if not mask[i, j] or opaque[i, j]:
+                continue
+            mask[i + 1, j] = True
+            if j > 0:
+                mask[i + 1, j - 1] = True
+                mask[i, j - 1] = True
+        for i in range(size - 1, 0, -1):
+            if not mask[i, j] or opaque[i, j]:
+                continue
+            mask[i - 1, j] = True
+            if j > 0:
+                mask[i - 1, j - 1] = True
+                mask[i, j - 1] = True
+
+
+@numba.njit(cache=True, nogil=True)
+def _observe(encodings, opacities, heights, poses, carried, see_through, dirs, out) -> None:
+    """Every environment's image into ``out`` (N, 7, 7, 3)."""
+    size = out.shape[1]
+    ax, ay = size // 2, size - 1
+    opaque = np.empty((size, size), dtype=np.bool_)
+    mask = np.empty((size, size), dtype=np.bool_)
+    index = np.empty((size, size), dtype=np.int64)
+    for n in range(out.shape[0]):
+        enc = encodings[n]
+        hp = heights[n]
+        x, y, d = poses[n, 0], poses[n, 1], poses[n, 2]
+        fx, fy = dirs[d, 0], dirs[d, 1]
+        rx, ry = -fy, fx
+        for i in range(size):
+            for j in range(size):
+                forward = ay - j
+                right = i - ax
+                cx = x + PAD + forward * fx + right * rx
+                cy = y + PAD + forward * fy + right * ry
+                k = cx * hp + cy
+                index[i, j] = k
+                opaque[i, j] = opacities[n][k]
+        if see_through[n]:
+            mask[:, :] = True
+        else:
+            _process_vis(opaque, mask)
+        for i in range(size):
+            for j in range(size):
+                if mask[i, j]:
+                    for c in range(3):
+                        out[n, i, j, c] = enc[index[i, j], c]
+                else:
+                    for c in range(3):
+                        out[n, i, j, c] = 0
+        for c in range(3):
+            out[n, ax, ay, c] = carried[n, c]
+
+
+class CompiledViews:
+    """The images of a fixed set of :class:`FastObservationWrapper` environments,
+    one compiled call for all of them (:meth:`images`)."""
+
+    def __init__(self, envs: Sequence[FastObservationWrapper]) -> None:
+        self.envs = list(envs)
+        self._bases = [env.unwrapped for env in self.envs]
+        self._encodings: Any = List()
+        self._opacities: Any = List()
+        self._held: list[tuple[np.ndarray, np.ndarray]] = []
+        for env in self.envs:
+            self._encodings.append(env._enc)
+            self._opacities.append(env._opaque)
+            self._held.append((env._enc, env._opaque))
+        n = len(self.envs)
+        self._heights = np.zeros(n, dtype=np.int64)
+        self._poses = np.zeros((n, 3), dtype=np.int64)
+        self._carried = np.zeros((n, 3), dtype=np.uint8)
+        self._see_through = np.zeros(n, dtype=np.bool_)
+
+    def images(self) -> np.ndarray:
+        """(N, 7, 7, 3) uint8: each environment's ``gen_obs()["image"]`` now."""
+        for n, (env, base) in enumerate(zip(self.envs, self._bases)):
+            enc, opaque = env._enc, env._opaque
+            held = self._held[n]
+            if enc is not held[0] or opaque is not held[1]:  # resynced: new arrays
+                self._encodings[n] = enc
+                self._opacities[n] = opaque
+                self._held[n] = (enc, opaque)
+            self._heights[n] = env._height
+            x, y = base.agent_pos
+            self._poses[n, 0], self._poses[n, 1], self._poses[n, 2] = x, y, base.agent_dir
+            carried = base.carrying
+            self._carried[n] = _EMPTY if carried is None else carried.encode()
+            self._see_through[n] = base.see_through_walls
+        out = np.empty((len(self.envs), VIEW_SIZE, VIEW_SIZE, 3), dtype=np.uint8)
+        _observe(
+            self._encodings,
+            self._opacities,
+            self._heights,
+            self._poses,
+            self._carried,
+            self._see_through,
+            _DIRS,
+            out,
+        )
+        return out
+
+
+assert AGENT_VIEW_POS == (VIEW_SIZE // 2, VIEW_SIZE - 1)
+
+__all__ = ["CompiledViews"]
