@@ -22,6 +22,8 @@ from typing import TYPE_CHECKING, Any
 import torch
 from kix_registry.errors import UserError
 
+from kix_cli.learning.choices import META_POLICIES
+
 if TYPE_CHECKING:
     from kix_registry.manager import SkillRegistry
     from kix_registry.skill import Skill
@@ -142,6 +144,10 @@ class KixAgent:
     """Each interaction's skill: what it applies to, its success and failure rules."""
     policies: Mapping[str, torch.nn.Module]
     """Each skill's interaction policy."""
+    meta_policy: str = "trained"
+    """trained (the network decides) or uniform: every decision drawn uniformly among
+    the (object, interaction) pairs the masks allow, the control that shows what the
+    masks, helpers and skills solve without the meta-policy's knowledge."""
 
     @classmethod
     def from_checkpoint(
@@ -150,13 +156,15 @@ class KixAgent:
         env: str | None = None,
         reference_obs: bool = False,
         where: str | None = None,
+        meta_policy: str = "trained",
         **overrides: Any,
     ) -> KixAgent:
         """Rebuild the agent a checkpoint holds, every network from its stored spec
         (errors are one-line :class:`AgentError`). ``env``
         replaces the environment the config names (what :meth:`task_envs` makes);
         ``overrides`` replace further config fields (``fail_fast=False``: how a lever
-        changes a trained agent)."""
+        changes a trained agent); ``meta_policy="uniform"`` replaces the meta-policy's
+        choices by uniform ones (:attr:`meta_policy`)."""
         from kix_cli.checkpoint import Checkpoint, load_checkpoint
         from kix_cli.learning.config import TrainConfig
 
@@ -164,6 +172,9 @@ class KixAgent:
             where = where or str(ckpt)
             ckpt = load_checkpoint(ckpt, map_optimizers=False)
         where = where or "the checkpoint"
+        if meta_policy not in META_POLICIES:
+            known = ", ".join(META_POLICIES)
+            raise AgentError(f"unknown meta-policy {meta_policy!r} (known: {known})")
         if ckpt.agent not in ("kix-r", "kix-a"):
             raise AgentError(f"{where} holds a {ckpt.agent} agent, not a KIX one")
         overrides["reference_obs"] = reference_obs
@@ -171,7 +182,7 @@ class KixAgent:
             overrides["env"] = env
         config = TrainConfig.from_dict({**ckpt.config, **overrides})
         meta, skills, policies = _build_from_checkpoint(ckpt, where)
-        return cls(ckpt.agent, config, meta, skills, policies)
+        return cls(ckpt.agent, config, meta, skills, policies, meta_policy)
 
     def recommender(self, meta: torch.nn.Module | None = None) -> Recommender:
         """The meta level's recommender over ``meta`` (default: the agent's own; a
@@ -183,6 +194,7 @@ class KixAgent:
             self.skills,
             self.config.object_temperature,
             self.config.mask_preconditions,
+            uniform=self.meta_policy == "uniform",
         )
 
     def runner(

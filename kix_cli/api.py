@@ -38,6 +38,7 @@ from kix_cli.checkpoint import CheckpointNotFoundError, load_checkpoint
 from kix_cli.checkpoints import BUNDLED_DIR
 from kix_cli.envs.catalog import make_task_envs, resolve_env, short_name
 from kix_cli.evaluate import PLANNER
+from kix_cli.learning.choices import META_POLICIES
 from kix_cli.learning.config import TrainConfig, make_config
 
 __all__ = [
@@ -257,6 +258,8 @@ class EvalResult:
     successes: tuple[bool, ...]
     lengths: tuple[int, ...]
     """Low-level steps of each episode."""
+    meta_policy: str | None = None
+    """trained or uniform (the control) for KIX agents; None for BASE and the planner."""
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-ready values (tuples as lists)."""
@@ -273,6 +276,7 @@ def evaluate(
     workers: int | None = 1,
     envs: int = 64,
     reference_obs: bool = False,
+    meta_policy: str = "trained",
 ) -> EvalResult:
     """Evaluate as ``kix eval --ckpt CKPT --env ENV --episodes N --seed S`` does: the
     same episodes (episode ``i`` reset with ``seed + i``, actions sampled from
@@ -284,21 +288,29 @@ def evaluate(
     script re-runs it unless its code sits under ``if __name__ == "__main__":``.
 
     ``ckpt`` is a path, a bundled checkpoint's name or ``"planner"`` (which needs
-    ``env``); ``env`` defaults to the one the checkpoint was trained on."""
+    ``env``); ``env`` defaults to the one the checkpoint was trained on.
+    ``meta_policy="uniform"`` is the control: the checkpoint's agent with every
+    decision drawn uniformly among the pairs its masks allow."""
     from kix_cli.evaluate import evaluate_checkpoint, evaluate_planner
 
     if episodes < 1:
         raise ValueError(f"episodes must be at least 1, got {episodes}")
     _check_seed(seed)
     _check_seed(seed + episodes - 1)
+    if meta_policy not in META_POLICIES:
+        raise ValueError(f"meta_policy must be one of {', '.join(META_POLICIES)}")
     if str(ckpt) == PLANNER:
+        if meta_policy != "trained":
+            raise ValueError("the planner has no meta-policy to replace")
         if env is None:
             raise ValueError("the planner needs env=")
         evaluation = evaluate_planner(env, episodes, seed)
     else:
         path = resolve_checkpoint(ckpt)
         cores = workers or os.cpu_count() or 1
-        evaluation = evaluate_checkpoint(path, env, episodes, seed, envs, reference_obs, cores)
+        evaluation = evaluate_checkpoint(
+            path, env, episodes, seed, envs, reference_obs, cores, meta_policy=meta_policy
+        )
     summary = evaluation.summary()
     low, high = summary["success_ci95"]
     return EvalResult(
@@ -313,6 +325,7 @@ def evaluate(
         returns=tuple(float(r) for r in evaluation.returns),
         successes=tuple(bool(s) for s in evaluation.successes),
         lengths=tuple(int(n) for n in evaluation.lengths),
+        meta_policy=evaluation.meta_policy,
     )
 
 

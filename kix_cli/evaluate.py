@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from kix_cli.agent import check_observations, load_state
+from kix_cli.agent import AgentError, check_observations, load_state
 from kix_cli.checkpoint import Checkpoint, load_checkpoint
 
 
@@ -62,6 +62,9 @@ class Evaluation:
     skill_attempts: dict[str, int] = field(default_factory=dict)
     skill_successes: dict[str, int] = field(default_factory=dict)
     recommendations: Counter = field(default_factory=Counter)
+    # KIX agents: "trained" or "uniform", the control (KixAgent.meta_policy); None for
+    # the planner and BASE, which have no meta-policy.
+    meta_policy: str | None = None
 
     @property
     def episodes(self) -> int:
@@ -90,6 +93,7 @@ class Evaluation:
         out: dict[str, Any] = {
             "ckpt": self.ckpt,
             "agent": self.agent,
+            "meta_policy": self.meta_policy,
             "env": self.env,
             "episodes": self.episodes,
             "success_rate": self.success_rate,
@@ -151,22 +155,33 @@ def evaluate_checkpoint(
     on_episode: OnEpisode | None = None,
     backend: str = "local",
     ray_address: str | None = None,
+    meta_policy: str = "trained",
 ) -> Evaluation:
     """Run ``episodes`` episodes of the checkpoint's agent on ``env`` (default: the
     env it was trained on), split over ``workers`` processes by seed ranges;
     ``on_episode`` is called as each one ends. ``backend="ray"`` spreads the seed
     ranges over Ray tasks instead (this machine's cores, or the cluster at
-    ``ray_address``).
+    ``ray_address``). ``meta_policy="uniform"`` plays the checkpoint's agent with the
+    uniform meta-policy (:attr:`~kix_cli.agent.KixAgent.meta_policy`).
 
     Every episode samples from generators seeded by its own seed, so the result is
     the same for any number of workers and environments, and on either backend."""
     if backend == "ray":
         return _evaluate_ray(
-            path, env, episodes, seed, envs, reference_obs, workers, on_episode, ray_address
+            path,
+            env,
+            episodes,
+            seed,
+            envs,
+            reference_obs,
+            workers,
+            on_episode,
+            ray_address,
+            meta_policy,
         )
     if workers > 1 and episodes > 1:
         return _evaluate_parallel(
-            path, env, episodes, seed, envs, reference_obs, workers, on_episode
+            path, env, episodes, seed, envs, reference_obs, workers, on_episode, meta_policy
         )
     from kix_cli.envs.catalog import make_task_envs, resolve_env
     from kix_cli.learning.config import TrainConfig
@@ -177,12 +192,17 @@ def evaluate_checkpoint(
     config = TrainConfig.from_dict({**ckpt.config, "env": env_id, "reference_obs": reference_obs})
     torch.set_num_threads(1)
     n = max(1, min(envs, episodes))
-    result = Evaluation(ckpt=where, agent=ckpt.agent, env=env_id)
+    kix = ckpt.agent != "base"
+    result = Evaluation(
+        ckpt=where, agent=ckpt.agent, env=env_id, meta_policy=meta_policy if kix else None
+    )
     tasks = make_task_envs(env_id, n, reference_obs)
     if ckpt.agent == "base":
+        if meta_policy != "trained":
+            raise AgentError(f"{where} holds a BASE agent, which has no meta-policy to replace")
         _evaluate_base(ckpt, tasks, episodes, seed, result, where, on_episode)
     else:
-        _evaluate_kix(ckpt, config, tasks, episodes, seed, result, where, on_episode)
+        _evaluate_kix(ckpt, config, tasks, episodes, seed, result, where, on_episode, meta_policy)
     return merge_evaluations([result])  # episodes in seed order
 
 
@@ -195,6 +215,7 @@ def _evaluate_parallel(
     reference_obs: bool,
     workers: int,
     on_episode: OnEpisode | None = None,
+    meta_policy: str = "trained",
 ) -> Evaluation:
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, wait
@@ -214,7 +235,9 @@ def _evaluate_parallel(
             initargs=(queue, os.getpid()),
         ) as pool:
             futures = [
-                pool.submit(_evaluate_share, path, env, b - a, seed + a, envs, reference_obs)
+                pool.submit(
+                    _evaluate_share, path, env, b - a, seed + a, envs, reference_obs, meta_policy
+                )
                 for a, b in chunks
             ]
             if queue is not None and on_episode is not None:
@@ -245,6 +268,7 @@ def _evaluate_ray(
     workers: int,
     on_episode: OnEpisode | None,
     address: str | None,
+    meta_policy: str = "trained",
 ) -> Evaluation:
     """Seed ranges as Ray tasks. The checkpoint travels as bytes through the object
     store (once), so the cluster's machines need no shared filesystem; each finished
@@ -258,7 +282,9 @@ def _evaluate_ray(
     size = max(1, min(RAY_EPISODES_PER_TASK, -(-episodes // max(1, workers))))
     starts = range(0, episodes, size)
     futures = {
-        task.remote(blob, env, min(size, episodes - a), seed + a, envs, reference_obs): a
+        task.remote(
+            blob, env, min(size, episodes - a), seed + a, envs, reference_obs, meta_policy
+        ): a
         for a in starts
     }
     parts = []
@@ -278,7 +304,13 @@ def _evaluate_ray(
 
 
 def _ray_evaluate_share(
-    blob: bytes, env: str | None, episodes: int, seed: int, envs: int, reference_obs: bool
+    blob: bytes,
+    env: str | None,
+    episodes: int,
+    seed: int,
+    envs: int,
+    reference_obs: bool,
+    meta_policy: str = "trained",
 ) -> Evaluation:
     """One Ray task's seed range, on a private copy of the checkpoint."""
     import tempfile
@@ -286,7 +318,9 @@ def _ray_evaluate_share(
     with tempfile.TemporaryDirectory(prefix="kix-eval-") as folder:
         copy = Path(folder) / "agent.ckpt"
         copy.write_bytes(blob)
-        return evaluate_checkpoint(copy, env, episodes, seed, envs, reference_obs, 1)
+        return evaluate_checkpoint(
+            copy, env, episodes, seed, envs, reference_obs, 1, meta_policy=meta_policy
+        )
 
 
 # A worker process's queue of finished episodes (set as it starts), or None.
@@ -329,11 +363,19 @@ def die_with_parent(parent: int) -> None:
 
 
 def _evaluate_share(
-    path: str | Path, env: str | None, episodes: int, seed: int, envs: int, reference_obs: bool
+    path: str | Path,
+    env: str | None,
+    episodes: int,
+    seed: int,
+    envs: int,
+    reference_obs: bool,
+    meta_policy: str = "trained",
 ) -> Evaluation:
     """One worker's seed range, reporting its episodes on the queue if it has one."""
     report = _episode_queue.put if _episode_queue is not None else None
-    return evaluate_checkpoint(path, env, episodes, seed, envs, reference_obs, 1, report)
+    return evaluate_checkpoint(
+        path, env, episodes, seed, envs, reference_obs, 1, report, meta_policy=meta_policy
+    )
 
 
 def _drain(queue: Any, on_episode: OnEpisode) -> None:
@@ -344,7 +386,9 @@ def _drain(queue: Any, on_episode: OnEpisode) -> None:
 def merge_evaluations(parts: list[Evaluation]) -> Evaluation:
     """One evaluation from several over disjoint seeds, episodes ordered by seed."""
     first = parts[0]
-    merged = Evaluation(ckpt=first.ckpt, agent=first.agent, env=first.env)
+    merged = Evaluation(
+        ckpt=first.ckpt, agent=first.agent, env=first.env, meta_policy=first.meta_policy
+    )
     rows = sorted(
         (
             (
@@ -376,14 +420,24 @@ def merge_evaluations(parts: list[Evaluation]) -> Evaluation:
 
 
 def evaluation_runner(
-    ckpt: Checkpoint, config: Any, envs: list[Any], seed: int, episodes: int, where: str
+    ckpt: Checkpoint,
+    config: Any,
+    envs: list[Any],
+    seed: int,
+    episodes: int,
+    where: str,
+    meta_policy: str = "trained",
 ) -> Any:
     """A :class:`~kix_cli.execution.runner.KixRunner` of the checkpoint's agent that
     plays the episodes seeded ``seed`` .. ``seed + episodes - 1``."""
     from kix_cli.agent import KixAgent
 
     agent = KixAgent.from_checkpoint(
-        ckpt, env=config.env, reference_obs=config.reference_obs, where=where
+        ckpt,
+        env=config.env,
+        reference_obs=config.reference_obs,
+        where=where,
+        meta_policy=meta_policy,
     )
     return agent.runner(envs, seed, episode_seeds=iter(range(seed, seed + episodes)))
 
@@ -397,11 +451,12 @@ def _evaluate_kix(
     result: Evaluation,
     where: str,
     on_episode: OnEpisode | None = None,
+    meta_policy: str = "trained",
 ) -> None:
     from kix_cli.knowledge.graphs import NODE_TYPES
 
     wanted = set(range(seed, seed + episodes))
-    runner = evaluation_runner(ckpt, config, envs, seed, episodes, where)
+    runner = evaluation_runner(ckpt, config, envs, seed, episodes, where, meta_policy)
     # Recommendations and skill phases of each environment's current episode, kept
     # only if that episode is one of the evaluated seeds.
     pending: dict[int, list[tuple[str, str]]] = {}

@@ -239,10 +239,16 @@ def _recommender(explore: bool) -> Recommender:
     return Recommender.for_skills(MetaPolicy(MetaPolicyConfig(interactions=interactions)), skills)
 
 
-@pytest.mark.parametrize("fail_fast", [False, True])
-def test_fail_fast_ends_an_impossible_open_after_one_step(fail_fast: bool) -> None:
+@pytest.mark.parametrize(
+    ("fail_fast", "preconditions"), [(False, True), (True, True), (True, False)]
+)
+def test_fail_fast_ends_an_impossible_open_after_one_step(
+    fail_fast: bool, preconditions: bool
+) -> None:
     """Only a locked door is in view: ``open`` and ``open-with-key`` (no key in hand)
-    cannot succeed. Without fail-fast each attempt runs the skill's whole budget."""
+    cannot succeed. Without fail-fast each attempt runs the skill's whole budget; so
+    it does with fail-fast on the agent's map alone (the learned preset): the door is
+    within reach, and no declared precondition is checked."""
 
     def build(env):
         for y in range(1, 10):
@@ -253,16 +259,24 @@ def test_fail_fast_ends_an_impossible_open_after_one_step(fail_fast: bool) -> No
     skills, policies = _skills_and_policies()
     env = FastObservationWrapper(Scene(build))
     runner = KixRunner(
-        [env], _recommender(False), skills, policies, "kix-r", seed=0, fail_fast=fail_fast
+        [env],
+        _recommender(False),
+        skills,
+        policies,
+        "kix-r",
+        seed=0,
+        fail_fast=fail_fast,
+        fail_fast_preconditions=preconditions,
     )
     transitions = []
     while len(transitions) < 6:
         transitions += [t for _, t in runner.tick().transitions]
     assert {t.interaction for t in transitions} <= {"open", "open-with-key"}
     assert not any(t.success for t in transitions)
+    cut = fail_fast and preconditions
     steps = {t.steps for t in transitions}
-    assert steps == ({1} if fail_fast else {8})
-    assert (runner.fast_failures > 0) == fail_fast
+    assert steps == ({1} if cut else {8})
+    assert (runner.fast_failures > 0) == cut
     assert sum(runner.failed_attempts.values()) == len(transitions)
 
 

@@ -555,15 +555,25 @@ def test_configs_stored_before_an_option_existed_keep_it_off() -> None:
     assert not make_config("paper").explore_option
 
 
-@pytest.mark.parametrize("relation_features", [False, True])
-def test_numpy_meta_policy_matches_torch_on_real_graphs(relation_features: bool) -> None:
+@pytest.mark.parametrize(
+    ("relation_features", "focus", "feasibility_head"),
+    [(False, False, False), (True, False, False), (True, True, True)],
+)
+def test_numpy_meta_policy_matches_torch_on_real_graphs(
+    relation_features: bool, focus: bool, feasibility_head: bool
+) -> None:
     from kix_cli.envs.catalog import make_env
     from kix_cli.knowledge.graphs import activation_batch
     from kix_cli.knowledge.metapolicy_numpy import NumpyMetaPolicy, compatible
 
     names = meta_interactions(discover(), "kix-r")
     torch.manual_seed(1)
-    config = MetaPolicyConfig(interactions=[*names, "explore"], relation_features=relation_features)
+    config = MetaPolicyConfig(
+        interactions=[*names, "explore"],
+        relation_features=relation_features,
+        focus_readout=focus,
+        feasibility_head=feasibility_head,
+    )
     policy = MetaPolicy(config)
     with torch.no_grad():  # larger weights than at initialisation, so differences show
         for p in policy.parameters():

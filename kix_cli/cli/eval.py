@@ -21,6 +21,7 @@ from kix_cli.cli.options import (
     task_env,
 )
 from kix_cli.envs.catalog import short_name
+from kix_cli.learning.choices import META_POLICIES
 
 
 def eval_command(
@@ -72,6 +73,16 @@ def eval_command(
         Path | None, typer.Option("--plot", help="Draw the top-k return profiles to this PNG.")
     ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON on stdout.")] = False,
+    meta_policy: Annotated[
+        str,
+        typer.Option(
+            "--meta-policy",
+            help="trained: the checkpoint's meta-policy decides; uniform: every decision "
+            "is drawn uniformly among the (object, interaction) pairs the agent's masks "
+            "allow, with the same skills and settings (the control that shows what the "
+            f"meta-policy learnt). One of: {', '.join(META_POLICIES)}.",
+        ),
+    ] = "trained",
     backend: BackendOption = Backend.local,
     ray_address: RayAddressOption = None,
 ) -> None:
@@ -85,6 +96,9 @@ def eval_command(
 
     if task is not None and env is not None:
         raise fail("give --task or --env, not both", usage=True)
+    if meta_policy not in META_POLICIES:
+        known = ", ".join(META_POLICIES)
+        raise fail(f"--meta-policy {meta_policy!r}: use one of {known}", usage=True)
     tasks = parse_tasks(task)
     targets: list[str | None] = [task_env(t) for t in tasks] if tasks else [env]
     if not ckpt and targets == [None]:
@@ -111,6 +125,8 @@ def eval_command(
             for path in paths:
                 if str(path) == PLANNER and target is None:
                     raise fail("the planner needs --task or --env", usage=True)
+                if str(path) == PLANNER and meta_policy != "trained":
+                    continue  # the planner has no meta-policy to replace
                 where = f" on task {number}" if number is not None else ""
                 on_episode = bars.episodes(f"{path.name}{where}", episodes)
                 try:
@@ -130,6 +146,7 @@ def eval_command(
                                 on_episode,
                                 backend=backend.value,
                                 ray_address=ray_address,
+                                meta_policy=meta_policy,
                             )
                         )
                 except (CheckpointError, AgentError) as error:
@@ -166,7 +183,16 @@ def _print_table(report: dict, episodes: int, seed: int) -> None:
     if report["task"] is not None:
         title = f"Task {report['task']}: {title}"
     table = Table(title=title)
-    for column in ("checkpoint", "agent", "env", "success", "95% CI", "mean return", "steps"):
+    for column in (
+        "checkpoint",
+        "agent",
+        "meta-policy",
+        "env",
+        "success",
+        "95% CI",
+        "mean return",
+        "steps",
+    ):
         left = column in ("checkpoint", "env")
         table.add_column(column, justify="left" if left else "right", overflow="fold")
     for s in report["agents"]:
@@ -174,6 +200,7 @@ def _print_table(report: dict, episodes: int, seed: int) -> None:
         table.add_row(
             Path(str(s["ckpt"])).name,
             s["agent"],
+            s.get("meta_policy") or "-",
             short_name(s["env"]),
             f"{s['success_rate']:.1%}",
             f"{low:.1%}–{high:.1%}",

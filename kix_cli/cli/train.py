@@ -205,7 +205,11 @@ def train_command(
     preset: Annotated[
         str,
         typer.Option(
-            "--preset", help="default or paper.", rich_help_panel=Learning, **choices(*PRESETS)
+            "--preset",
+            help="default (declared preconditions and directed walks), paper (Table 2) or "
+            "learned (no knowledge of what works on what is written in).",
+            rich_help_panel=Learning,
+            **choices(*PRESETS),
         ),
     ] = "default",
     out: Annotated[

@@ -49,7 +49,9 @@ def transfer_command(
     frames: Annotated[int, typer.Option("--frames", min=1, help="Meta-stage frames.")] = 1_000_000,
     envs: Annotated[int, typer.Option("--envs", min=1, help="Parallel environments.")] = 16,
     seed: Annotated[int, typer.Option("--seed", help="Run seed.")] = 0,
-    preset: Annotated[str, typer.Option("--preset", help="default or paper.")] = "default",
+    preset: Annotated[
+        str, typer.Option("--preset", help="default, paper or learned (see kix train --help).")
+    ] = "default",
     episodes: Annotated[
         int, typer.Option("--episodes", min=0, help="Evaluation episodes afterwards.")
     ] = 200,

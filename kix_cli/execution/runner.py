@@ -193,6 +193,7 @@ class KixRunner:
         explore_mode: str = "step",
         fail_fast: bool = False,
         mask_unreachable: bool = False,
+        fail_fast_preconditions: bool = True,
     ) -> None:
         if variant not in ("kix-a", "kix-r"):
             raise ValueError(f"unknown KIX variant {variant!r}")
@@ -217,6 +218,7 @@ class KixRunner:
         self.greedy = greedy
         self.explore_mode = explore_mode
         self.fail_fast = fail_fast
+        self.fail_fast_preconditions = fail_fast_preconditions
         self.mask_unreachable = mask_unreachable
         self.generator = torch.Generator().manual_seed(seed)
         self.rng = np.random.default_rng(seed)
@@ -442,9 +444,12 @@ class KixRunner:
 
     def _feasible(self, i: int, instance: Any, decision: Decision) -> bool:
         """Could the recommended interaction succeed, as far as the agent can see?
-        Its preconditions hold and its target is within reach (:meth:`_within_reach`)."""
+        Its target is within reach (:meth:`_within_reach`) and, with
+        ``fail_fast_preconditions``, its declared preconditions hold."""
         node = decision.target_node
-        if not self.recommender.preconditions_hold(instance, node, decision.interaction):
+        if self.fail_fast_preconditions and not self.recommender.preconditions_hold(
+            instance, node, decision.interaction
+        ):
             return False
         ego = self.maps[i]
         return ego is None or self._within_reach(ego, instance, node)

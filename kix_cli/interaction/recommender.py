@@ -24,6 +24,11 @@ candidate to which nothing applies is never chosen. With no candidate at all,
 :meth:`Recommender.recommend` returns ``None`` for that environment and the caller
 explores (see :mod:`kix_cli.execution.runner`).
 
+The uniform meta-policy (``uniform=True``, the control of every results table): the
+same masks, but the (object, interaction) pair is drawn uniformly from the pairs they
+allow, whatever the network says. What an agent solves this way is what its masks,
+helpers and skills solve without any learnt knowledge.
+
 The explore option (not in the paper): when the meta-policy's interaction list ends
 with :data:`EXPLORE`, the agent node itself is one more candidate, to which only
 ``explore`` applies (its activated graph has an ``activated`` self-loop on the
@@ -87,8 +92,11 @@ class Recommender:
         temperature: float = 1.0,
         requires: Sequence[Sequence[str]] | None = None,
         preconditions: Sequence[Sequence[str]] | None = None,
+        uniform: bool = False,
     ) -> None:
         interactions = policy.config.interactions
+        # Draw every decision uniformly among the pairs the masks allow (the control).
+        self.uniform = uniform
         self.explore = bool(interactions) and interactions[-1] == EXPLORE
         if preconditions is None:
             preconditions = requires if requires is not None else [()] * len(applies_to)
@@ -128,8 +136,10 @@ class Recommender:
         skills: Mapping[str, Any],
         temperature: float = 1.0,
         mask_preconditions: bool = False,
+        uniform: bool = False,
     ) -> Recommender:
-        """A recommender over the policy's interactions, with their skills' rules."""
+        """A recommender over the policy's interactions, with their skills' rules
+        (``uniform``: the uniform meta-policy over the same masks)."""
         chosen = [skills[name] for name in policy.config.interactions if name != EXPLORE]
         return cls(
             policy,
@@ -138,6 +148,7 @@ class Recommender:
             temperature=temperature,
             requires=[s.requires for s in chosen] if mask_preconditions else None,
             preconditions=[s.requires for s in chosen],
+            uniform=uniform,
         )
 
     def candidates(self, graph: InstanceGraph) -> np.ndarray:
@@ -202,17 +213,29 @@ class Recommender:
         )
         return logits, values, sizes
 
+    def _heads(
+        self, logits: torch.Tensor, values: torch.Tensor, mask: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(object scores (K,), interaction logits (K, P)) of the candidates, with the
+        feasibility head's log-chances added when the policy has one: log p(success)
+        to each interaction, and the best applicable one's to its object's score."""
+        n = mask.shape[1]
+        scores = logits[:, n] if logits.shape[1] > n else values
+        scores = scores / self.temperature
+        interaction = logits[:, :n]
+        if self.policy.config.feasibility_head:
+            bias = feasibility_bias(logits, n, self.explore)
+            interaction = interaction + bias
+            scores = scores + torch.where(mask, bias, _NEG).amax(dim=1)
+        return scores, interaction
+
     def _distributions(
         self, logits: torch.Tensor, values: torch.Tensor, mask: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Log p(object) (K,) and log p(interaction | object) (K, P) for one decision."""
         usable = mask.any(dim=1)
-        n = mask.shape[1]
-        scores = logits[:, n] if logits.shape[1] > n else values
-        logits = logits[:, :n]
-        object_logits = torch.where(
-            usable, scores / self.temperature, torch.full_like(scores, _NEG)
-        )
+        scores, logits = self._heads(logits, values, mask)
+        object_logits = torch.where(usable, scores, torch.full_like(scores, _NEG))
         log_object = torch.log_softmax(object_logits, dim=0)
         masked = torch.where(mask, logits, torch.full_like(logits, _NEG))
         log_interaction = torch.log_softmax(masked, dim=1)
@@ -241,6 +264,11 @@ class Recommender:
         candidates = [self.candidates(g) for g, _ in graphs]
         decisions: list[Decision | None] = [None] * len(graphs)
         if not active:
+            return decisions
+        if self.uniform:
+            rngs = [generator[i] for i in active] if own else [generator] * len(active)
+            for i, rng in zip(active, rngs):
+                decisions[i] = self._uniform_decision(graphs[i], candidates[i], masks[i], rng)
             return decisions
         scored = self._cached_scores(
             [graphs[i][1] for i in active], [candidates[i] for i in active]
@@ -276,6 +304,31 @@ class Recommender:
                 target_id=int(instance.ids[node]),
             )
         return decisions
+
+    def _uniform_decision(
+        self,
+        graphs: tuple[InstanceGraph, TypeGraph],
+        candidates: np.ndarray,
+        mask: np.ndarray,
+        generator: torch.Generator,
+    ) -> Decision:
+        """One (object, interaction) pair drawn uniformly among those ``mask`` allows."""
+        instance, types = graphs
+        pairs = np.flatnonzero(mask)
+        pick = int(torch.randint(len(pairs), (1,), generator=generator))
+        k, p = divmod(int(pairs[pick]), mask.shape[1])
+        node = int(candidates[k])
+        return Decision(
+            type_graph=types,
+            candidates=candidates,
+            mask=mask,
+            choice=k,
+            interaction=p,
+            logprob=-float(np.log(len(pairs))),
+            value=0.0,
+            target_node=node,
+            target_id=int(instance.ids[node]),
+        )
 
     def clear_cache(self) -> None:
         """Forget every cached score. A rollout process calls this before it collects:
@@ -313,6 +366,20 @@ class Recommender:
                 self._cache[key] = (logits[start : start + size], values[start : start + size])
                 start += size
         return [self._cache[key] for key in keys]
+
+    def feasibility_logits(
+        self, decisions: Sequence[Decision], batches: Sequence[GraphBatch] | None = None
+    ) -> torch.Tensor:
+        """(B,) the feasibility head's logit for each decision's chosen object and
+        interaction, with gradients (the head's training signal)."""
+        logits, _, sizes = self._scores(
+            [d.type_graph for d in decisions], [d.candidates for d in decisions], batches=batches
+        )
+        n = decisions[0].mask.shape[1]
+        starts = np.cumsum([0, *sizes[:-1]])
+        rows = torch.tensor([int(a) + d.choice for a, d in zip(starts, decisions)])
+        columns = torch.tensor([n + 1 + d.interaction for d in decisions])
+        return logits[rows, columns]
 
     def evaluate(
         self,
@@ -355,15 +422,14 @@ class Recommender:
         count = len(decisions)
         group = torch.repeat_interleave(torch.arange(count), torch.tensor(sizes))
         mask = torch.from_numpy(np.concatenate([d.mask for d in decisions]))
-        n = mask.shape[1]
-        scores = logits[:, n] if logits.shape[1] > n else values
-        scores = torch.where(mask.any(dim=1), scores / self.temperature, _NEG)
+        scores, interaction_logits = self._heads(logits, values, mask)
+        scores = torch.where(mask.any(dim=1), scores, _NEG)
         # log-softmax of the object scores within each decision
         peak = torch.full((count,), _NEG).scatter_reduce(0, group, scores.detach(), "amax")
         shifted = (scores - peak[group]).exp()
         total = torch.zeros(count).index_add(0, group, shifted)
         log_object = scores - (peak + total.log())[group]
-        log_interaction = torch.log_softmax(torch.where(mask, logits[:, :n], _NEG), dim=1)
+        log_interaction = torch.log_softmax(torch.where(mask, interaction_logits, _NEG), dim=1)
         p_object = log_object.exp()
         starts = torch.tensor(np.cumsum([0, *sizes[:-1]]), dtype=torch.long)
         chosen = starts + torch.tensor([d.choice for d in decisions])
@@ -375,6 +441,17 @@ class Recommender:
         entropy = torch.zeros(count).index_add(0, group, per_candidate)
         state = torch.zeros(count).index_add(0, group, p_object.detach() * values)
         return logprob, entropy, values[chosen], state
+
+
+def feasibility_bias(logits: torch.Tensor, n: int, explore: bool) -> torch.Tensor:
+    """(K, P) log-chances of success from the feasibility columns of ``logits`` (after
+    the P interaction logits and the activation score), without gradient: the head
+    learns from outcomes alone, not from PPO. Explore gets none (nothing to fail)."""
+    bias = torch.nn.functional.logsigmoid(logits[:, n + 1 : 2 * n + 1]).detach()
+    if explore:
+        bias = bias.clone()
+        bias[:, -1] = 0.0
+    return bias
 
 
 def score_key(graph: TypeGraph, candidates: np.ndarray) -> bytes:

@@ -17,7 +17,7 @@ import torch
 from torch import nn
 from torch_geometric.nn import GATv2Conv, global_add_pool
 
-from kix_cli.knowledge.graphs import RELATIONS, TYPE_FEATURES
+from kix_cli.knowledge.graphs import ACTIVATED, CARRYING, RELATIONS, TYPE_FEATURES
 
 META_ARCH = "kix-gatv2"
 
@@ -53,6 +53,28 @@ class MetaPolicyConfig:
     as it was, so the meta-policy cannot tell its tenth try from its first. False (what
     checkpoints without this key were trained with) keeps the type features alone."""
 
+    focus_readout: bool = False
+    """The heads read the activated object's own node embedding beside the pooled
+    graph (beyond the paper, whose readout is the pool alone). A sum over nodes
+    hardly tells which of two doors is the activated one: the activated relation
+    changes one term of the sum, and the change is nearly the same for either door,
+    so "open the closed door" and "open the locked one" score alike. The two are
+    layer-normalised: a sum over up to a dozen nodes saturates the heads' tanh
+    layers, and a saturated layer cannot learn which door it sees. The heads also
+    read the input features of the activated node and of the carried one (the
+    target of the agent's ``carrying`` relation; zeros when its hands are empty):
+    after two attention layers the embeddings of a red locked door and a blue closed
+    one differ by little, the inputs by their colour and state. False (what
+    checkpoints without this key were trained with) pools alone."""
+
+    feasibility_head: bool = False
+    """An auxiliary head: each interaction's chance of succeeding on the activated
+    object, learnt from the outcomes of the agent's own attempts (the options
+    framework's initiation set, beyond the paper). The recommender adds its log to
+    the interaction's logit and the best one to the object's score, so the policy
+    leans away from what its own experience says fails. Needs ``activation_score``.
+    False (what checkpoints without this key were trained with) has no such head."""
+
     @property
     def history_width(self) -> int:
         """Node features the runner appends to each type graph (0 without history)."""
@@ -75,9 +97,10 @@ def _orthogonal(layer: nn.Linear, gain: float) -> nn.Linear:
 
 
 class MetaPolicy(nn.Module):
-    """GATv2 actor-critic; ``forward`` returns (logits (G, P [+1]), values (G,)).
+    """GATv2 actor-critic; ``forward`` returns (logits (G, P [+1] [+P]), values (G,)).
 
-    With ``activation_score`` the last logit column is the object's activation score.
+    With ``activation_score`` column P is the object's activation score; with
+    ``feasibility_head`` the P columns after it are the feasibility logits.
     """
 
     def __init__(self, config: MetaPolicyConfig) -> None:
@@ -85,22 +108,37 @@ class MetaPolicy(nn.Module):
         if not config.interactions:
             raise ValueError("the meta-policy needs at least one interaction type")
         self.config = config
+        if config.feasibility_head and not config.activation_score:
+            raise ValueError("the feasibility head needs activation_score")
         self.n_outputs = len(config.interactions) + int(config.activation_score)
         width = config.heads * config.head_dim
         common = {"heads": config.heads, "edge_dim": config.edge_features, "share_weights": True}
         self.gat1 = GATv2Conv(config.input_features, config.head_dim, **common)
         self.gat2 = GATv2Conv(width, config.head_dim, **common)
         gain = math.sqrt(2)
+        readout = width
+        if config.focus_readout:
+            self.readout_norm = nn.LayerNorm(2 * width)
+            readout = 2 * width + 2 * config.input_features
         self.actor = nn.Sequential(
-            _orthogonal(nn.Linear(width, config.hidden), gain),
+            _orthogonal(nn.Linear(readout, config.hidden), gain),
             nn.Tanh(),
             _orthogonal(nn.Linear(config.hidden, self.n_outputs), 0.01),
         )
         self.critic = nn.Sequential(
-            _orthogonal(nn.Linear(width, config.hidden), gain),
+            _orthogonal(nn.Linear(readout, config.hidden), gain),
             nn.Tanh(),
             _orthogonal(nn.Linear(config.hidden, 1), 1.0),
         )
+        if config.feasibility_head:
+            # Logits of P(success | activated graph, interaction), one per interaction;
+            # their columns follow the actor's in forward's output.
+            self.feasibility = nn.Sequential(
+                _orthogonal(nn.Linear(readout, config.hidden), gain),
+                nn.Tanh(),
+                # A classifier's gain, not a policy's near-uniform start.
+                _orthogonal(nn.Linear(config.hidden, len(config.interactions)), 1.0),
+            )
 
     #: Compute each GATv2 layer with :func:`fused_gatv2` (the same function of the same
     #: parameters) instead of torch-geometric's message passing. False runs the
@@ -125,7 +163,36 @@ class MetaPolicy(nn.Module):
             h = nn.functional.elu(self.gat1(x, edge_index, edge_attr))
             h = nn.functional.elu(self.gat2(h, edge_index, edge_attr))
         pooled = global_add_pool(h, batch, size=num_graphs)
-        return self.actor(pooled), self.critic(pooled).squeeze(-1)
+        if self.config.focus_readout:
+            focus = _target_rows(h, edge_index, edge_attr, batch, num_graphs, ACTIVATED)
+            pooled = torch.cat(
+                [
+                    self.readout_norm(torch.cat([pooled, focus], dim=1)),
+                    _target_rows(x, edge_index, edge_attr, batch, num_graphs, ACTIVATED),
+                    _target_rows(x, edge_index, edge_attr, batch, num_graphs, CARRYING),
+                ],
+                dim=1,
+            )
+        logits = self.actor(pooled)
+        if self.config.feasibility_head:
+            logits = torch.cat([logits, self.feasibility(pooled)], dim=1)
+        return logits, self.critic(pooled).squeeze(-1)
+
+
+def _target_rows(
+    h: torch.Tensor,
+    edge_index: torch.Tensor,
+    edge_attr: torch.Tensor,
+    batch: torch.Tensor,
+    num_graphs: int,
+    relation: int,
+) -> torch.Tensor:
+    """(G, width) the rows of ``h`` of each graph's node that ``relation``'s edge
+    points to (the activated or the carried object; zeros in a graph with none)."""
+    targets = edge_index[1][edge_attr[:, relation] > 0]
+    return h.new_zeros(num_graphs, h.shape[1]).index_add(
+        0, batch.index_select(0, targets), h.index_select(0, targets)
+    )
 
 
 def _with_mean_self_loops(

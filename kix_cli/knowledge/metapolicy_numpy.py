@@ -19,6 +19,8 @@ from typing import Any
 import numpy as np
 from torch import nn
 
+from kix_cli.knowledge.graphs import ACTIVATED, CARRYING
+
 
 def _elu(x: np.ndarray) -> np.ndarray:
     return np.where(x > 0, x, np.expm1(np.minimum(x, 0.0)))
@@ -42,9 +44,25 @@ def compatible(module: Any) -> bool:
             and conv.dropout == 0.0
         ):
             return False
-    return all(
-        type(head[1]) is nn.Tanh and len(head) == 3 for head in (module.actor, module.critic)
-    )
+    heads = [module.actor, module.critic]
+    if module.config.feasibility_head:
+        heads.append(module.feasibility)
+    return all(type(head[1]) is nn.Tanh and len(head) == 3 for head in heads)
+
+
+def _target_rows(
+    h: np.ndarray,
+    edge_index: np.ndarray,
+    edge_attr: np.ndarray,
+    batch: np.ndarray,
+    num_graphs: int,
+    relation: int,
+) -> np.ndarray:
+    """The rows of ``h`` that each graph's ``relation`` edge points to (zeros: none)."""
+    targets = edge_index[1][edge_attr[:, relation] > 0]
+    out = np.zeros((num_graphs, h.shape[1]), dtype=np.float32)
+    np.add.at(out, batch[targets], h[targets])
+    return out
 
 
 class NumpyMetaPolicy:
@@ -126,8 +144,28 @@ class NumpyMetaPolicy:
         h = _elu(self._gat(w, "gat2", h, src, dst, attr, slope2))
         pooled = np.zeros((num_graphs, h.shape[1]), dtype=h.dtype)
         np.add.at(pooled, batch, h)
+        if self.config.focus_readout:
+            focus = _target_rows(h, edge_index, edge_attr, batch, num_graphs, ACTIVATED)
+            joined = np.concatenate([pooled, focus], axis=1)
+            mean = joined.mean(axis=1, keepdims=True)
+            var = ((joined - mean) ** 2).mean(axis=1, keepdims=True)
+            eps = self.module.readout_norm.eps
+            joined = (joined - mean) / np.sqrt(var + eps)
+            joined = joined * w["readout_norm.weight"] + w["readout_norm.bias"]
+            pooled = np.concatenate(
+                [
+                    joined,
+                    _target_rows(x, edge_index, edge_attr, batch, num_graphs, ACTIVATED),
+                    _target_rows(x, edge_index, edge_attr, batch, num_graphs, CARRYING),
+                ],
+                axis=1,
+            )
         a = np.tanh(pooled @ w["actor.0.weight"].T + w["actor.0.bias"])
         logits = a @ w["actor.2.weight"].T + w["actor.2.bias"]
+        if self.config.feasibility_head:
+            f = np.tanh(pooled @ w["feasibility.0.weight"].T + w["feasibility.0.bias"])
+            feasible = f @ w["feasibility.2.weight"].T + w["feasibility.2.bias"]
+            logits = np.concatenate([logits, feasible], axis=1)
         c = np.tanh(pooled @ w["critic.0.weight"].T + w["critic.0.bias"])
         values = (c @ w["critic.2.weight"].T + w["critic.2.bias"])[:, 0]
         return logits, values

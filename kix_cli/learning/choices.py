@@ -5,6 +5,9 @@ from __future__ import annotations
 
 AGENTS: tuple[str, ...] = ("kix-r", "kix-a", "base")
 STAGES: tuple[str, ...] = ("all", "skills", "meta")
-PRESETS: tuple[str, ...] = ("default", "paper")
+PRESETS: tuple[str, ...] = ("default", "paper", "learned")
 META_DISCOUNTS: tuple[str, ...] = ("steps", "decision")
 EXPLORE_MODES: tuple[str, ...] = ("step", "frontier", "revisit", "directed")
+#: What decides at the meta level when acting: the trained network, or the uniform
+#: control (every decision uniform among the pairs the masks allow).
+META_POLICIES: tuple[str, ...] = ("trained", "uniform")

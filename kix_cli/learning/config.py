@@ -3,8 +3,13 @@
 ``paper`` is Table 2 of the paper. ``default`` is what learns faster on a 2-core
 machine: larger learning rates and entropy bonus for both levels, longer skill
 rollouts, and the helpers beyond the paper (the explore option, relation features,
-frontier exploration, fail-fast, precondition masks; see the README's learning
-section for the comparisons).
+directed exploration, fail-fast, precondition masks; see docs/results.md for the
+comparisons). Two of those helpers are declared knowledge of the task: the
+precondition masks (and fail-fast on them) say which interaction works on which
+object in which state, and the directed walk carries a key to its door.
+``learned`` keeps the default's learning rates and the knowledge-free helpers
+(exploration and fail-fast on the agent's own map, its decision history) and writes
+in none of that: the meta-policy has to learn it.
 """
 
 from __future__ import annotations
@@ -80,8 +85,15 @@ class TrainConfig:
     never seen, planned on its own dead-reckoned map (not in the paper); "revisit",
     frontier, and with nothing left unseen a walk back to the cell seen longest ago."""
     fail_fast: bool = False
-    """End an interaction whose declared preconditions visibly fail at once, after one
-    no-op step, instead of running its reach and skill budget (not in the paper)."""
+    """End an interaction that visibly cannot succeed at once, after one no-op step,
+    instead of running its reach and skill budget (not in the paper): its target has
+    no free cell beside it that the agent's own map knows a way to, or (with
+    ``fail_fast_preconditions``) its declared preconditions visibly fail."""
+    fail_fast_preconditions: bool = True
+    """With ``fail_fast``, also fail fast on the skills' declared preconditions (a key
+    of the door's colour, a closed door, empty hands). False leaves only the agent's
+    own map as the test, so no written rule about objects decides (the learned
+    preset)."""
     mask_unreachable: bool = False
     """Do not offer interactions with targets that have no free cell beside them the
     agent's own map knows a way to (a door behind its blocking ball); not in the
@@ -93,6 +105,15 @@ class TrainConfig:
     history_features: bool = False
     """Give each node of the meta-policy's type graph the agent's own record of this
     episode: how often each interaction failed and succeeded on that object (see
+    :class:`~kix_cli.knowledge.metapolicy.MetaPolicyConfig`; not in the paper)."""
+    focus_readout: bool = False
+    """The meta-policy's heads read the activated object's own embedding beside the
+    pooled graph, so they can tell which of two doors they score (see
+    :class:`~kix_cli.knowledge.metapolicy.MetaPolicyConfig`; not in the paper)."""
+    feasibility_head: bool = False
+    """Learn each interaction's chance of success on the activated object from the
+    agent's own attempts (an auxiliary head of the meta-policy trained on every
+    attempt's outcome), and lean the policy towards what is likely to work (see
     :class:`~kix_cli.knowledge.metapolicy.MetaPolicyConfig`; not in the paper)."""
     object_temperature: float = 1.0
     """Temperature of the softmax over candidate activation values."""
@@ -140,8 +161,11 @@ ADDED_FIELDS: dict[str, Any] = {
     "explore_option": False,
     "explore_mode": "step",
     "fail_fast": False,
+    "fail_fast_preconditions": True,
     "mask_unreachable": False,
     "history_features": False,
+    "focus_readout": False,
+    "feasibility_head": False,
 }
 
 
@@ -163,6 +187,7 @@ def preset(name: str) -> dict[str, Any]:
             "history_features": False,
             "explore_mode": "step",
             "fail_fast": False,
+            "fail_fast_preconditions": True,
             "mask_unreachable": False,
         }
     if name == "default":
@@ -183,7 +208,32 @@ def preset(name: str) -> dict[str, Any]:
             # 1Dlhb at 99.0%.
             "explore_mode": "directed",
             "fail_fast": True,
+            "fail_fast_preconditions": True,
             "mask_preconditions": True,
+        }
+    if name == "learned":
+        # Nothing written says which interaction works on which object in which state:
+        # no precondition masks, no fail-fast on them, no walk that knows what a key is
+        # for. Kept: what applies to which object type, exploration on the agent's own
+        # map (revisit), fail-fast and the mask on that map's reachability, the
+        # agent's own decision history.
+        meta = PPOConfig(lr=3e-4, entropy_coef=0.01, value_coef=0.5, minibatch_size=64)
+        skill = PPOConfig(lr=2.5e-4, entropy_coef=0.01, value_coef=0.5, minibatch_size=256)
+        return {
+            "meta_ppo": meta,
+            "skill_ppo": skill,
+            "meta_exp_size": 8,
+            "exp_size": 128,
+            "meta_discount": "decision",
+            "explore_option": True,
+            "relation_features": True,
+            "history_features": True,
+            "focus_readout": True,
+            "explore_mode": "revisit",
+            "fail_fast": True,
+            "fail_fast_preconditions": False,
+            "mask_preconditions": False,
+            "mask_unreachable": True,
         }
     raise ValueError(f"unknown preset {name!r} (known: {', '.join(PRESETS)})")
 
@@ -197,6 +247,7 @@ def runner_options(config: TrainConfig) -> dict[str, Any]:
         "interaction_cost": config.interaction_cost,
         "explore_mode": config.explore_mode,
         "fail_fast": config.fail_fast,
+        "fail_fast_preconditions": config.fail_fast_preconditions,
         "mask_unreachable": config.mask_unreachable,
     }
 

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from kix_cli.execution.runner import KixRunner, MetaTransition, Segment
-from kix_cli.interaction.recommender import Decision, Recommender, score_key
+from kix_cli.interaction.recommender import EXPLORE, Decision, Recommender, score_key
 from kix_cli.knowledge.graphs import activation_batch
 from kix_cli.learning.ppo import (
     PPOConfig,
@@ -30,8 +30,10 @@ from kix_cli.learning.rollouts import LocalRollouts, Rollouts, Share
 from kix_cli.learning.stats import RunStats
 
 # What a collector's share of a meta batch is: the decisions with their
-# advantages and returns (GAE runs per environment, so it runs where they were played).
-Prepared = tuple[list[Decision], list[float], list[float]]
+# advantages, returns (GAE runs per environment, so it runs where they were played)
+# and outcomes (1.0 / 0.0 for an interaction that succeeded / failed, nan for an
+# exploration: the feasibility head's labels).
+Prepared = tuple[list[Decision], list[float], list[float], list[float]]
 
 
 class MetaLearner:
@@ -75,6 +77,7 @@ class MetaLearner:
         decisions: list[Decision] = []
         advantages: list[float] = []
         returns: list[float] = []
+        outcomes: list[float] = []
         for i, sequence in enumerate(self.sequences):
             if not sequence:
                 continue
@@ -99,8 +102,11 @@ class MetaLearner:
             decisions.extend(t.decision for t in sequence)
             advantages.extend(float(a) for a in adv[:, 0])
             returns.extend(float(r) for r in ret[:, 0])
+            outcomes.extend(
+                float("nan") if t.interaction == EXPLORE else float(t.success) for t in sequence
+            )
             sequence.clear()
-        return decisions, advantages, returns
+        return decisions, advantages, returns, outcomes
 
     def optimize(self, shares: list[Prepared]) -> dict[str, float]:
         """The PPO update on the prepared shares of one batch."""
@@ -121,7 +127,49 @@ class MetaLearner:
             return logprob, entropy, chosen_value
 
         logs = _ppo(self, evaluate, self.recommender.policy, old_logprobs, advantages, returns)
+        if self.recommender.policy.config.feasibility_head:
+            outcomes = [o for share_ in shares for o in share_[3]]
+            logs.update(self._fit_feasibility(decisions, batches, outcomes))
         return {f"meta/{k}": v for k, v in logs.items()}
+
+    def _fit_feasibility(
+        self, decisions: list[Decision], batches: list[Any], outcomes: list[float]
+    ) -> dict[str, float]:
+        """Train the feasibility head (and the layers under it) on the batch's attempted
+        interactions: binary cross-entropy of the chosen (object, interaction)'s
+        predicted chance against whether it succeeded. As many epochs and the same
+        minibatch size as PPO, with the meta optimiser."""
+        labelled = [j for j, o in enumerate(outcomes) if not np.isnan(o)]
+        if not labelled:
+            return {}
+        targets = torch.tensor([outcomes[j] for j in labelled], dtype=torch.float32)
+        size = len(labelled)
+        minibatch = max(1, min(self.config.minibatch_size, size))
+        parameters = list(self.recommender.policy.parameters())
+        losses, correct, steps = 0.0, 0.0, 0
+        for epoch in range(self.config.epochs):
+            order = torch.randperm(size, generator=self.generator)
+            for start in range(0, size, minibatch):
+                rows = order[start : start + minibatch].tolist()
+                chosen = [decisions[labelled[r]] for r in rows]
+                predicted = self.recommender.feasibility_logits(
+                    chosen, [batches[labelled[r]] for r in rows]
+                )
+                target = targets[rows]
+                loss = torch.nn.functional.binary_cross_entropy_with_logits(predicted, target)
+                self.optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(parameters, self.config.max_grad_norm, foreach=True)
+                self.optimizer.step()
+                losses += float(loss.detach())
+                if epoch == self.config.epochs - 1:
+                    correct += float(((predicted.detach() > 0).float() == target).sum())
+                steps += 1
+        return {
+            "losses/feasibility_bce": losses / steps,
+            "feasibility/accuracy": correct / size,
+            "feasibility/success_rate": float(targets.mean()),
+        }
 
 
 class SkillLearner:

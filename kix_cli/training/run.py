@@ -197,6 +197,8 @@ class TrainingRun:
                 interactions=self.meta_names,
                 relation_features=config.relation_features,
                 history_features=config.history_features,
+                focus_readout=config.focus_readout,
+                feasibility_head=config.feasibility_head,
             )
             self.modules["meta"] = MetaPolicy(meta_config)
             self.specs["meta"] = {"arch": META_ARCH, "config": meta_config.to_dict()}

@@ -1,0 +1,155 @@
+"""What the meta-policy learns against what is written in: the uniform meta-policy
+(the control of every results table), the ``learned`` preset that declares no
+knowledge of what works on what, and the learned feasibility head."""
+
+from __future__ import annotations
+
+from collections import Counter
+
+import numpy as np
+import pytest
+import torch
+from kix_registry.manager import discover
+from minigrid.core.world_object import Door, Key
+
+from kix_cli.envs.fast_view import FastObservationWrapper
+from kix_cli.interaction.recommender import EXPLORE, Recommender
+from kix_cli.knowledge.fast_graphs import fast_graphs
+from kix_cli.knowledge.metapolicy import MetaPolicy, MetaPolicyConfig
+from kix_cli.learning.config import make_config
+from kix_cli.learning.kix import MetaLearner
+from kix_cli.learning.ppo import PPOConfig
+from kix_cli.training import meta_interactions
+from tests.scenes import Scene
+
+
+def _skills() -> tuple[list[str], dict]:
+    registry = discover()
+    names = meta_interactions(registry, "kix-r")
+    return names, {n: registry.get(n).skill for n in names}
+
+
+def _recommender(seed: int = 0, uniform: bool = False, feasibility: bool = False) -> Recommender:
+    names, skills = _skills()
+    torch.manual_seed(seed)
+    config = MetaPolicyConfig(
+        interactions=[*names, EXPLORE],
+        relation_features=True,
+        focus_readout=feasibility,
+        feasibility_head=feasibility,
+    )
+    return Recommender.for_skills(MetaPolicy(config), skills, uniform=uniform)
+
+
+def _door_and_key(env) -> None:
+    """A locked red door ahead, a red key and a closed blue door in view."""
+    env.grid.set(5, 6, Key("red"))
+    env.grid.set(6, 5, Door("blue"))
+    env.grid.set(4, 5, Door("red", is_locked=True))
+    env.agent_pos, env.agent_dir = (5, 8), 3
+
+
+def _graphs():
+    env = FastObservationWrapper(Scene(_door_and_key))
+    obs, _ = env.reset(seed=0)
+    return fast_graphs(obs)
+
+
+def test_uniform_meta_policy_draws_every_allowed_pair_equally_often() -> None:
+    recommender = _recommender(uniform=True)
+    graphs = _graphs()
+    mask = recommender.mask(graphs[0])
+    allowed = {(k, p) for k, p in zip(*np.nonzero(mask))}
+    assert len(allowed) >= 5  # two doors x two interactions, the key, explore
+    generator = torch.Generator().manual_seed(0)
+    draws = 6000
+    counts = Counter()
+    for _ in range(draws):
+        (decision,) = recommender.recommend([graphs], generator)
+        counts[(decision.choice, decision.interaction)] += 1
+        assert decision.logprob == pytest.approx(-np.log(len(allowed)))
+    assert set(counts) == allowed
+    expected = draws / len(allowed)
+    # Each count is binomial: 5 standard deviations either side of its mean.
+    sd = np.sqrt(draws * (1 / len(allowed)) * (1 - 1 / len(allowed)))
+    assert all(abs(c - expected) < 5 * sd for c in counts.values()), counts
+
+
+def test_uniform_meta_policy_ignores_the_network() -> None:
+    """A network that all but always opens the closed door decides so when trained;
+    the uniform control over the same network draws what it draws over another."""
+    graphs = _graphs()
+
+    def choices(recommender: Recommender) -> list[tuple[int, int]]:
+        generator = torch.Generator().manual_seed(3)
+        out = []
+        for _ in range(60):
+            (d,) = recommender.recommend([graphs], generator)
+            out.append((d.choice, d.interaction))
+        return out
+
+    def opener(uniform: bool) -> Recommender:
+        recommender = _recommender(0, uniform=uniform)
+        names = recommender.policy.config.interactions
+        with torch.no_grad():
+            recommender.policy.actor[2].bias[names.index("open")] += 30.0
+        return recommender
+
+    names = opener(False).policy.config.interactions
+    doors = {names.index("open"), names.index("open-with-key")}
+    trained = [names[p] for _, p in choices(opener(False)) if p in doors]
+    uniform = [names[p] for _, p in choices(opener(True)) if p in doors]
+    assert trained and set(trained) == {"open"}
+    assert uniform.count("open-with-key") >= 5
+    assert choices(opener(True)) == choices(_recommender(1, uniform=True))
+
+
+def test_learned_preset_declares_no_knowledge_of_what_works_on_what() -> None:
+    learned, default = make_config("learned"), make_config("default")
+    assert not learned.mask_preconditions and not learned.fail_fast_preconditions
+    assert learned.explore_mode in ("frontier", "revisit")  # no walk that knows keys
+    assert learned.fail_fast and learned.mask_unreachable and learned.history_features
+    assert default.mask_preconditions and default.fail_fast_preconditions
+    assert default.explore_mode == "directed"
+
+
+def test_feasibility_head_learns_what_fails_from_outcomes_alone() -> None:
+    """Outcomes only (no rule): ``open`` works on the closed door and not on the locked
+    one, ``pickup`` works on the key, ``open-with-key`` never (no key in hand). After
+    some updates the head rates them so, and the policy opens the locked door less."""
+    recommender = _recommender(feasibility=True)
+    names = recommender.policy.config.interactions
+    instance, types = _graphs()
+    learner = MetaLearner(recommender, PPOConfig(lr=3e-3), n_envs=1, batch_decisions=64, seed=0)
+
+    def works(decision) -> float:
+        node = instance.node(decision.target_node)
+        name = names[decision.interaction]
+        if name == "open":
+            return float(node["state"] == "closed")
+        return float(name == "pickup")
+
+    def chance(state: str, name: str) -> float:
+        node = next(int(n) for n in instance.candidates if instance.node(int(n))["state"] == state)
+        log_object, log_interaction = recommender._distributions(
+            *recommender._cached_scores([types], [recommender.candidates(instance)])[0],
+            torch.from_numpy(recommender.mask(instance)),
+        )
+        row = list(recommender.candidates(instance)).index(node)
+        return float((log_object[row] + log_interaction[row, names.index(name)]).exp())
+
+    before = chance("locked", "open")
+    generator = torch.Generator().manual_seed(0)
+    for _ in range(12):
+        decisions = [d for d in recommender.recommend([(instance, types)] * 256, generator)]
+        decisions = [d for d in decisions if names[d.interaction] != EXPLORE]
+        outcomes = [works(d) for d in decisions]
+        zeros = [0.0] * len(decisions)
+        logs = learner.optimize([(decisions, zeros, zeros, outcomes)])
+        recommender.clear_cache()
+    assert logs["meta/feasibility/accuracy"] > 0.95
+    probe = [d for d in decisions]
+    logits = torch.sigmoid(recommender.feasibility_logits(probe)).detach()
+    for d, p in zip(probe, logits):
+        assert (p > 0.5) == bool(works(d)), (instance.node(d.target_node), names[d.interaction])
+    assert chance("locked", "open") < before / 2
