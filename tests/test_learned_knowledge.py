@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 import torch
 from kix_registry.manager import discover
-from minigrid.core.world_object import Door, Key
+from minigrid.core.world_object import Door, Key, Wall
 
 from kix_cli.envs.fast_view import FastObservationWrapper
+from kix_cli.execution.runner import KixRunner
 from kix_cli.interaction.recommender import EXPLORE, Recommender
 from kix_cli.knowledge.fast_graphs import fast_graphs
 from kix_cli.knowledge.metapolicy import MetaPolicy, MetaPolicyConfig
@@ -153,3 +154,41 @@ def test_feasibility_head_learns_what_fails_from_outcomes_alone() -> None:
     for d, p in zip(probe, logits):
         assert (p > 0.5) == bool(works(d)), (instance.node(d.target_node), names[d.interaction])
     assert chance("locked", "open") < before / 2
+
+
+def test_learned_fail_fast_cuts_what_the_head_rates_hopeless_and_tries_some() -> None:
+    """A head sure that ``open`` fails: most opens end after one step, judged (no
+    outcome for the head to learn from); about one in five runs its budget anyway."""
+    from tests.test_exploration import _skills_and_policies
+
+    def build(env):
+        for y in range(1, 10):
+            env.grid.set(7, y, Wall())
+        env.grid.set(7, 5, Door("red", is_locked=True))
+        env.agent_pos, env.agent_dir = (6, 5), 0
+
+    skills, policies = _skills_and_policies()
+    names, _ = _skills()
+    torch.manual_seed(0)
+    config = MetaPolicyConfig(interactions=names, focus_readout=True, feasibility_head=True)
+    policy = MetaPolicy(config)
+    with torch.no_grad():
+        policy.feasibility[2].bias[:] = -20.0  # every interaction: hopeless
+    recommender = Recommender.for_skills(policy, skills)
+    runner = KixRunner(
+        [FastObservationWrapper(Scene(build))],
+        recommender,
+        skills,
+        policies,
+        "kix-r",
+        seed=0,
+        feasibility_fail_fast=0.5,
+    )
+    transitions = []
+    while len(transitions) < 60:
+        transitions += [t for _, t in runner.tick().transitions]
+    judged = [t for t in transitions if t.judged]
+    tried = [t for t in transitions if not t.judged]
+    assert all(t.steps == 1 and not t.success for t in judged)
+    assert all(t.steps > 1 for t in tried)
+    assert 3 <= len(tried) <= 25  # about one in five of 60

@@ -77,6 +77,8 @@ from kix_cli.learning.choices import EXPLORE_MODES
 
 _EXPLORE_ACTIONS = (0, 1, 2)  # MiniGrid: left, right, forward
 _NOOP = 6  # MiniGrid's "done": changes nothing, costs one step
+# The share of attempts the feasibility head rates hopeless that run anyway.
+_TRY_HOPELESS = 0.2
 
 #: What ``env.step`` returns: observation, reward, terminated, truncated, info.
 StepOutcome = tuple[dict[str, Any], float, bool, bool, dict[str, Any]]
@@ -139,6 +141,8 @@ class MetaTransition:
     success: bool
     interaction: str
     steps: int
+    # Failed on the feasibility head's word, not by trying: no outcome to learn from.
+    judged: bool = False
 
 
 @dataclass
@@ -194,6 +198,7 @@ class KixRunner:
         fail_fast: bool = False,
         mask_unreachable: bool = False,
         fail_fast_preconditions: bool = True,
+        feasibility_fail_fast: float = 0.0,
     ) -> None:
         if variant not in ("kix-a", "kix-r"):
             raise ValueError(f"unknown KIX variant {variant!r}")
@@ -219,6 +224,7 @@ class KixRunner:
         self.explore_mode = explore_mode
         self.fail_fast = fail_fast
         self.fail_fast_preconditions = fail_fast_preconditions
+        self.feasibility_fail_fast = feasibility_fail_fast
         self.mask_unreachable = mask_unreachable
         self.generator = torch.Generator().manual_seed(seed)
         self.rng = np.random.default_rng(seed)
@@ -324,6 +330,8 @@ class KixRunner:
                         yield from self._explore(i, decision, result)
                 elif self.fail_fast and not self._feasible(i, instance, decision):
                     yield from self._fail_fast(i, decision, result)
+                elif self._judged_hopeless(i, decision):
+                    yield from self._fail_fast(i, decision, result, judged=True)
                 else:
                     self._start(i, decision)
         just_decided = set(deciding)
@@ -474,8 +482,20 @@ class KixRunner:
             [self._within_reach(ego, instance, n, reachable) for n in candidates], dtype=bool
         )
 
-    def _fail_fast(self, i: int, decision: Decision, result: TickResult) -> Steps[None]:
-        """An interaction whose preconditions visibly fail: one no-op step, failed."""
+    def _judged_hopeless(self, i: int, decision: Decision) -> bool:
+        """The learned fail-fast: the feasibility head rates the interaction below
+        ``feasibility_fail_fast``. One such attempt in :data:`_TRY_HOPELESS` runs
+        anyway, so the head keeps learning from real outcomes."""
+        if not decision.feasibility < self.feasibility_fail_fast:  # nan: no head
+            return False
+        rng = self.rngs[i] if self.per_episode else self.rng
+        return bool(rng.random() >= _TRY_HOPELESS)
+
+    def _fail_fast(
+        self, i: int, decision: Decision, result: TickResult, judged: bool = False
+    ) -> Steps[None]:
+        """An interaction that visibly cannot succeed (or, ``judged``, that the
+        feasibility head rates hopeless): one no-op step, failed."""
         interaction = self.interactions[decision.interaction]
         reward, terminated, truncated, _ = yield from self._advance(i, _NOOP, result)
         ended = bool(terminated or truncated)
@@ -485,7 +505,9 @@ class KixRunner:
         self.fast_failures += 1
         self._count_failure(interaction, 1)
         self._conclude(
-            i, MetaTransition(decision, meta_reward, ended, False, interaction, 1), result
+            i,
+            MetaTransition(decision, meta_reward, ended, False, interaction, 1, judged=judged),
+            result,
         )
         if ended:
             self._end_episode(i, False, result)

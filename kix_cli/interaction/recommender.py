@@ -79,6 +79,8 @@ class Decision:
     value: float  # sum_k p(k) V_k: the state value
     target_node: int  # the chosen node of G_I
     target_id: int  # the chosen object's identity
+    # The feasibility head's chance that the chosen interaction succeeds (nan: none).
+    feasibility: float = float("nan")
 
 
 class Recommender:
@@ -109,6 +111,7 @@ class Recommender:
         if len(applies_to) != len(interactions):
             raise ValueError("one applies_to entry per interaction type is needed")
         self.policy = policy
+        self._feasibility = bool(policy.config.feasibility_head)
         self.temperature = float(temperature)
         n_types = len(NODE_TYPES)
         # (node type, interaction) -> applicable by type; carried rules per interaction.
@@ -223,7 +226,7 @@ class Recommender:
         scores = logits[:, n] if logits.shape[1] > n else values
         scores = scores / self.temperature
         interaction = logits[:, :n]
-        if self.policy.config.feasibility_head:
+        if self._feasibility:
             bias = feasibility_bias(logits, n, self.explore)
             interaction = interaction + bias
             scores = scores + torch.where(mask, bias, _NEG).amax(dim=1)
@@ -292,6 +295,8 @@ class Recommender:
                 k = int(np.argmax(object_probs.numpy() / object_noise))
                 p = int(np.argmax(log_interaction[k].exp().numpy() / interaction_noise))
             node = int(candidates[i][k])
+            n = mask.shape[1]
+            feasible = float(torch.sigmoid(logits[k, n + 1 + p])) if self._feasibility else np.nan
             decisions[i] = Decision(
                 type_graph=types,
                 candidates=candidates[i],
@@ -302,6 +307,7 @@ class Recommender:
                 value=state_value,
                 target_node=node,
                 target_id=int(instance.ids[node]),
+                feasibility=feasible,
             )
         return decisions
 

@@ -115,6 +115,10 @@ class TrainConfig:
     agent's own attempts (an auxiliary head of the meta-policy trained on every
     attempt's outcome), and lean the policy towards what is likely to work (see
     :class:`~kix_cli.knowledge.metapolicy.MetaPolicyConfig`; not in the paper)."""
+    feasibility_fail_fast: float = 0.0
+    """With the feasibility head, an interaction it rates below this chance of success
+    fails at once, after one no-op step (a learned fail-fast); one in five runs
+    anyway, so the head keeps learning from real outcomes. 0 turns it off."""
     object_temperature: float = 1.0
     """Temperature of the softmax over candidate activation values."""
     shaped_skill_reward: bool = False
@@ -166,6 +170,7 @@ ADDED_FIELDS: dict[str, Any] = {
     "history_features": False,
     "focus_readout": False,
     "feasibility_head": False,
+    "feasibility_fail_fast": 0.0,
 }
 
 
@@ -248,6 +253,7 @@ def runner_options(config: TrainConfig) -> dict[str, Any]:
         "explore_mode": config.explore_mode,
         "fail_fast": config.fail_fast,
         "fail_fast_preconditions": config.fail_fast_preconditions,
+        "feasibility_fail_fast": config.feasibility_fail_fast,
         "mask_unreachable": config.mask_unreachable,
     }
 

@@ -103,7 +103,8 @@ class MetaLearner:
             advantages.extend(float(a) for a in adv[:, 0])
             returns.extend(float(r) for r in ret[:, 0])
             outcomes.extend(
-                float("nan") if t.interaction == EXPLORE else float(t.success) for t in sequence
+                float("nan") if t.interaction == EXPLORE or t.judged else float(t.success)
+                for t in sequence
             )
             sequence.clear()
         return decisions, advantages, returns, outcomes
