@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from kix_cli.checkpoint import load_checkpoint
-from tests.conftest import PNG_MAGIC, TINY, kix
+from tests.conftest import PNG_MAGIC, TINY, kix, one_line
 
 
 def test_eval_reports_fixed_seed_episodes_reproducibly(kix_r_run) -> None:
@@ -217,3 +217,22 @@ def test_eval_and_render_take_bundled_checkpoints_by_name(tmp_path) -> None:
     assert missing.returncode != 0
     lines = missing.stderr.strip().splitlines()
     assert len(lines) == 1 and "kix-r-nowhere" in lines[0] and "kix-r-task0" in lines[0]
+
+
+def test_eval_uniform_meta_policy_is_the_control_row(kix_r_run) -> None:
+    """``--meta-policy uniform`` plays the same checkpoint with uniform decisions: its
+    JSON says so, the API gives the same numbers, and a bad name is one line."""
+    from kix_cli import api
+
+    out, _ = kix_r_run
+    common = ["eval", "--ckpt", str(out), "--episodes", "3", "--envs", "3", "--workers", "1"]
+    uniform = kix(*common, "--meta-policy", "uniform", "--json")
+    assert uniform.returncode == 0, uniform.stderr
+    (row,) = json.loads(uniform.stdout)["agents"]
+    assert row["meta_policy"] == "uniform"
+    same = api.evaluate(out, episodes=3, meta_policy="uniform")
+    assert same.meta_policy == "uniform"
+    assert sorted(same.returns, reverse=True) == pytest.approx(row["topk_returns"])
+    assert api.evaluate(out, episodes=1).meta_policy == "trained"
+    bad = kix(*common, "--meta-policy", "random")
+    assert bad.returncode == 2 and "--meta-policy" in one_line(bad)
