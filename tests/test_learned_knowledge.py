@@ -192,3 +192,67 @@ def test_learned_fail_fast_cuts_what_the_head_rates_hopeless_and_tries_some() ->
     assert all(t.steps == 1 and not t.success for t in judged)
     assert all(t.steps > 1 for t in tried)
     assert 3 <= len(tried) <= 25  # about one in five of 60
+
+
+def _key_behind(env) -> None:
+    """A walled room: a key in view ahead, which turning round leaves behind."""
+    for x in range(1, 10):
+        for y in range(1, 10):
+            if x in (1, 9) or y in (1, 9):
+                env.grid.set(x, y, Wall())
+    env.grid.set(5, 3, Key("yellow"))
+    env.agent_pos, env.agent_dir = (5, 6), 3  # facing north, the key 3 cells ahead
+
+
+def test_a_key_out_of_view_stays_a_remembered_node_offered_only_a_walk() -> None:
+    from kix_cli.knowledge.egomap import EgoMap
+    from kix_cli.knowledge.graphs import TYPE_FEATURES
+    from kix_cli.knowledge.memory import ObjectMemory, with_memory
+
+    env = FastObservationWrapper(Scene(_key_behind))
+    obs, _ = env.reset(seed=0)
+    ego, memory = EgoMap(11), ObjectMemory()
+    ego.reset(obs["image"])
+    memory.observe(ego, obs["object_ids"])
+    key_id = int(fast_graphs(obs)[0].ids[1])
+    for action in (0, 0):  # turn round: the key is behind the agent
+        after, *_ = env.step(action)
+        ego.step(obs["image"], action, after["image"])
+        memory.observe(ego, after["object_ids"])
+        obs = after
+    instance, types = fast_graphs(obs)
+    assert key_id not in instance.ids.tolist()
+    grown, grown_types = with_memory(instance, types, memory, ego)
+    node = grown.num_nodes - 1
+    assert grown.ids[node] == key_id and grown.remembered[node]
+    assert grown.node(node)["type"] == "key" and grown.node(node)["color"] == "yellow"
+    assert grown.node(node)["position"] == (0, -3)  # three cells behind
+    assert grown_types.x[node, TYPE_FEATURES] == 1.0 and grown_types.x[0, TYPE_FEATURES] == 0
+    names = _recommender().policy.config.interactions
+    mask = _recommender().mask(grown)
+    row = list(_recommender().candidates(grown)).index(node)
+    assert [names[p] for p in np.flatnonzero(mask[row])] == [EXPLORE]
+
+
+def test_choosing_a_remembered_object_walks_until_it_is_in_view() -> None:
+    from tests.test_exploration import _skills_and_policies
+
+    skills, policies = _skills_and_policies()
+    names, _ = _skills()
+    torch.manual_seed(0)
+    config = MetaPolicyConfig(interactions=[*names, EXPLORE], memory_features=True)
+    recommender = Recommender.for_skills(MetaPolicy(config), skills, uniform=True)
+    env = FastObservationWrapper(Scene(_key_behind))
+    runner = KixRunner([env], recommender, skills, policies, "kix-r", seed=0, object_memory=True)
+    from kix_cli.knowledge.graphs import TYPE_FEATURES
+
+    recalls = 0
+    for _ in range(400):
+        for _, t in runner.tick().transitions:
+            d = t.decision
+            if d.type_graph.x[d.target_node, TYPE_FEATURES] == 1.0 and not t.done:
+                recalls += 1
+                assert t.steps > 1 or runner.fast_failures > 0
+                if t.steps > 1:  # walked: the object is in view again
+                    assert d.target_id in runner.obs[0]["object_ids"]
+    assert recalls >= 1

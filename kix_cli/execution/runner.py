@@ -73,6 +73,7 @@ from kix_cli.interaction.recommender import EXPLORE, Decision, Recommender
 from kix_cli.knowledge.egomap import EgoMap
 from kix_cli.knowledge.fast_graphs import GraphCache
 from kix_cli.knowledge.graphs import with_history
+from kix_cli.knowledge.memory import ObjectMemory, memory_cell, with_memory
 from kix_cli.learning.choices import EXPLORE_MODES
 
 _EXPLORE_ACTIONS = (0, 1, 2)  # MiniGrid: left, right, forward
@@ -199,6 +200,7 @@ class KixRunner:
         mask_unreachable: bool = False,
         fail_fast_preconditions: bool = True,
         feasibility_fail_fast: float = 0.0,
+        object_memory: bool = False,
     ) -> None:
         if variant not in ("kix-a", "kix-r"):
             raise ValueError(f"unknown KIX variant {variant!r}")
@@ -225,6 +227,7 @@ class KixRunner:
         self.fail_fast = fail_fast
         self.fail_fast_preconditions = fail_fast_preconditions
         self.feasibility_fail_fast = feasibility_fail_fast
+        self.object_memory = object_memory
         self.mask_unreachable = mask_unreachable
         self.generator = torch.Generator().manual_seed(seed)
         self.rng = np.random.default_rng(seed)
@@ -250,11 +253,17 @@ class KixRunner:
         # reachability mask): a radius of the grid's
         # larger side holds any pose it can reach from where it starts.
         self.maps: list[EgoMap | None] = [None] * n
-        if explore_mode != "step" or fail_fast or mask_unreachable:
+        if explore_mode != "step" or fail_fast or mask_unreachable or object_memory:
             for i, env in enumerate(self.envs):
                 base = env.unwrapped
                 self.maps[i] = EgoMap(max(base.width, base.height))
                 self.maps[i].reset(self.obs[i]["image"])
+        # Where each object was last seen, on the agent's own map (object memory).
+        self.memories: list[ObjectMemory | None] = [
+            ObjectMemory() if object_memory else None for _ in range(n)
+        ]
+        for i in range(n):
+            self._remember(i)
         self.explorations: list[Exploration | None] = [None] * n
         self.attempts: list[Attempt | None] = [None] * n
         self._episode_return = np.zeros(n)
@@ -305,6 +314,11 @@ class KixRunner:
         deciding = [i for i, a in enumerate(self.attempts) if a is None and i not in busy]
         if deciding:
             graphs = [self.graphs(self.obs[i]) for i in deciding]
+            if self.object_memory:
+                graphs = [
+                    with_memory(g, t, self.memories[i], self.maps[i])
+                    for i, (g, t) in zip(deciding, graphs)
+                ]
             if self.history_features:
                 graphs = [
                     (g, with_history(t, g.ids, self._history[i], len(self.interactions)))
@@ -326,7 +340,9 @@ class KixRunner:
                     if not (yield from self._begin_exploration(i, None, result)):
                         yield from self._step(i, self._explore_action(i), result)
                 elif self.interactions[decision.interaction] == EXPLORE:
-                    if not (yield from self._begin_exploration(i, decision, result)):
+                    if decision.target_node != 0:  # a remembered object: go and look
+                        yield from self._recall(i, instance, decision, result)
+                    elif not (yield from self._begin_exploration(i, decision, result)):
                         yield from self._explore(i, decision, result)
                 elif self.fail_fast and not self._feasible(i, instance, decision):
                     yield from self._fail_fast(i, decision, result)
@@ -422,6 +438,24 @@ class KixRunner:
         self.explorations[i] = Exploration(actions, decision, known, interruptible=interruptible)
         yield from self._continue_exploration(i, result)
         return True
+
+    def _remember(self, i: int) -> None:
+        memory = self.memories[i]
+        if memory is not None:
+            memory.observe(self.maps[i], self.obs[i]["object_ids"])
+
+    def _recall(self, i: int, instance: Any, decision: Decision, result: TickResult) -> Steps[None]:
+        """Walk, over the agent's own map, to face a remembered object's last known
+        cell: one meta decision (an exploration), not ended by what comes into view.
+        With no known way there it fails at once, after one no-op step."""
+        ego = self.maps[i]
+        actions = ego.plan_to_face_cell(*memory_cell(ego, instance, decision.target_node))
+        if not actions:
+            yield from self._fail_fast(i, decision, result)
+            return
+        known = frozenset(int(v) for v in np.unique(self.obs[i]["object_ids"]))
+        self.explorations[i] = Exploration(actions, decision, known, interruptible=False)
+        yield from self._continue_exploration(i, result)
 
     def _continue_exploration(self, i: int, result: TickResult) -> Steps[None]:
         walk = self.explorations[i]
@@ -565,6 +599,7 @@ class KixRunner:
         if self.maps[i] is not None:
             self.maps[i].step(before["image"], action, obs["image"])
         self.obs[i] = obs
+        self._remember(i)
         self._episode_return[i] += reward
         self._length[i] += 1
         result.frames += 1
@@ -672,6 +707,9 @@ class KixRunner:
         self.obs[i], _ = self.envs[i].reset(seed=self.seed_of[i])
         if self.maps[i] is not None:
             self.maps[i].reset(self.obs[i]["image"])
+        if self.memories[i] is not None:
+            self.memories[i].reset()
+            self._remember(i)
         self._reseed(i, self.seed_of[i])
         self.attempts[i] = None
         self.explorations[i] = None

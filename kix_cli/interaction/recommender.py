@@ -177,6 +177,12 @@ class Recommender:
             for p, needs in enumerate(self._requires):
                 if needs:
                     mask[:, p] &= _holds(graph, candidates, needs)
+        if graph.remembered is not None:
+            # A remembered object out of view: the only thing to do is go and look.
+            remembered = graph.remembered[candidates]
+            mask[remembered] = False
+            if self.explore:
+                mask[remembered, -1] = True
         return mask
 
     def preconditions_hold(self, graph: InstanceGraph, node: int, interaction: int) -> bool:

@@ -253,6 +253,15 @@ class EgoMap:
         padded[1:-1, 1:-1] = wanted
         return self._plan_to_face(padded.tolist(), max_actions)
 
+    def plan_to_face_cell(self, x: int, y: int, max_actions: int = 256) -> list[int]:
+        """The fewest actions, over known free cells, that end facing map cell (x, y)
+        (a remembered object's); empty if it is out of reach or already faced."""
+        if not (0 <= x < self.size and 0 <= y < self.size):
+            return []
+        wanted = [[False] * (self.size + 2) for _ in range(self.size + 2)]
+        wanted[x + 1][y + 1] = True
+        return self._plan_to_face(wanted, max_actions)
+
     def plan_to_unlock(self, image: np.ndarray) -> list[int]:
         """With a key in hand (the agent's own cell of its view shows what it carries),
         the walk to face a locked door of the key's colour that the map holds; empty

@@ -64,6 +64,8 @@ class InstanceGraph:
     edge_index: np.ndarray  # (2, E) int64, source row then target row
     edge_type: np.ndarray  # (E,) index into RELATIONS
     carried: int | None  # node index of the carried object, if any
+    # (N,) bool: remembered objects out of view (kix_cli.knowledge.memory); None: none
+    remembered: np.ndarray | None = None
 
     @property
     def num_nodes(self) -> int:

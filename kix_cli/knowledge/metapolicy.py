@@ -75,6 +75,11 @@ class MetaPolicyConfig:
     leans away from what its own experience says fails. Needs ``activation_score``.
     False (what checkpoints without this key were trained with) has no such head."""
 
+    memory_features: bool = False
+    """Type graphs carry remembered objects out of view as nodes, flagged by one more
+    node feature after the type features (:mod:`kix_cli.knowledge.memory`, beyond the
+    paper). False (what checkpoints without this key were trained with): no flag."""
+
     @property
     def history_width(self) -> int:
         """Node features the runner appends to each type graph (0 without history)."""
@@ -84,7 +89,8 @@ class MetaPolicyConfig:
     def input_features(self) -> int:
         """Width of the first layer's node input."""
         extra = 2 * self.edge_features if self.relation_features else 0
-        return self.node_features + self.history_width + extra
+        memory = 1 if self.memory_features else 0
+        return self.node_features + memory + self.history_width + extra
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -106,6 +106,11 @@ class TrainConfig:
     """Give each node of the meta-policy's type graph the agent's own record of this
     episode: how often each interaction failed and succeeded on that object (see
     :class:`~kix_cli.knowledge.metapolicy.MetaPolicyConfig`; not in the paper)."""
+    object_memory: bool = False
+    """Objects seen earlier in the episode and out of view now stay in the knowledge
+    graphs as remembered nodes (their last known type, colour and state, read off the
+    agent's own map); the meta level may choose to walk back to one, with the
+    explore option (see :mod:`kix_cli.knowledge.memory`; not in the paper)."""
     focus_readout: bool = False
     """The meta-policy's heads read the activated object's own embedding beside the
     pooled graph, so they can tell which of two doors they score (see
@@ -169,6 +174,7 @@ ADDED_FIELDS: dict[str, Any] = {
     "mask_unreachable": False,
     "history_features": False,
     "focus_readout": False,
+    "object_memory": False,
     "feasibility_head": False,
     "feasibility_fail_fast": 0.0,
 }
@@ -254,6 +260,7 @@ def runner_options(config: TrainConfig) -> dict[str, Any]:
         "fail_fast": config.fail_fast,
         "fail_fast_preconditions": config.fail_fast_preconditions,
         "feasibility_fail_fast": config.feasibility_fail_fast,
+        "object_memory": config.object_memory,
         "mask_unreachable": config.mask_unreachable,
     }
 

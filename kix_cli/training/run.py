@@ -198,6 +198,7 @@ class TrainingRun:
                 relation_features=config.relation_features,
                 history_features=config.history_features,
                 focus_readout=config.focus_readout,
+                memory_features=config.object_memory,
                 feasibility_head=config.feasibility_head,
             )
             self.modules["meta"] = MetaPolicy(meta_config)
