@@ -187,10 +187,10 @@ def evaluate_checkpoint(
     from kix_cli.learning.config import TrainConfig
 
     where = str(path)
+    torch.set_num_threads(1)  # before loading: building the networks runs their init's QR
     ckpt = load_checkpoint(path, map_optimizers=False)
     env_id = resolve_env(env) if env else ckpt.env
     config = TrainConfig.from_dict({**ckpt.config, "env": env_id, "reference_obs": reference_obs})
-    torch.set_num_threads(1)
     n = max(1, min(envs, episodes))
     kix = ckpt.agent != "base"
     result = Evaluation(

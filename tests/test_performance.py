@@ -1,0 +1,386 @@
+"""The faster paths compute exactly what they replace.
+
+Each speed-up of docs/performance.md that claims to be bit-identical is checked here
+against the code it replaced (kept below as a reference), on real environments and
+fixed seeds. Speed itself is ``kix bench``'s business, never asserted here.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+from kix_registry.manager import discover
+
+from kix_cli.envs.catalog import make_env
+from kix_cli.envs.fast_view import FastObservationWrapper
+from kix_cli.knowledge.fast_graphs import fast_graphs
+from kix_cli.knowledge.graphs import activation_batch
+from kix_cli.knowledge.metapolicy import MetaPolicy, MetaPolicyConfig
+from kix_cli.knowledge.metapolicy_numpy import NumpyMetaPolicy, Segments
+from kix_cli.training import meta_interactions
+
+# ------------------------------------------------------------- thread counts
+
+
+def _blas_threads_in_child(env: dict[str, str]) -> tuple[str, str]:
+    """(OPENBLAS_NUM_THREADS, OpenBLAS's own thread count) in a fresh ``import kix_cli``."""
+    code = (
+        "import kix_cli, os, ctypes, glob, numpy\n"
+        "libs = glob.glob(os.path.join(os.path.dirname(os.path.dirname(numpy.__file__)),"
+        " 'numpy.libs', '*openblas*.so'))\n"
+        "get = getattr(ctypes.CDLL(libs[0]), 'scipy_openblas_get_num_threads64_', None)"
+        " if libs else None\n"
+        "print(os.environ.get('OPENBLAS_NUM_THREADS'), get() if get else 'unknown')\n"
+    )
+    base = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    out = subprocess.run(
+        [sys.executable, "-c", code], env={**base, **env}, capture_output=True, text=True
+    )
+    assert out.returncode == 0, out.stderr
+    variable, threads = out.stdout.split()
+    return variable, threads
+
+
+def test_importing_kix_limits_openblas_to_one_thread() -> None:
+    variable, threads = _blas_threads_in_child({})
+    assert variable == "1"
+    assert threads in ("1", "unknown")  # "unknown": a numpy without its bundled OpenBLAS
+
+
+def test_an_explicit_openblas_thread_count_is_kept() -> None:
+    variable, threads = _blas_threads_in_child({"OPENBLAS_NUM_THREADS": "2"})
+    assert variable == "2"
+    assert threads in ("2", "unknown")
+
+
+def test_a_training_run_builds_its_networks_on_one_thread(tmp_path) -> None:
+    """The initial weights do not depend on --threads (nor on the machine's cores)."""
+    from kix_cli.learning.config import make_config
+    from kix_cli.training import TrainingRun
+
+    before = torch.get_num_threads()
+    try:
+        weights = []
+        for threads in (1, 2):
+            torch.set_num_threads(2)
+            config = make_config(agent="base", seed=4)
+            run = TrainingRun(config, tmp_path / "a.ckpt", threads=threads)
+            assert torch.get_num_threads() == 1
+            weights.append(run.modules["base"].state_dict())
+    finally:
+        torch.set_num_threads(before)
+    for key, tensor in weights[0].items():
+        assert torch.equal(tensor, weights[1][key]), key
+
+
+# ------------------------------------------------------- the numpy GATv2's sums
+
+
+@pytest.mark.parametrize("trailing", [(), (1,), (4,), (4, 16)])
+def test_segment_sums_are_np_add_at_bit_for_bit(trailing: tuple[int, ...]) -> None:
+    rng = np.random.default_rng(len(trailing))
+    for _ in range(200):
+        n = int(rng.integers(1, 30))
+        count = int(rng.integers(0, 200))
+        index = rng.integers(0, n, count)
+        index[rng.random(count) < 0.3] = 0  # a hub: one long segment
+        scale = 10.0 ** rng.uniform(-4, 4, (count, *[1] * len(trailing)))
+        values = (rng.standard_normal((count, *trailing)) * scale).astype(np.float32)
+        values[rng.random(count) < 0.05] = -0.0
+        expected = np.zeros((n, *trailing), dtype=np.float32)
+        np.add.at(expected, index, values)
+        got = Segments(index, n).sum(values)
+        assert got.dtype == expected.dtype
+        assert np.array_equal(got, expected)
+        assert not np.signbit(got[got == 0]).any()  # no -0.0 where np.add.at has +0.0
+
+
+def _reference_forward(acting: NumpyMetaPolicy, x, edge_index, edge_attr, batch, num_graphs):
+    """The numpy GATv2 as it was with ``np.add.at`` (the reference for bit-identity)."""
+    w = acting._weights()
+    config = acting.config
+    heads, dim = config.heads, config.head_dim
+    n = x.shape[0]
+    src, dst = edge_index[0], edge_index[1]
+    attr = edge_attr.astype(np.float32, copy=False)
+    if config.relation_features:
+        incoming = np.zeros((n, attr.shape[1]), dtype=np.float32)
+        outgoing = np.zeros((n, attr.shape[1]), dtype=np.float32)
+        np.add.at(incoming, dst, attr)
+        np.add.at(outgoing, src, attr)
+        x = np.concatenate([x, incoming, outgoing], axis=1)
+    keep = src != dst
+    src, dst, attr = src[keep], dst[keep], attr[keep]
+    counts = np.bincount(dst, minlength=n).astype(np.float32)
+    loop_attr = np.zeros((n, attr.shape[1]), dtype=np.float32)
+    np.add.at(loop_attr, dst, attr)
+    loop_attr /= np.maximum(counts, 1.0)[:, None]
+    nodes = np.arange(n)
+    src = np.concatenate([src, nodes])
+    dst = np.concatenate([dst, nodes])
+    attr = np.concatenate([attr, loop_attr])
+
+    def gat(name, x, slope):
+        h = (x @ w[f"{name}.lin_l.weight"].T + w[f"{name}.lin_l.bias"]).reshape(n, heads, dim)
+        edge = (attr @ w[f"{name}.lin_edge.weight"].T).reshape(-1, heads, dim)
+        m = h[src] + h[dst] + edge
+        m = np.where(m > 0, m, slope * m)
+        score = (m * w[f"{name}.att"].reshape(1, heads, dim)).sum(-1)
+        peak = np.full((n, heads), -np.inf, dtype=score.dtype)
+        np.maximum.at(peak, dst, score)
+        e = np.exp(score - peak[dst])
+        total = np.zeros((n, heads), dtype=score.dtype)
+        np.add.at(total, dst, e)
+        alpha = e / (total[dst] + 1e-16)
+        out = np.zeros((n, heads, dim), dtype=h.dtype)
+        np.add.at(out, dst, h[src] * alpha[:, :, None])
+        return out.reshape(n, heads * dim) + w[f"{name}.bias"]
+
+    def elu(v):
+        return np.where(v > 0, v, np.expm1(np.minimum(v, 0.0)))
+
+    module = acting.module
+    h = elu(gat("gat1", x.astype(np.float32, copy=False), float(module.gat1.negative_slope)))
+    h = elu(gat("gat2", h, float(module.gat2.negative_slope)))
+    pooled = np.zeros((num_graphs, h.shape[1]), dtype=h.dtype)
+    np.add.at(pooled, batch, h)
+    a = np.tanh(pooled @ w["actor.0.weight"].T + w["actor.0.bias"])
+    logits = a @ w["actor.2.weight"].T + w["actor.2.bias"]
+    c = np.tanh(pooled @ w["critic.0.weight"].T + w["critic.0.bias"])
+    values = (c @ w["critic.2.weight"].T + w["critic.2.bias"])[:, 0]
+    return logits, values
+
+
+@pytest.mark.parametrize("relation_features", [False, True])
+def test_numpy_meta_policy_is_its_add_at_version_bit_for_bit(relation_features: bool) -> None:
+    """On a tick's worth of real activated graphs at once (several environments)."""
+    names = meta_interactions(discover(), "kix-r")
+    torch.manual_seed(3)
+    config = MetaPolicyConfig(interactions=[*names, "explore"], relation_features=relation_features)
+    policy = MetaPolicy(config)
+    with torch.no_grad():
+        for p in policy.parameters():
+            p.mul_(3.0)
+    acting = NumpyMetaPolicy(policy)
+    envs = [FastObservationWrapper(make_env(env)) for env in ("full", "1dlhb", "full")]
+    observations = [env.reset(seed=10 + i)[0] for i, env in enumerate(envs)]
+    rng = np.random.default_rng(7)
+    for _ in range(60):
+        parts = []
+        for i, env in enumerate(envs):
+            observations[i], *_ = env.step(int(rng.choice([0, 1, 2, 2, 3, 4, 5])))
+            graph, types = fast_graphs(observations[i])
+            parts.append(activation_batch(types, np.arange(graph.num_nodes)))
+        offsets = np.cumsum([0, *[b.x.shape[0] for b in parts[:-1]]])
+        graph_offsets = np.cumsum([0, *[b.num_graphs for b in parts[:-1]]])
+        args = (
+            np.concatenate([b.x for b in parts]),
+            np.concatenate([b.edge_index + o for b, o in zip(parts, offsets)], 1),
+            np.concatenate([b.edge_attr for b in parts]),
+            np.concatenate([b.batch + o for b, o in zip(parts, graph_offsets)]),
+            sum(b.num_graphs for b in parts),
+        )
+        for got, expected in zip(acting(*args), _reference_forward(acting, *args)):
+            assert np.array_equal(got, expected)
+
+
+# ------------------------------------------------------- the recommender's cache
+
+
+def test_the_score_cache_sees_a_change_to_any_parameter() -> None:
+    """The cached parameter list is the module's, so every in-place write (any
+    parameter's, the last one's too) still empties the cache."""
+    from kix_cli.interaction.recommender import Recommender
+
+    names = meta_interactions(discover(), "kix-r")
+    torch.manual_seed(5)
+    policy = MetaPolicy(MetaPolicyConfig(interactions=names))
+    registry = discover()
+    recommender = Recommender.for_skills(policy, {n: registry.get(n).skill for n in names})
+    assert [id(p) for p in recommender._params] == [id(p) for p in policy.parameters()]
+    env = FastObservationWrapper(make_env("full"))
+    obs, _ = env.reset(seed=3)
+    graphs = [fast_graphs(obs)]
+    first = recommender.recommend(graphs, torch.Generator().manual_seed(1), greedy=True)
+    assert first[0] is not None and len(recommender._cache) == 1
+    version = recommender._cache_version
+    with torch.no_grad():
+        list(policy.parameters())[-1].add_(1.0)  # the critic's last bias
+    again = recommender.recommend(graphs, torch.Generator().manual_seed(1), greedy=True)
+    assert recommender._cache_version != version
+    assert again[0] is not None and again[0].value != first[0].value
+
+
+# ------------------------------------------------------ skill action sampling
+
+
+def _multinomial_actions(runner, groups, logits):
+    """The skill groups' actions as the runner drew them before: one
+    ``torch.multinomial`` per group (or per row with episode generators)."""
+    out = []
+    for indices, group in zip(groups, logits):
+        scores = torch.from_numpy(group)
+        if runner.greedy:
+            out.append(scores.argmax(-1).numpy())
+            continue
+        probs = scores.softmax(-1)
+        if runner.per_episode:
+            rows = [
+                torch.multinomial(probs[row], 1, generator=runner.generators[i])
+                for row, i in enumerate(indices)
+            ]
+            out.append(torch.cat(rows).numpy())
+        else:
+            out.append(torch.multinomial(probs, 1, generator=runner.generator).squeeze(-1).numpy())
+    return out
+
+
+def _played(runner, ticks: int) -> list:
+    """Every step a runner asks for, and every transition's and segment's numbers."""
+    played: list = []
+    for _ in range(ticks):
+        stepping = runner.steps()
+        try:
+            i, action = next(stepping)
+            while True:
+                played.append((i, action))
+                i, action = stepping.send(runner.envs[i].step(action))
+        except StopIteration as done:
+            result = done.value
+        played += [(i, t.decision.logprob, t.reward, t.steps) for i, t in result.transitions]
+        played += [(s.env, s.skill, tuple(s.actions), tuple(s.logprobs)) for s in result.segments]
+    return played
+
+
+@pytest.mark.parametrize("per_episode", [False, True])
+def test_skill_actions_are_torch_multinomials_draws(per_episode: bool) -> None:
+    """The bundled KIX-R on Task 0, four environments, as evaluation (episode
+    generators) and as training (one generator, segments recorded) run it."""
+    import types
+
+    from kix_cli.agent import KixAgent
+    from kix_cli.checkpoint import load_checkpoint
+    from kix_cli.checkpoints import resolve_checkpoint
+    from kix_cli.envs.catalog import make_task_envs
+
+    agent = KixAgent.from_checkpoint(load_checkpoint(resolve_checkpoint("kix-r-task0")))
+    runs = []
+    for reference in (False, True):
+        envs = make_task_envs(agent.config.env, 4, False)
+        seeds = iter(range(500, 600)) if per_episode else None
+        runner = agent.runner(envs, 7, episode_seeds=seeds, record_segments=lambda name: True)
+        if reference:
+            runner._skill_actions = types.MethodType(_multinomial_actions, runner)
+        runs.append(_played(runner, 150))
+    assert len(runs[0]) > 500
+    assert runs[0] == runs[1]
+
+
+# ------------------------------------------------------- InteractionState
+
+
+def _reference_info(obj):
+    """ObjectInfo.of as it was: a new description every time."""
+    from kix_registry import ObjectInfo
+
+    if obj is None:
+        return None
+    state = "none"
+    if obj.type == "door":
+        state = "open" if obj.is_open else ("locked" if obj.is_locked else "closed")
+    contains = _reference_info(getattr(obj, "contains", None)) if obj.type == "box" else None
+    return ObjectInfo(type=obj.type, color=obj.color, state=state, contains=contains)
+
+
+def _reference_state(env, target, previous=None):
+    """InteractionState.from_env as it was, through Grid.get."""
+    from kix_registry import InteractionState
+
+    vectors = ((1, 0), (0, 1), (-1, 0), (0, -1))
+    base = env.unwrapped
+    grid = base.grid
+    ax, ay = (int(v) for v in base.agent_pos)
+    direction = int(base.agent_dir)
+    fx, fy = ax + vectors[direction][0], ay + vectors[direction][1]
+    front = grid.get(fx, fy) if 0 <= fx < grid.width and 0 <= fy < grid.height else None
+    target_pos = None
+    known = getattr(target, "cur_pos", None)
+    if (
+        known is not None
+        and 0 <= known[0] < grid.width
+        and 0 <= known[1] < grid.height
+        and grid.get(int(known[0]), int(known[1])) is target
+    ):
+        target_pos = (int(known[0]), int(known[1]))
+    for index, obj in enumerate(grid.grid if target_pos is None else ()):
+        if obj is target:
+            target_pos = (index % grid.width, index // grid.width)
+            break
+    cell_pos = target_pos if target_pos is not None else (previous and previous.cell_pos)
+    cell = _reference_info(grid.get(*cell_pos)) if cell_pos is not None else None
+    next_to_door = False
+    for dx, dy in vectors:
+        nx, ny = fx + dx, fy + dy
+        if 0 <= nx < grid.width and 0 <= ny < grid.height:
+            neighbour = grid.get(nx, ny)
+            if neighbour is not None and neighbour.type == "door":
+                next_to_door = True
+                break
+    return InteractionState(
+        agent_pos=(ax, ay),
+        agent_dir=direction,
+        front_pos=(fx, fy),
+        front=_reference_info(front),
+        carrying=_reference_info(base.carrying),
+        target=_reference_info(target),
+        target_pos=target_pos,
+        target_carried=base.carrying is target and target is not None,
+        target_in_front=front is target and target is not None,
+        cell_pos=cell_pos,
+        cell=cell,
+        front_next_to_door=next_to_door,
+    )
+
+
+def _interaction_states_match(steps: int) -> int:
+    """Random play on every environment; every object's snapshot, chained through
+    ``previous`` as a skill's are, equals the reference's. Returns the snapshots."""
+    from kix_registry import InteractionState
+
+    from kix_cli.envs.catalog import ENVS
+
+    checked = 0
+    for n, spec in enumerate(ENVS):
+        env = make_env(spec.name)
+        env.reset(seed=n)
+        rng = np.random.default_rng(n)
+        objects = [o for o in env.unwrapped.grid.grid if o is not None and o.type != "wall"]
+        previous: dict[int, tuple] = {}
+        for step in range(steps):
+            _, _, terminated, truncated, _ = env.step(int(rng.integers(0, 6)))
+            if terminated or truncated:
+                env.reset(seed=n + 1000 * step)
+                objects = [o for o in env.unwrapped.grid.grid if o is not None and o.type != "wall"]
+                previous = {}
+            for target in objects:
+                new_before, old_before = previous.get(id(target), (None, None))
+                new = InteractionState.from_env(env, target, previous=new_before)
+                old = _reference_state(env, target, previous=old_before)
+                assert new == old, (spec.name, step)
+                previous[id(target)] = (new, old)
+                checked += 1
+    return checked
+
+
+def test_interaction_state_is_the_reference_snapshot() -> None:
+    assert _interaction_states_match(300) > 10_000
+
+
+@pytest.mark.slow
+def test_interaction_state_is_the_reference_snapshot_long() -> None:
+    assert _interaction_states_match(5000) > 100_000
