@@ -51,6 +51,20 @@ def one_line(result: subprocess.CompletedProcess) -> str:
     return lines[0]
 
 
+def kix_in_process(capsys: pytest.CaptureFixture, *args: str) -> tuple[int, str]:
+    """``kix ARGS`` in this process (no interpreter start): (exit code, stderr).
+
+    For refusals, which happen before any work; tests that need real exit statuses
+    or signals use :func:`kix`."""
+    from kix_cli.cli import main
+
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exit_:
+        main(list(args))
+    code = exit_.value.code
+    return (0 if code is None else code), capsys.readouterr().err
+
+
 def metrics(path: Path) -> dict[str, list[float]]:
     """A run's metrics CSV as {metric: values in row order}."""
     out: dict[str, list[float]] = {}

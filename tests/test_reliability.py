@@ -14,12 +14,13 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 import torch
 
 from kix_cli.checkpoint import load_checkpoint, save_checkpoint
-from tests.conftest import kix, one_line, popen_kix
+from tests.conftest import kix, kix_in_process, one_line, popen_kix
 from tests.plugins.fakedist import write_dist
 
 BUNDLED = Path(__file__).resolve().parents[1] / "kix_cli" / "checkpoints"
@@ -704,3 +705,36 @@ def test_resume_refuses_contradicting_flags_listing_them(base_run, tmp_path) -> 
     assert "--agent kix-r (checkpoint: base)" in line and "--envs 8 (checkpoint: 2)" in line
     assert "--seed" not in line and "--env 1dlhb" not in line  # these agree
     assert run.read_bytes() == before
+
+
+# --- Round two ------------------------------------------------------------------------------
+# --- R1. "saved" only for a file that is there ----------------------------------------------
+
+
+@pytest.mark.parametrize("frames", ["100", "256"])
+def test_a_resume_asking_for_no_more_frames_is_refused_writing_nothing(
+    base_run, tmp_path, capsys, frames
+) -> None:
+    out = tmp_path / "b.ckpt"
+    args = ("train", "--resume", str(base_run), "--frames", frames, "--out", str(out))
+    code, err = kix_in_process(capsys, *args)
+    line = one_line(SimpleNamespace(stderr=err))
+    assert code == 2
+    assert f"already has 256 frames; --frames {int(frames):,} asks for no more" in line
+    assert list(tmp_path.iterdir()) == []  # no b.ckpt, no b.csv, no lock
+
+
+def test_saved_is_never_printed_when_no_checkpoint_was_written(
+    base_run, tmp_path, capsys, monkeypatch
+) -> None:
+    from kix_cli.training import TrainingRun
+
+    # Past the up-front check, a run with nothing to do still writes nothing: say so.
+    monkeypatch.setattr(TrainingRun, "finished_stages", lambda self: None)
+    out = tmp_path / "b.ckpt"
+    code, err = kix_in_process(
+        capsys, "train", "--resume", str(base_run), "--frames", "100", "--out", str(out)
+    )
+    assert code == 1 and f"saved {out}" not in err
+    assert f"nothing was left to train, so {out} was not written" in err
+    assert not out.exists()

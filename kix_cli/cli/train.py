@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
@@ -439,6 +439,7 @@ def train_command(
         )
         if ckpt is not None:
             run.restore(ckpt)
+            _check_work_left(run, resume, "frames" in guards.given_on_command_line(ctx))
             run.carry_metrics(resume.with_suffix(".csv"))
         if tensorboard is not None:
             run.metrics.add_tensorboard(tensorboard)
@@ -473,6 +474,8 @@ def train_command(
         raise fail(str(error)) from None
 
     summary = run_with_progress(run, out, console)
+    if not run.saved:  # never "saved" for a file that is not there
+        raise fail(f"nothing was left to train, so {out} was not written")
     rates = {k: v for k, v in summary["skill_success"].items() if v == v}  # drop NaN
     if rates:
         console.print(
@@ -486,3 +489,26 @@ def train_command(
     if as_json:
         keys = ("ckpt", "agent", "env", "frames", "episodes", "success_rate", "mean_return")
         print(json.dumps({**{k: summary[k] for k in keys}, "wall_s": summary["wall_s"]}))
+
+
+def _check_work_left(run: Any, resume: Path, typed_frames: bool) -> None:
+    """Refuse a resume that asks for no more frames than its checkpoint has: it would
+    train nothing and write nothing."""
+    finished = run.finished_stages()
+    if finished is None:
+        return
+    stage = "meta" if "meta" in finished else "base" if "base" in finished else None
+    if stage is None:
+        raise fail(
+            f"{resume} has finished its skill pretraining (--stage skills): nothing is "
+            "left to train",
+            usage=True,
+        )
+    done = finished[stage]
+    asked = f"--frames {run.config.frames:,}" if typed_frames else f"frames {run.config.frames:,}"
+    what = "frames" if stage == "base" else "meta-stage frames"
+    raise fail(
+        f"{resume} already has {done:,} {what}; {asked} asks for no more, so there is "
+        f"nothing to train (give --frames above {done:,})",
+        usage=True,
+    )

@@ -265,6 +265,16 @@ class TrainingRun:
         self._last_save = time.monotonic()
         self._saves += 1
 
+    @property
+    def saved(self) -> bool:
+        """Whether this run has written its checkpoint at least once."""
+        return self._saves > 0
+
+    def finished_stages(self) -> dict[str, int] | None:
+        """The frames done per stage when no stage of the config has anything left
+        to do (a resumed run asked for no more frames than it has), else None."""
+        return stages.finished_stages(self)
+
     def maybe_save(self) -> None:
         if time.monotonic() - self._last_save >= self.save_every_s:
             self.save()

@@ -58,14 +58,42 @@ class StageProgress:
     stats: dict[str, float]
 
 
+def skill_pretrained(run: StageHost, name: str) -> bool:
+    """Skill ``name``'s pretraining has nothing left to do: its frames are spent or
+    its success was measured."""
+    done = run.counters.stage_frames["skills"].get(name, 0)
+    return done >= run.config.pretrain_frames or name in run.counters.skill_success
+
+
+def finished_stages(run: StageHost) -> dict[str, int] | None:
+    """The frames each stage of the config has done, when none of them has anything
+    left to do (``skills/<name>``, ``meta``, ``base``); None when some stage would
+    train. A resumed run with nothing left would write nothing."""
+    config, counters = run.config, run.counters
+    if config.agent == "base":
+        done = counters.stage_frames["base"]
+        return {"base": done} if done >= config.frames else None
+    finished = {}
+    if config.stage in ("all", "skills"):
+        for name in run.skill_objects:
+            if not skill_pretrained(run, name):
+                return None
+            finished[f"skills/{name}"] = counters.stage_frames["skills"].get(name, 0)
+    if config.stage in ("all", "meta"):
+        if counters.stage_frames["meta"] < config.frames:
+            return None
+        finished["meta"] = counters.stage_frames["meta"]
+    return finished
+
+
 def pretrain_skill(run: StageHost, name: str) -> None:
     from kix_cli.envs.scenes import SkillSceneEnv
     from kix_cli.learning.flat import FlatPPO
 
     config = run.config
-    done = run.counters.stage_frames["skills"].get(name, 0)
-    if done >= config.pretrain_frames or name in run.counters.skill_success:
+    if skill_pretrained(run, name):
         return
+    done = run.counters.stage_frames["skills"].get(name, 0)
     skill = run.skill_objects[name]
     module = run.modules[f"skill/{name}"]
     seed = run.stream_seed(1)
