@@ -85,7 +85,9 @@ class CheckpointError(UserError, ValueError):
 
 
 class CheckpointNotFoundError(CheckpointError):
-    """The checkpoint file does not exist."""
+    """The checkpoint file does not exist (or is a folder): a bad path, exit code 2."""
+
+    exit_code = 2
 
 
 class CorruptCheckpointError(CheckpointError):
@@ -684,13 +686,18 @@ def skill_weights_file_from_checkpoint(
     written, so a mismatched skill never reaches the output. Returns the file written.
     """
     from kix_registry.policy import ArchitectureError, PolicySpec
-    from kix_registry.weights import save_weights
+    from kix_registry.weights import save_weights, state_mismatch
 
     state = ckpt.skill_state(name)
     meta = _normalise_skill(name, ckpt.skills.get(name), "checkpoint")
     spec = PolicySpec(meta["arch"], meta["config"])
     try:
         module = spec.build(architectures)
+        mismatch = state_mismatch(module.state_dict(), state)
+        if mismatch:  # name the tensor and both shapes, not torch's first line
+            raise CheckpointError(
+                f"skill {name!r} in the checkpoint does not fit {meta['arch']}: {mismatch}"
+            )
         module.load_state_dict(state, strict=True)
     except (ArchitectureError, RuntimeError) as error:
         first = str(error).strip().splitlines()[0]

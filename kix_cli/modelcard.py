@@ -108,6 +108,12 @@ class ModelCardError(UserError, ValueError):
     """A model card that cannot be written as asked (the message is one line)."""
 
 
+class CardOutputError(ModelCardError):
+    """An ``--out`` the card cannot be written to: a bad path, exit code 2."""
+
+    exit_code = 2
+
+
 # --- the header, summarised ---------------------------------------------------------------
 
 
@@ -684,40 +690,52 @@ def check_card_output(out: Path, force: bool) -> None:
     """Refuse an ``out`` that is a file, or a non-empty folder without ``force``, before
     minutes of evaluation; its nearest existing parent must be a writable folder."""
     if out.is_symlink() or (out.exists() and not out.is_dir()):
-        raise ModelCardError(f"--out {out} exists and is not a folder; choose another path")
+        raise CardOutputError(f"--out {out} exists and is not a folder; choose another path")
     if out.is_dir() and any(out.iterdir()) and not force:
-        raise ModelCardError(f"--out {out} is not empty; pass --force to replace it")
+        raise CardOutputError(f"--out {out} is not empty; pass --force to replace it")
     for above in out.resolve().parents:
         if above.exists():
             if not above.is_dir():
-                raise ModelCardError(f"--out {out}: {above} is a file, not a folder")
-            if not os.access(above, os.W_OK | os.X_OK):
-                raise ModelCardError(f"--out {out}: cannot write in {above}; choose another path")
+                raise CardOutputError(f"--out {out}: {above} is a file, not a folder")
+            _check_writable(out, above)
             break
+    if out.is_dir():  # an empty folder is replaced: it must be writable like its parent
+        _check_writable(out, out)
+
+
+def _check_writable(out: Path, folder: Path) -> None:
+    """A file can be made in ``folder`` (the honest test: permissions, read-only
+    mounts, immutable folders, root included)."""
+    try:
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError as error:
+        reason = error.strerror or type(error).__name__
+        raise CardOutputError(
+            f"--out {out}: cannot write in {folder} ({reason}); choose another path"
+        ) from None
 
 
 @contextlib.contextmanager
 def _staging(out: Path) -> Iterator[Path]:
-    """A hidden folder beside ``out``, removed unless it was renamed into place; the
-    parent folders it needed are removed too when nothing was published."""
-    created = [above for above in (out.parent, *out.parent.parents) if not above.exists()]
+    """A hidden folder beside ``out`` (:func:`kix_cli.staging.staging_folder`: stale
+    ones of killed runs are removed first), removed unless it was renamed into place;
+    the parent folders it needed are removed too when nothing was published."""
+    from kix_cli.staging import missing_folders, remove_folders, staging_folder
+
+    created = missing_folders(out.parent)
     out.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp"))
     published = False
     try:
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(staging, 0o777 & ~umask)  # mkdtemp's folder is private
-        yield staging
-        published = not staging.exists()
+        with staging_folder(out.parent, f".{out.name}.", ".tmp") as staging:
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(staging, 0o777 & ~umask)  # mkdtemp's folder is private
+            yield staging
+            published = not staging.exists()
     finally:
-        shutil.rmtree(staging, ignore_errors=True)
         if not published:
-            for folder in created:  # deepest first; only those this call made, if empty
-                try:
-                    folder.rmdir()
-                except OSError:
-                    break
+            remove_folders(created)  # deepest first; only those this call made, if empty
 
 
 def _publish(staging: Path, out: Path, force: bool) -> None:
@@ -875,6 +893,7 @@ def write_model_card(
 
 
 __all__ = [
+    "CardOutputError",
     "ModelCardError",
     "bundled_names",
     "card_config",

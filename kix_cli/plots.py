@@ -124,7 +124,9 @@ def read_metrics(path: Path) -> dict[tuple[str, str], list[tuple[int, float]]]:
     """(stage, metric) -> [(frames, value), ...] from a run's CSV."""
     path = Path(path)
     if not path.is_file():
-        raise MetricsError(f"{path}: no such metrics file (kix train writes <checkpoint>.csv)")
+        error = MetricsError(f"{path}: no such metrics file (kix train writes <checkpoint>.csv)")
+        error.exit_code = 2  # a bad path
+        raise error
     series: dict[tuple[str, str], list[tuple[int, float]]] = defaultdict(list)
     with path.open(newline="") as handle:
         reader = csv.DictReader(handle)

@@ -285,9 +285,9 @@ def test_bad_checkpoints_are_one_line_and_write_nothing(tmp_path, capsys) -> Non
         assert sorted(p.name for p in tmp_path.iterdir()) == before, kind
     code, line = _main(capsys, "ckpt", "info", "kix-z-nowhere")
     assert code != 0 and "bundled: base-1dlhb" in line
-    # As a user sees it, from a fresh process: one line, exit code 1.
+    # As a user sees it, from a fresh process: one line, exit code 2 (a bad path).
     missing = kix("ckpt", "card", str(tmp_path / "none.ckpt"), "--out", str(tmp_path / "c"))
-    assert missing.returncode == 1 and "no such file" in one_line(missing)
+    assert missing.returncode == 2 and "no such file" in one_line(missing)
     assert not (tmp_path / "c").exists()
 
 

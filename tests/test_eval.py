@@ -34,7 +34,7 @@ def test_eval_reports_fixed_seed_episodes_reproducibly(kix_r_run) -> None:
 
 def test_eval_refuses_a_missing_checkpoint_and_a_bad_task(tmp_path) -> None:
     missing = kix("eval", "--ckpt", str(tmp_path / "none.ckpt"))
-    assert missing.returncode == 1 and "no such file" in missing.stderr
+    assert missing.returncode == 2 and "no such file" in missing.stderr
     bad = kix("eval", "--ckpt", str(tmp_path / "none.ckpt"), "--task", "5")
     assert bad.returncode == 2 and "--task must be" in bad.stderr
 

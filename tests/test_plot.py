@@ -19,4 +19,4 @@ def test_plot_refuses_a_file_that_is_not_kix_metrics(tmp_path) -> None:
     result = kix("plot", str(bad))
     assert result.returncode == 1 and "not a kix metrics CSV" in result.stderr
     missing = kix("plot", str(tmp_path / "none.ckpt"))
-    assert missing.returncode == 1 and "no such metrics file" in missing.stderr
+    assert missing.returncode == 2 and "no such metrics file" in missing.stderr

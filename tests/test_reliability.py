@@ -686,8 +686,10 @@ def test_export_is_all_or_nothing(tmp_path) -> None:
     out = tmp_path / "weights"
     result = kix("skills", "export", str(ckpt), "--out", str(out))
     assert result.returncode == 1
-    assert f"skill {last!r}" in one_line(result) and "nothing was written" in result.stderr
-    assert list(out.iterdir()) == []  # not the skills before it, nor a staging folder
+    line = one_line(result)
+    assert f"skill {last!r}" in line and "nothing was written" in line
+    assert "has shape [" in line and "expected [" in line  # the tensor, both shapes
+    assert not out.exists()  # not the skills before it, a staging folder, nor --out itself
 
 
 # --- 14. --resume refuses flags that contradict the checkpoint ----------------------------
@@ -738,3 +740,149 @@ def test_saved_is_never_printed_when_no_checkpoint_was_written(
     assert code == 1 and f"saved {out}" not in err
     assert f"nothing was left to train, so {out} was not written" in err
     assert not out.exists()
+
+
+# --- R2. export: all or nothing, also when a target cannot be replaced ----------------------
+
+
+def _export_folder(tmp_path: Path, capsys) -> tuple[Path, dict[str, bytes]]:
+    """A folder holding an export of the base run's bundled KIX-R skills, edited so
+    that a second export changes every file; and its contents."""
+    out = tmp_path / "w"
+    code, err = kix_in_process(capsys, "skills", "export", str(KIX_R), "--out", str(out))
+    assert code == 0, err
+    for path in out.iterdir():
+        path.write_bytes(path.read_bytes() + b"old")  # not what the next export writes
+    return out, {p.name: p.read_bytes() for p in out.iterdir()}
+
+
+def _contents(folder: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in folder.iterdir()}
+
+
+def test_an_export_whose_last_move_fails_puts_every_file_back(tmp_path, capsys, monkeypatch):
+    out, before = _export_folder(tmp_path, capsys)
+    last = out / sorted(before)[-1]
+    real = os.replace
+
+    def replace(src, dst, *args, **kwargs):
+        if Path(dst) == last and ".kix-export-" in str(src):
+            raise PermissionError(1, "Operation not permitted", str(src), None, str(dst))
+        return real(src, dst, *args, **kwargs)
+
+    monkeypatch.setattr(os, "replace", replace)
+    code, err = kix_in_process(capsys, "skills", "export", str(KIX_R), "--out", str(out))
+    line = one_line(SimpleNamespace(stderr=err))
+    assert code == 1 and f"cannot write {last.name}" in line and "nothing was written" in line
+    assert _contents(out) == before  # the files moved before it have their old bytes back
+
+
+@pytest.mark.skipif(not (ROOT and shutil.which("chattr")), reason="chattr +i needs root")
+def test_an_export_onto_an_immutable_file_leaves_the_folder_as_it_was(tmp_path, capsys):
+    out, before = _export_folder(tmp_path, capsys)
+    locked = out / sorted(before)[len(before) // 2]
+    if subprocess.run(["chattr", "+i", str(locked)], capture_output=True).returncode:
+        pytest.skip("this filesystem has no immutable files")
+    try:
+        code, err = kix_in_process(capsys, "skills", "export", str(KIX_R), "--out", str(out))
+    finally:
+        subprocess.run(["chattr", "-i", str(locked)], check=True)
+    assert code == 1 and locked.name in one_line(SimpleNamespace(stderr=err))
+    assert _contents(out) == before
+
+
+def test_a_folder_in_the_way_of_an_export_is_refused_before_any_write(tmp_path, capsys):
+    out, before = _export_folder(tmp_path, capsys)
+    blocked = out / sorted(before)[0]
+    blocked.unlink()
+    blocked.mkdir()
+    code, err = kix_in_process(capsys, "skills", "export", str(KIX_R), "--out", str(out))
+    line = one_line(SimpleNamespace(stderr=err))
+    assert code == 2 and f"{blocked.name} is in the way" in line
+    assert sorted(p.name for p in out.iterdir()) == sorted(before)
+    assert all((out / n).read_bytes() == b for n, b in before.items() if n != blocked.name)
+
+
+def test_a_failed_export_leaves_no_out_folder(tmp_path, capsys, monkeypatch):
+    from kix_registry import weights
+
+    def full(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(weights, "atomic_write_bytes", full)
+    out = tmp_path / "a" / "b"
+    code, err = kix_in_process(capsys, "skills", "export", str(KIX_R), "--out", str(out))
+    assert code == 1 and "No space left on device" in one_line(SimpleNamespace(stderr=err))
+    assert list(tmp_path.iterdir()) == []  # neither b nor a, which the export made
+
+
+# --- R3. staging folders of killed runs are cleaned up, live ones are not -------------------
+
+
+def _held_folder(path: Path):
+    """Open and flock ``path`` as a live export or card does."""
+    import fcntl
+
+    path.mkdir()
+    (path / "part").write_bytes(b"x" * 100)
+    fd = os.open(path, os.O_RDONLY)
+    fcntl.flock(fd, fcntl.LOCK_EX)
+    return fd
+
+
+@pytest.mark.skipif(not LINUX, reason="flock on folders")
+def test_stale_staging_folders_are_removed_by_the_next_export_and_card(tmp_path, capsys):
+    out = tmp_path / "w"
+    out.mkdir()
+    stale, live = out / ".kix-export-dead", out / ".kix-export-live"
+    stale.mkdir()
+    (stale / "x.safetensors").write_bytes(b"x" * 100)  # left by kill -9: nobody holds it
+    fd = _held_folder(live)
+    try:
+        code, err = kix_in_process(capsys, "skills", "export", str(KIX_R), "--out", str(out))
+        assert code == 0, err
+        assert not stale.exists() and (live / "part").exists()
+    finally:
+        os.close(fd)
+    card = tmp_path / "card"
+    stale, live = tmp_path / ".card.dead.tmp", tmp_path / ".card.live.tmp"
+    stale.mkdir()
+    fd = _held_folder(live)
+    try:
+        args = ("ckpt", "card", str(KIX_R), "--out", str(card), "--episodes", "0", "--no-gif")
+        code, err = kix_in_process(capsys, *args)
+        assert code == 0, err
+        assert not stale.exists() and (live / "part").exists() and card.is_dir()
+    finally:
+        os.close(fd)
+
+
+# --- R11. a card into a folder it cannot write is refused before any evaluation -------------
+
+
+def test_a_card_into_an_unwritable_empty_folder_is_refused_before_evaluating(
+    tmp_path, capsys, monkeypatch
+) -> None:
+    from kix_cli import modelcard
+
+    def evaluate(*args, **kwargs):
+        raise AssertionError("the card evaluated before checking its --out")
+
+    monkeypatch.setattr(modelcard, "_evaluate", evaluate)
+    out = tmp_path / "card"
+    out.mkdir()
+    if ROOT:
+        if not shutil.which("chattr") or subprocess.run(["chattr", "+i", str(out)]).returncode:
+            pytest.skip("root writes into read-only folders, and chattr +i is not available")
+        undo = ["chattr", "-i", str(out)]
+    else:
+        out.chmod(0o555)
+        undo = ["chmod", "755", str(out)]
+    try:
+        args = ("ckpt", "card", str(KIX_R), "--out", str(out), "--episodes", "2")
+        code, err = kix_in_process(capsys, *args)
+    finally:
+        subprocess.run(undo, check=True)
+    line = one_line(SimpleNamespace(stderr=err))
+    assert code == 2 and f"--out {out}: cannot write in {out}" in line
+    assert list(out.iterdir()) == [] and sorted(p.name for p in tmp_path.iterdir()) == ["card"]

@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Annotated, Any
 import typer
 
 from kix_cli.cli.display import stderr
-from kix_cli.cli.errors import fail
+from kix_cli.cli.errors import fail, fail_from
 from kix_cli.cli.options import command_group
 
 if TYPE_CHECKING:
@@ -41,7 +41,7 @@ def _resolved(ckpt: str) -> Path:
     try:
         return resolve_checkpoint(ckpt)
     except CheckpointError as error:
-        raise fail(str(error)) from None
+        raise fail_from(error) from None
 
 
 def _summary(path: Path) -> dict[str, Any]:
@@ -51,7 +51,7 @@ def _summary(path: Path) -> dict[str, Any]:
     try:
         return checkpoint_summary(path)
     except CheckpointError as error:
-        raise fail(str(error)) from None
+        raise fail_from(error) from None
 
 
 def _hours(seconds: Any) -> str:
@@ -230,7 +230,7 @@ def build_ckpt_app() -> typer.Typer:
         except AgentError as error:
             raise fail(f"{error}; --episodes 0 --no-gif writes a card without running it") from None
         except (CheckpointError, ModelCardError) as error:
-            raise fail(str(error)) from None
+            raise fail_from(error) from None
         except OSError as error:
             raise fail(f"--out {out}: cannot write it ({error.strerror or error})") from None
         for row in written["evaluation"]:

@@ -26,3 +26,9 @@ class KixError(UserError):
 def fail(message: str, usage: bool = False) -> KixError:
     """The error to raise for ``message``: exit code 2 for bad input, else 1."""
     return KixError(message, EXIT_USAGE if usage else EXIT_ERROR)
+
+
+def fail_from(error: Exception, message: str | None = None) -> KixError:
+    """The error to raise for ``error`` (worded as ``message``), keeping its exit code:
+    a path that does not exist is bad input (2) wherever it is reported."""
+    return KixError(message or str(error), getattr(error, "exit_code", EXIT_ERROR))

@@ -11,7 +11,7 @@ import typer
 
 from kix_cli.checkpoints import bundled_checkpoints, resolve_checkpoint
 from kix_cli.cli.display import progress, stderr
-from kix_cli.cli.errors import fail
+from kix_cli.cli.errors import fail, fail_from
 from kix_cli.cli.options import (
     Backend,
     BackendOption,
@@ -133,7 +133,7 @@ def eval_command(
                             )
                         )
                 except (CheckpointError, AgentError) as error:
-                    raise fail(str(error)) from None
+                    raise fail_from(error) from None
             summaries = [r.summary(top_k) for r in results]
             reports.append({"task": number, "env": summaries[0]["env"], "agents": summaries})
     if plot is not None:

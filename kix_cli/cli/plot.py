@@ -8,7 +8,7 @@ from typing import Annotated
 import typer
 
 from kix_cli.cli.display import stderr
-from kix_cli.cli.errors import fail
+from kix_cli.cli.errors import fail, fail_from
 
 
 def plot_command(
@@ -27,7 +27,7 @@ def plot_command(
     try:
         written = plot_training_curves(csv_path, target)
     except MetricsError as error:
-        raise fail(str(error)) from None
+        raise fail_from(error) from None
     except OSError as error:
         raise fail(f"--out {target}: cannot write it ({error.strerror or error})") from None
 

@@ -8,7 +8,7 @@ from typing import Annotated
 import typer
 
 from kix_cli.cli.display import stderr
-from kix_cli.cli.errors import fail
+from kix_cli.cli.errors import fail, fail_from
 from kix_cli.cli.options import parse_tasks, task_env
 
 
@@ -59,7 +59,7 @@ def render_command(
                 raise fail("kix render shows KIX agents and the planner, not BASE", usage=True)
             replay = replay_kix(ckpt, target, seed, max_steps)
     except (CheckpointError, AgentError) as error:
-        raise fail(str(error)) from None
+        raise fail_from(error) from None
     writer = write_gif if out.suffix.lower() == ".gif" else write_strip
     try:
         written = writer(replay, out)

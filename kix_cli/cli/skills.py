@@ -15,16 +15,13 @@ metadata is kept both ways.
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import tempfile
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
 from kix_cli.cli.display import stderr
-from kix_cli.cli.errors import fail
+from kix_cli.cli.errors import fail, fail_from
 from kix_cli.cli.options import command_group
 
 if TYPE_CHECKING:
@@ -138,9 +135,7 @@ def _weight_files(source: Path) -> list[Path]:
 
 
 def _checkpoint_error(error: Exception) -> Exception:
-    from kix_cli.checkpoint import CheckpointNotFoundError
-
-    return fail(str(error), isinstance(error, CheckpointNotFoundError))
+    return fail_from(error)
 
 
 def _select(
@@ -180,41 +175,58 @@ def _export(
     found = {name: ckpt.skills[name]["variant"] for name in ckpt.skill_names()}
     chosen = _select(found, skills, variant, ckpt_path)
     builders = _registry().builders()
-    from kix_cli.cli.guards import check_folder
+    from kix_registry.skill import weights_filename
 
+    from kix_cli.cli.guards import check_folder
+    from kix_cli.staging import missing_folders, remove_folders, replace_all, staging_folder
+
+    targets = {name: out / weights_filename(name, found[name]) for name in chosen}
+    for target in targets.values():
+        if target.is_dir() or (target.exists() and not target.is_file()):
+            raise fail(
+                f"--out {out}: {target.name} is in the way (not a file); move it or "
+                "choose another folder",
+                usage=True,
+            )
+    created = missing_folders(out)  # removed again if the export fails
     check_folder(out, "--out")
     # All or nothing: every file is written and verified in a staging folder inside
-    # ``out`` first, and only then renamed into place, so a skill that fails leaves
-    # ``out`` as it was.
-    staging = Path(tempfile.mkdtemp(dir=out, prefix=".kix-export-"))
+    # ``out`` first; only then are they moved into place, and if one move fails the
+    # files already moved get their old contents back, so ``out`` is as it was.
     written = []
+    published = False
     try:
-        for name in chosen:
-            try:
-                staged = skill_weights_file_from_checkpoint(
-                    ckpt, name, staging, architectures=builders
+        with staging_folder(out, ".kix-export-") as staging:
+            for name in chosen:
+                try:
+                    staged = skill_weights_file_from_checkpoint(
+                        ckpt, name, staging, architectures=builders
+                    )
+                    metadata = read_metadata(staged, skill=name)
+                except (CheckpointError, WeightsError) as error:
+                    raise fail(f"checkpoint {ckpt_path}: {error}; nothing was written") from None
+                written.append(
+                    {
+                        "skill": name,
+                        "variant": metadata.variant,
+                        "from": str(ckpt_path),
+                        "to": str(targets[name]),
+                        "sha256": metadata.sha256,
+                        "staged": staged,
+                    }
                 )
-                metadata = read_metadata(staged, skill=name)
-            except (CheckpointError, WeightsError) as error:
-                raise fail(f"checkpoint {ckpt_path}: {error}; nothing was written") from None
-            written.append(
-                {
-                    "skill": name,
-                    "variant": metadata.variant,
-                    "from": str(ckpt_path),
-                    "to": str(out / staged.name),
-                    "sha256": metadata.sha256,
-                    "staged": staged,
-                }
-            )
-        for entry in written:
-            os.replace(entry.pop("staged"), entry["to"])
+            replace_all([(e.pop("staged"), Path(e["to"])) for e in written], staging / "old")
+            published = True
     except OSError as error:
+        name = getattr(error, "filename2", None) or getattr(error, "filename", None)
+        where = f" {Path(name).name}" if name else ""
         raise fail(
-            f"--out {out}: cannot write ({error.strerror or error}); choose another folder"
+            f"--out {out}: cannot write{where} ({error.strerror or error}); nothing was "
+            "written, choose another folder"
         ) from None
     finally:
-        shutil.rmtree(staging, ignore_errors=True)
+        if not published:
+            remove_folders(created)
     return written
 
 

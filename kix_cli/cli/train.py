@@ -9,7 +9,7 @@ from typing import Annotated, Any
 import typer
 
 from kix_cli.cli.display import run_with_progress, stderr
-from kix_cli.cli.errors import fail
+from kix_cli.cli.errors import fail, fail_from
 from kix_cli.cli.options import (
     Backend,
     BackendOption,
@@ -301,7 +301,7 @@ def train_command(
         try:
             ckpt = load_for_resume(resume)
         except CheckpointError as error:
-            raise fail(f"cannot resume: {error}") from None
+            raise fail_from(error, f"cannot resume: {error}") from None
         try:
             config = TrainConfig.from_dict(ckpt.config)
         except (TypeError, ValueError) as error:
@@ -406,6 +406,8 @@ def train_command(
         raise fail(f"--out must end in .ckpt, got {out}", usage=True)
     guards.check_ray_collectors(config, resume)
     guards.check_output(out)
+    if tensorboard is not None:
+        guards.check_folder(tensorboard, "--tensorboard")
 
     from kix_cli.training import TrainingError, TrainingRun
 
@@ -455,7 +457,7 @@ def train_command(
                 else:
                     source = load_for_resume(resolve_checkpoint(skills_from))
             except (CheckpointError, WeightsError) as error:
-                raise fail(f"cannot read --skills-from: {error}") from None
+                raise fail_from(error, f"cannot read --skills-from: {error}") from None
             # A skill whose plugin is missing or broken would silently be left out.
             guards.check_skills_installed(source.skill_names(), registry, str(skills_from))
             adopted = run.adopt_skills(source, str(skills_from))
@@ -466,7 +468,7 @@ def train_command(
             try:
                 source = load_for_resume(resolve_checkpoint(init_from))
             except CheckpointError as error:
-                raise fail(f"cannot read --init-from: {error}") from None
+                raise fail_from(error, f"cannot read --init-from: {error}") from None
             guards.check_skills_installed(source.skill_names(), registry, str(init_from))
             adopted = run.adopt_networks(source, str(init_from))
             console.print(f"meta-policy and skills ({', '.join(adopted)}) from {init_from}")

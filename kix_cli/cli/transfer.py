@@ -15,7 +15,7 @@ from typing import Annotated
 
 import typer
 
-from kix_cli.cli.errors import fail
+from kix_cli.cli.errors import fail, fail_from
 from kix_cli.cli.options import (
     JsonSummaryOption,
     OverlapRolloutsOption,
@@ -94,7 +94,7 @@ def transfer_command(
         else:
             source = load_checkpoint(resolve_checkpoint(skills_from), map_optimizers=False)
     except (CheckpointError, WeightsError) as error:
-        raise fail(f"cannot read --skills-from: {error}") from None
+        raise fail_from(error, f"cannot read --skills-from: {error}") from None
     agent = agent or source.agent
     if agent not in KIX_AGENTS:
         raise fail(f"transfer needs KIX skills; {skills_from} holds a {agent} agent", True)
@@ -110,7 +110,7 @@ def transfer_command(
                 source, name, loaded.module.state_dict(), skill_metadata(loaded.metadata)
             )
         except (WeightsError, CheckpointError) as error:
-            raise fail(f"--skill {name}: {error}") from None
+            raise fail_from(error, f"--skill {name}: {error}") from None
     env_id = resolve_env(env)
     if out is None:
         out = Path("runs") / f"transfer-{agent}-{env.lower().replace('/', '-')}.ckpt"

@@ -71,7 +71,9 @@ class WeightsError(UserError, ValueError):
 
 
 class WeightsNotFoundError(WeightsError):
-    """The weights file does not exist."""
+    """The weights file does not exist: a bad path, exit code 2."""
+
+    exit_code = 2
 
 
 class CorruptWeightsError(WeightsError):
