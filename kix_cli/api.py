@@ -96,7 +96,7 @@ def make_train_config(
     (``preset``, default ``"default"``) and checked like ``--set`` (names, types,
     choices; :class:`~kix_cli.learning.settings.SettingsError` otherwise). PPO
     settings are dotted (``"meta_ppo.lr"``) or nested (``meta_ppo={"lr": 1e-4}``)."""
-    from kix_cli.learning.settings import apply_settings, coerce
+    from kix_cli.learning.settings import apply_settings, check_config, coerce
 
     given = config if isinstance(config, Mapping) else {}
     flat = {**_flat_settings(given), **_flat_settings(settings)}
@@ -106,7 +106,7 @@ def make_train_config(
     else:
         base = make_config(coerce("preset", values.pop("preset", "default")))
     built = apply_settings(base, values)
-    return replace(built, env=resolve_env(built.env))
+    return check_config(replace(built, env=resolve_env(built.env)))  # ranges too
 
 
 def _flat_settings(settings: Mapping[str, Any]) -> dict[str, Any]:

@@ -861,6 +861,10 @@ def write_model_card(
     out = Path(out)
     summary = checkpoint_summary(source)  # a bad file fails here, before anything is made
     targets = card_targets(summary["env"], tasks) if episodes > 0 else []
+    from kix_cli.envs.catalog import make_minigrid
+
+    for _, env_id in targets:  # one line now, not an internal error mid-evaluation
+        make_minigrid(env_id, "--tasks").close()
     check_card_output(out, force)
     with _staging(out) as staging:
         model = staging / MODEL_FILE

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -886,3 +887,130 @@ def test_a_card_into_an_unwritable_empty_folder_is_refused_before_evaluating(
     line = one_line(SimpleNamespace(stderr=err))
     assert code == 2 and f"--out {out}: cannot write in {out}" in line
     assert list(out.iterdir()) == [] and sorted(p.name for p in tmp_path.iterdir()) == ["card"]
+
+
+# --- R7. every setting outside its range is one line, exit 2 (flags, --set, --config) -------
+
+
+def _outside(valid, integer: bool) -> list:
+    """Values just and far outside ``valid`` (a declared Range); non-finite ones too
+    for a float setting."""
+    values: list = [] if integer else [float("nan"), float("inf"), float("-inf")]
+    step, far = (1, 10**9) if integer else (1e-6, 1e9)
+    if valid.low is not None:
+        low = int(valid.low) if integer else float(valid.low)
+        values += [low - step, low - far] + ([low] if valid.low_open else [])
+    if valid.high is not None:
+        high = int(valid.high) if integer else float(valid.high)
+        values += [high + step, high + far]
+    return values
+
+
+def _ranged_settings() -> dict:
+    from kix_cli.learning.settings import setting_names, setting_range
+
+    return {name: setting_range(name) for name in setting_names() if setting_range(name)}
+
+
+def test_every_numeric_setting_declares_its_range() -> None:
+    from kix_cli.learning.config import TrainConfig
+    from kix_cli.learning.settings import coerce, setting_names
+
+    defaults = TrainConfig().to_dict()
+    ranged = _ranged_settings()
+    for name in setting_names():
+        group, _, sub = name.partition(".")
+        value = defaults[group][sub] if sub else defaults[name]
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            assert name in ranged, f"{name} declares no range (Annotated[..., at_least(...)])"
+            assert coerce(name, value) == value  # the default itself is inside
+
+
+def test_out_of_range_settings_are_one_line_and_exit_2(tmp_path, capsys) -> None:
+    """A deterministic sweep (bounded: a few seconds): for every setting with a declared
+    range, values just and far outside it (and NaN, infinities for floats) are refused
+    by ``--set`` and ``--config`` parsing; the first of each goes through ``kix train``
+    itself, which must print one line and exit 2 before any work."""
+    from kix_cli.learning.config import TrainConfig
+    from kix_cli.learning.settings import SettingsError, parse_assignment, read_config_file
+
+    out = str(tmp_path / "x.ckpt")
+    defaults = TrainConfig().to_dict()
+    toml = tmp_path / "bad.toml"
+    checked = 0
+    started = time.monotonic()
+    for name, valid in _ranged_settings().items():
+        group, _, sub = name.partition(".")
+        integer = isinstance(defaults[group][sub] if sub else defaults[name], int)
+        for i, value in enumerate(_outside(valid, integer)):
+            text = repr(value) if isinstance(value, float) else str(value)
+            text = {"nan": "NaN", "inf": "Infinity", "-inf": "-Infinity"}.get(text, text)
+            with pytest.raises(SettingsError, match=rf"^{re.escape(name)} must be [^\n]*$"):
+                parse_assignment(f"{name}={text}")
+            # TOML spells the non-finite ones nan, inf
+            written = {"NaN": "nan", "Infinity": "inf", "-Infinity": "-inf"}.get(text, text)
+            toml.write_text(f"[{group}]\n{sub} = {written}\n" if sub else f"{name} = {written}\n")
+            with pytest.raises(SettingsError, match=f"^--config {re.escape(str(toml))}: {name}"):
+                read_config_file(toml)
+            checked += 1
+            if i == 0:
+                code, err = kix_in_process(capsys, "train", "--agent", "base", "--set",
+                                           f"{name}={text}", "--out", out)  # fmt: skip
+                line = one_line(SimpleNamespace(stderr=err))
+                assert code == 2 and line.startswith(f"error: {name} must be"), (name, line)
+    code, err = kix_in_process(capsys, "train", "--config", str(toml), "--out", out)
+    assert code == 2 and f"--config {toml}: " in one_line(SimpleNamespace(stderr=err))
+    assert checked > 60 and not (tmp_path / "x.ckpt").exists()
+    assert time.monotonic() - started < 30  # refusals come before any work
+
+
+@pytest.mark.parametrize(
+    ("args", "expected"),
+    [
+        (["--rollout-workers", "3", "--envs", "2"], "rollout_workers (3) must be at most envs (2)"),
+        (["--set", "rollout_workers=5"], "rollout_workers (5) must be at most envs (2)"),
+        (["--interaction-cost", "-1"], "Invalid value"),  # typer's own range check
+    ],
+)
+def test_flags_are_range_checked_like_settings(tmp_path, capsys, args, expected) -> None:
+    argv = ["train", "--agent", "base", "--envs", "2", *args, "--out", str(tmp_path / "x.ckpt")]
+    if expected == "Invalid value":  # typer's usage panel: exit 2, no traceback
+        result = kix(*argv)
+        assert result.returncode == 2 and expected in result.stderr
+        assert "Traceback" not in result.stderr
+        return
+    code, err = kix_in_process(capsys, *argv)
+    assert code == 2 and expected in one_line(SimpleNamespace(stderr=err))
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_the_api_checks_ranges_too() -> None:
+    from kix_cli.api import make_train_config
+    from kix_cli.learning.settings import SettingsError
+
+    with pytest.raises(SettingsError, match="meta_ppo.epochs must be at least 1, got 0"):
+        make_train_config(meta_ppo={"epochs": 0})
+    with pytest.raises(SettingsError, match="envs must be at least 1, got -3"):
+        make_train_config(envs=-3)
+
+
+# --- R8. a non-MiniGrid environment is one line in every command that plays episodes --------
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["eval", "--env", "CartPole-v1", "--ckpt", "kix-r-1dlhb", "--episodes", "1"],
+        ["render", "--env", "CartPole-v1", "--out", "{tmp}/r.gif"],
+        ["plan", "--env", "CartPole-v1", "--episodes", "1"],
+        ["ckpt", "card", "kix-r-1dlhb", "--tasks", "CartPole-v1", "--out", "{tmp}/card"],
+        ["train", "--agent", "base", "--env", "CartPole-v1", "--out", "{tmp}/x.ckpt"],
+    ],
+    ids=["eval", "render", "plan", "card", "train"],
+)
+def test_a_non_minigrid_env_is_one_line_everywhere(tmp_path, capsys, args) -> None:
+    argv = [a.replace("{tmp}", str(tmp_path)) for a in args]
+    code, err = kix_in_process(capsys, *argv)
+    line = one_line(SimpleNamespace(stderr=err))
+    assert code == 2 and "CartPole-v1 is not a MiniGrid environment" in line
+    assert list(tmp_path.iterdir()) == []

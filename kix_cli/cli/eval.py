@@ -20,7 +20,7 @@ from kix_cli.cli.options import (
     parse_tasks,
     task_env,
 )
-from kix_cli.envs.catalog import short_name
+from kix_cli.envs.catalog import resolve_env, short_name
 
 
 def eval_command(
@@ -95,6 +95,9 @@ def eval_command(
     guards.check_seed(seed)
     guards.check_seed(seed + episodes - 1, "--seed + --episodes")
     check_backend(backend, ray_address)
+    for target in targets:
+        if target is not None:
+            guards.check_minigrid(resolve_env(target)).close()
     if plot is not None:
         guards.check_output(plot, "--plot")  # before minutes of evaluation, not after
     console = stderr()

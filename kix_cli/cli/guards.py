@@ -66,22 +66,12 @@ def check_output(path: Path, flag: str = "--out") -> None:
         raise fail(f"{flag} {path} is a folder; give a file name", usage=True)
 
 
-def _environment(env_id: str) -> Any:
-    from minigrid.minigrid_env import MiniGridEnv
+def check_minigrid(env_id: str, flag: str = "--env") -> Any:
+    """The environment ``env_id`` made, refused in one line (exit 2) unless it is a
+    MiniGrid one (:func:`kix_cli.envs.catalog.make_minigrid`)."""
+    from kix_cli.envs.catalog import make_minigrid
 
-    from kix_cli.envs.catalog import make_env
-
-    try:
-        env = make_env(env_id)
-    except Exception as error:  # gymnasium raises many kinds for an unusable ID
-        raise fail(f"--env {env_id}: cannot be created ({error})", usage=True) from None
-    if not isinstance(env.unwrapped, MiniGridEnv):
-        raise fail(
-            f"--env {env_id} is not a MiniGrid environment; kix trains on MiniGrid "
-            "tasks (see `kix envs`, or give a MiniGrid-* ID)",
-            usage=True,
-        )
-    return env
+    return make_minigrid(env_id, flag)
 
 
 def object_types(env: Any, resets: int = PROBE_RESETS) -> set[str]:
@@ -96,7 +86,7 @@ def object_types(env: Any, resets: int = PROBE_RESETS) -> set[str]:
 def check_env(env_id: str, agent: str, registry: SkillRegistry | None) -> None:
     """A MiniGrid environment, and for KIX agents one with an object some skill of the
     variant can target: otherwise the meta level would wait forever for a decision."""
-    env = _environment(env_id)
+    env = check_minigrid(env_id)
     if agent == "base" or registry is None:
         return
     from kix_cli.training import variant_skills

@@ -37,13 +37,15 @@ def plan_command(
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON on stdout.")] = False,
 ) -> None:
     """Run the privileged planner (full-state upper bound): steps and returns per env."""
-    from kix_cli.cli.guards import check_seed
+    from kix_cli.cli.guards import check_minigrid, check_seed
     from kix_cli.envs.catalog import make_env, resolve_env, task_spec
     from kix_cli.envs.planner import PlannerError, run_planner_episode
 
     check_seed(seed)
     check_seed(seed + episodes - 1, "--seed + --episodes")
     targets = [resolve_env(env)] if env else [task_spec(t).id for t in parse_tasks(task)]
+    for env_id in targets:
+        check_minigrid(env_id).close()
     rows: list[dict] = []
     summary: list[dict] = []
     progress = make_progress()

@@ -47,6 +47,7 @@ def render_command(
     guards.check_output(out)
     guards.check_seed(seed)
     target = resolve_env(task_env(tasks[0]) if tasks else env)
+    guards.check_minigrid(target).close()
     if ckpt is None:
         bundled = [p for p in bundled_checkpoints(target) if _is_kix(p)]
         ckpt = str(bundled[0]) if bundled else PLANNER

@@ -348,6 +348,7 @@ def train_command(
             config.frames = frames
         if pretrain_frames is not None:
             config.pretrain_frames = pretrain_frames
+        run_settings.check_config(config)  # the frames asked for, and the stored rest
         if print_config:
             print(run_settings.to_toml(config), end="")
             return
@@ -390,6 +391,7 @@ def train_command(
         config = replace(config, **{k: v for k, v in flags.items() if v is not None})
         config = run_settings.apply_settings(config, assigned)
         config = replace(config, env=resolve_env(config.env))
+        run_settings.check_config(config)  # flags, --set and --config alike
         if print_config:
             print(run_settings.to_toml(config), end="")
             return

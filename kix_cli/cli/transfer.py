@@ -127,6 +127,9 @@ def transfer_command(
         rollout_workers=rollout_workers,
         overlap_rollouts=overlap_rollouts,
     )
+    from kix_cli.learning.settings import check_config
+
+    check_config(config)
     guards.check_ray_collectors(config)
     guards.check_output(out)
     guards.check_env(env_id, agent, registry)

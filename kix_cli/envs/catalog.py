@@ -114,6 +114,28 @@ def make_env(env: str | int, **kwargs: object) -> gym.Env:
     return gym.make(env_id, **kwargs)
 
 
+def make_minigrid(env: str, flag: str = "--env") -> gym.Env:
+    """:func:`make_env`, refused in one line (:class:`UnknownEnvError`, exit 2) unless
+    the environment can be made and is a MiniGrid one: kix's agents, the planner and
+    the renderer read MiniGrid's grid. Every command that plays episodes checks this
+    before any work."""
+    from minigrid.minigrid_env import MiniGridEnv
+
+    try:
+        made = make_env(env)
+    except UserError:
+        raise
+    except Exception as error:  # gymnasium raises many kinds for an unusable ID
+        raise UnknownEnvError(f"{flag} {env}: cannot be created ({error})") from None
+    if not isinstance(made.unwrapped, MiniGridEnv):
+        made.close()
+        raise UnknownEnvError(
+            f"{flag} {env} is not a MiniGrid environment; kix runs on MiniGrid tasks "
+            "(see `kix envs`, or give a MiniGrid-* ID)"
+        )
+    return made
+
+
 def short_name(env_id: str) -> str:
     """The short name of a gymnasium ID (the ID itself when it has none)."""
     return next((spec.name for spec in ENVS if spec.id == env_id), env_id)

@@ -10,10 +10,15 @@ section for the comparisons).
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, fields, replace
-from typing import Any
+from typing import Annotated, Any
 
 from kix_cli.learning.choices import PRESETS
 from kix_cli.learning.ppo import PPOConfig
+from kix_cli.learning.ranges import above, at_least, between
+
+# The largest seed: numpy's generators take 32 bits, and a resumed run reseeds with
+# seed + updates.
+MAX_SEED = 2**31 - 1
 
 
 @dataclass
@@ -24,36 +29,36 @@ class TrainConfig:
     """kix-r (separate reach skill), kix-a (reaching inside every skill) or base."""
     env: str = "KIX/ObstructedMaze-1Dlhb-v0"
     """Gymnasium ID of the task the meta level (or BASE) trains on."""
-    frames: int = 1_000_000
+    frames: Annotated[int, at_least(1)] = 1_000_000
     """Environment frames of the meta stage (BASE: of the whole run)."""
-    envs: int = 16
+    envs: Annotated[int, at_least(1)] = 16
     """Environments stepped in lockstep."""
-    rollout_workers: int = 1
+    rollout_workers: Annotated[int, at_least(1)] = 1
     """Collectors of experience: the environments are shared out among the trainer's
     process and N - 1 Ray actors (see :mod:`kix_cli.learning.ray_rollouts`). The same
     seed with the same count reproduces a run; another count samples other streams."""
     overlap_rollouts: bool = False
     """Ray actors collect the next batch while the trainer updates on the last
     (asynchronous PPO: each batch comes from the weights one update back)."""
-    seed: int = 0
+    seed: Annotated[int, between(0, MAX_SEED)] = 0
     """Seeds every generator: networks, environments, sampling."""
     preset: str = "default"
     """default (what learns fastest here) or paper (the paper's Table 2); the fields a
     preset sets are the starting point that settings given explicitly override."""
     stage: str = "all"
     """all: skill pretraining then the meta stage; skills or meta: that stage alone."""
-    pretrain_frames: int = 1_000_000
+    pretrain_frames: Annotated[int, at_least(0)] = 1_000_000
     """Most frames of skill pretraining per skill."""
-    pretrain_target: float = 0.97
+    pretrain_target: Annotated[float, at_least(0)] = 0.97
     """Stop a skill's pretraining early once its success rate over the last 200 scene
     episodes reaches this (1.0 or more: always use all ``pretrain_frames``)."""
-    pretrain_eval_episodes: int = 200
+    pretrain_eval_episodes: Annotated[int, at_least(0)] = 200
     """Scene episodes that measure each skill's success after pretraining."""
     finetune_skills: bool = False
     """Keep training the skills during the meta stage (else they are frozen)."""
-    interaction_reward: float = 0.1
+    interaction_reward: Annotated[float, at_least(0)] = 0.1
     """Meta reward of a successful interaction (the paper's 0.1)."""
-    interaction_cost: float = 0.0
+    interaction_cost: Annotated[float, at_least(0)] = 0.0
     """Meta reward subtracted for every recommendation, successful or not (not in the
     paper). Meant against pickup-and-drop cycles; off by default, as the 1Dlhb run
     with 0.01 learnt slower (see the README's comparison)."""
@@ -94,15 +99,15 @@ class TrainConfig:
     """Give each node of the meta-policy's type graph the agent's own record of this
     episode: how often each interaction failed and succeeded on that object (see
     :class:`~kix_cli.knowledge.metapolicy.MetaPolicyConfig`; not in the paper)."""
-    object_temperature: float = 1.0
+    object_temperature: Annotated[float, above(0)] = 1.0
     """Temperature of the softmax over candidate activation values."""
     shaped_skill_reward: bool = False
     """Pretraining reward 1 - 0.9 * steps / budget instead of the paper's 1."""
     reference_obs: bool = False
     """Use minigrid's own observations and the reference Phi/Psi (slow, for checks)."""
-    meta_exp_size: int = 8
+    meta_exp_size: Annotated[int, at_least(1)] = 8
     """Meta decisions per environment per meta update ("meta exp size")."""
-    exp_size: int = 128
+    exp_size: Annotated[int, at_least(1)] = 128
     """Low-level steps per environment per rollout ("exp size")."""
     meta_ppo: PPOConfig = field(default_factory=PPOConfig)
     skill_ppo: PPOConfig = field(default_factory=PPOConfig)

@@ -19,6 +19,7 @@ import ast
 import inspect
 import json
 import textwrap
+import typing
 from dataclasses import fields, replace
 from functools import cache
 from pathlib import Path
@@ -30,6 +31,7 @@ from kix_registry.errors import UserError
 from kix_cli.learning.choices import AGENTS, EXPLORE_MODES, META_DISCOUNTS, PRESETS, STAGES
 from kix_cli.learning.config import TrainConfig
 from kix_cli.learning.ppo import PPOConfig
+from kix_cli.learning.ranges import Range
 
 PPO_GROUPS = ("meta_ppo", "skill_ppo")
 # Settings that take one of a few names.
@@ -103,11 +105,34 @@ def _hint(name: str) -> str:
     return "see `kix train --print-config` for every setting"
 
 
+@cache
+def _hints(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls, include_extras=True)
+
+
+def _declared(owner: type, f: Any) -> tuple[str, Range | None]:
+    """The type name of field ``f`` (``int``, ``float``, ``bool``, ``str``) and the
+    :class:`~kix_cli.learning.ranges.Range` its annotation declares, if any."""
+    hint = _hints(owner)[f.name]
+    valid = None
+    if typing.get_origin(hint) is typing.Annotated:
+        hint, *extras = typing.get_args(hint)
+        valid = next((extra for extra in extras if isinstance(extra, Range)), None)
+    return getattr(hint, "__name__", str(hint)), valid
+
+
+def setting_range(name: str) -> Range | None:
+    """The valid range declared for setting ``name`` (None: any value of its type)."""
+    owner, f = _field(name)
+    return _declared(owner, f)[1]
+
+
 def coerce(name: str, value: Any) -> Any:
     """``value`` as the type of setting ``name`` (text from ``--set`` is parsed as JSON
-    when it can be: ``3e-4``, ``true``, ``8``); a mismatch is a SettingsError."""
-    _, f = _field(name)
-    kind = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
+    when it can be: ``3e-4``, ``true``, ``8``), inside its declared range; a mismatch
+    is a SettingsError."""
+    owner, f = _field(name)
+    kind, valid = _declared(owner, f)
     if isinstance(value, str) and kind != "str":
         try:
             value = json.loads(value)
@@ -123,7 +148,27 @@ def coerce(name: str, value: Any) -> Any:
         raise SettingsError(f"{name} takes {_article(kind)}, got {value!r}")
     if name in CHOICES and value not in CHOICES[name]:
         raise SettingsError(f"{name} must be one of {', '.join(CHOICES[name])}, got {value!r}")
-    return float(value) if kind == "float" else value
+    value = float(value) if kind == "float" else value
+    problem = valid.problem(value) if valid is not None else None
+    if problem:
+        raise SettingsError(f"{name} {problem}, got {value!r}")
+    return value
+
+
+def check_config(config: TrainConfig) -> TrainConfig:
+    """Every setting of ``config`` inside its declared range, however it was set (flags,
+    ``--set``, ``--config``, the API), and the settings consistent with each other;
+    else a one-line SettingsError. Returns ``config``."""
+    values = config.to_dict()
+    for name in setting_names():
+        group, _, sub = name.partition(".")
+        coerce(name, values[group][sub] if sub else values[name])
+    if config.rollout_workers > config.envs:
+        raise SettingsError(
+            f"rollout_workers ({config.rollout_workers}) must be at most envs "
+            f"({config.envs}): each collector steps at least one environment"
+        )
+    return config
 
 
 def _article(kind: str) -> str:
@@ -225,11 +270,13 @@ def to_toml(config: TrainConfig) -> str:
 __all__ = [
     "SettingsError",
     "apply_settings",
+    "check_config",
     "coerce",
     "differences",
     "field_docs",
     "parse_assignment",
     "read_config_file",
     "setting_names",
+    "setting_range",
     "to_toml",
 ]
