@@ -1014,3 +1014,67 @@ def test_a_non_minigrid_env_is_one_line_everywhere(tmp_path, capsys, args) -> No
     line = one_line(SimpleNamespace(stderr=err))
     assert code == 2 and "CartPole-v1 is not a MiniGrid environment" in line
     assert list(tmp_path.iterdir()) == []
+
+
+# --- R9. a full disk is one line; a failing TensorBoard writer warns once --------------------
+
+
+def _full_disk_at_checkpoints(monkeypatch) -> None:
+    """Checkpoint writes run out of space part way through the data (ENOSPC)."""
+    import errno
+
+    from kix_registry.weights import atomic_write
+
+    from kix_cli import checkpoint
+
+    def full(path, data):
+        def write(handle):
+            handle.write(data[:100])
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+        atomic_write(path, write)
+
+    monkeypatch.setattr(checkpoint, "atomic_write_bytes", full)
+
+
+def test_a_full_disk_is_one_line_and_the_last_checkpoint_stays(
+    base_run, tmp_path, capsys, monkeypatch
+) -> None:
+    _full_disk_at_checkpoints(monkeypatch)
+    new = tmp_path / "new.ckpt"
+    code, err = kix_in_process(capsys, "train", *BASE, "--frames", "128", "--out", str(new))
+    line = err.strip().splitlines()[-1]
+    assert code == 1 and line.startswith("error: no space left on /")
+    assert f"writing {new}; no checkpoint was saved" in line
+    assert "Traceback" not in err and "internal error" not in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["new.csv"]  # no checkpoint, no .tmp
+    run = copy_run(base_run, tmp_path)
+    before = run.read_bytes()
+    code, err = kix_in_process(capsys, "train", "--resume", str(run), "--frames", "512")
+    line = err.strip().splitlines()[-1]
+    assert code == 1 and f"writing {run}; the last checkpoint ({run}) is intact" in line
+    assert "Traceback" not in err and "internal error" not in err
+    assert run.read_bytes() == before
+    assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
+
+
+def test_a_failing_tensorboard_writer_warns_once_and_the_run_goes_on(
+    tmp_path, capsys, monkeypatch
+) -> None:
+    import errno
+
+    pytest.importorskip("tensorboard")
+    from tensorboard.summary.writer import event_file_writer
+
+    def full(self):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(event_file_writer._AsyncWriterThread, "_run", full)
+    out, board = tmp_path / "t.ckpt", tmp_path / "tb"
+    args = ("train", *BASE, "--frames", "256", "--out", str(out), "--tensorboard", str(board))
+    code, err = kix_in_process(capsys, *args)
+    assert code == 0, err
+    assert err.count("warning: TensorBoard events stopped: No space left on device") == 1
+    assert "Traceback" not in err and "Exception in thread" not in err
+    assert load_checkpoint(out).counters["frames"] >= 256 and f"saved {out}" in err
+    assert metric_rows(out.with_suffix(".csv"))  # the CSV went on

@@ -253,6 +253,34 @@ def _stats_line(stats: dict[str, float], episodes: int) -> str:
     return " · ".join(parts)
 
 
+def mount_point(path: Path) -> Path:
+    """The mount point (the device's folder) holding ``path``."""
+    current = Path(os.path.abspath(path))
+    while not current.exists() and current != current.parent:
+        current = current.parent
+    while not os.path.ismount(current) and current != current.parent:
+        current = current.parent
+    return current
+
+
+def write_failure(error: OSError, out: Path) -> Exception:
+    """The one line for a training run's write that failed: what could not be
+    written, why, and what is still on disk (checkpoints are written atomically)."""
+    import errno
+
+    target = Path(error.filename) if error.filename else out
+    kept = (
+        f"the last checkpoint ({out}) is intact; continue with --resume {out} once there is room"
+        if out.exists()
+        else "no checkpoint was saved"
+    )
+    if error.errno in (errno.ENOSPC, errno.EDQUOT):
+        what = "no space left" if error.errno == errno.ENOSPC else "disk quota exceeded"
+        return fail(f"{what} on {mount_point(target)} writing {target}; {kept}")
+    reason = error.strerror or str(error) or type(error).__name__
+    return fail(f"cannot write {target} ({reason}); {kept}")
+
+
 def run_with_progress(run: Any, out: Path, console: Any) -> dict[str, Any]:
     """Run a :class:`~kix_cli.training.TrainingRun` under the progress display (a bar
     per stage: frames, fps, time left, the recent episodes' success); Ctrl-C and
@@ -294,6 +322,8 @@ def run_with_progress(run: Any, out: Path, console: Any) -> dict[str, Any]:
         if not out.exists():
             raise fail(f"{error}; nothing was saved") from None
         raise fail(f"{error}; checkpoint saved to {out}, continue with --resume {out}") from None
+    except OSError as error:  # a full disk, a folder removed: writes are atomic
+        raise write_failure(error, out) from None
     finally:
         signal.signal(signal.SIGTERM, previous)
         metrics = getattr(run, "metrics", None)

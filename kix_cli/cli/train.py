@@ -476,6 +476,10 @@ def train_command(
             console.print(f"meta-policy and skills ({', '.join(adopted)}) from {init_from}")
     except TrainingError as error:
         raise fail(str(error)) from None
+    except OSError as error:  # the metrics file carried over, a full disk
+        from kix_cli.cli.display import write_failure
+
+        raise write_failure(error, out) from None
 
     summary = run_with_progress(run, out, console)
     if not run.saved:  # never "saved" for a file that is not there

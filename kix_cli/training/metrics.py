@@ -16,14 +16,22 @@ earlier run left in ``DIR``, and those of a resumed run hide the events past the
 checkpoint's frames (a crash after the last save left them behind, and the CSV
 drops them too), through TensorBoard's own ``purge_step``. Events are written in the
 background and flushed every 30 s and by :meth:`MetricsFile.close`.
+
+A TensorBoard writer that fails (a full disk, a folder removed) does not end the run:
+one warning names the error, TensorBoard logging stops, and the CSV and checkpoints
+go on. The writer thread's own traceback is not printed. A CSV row that cannot be
+written raises ``OSError`` naming the CSV.
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import math
 import os
+import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -62,6 +70,8 @@ class MetricsFile:
         self._writers: dict[str, Any] = {}
         self._purged: set[str] = set()  # stages whose older events were hidden
         self._clock: float | None = None
+        # Why TensorBoard logging stopped (warned once), or None.
+        self.tensorboard_failed: str | None = None
 
     def add_tensorboard(self, directory: Path) -> None:
         """Also write every row to TensorBoard event files under ``directory``
@@ -77,6 +87,7 @@ class MetricsFile:
         if not os.access(directory, os.W_OK | os.X_OK):
             raise MetricsError(f"cannot write TensorBoard events in {directory}: not writable")
         self.tensorboard = directory
+        _quiet_tensorboard_threads()
 
     def log(self, wall_s: float, stage: str, frames: int, metrics: dict[str, float]) -> None:
         """One row per metric (NaN values are left out), to every sink."""
@@ -86,15 +97,38 @@ class MetricsFile:
                 continue
             rows.append((key, f"{value:.6g}"))
         new = not self.started
+        try:
+            with self.path.open("w" if new else "a", newline="") as handle:
+                writer = csv.writer(handle)
+                if new:
+                    writer.writerow(HEADER)
+                for key, text in rows:
+                    writer.writerow([wall_s, stage, frames, key, text])
+        except OSError as error:
+            error.filename = error.filename or str(self.path)
+            raise
         self.started = True
-        with self.path.open("w" if new else "a", newline="") as handle:
-            writer = csv.writer(handle)
-            if new:
-                writer.writerow(HEADER)
-            for key, text in rows:
-                writer.writerow([wall_s, stage, frames, key, text])
         if self.tensorboard is not None and rows:
-            self._write_events(wall_s, stage, frames, rows)
+            try:
+                self._write_events(wall_s, stage, frames, rows)
+            except OSError as error:
+                self._stop_tensorboard(error)
+
+    def _stop_tensorboard(self, error: OSError) -> None:
+        """Warn once and stop writing events; the CSV and checkpoints go on."""
+        reason = error.strerror or str(error) or type(error).__name__
+        self.tensorboard_failed = f"{reason} ({error.filename or self.tensorboard})"
+        print(
+            f"warning: TensorBoard events stopped: {self.tensorboard_failed}; "
+            f"the metrics go on in {self.path}",
+            file=sys.stderr,
+            flush=True,
+        )
+        self.tensorboard = None
+        writers, self._writers = self._writers, {}
+        for writer in writers.values():
+            with contextlib.suppress(OSError):
+                writer.close()
 
     def _write_events(self, wall_s: float, stage: str, frames: int, rows: list) -> None:
         if self._clock is None:
@@ -117,15 +151,23 @@ class MetricsFile:
 
     def flush(self) -> None:
         """Write out the TensorBoard events still queued."""
-        for writer in self._writers.values():
-            writer.flush()
+        try:
+            for writer in self._writers.values():
+                writer.flush()
+        except OSError as error:
+            self._stop_tensorboard(error)
 
     def close(self) -> None:
         """Flush and close the TensorBoard writers (the CSV is closed after every row);
         a later row opens them again."""
         writers, self._writers = self._writers, {}
         for writer in writers.values():
-            writer.close()
+            try:
+                writer.close()
+            except OSError as error:
+                if self.tensorboard is not None:
+                    self._writers = {}
+                    self._stop_tensorboard(error)
 
     def carry(self, source: Path, frames: int) -> None:
         """Start from ``source``'s rows (the resumed run's), dropping those past
@@ -157,3 +199,23 @@ class MetricsFile:
 
         atomic_write(self.path, write)
         self.started = True
+
+
+_QUIET = threading.Event()
+
+
+def _quiet_tensorboard_threads() -> None:
+    """Keep TensorBoard's writer threads from printing a traceback when a write fails:
+    the failure reaches :class:`MetricsFile` at its next write, which warns once."""
+    if _QUIET.is_set():
+        return
+    _QUIET.set()
+    previous = threading.excepthook
+
+    def hook(args: Any) -> None:
+        name = type(args.thread).__name__ if args.thread is not None else ""
+        if name == "_AsyncWriterThread" and issubclass(args.exc_type, OSError):
+            return
+        previous(args)
+
+    threading.excepthook = hook

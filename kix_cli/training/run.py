@@ -261,7 +261,11 @@ class TrainingRun:
         return " + ".join(parts)
 
     def save(self) -> None:
-        save_checkpoint(self.out, self.to_checkpoint())
+        try:
+            save_checkpoint(self.out, self.to_checkpoint())
+        except OSError as error:  # atomic: the last checkpoint is still there
+            error.filename = error.filename or str(self.out)
+            raise
         self._last_save = time.monotonic()
         self._saves += 1
 
