@@ -1078,3 +1078,71 @@ def test_a_failing_tensorboard_writer_warns_once_and_the_run_goes_on(
     assert "Traceback" not in err and "Exception in thread" not in err
     assert load_checkpoint(out).counters["frames"] >= 256 and f"saved {out}" in err
     assert metric_rows(out.with_suffix(".csv"))  # the CSV went on
+
+
+# --- R4-R6, R11. SIGTERM, Ray addresses, what --backend ray does ------------------------------
+
+
+def test_sigterm_right_after_the_start_is_a_clean_interrupt(tmp_path) -> None:
+    """Before the run's own handler is in place (its first seconds) SIGTERM used to
+    kill kix outright: no message, and the lock file left behind."""
+    out = tmp_path / "s.ckpt"
+    trainer = popen_kix("train", *BASE, "--frames", "100000000", "--out", str(out))
+    try:
+        lock = out.with_name("s.ckpt.lock")
+        wait_for(lambda: lock.exists(), 60, "the lock")
+        trainer.send_signal(signal.SIGTERM)
+        _, err = trainer.communicate(timeout=60)
+    finally:
+        trainer.kill()
+    assert trainer.returncode == 130, err
+    assert "interrupted" in err.strip().splitlines()[-1] and "Traceback" not in err
+    assert not lock.exists()
+
+
+def test_an_unreachable_ray_address_is_one_line_within_its_bound(monkeypatch, capsys) -> None:
+    pytest.importorskip("ray")
+    monkeypatch.setenv("KIX_RAY_CONNECT_TIMEOUT", "1.5")
+    for command in (
+        ["eval", "--ckpt", "planner", "--env", "1dlhb", "--episodes", "1"],
+        ["train", "--agent", "base", "--rollout-workers", "2", "--envs", "2"],
+    ):
+        started = time.monotonic()
+        code, err = kix_in_process(
+            capsys, *command, "--backend", "ray", "--ray-address", "127.0.0.1:1"
+        )
+        line = one_line(SimpleNamespace(stderr=err))
+        assert code == 1 and "cannot reach the Ray cluster at 127.0.0.1:1 within 1.5 s" in line
+        assert time.monotonic() - started < 15  # the bound, plus kix's own start
+    monkeypatch.setenv("KIX_RAY_CONNECT_TIMEOUT", "soon")
+    code, err = kix_in_process(capsys, "eval", "--ckpt", "planner", "--env", "1dlhb",
+                               "--backend", "ray", "--ray-address", "127.0.0.1:1")  # fmt: skip
+    assert code == 1 and "KIX_RAY_CONNECT_TIMEOUT must be a number of seconds" in err
+
+
+def test_the_planner_under_backend_ray_says_it_plays_here(capsys) -> None:
+    pytest.importorskip("ray")
+    code, err = kix_in_process(capsys, "eval", "--ckpt", "planner", "--env", "1dlhb",
+                               "--episodes", "1", "--backend", "ray")  # fmt: skip
+    assert code == 0, err
+    assert "note: the planner plays its episodes in this process" in err
+
+
+@pytest.mark.slow  # Ray's start and a first update take ~30 s on two cores
+@pytest.mark.skipif(not LINUX, reason="Ray's signal handlers")
+def test_sigterm_to_a_ray_run_saves_and_says_how_to_resume(tmp_path) -> None:
+    pytest.importorskip("ray")
+    out = tmp_path / "r.ckpt"
+    trainer = popen_kix(
+        "train", *BASE, "--rollout-workers", "2", "--frames", "100000000", "--out", str(out)
+    )
+    try:
+        wait_for(lambda: out.with_suffix(".csv").exists(), 120, "the first update")
+        trainer.send_signal(signal.SIGTERM)
+        _, err = trainer.communicate(timeout=60)
+    finally:
+        trainer.kill()
+    assert trainer.returncode == 130, err  # not 134 with a native stack dump
+    assert f"continue with --resume {out}" in err.strip().splitlines()[-1]
+    assert "SIGTERM received" not in err and "***" not in err
+    assert load_checkpoint(out).counters["frames"] > 0

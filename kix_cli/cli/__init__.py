@@ -88,18 +88,40 @@ def _print_version(value: bool) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    """Console entry point: run the app, turning user errors into one line."""
-    app = build_app()
+    """Console entry point: run the app, turning user errors into one line.
+
+    SIGTERM (a cluster scheduler's stop, ``kill``) ends every command as Ctrl-C does,
+    from the first moment: clean-ups run (locks, staging folders), a training run
+    saves and says how to resume, and the exit code is 130."""
+    import signal
+
+    from kix_cli.cli import display
+
+    display.INTERRUPT_REPORTED.clear()
+    previous = signal.signal(signal.SIGTERM, signal.default_int_handler)
     try:
-        # Standalone mode: typer reports its own usage errors (exit code 2).
+        app = build_app()
+        # Standalone mode: typer reports its own usage errors (exit code 2), and turns
+        # KeyboardInterrupt into exit code 130.
         app(args=argv)
     except UserError as err:
         _report(err, err.exit_code)
     except KeyboardInterrupt:
-        stderr().print("interrupted", style="yellow")
-        sys.exit(130)
+        _interrupted()
+    except SystemExit as done:
+        if done.code == 130 and not display.INTERRUPT_REPORTED:
+            _interrupted()
+        raise
     except Exception as err:
         _report(err, 1, unexpected=True)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _interrupted() -> None:
+    """The line of a command stopped before it had anything to report."""
+    stderr().print("interrupted: nothing was written", style="yellow")
+    sys.exit(130)
 
 
 def _report(err: Exception, code: int, unexpected: bool = False) -> None:

@@ -31,6 +31,8 @@ from typing import Any
 from kix_cli.cli.errors import fail
 
 PROGRESS_INTERVAL_ENV = "KIX_PROGRESS_INTERVAL"
+# Set once a command has said what an interrupt (Ctrl-C, SIGTERM) left behind.
+INTERRUPT_REPORTED: list[bool] = []
 DEFAULT_PROGRESS_INTERVAL_S = 30.0
 
 
@@ -308,6 +310,7 @@ def run_with_progress(run: Any, out: Path, console: Any) -> dict[str, Any]:
         with bars:
             summary = run.run()
     except KeyboardInterrupt:
+        INTERRUPT_REPORTED.append(True)
         if run.counters.updates or out.exists():
             console.print(
                 f"interrupted: checkpoint saved to {out}; continue with --resume {out}",

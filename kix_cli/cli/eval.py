@@ -105,6 +105,13 @@ def eval_command(
     import os
 
     cores = workers or os.cpu_count() or 1
+    if backend is Backend.ray and any(str(p) == PLANNER for p in ckpt or [Path(PLANNER)]):
+        console.print(
+            "note: the planner plays its episodes in this process; --backend ray runs "
+            "only the checkpoints",
+            highlight=False,
+            soft_wrap=True,
+        )
     reports = []
     bars = progress(console, unit="episodes")
     with bars:

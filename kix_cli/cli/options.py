@@ -67,9 +67,11 @@ def check_backend(backend: Backend, ray_address: str | None) -> None:
     if ray_address is not None and backend is not Backend.ray:
         raise fail("--ray-address needs --backend ray", True)
     if backend is Backend.ray:
-        from kix_cli.learning.ray_rollouts import require_ray
+        from kix_cli.learning.ray_rollouts import check_reachable, require_ray
 
         require_ray()
+        if ray_address is not None:  # one line now, not minutes of Ray's retries
+            check_reachable(ray_address)
 
 
 RolloutWorkersOption = Annotated[

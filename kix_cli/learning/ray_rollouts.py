@@ -27,12 +27,23 @@ share that takes longer than ``timeout_s`` counts as a dead actor.
 
 Ray is an optional extra (``pip install -e ".[ray]"``); :func:`require_ray` says so
 in one line when it is missing.
+
+Joining a cluster is bounded in time: before ``ray.init`` the address must accept a
+connection within ``$KIX_RAY_CONNECT_TIMEOUT`` seconds (default 30), else one line
+names it (:func:`check_reachable`); Ray itself would retry for many minutes. And
+Ray's own signal handlers, which ``ray.init`` installs (a SIGTERM then dumps a native
+stack and aborts), are replaced again by the ones this process had, so SIGTERM still
+stops a run as Ctrl-C does: it saves and says how to resume.
 """
 
 from __future__ import annotations
 
 import contextlib
+import math
 import os
+import signal
+import socket
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -47,6 +58,9 @@ BACKENDS: tuple[str, ...] = ("local", "ray")
 MAX_RESTARTS = 3
 #: Seconds a share may take before its actor counts as lost.
 DEFAULT_TIMEOUT_S = 1800.0
+#: Environment variable: seconds to wait for a cluster's address to answer.
+CONNECT_TIMEOUT_ENV = "KIX_RAY_CONNECT_TIMEOUT"
+DEFAULT_CONNECT_TIMEOUT_S = 30.0
 
 ShareBuilder = Callable[..., tuple[Callable[[], Share], dict[str, torch.nn.Module]]]
 
@@ -63,6 +77,75 @@ def require_ray(needed_by: str = "--backend ray") -> Any:
     except ImportError:
         raise RayUnavailableError(f"{needed_by} needs Ray: {INSTALL_HINT}") from None
     return ray
+
+
+def connect_timeout() -> float:
+    """Seconds to wait for a Ray address to answer: ``$KIX_RAY_CONNECT_TIMEOUT`` or 30."""
+    raw = os.environ.get(CONNECT_TIMEOUT_ENV, "").strip()
+    if not raw:
+        return DEFAULT_CONNECT_TIMEOUT_S
+    try:
+        value = float(raw)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value > 0):
+        raise RayUnavailableError(
+            f"{CONNECT_TIMEOUT_ENV} must be a number of seconds above 0, got {raw!r}"
+        )
+    return value
+
+
+def _host_port(address: str) -> tuple[str, int] | None:
+    """(host, port) of ``host:port`` or ``ray://host:port``; None for ``auto`` and
+    anything else Ray resolves itself."""
+    text = address.strip()
+    if text.startswith("ray://"):
+        text = text[len("ray://") :]
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit():
+        return None
+    return host.strip("[]"), int(port)
+
+
+def check_reachable(address: str, timeout_s: float | None = None) -> None:
+    """One line naming ``address`` unless it accepts a TCP connection within
+    ``timeout_s`` (default :func:`connect_timeout`), retried while a head node may
+    still be starting. ``auto`` is left to Ray."""
+    target = _host_port(address)
+    if target is None:
+        return
+    timeout_s = connect_timeout() if timeout_s is None else timeout_s
+    deadline = time.monotonic() + timeout_s
+    while True:
+        left = deadline - time.monotonic()
+        try:
+            with socket.create_connection(target, timeout=max(0.1, min(left, 5.0))):
+                return
+        except OSError as error:
+            reason = error.strerror or str(error) or type(error).__name__
+        if time.monotonic() + 0.5 >= deadline:
+            raise RayUnavailableError(
+                f"cannot reach the Ray cluster at {address} within {timeout_s:g} s "
+                f"({reason}); check --ray-address (or {CONNECT_TIMEOUT_ENV} to wait longer)"
+            )
+        time.sleep(0.5)
+
+
+@contextlib.contextmanager
+def _keep_signal_handlers() -> Any:
+    """Put back the SIGTERM and SIGINT handlers ``ray.init`` replaces (main thread)."""
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    kept = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        yield
+    finally:
+        for sig, handler in kept.items():
+            if handler is not None:
+                signal.signal(sig, handler)
 
 
 def start_ray(address: str | None = None, num_cpus: int | None = None) -> Any:
@@ -84,8 +167,11 @@ def start_ray(address: str | None = None, num_cpus: int | None = None) -> Any:
         # of the run, not background work, and would otherwise lose its core to any
         # other process on the machine. (A cluster keeps its own setting.)
         options["_system_config"] = {"worker_niceness": 0}
+    if address:
+        check_reachable(address)  # Ray alone would retry for many minutes
     try:
-        ray.init(**options)
+        with _keep_signal_handlers():
+            ray.init(**options)
     except (ConnectionError, RuntimeError, ValueError) as error:
         where = f"the Ray cluster at {address}" if address else "a local Ray instance"
         first = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
