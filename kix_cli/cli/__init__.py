@@ -98,7 +98,10 @@ def main(argv: list[str] | None = None) -> None:
     from kix_cli.cli import display
 
     display.INTERRUPT_REPORTED.clear()
-    previous = signal.signal(signal.SIGTERM, signal.default_int_handler)
+    try:
+        previous = signal.signal(signal.SIGTERM, signal.default_int_handler)
+    except ValueError:  # not the main thread: signals stay as they are
+        previous = None
     try:
         app = build_app()
         # Standalone mode: typer reports its own usage errors (exit code 2), and turns
@@ -115,7 +118,8 @@ def main(argv: list[str] | None = None) -> None:
     except Exception as err:
         _report(err, 1, unexpected=True)
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
 
 
 def _interrupted() -> None:
