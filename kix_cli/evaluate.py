@@ -207,12 +207,13 @@ def _evaluate_parallel(
     # start); this process passes them on to on_episode while it waits.
     queue = context.SimpleQueue() if on_episode is not None else None
     try:
-        with ProcessPoolExecutor(
+        pool = ProcessPoolExecutor(
             max_workers=len(chunks),
             mp_context=context,
             initializer=_start_worker,
             initargs=(queue, os.getpid()),
-        ) as pool:
+        )
+        try:
             futures = [
                 pool.submit(_evaluate_share, path, env, b - a, seed + a, envs, reference_obs)
                 for a, b in chunks
@@ -224,6 +225,14 @@ def _evaluate_parallel(
                     _drain(queue, on_episode)
                 _drain(queue, on_episode)  # a put is written before its worker returns
             parts = [future.result() for future in futures]
+        except BaseException:
+            # Ctrl-C, SIGTERM, a failed share: end the workers now instead of waiting
+            # for the episodes they are computing.
+            for process in list((getattr(pool, "_processes", None) or {}).values()):
+                process.kill()
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
+        pool.shutdown()
     finally:
         if queue is not None:
             queue.close()
