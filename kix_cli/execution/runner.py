@@ -73,10 +73,13 @@ from kix_cli.interaction.recommender import EXPLORE, Decision, Recommender
 from kix_cli.knowledge.egomap import EgoMap
 from kix_cli.knowledge.fast_graphs import GraphCache
 from kix_cli.knowledge.graphs import with_history
+from kix_cli.knowledge.memory import ObjectMemory, memory_cell, with_memory
 from kix_cli.learning.choices import EXPLORE_MODES
 
 _EXPLORE_ACTIONS = (0, 1, 2)  # MiniGrid: left, right, forward
 _NOOP = 6  # MiniGrid's "done": changes nothing, costs one step
+# The share of attempts the feasibility head rates hopeless that run anyway.
+_TRY_HOPELESS = 0.2
 
 #: What ``env.step`` returns: observation, reward, terminated, truncated, info.
 StepOutcome = tuple[dict[str, Any], float, bool, bool, dict[str, Any]]
@@ -139,6 +142,8 @@ class MetaTransition:
     success: bool
     interaction: str
     steps: int
+    # Failed on the feasibility head's word, not by trying: no outcome to learn from.
+    judged: bool = False
 
 
 @dataclass
@@ -193,6 +198,9 @@ class KixRunner:
         explore_mode: str = "step",
         fail_fast: bool = False,
         mask_unreachable: bool = False,
+        fail_fast_preconditions: bool = True,
+        feasibility_fail_fast: float = 0.0,
+        object_memory: bool = False,
     ) -> None:
         if variant not in ("kix-a", "kix-r"):
             raise ValueError(f"unknown KIX variant {variant!r}")
@@ -217,6 +225,9 @@ class KixRunner:
         self.greedy = greedy
         self.explore_mode = explore_mode
         self.fail_fast = fail_fast
+        self.fail_fast_preconditions = fail_fast_preconditions
+        self.feasibility_fail_fast = feasibility_fail_fast
+        self.object_memory = object_memory
         self.mask_unreachable = mask_unreachable
         self.generator = torch.Generator().manual_seed(seed)
         self.rng = np.random.default_rng(seed)
@@ -242,11 +253,17 @@ class KixRunner:
         # reachability mask): a radius of the grid's
         # larger side holds any pose it can reach from where it starts.
         self.maps: list[EgoMap | None] = [None] * n
-        if explore_mode != "step" or fail_fast or mask_unreachable:
+        if explore_mode != "step" or fail_fast or mask_unreachable or object_memory:
             for i, env in enumerate(self.envs):
                 base = env.unwrapped
                 self.maps[i] = EgoMap(max(base.width, base.height))
                 self.maps[i].reset(self.obs[i]["image"])
+        # Where each object was last seen, on the agent's own map (object memory).
+        self.memories: list[ObjectMemory | None] = [
+            ObjectMemory() if object_memory else None for _ in range(n)
+        ]
+        for i in range(n):
+            self._remember(i)
         self.explorations: list[Exploration | None] = [None] * n
         self.attempts: list[Attempt | None] = [None] * n
         self._episode_return = np.zeros(n)
@@ -297,6 +314,11 @@ class KixRunner:
         deciding = [i for i, a in enumerate(self.attempts) if a is None and i not in busy]
         if deciding:
             graphs = [self.graphs(self.obs[i]) for i in deciding]
+            if self.object_memory:
+                graphs = [
+                    with_memory(g, t, self.memories[i], self.maps[i])
+                    for i, (g, t) in zip(deciding, graphs)
+                ]
             if self.history_features:
                 graphs = [
                     (g, with_history(t, g.ids, self._history[i], len(self.interactions)))
@@ -318,10 +340,14 @@ class KixRunner:
                     if not (yield from self._begin_exploration(i, None, result)):
                         yield from self._step(i, self._explore_action(i), result)
                 elif self.interactions[decision.interaction] == EXPLORE:
-                    if not (yield from self._begin_exploration(i, decision, result)):
+                    if decision.target_node != 0:  # a remembered object: go and look
+                        yield from self._recall(i, instance, decision, result)
+                    elif not (yield from self._begin_exploration(i, decision, result)):
                         yield from self._explore(i, decision, result)
                 elif self.fail_fast and not self._feasible(i, instance, decision):
                     yield from self._fail_fast(i, decision, result)
+                elif self._judged_hopeless(i, decision):
+                    yield from self._fail_fast(i, decision, result, judged=True)
                 else:
                     self._start(i, decision)
         just_decided = set(deciding)
@@ -413,6 +439,24 @@ class KixRunner:
         yield from self._continue_exploration(i, result)
         return True
 
+    def _remember(self, i: int) -> None:
+        memory = self.memories[i]
+        if memory is not None:
+            memory.observe(self.maps[i], self.obs[i]["object_ids"])
+
+    def _recall(self, i: int, instance: Any, decision: Decision, result: TickResult) -> Steps[None]:
+        """Walk, over the agent's own map, to face a remembered object's last known
+        cell: one meta decision (an exploration), not ended by what comes into view.
+        With no known way there it fails at once, after one no-op step."""
+        ego = self.maps[i]
+        actions = ego.plan_to_face_cell(*memory_cell(ego, instance, decision.target_node))
+        if not actions:
+            yield from self._fail_fast(i, decision, result)
+            return
+        known = frozenset(int(v) for v in np.unique(self.obs[i]["object_ids"]))
+        self.explorations[i] = Exploration(actions, decision, known, interruptible=False)
+        yield from self._continue_exploration(i, result)
+
     def _continue_exploration(self, i: int, result: TickResult) -> Steps[None]:
         walk = self.explorations[i]
         action = walk.actions.pop(0)
@@ -442,9 +486,12 @@ class KixRunner:
 
     def _feasible(self, i: int, instance: Any, decision: Decision) -> bool:
         """Could the recommended interaction succeed, as far as the agent can see?
-        Its preconditions hold and its target is within reach (:meth:`_within_reach`)."""
+        Its target is within reach (:meth:`_within_reach`) and, with
+        ``fail_fast_preconditions``, its declared preconditions hold."""
         node = decision.target_node
-        if not self.recommender.preconditions_hold(instance, node, decision.interaction):
+        if self.fail_fast_preconditions and not self.recommender.preconditions_hold(
+            instance, node, decision.interaction
+        ):
             return False
         ego = self.maps[i]
         return ego is None or self._within_reach(ego, instance, node)
@@ -469,8 +516,20 @@ class KixRunner:
             [self._within_reach(ego, instance, n, reachable) for n in candidates], dtype=bool
         )
 
-    def _fail_fast(self, i: int, decision: Decision, result: TickResult) -> Steps[None]:
-        """An interaction whose preconditions visibly fail: one no-op step, failed."""
+    def _judged_hopeless(self, i: int, decision: Decision) -> bool:
+        """The learned fail-fast: the feasibility head rates the interaction below
+        ``feasibility_fail_fast``. One such attempt in :data:`_TRY_HOPELESS` runs
+        anyway, so the head keeps learning from real outcomes."""
+        if not decision.feasibility < self.feasibility_fail_fast:  # nan: no head
+            return False
+        rng = self.rngs[i] if self.per_episode else self.rng
+        return bool(rng.random() >= _TRY_HOPELESS)
+
+    def _fail_fast(
+        self, i: int, decision: Decision, result: TickResult, judged: bool = False
+    ) -> Steps[None]:
+        """An interaction that visibly cannot succeed (or, ``judged``, that the
+        feasibility head rates hopeless): one no-op step, failed."""
         interaction = self.interactions[decision.interaction]
         reward, terminated, truncated, _ = yield from self._advance(i, _NOOP, result)
         ended = bool(terminated or truncated)
@@ -480,7 +539,9 @@ class KixRunner:
         self.fast_failures += 1
         self._count_failure(interaction, 1)
         self._conclude(
-            i, MetaTransition(decision, meta_reward, ended, False, interaction, 1), result
+            i,
+            MetaTransition(decision, meta_reward, ended, False, interaction, 1, judged=judged),
+            result,
         )
         if ended:
             self._end_episode(i, False, result)
@@ -538,6 +599,7 @@ class KixRunner:
         if self.maps[i] is not None:
             self.maps[i].step(before["image"], action, obs["image"])
         self.obs[i] = obs
+        self._remember(i)
         self._episode_return[i] += reward
         self._length[i] += 1
         result.frames += 1
@@ -645,6 +707,9 @@ class KixRunner:
         self.obs[i], _ = self.envs[i].reset(seed=self.seed_of[i])
         if self.maps[i] is not None:
             self.maps[i].reset(self.obs[i]["image"])
+        if self.memories[i] is not None:
+            self.memories[i].reset()
+            self._remember(i)
         self._reseed(i, self.seed_of[i])
         self.attempts[i] = None
         self.explorations[i] = None

@@ -197,6 +197,9 @@ class TrainingRun:
                 interactions=self.meta_names,
                 relation_features=config.relation_features,
                 history_features=config.history_features,
+                focus_readout=config.focus_readout,
+                memory_features=config.object_memory,
+                feasibility_head=config.feasibility_head,
             )
             self.modules["meta"] = MetaPolicy(meta_config)
             self.specs["meta"] = {"arch": META_ARCH, "config": meta_config.to_dict()}
