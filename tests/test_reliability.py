@@ -1146,3 +1146,33 @@ def test_sigterm_to_a_ray_run_saves_and_says_how_to_resume(tmp_path) -> None:
     assert f"continue with --resume {out}" in err.strip().splitlines()[-1]
     assert "SIGTERM received" not in err and "***" not in err
     assert load_checkpoint(out).counters["frames"] > 0
+
+
+def _ray_tasks(pid: int) -> list[int]:
+    """Ray worker processes running an evaluation share among ``pid``'s descendants."""
+    found = []
+    for child in _descendants(pid):
+        try:
+            command = Path(f"/proc/{child}/cmdline").read_bytes()
+        except OSError:
+            continue
+        if b"_ray_evaluate_share" in command:
+            found.append(child)
+    return found
+
+
+@pytest.mark.slow  # Ray's start takes ~20 s on two cores
+@pytest.mark.skipif(not LINUX, reason="reads /proc")
+def test_sigterm_to_a_ray_evaluation_is_a_clean_interrupt() -> None:
+    pytest.importorskip("ray")
+    evaluation = popen_kix("eval", "--task", "0", "--ckpt", "base-task0", "--episodes", "400",
+                           "--workers", "2", "--backend", "ray")  # fmt: skip
+    try:
+        wait_for(lambda: _ray_tasks(evaluation.pid), 120, "an evaluation task")
+        evaluation.send_signal(signal.SIGTERM)
+        _, err = evaluation.communicate(timeout=60)
+    finally:
+        evaluation.kill()
+    assert evaluation.returncode == 130, err  # not 134 with a native stack dump
+    assert "interrupted" in err.strip().splitlines()[-1]
+    assert "SIGTERM received" not in err and "***" not in err
