@@ -1176,3 +1176,59 @@ def test_sigterm_to_a_ray_evaluation_is_a_clean_interrupt() -> None:
     assert evaluation.returncode == 130, err  # not 134 with a native stack dump
     assert "interrupted" in err.strip().splitlines()[-1]
     assert "SIGTERM received" not in err and "***" not in err
+
+
+# --- R11. one exit code for bad paths: 2, inputs and outputs alike --------------------------
+
+
+@pytest.mark.parametrize(
+    ("args", "expected"),
+    [
+        (
+            [
+                "train",
+                "--agent",
+                "kix-r",
+                "--init-from",
+                "{tmp}/none.ckpt",
+                "--out",
+                "{tmp}/a.ckpt",
+            ],
+            "cannot read --init-from",
+        ),
+        (["train", "--resume", "{tmp}/none.ckpt"], "cannot resume"),
+        (
+            ["transfer", "--skills-from", "{tmp}/none.ckpt", "--out", "{tmp}/t.ckpt"],
+            "cannot read --skills-from",
+        ),
+        (["eval", "--ckpt", "{tmp}/none.ckpt", "--episodes", "1"], "no such file"),
+        (["ckpt", "card", "{tmp}/none.ckpt", "--out", "{tmp}/card"], "no such file"),
+        (["plot", "{tmp}/none.csv"], "no such metrics file"),
+        (["skills", "export", "{tmp}/none.ckpt", "--out", "{tmp}/w"], "no such file"),
+        (
+            ["train", *BASE, "--tensorboard", "{tmp}/f/tb", "--out", "{tmp}/b.ckpt"],
+            "--tensorboard {tmp}/f/tb: {tmp}/f is a file",
+        ),
+        (["train", *BASE, "--out", "{tmp}/f/b.ckpt"], "--out {tmp}/f/b.ckpt: {tmp}/f is a file"),
+        (["ckpt", "card", str(KIX_R), "--out", "{tmp}/f/card"], "--out {tmp}/f/card: {tmp}/f is"),
+    ],  # fmt: skip
+    ids=[
+        "init-from",
+        "resume",
+        "skills-from",
+        "eval",
+        "card-in",
+        "plot",
+        "export-in",
+        "tensorboard",
+        "out",
+        "card-out",
+    ],  # fmt: skip
+)
+def test_bad_paths_are_exit_2_in_every_command(tmp_path, capsys, args, expected) -> None:
+    (tmp_path / "f").write_text("a file where a folder is wanted")
+    argv = [a.replace("{tmp}", str(tmp_path)) for a in args]
+    code, err = kix_in_process(capsys, *argv)
+    line = one_line(SimpleNamespace(stderr=err))
+    assert code == 2 and expected.replace("{tmp}", str(tmp_path)) in line, line
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["f"]  # nothing written
