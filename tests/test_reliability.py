@@ -8,18 +8,20 @@ from __future__ import annotations
 
 import csv
 import os
+import re
 import shutil
 import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 import torch
 
 from kix_cli.checkpoint import load_checkpoint, save_checkpoint
-from tests.conftest import kix, one_line, popen_kix
+from tests.conftest import kix, kix_in_process, one_line, popen_kix
 from tests.plugins.fakedist import write_dist
 
 BUNDLED = Path(__file__).resolve().parents[1] / "kix_cli" / "checkpoints"
@@ -685,8 +687,10 @@ def test_export_is_all_or_nothing(tmp_path) -> None:
     out = tmp_path / "weights"
     result = kix("skills", "export", str(ckpt), "--out", str(out))
     assert result.returncode == 1
-    assert f"skill {last!r}" in one_line(result) and "nothing was written" in result.stderr
-    assert list(out.iterdir()) == []  # not the skills before it, nor a staging folder
+    line = one_line(result)
+    assert f"skill {last!r}" in line and "nothing was written" in line
+    assert "has shape [" in line and "expected [" in line  # the tensor, both shapes
+    assert not out.exists()  # not the skills before it, a staging folder, nor --out itself
 
 
 # --- 14. --resume refuses flags that contradict the checkpoint ----------------------------
@@ -704,3 +708,527 @@ def test_resume_refuses_contradicting_flags_listing_them(base_run, tmp_path) -> 
     assert "--agent kix-r (checkpoint: base)" in line and "--envs 8 (checkpoint: 2)" in line
     assert "--seed" not in line and "--env 1dlhb" not in line  # these agree
     assert run.read_bytes() == before
+
+
+# --- Round two ------------------------------------------------------------------------------
+# --- R1. "saved" only for a file that is there ----------------------------------------------
+
+
+@pytest.mark.parametrize("frames", ["100", "256"])
+def test_a_resume_asking_for_no_more_frames_is_refused_writing_nothing(
+    base_run, tmp_path, capsys, frames
+) -> None:
+    out = tmp_path / "b.ckpt"
+    args = ("train", "--resume", str(base_run), "--frames", frames, "--out", str(out))
+    code, err = kix_in_process(capsys, *args)
+    line = one_line(SimpleNamespace(stderr=err))
+    assert code == 2
+    assert f"already has 256 frames; --frames {int(frames):,} asks for no more" in line
+    assert list(tmp_path.iterdir()) == []  # no b.ckpt, no b.csv, no lock
+
+
+def test_saved_is_never_printed_when_no_checkpoint_was_written(
+    base_run, tmp_path, capsys, monkeypatch
+) -> None:
+    from kix_cli.training import TrainingRun
+
+    # Past the up-front check, a run with nothing to do still writes nothing: say so.
+    monkeypatch.setattr(TrainingRun, "finished_stages", lambda self: None)
+    out = tmp_path / "b.ckpt"
+    code, err = kix_in_process(
+        capsys, "train", "--resume", str(base_run), "--frames", "100", "--out", str(out)
+    )
+    assert code == 1 and f"saved {out}" not in err
+    assert f"nothing was left to train, so {out} was not written" in err
+    assert not out.exists()
+
+
+# --- R2. export: all or nothing, also when a target cannot be replaced ----------------------
+
+
+def _export_folder(tmp_path: Path, capsys) -> tuple[Path, dict[str, bytes]]:
+    """A folder holding an export of the base run's bundled KIX-R skills, edited so
+    that a second export changes every file; and its contents."""
+    out = tmp_path / "w"
+    code, err = kix_in_process(capsys, "skills", "export", str(KIX_R), "--out", str(out))
+    assert code == 0, err
+    for path in out.iterdir():
+        path.write_bytes(path.read_bytes() + b"old")  # not what the next export writes
+    return out, {p.name: p.read_bytes() for p in out.iterdir()}
+
+
+def _contents(folder: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in folder.iterdir()}
+
+
+def test_an_export_whose_last_move_fails_puts_every_file_back(tmp_path, capsys, monkeypatch):
+    out, before = _export_folder(tmp_path, capsys)
+    last = out / sorted(before)[-1]
+    real = os.replace
+
+    def replace(src, dst, *args, **kwargs):
+        if Path(dst) == last and ".kix-export-" in str(src):
+            raise PermissionError(1, "Operation not permitted", str(src), None, str(dst))
+        return real(src, dst, *args, **kwargs)
+
+    monkeypatch.setattr(os, "replace", replace)
+    code, err = kix_in_process(capsys, "skills", "export", str(KIX_R), "--out", str(out))
+    line = one_line(SimpleNamespace(stderr=err))
+    assert code == 1 and f"cannot write {last.name}" in line and "nothing was written" in line
+    assert _contents(out) == before  # the files moved before it have their old bytes back
+
+
+@pytest.mark.skipif(not (ROOT and shutil.which("chattr")), reason="chattr +i needs root")
+def test_an_export_onto_an_immutable_file_leaves_the_folder_as_it_was(tmp_path, capsys):
+    out, before = _export_folder(tmp_path, capsys)
+    locked = out / sorted(before)[len(before) // 2]
+    if subprocess.run(["chattr", "+i", str(locked)], capture_output=True).returncode:
+        pytest.skip("this filesystem has no immutable files")
+    try:
+        code, err = kix_in_process(capsys, "skills", "export", str(KIX_R), "--out", str(out))
+    finally:
+        subprocess.run(["chattr", "-i", str(locked)], check=True)
+    assert code == 1 and locked.name in one_line(SimpleNamespace(stderr=err))
+    assert _contents(out) == before
+
+
+def test_a_folder_in_the_way_of_an_export_is_refused_before_any_write(tmp_path, capsys):
+    out, before = _export_folder(tmp_path, capsys)
+    blocked = out / sorted(before)[0]
+    blocked.unlink()
+    blocked.mkdir()
+    code, err = kix_in_process(capsys, "skills", "export", str(KIX_R), "--out", str(out))
+    line = one_line(SimpleNamespace(stderr=err))
+    assert code == 2 and f"{blocked.name} is in the way" in line
+    assert sorted(p.name for p in out.iterdir()) == sorted(before)
+    assert all((out / n).read_bytes() == b for n, b in before.items() if n != blocked.name)
+
+
+def test_a_failed_export_leaves_no_out_folder(tmp_path, capsys, monkeypatch):
+    from kix_registry import weights
+
+    def full(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(weights, "atomic_write_bytes", full)
+    out = tmp_path / "a" / "b"
+    code, err = kix_in_process(capsys, "skills", "export", str(KIX_R), "--out", str(out))
+    assert code == 1 and "No space left on device" in one_line(SimpleNamespace(stderr=err))
+    assert list(tmp_path.iterdir()) == []  # neither b nor a, which the export made
+
+
+# --- R3. staging folders of killed runs are cleaned up, live ones are not -------------------
+
+
+def _held_folder(path: Path):
+    """Open and flock ``path`` as a live export or card does."""
+    import fcntl
+
+    path.mkdir()
+    (path / "part").write_bytes(b"x" * 100)
+    fd = os.open(path, os.O_RDONLY)
+    fcntl.flock(fd, fcntl.LOCK_EX)
+    return fd
+
+
+@pytest.mark.skipif(not LINUX, reason="flock on folders")
+def test_stale_staging_folders_are_removed_by_the_next_export_and_card(tmp_path, capsys):
+    out = tmp_path / "w"
+    out.mkdir()
+    stale, live = out / ".kix-export-dead", out / ".kix-export-live"
+    stale.mkdir()
+    (stale / "x.safetensors").write_bytes(b"x" * 100)  # left by kill -9: nobody holds it
+    fd = _held_folder(live)
+    try:
+        code, err = kix_in_process(capsys, "skills", "export", str(KIX_R), "--out", str(out))
+        assert code == 0, err
+        assert not stale.exists() and (live / "part").exists()
+    finally:
+        os.close(fd)
+    card = tmp_path / "card"
+    stale, live = tmp_path / ".card.dead.tmp", tmp_path / ".card.live.tmp"
+    stale.mkdir()
+    fd = _held_folder(live)
+    try:
+        args = ("ckpt", "card", str(KIX_R), "--out", str(card), "--episodes", "0", "--no-gif")
+        code, err = kix_in_process(capsys, *args)
+        assert code == 0, err
+        assert not stale.exists() and (live / "part").exists() and card.is_dir()
+    finally:
+        os.close(fd)
+
+
+# --- R11. a card into a folder it cannot write is refused before any evaluation -------------
+
+
+def test_a_card_into_an_unwritable_empty_folder_is_refused_before_evaluating(
+    tmp_path, capsys, monkeypatch
+) -> None:
+    from kix_cli import modelcard
+
+    def evaluate(*args, **kwargs):
+        raise AssertionError("the card evaluated before checking its --out")
+
+    monkeypatch.setattr(modelcard, "_evaluate", evaluate)
+    out = tmp_path / "card"
+    out.mkdir()
+    if ROOT:
+        if not shutil.which("chattr") or subprocess.run(["chattr", "+i", str(out)]).returncode:
+            pytest.skip("root writes into read-only folders, and chattr +i is not available")
+        undo = ["chattr", "-i", str(out)]
+    else:
+        out.chmod(0o555)
+        undo = ["chmod", "755", str(out)]
+    try:
+        args = ("ckpt", "card", str(KIX_R), "--out", str(out), "--episodes", "2")
+        code, err = kix_in_process(capsys, *args)
+    finally:
+        subprocess.run(undo, check=True)
+    line = one_line(SimpleNamespace(stderr=err))
+    assert code == 2 and f"--out {out}: cannot write in {out}" in line
+    assert list(out.iterdir()) == [] and sorted(p.name for p in tmp_path.iterdir()) == ["card"]
+
+
+# --- R7. every setting outside its range is one line, exit 2 (flags, --set, --config) -------
+
+
+def _outside(valid, integer: bool) -> list:
+    """Values just and far outside ``valid`` (a declared Range); non-finite ones too
+    for a float setting."""
+    values: list = [] if integer else [float("nan"), float("inf"), float("-inf")]
+    step, far = (1, 10**9) if integer else (1e-6, 1e9)
+    if valid.low is not None:
+        low = int(valid.low) if integer else float(valid.low)
+        values += [low - step, low - far] + ([low] if valid.low_open else [])
+    if valid.high is not None:
+        high = int(valid.high) if integer else float(valid.high)
+        values += [high + step, high + far]
+    return values
+
+
+def _ranged_settings() -> dict:
+    from kix_cli.learning.settings import setting_names, setting_range
+
+    return {name: setting_range(name) for name in setting_names() if setting_range(name)}
+
+
+def test_every_numeric_setting_declares_its_range() -> None:
+    from kix_cli.learning.config import TrainConfig
+    from kix_cli.learning.settings import coerce, setting_names
+
+    defaults = TrainConfig().to_dict()
+    ranged = _ranged_settings()
+    for name in setting_names():
+        group, _, sub = name.partition(".")
+        value = defaults[group][sub] if sub else defaults[name]
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            assert name in ranged, f"{name} declares no range (Annotated[..., at_least(...)])"
+            assert coerce(name, value) == value  # the default itself is inside
+
+
+def test_out_of_range_settings_are_one_line_and_exit_2(tmp_path, capsys) -> None:
+    """A deterministic sweep (bounded: a few seconds): for every setting with a declared
+    range, values just and far outside it (and NaN, infinities for floats) are refused
+    by ``--set`` and ``--config`` parsing; the first of each goes through ``kix train``
+    itself, which must print one line and exit 2 before any work."""
+    from kix_cli.learning.config import TrainConfig
+    from kix_cli.learning.settings import SettingsError, parse_assignment, read_config_file
+
+    out = str(tmp_path / "x.ckpt")
+    defaults = TrainConfig().to_dict()
+    toml = tmp_path / "bad.toml"
+    checked = 0
+    started = time.monotonic()
+    for name, valid in _ranged_settings().items():
+        group, _, sub = name.partition(".")
+        integer = isinstance(defaults[group][sub] if sub else defaults[name], int)
+        for i, value in enumerate(_outside(valid, integer)):
+            text = repr(value) if isinstance(value, float) else str(value)
+            text = {"nan": "NaN", "inf": "Infinity", "-inf": "-Infinity"}.get(text, text)
+            with pytest.raises(SettingsError, match=rf"^{re.escape(name)} must be [^\n]*$"):
+                parse_assignment(f"{name}={text}")
+            # TOML spells the non-finite ones nan, inf
+            written = {"NaN": "nan", "Infinity": "inf", "-Infinity": "-inf"}.get(text, text)
+            toml.write_text(f"[{group}]\n{sub} = {written}\n" if sub else f"{name} = {written}\n")
+            with pytest.raises(SettingsError, match=f"^--config {re.escape(str(toml))}: {name}"):
+                read_config_file(toml)
+            checked += 1
+            if i == 0:
+                code, err = kix_in_process(capsys, "train", "--agent", "base", "--set",
+                                           f"{name}={text}", "--out", out)  # fmt: skip
+                line = one_line(SimpleNamespace(stderr=err))
+                assert code == 2 and line.startswith(f"error: {name} must be"), (name, line)
+    code, err = kix_in_process(capsys, "train", "--config", str(toml), "--out", out)
+    assert code == 2 and f"--config {toml}: " in one_line(SimpleNamespace(stderr=err))
+    assert checked > 60 and not (tmp_path / "x.ckpt").exists()
+    assert time.monotonic() - started < 30  # refusals come before any work
+
+
+@pytest.mark.parametrize(
+    ("args", "expected"),
+    [
+        (["--rollout-workers", "3", "--envs", "2"], "rollout_workers (3) must be at most envs (2)"),
+        (["--set", "rollout_workers=5"], "rollout_workers (5) must be at most envs (2)"),
+        (["--interaction-cost", "-1"], "Invalid value"),  # typer's own range check
+    ],
+)
+def test_flags_are_range_checked_like_settings(tmp_path, capsys, args, expected) -> None:
+    argv = ["train", "--agent", "base", "--envs", "2", *args, "--out", str(tmp_path / "x.ckpt")]
+    if expected == "Invalid value":  # typer's usage panel: exit 2, no traceback
+        result = kix(*argv)
+        assert result.returncode == 2 and expected in result.stderr
+        assert "Traceback" not in result.stderr
+        return
+    code, err = kix_in_process(capsys, *argv)
+    assert code == 2 and expected in one_line(SimpleNamespace(stderr=err))
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_the_api_checks_ranges_too() -> None:
+    from kix_cli.api import make_train_config
+    from kix_cli.learning.settings import SettingsError
+
+    with pytest.raises(SettingsError, match="meta_ppo.epochs must be at least 1, got 0"):
+        make_train_config(meta_ppo={"epochs": 0})
+    with pytest.raises(SettingsError, match="envs must be at least 1, got -3"):
+        make_train_config(envs=-3)
+
+
+# --- R8. a non-MiniGrid environment is one line in every command that plays episodes --------
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["eval", "--env", "CartPole-v1", "--ckpt", "kix-r-1dlhb", "--episodes", "1"],
+        ["render", "--env", "CartPole-v1", "--out", "{tmp}/r.gif"],
+        ["plan", "--env", "CartPole-v1", "--episodes", "1"],
+        ["ckpt", "card", "kix-r-1dlhb", "--tasks", "CartPole-v1", "--out", "{tmp}/card"],
+        ["train", "--agent", "base", "--env", "CartPole-v1", "--out", "{tmp}/x.ckpt"],
+    ],
+    ids=["eval", "render", "plan", "card", "train"],
+)
+def test_a_non_minigrid_env_is_one_line_everywhere(tmp_path, capsys, args) -> None:
+    argv = [a.replace("{tmp}", str(tmp_path)) for a in args]
+    code, err = kix_in_process(capsys, *argv)
+    line = one_line(SimpleNamespace(stderr=err))
+    assert code == 2 and "CartPole-v1 is not a MiniGrid environment" in line
+    assert list(tmp_path.iterdir()) == []
+
+
+# --- R9. a full disk is one line; a failing TensorBoard writer warns once --------------------
+
+
+def _full_disk_at_checkpoints(monkeypatch) -> None:
+    """Checkpoint writes run out of space part way through the data (ENOSPC)."""
+    import errno
+
+    from kix_registry.weights import atomic_write
+
+    from kix_cli import checkpoint
+
+    def full(path, data):
+        def write(handle):
+            handle.write(data[:100])
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+        atomic_write(path, write)
+
+    monkeypatch.setattr(checkpoint, "atomic_write_bytes", full)
+
+
+def test_a_full_disk_is_one_line_and_the_last_checkpoint_stays(
+    base_run, tmp_path, capsys, monkeypatch
+) -> None:
+    _full_disk_at_checkpoints(monkeypatch)
+    new = tmp_path / "new.ckpt"
+    code, err = kix_in_process(capsys, "train", *BASE, "--frames", "128", "--out", str(new))
+    line = err.strip().splitlines()[-1]
+    assert code == 1 and line.startswith("error: no space left on /")
+    assert f"writing {new}; no checkpoint was saved" in line
+    assert "Traceback" not in err and "internal error" not in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["new.csv"]  # no checkpoint, no .tmp
+    run = copy_run(base_run, tmp_path)
+    before = run.read_bytes()
+    code, err = kix_in_process(capsys, "train", "--resume", str(run), "--frames", "512")
+    line = err.strip().splitlines()[-1]
+    assert code == 1 and f"writing {run}; the last checkpoint ({run}) is intact" in line
+    assert "Traceback" not in err and "internal error" not in err
+    assert run.read_bytes() == before
+    assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
+
+
+def test_a_failing_tensorboard_writer_warns_once_and_the_run_goes_on(
+    tmp_path, capsys, monkeypatch
+) -> None:
+    import errno
+
+    pytest.importorskip("tensorboard")
+    from tensorboard.summary.writer import event_file_writer
+
+    def full(self):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(event_file_writer._AsyncWriterThread, "_run", full)
+    out, board = tmp_path / "t.ckpt", tmp_path / "tb"
+    args = ("train", *BASE, "--frames", "256", "--out", str(out), "--tensorboard", str(board))
+    code, err = kix_in_process(capsys, *args)
+    assert code == 0, err
+    assert err.count("warning: TensorBoard events stopped: No space left on device") == 1
+    assert "Traceback" not in err and "Exception in thread" not in err
+    assert load_checkpoint(out).counters["frames"] >= 256 and f"saved {out}" in err
+    assert metric_rows(out.with_suffix(".csv"))  # the CSV went on
+
+
+# --- R4-R6, R11. SIGTERM, Ray addresses, what --backend ray does ------------------------------
+
+
+def test_sigterm_right_after_the_start_is_a_clean_interrupt(tmp_path) -> None:
+    """Before the run's own handler is in place (its first seconds) SIGTERM used to
+    kill kix outright: no message, and the lock file left behind."""
+    out = tmp_path / "s.ckpt"
+    trainer = popen_kix("train", *BASE, "--frames", "100000000", "--out", str(out))
+    try:
+        lock = out.with_name("s.ckpt.lock")
+        wait_for(lambda: lock.exists(), 60, "the lock")
+        trainer.send_signal(signal.SIGTERM)
+        _, err = trainer.communicate(timeout=60)
+    finally:
+        trainer.kill()
+    assert trainer.returncode == 130, err
+    assert "interrupted" in err.strip().splitlines()[-1] and "Traceback" not in err
+    assert not lock.exists()
+
+
+def test_an_unreachable_ray_address_is_one_line_within_its_bound(monkeypatch, capsys) -> None:
+    pytest.importorskip("ray")
+    monkeypatch.setenv("KIX_RAY_CONNECT_TIMEOUT", "1.5")
+    for command in (
+        ["eval", "--ckpt", "planner", "--env", "1dlhb", "--episodes", "1"],
+        ["train", "--agent", "base", "--rollout-workers", "2", "--envs", "2"],
+    ):
+        started = time.monotonic()
+        code, err = kix_in_process(
+            capsys, *command, "--backend", "ray", "--ray-address", "127.0.0.1:1"
+        )
+        line = one_line(SimpleNamespace(stderr=err))
+        assert code == 1 and "cannot reach the Ray cluster at 127.0.0.1:1 within 1.5 s" in line
+        assert time.monotonic() - started < 15  # the bound, plus kix's own start
+    monkeypatch.setenv("KIX_RAY_CONNECT_TIMEOUT", "soon")
+    code, err = kix_in_process(capsys, "eval", "--ckpt", "planner", "--env", "1dlhb",
+                               "--backend", "ray", "--ray-address", "127.0.0.1:1")  # fmt: skip
+    assert code == 1 and "KIX_RAY_CONNECT_TIMEOUT must be a number of seconds" in err
+
+
+def test_the_planner_under_backend_ray_says_it_plays_here(capsys) -> None:
+    pytest.importorskip("ray")
+    code, err = kix_in_process(capsys, "eval", "--ckpt", "planner", "--env", "1dlhb",
+                               "--episodes", "1", "--backend", "ray")  # fmt: skip
+    assert code == 0, err
+    assert "note: the planner plays its episodes in this process" in err
+
+
+@pytest.mark.slow  # Ray's start and a first update take ~30 s on two cores
+@pytest.mark.skipif(not LINUX, reason="Ray's signal handlers")
+def test_sigterm_to_a_ray_run_saves_and_says_how_to_resume(tmp_path) -> None:
+    pytest.importorskip("ray")
+    out = tmp_path / "r.ckpt"
+    trainer = popen_kix(
+        "train", *BASE, "--rollout-workers", "2", "--frames", "100000000", "--out", str(out)
+    )
+    try:
+        wait_for(lambda: out.with_suffix(".csv").exists(), 120, "the first update")
+        trainer.send_signal(signal.SIGTERM)
+        _, err = trainer.communicate(timeout=60)
+    finally:
+        trainer.kill()
+    assert trainer.returncode == 130, err  # not 134 with a native stack dump
+    assert f"continue with --resume {out}" in err.strip().splitlines()[-1]
+    assert "SIGTERM received" not in err and "***" not in err
+    assert load_checkpoint(out).counters["frames"] > 0
+
+
+def _ray_tasks(pid: int) -> list[int]:
+    """Ray worker processes running an evaluation share among ``pid``'s descendants."""
+    found = []
+    for child in _descendants(pid):
+        try:
+            command = Path(f"/proc/{child}/cmdline").read_bytes()
+        except OSError:
+            continue
+        if b"_ray_evaluate_share" in command:
+            found.append(child)
+    return found
+
+
+@pytest.mark.slow  # Ray's start takes ~20 s on two cores
+@pytest.mark.skipif(not LINUX, reason="reads /proc")
+def test_sigterm_to_a_ray_evaluation_is_a_clean_interrupt() -> None:
+    pytest.importorskip("ray")
+    evaluation = popen_kix("eval", "--task", "0", "--ckpt", "base-task0", "--episodes", "400",
+                           "--workers", "2", "--backend", "ray")  # fmt: skip
+    try:
+        wait_for(lambda: _ray_tasks(evaluation.pid), 120, "an evaluation task")
+        evaluation.send_signal(signal.SIGTERM)
+        _, err = evaluation.communicate(timeout=60)
+    finally:
+        evaluation.kill()
+    assert evaluation.returncode == 130, err  # not 134 with a native stack dump
+    assert "interrupted" in err.strip().splitlines()[-1]
+    assert "SIGTERM received" not in err and "***" not in err
+
+
+# --- R11. one exit code for bad paths: 2, inputs and outputs alike --------------------------
+
+
+@pytest.mark.parametrize(
+    ("args", "expected"),
+    [
+        (
+            [
+                "train",
+                "--agent",
+                "kix-r",
+                "--init-from",
+                "{tmp}/none.ckpt",
+                "--out",
+                "{tmp}/a.ckpt",
+            ],
+            "cannot read --init-from",
+        ),
+        (["train", "--resume", "{tmp}/none.ckpt"], "cannot resume"),
+        (
+            ["transfer", "--skills-from", "{tmp}/none.ckpt", "--out", "{tmp}/t.ckpt"],
+            "cannot read --skills-from",
+        ),
+        (["eval", "--ckpt", "{tmp}/none.ckpt", "--episodes", "1"], "no such file"),
+        (["ckpt", "card", "{tmp}/none.ckpt", "--out", "{tmp}/card"], "no such file"),
+        (["plot", "{tmp}/none.csv"], "no such metrics file"),
+        (["skills", "export", "{tmp}/none.ckpt", "--out", "{tmp}/w"], "no such file"),
+        (
+            ["train", *BASE, "--tensorboard", "{tmp}/f/tb", "--out", "{tmp}/b.ckpt"],
+            "--tensorboard {tmp}/f/tb: {tmp}/f is a file",
+        ),
+        (["train", *BASE, "--out", "{tmp}/f/b.ckpt"], "--out {tmp}/f/b.ckpt: {tmp}/f is a file"),
+        (["ckpt", "card", str(KIX_R), "--out", "{tmp}/f/card"], "--out {tmp}/f/card: {tmp}/f is"),
+    ],  # fmt: skip
+    ids=[
+        "init-from",
+        "resume",
+        "skills-from",
+        "eval",
+        "card-in",
+        "plot",
+        "export-in",
+        "tensorboard",
+        "out",
+        "card-out",
+    ],  # fmt: skip
+)
+def test_bad_paths_are_exit_2_in_every_command(tmp_path, capsys, args, expected) -> None:
+    (tmp_path / "f").write_text("a file where a folder is wanted")
+    argv = [a.replace("{tmp}", str(tmp_path)) for a in args]
+    code, err = kix_in_process(capsys, *argv)
+    line = one_line(SimpleNamespace(stderr=err))
+    assert code == 2 and expected.replace("{tmp}", str(tmp_path)) in line, line
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["f"]  # nothing written

@@ -11,7 +11,7 @@ import typer
 
 from kix_cli.checkpoints import bundled_checkpoints, resolve_checkpoint
 from kix_cli.cli.display import progress, stderr
-from kix_cli.cli.errors import fail
+from kix_cli.cli.errors import fail, fail_from
 from kix_cli.cli.options import (
     Backend,
     BackendOption,
@@ -20,7 +20,7 @@ from kix_cli.cli.options import (
     parse_tasks,
     task_env,
 )
-from kix_cli.envs.catalog import short_name
+from kix_cli.envs.catalog import resolve_env, short_name
 from kix_cli.learning.choices import META_POLICIES
 
 
@@ -109,6 +109,9 @@ def eval_command(
     guards.check_seed(seed)
     guards.check_seed(seed + episodes - 1, "--seed + --episodes")
     check_backend(backend, ray_address)
+    for target in targets:
+        if target is not None:
+            guards.check_minigrid(resolve_env(target)).close()
     if plot is not None:
         guards.check_output(plot, "--plot")  # before minutes of evaluation, not after
     console = stderr()
@@ -116,6 +119,13 @@ def eval_command(
     import os
 
     cores = workers or os.cpu_count() or 1
+    if backend is Backend.ray and any(str(p) == PLANNER for p in ckpt or [Path(PLANNER)]):
+        console.print(
+            "note: the planner plays its episodes in this process; --backend ray runs "
+            "only the checkpoints",
+            highlight=False,
+            soft_wrap=True,
+        )
     reports = []
     bars = progress(console, unit="episodes")
     with bars:
@@ -150,7 +160,7 @@ def eval_command(
                             )
                         )
                 except (CheckpointError, AgentError) as error:
-                    raise fail(str(error)) from None
+                    raise fail_from(error) from None
             summaries = [r.summary(top_k) for r in results]
             reports.append({"task": number, "env": summaries[0]["env"], "agents": summaries})
     if plot is not None:

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
 from kix_cli.cli.display import run_with_progress, stderr
-from kix_cli.cli.errors import fail
+from kix_cli.cli.errors import fail, fail_from
 from kix_cli.cli.options import (
     Backend,
     BackendOption,
@@ -305,7 +305,7 @@ def train_command(
         try:
             ckpt = load_for_resume(resume)
         except CheckpointError as error:
-            raise fail(f"cannot resume: {error}") from None
+            raise fail_from(error, f"cannot resume: {error}") from None
         try:
             config = TrainConfig.from_dict(ckpt.config)
         except (TypeError, ValueError) as error:
@@ -352,6 +352,7 @@ def train_command(
             config.frames = frames
         if pretrain_frames is not None:
             config.pretrain_frames = pretrain_frames
+        run_settings.check_config(config)  # the frames asked for, and the stored rest
         if print_config:
             print(run_settings.to_toml(config), end="")
             return
@@ -394,6 +395,7 @@ def train_command(
         config = replace(config, **{k: v for k, v in flags.items() if v is not None})
         config = run_settings.apply_settings(config, assigned)
         config = replace(config, env=resolve_env(config.env))
+        run_settings.check_config(config)  # flags, --set and --config alike
         if print_config:
             print(run_settings.to_toml(config), end="")
             return
@@ -410,6 +412,8 @@ def train_command(
         raise fail(f"--out must end in .ckpt, got {out}", usage=True)
     guards.check_ray_collectors(config, resume)
     guards.check_output(out)
+    if tensorboard is not None:
+        guards.check_folder(tensorboard, "--tensorboard")
 
     from kix_cli.training import TrainingError, TrainingRun
 
@@ -443,6 +447,7 @@ def train_command(
         )
         if ckpt is not None:
             run.restore(ckpt)
+            _check_work_left(run, resume, "frames" in guards.given_on_command_line(ctx))
             run.carry_metrics(resume.with_suffix(".csv"))
         if tensorboard is not None:
             run.metrics.add_tensorboard(tensorboard)
@@ -458,7 +463,7 @@ def train_command(
                 else:
                     source = load_for_resume(resolve_checkpoint(skills_from))
             except (CheckpointError, WeightsError) as error:
-                raise fail(f"cannot read --skills-from: {error}") from None
+                raise fail_from(error, f"cannot read --skills-from: {error}") from None
             # A skill whose plugin is missing or broken would silently be left out.
             guards.check_skills_installed(source.skill_names(), registry, str(skills_from))
             adopted = run.adopt_skills(source, str(skills_from))
@@ -469,14 +474,20 @@ def train_command(
             try:
                 source = load_for_resume(resolve_checkpoint(init_from))
             except CheckpointError as error:
-                raise fail(f"cannot read --init-from: {error}") from None
+                raise fail_from(error, f"cannot read --init-from: {error}") from None
             guards.check_skills_installed(source.skill_names(), registry, str(init_from))
             adopted = run.adopt_networks(source, str(init_from))
             console.print(f"meta-policy and skills ({', '.join(adopted)}) from {init_from}")
     except TrainingError as error:
         raise fail(str(error)) from None
+    except OSError as error:  # the metrics file carried over, a full disk
+        from kix_cli.cli.display import write_failure
+
+        raise write_failure(error, out) from None
 
     summary = run_with_progress(run, out, console)
+    if not run.saved:  # never "saved" for a file that is not there
+        raise fail(f"nothing was left to train, so {out} was not written")
     rates = {k: v for k, v in summary["skill_success"].items() if v == v}  # drop NaN
     if rates:
         console.print(
@@ -490,3 +501,26 @@ def train_command(
     if as_json:
         keys = ("ckpt", "agent", "env", "frames", "episodes", "success_rate", "mean_return")
         print(json.dumps({**{k: summary[k] for k in keys}, "wall_s": summary["wall_s"]}))
+
+
+def _check_work_left(run: Any, resume: Path, typed_frames: bool) -> None:
+    """Refuse a resume that asks for no more frames than its checkpoint has: it would
+    train nothing and write nothing."""
+    finished = run.finished_stages()
+    if finished is None:
+        return
+    stage = "meta" if "meta" in finished else "base" if "base" in finished else None
+    if stage is None:
+        raise fail(
+            f"{resume} has finished its skill pretraining (--stage skills): nothing is "
+            "left to train",
+            usage=True,
+        )
+    done = finished[stage]
+    asked = f"--frames {run.config.frames:,}" if typed_frames else f"frames {run.config.frames:,}"
+    what = "frames" if stage == "base" else "meta-stage frames"
+    raise fail(
+        f"{resume} already has {done:,} {what}; {asked} asks for no more, so there is "
+        f"nothing to train (give --frames above {done:,})",
+        usage=True,
+    )
