@@ -256,3 +256,18 @@ def test_choosing_a_remembered_object_walks_until_it_is_in_view() -> None:
                 if t.steps > 1:  # walked: the object is in view again
                     assert d.target_id in runner.obs[0]["object_ids"]
     assert recalls >= 1
+
+
+def test_only_the_objects_seen_last_are_remembered_nodes() -> None:
+    from kix_cli.knowledge.egomap import EgoMap
+    from kix_cli.knowledge.memory import ObjectMemory
+
+    ego = EgoMap(11)
+    ego.cells[:, :] = (5, 1, 0)  # every cell holds a key (type 5) as far as the map knows
+    memory = ObjectMemory(size=2)
+    for identity in (1, 2, 3):  # seen one after another, each at its own cell
+        view = np.zeros((7, 7), dtype=np.int64)
+        view[identity, 2] = identity
+        memory.observe(ego, view)
+    kept = memory.remembered(ego, np.array([0]), carried=None)
+    assert [identity for identity, _, _ in kept] == [2, 3]

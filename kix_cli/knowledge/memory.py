@@ -19,7 +19,10 @@ observed: the view, its per-episode identities and the agent's own moves.
 
 A memory is forgotten when its object is carried, or when the cell it was seen at
 is in view again without it (a ball moved, a key picked up and dropped elsewhere is
-remembered where it was last seen).
+remembered where it was last seen). Only the :data:`MEMORY_SIZE` objects seen most
+recently become nodes: every candidate of a decision is a copy of the whole graph, so
+a maze's thirty-odd objects as nodes made each decision's scoring (and the meta
+update, 80% of a run's time with them) thirty times dearer.
 """
 
 from __future__ import annotations
@@ -53,49 +56,68 @@ def _fill_tables() -> None:
 _fill_tables()
 _DOOR = NODE_TYPES.index("door")
 
+#: The most remembered objects that are nodes at once: the ones seen last.
+MEMORY_SIZE = 6
+
 
 class ObjectMemory:
     """Where each object the agent saw this episode was last seen, on its own map."""
 
-    def __init__(self) -> None:
+    def __init__(self, size: int = MEMORY_SIZE) -> None:
+        self.size = size
         self.cells: dict[int, tuple[int, int]] = {}
+        self.seen_at: dict[int, int] = {}  # observation count when last in view
+        self.clock = 0
 
     def reset(self) -> None:
         self.cells.clear()
+        self.seen_at.clear()
+        self.clock = 0
 
     def observe(self, ego: EgoMap, object_ids: np.ndarray) -> None:
         """Record the map cell of every object in view (``object_ids`` is the view's
         per-cell identity, 0 for none; the agent's own cell shows what it carries)."""
+        self.clock += 1
         columns, rows = np.nonzero(object_ids)
         for i, j in zip(columns.tolist(), rows.tolist()):
             if (i, j) == AGENT_VIEW_POS:
                 continue
             right, forward = i - AGENT_VIEW_POS[0], AGENT_VIEW_POS[1] - j
-            self.cells[int(object_ids[i, j])] = ego.to_map(right, forward)
+            identity = int(object_ids[i, j])
+            self.cells[identity] = ego.to_map(right, forward)
+            self.seen_at[identity] = self.clock
 
     def remembered(
         self, ego: EgoMap, visible: np.ndarray, carried: int | None
     ) -> list[tuple[int, tuple[int, int], tuple[int, int, int]]]:
         """(identity, map cell, (type, colour, state) as NODE_TYPES / COLORS / STATES
-        indices) of each object remembered and not in view, by identity. Forgets the
-        ones whose cell the map now shows holding something else."""
+        indices) of the :attr:`size` objects remembered and not in view that were seen
+        last, by identity. Forgets the ones whose cell the map now shows holding
+        something else."""
         shown = set(visible.tolist())
         out = []
         for identity in sorted(self.cells):
             if identity in shown:
                 continue
             if identity == carried:
-                del self.cells[identity]
+                self._forget(identity)
                 continue
             x, y = self.cells[identity]
             kind, colour, state = (int(v) for v in ego.cells[x, y])
             node_type = _OBJECT_OF_MINIGRID.get(kind)
             if node_type is None:  # seen since without it
-                del self.cells[identity]
+                self._forget(identity)
                 continue
             node_state = _STATE_OF_MINIGRID.get(state, 0) if node_type == _DOOR else 0
             out.append((identity, (x, y), (node_type, colour, node_state)))
+        if len(out) > self.size:
+            recent = sorted(out, key=lambda e: -self.seen_at[e[0]])[: self.size]
+            out = sorted(recent)
         return out
+
+    def _forget(self, identity: int) -> None:
+        del self.cells[identity]
+        del self.seen_at[identity]
 
 
 def egocentric(ego: EgoMap, x: int, y: int) -> tuple[int, int]:
