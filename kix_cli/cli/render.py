@@ -8,7 +8,7 @@ from typing import Annotated
 import typer
 
 from kix_cli.cli.display import stderr
-from kix_cli.cli.errors import fail
+from kix_cli.cli.errors import fail, fail_from
 from kix_cli.cli.options import parse_tasks, task_env
 
 
@@ -47,6 +47,7 @@ def render_command(
     guards.check_output(out)
     guards.check_seed(seed)
     target = resolve_env(task_env(tasks[0]) if tasks else env)
+    guards.check_minigrid(target).close()
     if ckpt is None:
         bundled = [p for p in bundled_checkpoints(target) if _is_kix(p)]
         ckpt = str(bundled[0]) if bundled else PLANNER
@@ -59,7 +60,7 @@ def render_command(
                 raise fail("kix render shows KIX agents and the planner, not BASE", usage=True)
             replay = replay_kix(ckpt, target, seed, max_steps)
     except (CheckpointError, AgentError) as error:
-        raise fail(str(error)) from None
+        raise fail_from(error) from None
     writer = write_gif if out.suffix.lower() == ".gif" else write_strip
     try:
         written = writer(replay, out)

@@ -204,6 +204,9 @@ class TrainingRun:
                 interactions=self.meta_names,
                 relation_features=config.relation_features,
                 history_features=config.history_features,
+                focus_readout=config.focus_readout,
+                memory_features=config.object_memory,
+                feasibility_head=config.feasibility_head,
             )
             self.modules["meta"] = MetaPolicy(meta_config)
             self.specs["meta"] = {"arch": META_ARCH, "config": meta_config.to_dict()}
@@ -268,9 +271,23 @@ class TrainingRun:
         return " + ".join(parts)
 
     def save(self) -> None:
-        save_checkpoint(self.out, self.to_checkpoint())
+        try:
+            save_checkpoint(self.out, self.to_checkpoint())
+        except OSError as error:  # atomic: the last checkpoint is still there
+            error.filename = error.filename or str(self.out)
+            raise
         self._last_save = time.monotonic()
         self._saves += 1
+
+    @property
+    def saved(self) -> bool:
+        """Whether this run has written its checkpoint at least once."""
+        return self._saves > 0
+
+    def finished_stages(self) -> dict[str, int] | None:
+        """The frames done per stage when no stage of the config has anything left
+        to do (a resumed run asked for no more frames than it has), else None."""
+        return stages.finished_stages(self)
 
     def maybe_save(self) -> None:
         if time.monotonic() - self._last_save >= self.save_every_s:
