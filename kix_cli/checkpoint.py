@@ -47,6 +47,7 @@ wrong and how to fix it. torch is imported only when tensors are read or written
 
 from __future__ import annotations
 
+import copy
 import datetime as _dt
 import json
 from collections.abc import Mapping
@@ -726,14 +727,27 @@ def checkpoint_with_skill(
     name: str,
     state_dict: Mapping[str, torch.Tensor],
     skill_meta: Mapping[str, Any] | WeightsMetadata,
+    add: bool = False,
 ) -> Checkpoint:
     """A copy of ``ckpt`` with skill ``name`` replaced (import and transfer use this).
 
     The new weights must be a drop-in replacement: a skill the checkpoint already has
     (its meta-policy's interaction set is fixed), the same variant, architecture and
     config, and the same tensor names, shapes and dtypes. Anything else raises
-    :class:`CheckpointError`; ``ckpt`` itself is never changed.
+    :class:`CheckpointError`; ``ckpt`` itself is never changed. With ``add`` a skill
+    the checkpoint lacks may come in too (``kix transfer`` adds a plugin's skill on
+    top of another run's), checked only for its variant here: the run that adopts it
+    checks its tensors against the installed skill's network. The counters' figures
+    about the skill's old weights are dropped, so its frames are the new file's.
     """
+    if add and name not in ckpt.skills:
+        new = _normalise_skill(name, skill_meta, "weights")
+        if new["variant"] != ckpt.agent:
+            raise CheckpointError(
+                f"skill {name!r}: {new['variant']} weights, the checkpoint is {ckpt.agent}; "
+                f"give {weights_filename(name, ckpt.agent)} instead"
+            )
+        return _with_skill(ckpt, name, state_dict, new)
     old_state = ckpt.skill_state(name)
     old = _normalise_skill(name, ckpt.skills.get(name), "checkpoint")
     new = _normalise_skill(name, skill_meta, "weights")
@@ -763,6 +777,24 @@ def checkpoint_with_skill(
                 f"skill {name!r}: tensor {param!r} is {list(tensor.shape)} {tensor.dtype}, "
                 f"the checkpoint has {list(expected.shape)} {expected.dtype}"
             )
+    return _with_skill(ckpt, name, state_dict, new)
+
+
+# The counters' per-skill figures (kix_cli.training.run.RunCounters) about a skill's
+# weights; they no longer apply once other weights replace them.
+_SKILL_COUNTERS = (
+    "skill_success",
+    "inherited_skill_frames",
+    "inherited_pretrain_frames",
+    "inherited_finetune_frames",
+    "inherited_trained_on",
+    "finetune_frames",
+)
+
+
+def _with_skill(
+    ckpt: Checkpoint, name: str, state_dict: Mapping[str, torch.Tensor], new: dict[str, Any]
+) -> Checkpoint:
     modules = dict(ckpt.modules)
     modules[SKILL_PREFIX + name] = {p: t.detach().clone() for p, t in state_dict.items()}
     module_specs = dict(ckpt.module_specs)
@@ -773,4 +805,12 @@ def checkpoint_with_skill(
     }
     skills = dict(ckpt.skills)
     skills[name] = new
-    return replace(ckpt, modules=modules, module_specs=module_specs, skills=skills)
+    counters = copy.deepcopy(dict(ckpt.counters))
+    for key in _SKILL_COUNTERS:
+        if isinstance(counters.get(key), dict):
+            counters[key].pop(name, None)
+    if isinstance(counters.get("stage_frames", {}).get("skills"), dict):
+        counters["stage_frames"]["skills"].pop(name, None)
+    return replace(
+        ckpt, modules=modules, module_specs=module_specs, skills=skills, counters=counters
+    )

@@ -30,6 +30,7 @@ from kix_registry.errors import UserError
 
 from kix_cli.checkpoint import read_checkpoint_info
 from kix_cli.checkpoints import BUNDLED_DIR, bundled_names, resolve_checkpoint
+from kix_cli.frames import frame_summary, skill_finetuning, skill_pretraining
 from kix_cli.provenance import COMMIT, RECORDED
 
 MODEL_FILE = "model.safetensors"
@@ -38,8 +39,12 @@ CARD_FILE = "README.md"
 GIF_FILE = "replay.gif"
 NOT_RECORDED = "not recorded"
 DEFAULT_EPISODES = 100
+# What a card's reproduce command calls a source checkpoint that had the card's name.
+PARENT = "PARENT.ckpt"
 DEFAULT_SEED = 1_000_000
-DEFAULT_GIF_STEPS = 300
+# The replay runs to the end of its episode, at most the environment's own step limit
+# (the evaluation's episodes have the same limit, so the GIF can show what they did).
+DEFAULT_GIF_STEPS: int | None = None
 
 AGENT_DESCRIPTIONS: dict[str, str] = {
     "kix-r": (
@@ -201,12 +206,38 @@ def _module_parameters(path: Path, names: list[str]) -> dict[str, int]:
     return counts
 
 
+def frame_rows(agent: str, frames: Mapping[str, int]) -> list[tuple[str, int]]:
+    """(what, frames) for ``kix ckpt info`` and the card: this run's, then what came
+    with adopted networks, then the figure counting every frame once."""
+    if agent == "base":
+        return [("in this run (BASE, its only stage)", frames["total"])]
+    rows = [
+        ("in this run", frames["total"]),
+        ("meta stage, this run", frames["meta"]),
+        ("skill pretraining, this run", frames["pretraining"]),
+    ]
+    if frames["pretraining_inherited"]:
+        rows.append(
+            ("skill pretraining behind the adopted skills", frames["pretraining_inherited"])
+        )
+    if frames["meta_inherited"]:
+        rows.append(("meta stage of the adopted meta-policy", frames["meta_inherited"]))
+    elif frames["finetuning_inherited"]:
+        rows.append(
+            ("task frames the adopted skills were fine-tuned on", frames["finetuning_inherited"])
+        )
+    rows.append(("in all (each counted once; fine-tuning reuses task frames)", frames["in_all"]))
+    return rows
+
+
 def checkpoint_summary(path: str | Path) -> dict[str, Any]:
     """Everything ``kix ckpt info`` shows, from the header alone, as a JSON-able dict.
 
-    ``frames`` has the run's total and its parts (``meta``, ``base``, ``pretraining``
-    done in this run, ``pretraining_inherited`` with adopted skills); ``skills`` lists
-    each skill with its weights' version, variant, frames, ``sources`` and measured
+    ``frames`` has the run's total and its parts, each frame counted once
+    (:func:`kix_cli.frames.frame_summary`; ``in_all`` is every frame behind the
+    networks, inherited ones included); ``skills`` lists each skill with its
+    weights' version, variant, frames (its pretraining and fine-tuning apart too),
+    ``sources`` and measured
     ``success`` (on fresh scenes after pretraining; ``None`` when not measured);
     ``versions`` is what the file recorded and ``versions_not_recorded`` the keys an
     older kix did not write. Errors are :class:`~kix_cli.checkpoint.CheckpointError`.
@@ -216,9 +247,8 @@ def checkpoint_summary(path: str | Path) -> dict[str, Any]:
     config = info["config"]
     counters = info["counters"]
     extra = info["extra"]
-    stage = _mapping(counters.get("stage_frames"))
-    pretraining = sum(_int(v) for v in _mapping(stage.get("skills")).values())
-    inherited = sum(_int(v) for v in _mapping(counters.get("inherited_skill_frames")).values())
+    pretrained = skill_pretraining(counters)
+    finetuned = skill_finetuning(counters, bool(_mapping(config).get("finetune_skills")))
     rates = _mapping(counters.get("skill_success"))
     skills = []
     for name in sorted(info["skills"]):
@@ -231,6 +261,8 @@ def checkpoint_summary(path: str | Path) -> dict[str, Any]:
                 "variant": meta.get("variant"),
                 "arch": meta.get("arch"),
                 "frames": _int(meta.get("frames")),
+                "pretraining_frames": pretrained.get(name, 0),
+                "finetuning_frames": finetuned.get(name, 0),
                 "trained_on": meta.get("trained_on") or None,
                 "sources": sources,
                 "origin": _origin_text(sources, extra, info["env"]),
@@ -253,14 +285,7 @@ def checkpoint_summary(path: str | Path) -> dict[str, Any]:
             "created": info["created"],
             "sha256": info["sha256"],
             "tensors": info["tensors"],
-            "frames": {
-                "total": _int(counters.get("frames")),
-                "meta": _int(stage.get("meta")),
-                "base": _int(stage.get("base")),
-                "pretraining": pretraining,
-                "pretraining_inherited": inherited,
-                "meta_inherited": _int(counters.get("inherited_meta_frames")),
-            },
+            "frames": frame_summary(counters),
             "episodes": _int(counters.get("episodes")),
             "updates": _int(counters.get("updates")),
             "wall_s": _rate(counters.get("wall_s")),
@@ -354,10 +379,15 @@ def _setting_text(value: Any) -> str:
     return json.dumps(value)
 
 
-def reproduce_command(summary: Mapping[str, Any], out: str | None = None) -> list[str] | None:
+def reproduce_command(
+    summary: Mapping[str, Any], out: str | None = None, parent: str | None = None
+) -> list[str] | None:
     """The ``kix train`` argv that rebuilds this run's config exactly (``kix train ...
     --print-config`` prints the checkpoint's own); ``None`` when it cannot be rebuilt.
-    Adopted skills are named as the run named them (``--skills-from``)."""
+    Adopted networks are named as the run named them (``--init-from``,
+    ``--skills-from``), except a source with the checkpoint's own name (a bundled
+    checkpoint warm-started from the one it replaced): that is ``parent``, since the
+    file of that name is now this run's own."""
     from kix_cli.envs.catalog import short_name
     from kix_cli.learning.config import TrainConfig
 
@@ -371,6 +401,10 @@ def reproduce_command(summary: Mapping[str, Any], out: str | None = None) -> lis
         argv += ["--set", f"{key}={_setting_text(value)}"]
     init_from = summary["extra"].get("init_from")
     skills_from = summary["extra"].get("skills_from")
+    own = {summary["name"], summary["path"]}
+    if parent is not None:
+        init_from = parent if init_from and Path(str(init_from)).stem in own else init_from
+        skills_from = parent if skills_from and Path(str(skills_from)).stem in own else skills_from
     if init_from:  # it brought the skills too
         argv += ["--init-from", str(init_from)]
     elif skills_from:
@@ -514,15 +548,10 @@ def card_markdown(
     )
     lines += ["## Training", ""]
     wall = summary.get("wall_s")
-    rows = [["environment", f"`{env}`"], ["frames (total)", f"{frames['total']:,}"]]
-    if summary["agent"] != "base":
-        rows += [
-            ["frames (meta stage)", f"{frames['meta']:,}"],
-            ["skill pretraining frames (this run)", f"{frames['pretraining']:,}"],
-            ["skill pretraining frames (adopted skills)", f"{frames['pretraining_inherited']:,}"],
-        ]
-        if frames["meta_inherited"]:
-            rows.append(["meta frames of the adopted meta-policy", f"{frames['meta_inherited']:,}"])
+    rows = [["environment", f"`{env}`"]]
+    rows += [
+        [f"frames {what}", f"{count:,}"] for what, count in frame_rows(summary["agent"], frames)
+    ]
     rows += [
         ["task episodes", f"{summary['episodes']:,}"],
         ["PPO updates", f"{summary['updates']:,}"],
@@ -597,7 +626,7 @@ def card_markdown(
         lines += [gif_note, ""]
 
     lines += ["## How to reproduce", ""]
-    command = reproduce_command(summary, out=f"runs/{name}.ckpt")
+    command = reproduce_command(summary, out=f"runs/{name}.ckpt", parent=PARENT)
     if command is None:
         lines += [
             f"The stored config is not one this kix can rebuild; it is in `{CONFIG_FILE}`.",
@@ -614,7 +643,16 @@ def card_markdown(
                 f"asks for (the run stopped or was saved early); `--frames {done}` stops there.",
                 "",
             ]
-        if summary["extra"].get("skills_from") not in (None, "bundled"):
+        if PARENT in command:
+            flag = command[command.index(PARENT) - 1]
+            lines += [
+                f"`{PARENT}` is the checkpoint this run started from ({flag}): an earlier "
+                f"`{name}`, which this file replaced. Its own training is counted in the "
+                "frames above; `--skills-from bundled` in its place trains from the "
+                "installed skills alone.",
+                "",
+            ]
+        elif "--skills-from" in command and summary["extra"]["skills_from"] != "bundled":
             lines += [
                 "`--skills-from` names the checkpoint the run adopted its skills from, as it "
                 "was given then.",
@@ -772,7 +810,7 @@ def _evaluate(
 
 
 def _replay(
-    path: Path, agent: str, env: str, seed: int, max_steps: int, dest: Path, step: Step
+    path: Path, agent: str, env: str, seed: int, max_steps: int | None, dest: Path, step: Step
 ) -> tuple[str | None, str]:
     """Write the replay GIF with ``kix render``'s code: (file name or None, caption)."""
     from kix_cli.envs.catalog import short_name
@@ -788,7 +826,7 @@ def _replay(
         write_gif(replay, dest)
     if replay.success:
         outcome = f"reached the goal in {replay.steps} steps"
-    elif replay.steps >= max_steps:
+    elif max_steps is not None and replay.steps >= max_steps:
         outcome = f"had not reached the goal when the replay stopped, at {replay.steps} steps"
     else:
         outcome = f"did not reach the goal ({replay.steps} steps)"
@@ -796,7 +834,9 @@ def _replay(
         f"One episode on `{env}`, reset seed {seed}: the agent {outcome}. Each frame "
         "frames the recommended object and names the "
         f"interaction and the acting skill. Made with `kix render --env {short_name(env)} "
-        f"--ckpt {MODEL_FILE} --seed {seed} --max-steps {max_steps} --out {GIF_FILE}`."
+        f"--ckpt {MODEL_FILE} --seed {seed}"
+        + (f" --max-steps {max_steps}" if max_steps is not None else "")
+        + f" --out {GIF_FILE}`."
     )
     return GIF_FILE, note
 
@@ -821,7 +861,7 @@ def write_model_card(
     seed: int = DEFAULT_SEED,
     tasks: str | None = None,
     gif: bool = True,
-    max_steps: int = DEFAULT_GIF_STEPS,
+    max_steps: int | None = DEFAULT_GIF_STEPS,
     workers: int = 1,
     force: bool = False,
     step: Step | None = None,

@@ -66,7 +66,7 @@ def _print_info(summary: dict[str, Any], console: Console) -> None:
     from rich.table import Table
 
     from kix_cli.envs.catalog import short_name
-    from kix_cli.modelcard import version_rows
+    from kix_cli.modelcard import frame_rows, version_rows
 
     frames = summary["frames"]
     head = Table.grid(padding=(0, 2))
@@ -76,16 +76,8 @@ def _print_info(summary: dict[str, Any], console: Console) -> None:
     head.add_row("file", summary["path"] + where)
     head.add_row("agent", summary["agent"])
     head.add_row("env", f"{summary['env']} ({short_name(summary['env'])})")
-    head.add_row("frames", f"{frames['total']:,} total")
-    if summary["agent"] == "base":
-        head.add_row("", f"{frames['base']:,} BASE")
-    else:
-        head.add_row("", f"{frames['meta']:,} meta stage")
-        head.add_row("", f"{frames['pretraining']:,} skill pretraining in this run")
-        if frames["pretraining_inherited"]:
-            head.add_row("", f"{frames['pretraining_inherited']:,} pretraining of adopted skills")
-        if frames.get("meta_inherited"):
-            head.add_row("", f"{frames['meta_inherited']:,} meta stage of the adopted meta-policy")
+    for i, (what, count) in enumerate(frame_rows(summary["agent"], frames)):
+        head.add_row("" if i else "frames", f"{count:,} {what}")
     head.add_row("episodes", f"{summary['episodes']:,} task episodes")
     head.add_row("updates", f"{summary['updates']:,}")
     head.add_row("wall time", _hours(summary["wall_s"]))
@@ -186,8 +178,13 @@ def build_ckpt_app() -> typer.Typer:
             bool, typer.Option("--gif/--no-gif", help="Replay one episode into replay.gif.")
         ] = True,
         max_steps: Annotated[
-            int, typer.Option("--max-steps", min=1, help="Stop the replay after N steps.")
-        ] = 300,
+            int | None,
+            typer.Option(
+                "--max-steps",
+                min=1,
+                help="Stop the replay after N steps (default: at the end of its episode).",
+            ),
+        ] = None,
         workers: Annotated[
             int | None,
             typer.Option("--workers", min=1, help="Evaluation processes (default: all cores)."),

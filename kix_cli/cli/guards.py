@@ -122,7 +122,7 @@ RESUME_MAY_CHANGE = frozenset(
     {"frames", "pretrain_frames", "out", "resume", "save_every", "threads", "as_json"}
 )
 # Option name -> config field, where they differ.
-CONFIG_FIELDS = {"skill_eval_episodes": "pretrain_eval_episodes"}
+CONFIG_FIELDS = {"skill_eval_episodes": "pretrain_eval_episodes", "only_skills": "pretrain_only"}
 
 
 def _flag(name: str) -> str:

@@ -81,6 +81,15 @@ def train_command(
             **choices(*STAGES),
         ),
     ] = "all",
+    only_skills: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--skill",
+            help="Pretrain only this skill (repeatable); the others keep the weights they "
+            "start with. With --stage skills, a plugin's skill alone.",
+            rich_help_panel=Learning,
+        ),
+    ] = None,
     skills_from: Annotated[
         Path | None,
         typer.Option(
@@ -363,6 +372,7 @@ def train_command(
             "envs": envs,
             "seed": seed,
             "stage": stage,
+            "pretrain_only": list(only_skills) if only_skills else None,
             "finetune_skills": finetune_skills,
             "reference_obs": reference_obs,
             "meta_discount": meta_discount,

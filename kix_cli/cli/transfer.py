@@ -2,7 +2,9 @@
 
 The interaction policies come from a checkpoint (or the installed skills'
 ``bundled`` weights), frozen; single skills can be swapped for exported weights
-files with ``--skill NAME=PATH``. Only a new meta-policy is trained on the target
+files with ``--skill NAME=PATH``. An installed skill the source lacks (a plugin
+added since) comes on top: from ``--skill NAME=PATH`` if given, else pretrained on
+kix scenes first, in this run. Then a new meta-policy is trained on the target
 environment, the checkpoint records where the skills came from, and the result is
 evaluated at once.
 """
@@ -44,9 +46,29 @@ def transfer_command(
     ] = None,
     skill: Annotated[
         list[str] | None,
-        typer.Option("--skill", help="Swap one skill in: NAME=PATH.safetensors (repeatable)."),
+        typer.Option(
+            "--skill",
+            help="Use these weights for one skill: NAME=PATH.safetensors (repeatable); "
+            "a skill the source lacks is added.",
+        ),
     ] = None,
-    frames: Annotated[int, typer.Option("--frames", min=1, help="Meta-stage frames.")] = 1_000_000,
+    frames: Annotated[
+        int,
+        typer.Option(
+            "--frames",
+            min=1,
+            help="Environment frames of the meta stage (what --json's frames counts).",
+        ),
+    ] = 1_000_000,
+    pretrain_frames: Annotated[
+        int | None,
+        typer.Option(
+            "--pretrain-frames",
+            min=1,
+            help="Most pretraining frames for each installed skill the source lacks and "
+            "no --skill gives (default: the preset's, 1,000,000).",
+        ),
+    ] = None,
     envs: Annotated[int, typer.Option("--envs", min=1, help="Parallel environments.")] = 16,
     seed: Annotated[int, typer.Option("--seed", help="Run seed.")] = 0,
     preset: Annotated[str, typer.Option("--preset", help="default or paper.")] = "default",
@@ -76,6 +98,7 @@ def transfer_command(
     from kix_cli.learning.choices import PRESETS
     from kix_cli.learning.config import make_config
     from kix_cli.training import BUNDLED, TrainingError, TrainingRun, bundled_skills_checkpoint
+    from kix_cli.training.run import variant_skills
 
     if preset not in PRESETS:
         raise fail(f"--preset must be one of {', '.join(PRESETS)}, got {preset!r}", True)
@@ -100,17 +123,27 @@ def transfer_command(
         raise fail(f"transfer needs KIX skills; {skills_from} holds a {agent} agent", True)
     # A skill whose plugin is missing or broken would silently drop out of the run.
     guards.check_skills_installed(source.skill_names(), registry, str(skills_from))
+    installed = set(variant_skills(registry, agent))
+    given = []
     for entry in skill or []:
         name, sep, path = entry.partition("=")
         if not sep or not name or not path:
             raise fail(f"--skill must be NAME=PATH, got {entry!r}", usage=True)
+        if name not in installed:
+            raise fail(
+                f"--skill {name}: no installed {agent} skill is called {name!r} "
+                "(kix skills list shows them)",
+                usage=True,
+            )
         try:
             loaded = load_weights(path, skill=name, variant=agent)
             source = checkpoint_with_skill(
-                source, name, loaded.module.state_dict(), skill_metadata(loaded.metadata)
+                source, name, loaded.module.state_dict(), skill_metadata(loaded.metadata), add=True
             )
+            given.append(name)
         except (WeightsError, CheckpointError) as error:
             raise fail(f"--skill {name}: {error}") from None
+    new_skills = sorted(installed - set(source.skill_names()))
     env_id = resolve_env(env)
     if out is None:
         out = Path("runs") / f"transfer-{agent}-{env.lower().replace('/', '-')}.ckpt"
@@ -123,7 +156,9 @@ def transfer_command(
         frames=frames,
         envs=envs,
         seed=seed,
-        stage="meta",
+        # Skills the source lacks are pretrained first; adopted ones are skipped.
+        stage="all" if new_skills else "meta",
+        pretrain_frames=pretrain_frames,
         rollout_workers=rollout_workers,
         overlap_rollouts=overlap_rollouts,
     )
@@ -136,13 +171,15 @@ def transfer_command(
         adopted = run.adopt_skills(source, str(skills_from))
     except TrainingError as error:
         raise fail(str(error)) from None
-    missing = sorted(set(run.skill_objects) - set(adopted))
-    if missing:
-        raise fail(
-            f"{skills_from} has no {agent} weights for {', '.join(missing)}; "
-            "give them with --skill NAME=PATH"
+    kept = [name for name in adopted if name not in given]
+    console.print(f"skills from {skills_from} (frozen): {', '.join(kept) or 'none'}")
+    if given:
+        console.print(f"skills from --skill (frozen): {', '.join(given)}")
+    if new_skills:
+        console.print(
+            f"not in {skills_from}, pretrained here first (or give --skill NAME=PATH): "
+            f"{', '.join(new_skills)}"
         )
-    console.print(f"skills from {skills_from} (frozen): {', '.join(adopted)}")
     summary = run_with_progress(run, out, console)
     result = {
         "ckpt": str(out),

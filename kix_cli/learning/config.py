@@ -49,6 +49,9 @@ class TrainConfig:
     episodes reaches this (1.0 or more: always use all ``pretrain_frames``)."""
     pretrain_eval_episodes: int = 200
     """Scene episodes that measure each skill's success after pretraining."""
+    pretrain_only: list[str] = field(default_factory=list)
+    """Pretrain only these skills (``kix train --skill``; empty: every installed one).
+    The others keep the weights they start with: adopted, or untrained."""
     finetune_skills: bool = False
     """Keep training the skills during the meta stage (else they are frozen)."""
     interaction_reward: float = 0.1

@@ -118,6 +118,7 @@ def coerce(name: str, value: Any) -> Any:
         "int": lambda v: isinstance(v, int) and not isinstance(v, bool),
         "float": lambda v: isinstance(v, (int, float)) and not isinstance(v, bool),
         "str": lambda v: isinstance(v, str),
+        "list[str]": lambda v: isinstance(v, list) and all(isinstance(x, str) for x in v),
     }.get(kind)
     if ok is None or not ok(value):
         raise SettingsError(f"{name} takes {_article(kind)}, got {value!r}")
@@ -127,7 +128,12 @@ def coerce(name: str, value: Any) -> Any:
 
 
 def _article(kind: str) -> str:
-    return {"int": "an integer", "float": "a number", "bool": "true or false"}.get(kind, "text")
+    return {
+        "int": "an integer",
+        "float": "a number",
+        "bool": "true or false",
+        "list[str]": "a list of names",
+    }.get(kind, "text")
 
 
 def parse_assignment(text: str) -> tuple[str, Any]:
@@ -141,15 +147,24 @@ def parse_assignment(text: str) -> tuple[str, Any]:
 
 def read_config_file(path: Path) -> dict[str, Any]:
     """The settings of a TOML file: top-level keys, and ``[meta_ppo]``/``[skill_ppo]``
-    tables (or dotted keys), flattened to dotted names and checked."""
+    tables (or dotted keys), flattened to dotted names and checked. A ``.json`` file
+    (a model card's ``config.json``, a checkpoint's config) is read the same way."""
+    is_json = Path(path).suffix.lower() == ".json"
     try:
-        data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+        text = Path(path).read_text(encoding="utf-8")
+        data = json.loads(text) if is_json else tomllib.loads(text)
     except FileNotFoundError:
         raise SettingsError(f"--config {path}: no such file") from None
     except (OSError, UnicodeDecodeError) as error:
         raise SettingsError(f"--config {path}: cannot read it ({error})") from None
     except tomllib.TOMLDecodeError as error:
         raise SettingsError(f"--config {path}: not valid TOML ({error})") from None
+    except json.JSONDecodeError as error:
+        raise SettingsError(f"--config {path}: not valid JSON ({error})") from None
+    if is_json and isinstance(data, dict) and isinstance(data.get("config"), dict):
+        data = data["config"]  # a model card's config.json: the run's config within
+    if not isinstance(data, dict):
+        raise SettingsError(f"--config {path}: expected an object of settings")
     flat: dict[str, Any] = {}
     for key, value in data.items():
         if key in PPO_GROUPS and isinstance(value, dict):

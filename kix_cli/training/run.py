@@ -29,6 +29,7 @@ from kix_registry.policy import PolicySpec
 from kix_registry.weights import state_mismatch
 
 from kix_cli.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
+from kix_cli.frames import skill_finetuning, skill_pretraining
 from kix_cli.learning.config import TrainConfig
 from kix_cli.learning.ppo import adam, use_foreach
 from kix_cli.training import stages
@@ -82,7 +83,12 @@ class RunCounters:
     skill_success: dict[str, float] = field(default_factory=dict)
     """Each skill's success on fresh scenes after pretraining (or its source's)."""
     inherited_skill_frames: dict[str, int] = field(default_factory=dict)
-    """Pretraining frames of skills adopted from another run (``--skills-from``)."""
+    """Frames each skill adopted from another run (``--skills-from``) was trained
+    for there: its pretraining and its fine-tuning together."""
+    inherited_pretrain_frames: dict[str, int] = field(default_factory=dict)
+    """Scene frames of pretraining behind each adopted skill (:mod:`kix_cli.frames`)."""
+    inherited_finetune_frames: dict[str, int] = field(default_factory=dict)
+    """Task frames each adopted skill was fine-tuned on in its source run."""
     inherited_trained_on: dict[str, str] = field(default_factory=dict)
     """Where adopted skills were trained."""
     finetune_frames: dict[str, int] = field(default_factory=dict)
@@ -94,6 +100,8 @@ class RunCounters:
     # Written only once used, as the checkpoints before this class wrote them.
     _OPTIONAL = (
         "inherited_skill_frames",
+        "inherited_pretrain_frames",
+        "inherited_finetune_frames",
         "inherited_trained_on",
         "finetune_frames",
         "inherited_meta_frames",
@@ -173,6 +181,12 @@ class TrainingRun:
             names = variant_skills(registry, variant)
             if variant == "kix-r" and "reach" not in names:
                 raise TrainingError("kix-r needs a 'reach' skill; none is installed")
+            unknown = [name for name in config.pretrain_only if name not in names]
+            if unknown:
+                raise TrainingError(
+                    f"--skill {unknown[0]}: no installed {variant} skill is called "
+                    f"{unknown[0]!r} (kix skills list shows them)"
+                )
             builders = registry.builders()
             for name in names:
                 skill = registry.get(name).skill
@@ -299,8 +313,17 @@ class TrainingRun:
             except RuntimeError as error:
                 first = str(error).strip().splitlines()[0]
                 raise TrainingError(f"skill {name!r} in {source} does not match: {first}") from None
-            inherited = self.counters.inherited_skill_frames
-            inherited[name] = int(ckpt.skills[name].get("frames", 0))
+            frames = int(ckpt.skills[name].get("frames", 0))
+            self.counters.inherited_skill_frames[name] = frames
+            known = skill_pretraining(ckpt.counters)
+            if name in known:  # a run's skill: its counters say what the frames were
+                source_finetuned = bool(ckpt.config.get("finetune_skills"))
+                pretrained = known[name]
+                finetuned = skill_finetuning(ckpt.counters, source_finetuned).get(name, 0)
+            else:  # installed or exported weights: their frames, as trained
+                pretrained, finetuned = frames, 0
+            self.counters.inherited_pretrain_frames[name] = pretrained
+            self.counters.inherited_finetune_frames[name] = finetuned
             origin = self.counters.inherited_trained_on
             origin[name] = ckpt.skills[name].get("trained_on") or "unknown"
             rate = ckpt.counters.get("skill_success", {}).get(name)
@@ -381,7 +404,10 @@ class TrainingRun:
                 stages.run_base(self)
             else:
                 if config.stage in ("all", "skills"):
+                    only = config.pretrain_only
                     for name in self.skill_objects:
+                        if only and name not in only:
+                            continue
                         stages.pretrain_skill(self, name)
                         if self.timed_out:
                             break
