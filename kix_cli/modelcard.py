@@ -550,7 +550,7 @@ def card_markdown(
     wall = summary.get("wall_s")
     rows = [["environment", f"`{env}`"]]
     rows += [
-        [f"frames {what}", f"{count:,}"] for what, count in frame_rows(summary["agent"], frames)
+        [f"frames: {what}", f"{count:,}"] for what, count in frame_rows(summary["agent"], frames)
     ]
     rows += [
         ["task episodes", f"{summary['episodes']:,}"],

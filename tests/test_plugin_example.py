@@ -16,6 +16,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 from kix_registry.hookspecs import ENTRY_POINT_GROUP
 from kix_registry.manager import discover, interaction_names
 from typer.testing import CliRunner
@@ -159,3 +160,99 @@ def test_cli_duplicate_skill_is_a_one_line_user_error(tmp_path, monkeypatch):
     assert isinstance(result.exception, KixError) and result.exception.exit_code == 1
     message = str(result.exception)
     assert "\n" not in message and "kix-skills" in message and "kix-skill-pickup2" in message
+
+
+# --- the walkthrough of docs/plugins.md, end to end ---------------------------------------
+
+
+def test_walkthrough_pretrain_export_transfer_evaluate(tmp_path) -> None:
+    """docs/plugins.md's steps 6-9 as a user types them, with the example installed:
+    pretrain only the plugin's skill, export it, transfer with it on top of the bundled
+    skills, and see the new meta-policy use it. Small frame counts: seconds, not hours."""
+    from kix_registry.weights import load_weights
+
+    from kix_cli.checkpoint import load_checkpoint
+    from kix_cli.training import bundled_skills_checkpoint
+    from tests.conftest import kix
+
+    site = install_example(tmp_path / "site")
+    env = {
+        "KIX_PLUGINS": "kix-skills,kix-skill-unblock",
+        "PYTHONPATH": os.pathsep.join([str(site), os.environ.get("PYTHONPATH", "")]),
+    }
+    run, weights, out = tmp_path / "unblock.ckpt", tmp_path / "weights", tmp_path / "t.ckpt"
+
+    # Pretrain only unblock (the six built-ins are not touched).
+    trained = kix(
+        "train", "--agent", "kix-r", "--stage", "skills", "--skill", "unblock",
+        "--pretrain-frames", "256", "--skill-eval-episodes", "4", "--envs", "2",
+        "--out", str(run), "--json", env=env,
+    )  # fmt: skip
+    assert trained.returncode == 0, trained.stderr
+    stage = load_checkpoint(run).counters["stage_frames"]
+    assert set(stage["skills"]) == {"unblock"} and stage["skills"]["unblock"] >= 256
+    assert stage["meta"] == 0
+
+    # Export its weights.
+    exported = kix(
+        "skills", "export", str(run), "--skill", "unblock", "--out", str(weights), env=env
+    )
+    assert exported.returncode == 0, exported.stderr
+    file = weights / "unblock.kix-r.safetensors"
+    assert load_weights(file).metadata.frames == stage["skills"]["unblock"]
+
+    # Transfer with it on top of the bundled skills; evaluate at once.
+    result = kix(
+        "transfer", "--skills-from", "bundled", "--skill", f"unblock={file}",
+        "--frames", "200", "--envs", "2", "--episodes", "2", "--out", str(out), "--json",
+        env=env,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert "skills from --skill (frozen): unblock" in result.stderr
+    after = load_checkpoint(out)
+    assert after.counters["stage_frames"]["skills"] == {}  # nothing pretrained again
+    for key, tensor in load_weights(file).module.state_dict().items():
+        assert torch.equal(tensor, after.skill_state("unblock")[key])
+    bundled = bundled_skills_checkpoint("kix-r")
+    for name in BUILTINS:
+        for key, tensor in bundled.skill_state(name).items():
+            assert torch.equal(tensor, after.skill_state(name)[key]), name
+    assert "unblock" in after.module_specs["meta"]["config"]["interactions"]
+    report = json.loads(result.stdout)
+    # The new meta-policy recommended unblock and the skill ran: it is in the decisions.
+    assert "unblock" in report["eval"]["skill_success"]
+    assert any(row["interaction"] == "unblock" for row in report["eval"]["top_recommendations"])
+    # Every frame once: the bundled skills' pretraining, unblock's, this meta stage.
+    info = json.loads(kix("ckpt", "info", str(out), "--json", env=env).stdout)
+    behind = sum(bundled.skills[name]["frames"] for name in BUILTINS)
+    assert info["frames"]["pretraining_inherited"] == behind + stage["skills"]["unblock"]
+    assert info["frames"]["in_all"] == report["frames"] + info["frames"]["pretraining_inherited"]
+
+
+def test_transfer_pretrains_a_plugin_skill_its_source_lacks(tmp_path) -> None:
+    """Without --skill the new skill is pretrained first, in the transfer run; the
+    source's skills stay frozen and bit-identical (the issue: transfer used to refuse)."""
+    from kix_cli.checkpoint import load_checkpoint
+    from kix_cli.checkpoints import BUNDLED_DIR
+    from tests.conftest import kix
+
+    site = install_example(tmp_path / "site")
+    env = {
+        "KIX_PLUGINS": "kix-skills,kix-skill-unblock",
+        "PYTHONPATH": os.pathsep.join([str(site), os.environ.get("PYTHONPATH", "")]),
+    }
+    out = tmp_path / "t.ckpt"
+    result = kix(
+        "transfer", "--skills-from", "kix-r-task0", "--pretrain-frames", "256",
+        "--skill-eval-episodes", "4", "--frames", "64", "--envs", "2", "--episodes", "0",
+        "--out", str(out), env=env,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert "pretrained here first (or give --skill NAME=PATH): unblock" in result.stderr
+    source, after = load_checkpoint(BUNDLED_DIR / "kix-r-task0.ckpt"), load_checkpoint(out)
+    assert set(after.counters["stage_frames"]["skills"]) == {"unblock"}
+    for name in source.skill_names():
+        for key, tensor in source.skill_state(name).items():
+            assert torch.equal(tensor, after.skill_state(name)[key]), name
+    unknown = kix("transfer", "--skills-from", "bundled", "--skill", "wave=x.safetensors", env=env)
+    assert unknown.returncode == 2 and "no installed kix-r skill is called 'wave'" in unknown.stderr

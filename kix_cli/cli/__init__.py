@@ -87,8 +87,25 @@ def _print_version(value: bool) -> None:
     raise typer.Exit()
 
 
+# Width of tables and help when stdout is not a terminal (a pipe, a file): rich would
+# use 80 columns and cut gymnasium IDs and option names short. COLUMNS overrides it.
+PIPED_WIDTH = 200
+
+
+def _wide_when_piped() -> None:
+    import os
+
+    try:
+        piped = not sys.stdout.isatty()
+    except (AttributeError, ValueError):
+        piped = True
+    if piped and not os.environ.get("COLUMNS"):
+        os.environ["COLUMNS"] = str(PIPED_WIDTH)
+
+
 def main(argv: list[str] | None = None) -> None:
     """Console entry point: run the app, turning user errors into one line."""
+    _wide_when_piped()
     app = build_app()
     try:
         # Standalone mode: typer reports its own usage errors (exit code 2).

@@ -12,17 +12,32 @@ from kix_cli.cli.errors import fail
 
 
 def plot_command(
-    run: Annotated[Path, typer.Argument(help="A run's checkpoint (.ckpt) or its metrics CSV.")],
+    run: Annotated[
+        Path,
+        typer.Argument(
+            help="A run's checkpoint (.ckpt), its metrics CSV, or a bundled checkpoint's "
+            "name (kix-r-1dlhb).",
+        ),
+    ],
     out: Annotated[
-        Path | None, typer.Option("--out", help="PNG to write (default: beside the run).")
+        Path | None,
+        typer.Option(
+            "--out", help="PNG to write (default: beside the run; NAME.png for a bundled one)."
+        ),
     ] = None,
 ) -> None:
     """Plot a training run: meta-level (or BASE) return and success, and each skill."""
     import kix_cli.cli.guards as guards
+    from kix_cli.checkpoints import BUNDLED_DIR, bundled_names
     from kix_cli.plots import MetricsError, plot_training_curves
 
     csv_path = run.with_suffix(".csv") if run.suffix == ".ckpt" else run
-    target = out or csv_path.with_suffix(".png")
+    default_out = csv_path.with_suffix(".png")
+    name = run.stem if run.suffix in ("", ".ckpt") else None
+    if not run.exists() and "/" not in str(run) and name in bundled_names():
+        # A bundled checkpoint ships its metrics beside it; the plot goes here.
+        csv_path, default_out = BUNDLED_DIR / f"{name}.csv", Path(f"{name}.png")
+    target = out or default_out
     guards.check_output(target)
     try:
         written = plot_training_curves(csv_path, target)

@@ -69,6 +69,14 @@ def transfer_command(
             "no --skill gives (default: the preset's, 1,000,000).",
         ),
     ] = None,
+    skill_eval_episodes: Annotated[
+        int,
+        typer.Option(
+            "--skill-eval-episodes",
+            min=0,
+            help="Scene episodes measuring each skill pretrained here.",
+        ),
+    ] = 200,
     envs: Annotated[int, typer.Option("--envs", min=1, help="Parallel environments.")] = 16,
     seed: Annotated[int, typer.Option("--seed", help="Run seed.")] = 0,
     preset: Annotated[str, typer.Option("--preset", help="default or paper.")] = "default",
@@ -159,6 +167,7 @@ def transfer_command(
         # Skills the source lacks are pretrained first; adopted ones are skipped.
         stage="all" if new_skills else "meta",
         pretrain_frames=pretrain_frames,
+        pretrain_eval_episodes=skill_eval_episodes,
         rollout_workers=rollout_workers,
         overlap_rollouts=overlap_rollouts,
     )
