@@ -317,3 +317,44 @@ def test_an_agent_that_cannot_run_here_fails_the_card_naming_the_file(tmp_path, 
     assert code == 1 and "uses skill 'fly', which is not installed" in line
     assert str(path) in line and ".tmp" not in line and "--episodes 0 --no-gif" in line
     assert sorted(p.name for p in tmp_path.iterdir()) == ["fly.ckpt"]
+
+
+def test_card_of_a_warm_started_checkpoint_names_no_circular_source(tmp_path) -> None:
+    """kix-r-task0 was warm-started from an earlier kix-r-task0: its card must not say
+    to rebuild it from itself, and its config.json is a config kix train reads."""
+    out = tmp_path / "card"
+    result = kix("ckpt", "card", "kix-r-task0", "--out", str(out), "--episodes", "0", "--no-gif")
+    assert result.returncode == 0, result.stderr
+    card = (out / "README.md").read_text()
+    block = card.split("```sh\n", 1)[1].split("```", 1)[0]
+    argv = shlex.split(block.replace("\\\n", " "))
+    assert argv[argv.index("--init-from") + 1] == "PARENT.ckpt"
+    assert "kix-r-task0" not in block.replace("runs/kix-r-task0.ckpt", "")
+    assert "`--skills-from` names" not in card  # the command has no --skills-from
+    stored = read_checkpoint_info(BUNDLED_DIR / "kix-r-task0.ckpt")["config"]
+    printed = kix("train", "--config", str(out / "config.json"), "--print-config")
+    assert printed.returncode == 0, printed.stderr
+    assert printed.stdout == to_toml(TrainConfig.from_dict(stored))
+    frames = checkpoint_summary(BUNDLED_DIR / "kix-r-task0.ckpt")["frames"]
+    row = "| frames: in all (each counted once; fine-tuning reuses task frames) |"
+    assert f"{row} {frames['in_all']:,} |" in card
+
+
+def test_card_replay_runs_to_the_end_of_its_episode(tmp_path, monkeypatch) -> None:
+    """By default the replay stops where the episode ends, as the evaluation's do, not
+    at a fixed 300 steps short of the environment's limit."""
+    import kix_cli.modelcard as modelcard
+    import kix_cli.render as render
+
+    limits = []
+    real = render.replay_kix
+
+    def spy(path, env, seed, max_steps=None):
+        limits.append(max_steps)
+        return real(path, env, seed, max_steps)
+
+    monkeypatch.setattr(render, "replay_kix", spy)
+    written = modelcard.write_model_card(BUNDLED, tmp_path / "card", episodes=0)
+    assert limits == [None] and "replay.gif" in written["files"]
+    card = (tmp_path / "card" / "README.md").read_text()
+    assert "when the replay stopped" not in card and "--max-steps" not in card

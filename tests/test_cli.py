@@ -123,3 +123,17 @@ def test_version_and_shell_completion() -> None:
     from kix_cli.cli.options import choices
 
     assert choices("steps", "decision")["autocompletion"]("de") == ["decision"]
+
+
+def test_tables_and_help_are_not_cut_when_piped():
+    """stdout to a pipe or a file: rich would fall back to 80 columns and cut the
+    gymnasium IDs and long option names with an ellipsis."""
+    from kix_cli.envs.catalog import ENVS
+
+    env = {"COLUMNS": ""}  # as in a plain shell pipe: nothing sets it
+    table = kix("envs", env=env).stdout
+    assert all(spec.id in table for spec in ENVS) and "…" not in table
+    help_text = kix("transfer", "--help", env=env).stdout
+    assert "--overlap-rollouts" in help_text and "--no-overlap-rollouts" in help_text
+    narrow = kix("envs", env={"COLUMNS": "60"}).stdout  # an explicit width still wins
+    assert max(len(line) for line in narrow.splitlines()) <= 60

@@ -20,3 +20,21 @@ def test_plot_refuses_a_file_that_is_not_kix_metrics(tmp_path) -> None:
     assert result.returncode == 1 and "not a kix metrics CSV" in result.stderr
     missing = kix("plot", str(tmp_path / "none.ckpt"))
     assert missing.returncode == 1 and "no such metrics file" in missing.stderr
+
+
+def test_plot_takes_a_bundled_name_and_writes_here(tmp_path) -> None:
+    """Every other command takes bundled names; the plot lands in the working folder,
+    not inside the installed package."""
+    import os
+    import subprocess
+    import sys
+
+    result = subprocess.run(
+        [sys.executable, "-m", "kix_cli", "plot", "kix-r-1dlhb"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        env=os.environ,
+    )
+    assert result.returncode == 0, result.stderr
+    assert (tmp_path / "kix-r-1dlhb.png").read_bytes()[:8] == PNG_MAGIC

@@ -62,3 +62,10 @@ def test_transfer_takes_a_bundled_checkpoint_by_name(tmp_path) -> None:
     for name in source.skill_names():
         for key, tensor in source.skill_state(name).items():
             assert torch.equal(tensor, after.skill_state(name)[key])
+    # Frames once: the skills' pretraining and the source's meta stage they were
+    # fine-tuned on, not every fine-tuning frame again for each of the six skills.
+    info = json.loads(kix("ckpt", "info", str(out), "--json").stdout)["frames"]
+    source_info = json.loads(kix("ckpt", "info", "kix-r-task0", "--json").stdout)["frames"]
+    assert info["pretraining_inherited"] == source_info["pretraining_inherited"]
+    assert info["finetuning_inherited"] == source_info["total"] + source_info["meta_inherited"]
+    assert info["in_all"] == info["total"] + source_info["in_all"]
