@@ -194,6 +194,7 @@ class KixAgent:
         recommender: Recommender | None = None,
         policies: Mapping[str, torch.nn.Module] | None = None,
         record_segments: Callable[[str], bool] | None = None,
+        greedy: bool = False,
     ) -> KixRunner:
         """A runner that plays ``envs`` with this agent, as the config says.
 
@@ -201,7 +202,8 @@ class KixAgent:
         each environment is seeded once and continues its stream (training).
         ``recommender``/``policies`` replace the agent's own (acting copies in a
         rollout process); ``record_segments`` says which skills' steps to keep for
-        fine-tuning."""
+        fine-tuning; ``greedy`` takes the most likely object, interaction and action
+        instead of sampling them (``kix eval --deterministic``)."""
         from kix_cli.execution.runner import KixRunner, reference_graphs
         from kix_cli.learning.config import runner_options
 
@@ -216,6 +218,7 @@ class KixAgent:
             record_segments=record_segments or (lambda name: False),
             episode_seeds=episode_seeds,
             graphs=reference_graphs if self.config.reference_obs else None,
+            greedy=greedy,
         )
 
     def task_envs(self, count: int) -> list[Any]:

@@ -273,11 +273,14 @@ def evaluate(
     workers: int | None = 1,
     envs: int = 64,
     reference_obs: bool = False,
+    deterministic: bool = False,
 ) -> EvalResult:
     """Evaluate as ``kix eval --ckpt CKPT --env ENV --episodes N --seed S`` does: the
     same episodes (episode ``i`` reset with ``seed + i``, actions sampled from
     generators seeded per episode) and the same numbers, whatever ``workers`` and
-    ``envs`` (environments in lockstep per process).
+    ``envs`` (environments in lockstep per process). ``deterministic=True`` is
+    ``kix eval --deterministic``: the most likely choice at every level, no sampling
+    (the planner is unaffected).
 
     ``workers`` processes split the episodes; ``None`` is all cores, as the CLI. The
     default is this process alone: worker processes are spawned, and spawning from a
@@ -298,7 +301,9 @@ def evaluate(
     else:
         path = resolve_checkpoint(ckpt)
         cores = workers or os.cpu_count() or 1
-        evaluation = evaluate_checkpoint(path, env, episodes, seed, envs, reference_obs, cores)
+        evaluation = evaluate_checkpoint(
+            path, env, episodes, seed, envs, reference_obs, cores, deterministic=deterministic
+        )
     summary = evaluation.summary()
     low, high = summary["success_ci95"]
     return EvalResult(
@@ -417,6 +422,8 @@ class Agent:
         """Gymnasium ID of the environment its checkpoint was trained on."""
         self.seed: int | None = None
         """Reset seed of the episode :meth:`reset` started (``None`` before)."""
+        self.deterministic = False
+        """Act greedily (the most likely choice at every level) instead of sampling."""
 
     def __repr__(self) -> str:
         return f"<Agent {self.agent} from {self.ckpt}>"
@@ -444,16 +451,20 @@ class Agent:
         return AgentError(f"{self!r} has no environment: call agent.reset(env) before act")
 
 
-def load_agent(ckpt: str | Path) -> Agent:
+def load_agent(ckpt: str | Path, deterministic: bool = False) -> Agent:
     """The agent a checkpoint holds (a path or a bundled name), every network rebuilt
     from the file (KIX skills' predicates from the installed plugins). A bad file or
-    a missing skill is a one-line :class:`~kix_registry.errors.UserError`."""
+    a missing skill is a one-line :class:`~kix_registry.errors.UserError`.
+    ``deterministic`` makes it act greedily, as ``kix eval --deterministic``."""
     path = resolve_checkpoint(ckpt)
     where = str(path)
     loaded = load_checkpoint(path, map_optimizers=False)
     if loaded.agent == "base":
-        return _BaseAgent(loaded, where)
-    return _KixAgent(KixAgent.from_checkpoint(loaded, where=where), where, loaded.env)
+        agent: Agent = _BaseAgent(loaded, where)
+    else:
+        agent = _KixAgent(KixAgent.from_checkpoint(loaded, where=where), where, loaded.env)
+    agent.deterministic = bool(deterministic)
+    return agent
 
 
 def _episode_seed(seed: int | None) -> int:
@@ -517,7 +528,9 @@ class _KixAgent(Agent):
         self.seed = _episode_seed(seed)
         self._ticking = None
         # The runner resets env with the seed and seeds the episode's generators.
-        self._runner = self.kix.runner([env], self.seed, episode_seeds=iter([self.seed]))
+        self._runner = self.kix.runner(
+            [env], self.seed, episode_seeds=iter([self.seed]), greedy=self.deterministic
+        )
         return self._runner.obs[0]
 
     def act(self, obs: dict[str, Any]) -> int:
@@ -546,7 +559,9 @@ class _KixAgent(Agent):
     def run_episode(self, env: gym.Env, seed: int | None = None) -> EpisodeResult:
         seed = _episode_seed(seed)
         played = _OneEpisode(wrap_env(env))
-        runner = self.kix.runner([played], seed, episode_seeds=iter([seed]))
+        runner = self.kix.runner(
+            [played], seed, episode_seeds=iter([seed]), greedy=self.deterministic
+        )
         while True:
             ended = runner.tick().episodes
             if ended:
@@ -581,7 +596,10 @@ class _BaseAgent(Agent):
         self._generator: torch.Generator | None = None
 
     def _logits(self, batch: np.ndarray) -> np.ndarray:
-        return self._forward(batch)[0]
+        from kix_cli.evaluate import greedy_logits
+
+        logits = self._forward(batch)[0]
+        return greedy_logits(logits) if self.deterministic else logits
 
     def reset(self, env: gym.Env, seed: int | None = None) -> dict[str, Any]:
         from kix_cli.learning.flat import ImageObservation

@@ -151,22 +151,26 @@ def evaluate_checkpoint(
     on_episode: OnEpisode | None = None,
     backend: str = "local",
     ray_address: str | None = None,
+    deterministic: bool = False,
 ) -> Evaluation:
     """Run ``episodes`` episodes of the checkpoint's agent on ``env`` (default: the
     env it was trained on), split over ``workers`` processes by seed ranges;
     ``on_episode`` is called as each one ends. ``backend="ray"`` spreads the seed
     ranges over Ray tasks instead (this machine's cores, or the cluster at
-    ``ray_address``).
+    ``ray_address``). ``deterministic`` takes the most likely choice at every level
+    (object, interaction, action) instead of sampling, as SB3's
+    ``predict(deterministic=True)`` does.
 
     Every episode samples from generators seeded by its own seed, so the result is
     the same for any number of workers and environments, and on either backend."""
     if backend == "ray":
         return _evaluate_ray(
-            path, env, episodes, seed, envs, reference_obs, workers, on_episode, ray_address
-        )
+            path, env, episodes, seed, envs, reference_obs, workers, on_episode, ray_address,
+            deterministic,
+        )  # fmt: skip
     if workers > 1 and episodes > 1:
         return _evaluate_parallel(
-            path, env, episodes, seed, envs, reference_obs, workers, on_episode
+            path, env, episodes, seed, envs, reference_obs, workers, on_episode, deterministic
         )
     from kix_cli.envs.catalog import make_task_envs, resolve_env
     from kix_cli.learning.config import TrainConfig
@@ -180,9 +184,9 @@ def evaluate_checkpoint(
     result = Evaluation(ckpt=where, agent=ckpt.agent, env=env_id)
     tasks = make_task_envs(env_id, n, reference_obs)
     if ckpt.agent == "base":
-        _evaluate_base(ckpt, tasks, episodes, seed, result, where, on_episode)
+        _evaluate_base(ckpt, tasks, episodes, seed, result, where, on_episode, deterministic)
     else:
-        _evaluate_kix(ckpt, config, tasks, episodes, seed, result, where, on_episode)
+        _evaluate_kix(ckpt, config, tasks, episodes, seed, result, where, on_episode, deterministic)
     return merge_evaluations([result])  # episodes in seed order
 
 
@@ -195,6 +199,7 @@ def _evaluate_parallel(
     reference_obs: bool,
     workers: int,
     on_episode: OnEpisode | None = None,
+    deterministic: bool = False,
 ) -> Evaluation:
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, wait
@@ -214,7 +219,9 @@ def _evaluate_parallel(
             initargs=(queue, os.getpid()),
         ) as pool:
             futures = [
-                pool.submit(_evaluate_share, path, env, b - a, seed + a, envs, reference_obs)
+                pool.submit(
+                    _evaluate_share, path, env, b - a, seed + a, envs, reference_obs, deterministic
+                )
                 for a, b in chunks
             ]
             if queue is not None and on_episode is not None:
@@ -245,6 +252,7 @@ def _evaluate_ray(
     workers: int,
     on_episode: OnEpisode | None,
     address: str | None,
+    deterministic: bool = False,
 ) -> Evaluation:
     """Seed ranges as Ray tasks. The checkpoint travels as bytes through the object
     store (once), so the cluster's machines need no shared filesystem; each finished
@@ -258,7 +266,9 @@ def _evaluate_ray(
     size = max(1, min(RAY_EPISODES_PER_TASK, -(-episodes // max(1, workers))))
     starts = range(0, episodes, size)
     futures = {
-        task.remote(blob, env, min(size, episodes - a), seed + a, envs, reference_obs): a
+        task.remote(
+            blob, env, min(size, episodes - a), seed + a, envs, reference_obs, deterministic
+        ): a
         for a in starts
     }
     parts = []
@@ -278,7 +288,13 @@ def _evaluate_ray(
 
 
 def _ray_evaluate_share(
-    blob: bytes, env: str | None, episodes: int, seed: int, envs: int, reference_obs: bool
+    blob: bytes,
+    env: str | None,
+    episodes: int,
+    seed: int,
+    envs: int,
+    reference_obs: bool,
+    deterministic: bool = False,
 ) -> Evaluation:
     """One Ray task's seed range, on a private copy of the checkpoint."""
     import tempfile
@@ -286,7 +302,9 @@ def _ray_evaluate_share(
     with tempfile.TemporaryDirectory(prefix="kix-eval-") as folder:
         copy = Path(folder) / "agent.ckpt"
         copy.write_bytes(blob)
-        return evaluate_checkpoint(copy, env, episodes, seed, envs, reference_obs, 1)
+        return evaluate_checkpoint(
+            copy, env, episodes, seed, envs, reference_obs, 1, deterministic=deterministic
+        )
 
 
 # A worker process's queue of finished episodes (set as it starts), or None.
@@ -329,11 +347,19 @@ def die_with_parent(parent: int) -> None:
 
 
 def _evaluate_share(
-    path: str | Path, env: str | None, episodes: int, seed: int, envs: int, reference_obs: bool
+    path: str | Path,
+    env: str | None,
+    episodes: int,
+    seed: int,
+    envs: int,
+    reference_obs: bool,
+    deterministic: bool = False,
 ) -> Evaluation:
     """One worker's seed range, reporting its episodes on the queue if it has one."""
     report = _episode_queue.put if _episode_queue is not None else None
-    return evaluate_checkpoint(path, env, episodes, seed, envs, reference_obs, 1, report)
+    return evaluate_checkpoint(
+        path, env, episodes, seed, envs, reference_obs, 1, report, deterministic=deterministic
+    )
 
 
 def _drain(queue: Any, on_episode: OnEpisode) -> None:
@@ -376,7 +402,13 @@ def merge_evaluations(parts: list[Evaluation]) -> Evaluation:
 
 
 def evaluation_runner(
-    ckpt: Checkpoint, config: Any, envs: list[Any], seed: int, episodes: int, where: str
+    ckpt: Checkpoint,
+    config: Any,
+    envs: list[Any],
+    seed: int,
+    episodes: int,
+    where: str,
+    greedy: bool = False,
 ) -> Any:
     """A :class:`~kix_cli.execution.runner.KixRunner` of the checkpoint's agent that
     plays the episodes seeded ``seed`` .. ``seed + episodes - 1``."""
@@ -385,7 +417,7 @@ def evaluation_runner(
     agent = KixAgent.from_checkpoint(
         ckpt, env=config.env, reference_obs=config.reference_obs, where=where
     )
-    return agent.runner(envs, seed, episode_seeds=iter(range(seed, seed + episodes)))
+    return agent.runner(envs, seed, episode_seeds=iter(range(seed, seed + episodes)), greedy=greedy)
 
 
 def _evaluate_kix(
@@ -397,11 +429,12 @@ def _evaluate_kix(
     result: Evaluation,
     where: str,
     on_episode: OnEpisode | None = None,
+    deterministic: bool = False,
 ) -> None:
     from kix_cli.knowledge.graphs import NODE_TYPES
 
     wanted = set(range(seed, seed + episodes))
-    runner = evaluation_runner(ckpt, config, envs, seed, episodes, where)
+    runner = evaluation_runner(ckpt, config, envs, seed, episodes, where, deterministic)
     # Recommendations and skill phases of each environment's current episode, kept
     # only if that episode is one of the evaluated seeds.
     pending: dict[int, list[tuple[str, str]]] = {}
@@ -444,6 +477,7 @@ def _evaluate_base(
     result: Evaluation,
     where: str,
     on_episode: OnEpisode | None = None,
+    deterministic: bool = False,
 ) -> None:
     from kix_registry.policy import PolicySpec
 
@@ -469,4 +503,15 @@ def _evaluate_base(
     # Each episode samples from its own generator, reseeded from its seed: it plays
     # the same whichever environment or worker runs it.
     wrapped = [ImageObservation(env) for env in envs]
-    play_episodes(wrapped, lambda obs: forward(obs)[0], range(seed, seed + episodes), on_end)
+    logits_of = (lambda obs: greedy_logits(forward(obs)[0])) if deterministic else None
+    logits_of = logits_of or (lambda obs: forward(obs)[0])
+    play_episodes(wrapped, logits_of, range(seed, seed + episodes), on_end)
+
+
+def greedy_logits(logits: np.ndarray) -> np.ndarray:
+    """Logits under which sampling always gives the most likely action (the first of
+    ties), as argmax would: every other action gets minus infinity."""
+    out = np.full_like(logits, -np.inf)
+    rows = np.arange(logits.shape[0])
+    out[rows, np.argmax(logits, axis=-1)] = 0.0
+    return out

@@ -14,6 +14,8 @@ from typing import Any
 
 from kix_registry.errors import UserError
 
+from kix_cli.metric_names import current_name
+
 
 def _pyplot() -> Any:
     import matplotlib
@@ -34,13 +36,29 @@ def _save(fig: Any, path: Path) -> Path:
     )
 
 
+# What a return profile shows, printed under every figure that has one.
+PROFILE_NOTE = (
+    "A top-k return profile: an agent's k best episode returns, sorted from the best "
+    "(rank 1) down; a curve that stays high for more ranks means more good episodes."
+)
+
+
+def _integer_ranks(ax: Any) -> None:
+    from matplotlib.ticker import MaxNLocator
+
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True, min_n_ticks=1))
+
+
 def plot_return_profiles(summaries: Sequence[dict[str, Any]], path: Path, title: str) -> Path:
     """One curve per agent: its top-k episode returns, best first."""
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig, ax = plt.subplots(figsize=(6, 4.4))
     for s in summaries:
         returns = s["topk_returns"]
         ax.plot(range(1, len(returns) + 1), returns, label=_agent_label(s), linewidth=1.8)
+    _integer_ranks(ax)
+    fig.text(0.5, 0.01, PROFILE_NOTE, ha="center", va="bottom", fontsize=6.5, wrap=True)
+    fig.subplots_adjust(bottom=0.2)
     ax.set_xlabel("rank of episode (by return)")
     ax.set_ylabel("environment return")
     ax.set_ylim(bottom=0)
@@ -85,6 +103,7 @@ def plot_task_comparison(
             ax.plot(range(1, len(returns) + 1), returns, color=colours[label], linewidth=1.6)
         ax.set_title(f"Task {report['task']}: top-{min(top_k, episodes)} returns", fontsize=9)
         ax.set_xlabel("rank of episode", fontsize=8)
+        _integer_ranks(ax)
         if column == 0:
             ax.set_ylabel("environment return", fontsize=8)
         ax.set_ylim(bottom=0)
@@ -110,6 +129,7 @@ def plot_task_comparison(
     bars.set_ylim(0, 1.05)
     bars.grid(axis="y", alpha=0.3)
     bars.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=len(labels))
+    fig.text(0.5, 0.005, PROFILE_NOTE, ha="center", va="bottom", fontsize=7)
     try:
         return _save(fig, path)
     finally:
@@ -131,7 +151,8 @@ def read_metrics(path: Path) -> dict[tuple[str, str], list[tuple[int, float]]]:
         if reader.fieldnames != ["wall_s", "stage", "frames", "metric", "value"]:
             raise MetricsError(f"{path}: not a kix metrics CSV (columns {reader.fieldnames})")
         for row in reader:
-            series[(row["stage"], row["metric"])].append((int(row["frames"]), float(row["value"])))
+            metric = current_name(row["metric"])  # older runs' names too
+            series[(row["stage"], metric)].append((int(row["frames"]), float(row["value"])))
     if not series:
         raise MetricsError(f"{path}: no metrics recorded yet")
     return series
@@ -156,7 +177,9 @@ def plot_training_curves(csv_path: Path, path: Path) -> Path:
     plt = _pyplot()
     skills = sorted({stage.split("/", 1)[1] for stage, _ in series if stage.startswith("skills/")})
     task_stage = "meta" if any(stage == "meta" for stage, _ in series) else "base"
-    panels = [("task", task_stage)] + [("skill", name) for name in skills]
+    # One quantity per panel, so each has one y-axis: the task's returns, its success.
+    panels = [("returns", task_stage), ("success", task_stage)]
+    panels += [("skill", name) for name in skills]
     # Meta-stage panels, one line per skill or interaction: in-situ skill success,
     # the share of failed interactions, and the low-level steps a failure cost.
     in_episode = [
@@ -170,35 +193,52 @@ def plot_training_curves(csv_path: Path, path: Path) -> Path:
     rows = (len(panels) + columns - 1) // columns
     fig, axes = plt.subplots(rows, columns, figsize=(4.2 * columns, 3.2 * rows), squeeze=False)
     for ax, (kind, name) in zip(axes.flat, panels):
-        if kind == "task":
+        if kind == "returns":
             for metric, label in (
-                ("charts/meta_return", "meta return"),
-                ("charts/mean_return", "env return"),
-                ("charts/success_rate", "success rate"),
+                ("charts/meta_return", "meta return (interaction rewards included)"),
+                ("charts/episodic_return", "environment return"),
             ):
                 points = series.get((name, metric))
                 if points:
                     ax.plot(*zip(*points), label=label)
-            ax.set_title(f"{name} stage")
-            ax.legend(fontsize=7)
+            ax.set_title(f"{name} stage: return per episode", fontsize=9)
+            ax.set_ylabel("return")
+            ax.set_xlabel("frames (whole run)")
+        elif kind == "success":
+            points = series.get((name, "charts/success_rate"), [])
+            if points:
+                ax.plot(*zip(*points), label="success rate", color="tab:green")
+            ax.set_title(f"{name} stage: episodes that reached the goal", fontsize=9)
+            ax.set_ylabel("success rate")
+            ax.set_ylim(0, 1.02)
             ax.set_xlabel("frames (whole run)")
         elif kind == "meta":
             for stage, metric in sorted(series):
                 if stage == "meta" and metric.startswith(name):
                     ax.plot(*zip(*series[(stage, metric)]), label=metric[len(name) :])
             ax.set_title(titles[name], fontsize=9)
-            ax.legend(fontsize=6)
             ax.set_xlabel("frames (whole run)")
-            if not name.startswith("charts/failed_steps/"):
+            if name.startswith("charts/failed_steps/"):
+                ax.set_ylabel("steps")
+            else:
+                ax.set_ylabel("success rate" if "success" in name else "share failed")
                 ax.set_ylim(0, 1.02)
         else:
             points = series.get((f"skills/{name}", "charts/success_rate"), [])
             if points:
                 start = points[0][0]  # skills train one after another: frames of this skill
-                ax.plot([f - start for f, _ in points], [v for _, v in points], color="tab:green")
+                ax.plot(
+                    [f - start for f, _ in points],
+                    [v for _, v in points],
+                    color="tab:green",
+                    label="success rate, last 200 scenes",
+                )
             ax.set_title(f"skill {name}: success on its scenes", fontsize=9)
+            ax.set_ylabel("success rate")
             ax.set_ylim(0, 1.02)
             ax.set_xlabel("pretraining frames")
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=6)
         ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 3))
         ax.grid(alpha=0.3)
     for ax in list(axes.flat)[len(panels) :]:

@@ -33,7 +33,7 @@ def test_envs_json_lists_tasks_and_transfer_env():
     envs = json.loads(result.stdout)
     assert [e["task"] for e in envs] == [0, 1, 2, 3, None]
     for entry in envs:
-        assert set(entry) == {"name", "id", "task", "description"}
+        assert set(entry) == {"name", "id", "task", "description", "max_episode_steps"}
     assert {e["name"] for e in envs} >= {"full", "1dlhb"}
 
 

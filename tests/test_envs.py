@@ -217,3 +217,42 @@ def test_wrapped_envs_pass_gymnasiums_check_env(wrapper):
         warnings.simplefilter("ignore")  # minigrid's own space warnings
         check_env(env, skip_render_check=True)
     assert env.spec.additional_wrappers[-1].name == wrapper
+
+
+def test_gymnasium_make_with_the_module_prefix_needs_no_import_first():
+    """gymnasium 1.x's ``make("kix_cli:KIX/...")`` imports kix_cli itself (as SB3 and
+    CleanRL scripts make an environment by name), and the spec carries the step limit."""
+    import subprocess
+    import sys
+
+    from kix_cli.envs.catalog import ENVS
+
+    code = (
+        "import sys, gymnasium as gym\n"
+        "assert 'kix_cli' not in sys.modules\n"
+        "for env_id in sys.argv[1:]:\n"
+        "    env = gym.make('kix_cli:' + env_id)\n"
+        "    print(env_id, env.spec.max_episode_steps, env.unwrapped.max_steps)\n"
+    )
+    ids = [spec.id for spec in ENVS]
+    result = subprocess.run(
+        [sys.executable, "-c", code, *ids], capture_output=True, text=True, timeout=120
+    )
+    assert result.returncode == 0, result.stderr
+    rows = [line.split() for line in result.stdout.splitlines()]
+    assert [row[0] for row in rows] == ids
+    for spec, (_, limit, own) in zip(ENVS, rows, strict=True):
+        assert int(limit) == int(own) == spec.max_episode_steps
+
+
+def test_the_step_limit_truncates_where_minigrid_does():
+    import gymnasium as gym
+
+    env = gym.make("KIX/ObstructedMaze-1Dlhb-v0")
+    env.reset(seed=0)
+    steps, truncated = 0, False
+    while not truncated:
+        _, _, terminated, truncated, _ = env.step(6)  # "done": a no-op in ObstructedMaze
+        steps += 1
+        assert not terminated
+    assert steps == env.spec.max_episode_steps == env.unwrapped.max_steps == 288

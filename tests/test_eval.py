@@ -217,3 +217,38 @@ def test_eval_and_render_take_bundled_checkpoints_by_name(tmp_path) -> None:
     assert missing.returncode != 0
     lines = missing.stderr.strip().splitlines()
     assert len(lines) == 1 and "kix-r-nowhere" in lines[0] and "kix-r-task0" in lines[0]
+
+
+def test_deterministic_evaluation_is_greedy_on_the_cli_and_in_the_api():
+    """``kix eval --deterministic`` and ``api.evaluate(deterministic=True)`` play the
+    same greedy episodes; sampling (the default) plays others."""
+    import json
+
+    from kix_cli import api
+    from tests.conftest import kix
+
+    args = ("eval", "--ckpt", "kix-r-1dlhb", "--env", "1dlhb", "--episodes", "2", "--json")
+    greedy = kix(*args, "--deterministic", "--workers", "1")
+    assert greedy.returncode == 0, greedy.stderr
+    (row,) = json.loads(greedy.stdout)["agents"]
+    result = api.evaluate("kix-r-1dlhb", env="1dlhb", episodes=2, deterministic=True)
+    assert row["mean_steps"] == sum(result.lengths) / 2
+    assert row["success_rate"] == result.success_rate
+    sampled = api.evaluate("kix-r-1dlhb", env="1dlhb", episodes=2)
+    assert sampled.lengths != result.lengths
+
+
+def test_a_deterministic_base_agent_takes_the_most_likely_action():
+    import numpy as np
+
+    from kix_cli import api
+    from kix_cli.learning.flat import ImageObservation
+
+    agent = api.load_agent("base-1dlhb", deterministic=True)
+    env = api.make_env("1dlhb")
+    obs = agent.reset(env, seed=3)
+    for _ in range(20):
+        logits = agent._forward(np.stack([ImageObservation(env).observation(obs)]))[0]
+        action = agent.act(obs)
+        assert action == int(np.argmax(logits[0]))
+        obs, *_ = env.step(action)

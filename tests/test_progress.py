@@ -151,7 +151,7 @@ def events(directory: Path) -> dict[str, list]:
 def assert_same(tensorboard: Path, csv_path: Path, stage: str) -> dict:
     rows = {metric: values for (s, metric), values in csv_rows(csv_path).items() if s == stage}
     scalars = events(tensorboard / stage)
-    assert set(scalars) == set(rows) and "charts/fps" in rows and "losses/value_loss" in rows
+    assert set(scalars) == set(rows) and "charts/SPS" in rows and "losses/value_loss" in rows
     for metric, values in rows.items():
         got = [(e.step, e.value) for e in scalars[metric]]
         assert [step for step, _ in got] == [frames for frames, _, _ in values], metric
@@ -172,14 +172,14 @@ def test_tensorboard_events_hold_the_csv_rows_and_continue_on_resume(tmp_path) -
     )
     seen = assert_same(board, out.with_suffix(".csv"), "base")
     # The events' wall times are the rows' wall_s from one origin.
-    fps_rows, fps_events = seen["rows"]["charts/fps"], seen["scalars"]["charts/fps"]
+    fps_rows, fps_events = seen["rows"]["charts/SPS"], seen["scalars"]["charts/SPS"]
     origin = fps_events[0].wall_time - fps_rows[0][2]
     assert all(abs(e.wall_time - origin - r[2]) < 1e-3 for e, r in zip(fps_events, fps_rows))
 
     resumed = kix(*args, "--frames", "512", "--resume", str(out), env=quick)
     assert resumed.returncode == 0, resumed.stderr
     seen = assert_same(board, out.with_suffix(".csv"), "base")
-    steps = [e.step for e in seen["scalars"]["charts/fps"]]
+    steps = [e.step for e in seen["scalars"]["charts/SPS"]]
     assert steps == sorted(set(steps)) and steps[-1] >= 512 and steps[0] <= 256
     assert len(list((board / "base").glob("events.out.tfevents.*"))) == 2
 

@@ -19,7 +19,8 @@ from tests.conftest import TINY, kix, metrics, one_line
 def test_kix_r_runs_both_stages_and_saves_everything(kix_r_run) -> None:
     out, summary = kix_r_run
     assert set(summary) == {
-        "ckpt", "agent", "env", "frames", "episodes", "success_rate", "mean_return", "wall_s"
+        "ckpt", "agent", "env", "frames", "pretrain_frames", "episodes", "success_rate",
+        "mean_return", "wall_s",
     }  # fmt: skip
     assert summary["agent"] == "kix-r" and summary["env"] == "KIX/ObstructedMaze-1Dlhb-v0"
     ckpt = load_checkpoint(out)
@@ -32,11 +33,10 @@ def test_kix_r_runs_both_stages_and_saves_everything(kix_r_run) -> None:
     stage = ckpt.counters["stage_frames"]
     assert all(stage["skills"][name] >= 256 for name in skills)
     assert stage["meta"] >= 600
-    assert (
-        ckpt.counters["frames"]
-        == summary["frames"]
-        == sum(stage["skills"].values()) + stage["meta"]
-    )
+    # --json's frames is what --frames bounds, the meta stage; pretraining is apart.
+    assert summary["frames"] == stage["meta"] >= 600
+    assert summary["pretrain_frames"] == sum(stage["skills"].values())
+    assert ckpt.counters["frames"] == summary["frames"] + summary["pretrain_frames"]
     assert set(ckpt.counters["skill_success"]) == skills
     assert {"meta", "skill:reach", "skill:drop"} <= set(ckpt.optimizers)
     assert ckpt.config["agent"] == "kix-r" and ckpt.config["reference_obs"] is False
@@ -49,7 +49,8 @@ def test_losses_and_counters_move(kix_r_run) -> None:
         assert logged[key] and all(math.isfinite(v) for v in logged[key])
     assert max(logged["meta/losses/approx_kl"]) > 0  # the meta-policy did change
     assert max(logged["losses/approx_kl"]) > 0  # and so did the skills
-    assert logged["charts/fps"][-1] > 0
+    assert logged["charts/SPS"][-1] > 0 and logged["charts/learning_rate"][-1] > 0
+    assert "charts/episodic_return" in logged and "charts/mean_return" not in logged
 
 
 def test_resume_continues_without_repeating_pretraining(kix_r_run, tmp_path) -> None:

@@ -109,7 +109,7 @@ def _train(config: Any, out: Path) -> tuple[dict[str, torch.Tensor], list[tuple]
         for key, tensor in module.state_dict().items()
     }
     lines = out.with_suffix(".csv").read_text().splitlines()[1:]
-    rows = [tuple(line.split(",")[1:]) for line in lines if ",charts/fps," not in line]
+    rows = [tuple(line.split(",")[1:]) for line in lines if ",charts/SPS," not in line]
     return weights, rows
 
 

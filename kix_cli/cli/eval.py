@@ -71,6 +71,14 @@ def eval_command(
     plot: Annotated[
         Path | None, typer.Option("--plot", help="Draw the top-k return profiles to this PNG.")
     ] = None,
+    deterministic: Annotated[
+        bool,
+        typer.Option(
+            "--deterministic",
+            help="Take the most likely object, interaction and action (greedy) instead of "
+            "sampling them as in training.",
+        ),
+    ] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON on stdout.")] = False,
     backend: BackendOption = Backend.local,
     ray_address: RayAddressOption = None,
@@ -130,6 +138,7 @@ def eval_command(
                                 on_episode,
                                 backend=backend.value,
                                 ray_address=ray_address,
+                                deterministic=deterministic,
                             )
                         )
                 except (CheckpointError, AgentError) as error:

@@ -50,7 +50,8 @@ def train_command(
         typer.Option(
             "--frames",
             min=1,
-            help="Frames of the meta stage (BASE: the whole run). Default 1,000,000.",
+            help="Environment frames of the meta stage (BASE: the whole run), what --json's "
+            "frames counts. Default 1,000,000.",
             rich_help_panel=Panel,
         ),
     ] = None,
@@ -490,9 +491,18 @@ def train_command(
             + ", ".join(f"{k} {v:.0%}" for k, v in sorted(rates.items()))
         )
     console.print(
-        f"saved {out} · {summary['frames']:,} frames · {summary['episodes']:,} episodes · "
+        f"saved {out} · {summary['frames_in_run']:,} frames · {summary['episodes']:,} episodes · "
         f"metrics in {out.with_suffix('.csv')}" + (f" and {tensorboard}" if tensorboard else "")
     )
     if as_json:
-        keys = ("ckpt", "agent", "env", "frames", "episodes", "success_rate", "mean_return")
+        keys = (
+            "ckpt",
+            "agent",
+            "env",
+            "frames",
+            "pretrain_frames",
+            "episodes",
+            "success_rate",
+            "mean_return",
+        )
         print(json.dumps({**{k: summary[k] for k in keys}, "wall_s": summary["wall_s"]}))

@@ -196,6 +196,7 @@ def transfer_command(
         "agent": agent,
         "env": env_id,
         "frames": summary["frames"],
+        "pretrain_frames": summary["pretrain_frames"],
     }
     if episodes:
         from kix_cli.evaluate import evaluate_checkpoint

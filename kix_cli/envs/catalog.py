@@ -26,6 +26,9 @@ class EnvSpec:
     task: int | None
     description: str
     entry_point: str
+    max_episode_steps: int
+    """The environment's own step limit (minigrid's ``max_steps``), also set on the
+    gymnasium spec as SB3 and CleanRL read it."""
 
     def as_dict(self) -> dict[str, object]:
         data = asdict(self)
@@ -40,6 +43,7 @@ ENVS: tuple[EnvSpec, ...] = (
         0,
         "Task 0 (training): MiniGrid-ObstructedMaze-Full-v1, blue ball in a corner room",
         "kix_cli.envs.tasks:ObstructedMazeTask0",
+        3600,
     ),
     EnvSpec(
         "task1",
@@ -47,6 +51,7 @@ ENVS: tuple[EnvSpec, ...] = (
         1,
         "Task 1 (no context in training): the blue ball is hidden inside a box",
         "kix_cli.envs.tasks:HiddenGoalTask",
+        3600,
     ),
     EnvSpec(
         "task2",
@@ -54,6 +59,7 @@ ENVS: tuple[EnvSpec, ...] = (
         2,
         "Task 2 (different context): central doors locked, their keys loose in the centre",
         "kix_cli.envs.tasks:LockedCenterTask",
+        3600,
     ),
     EnvSpec(
         "task3",
@@ -61,6 +67,7 @@ ENVS: tuple[EnvSpec, ...] = (
         3,
         "Task 3 (dynamic change): the ball moves to a neighbouring room once, on first entry",
         "kix_cli.envs.tasks:MovingGoalTask",
+        3600,
     ),
     EnvSpec(
         "1dlhb",
@@ -68,6 +75,7 @@ ENVS: tuple[EnvSpec, ...] = (
         None,
         "Transfer: MiniGrid-ObstructedMaze-1Dlhb-v0, two rooms, locked blocked door, key in box",
         "minigrid.envs:ObstructedMaze_1Dlhb",
+        288,
     ),
 )
 
@@ -78,7 +86,9 @@ def register_envs() -> None:
     """Register every kix environment with gymnasium (idempotent)."""
     for spec in ENVS:
         if spec.id not in gym.registry:
-            gym.register(id=spec.id, entry_point=spec.entry_point)
+            gym.register(
+                id=spec.id, entry_point=spec.entry_point, max_episode_steps=spec.max_episode_steps
+            )
 
 
 def task_spec(task: int) -> EnvSpec:

@@ -426,7 +426,12 @@ class TrainingRun:
             "ckpt": str(self.out),
             "agent": self.config.agent,
             "env": self.config.env,
-            "frames": int(self.counters.frames),
+            # The quantity --frames bounds: the meta stage (BASE: its one stage).
+            "frames": int(
+                self.counters.stage_frames["base" if self.config.agent == "base" else "meta"]
+            ),
+            "pretrain_frames": int(sum(self.counters.stage_frames["skills"].values())),
+            "frames_in_run": int(self.counters.frames),
             "episodes": int(self.counters.episodes),
             "success_rate": _finite(stats.get("success_rate")),
             "mean_return": _finite(stats.get("mean_return")),

@@ -24,6 +24,7 @@ from kix_registry import Skill
 
 from kix_cli.envs.catalog import make_task_envs
 from kix_cli.learning.rollouts import ray_collectors, split_evenly, usable_workers
+from kix_cli.metric_names import current_name
 
 
 class StageHost(Protocol):
@@ -113,6 +114,17 @@ def _pretrain_loop(run: StageHost, name: str, trainer: Any, done: int) -> None:
     )
 
 
+def csv_metrics(logs: dict[str, float], sps: float, trainer: Any) -> dict[str, float]:
+    """One update's CSV row: the learner's logs under CleanRL's names, frames per
+    second as ``charts/SPS`` and the learning rate as ``charts/learning_rate``."""
+    row = {current_name(key): value for key, value in logs.items()}
+    row["charts/SPS"] = sps
+    optimizer = getattr(trainer, "optimizer", None)
+    if optimizer is not None:
+        row["charts/learning_rate"] = float(optimizer.param_groups[0]["lr"])
+    return row
+
+
 def stage_loop(
     run: StageHost,
     stage: str,
@@ -142,7 +154,7 @@ def stage_loop(
         record(done, step)
         run.last_stats = {k.split("/", 1)[1]: v for k, v in logs.items() if "charts/" in k}
         fps = (done - frames0) / max(time.monotonic() - start, 1e-9)
-        run.log(stage, run.counters.frames, {**logs, "charts/fps": fps})
+        run.log(stage, run.counters.frames, csv_metrics(logs, fps, trainer))
         run.on_progress(StageProgress(stage, done, total, fps, run.last_stats))
         run.maybe_save()
         if run.out_of_time():
