@@ -104,7 +104,7 @@ def test_info_shows_agent_env_frames_skills_and_versions() -> None:
     info = read_checkpoint_info(BUNDLED_PATH)
     text = result.stdout
     assert "kix-r" in text and info["env"] in text
-    assert f"{info['counters']['frames']:,} total" in text
+    assert f"{info['counters']['frames']:,} in this run" in text
     assert f"{info['counters']['episodes']:,} task episodes" in text
     for name in info["skills"]:
         assert name in text
