@@ -23,7 +23,7 @@ seeded stream of random actions, resetting when an episode ends:
 ``workload_fps``       the runs users make, end to end (collection and updates):
                        ``meta_1dlhb`` and ``meta_task0``, the meta stage with the
                        bundled skills and a meta-policy that learns (Task 0 with
-                       ``--meta-discount decision``, as in the README's recipe);
+                       ``--meta-discount decision``, as in docs/results.md's recipe);
                        ``skill_pretraining``, PPO on the first skill's scenes; ``base``,
                        the BASE line of ``train_fps`` (one measurement, two names)
 """

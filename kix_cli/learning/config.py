@@ -3,8 +3,8 @@
 ``paper`` is Table 2 of the paper. ``default`` is what learns faster on a 2-core
 machine: larger learning rates and entropy bonus for both levels, longer skill
 rollouts, and the helpers beyond the paper (the explore option, relation features,
-frontier exploration, fail-fast, precondition masks; see the README's learning
-section for the comparisons).
+frontier exploration, fail-fast, precondition masks; docs/training.md has what each
+preset sets, docs/results.md the comparisons).
 """
 
 from __future__ import annotations
@@ -59,7 +59,7 @@ class TrainConfig:
     interaction_cost: float = 0.0
     """Meta reward subtracted for every recommendation, successful or not (not in the
     paper). Meant against pickup-and-drop cycles; off by default, as the 1Dlhb run
-    with 0.01 learnt slower (see the README's comparison)."""
+    with 0.01 learnt slower (see docs/results.md)."""
     reward_repeats: bool = False
     """Reward every successful interaction, as the paper does; by default only the first
     success of each (object, interaction) in an episode earns it."""
@@ -71,12 +71,12 @@ class TrainConfig:
     hands, open on a locked door, open-with-key without a key of the door's colour),
     instead of leaving the meta-policy to learn them. On in the default preset since
     it, frontier exploration and fail-fast lifted Task 0; off in the paper preset (on
-    1Dlhb alone, without the other two, it learnt slower: see the README)."""
+    1Dlhb alone, without the other two, it learnt slower: see docs/results.md)."""
     explore_option: bool = True
     """Let the meta level choose one exploration step while objects are visible (the
     agent node becomes a candidate; see :mod:`kix_cli.interaction.recommender`). On by
     default (not in the paper, whose preset turns it off): on 1Dlhb it learnt faster
-    (see the README's comparison)."""
+    (see docs/results.md)."""
     explore_mode: str = "step"
     """How exploring moves (see :mod:`kix_cli.execution.runner`): "step", one uniformly
     random turn-or-forward step; "frontier", a walk to the nearest cell the agent has
@@ -179,7 +179,7 @@ def preset(name: str) -> dict[str, Any]:
             "meta_discount": "steps",
             "explore_option": True,
             "relation_features": True,
-            # Measured on ObstructedMaze-Full (README, Task 0 ablation): frontier took
+            # Measured on ObstructedMaze-Full (docs/results.md, Task 0 ablation): frontier took
             # training success from 11% to 28% at 0.77M meta frames; directed (frontier,
             # revisits, walks to the carried key's door) took the bundled KIX-R from
             # 89.0% to 97.4% on 500 validation episodes with no retraining, and left
