@@ -35,7 +35,7 @@ test: lint
 test-slow: $(STAMP)
 	$(VENV)/bin/pytest -m slow
 
-# pip install ./registry ./skills . in a fresh venv, without this Makefile (about a minute).
+# pip install ./registry ./skills . in a fresh venv, without this Makefile.
 test-install: $(STAMP)
 	$(VENV)/bin/pytest -m slow tests/test_install.py
 
