@@ -1,6 +1,6 @@
 """kix installs without the Makefile: ``pip install ./registry ./skills .`` in a fresh venv.
 
-Marked slow (about a minute: a venv, the CPU torch, every dependency); ``make
+Marked slow (minutes: a venv, the CPU torch, every dependency); ``make
 test-install`` runs it and CI calls that after ``make test``.
 """
 
