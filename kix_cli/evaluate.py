@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from kix_cli.agent import check_observations, load_state
+from kix_cli.agent import AgentError, check_observations, load_state
 from kix_cli.checkpoint import Checkpoint, load_checkpoint
 
 
@@ -62,6 +62,9 @@ class Evaluation:
     skill_attempts: dict[str, int] = field(default_factory=dict)
     skill_successes: dict[str, int] = field(default_factory=dict)
     recommendations: Counter = field(default_factory=Counter)
+    # KIX agents: "trained" or "uniform", the control (KixAgent.meta_policy); None for
+    # the planner and BASE, which have no meta-policy.
+    meta_policy: str | None = None
 
     @property
     def episodes(self) -> int:
@@ -90,6 +93,7 @@ class Evaluation:
         out: dict[str, Any] = {
             "ckpt": self.ckpt,
             "agent": self.agent,
+            "meta_policy": self.meta_policy,
             "env": self.env,
             "episodes": self.episodes,
             "success_rate": self.success_rate,
@@ -151,27 +155,39 @@ def evaluate_checkpoint(
     on_episode: OnEpisode | None = None,
     backend: str = "local",
     ray_address: str | None = None,
+    meta_policy: str = "trained",
     deterministic: bool = False,
 ) -> Evaluation:
     """Run ``episodes`` episodes of the checkpoint's agent on ``env`` (default: the
     env it was trained on), split over ``workers`` processes by seed ranges;
     ``on_episode`` is called as each one ends. ``backend="ray"`` spreads the seed
     ranges over Ray tasks instead (this machine's cores, or the cluster at
-    ``ray_address``). ``deterministic`` takes the most likely choice at every level
-    (object, interaction, action) instead of sampling, as SB3's
-    ``predict(deterministic=True)`` does.
+    ``ray_address``). ``meta_policy="uniform"`` plays the checkpoint's agent with the
+    uniform meta-policy (:attr:`~kix_cli.agent.KixAgent.meta_policy`).
+    ``deterministic`` takes the most likely choice at every level (object,
+    interaction, action) instead of sampling, as SB3's ``predict(deterministic=True)``.
 
     Every episode samples from generators seeded by its own seed, so the result is
     the same for any number of workers and environments, and on either backend."""
     if backend == "ray":
         return _evaluate_ray(
-            path, env, episodes, seed, envs, reference_obs, workers, on_episode, ray_address,
+            path,
+            env,
+            episodes,
+            seed,
+            envs,
+            reference_obs,
+            workers,
+            on_episode,
+            ray_address,
+            meta_policy,
             deterministic,
-        )  # fmt: skip
+        )
     if workers > 1 and episodes > 1:
         return _evaluate_parallel(
-            path, env, episodes, seed, envs, reference_obs, workers, on_episode, deterministic
-        )
+            path, env, episodes, seed, envs, reference_obs, workers, on_episode, meta_policy,
+            deterministic,
+        )  # fmt: skip
     from kix_cli.envs.catalog import make_task_envs, resolve_env
     from kix_cli.learning.config import TrainConfig
 
@@ -181,12 +197,20 @@ def evaluate_checkpoint(
     config = TrainConfig.from_dict({**ckpt.config, "env": env_id, "reference_obs": reference_obs})
     torch.set_num_threads(1)
     n = max(1, min(envs, episodes))
-    result = Evaluation(ckpt=where, agent=ckpt.agent, env=env_id)
+    kix = ckpt.agent != "base"
+    result = Evaluation(
+        ckpt=where, agent=ckpt.agent, env=env_id, meta_policy=meta_policy if kix else None
+    )
     tasks = make_task_envs(env_id, n, reference_obs)
     if ckpt.agent == "base":
+        if meta_policy != "trained":
+            raise AgentError(f"{where} holds a BASE agent, which has no meta-policy to replace")
         _evaluate_base(ckpt, tasks, episodes, seed, result, where, on_episode, deterministic)
     else:
-        _evaluate_kix(ckpt, config, tasks, episodes, seed, result, where, on_episode, deterministic)
+        _evaluate_kix(
+            ckpt, config, tasks, episodes, seed, result, where, on_episode, meta_policy,
+            deterministic,
+        )  # fmt: skip
     return merge_evaluations([result])  # episodes in seed order
 
 
@@ -199,6 +223,7 @@ def _evaluate_parallel(
     reference_obs: bool,
     workers: int,
     on_episode: OnEpisode | None = None,
+    meta_policy: str = "trained",
     deterministic: bool = False,
 ) -> Evaluation:
     import multiprocessing
@@ -220,8 +245,16 @@ def _evaluate_parallel(
         ) as pool:
             futures = [
                 pool.submit(
-                    _evaluate_share, path, env, b - a, seed + a, envs, reference_obs, deterministic
-                )
+                    _evaluate_share,
+                    path,
+                    env,
+                    b - a,
+                    seed + a,
+                    envs,
+                    reference_obs,
+                    meta_policy,
+                    deterministic,
+                )  # fmt: skip
                 for a, b in chunks
             ]
             if queue is not None and on_episode is not None:
@@ -252,6 +285,7 @@ def _evaluate_ray(
     workers: int,
     on_episode: OnEpisode | None,
     address: str | None,
+    meta_policy: str = "trained",
     deterministic: bool = False,
 ) -> Evaluation:
     """Seed ranges as Ray tasks. The checkpoint travels as bytes through the object
@@ -267,7 +301,14 @@ def _evaluate_ray(
     starts = range(0, episodes, size)
     futures = {
         task.remote(
-            blob, env, min(size, episodes - a), seed + a, envs, reference_obs, deterministic
+            blob,
+            env,
+            min(size, episodes - a),
+            seed + a,
+            envs,
+            reference_obs,
+            meta_policy,
+            deterministic,
         ): a
         for a in starts
     }
@@ -294,6 +335,7 @@ def _ray_evaluate_share(
     seed: int,
     envs: int,
     reference_obs: bool,
+    meta_policy: str = "trained",
     deterministic: bool = False,
 ) -> Evaluation:
     """One Ray task's seed range, on a private copy of the checkpoint."""
@@ -303,8 +345,9 @@ def _ray_evaluate_share(
         copy = Path(folder) / "agent.ckpt"
         copy.write_bytes(blob)
         return evaluate_checkpoint(
-            copy, env, episodes, seed, envs, reference_obs, 1, deterministic=deterministic
-        )
+            copy, env, episodes, seed, envs, reference_obs, 1, meta_policy=meta_policy,
+            deterministic=deterministic,
+        )  # fmt: skip
 
 
 # A worker process's queue of finished episodes (set as it starts), or None.
@@ -353,13 +396,15 @@ def _evaluate_share(
     seed: int,
     envs: int,
     reference_obs: bool,
+    meta_policy: str = "trained",
     deterministic: bool = False,
 ) -> Evaluation:
     """One worker's seed range, reporting its episodes on the queue if it has one."""
     report = _episode_queue.put if _episode_queue is not None else None
     return evaluate_checkpoint(
-        path, env, episodes, seed, envs, reference_obs, 1, report, deterministic=deterministic
-    )
+        path, env, episodes, seed, envs, reference_obs, 1, report, meta_policy=meta_policy,
+        deterministic=deterministic,
+    )  # fmt: skip
 
 
 def _drain(queue: Any, on_episode: OnEpisode) -> None:
@@ -370,7 +415,9 @@ def _drain(queue: Any, on_episode: OnEpisode) -> None:
 def merge_evaluations(parts: list[Evaluation]) -> Evaluation:
     """One evaluation from several over disjoint seeds, episodes ordered by seed."""
     first = parts[0]
-    merged = Evaluation(ckpt=first.ckpt, agent=first.agent, env=first.env)
+    merged = Evaluation(
+        ckpt=first.ckpt, agent=first.agent, env=first.env, meta_policy=first.meta_policy
+    )
     rows = sorted(
         (
             (
@@ -408,6 +455,7 @@ def evaluation_runner(
     seed: int,
     episodes: int,
     where: str,
+    meta_policy: str = "trained",
     greedy: bool = False,
 ) -> Any:
     """A :class:`~kix_cli.execution.runner.KixRunner` of the checkpoint's agent that
@@ -415,7 +463,11 @@ def evaluation_runner(
     from kix_cli.agent import KixAgent
 
     agent = KixAgent.from_checkpoint(
-        ckpt, env=config.env, reference_obs=config.reference_obs, where=where
+        ckpt,
+        env=config.env,
+        reference_obs=config.reference_obs,
+        where=where,
+        meta_policy=meta_policy,
     )
     return agent.runner(envs, seed, episode_seeds=iter(range(seed, seed + episodes)), greedy=greedy)
 
@@ -429,12 +481,15 @@ def _evaluate_kix(
     result: Evaluation,
     where: str,
     on_episode: OnEpisode | None = None,
+    meta_policy: str = "trained",
     deterministic: bool = False,
 ) -> None:
     from kix_cli.knowledge.graphs import NODE_TYPES
 
     wanted = set(range(seed, seed + episodes))
-    runner = evaluation_runner(ckpt, config, envs, seed, episodes, where, deterministic)
+    runner = evaluation_runner(
+        ckpt, config, envs, seed, episodes, where, meta_policy, greedy=deterministic
+    )
     # Recommendations and skill phases of each environment's current episode, kept
     # only if that episode is one of the evaluated seeds.
     pending: dict[int, list[tuple[str, str]]] = {}

@@ -79,7 +79,9 @@ def transfer_command(
     ] = 200,
     envs: Annotated[int, typer.Option("--envs", min=1, help="Parallel environments.")] = 16,
     seed: Annotated[int, typer.Option("--seed", help="Run seed.")] = 0,
-    preset: Annotated[str, typer.Option("--preset", help="default or paper.")] = "default",
+    preset: Annotated[
+        str, typer.Option("--preset", help="default, paper or learned (see kix train --help).")
+    ] = "default",
     episodes: Annotated[
         int, typer.Option("--episodes", min=0, help="Evaluation episodes afterwards.")
     ] = 200,
