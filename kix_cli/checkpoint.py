@@ -728,6 +728,7 @@ def checkpoint_with_skill(
     state_dict: Mapping[str, torch.Tensor],
     skill_meta: Mapping[str, Any] | WeightsMetadata,
     add: bool = False,
+    source_only: bool = False,
 ) -> Checkpoint:
     """A copy of ``ckpt`` with skill ``name`` replaced (import and transfer use this).
 
@@ -737,8 +738,11 @@ def checkpoint_with_skill(
     :class:`CheckpointError`; ``ckpt`` itself is never changed. With ``add`` a skill
     the checkpoint lacks may come in too (``kix transfer`` adds a plugin's skill on
     top of another run's), checked only for its variant here: the run that adopts it
-    checks its tensors against the installed skill's network. The counters' figures
-    about the skill's old weights are dropped, so its frames are the new file's.
+    checks its tensors against the installed skill's network. ``source_only``: the
+    copy is only a source of skills for another run (``kix transfer``), so the
+    counters' figures about the skill's old weights are dropped and its frames are
+    the new file's (a checkpoint that is resumed keeps them: they say its pretraining
+    is done).
     """
     if add and name not in ckpt.skills:
         new = _normalise_skill(name, skill_meta, "weights")
@@ -747,7 +751,7 @@ def checkpoint_with_skill(
                 f"skill {name!r}: {new['variant']} weights, the checkpoint is {ckpt.agent}; "
                 f"give {weights_filename(name, ckpt.agent)} instead"
             )
-        return _with_skill(ckpt, name, state_dict, new)
+        return _with_skill(ckpt, name, state_dict, new, source_only)
     old_state = ckpt.skill_state(name)
     old = _normalise_skill(name, ckpt.skills.get(name), "checkpoint")
     new = _normalise_skill(name, skill_meta, "weights")
@@ -777,7 +781,7 @@ def checkpoint_with_skill(
                 f"skill {name!r}: tensor {param!r} is {list(tensor.shape)} {tensor.dtype}, "
                 f"the checkpoint has {list(expected.shape)} {expected.dtype}"
             )
-    return _with_skill(ckpt, name, state_dict, new)
+    return _with_skill(ckpt, name, state_dict, new, source_only)
 
 
 # The counters' per-skill figures (kix_cli.training.run.RunCounters) about a skill's
@@ -793,7 +797,11 @@ _SKILL_COUNTERS = (
 
 
 def _with_skill(
-    ckpt: Checkpoint, name: str, state_dict: Mapping[str, torch.Tensor], new: dict[str, Any]
+    ckpt: Checkpoint,
+    name: str,
+    state_dict: Mapping[str, torch.Tensor],
+    new: dict[str, Any],
+    forget_counters: bool,
 ) -> Checkpoint:
     modules = dict(ckpt.modules)
     modules[SKILL_PREFIX + name] = {p: t.detach().clone() for p, t in state_dict.items()}
@@ -806,10 +814,10 @@ def _with_skill(
     skills = dict(ckpt.skills)
     skills[name] = new
     counters = copy.deepcopy(dict(ckpt.counters))
-    for key in _SKILL_COUNTERS:
+    for key in _SKILL_COUNTERS if forget_counters else ():
         if isinstance(counters.get(key), dict):
             counters[key].pop(name, None)
-    if isinstance(counters.get("stage_frames", {}).get("skills"), dict):
+    if forget_counters and isinstance(counters.get("stage_frames", {}).get("skills"), dict):
         counters["stage_frames"]["skills"].pop(name, None)
     return replace(
         ckpt, modules=modules, module_specs=module_specs, skills=skills, counters=counters

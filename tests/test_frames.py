@@ -66,3 +66,20 @@ def test_ckpt_info_shows_the_total_once():
     assert f"{sum(s['frames'] for s in info['skills']):,}" not in text
     card = json.loads(kix("ckpt", "info", "kix-r-task0", "--json").stdout)
     assert card["frames"] == info["frames"]
+
+
+def test_a_swapped_skill_brings_its_own_frames_only_into_a_transfer_source():
+    """``kix transfer --skill NAME=PATH``: the source's figures about the old weights
+    no longer apply; ``kix skills import`` into a run keeps them (its pretraining is
+    done, and a resumed run must not pretrain the skill again)."""
+    from kix_cli.checkpoint import checkpoint_with_skill, load_checkpoint
+
+    ckpt = load_checkpoint(BUNDLED_DIR / "kix-r-1dlhb.ckpt", map_optimizers=False)
+    state, meta = ckpt.skill_state("open"), dict(ckpt.skills["open"])
+    kept = checkpoint_with_skill(ckpt, "open", state, meta)
+    assert kept.counters == ckpt.counters
+    source = checkpoint_with_skill(ckpt, "open", state, meta, source_only=True)
+    assert "open" not in inherited_pretraining(source.counters)
+    assert "open" not in source.counters["skill_success"]
+    assert "drop" in inherited_pretraining(source.counters)
+    assert "open" in ckpt.counters["skill_success"]  # the original is untouched

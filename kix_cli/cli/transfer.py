@@ -148,7 +148,12 @@ def transfer_command(
         try:
             loaded = load_weights(path, skill=name, variant=agent)
             source = checkpoint_with_skill(
-                source, name, loaded.module.state_dict(), skill_metadata(loaded.metadata), add=True
+                source,
+                name,
+                loaded.module.state_dict(),
+                skill_metadata(loaded.metadata),
+                add=True,
+                source_only=True,
             )
             given.append(name)
         except (WeightsError, CheckpointError) as error:
