@@ -156,6 +156,7 @@ def evaluate_checkpoint(
     backend: str = "local",
     ray_address: str | None = None,
     meta_policy: str = "trained",
+    deterministic: bool = False,
 ) -> Evaluation:
     """Run ``episodes`` episodes of the checkpoint's agent on ``env`` (default: the
     env it was trained on), split over ``workers`` processes by seed ranges;
@@ -163,6 +164,8 @@ def evaluate_checkpoint(
     ranges over Ray tasks instead (this machine's cores, or the cluster at
     ``ray_address``). ``meta_policy="uniform"`` plays the checkpoint's agent with the
     uniform meta-policy (:attr:`~kix_cli.agent.KixAgent.meta_policy`).
+    ``deterministic`` takes the most likely choice at every level (object,
+    interaction, action) instead of sampling, as SB3's ``predict(deterministic=True)``.
 
     Every episode samples from generators seeded by its own seed, so the result is
     the same for any number of workers and environments, and on either backend."""
@@ -178,11 +181,13 @@ def evaluate_checkpoint(
             on_episode,
             ray_address,
             meta_policy,
+            deterministic,
         )
     if workers > 1 and episodes > 1:
         return _evaluate_parallel(
-            path, env, episodes, seed, envs, reference_obs, workers, on_episode, meta_policy
-        )
+            path, env, episodes, seed, envs, reference_obs, workers, on_episode, meta_policy,
+            deterministic,
+        )  # fmt: skip
     from kix_cli.envs.catalog import make_task_envs, resolve_env
     from kix_cli.learning.config import TrainConfig
 
@@ -200,9 +205,12 @@ def evaluate_checkpoint(
     if ckpt.agent == "base":
         if meta_policy != "trained":
             raise AgentError(f"{where} holds a BASE agent, which has no meta-policy to replace")
-        _evaluate_base(ckpt, tasks, episodes, seed, result, where, on_episode)
+        _evaluate_base(ckpt, tasks, episodes, seed, result, where, on_episode, deterministic)
     else:
-        _evaluate_kix(ckpt, config, tasks, episodes, seed, result, where, on_episode, meta_policy)
+        _evaluate_kix(
+            ckpt, config, tasks, episodes, seed, result, where, on_episode, meta_policy,
+            deterministic,
+        )  # fmt: skip
     return merge_evaluations([result])  # episodes in seed order
 
 
@@ -216,6 +224,7 @@ def _evaluate_parallel(
     workers: int,
     on_episode: OnEpisode | None = None,
     meta_policy: str = "trained",
+    deterministic: bool = False,
 ) -> Evaluation:
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, wait
@@ -237,8 +246,16 @@ def _evaluate_parallel(
         try:
             futures = [
                 pool.submit(
-                    _evaluate_share, path, env, b - a, seed + a, envs, reference_obs, meta_policy
-                )
+                    _evaluate_share,
+                    path,
+                    env,
+                    b - a,
+                    seed + a,
+                    envs,
+                    reference_obs,
+                    meta_policy,
+                    deterministic,
+                )  # fmt: skip
                 for a, b in chunks
             ]
             if queue is not None and on_episode is not None:
@@ -278,6 +295,7 @@ def _evaluate_ray(
     on_episode: OnEpisode | None,
     address: str | None,
     meta_policy: str = "trained",
+    deterministic: bool = False,
 ) -> Evaluation:
     """Seed ranges as Ray tasks. The checkpoint travels as bytes through the object
     store (once), so the cluster's machines need no shared filesystem; each finished
@@ -292,7 +310,14 @@ def _evaluate_ray(
     starts = range(0, episodes, size)
     futures = {
         task.remote(
-            blob, env, min(size, episodes - a), seed + a, envs, reference_obs, meta_policy
+            blob,
+            env,
+            min(size, episodes - a),
+            seed + a,
+            envs,
+            reference_obs,
+            meta_policy,
+            deterministic,
         ): a
         for a in starts
     }
@@ -320,6 +345,7 @@ def _ray_evaluate_share(
     envs: int,
     reference_obs: bool,
     meta_policy: str = "trained",
+    deterministic: bool = False,
 ) -> Evaluation:
     """One Ray task's seed range, on a private copy of the checkpoint."""
     import tempfile
@@ -328,8 +354,9 @@ def _ray_evaluate_share(
         copy = Path(folder) / "agent.ckpt"
         copy.write_bytes(blob)
         return evaluate_checkpoint(
-            copy, env, episodes, seed, envs, reference_obs, 1, meta_policy=meta_policy
-        )
+            copy, env, episodes, seed, envs, reference_obs, 1, meta_policy=meta_policy,
+            deterministic=deterministic,
+        )  # fmt: skip
 
 
 # A worker process's queue of finished episodes (set as it starts), or None.
@@ -379,12 +406,14 @@ def _evaluate_share(
     envs: int,
     reference_obs: bool,
     meta_policy: str = "trained",
+    deterministic: bool = False,
 ) -> Evaluation:
     """One worker's seed range, reporting its episodes on the queue if it has one."""
     report = _episode_queue.put if _episode_queue is not None else None
     return evaluate_checkpoint(
-        path, env, episodes, seed, envs, reference_obs, 1, report, meta_policy=meta_policy
-    )
+        path, env, episodes, seed, envs, reference_obs, 1, report, meta_policy=meta_policy,
+        deterministic=deterministic,
+    )  # fmt: skip
 
 
 def _drain(queue: Any, on_episode: OnEpisode) -> None:
@@ -436,6 +465,7 @@ def evaluation_runner(
     episodes: int,
     where: str,
     meta_policy: str = "trained",
+    greedy: bool = False,
 ) -> Any:
     """A :class:`~kix_cli.execution.runner.KixRunner` of the checkpoint's agent that
     plays the episodes seeded ``seed`` .. ``seed + episodes - 1``."""
@@ -448,7 +478,7 @@ def evaluation_runner(
         where=where,
         meta_policy=meta_policy,
     )
-    return agent.runner(envs, seed, episode_seeds=iter(range(seed, seed + episodes)))
+    return agent.runner(envs, seed, episode_seeds=iter(range(seed, seed + episodes)), greedy=greedy)
 
 
 def _evaluate_kix(
@@ -461,11 +491,14 @@ def _evaluate_kix(
     where: str,
     on_episode: OnEpisode | None = None,
     meta_policy: str = "trained",
+    deterministic: bool = False,
 ) -> None:
     from kix_cli.knowledge.graphs import NODE_TYPES
 
     wanted = set(range(seed, seed + episodes))
-    runner = evaluation_runner(ckpt, config, envs, seed, episodes, where, meta_policy)
+    runner = evaluation_runner(
+        ckpt, config, envs, seed, episodes, where, meta_policy, greedy=deterministic
+    )
     # Recommendations and skill phases of each environment's current episode, kept
     # only if that episode is one of the evaluated seeds.
     pending: dict[int, list[tuple[str, str]]] = {}
@@ -508,6 +541,7 @@ def _evaluate_base(
     result: Evaluation,
     where: str,
     on_episode: OnEpisode | None = None,
+    deterministic: bool = False,
 ) -> None:
     from kix_registry.policy import PolicySpec
 
@@ -533,4 +567,15 @@ def _evaluate_base(
     # Each episode samples from its own generator, reseeded from its seed: it plays
     # the same whichever environment or worker runs it.
     wrapped = [ImageObservation(env) for env in envs]
-    play_episodes(wrapped, lambda obs: forward(obs)[0], range(seed, seed + episodes), on_end)
+    logits_of = (lambda obs: greedy_logits(forward(obs)[0])) if deterministic else None
+    logits_of = logits_of or (lambda obs: forward(obs)[0])
+    play_episodes(wrapped, logits_of, range(seed, seed + episodes), on_end)
+
+
+def greedy_logits(logits: np.ndarray) -> np.ndarray:
+    """Logits under which sampling always gives the most likely action (the first of
+    ties), as argmax would: every other action gets minus infinity."""
+    out = np.full_like(logits, -np.inf)
+    rows = np.arange(logits.shape[0])
+    out[rows, np.argmax(logits, axis=-1)] = 0.0
+    return out

@@ -72,6 +72,14 @@ def eval_command(
     plot: Annotated[
         Path | None, typer.Option("--plot", help="Draw the top-k return profiles to this PNG.")
     ] = None,
+    deterministic: Annotated[
+        bool,
+        typer.Option(
+            "--deterministic",
+            help="Take the most likely object, interaction and action (greedy) instead of "
+            "sampling them as in training.",
+        ),
+    ] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON on stdout.")] = False,
     meta_policy: Annotated[
         str,
@@ -157,6 +165,7 @@ def eval_command(
                                 backend=backend.value,
                                 ray_address=ray_address,
                                 meta_policy=meta_policy,
+                                deterministic=deterministic,
                             )
                         )
                 except (CheckpointError, AgentError) as error:

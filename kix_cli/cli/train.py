@@ -50,7 +50,8 @@ def train_command(
         typer.Option(
             "--frames",
             min=1,
-            help="Frames of the meta stage (BASE: the whole run). Default 1,000,000.",
+            help="Environment frames of the meta stage (BASE: the whole run), what --json's "
+            "frames counts. Default 1,000,000.",
             rich_help_panel=Panel,
         ),
     ] = None,
@@ -81,6 +82,15 @@ def train_command(
             **choices(*STAGES),
         ),
     ] = "all",
+    only_skills: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--skill",
+            help="Pretrain only this skill (repeatable); the others keep the weights they "
+            "start with. With --stage skills, a plugin's skill alone.",
+            rich_help_panel=Learning,
+        ),
+    ] = None,
     skills_from: Annotated[
         Path | None,
         typer.Option(
@@ -368,6 +378,7 @@ def train_command(
             "envs": envs,
             "seed": seed,
             "stage": stage,
+            "pretrain_only": list(only_skills) if only_skills else None,
             "finetune_skills": finetune_skills,
             "reference_obs": reference_obs,
             "meta_discount": meta_discount,
@@ -495,11 +506,20 @@ def train_command(
             + ", ".join(f"{k} {v:.0%}" for k, v in sorted(rates.items()))
         )
     console.print(
-        f"saved {out} · {summary['frames']:,} frames · {summary['episodes']:,} episodes · "
+        f"saved {out} · {summary['frames_in_run']:,} frames · {summary['episodes']:,} episodes · "
         f"metrics in {out.with_suffix('.csv')}" + (f" and {tensorboard}" if tensorboard else "")
     )
     if as_json:
-        keys = ("ckpt", "agent", "env", "frames", "episodes", "success_rate", "mean_return")
+        keys = (
+            "ckpt",
+            "agent",
+            "env",
+            "frames",
+            "pretrain_frames",
+            "episodes",
+            "success_rate",
+            "mean_return",
+        )
         print(json.dumps({**{k: summary[k] for k in keys}, "wall_s": summary["wall_s"]}))
 
 
