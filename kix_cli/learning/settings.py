@@ -118,6 +118,8 @@ def _declared(owner: type, f: Any) -> tuple[str, Range | None]:
     if typing.get_origin(hint) is typing.Annotated:
         hint, *extras = typing.get_args(hint)
         valid = next((extra for extra in extras if isinstance(extra, Range)), None)
+    if typing.get_origin(hint) is not None:  # list[str]: its __name__ would be "list"
+        return str(hint), valid
     return getattr(hint, "__name__", str(hint)), valid
 
 
