@@ -1,9 +1,12 @@
 """What many test files share: running ``kix`` as a user would, and one tiny run.
 
-``kix()`` runs the command line in a fresh process (``python -m kix_cli``), so each
-test sees exit codes, stdout and stderr exactly as a user does. ``kix_r_run`` is one
-small KIX-R training run (both stages) that the train, eval, plot, render and
-transfer tests read; it is made once per test session.
+``kix_in_process()`` runs the command line in the test's own process and returns
+what a process would (exit code, stdout, stderr): most tests use it, as a fresh
+interpreter costs seconds of imports. ``kix()`` runs it in a fresh process
+(``python -m kix_cli``), for the tests of real exit statuses, signals, locks held by
+other processes and process trees. ``kix_r_run`` is one small KIX-R training run
+(both stages) that the train, eval, plot, render and transfer tests read; it is made
+once per test session.
 """
 
 from __future__ import annotations
@@ -51,18 +54,75 @@ def one_line(result: subprocess.CompletedProcess) -> str:
     return lines[0]
 
 
-def kix_in_process(capsys: pytest.CaptureFixture, *args: str) -> tuple[int, str]:
-    """``kix ARGS`` in this process (no interpreter start): (exit code, stderr).
+def kix_in_process(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
+    """``kix ARGS`` run in this process, as :func:`kix` runs it in a fresh one.
 
-    For refusals, which happen before any work; tests that need real exit statuses
-    or signals use :func:`kix`."""
+    No interpreter start and no second import of torch: most tests run the command
+    line this way. ``env`` adds to the environment variables for the call (a
+    ``PYTHONPATH`` entry goes on ``sys.path`` for it); the environment, ``sys.path``,
+    the modules imported from there, the random generators, torch's thread count and
+    the working directory are as they were afterwards, so calls do not leak into each
+    other. Tests of real exit statuses, signals and process trees use :func:`kix`."""
+    import io
+    import random
+    import warnings
+    from contextlib import redirect_stderr, redirect_stdout
+
+    import numpy as np
+    import torch
+
     from kix_cli.cli import main
 
-    capsys.readouterr()
-    with pytest.raises(SystemExit) as exit_:
-        main(list(args))
-    code = exit_.value.code
-    return (0 if code is None else code), capsys.readouterr().err
+    saved_env, saved_path, saved_cwd = dict(os.environ), list(sys.path), os.getcwd()
+    saved_modules = set(sys.modules)
+    states = random.getstate(), np.random.get_state(), torch.get_rng_state()
+    threads = torch.get_num_threads()
+    extra_path = [p for p in (env or {}).get("PYTHONPATH", "").split(os.pathsep) if p]
+    os.environ.update({k: v for k, v in (env or {}).items() if k != "PYTHONPATH"})
+    sys.path[:0] = [p for p in extra_path if p not in sys.path]
+    out, err = io.StringIO(), io.StringIO()
+    code: int | str | None = 0
+    try:
+        # Warnings print as they would in a process of their own, not into pytest's record.
+        with warnings.catch_warnings(), redirect_stdout(out), redirect_stderr(err):
+            _python_default_filters(warnings)
+            warnings.showwarning = _print_warning
+            try:
+                main(list(args))
+            except SystemExit as done:
+                code = done.code
+    finally:
+        os.environ.clear()
+        os.environ.update(saved_env)
+        sys.path[:] = saved_path
+        os.chdir(saved_cwd)
+        for name in set(sys.modules) - saved_modules:
+            where = getattr(sys.modules[name], "__file__", None) or ""
+            if any(where.startswith(p) for p in extra_path):
+                del sys.modules[name]
+        random.setstate(states[0])
+        np.random.set_state(states[1])
+        torch.set_rng_state(states[2])
+        torch.set_num_threads(threads)
+    if code is None:
+        code = 0
+    elif not isinstance(code, int):  # sys.exit("message") prints it and exits 1
+        err.write(f"{code}\n")
+        code = 1
+    return subprocess.CompletedProcess(["kix", *args], code, out.getvalue(), err.getvalue())
+
+
+def _print_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    import warnings
+
+    sys.stderr.write(warnings.formatwarning(message, category, filename, lineno, line))
+
+
+def _python_default_filters(warnings) -> None:
+    """The warning filters of a plain ``python`` process (pytest's own show more)."""
+    warnings.resetwarnings()
+    for category in (DeprecationWarning, PendingDeprecationWarning, ImportWarning, ResourceWarning):
+        warnings.filterwarnings("ignore", category=category)
 
 
 def metrics(path: Path) -> dict[str, list[float]]:
@@ -78,7 +138,7 @@ def metrics(path: Path) -> dict[str, list[float]]:
 def kix_r_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
     """(checkpoint, JSON summary) of a tiny KIX-R run on 1Dlhb, both stages."""
     out = tmp_path_factory.mktemp("kixr") / "r.ckpt"
-    result = kix(
+    result = kix_in_process(
         "train", "--agent", "kix-r", "--env", "1dlhb", "--frames", "600",
         "--pretrain-frames", "256", "--out", str(out), "--json", *TINY,
     )  # fmt: skip

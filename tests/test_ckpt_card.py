@@ -10,7 +10,6 @@ import re
 import shlex
 import subprocess
 from pathlib import Path
-from types import SimpleNamespace
 
 import pytest
 import torch
@@ -23,7 +22,7 @@ from kix_cli.learning.config import TrainConfig
 from kix_cli.learning.settings import to_toml
 from kix_cli.modelcard import card_targets, checkpoint_summary, resolve_checkpoint
 from kix_cli.provenance import COMMIT, RECORDED, runtime_versions, source_commit, source_root
-from tests.conftest import kix, one_line
+from tests.conftest import kix_in_process, one_line
 
 BUNDLED = "kix-r-1dlhb"  # the smallest maze: a 2-episode evaluation takes seconds
 BUNDLED_PATH = BUNDLED_DIR / f"{BUNDLED}.ckpt"
@@ -99,7 +98,7 @@ def test_bundled_checkpoints_still_load_and_say_what_they_did_not_record() -> No
 
 
 def test_info_shows_agent_env_frames_skills_and_versions() -> None:
-    result = kix("ckpt", "info", BUNDLED)
+    result = kix_in_process("ckpt", "info", BUNDLED)
     assert result.returncode == 0, result.stderr
     info = read_checkpoint_info(BUNDLED_PATH)
     text = result.stdout
@@ -114,7 +113,7 @@ def test_info_shows_agent_env_frames_skills_and_versions() -> None:
 
 
 def test_info_json_round_trips_the_header() -> None:
-    result = kix("ckpt", "info", str(BUNDLED_PATH), "--json")
+    result = kix_in_process("ckpt", "info", str(BUNDLED_PATH), "--json")
     assert result.returncode == 0, result.stderr
     report = json.loads(result.stdout)
     assert report == json.loads(json.dumps(checkpoint_summary(BUNDLED_PATH)))
@@ -131,14 +130,16 @@ def test_info_json_round_trips_the_header() -> None:
 
 def test_info_of_a_fresh_run_records_versions_and_its_own_pretraining(kix_r_run) -> None:
     out, _ = kix_r_run
-    result = kix("ckpt", "info", str(out), "--json")
+    result = kix_in_process("ckpt", "info", str(out), "--json")
     assert result.returncode == 0, result.stderr
     report = json.loads(result.stdout)
     assert report["versions_not_recorded"] == []
     assert report["versions"]["python"] == platform.python_version()
     assert report["frames"]["pretraining"] > 0 and report["frames"]["meta"] > 0
     assert all("trained" in s["sources"] for s in report["skills"])
-    text = kix("ckpt", "info", str(out), env={"COLUMNS": "200"}).stdout  # no wrapped cells
+    text = kix_in_process(
+        "ckpt", "info", str(out), env={"COLUMNS": "200"}
+    ).stdout  # no wrapped cells
     assert "pretrained in this run" in text
     assert "not recorded" not in text
 
@@ -148,7 +149,7 @@ def test_info_of_a_fresh_run_records_versions_and_its_own_pretraining(kix_r_run)
 
 def test_card_writes_weights_config_readme_and_gif(tmp_path) -> None:
     out = tmp_path / "card"
-    result = kix("ckpt", "card", BUNDLED, "--out", str(out), *FAST)
+    result = kix_in_process("ckpt", "card", BUNDLED, "--out", str(out), *FAST)
     assert result.returncode == 0, result.stderr
     assert sorted(p.name for p in out.iterdir()) == CARD_FILES
     assert sorted(p.name for p in tmp_path.iterdir()) == ["card"]  # no staging left
@@ -190,13 +191,15 @@ def test_card_writes_weights_config_readme_and_gif(tmp_path) -> None:
 
 def test_the_card_reproduce_command_rebuilds_the_config(tmp_path) -> None:
     out = tmp_path / "card"
-    result = kix("ckpt", "card", BUNDLED, "--out", str(out), "--episodes", "0", "--no-gif")
+    result = kix_in_process(
+        "ckpt", "card", BUNDLED, "--out", str(out), "--episodes", "0", "--no-gif"
+    )
     assert result.returncode == 0, result.stderr
     card = (out / "README.md").read_text()
     block = card.split("```sh\n", 1)[1].split("```", 1)[0]
     argv = shlex.split(block.replace("\\\n", " "))
     assert argv[:2] == ["kix", "train"]
-    printed = kix(*argv[1:], "--print-config")
+    printed = kix_in_process(*argv[1:], "--print-config")
     assert printed.returncode == 0, printed.stderr
     stored = read_checkpoint_info(BUNDLED_PATH)["config"]
     assert printed.stdout == to_toml(TrainConfig.from_dict(stored))
@@ -204,7 +207,7 @@ def test_the_card_reproduce_command_rebuilds_the_config(tmp_path) -> None:
 
 def test_card_without_evaluation_or_gif_says_so(tmp_path) -> None:
     out = tmp_path / "card"
-    result = kix("ckpt", "card", "base-1dlhb", "--out", str(out), "--episodes", "0")
+    result = kix_in_process("ckpt", "card", "base-1dlhb", "--out", str(out), "--episodes", "0")
     assert result.returncode == 0, result.stderr
     assert sorted(p.name for p in out.iterdir()) == [
         "README.md",
@@ -222,10 +225,10 @@ def test_card_refuses_a_non_empty_out_unless_forced(tmp_path) -> None:
     out.mkdir()
     (out / "notes.txt").write_text("mine")
     args = ("ckpt", "card", BUNDLED, "--out", str(out), "--episodes", "0", "--no-gif")
-    refused = kix(*args)
+    refused = kix_in_process(*args)
     assert refused.returncode != 0 and "not empty" in one_line(refused)
     assert [p.name for p in out.iterdir()] == ["notes.txt"]
-    forced = kix(*args, "--force")
+    forced = kix_in_process(*args, "--force")
     assert forced.returncode == 0, forced.stderr
     assert sorted(p.name for p in out.iterdir()) == [
         "README.md",
@@ -262,31 +265,28 @@ def _bad_files(tmp_path: Path) -> dict[str, tuple[Path, str]]:
     return files
 
 
-def _main(capsys: pytest.CaptureFixture, *args: str) -> tuple[int, str]:
-    """``kix ARGS`` in this process (no interpreter start per bad file): (code, stderr)."""
-    from kix_cli.cli import main
-
-    capsys.readouterr()
-    with pytest.raises(SystemExit) as exit_:
-        main(list(args))
-    captured = capsys.readouterr()
-    assert captured.out == ""
-    return exit_.value.code, one_line(SimpleNamespace(stderr=captured.err))
+def _main(*args: str) -> tuple[int, str]:
+    """``kix ARGS`` in this process (no interpreter start per bad file): (code, line)."""
+    result = kix_in_process(*args)
+    assert result.stdout == ""
+    return result.returncode, one_line(result)
 
 
-def test_bad_checkpoints_are_one_line_and_write_nothing(tmp_path, capsys) -> None:
+def test_bad_checkpoints_are_one_line_and_write_nothing(tmp_path) -> None:
     for kind, (path, expected) in _bad_files(tmp_path).items():
         before = sorted(p.name for p in tmp_path.iterdir())
-        code, line = _main(capsys, "ckpt", "info", str(path))
+        code, line = _main("ckpt", "info", str(path))
         assert code != 0 and expected in line, (kind, line)
         out = tmp_path / f"card-{kind}"
-        code, line = _main(capsys, "ckpt", "card", str(path), "--out", str(out), *FAST)
+        code, line = _main("ckpt", "card", str(path), "--out", str(out), *FAST)
         assert code != 0 and expected in line, (kind, line)
         assert sorted(p.name for p in tmp_path.iterdir()) == before, kind
-    code, line = _main(capsys, "ckpt", "info", "kix-z-nowhere")
+    code, line = _main("ckpt", "info", "kix-z-nowhere")
     assert code != 0 and "bundled: base-1dlhb" in line
     # As a user sees it, from a fresh process: one line, exit code 2 (a bad path).
-    missing = kix("ckpt", "card", str(tmp_path / "none.ckpt"), "--out", str(tmp_path / "c"))
+    missing = kix_in_process(
+        "ckpt", "card", str(tmp_path / "none.ckpt"), "--out", str(tmp_path / "c")
+    )
     assert missing.returncode == 2 and "no such file" in one_line(missing)
     assert not (tmp_path / "c").exists()
 
@@ -297,23 +297,25 @@ def test_damaged_tensors_fail_the_card_and_leave_no_folder(tmp_path) -> None:
     data[8 + length + 5] ^= 0xFF  # the header is intact: only the checksum can tell
     damaged = tmp_path / "damaged.ckpt"
     damaged.write_bytes(bytes(data))
-    assert kix("ckpt", "info", str(damaged)).returncode == 0  # info reads the header alone
+    assert (
+        kix_in_process("ckpt", "info", str(damaged)).returncode == 0
+    )  # info reads the header alone
     out = tmp_path / "cards" / "damaged"
-    result = kix("ckpt", "card", str(damaged), "--out", str(out), *FAST)
+    result = kix_in_process("ckpt", "card", str(damaged), "--out", str(out), *FAST)
     line = one_line(result)
     assert result.returncode != 0 and "does not match the recorded" in line
     assert str(damaged) in line and ".tmp" not in line  # the user's file, not the copy
     assert sorted(p.name for p in tmp_path.iterdir()) == ["damaged.ckpt"]  # staging went too
 
 
-def test_an_agent_that_cannot_run_here_fails_the_card_naming_the_file(tmp_path, capsys) -> None:
+def test_an_agent_that_cannot_run_here_fails_the_card_naming_the_file(tmp_path) -> None:
     ckpt = load_checkpoint(BUNDLED_PATH)
     ckpt.modules["skill/fly"] = ckpt.modules.pop("skill/open")
     ckpt.module_specs["skill/fly"] = ckpt.module_specs.pop("skill/open")
     ckpt.skills["fly"] = {**ckpt.skills.pop("open"), "skill": "fly"}
     path = tmp_path / "fly.ckpt"
     save_checkpoint(path, ckpt)
-    code, line = _main(capsys, "ckpt", "card", str(path), "--out", str(tmp_path / "c"), *FAST)
+    code, line = _main("ckpt", "card", str(path), "--out", str(tmp_path / "c"), *FAST)
     assert code == 1 and "uses skill 'fly', which is not installed" in line
     assert str(path) in line and ".tmp" not in line and "--episodes 0 --no-gif" in line
     assert sorted(p.name for p in tmp_path.iterdir()) == ["fly.ckpt"]
@@ -323,7 +325,9 @@ def test_card_of_a_warm_started_checkpoint_names_no_circular_source(tmp_path) ->
     """kix-r-task0 was warm-started from an earlier kix-r-task0: its card must not say
     to rebuild it from itself, and its config.json is a config kix train reads."""
     out = tmp_path / "card"
-    result = kix("ckpt", "card", "kix-r-task0", "--out", str(out), "--episodes", "0", "--no-gif")
+    result = kix_in_process(
+        "ckpt", "card", "kix-r-task0", "--out", str(out), "--episodes", "0", "--no-gif"
+    )
     assert result.returncode == 0, result.stderr
     card = (out / "README.md").read_text()
     block = card.split("```sh\n", 1)[1].split("```", 1)[0]
@@ -332,7 +336,7 @@ def test_card_of_a_warm_started_checkpoint_names_no_circular_source(tmp_path) ->
     assert "kix-r-task0" not in block.replace("runs/kix-r-task0.ckpt", "")
     assert "`--skills-from` names" not in card  # the command has no --skills-from
     stored = read_checkpoint_info(BUNDLED_DIR / "kix-r-task0.ckpt")["config"]
-    printed = kix("train", "--config", str(out / "config.json"), "--print-config")
+    printed = kix_in_process("train", "--config", str(out / "config.json"), "--print-config")
     assert printed.returncode == 0, printed.stderr
     assert printed.stdout == to_toml(TrainConfig.from_dict(stored))
     frames = checkpoint_summary(BUNDLED_DIR / "kix-r-task0.ckpt")["frames"]

@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from tests.conftest import kix
+from tests.conftest import kix, kix_in_process
 
 
 def test_help_lists_every_command():
@@ -28,7 +28,7 @@ def test_building_the_app_imports_neither_torch_nor_minigrid():
 
 
 def test_envs_json_lists_tasks_and_transfer_env():
-    result = kix("envs", "--json")
+    result = kix_in_process("envs", "--json")
     assert result.returncode == 0
     envs = json.loads(result.stdout)
     assert [e["task"] for e in envs] == [0, 1, 2, 3, None]
@@ -38,7 +38,7 @@ def test_envs_json_lists_tasks_and_transfer_env():
 
 
 def test_envs_table():
-    result = kix("envs")
+    result = kix_in_process("envs")
     assert result.returncode == 0
     assert "ObstructedMaze-1Dlhb" in result.stdout
 
@@ -65,7 +65,7 @@ def test_unknown_option_is_a_usage_error():
 
 
 def test_plan_json_reports_steps_and_returns():
-    result = kix("plan", "--task", "1", "--episodes", "2", "--seed", "5", "--json")
+    result = kix_in_process("plan", "--task", "1", "--episodes", "2", "--seed", "5", "--json")
     assert result.returncode == 0, result.stderr
     report = json.loads(result.stdout)
     episodes = report["episodes"]
@@ -80,21 +80,21 @@ def test_plan_json_reports_steps_and_returns():
 
 
 def test_skills_list_through_the_kix_command():
-    result = kix("skills", "list", "--json")
+    result = kix_in_process("skills", "list", "--json")
     assert result.returncode == 0, result.stderr
     names = [s["name"] for s in json.loads(result.stdout)]
     assert names[:6] == ["reach", "open", "open-with-key", "reveal", "pickup", "drop"]
 
 
 def test_unknown_skill_is_one_line_and_exit_2():
-    result = kix("skills", "show", "no-such-skill")
+    result = kix_in_process("skills", "show", "no-such-skill")
     assert result.returncode == 2
     assert result.stderr.strip().startswith("error: unknown skill 'no-such-skill'")
     assert len(result.stderr.strip().splitlines()) == 1
 
 
 def test_bench_json_has_the_measurements_and_their_ratios():
-    result = kix("bench", "--seconds", "1", "--envs", "2", "--json")
+    result = kix_in_process("bench", "--seconds", "1", "--envs", "2", "--json")
     assert result.returncode == 0, result.stderr
     report = json.loads(result.stdout)
     assert report["raw_minigrid_sps"] > 0 and report["kix_env_sps"] > 0

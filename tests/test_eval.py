@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from kix_cli.checkpoint import load_checkpoint
-from tests.conftest import PNG_MAGIC, TINY, kix, one_line
+from tests.conftest import PNG_MAGIC, TINY, kix, kix_in_process, one_line
 
 
 def test_eval_reports_fixed_seed_episodes_reproducibly(kix_r_run) -> None:
@@ -33,9 +33,9 @@ def test_eval_reports_fixed_seed_episodes_reproducibly(kix_r_run) -> None:
 
 
 def test_eval_refuses_a_missing_checkpoint_and_a_bad_task(tmp_path) -> None:
-    missing = kix("eval", "--ckpt", str(tmp_path / "none.ckpt"))
+    missing = kix_in_process("eval", "--ckpt", str(tmp_path / "none.ckpt"))
     assert missing.returncode == 2 and "no such file" in missing.stderr
-    bad = kix("eval", "--ckpt", str(tmp_path / "none.ckpt"), "--task", "5")
+    bad = kix_in_process("eval", "--ckpt", str(tmp_path / "none.ckpt"), "--task", "5")
     assert bad.returncode == 2 and "--task must be" in bad.stderr
 
 
@@ -59,7 +59,7 @@ def _rename_skill(ckpt, old: str, new: str) -> None:
 def test_eval_refuses_a_checkpoint_whose_skill_is_not_installed(kix_r_run, tmp_path) -> None:
     source, _ = kix_r_run
     ckpt = _altered_copy(source, tmp_path / "fly.ckpt", lambda c: _rename_skill(c, "open", "fly"))
-    result = kix("eval", "--ckpt", str(ckpt), "--episodes", "1", "--workers", "1")
+    result = kix_in_process("eval", "--ckpt", str(ckpt), "--episodes", "1", "--workers", "1")
     assert result.returncode == 1
     assert "uses skill 'fly', which is not installed" in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1 and "Traceback" not in result.stderr
@@ -84,12 +84,12 @@ def test_a_different_observation_spec_is_refused(kix_r_run, tmp_path, alter, exp
     source, _ = kix_r_run
     ckpt = _altered_copy(source, tmp_path / "other-obs.ckpt", alter)
     before = ckpt.read_bytes()
-    result = kix("eval", "--ckpt", str(ckpt), "--episodes", "1", "--workers", "1")
+    result = kix_in_process("eval", "--ckpt", str(ckpt), "--episodes", "1", "--workers", "1")
     assert result.returncode == 1 and expected in result.stderr, result.stderr
     assert "Traceback" not in result.stderr
     if alter is _three_channel_reach:  # nor can another run start from its skills
         out = tmp_path / "t.ckpt"
-        transfer = kix(
+        transfer = kix_in_process(
             "transfer", "--skills-from", str(ckpt), "--frames", "100", "--envs", "2",
             "--out", str(out),
         )  # fmt: skip
@@ -103,7 +103,7 @@ def test_eval_reference_path_gives_the_same_result(kix_r_run) -> None:
     observations with the reference Φ/Ψ give the same episodes, step for step."""
     out, _ = kix_r_run
     args = ("eval", "--ckpt", str(out), "--episodes", "4", "--envs", "2", "--json")
-    fast, reference = kix(*args), kix(*args, "--reference-obs")
+    fast, reference = kix_in_process(*args), kix_in_process(*args, "--reference-obs")
     assert fast.returncode == 0 and reference.returncode == 0, reference.stderr
     assert json.loads(fast.stdout) == json.loads(reference.stdout)
 
@@ -131,7 +131,7 @@ def test_eval_uses_the_fast_path_unless_asked(kix_r_run, monkeypatch) -> None:
 
 def test_eval_planner_is_a_reference_row(kix_r_run) -> None:
     out, _ = kix_r_run
-    result = kix(
+    result = kix_in_process(
         "eval", "--ckpt", "planner", "--ckpt", str(out), "--env", "1dlhb",
         "--episodes", "3", "--envs", "2", "--top-k", "2", "--json",
     )  # fmt: skip
@@ -144,7 +144,7 @@ def test_eval_planner_is_a_reference_row(kix_r_run) -> None:
 
 def test_eval_plot_draws_return_profiles(tmp_path) -> None:
     png = tmp_path / "profiles.png"
-    result = kix(
+    result = kix_in_process(
         "eval", "--ckpt", "planner", "--env", "1dlhb", "--episodes", "3", "--plot", str(png)
     )
     assert result.returncode == 0, result.stderr
@@ -153,7 +153,7 @@ def test_eval_plot_draws_return_profiles(tmp_path) -> None:
 
 def test_eval_task_all_reports_every_task_and_draws_the_bar_chart(tmp_path) -> None:
     png = tmp_path / "tasks.png"
-    result = kix(
+    result = kix_in_process(
         "eval", "--ckpt", "planner", "--task", "all", "--episodes", "2", "--json",
         "--plot", str(png),
     )  # fmt: skip
@@ -163,7 +163,7 @@ def test_eval_task_all_reports_every_task_and_draws_the_bar_chart(tmp_path) -> N
     envs = [r["env"] for r in reports]
     assert len(set(envs)) == 4 and all(r["agents"][0]["episodes"] == 2 for r in reports)
     assert png.read_bytes()[:8] == PNG_MAGIC
-    single = kix("eval", "--ckpt", "planner", "--task", "2", "--episodes", "1", "--json")
+    single = kix_in_process("eval", "--ckpt", "planner", "--task", "2", "--episodes", "1", "--json")
     assert json.loads(single.stdout)["task"] == 2
 
 
@@ -173,7 +173,9 @@ def test_parallel_evaluation_equals_serial(agent_run, request, tmp_path) -> None
 
     if agent_run == "base":
         path = tmp_path / "b.ckpt"
-        trained = kix("train", "--agent", "base", "--frames", "256", "--out", str(path), *TINY)
+        trained = kix_in_process(
+            "train", "--agent", "base", "--frames", "256", "--out", str(path), *TINY
+        )
         assert trained.returncode == 0, trained.stderr
     else:
         path, _ = request.getfixturevalue(agent_run)
@@ -185,7 +187,7 @@ def test_parallel_evaluation_equals_serial(agent_run, request, tmp_path) -> None
 
 
 def test_eval_without_ckpt_uses_the_bundled_checkpoints() -> None:
-    result = kix("eval", "--env", "1dlhb", "--episodes", "2", "--workers", "1", "--json")
+    result = kix_in_process("eval", "--env", "1dlhb", "--episodes", "2", "--workers", "1", "--json")
     assert result.returncode == 0, result.stderr
     rows = json.loads(result.stdout)["agents"]
     names = [Path(row["ckpt"]).name for row in rows]
@@ -204,16 +206,16 @@ def test_bundled_task0_checkpoint_is_found_for_every_task() -> None:
 def test_eval_and_render_take_bundled_checkpoints_by_name(tmp_path) -> None:
     """`--ckpt kix-r-1dlhb` names the shipped checkpoint, as `kix ckpt info` does; a
     name that is neither a file nor bundled is one line listing the bundled ones."""
-    result = kix("eval", "--ckpt", "kix-r-1dlhb", "--env", "1dlhb", "--episodes", "1",
-                 "--workers", "1", "--json")  # fmt: skip
+    result = kix_in_process("eval", "--ckpt", "kix-r-1dlhb", "--env", "1dlhb", "--episodes", "1",
+                            "--workers", "1", "--json")  # fmt: skip
     assert result.returncode == 0, result.stderr
     assert Path(json.loads(result.stdout)["agents"][0]["ckpt"]).name == "kix-r-1dlhb.ckpt"
     strip = tmp_path / "bundled.png"
-    result = kix("render", "--env", "1dlhb", "--ckpt", "kix-r-1dlhb.ckpt", "--max-steps", "4",
-                 "--out", str(strip))  # fmt: skip
+    result = kix_in_process("render", "--env", "1dlhb", "--ckpt", "kix-r-1dlhb.ckpt",
+                            "--max-steps", "4", "--out", str(strip))  # fmt: skip
     assert result.returncode == 0, result.stderr
     assert strip.read_bytes()[:8] == PNG_MAGIC
-    missing = kix("eval", "--ckpt", "kix-r-nowhere", "--env", "1dlhb", "--episodes", "1")
+    missing = kix_in_process("eval", "--ckpt", "kix-r-nowhere", "--env", "1dlhb", "--episodes", "1")
     assert missing.returncode != 0
     lines = missing.stderr.strip().splitlines()
     assert len(lines) == 1 and "kix-r-nowhere" in lines[0] and "kix-r-task0" in lines[0]
@@ -226,7 +228,7 @@ def test_eval_uniform_meta_policy_is_the_control_row(kix_r_run) -> None:
 
     out, _ = kix_r_run
     common = ["eval", "--ckpt", str(out), "--episodes", "3", "--envs", "3", "--workers", "1"]
-    uniform = kix(*common, "--meta-policy", "uniform", "--json")
+    uniform = kix_in_process(*common, "--meta-policy", "uniform", "--json")
     assert uniform.returncode == 0, uniform.stderr
     (row,) = json.loads(uniform.stdout)["agents"]
     assert row["meta_policy"] == "uniform"
@@ -234,7 +236,7 @@ def test_eval_uniform_meta_policy_is_the_control_row(kix_r_run) -> None:
     assert same.meta_policy == "uniform"
     assert sorted(same.returns, reverse=True) == pytest.approx(row["topk_returns"])
     assert api.evaluate(out, episodes=1).meta_policy == "trained"
-    bad = kix(*common, "--meta-policy", "random")
+    bad = kix_in_process(*common, "--meta-policy", "random")
     assert bad.returncode == 2 and "--meta-policy" in one_line(bad)
 
 
@@ -244,10 +246,10 @@ def test_deterministic_evaluation_is_greedy_on_the_cli_and_in_the_api():
     import json
 
     from kix_cli import api
-    from tests.conftest import kix
+    from tests.conftest import kix_in_process
 
     args = ("eval", "--ckpt", "kix-r-1dlhb", "--env", "1dlhb", "--episodes", "2", "--json")
-    greedy = kix(*args, "--deterministic", "--workers", "1")
+    greedy = kix_in_process(*args, "--deterministic", "--workers", "1")
     assert greedy.returncode == 0, greedy.stderr
     (row,) = json.loads(greedy.stdout)["agents"]
     result = api.evaluate("kix-r-1dlhb", env="1dlhb", episodes=2, deterministic=True)

@@ -8,7 +8,7 @@ from kix_cli.checkpoints import BUNDLED_DIR
 from kix_cli.frames import frame_summary, inherited_finetuning, inherited_pretraining
 from kix_cli.modelcard import checkpoint_summary
 from kix_cli.training import bundled_skills_checkpoint
-from tests.conftest import kix
+from tests.conftest import kix_in_process
 
 # A run warm-started (--init-from) from one that fine-tuned the bundled skills for its
 # whole meta stage of 1,000 frames; its counters as checkpoints before the split wrote
@@ -60,11 +60,11 @@ def test_bundled_task0_checkpoint_counts_the_bundled_pretraining_once():
 
 
 def test_ckpt_info_shows_the_total_once():
-    text = kix("ckpt", "info", "kix-r-task0").stdout
+    text = kix_in_process("ckpt", "info", "kix-r-task0").stdout
     info = checkpoint_summary(BUNDLED_DIR / "kix-r-task0.ckpt")
     assert f"{info['frames']['in_all']:,} in all" in text
     assert f"{sum(s['frames'] for s in info['skills']):,}" not in text
-    card = json.loads(kix("ckpt", "info", "kix-r-task0", "--json").stdout)
+    card = json.loads(kix_in_process("ckpt", "info", "kix-r-task0", "--json").stdout)
     assert card["frames"] == info["frames"]
 
 

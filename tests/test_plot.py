@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-from tests.conftest import PNG_MAGIC, kix
+from tests.conftest import PNG_MAGIC, kix_in_process
 
 
 def test_plot_draws_the_training_curves(kix_r_run, tmp_path) -> None:
     out, _ = kix_r_run
     png = tmp_path / "curves.png"
-    result = kix("plot", str(out), "--out", str(png))
+    result = kix_in_process("plot", str(out), "--out", str(png))
     assert result.returncode == 0, result.stderr
     assert png.read_bytes()[:8] == PNG_MAGIC
 
@@ -16,9 +16,9 @@ def test_plot_draws_the_training_curves(kix_r_run, tmp_path) -> None:
 def test_plot_refuses_a_file_that_is_not_kix_metrics(tmp_path) -> None:
     bad = tmp_path / "other.csv"
     bad.write_text("a,b\n1,2\n")
-    result = kix("plot", str(bad))
+    result = kix_in_process("plot", str(bad))
     assert result.returncode == 1 and "not a kix metrics CSV" in result.stderr
-    missing = kix("plot", str(tmp_path / "none.ckpt"))
+    missing = kix_in_process("plot", str(tmp_path / "none.ckpt"))
     assert missing.returncode == 2 and "no such metrics file" in missing.stderr
 
 

@@ -173,7 +173,7 @@ def test_walkthrough_pretrain_export_transfer_evaluate(tmp_path) -> None:
 
     from kix_cli.checkpoint import load_checkpoint
     from kix_cli.training import bundled_skills_checkpoint
-    from tests.conftest import kix
+    from tests.conftest import kix_in_process
 
     site = install_example(tmp_path / "site")
     env = {
@@ -183,7 +183,7 @@ def test_walkthrough_pretrain_export_transfer_evaluate(tmp_path) -> None:
     run, weights, out = tmp_path / "unblock.ckpt", tmp_path / "weights", tmp_path / "t.ckpt"
 
     # Pretrain only unblock (the six built-ins are not touched).
-    trained = kix(
+    trained = kix_in_process(
         "train", "--agent", "kix-r", "--stage", "skills", "--skill", "unblock",
         "--pretrain-frames", "256", "--skill-eval-episodes", "4", "--envs", "2",
         "--out", str(run), "--json", env=env,
@@ -194,7 +194,7 @@ def test_walkthrough_pretrain_export_transfer_evaluate(tmp_path) -> None:
     assert stage["meta"] == 0
 
     # Export its weights.
-    exported = kix(
+    exported = kix_in_process(
         "skills", "export", str(run), "--skill", "unblock", "--out", str(weights), env=env
     )
     assert exported.returncode == 0, exported.stderr
@@ -202,7 +202,7 @@ def test_walkthrough_pretrain_export_transfer_evaluate(tmp_path) -> None:
     assert load_weights(file).metadata.frames == stage["skills"]["unblock"]
 
     # Transfer with it on top of the bundled skills; evaluate at once.
-    result = kix(
+    result = kix_in_process(
         "transfer", "--skills-from", "bundled", "--skill", f"unblock={file}",
         "--frames", "200", "--envs", "2", "--episodes", "2", "--out", str(out), "--json",
         env=env,
@@ -223,7 +223,7 @@ def test_walkthrough_pretrain_export_transfer_evaluate(tmp_path) -> None:
     assert "unblock" in report["eval"]["skill_success"]
     assert any(row["interaction"] == "unblock" for row in report["eval"]["top_recommendations"])
     # Every frame once: the bundled skills' pretraining, unblock's, this meta stage.
-    info = json.loads(kix("ckpt", "info", str(out), "--json", env=env).stdout)
+    info = json.loads(kix_in_process("ckpt", "info", str(out), "--json", env=env).stdout)
     behind = sum(bundled.skills[name]["frames"] for name in BUILTINS)
     assert info["frames"]["pretraining_inherited"] == behind + stage["skills"]["unblock"]
     assert info["frames"]["in_all"] == report["frames"] + info["frames"]["pretraining_inherited"]
@@ -234,7 +234,7 @@ def test_transfer_pretrains_a_plugin_skill_its_source_lacks(tmp_path) -> None:
     source's skills stay frozen and bit-identical (the issue: transfer used to refuse)."""
     from kix_cli.checkpoint import load_checkpoint
     from kix_cli.checkpoints import BUNDLED_DIR
-    from tests.conftest import kix
+    from tests.conftest import kix_in_process
 
     site = install_example(tmp_path / "site")
     env = {
@@ -242,7 +242,7 @@ def test_transfer_pretrains_a_plugin_skill_its_source_lacks(tmp_path) -> None:
         "PYTHONPATH": os.pathsep.join([str(site), os.environ.get("PYTHONPATH", "")]),
     }
     out = tmp_path / "t.ckpt"
-    result = kix(
+    result = kix_in_process(
         "transfer", "--skills-from", "kix-r-task0", "--pretrain-frames", "256",
         "--skill-eval-episodes", "4", "--frames", "64", "--envs", "2", "--episodes", "0",
         "--out", str(out), env=env,
@@ -254,5 +254,7 @@ def test_transfer_pretrains_a_plugin_skill_its_source_lacks(tmp_path) -> None:
     for name in source.skill_names():
         for key, tensor in source.skill_state(name).items():
             assert torch.equal(tensor, after.skill_state(name)[key]), name
-    unknown = kix("transfer", "--skills-from", "bundled", "--skill", "wave=x.safetensors", env=env)
+    unknown = kix_in_process(
+        "transfer", "--skills-from", "bundled", "--skill", "wave=x.safetensors", env=env
+    )
     assert unknown.returncode == 2 and "no installed kix-r skill is called 'wave'" in unknown.stderr

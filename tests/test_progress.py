@@ -14,7 +14,7 @@ from types import SimpleNamespace
 
 import pytest
 
-from tests.conftest import TINY, kix, one_line
+from tests.conftest import TINY, kix_in_process, one_line
 
 BUNDLED = Path(__file__).resolve().parent.parent / "kix_cli" / "checkpoints"
 
@@ -77,7 +77,7 @@ def test_the_interval_comes_from_the_environment(monkeypatch) -> None:
 
 # -------------------------------------------------------------- evaluation
 def test_eval_off_a_terminal_prints_plain_progress_and_clean_json() -> None:
-    result = kix(
+    result = kix_in_process(
         "eval", "--ckpt", str(BUNDLED / "base-1dlhb.ckpt"), "--ckpt", "planner", "--env", "1dlhb",
         "--episodes", "3", "--envs", "2", "--workers", "1", "--json",
         env={"KIX_PROGRESS_INTERVAL": "0"},
@@ -164,7 +164,7 @@ def test_tensorboard_events_hold_the_csv_rows_and_continue_on_resume(tmp_path) -
     out, board = tmp_path / "b.ckpt", tmp_path / "tb"
     args = ("train", "--agent", "base", "--env", "1dlhb", "--tensorboard", str(board), *TINY)
     quick = {"KIX_PROGRESS_INTERVAL": "0"}
-    first = kix(*args, "--frames", "256", "--out", str(out), "--json", env=quick)
+    first = kix_in_process(*args, "--frames", "256", "--out", str(out), "--json", env=quick)
     assert first.returncode == 0, first.stderr
     json.loads(first.stdout)
     assert re.search(
@@ -176,7 +176,7 @@ def test_tensorboard_events_hold_the_csv_rows_and_continue_on_resume(tmp_path) -
     origin = fps_events[0].wall_time - fps_rows[0][2]
     assert all(abs(e.wall_time - origin - r[2]) < 1e-3 for e, r in zip(fps_events, fps_rows))
 
-    resumed = kix(*args, "--frames", "512", "--resume", str(out), env=quick)
+    resumed = kix_in_process(*args, "--frames", "512", "--resume", str(out), env=quick)
     assert resumed.returncode == 0, resumed.stderr
     seen = assert_same(board, out.with_suffix(".csv"), "base")
     steps = [e.step for e in seen["scalars"]["charts/SPS"]]
@@ -214,19 +214,15 @@ def test_a_resumed_run_hides_the_events_past_its_checkpoint(tmp_path) -> None:
 
 
 def test_tensorboard_without_the_package_is_one_line_and_writes_nothing(
-    tmp_path, monkeypatch, capsys
+    tmp_path, monkeypatch
 ) -> None:
-    from kix_cli.cli import main
-
     monkeypatch.setitem(sys.modules, "tensorboard", None)  # import tensorboard fails
     monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", None)
     out, board = tmp_path / "b.ckpt", tmp_path / "tb"
-    with pytest.raises(SystemExit) as exit_:
-        main(["train", "--agent", "base", "--frames", "256", "--out", str(out),
-              "--tensorboard", str(board), *TINY])  # fmt: skip
-    assert exit_.value.code != 0
-    captured = capsys.readouterr()
-    line = one_line(SimpleNamespace(stderr=captured.err))
+    result = kix_in_process("train", "--agent", "base", "--frames", "256", "--out", str(out),
+                            "--tensorboard", str(board), *TINY)  # fmt: skip
+    assert result.returncode != 0
+    line = one_line(result)
     assert 'pip install -e ".[tensorboard]"' in line and "--tensorboard" in line
-    assert captured.out == ""
+    assert result.stdout == ""
     assert not out.exists() and not out.with_suffix(".csv").exists() and not board.exists()

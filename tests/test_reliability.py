@@ -15,7 +15,6 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from types import SimpleNamespace
 
 import pytest
 import torch
@@ -43,7 +42,7 @@ def wait_for(condition, timeout: float, what: str) -> None:
 def base_run(tmp_path_factory) -> Path:
     """A finished 256-frame BASE run and its metrics."""
     out = tmp_path_factory.mktemp("base") / "a.ckpt"
-    result = kix("train", *BASE, "--frames", "256", "--out", str(out))
+    result = kix_in_process("train", *BASE, "--frames", "256", "--out", str(out))
     assert result.returncode == 0, result.stderr
     return out
 
@@ -68,7 +67,9 @@ def test_resume_refuses_to_overwrite_an_existing_other_out(base_run, tmp_path) -
     victim = tmp_path / "v.ckpt"
     shutil.copy(KIX_R, victim)
     before = victim.read_bytes()
-    result = kix("train", "--resume", str(base_run), "--frames", "512", "--out", str(victim))
+    result = kix_in_process(
+        "train", "--resume", str(base_run), "--frames", "512", "--out", str(victim)
+    )
     assert result.returncode == 2
     assert "v.ckpt exists" in one_line(result)
     assert victim.read_bytes() == before
@@ -130,10 +131,10 @@ def test_transfer_and_skills_import_take_the_lock_too(tmp_path, command) -> None
         args = ["transfer", "--skills-from", "bundled", "--frames", "64", "--out", str(target)]
     else:
         weights = tmp_path / "w"
-        assert kix("skills", "export", str(KIX_R), "--out", str(weights)).returncode == 0
+        assert kix_in_process("skills", "export", str(KIX_R), "--out", str(weights)).returncode == 0
         args = ["skills", "import", str(weights), "--into", str(target)]
     with output_lock(target, "a test"):
-        result = kix(*args)
+        result = kix_in_process(*args)
     assert result.returncode == 1
     assert f"a test (PID {os.getpid()})" in one_line(result)
     assert (target.read_bytes() == before) if command != "transfer" else not target.exists()
@@ -203,7 +204,7 @@ def test_a_new_run_starts_a_new_metrics_file(tmp_path) -> None:
     out.with_suffix(".csv").write_text(
         "wall_s,stage,frames,metric,value\n1.0,base,999999,charts/stale,1\n"
     )
-    result = kix("train", *BASE, "--frames", "256", "--out", str(out))
+    result = kix_in_process("train", *BASE, "--frames", "256", "--out", str(out))
     assert result.returncode == 0, result.stderr
     rows = metric_rows(out.with_suffix(".csv"))
     assert rows and all(row["metric"] != "charts/stale" for row in rows)
@@ -217,7 +218,7 @@ def test_resume_drops_metrics_rows_past_the_checkpoint(base_run, tmp_path) -> No
     # and a row cut off in the middle.
     with run.with_suffix(".csv").open("a") as handle:
         handle.write(f"9.9,base,{frames + 256},charts/fps,1\n9.9,base,{frames + 512},char")
-    result = kix("train", "--resume", str(run), "--frames", "512")
+    result = kix_in_process("train", "--resume", str(run), "--frames", "512")
     assert result.returncode == 0, result.stderr
     rows = metric_rows(run.with_suffix(".csv"))
     keys = [(row["stage"], row["frames"], row["metric"]) for row in rows]
@@ -249,7 +250,7 @@ def test_kill_9_loses_at_most_the_work_since_the_last_save(tmp_path) -> None:
         trainer.communicate(timeout=30)
     saved = load_checkpoint(out).counters["frames"]
     assert saved > 0
-    result = kix("train", "--resume", str(out), "--frames", str(saved + 256))
+    result = kix_in_process("train", "--resume", str(out), "--frames", str(saved + 256))
     assert result.returncode == 0, result.stderr
     rows = metric_rows(out.with_suffix(".csv"))
     keys = [(row["stage"], row["frames"], row["metric"]) for row in rows]
@@ -278,10 +279,12 @@ def test_a_run_failing_before_its_first_update_writes_nothing(tmp_path, monkeypa
 
 def test_a_refused_start_leaves_nothing_and_the_rerun_works(tmp_path) -> None:
     out = tmp_path / "out" / "cp.ckpt"
-    bad = kix("train", *BASE, "--env", "CartPole-v1", "--frames", "64", "--out", str(out))
+    bad = kix_in_process(
+        "train", *BASE, "--env", "CartPole-v1", "--frames", "64", "--out", str(out)
+    )
     assert bad.returncode == 2 and "not a MiniGrid environment" in one_line(bad)
     assert list(out.parent.iterdir()) == []
-    good = kix("train", *BASE, "--frames", "64", "--out", str(out))
+    good = kix_in_process("train", *BASE, "--frames", "64", "--out", str(out))
     assert good.returncode == 0, good.stderr
 
 
@@ -411,9 +414,9 @@ def test_evaluation_workers_exit_when_kix_eval_is_stopped(how) -> None:
 
 
 def test_an_env_where_no_skill_can_apply_is_refused_not_hung(tmp_path) -> None:
-    result = kix(
+    result = kix_in_process(
         "train", "--agent", "kix-r", "--skills-from", "bundled", "--env", "MiniGrid-Empty-5x5-v0",
-        "--frames", "64", "--envs", "1", "--out", str(tmp_path / "e.ckpt"), timeout=60,
+        "--frames", "64", "--envs", "1", "--out", str(tmp_path / "e.ckpt"),
     )  # fmt: skip
     assert result.returncode == 2
     assert "no kix-r skill can ever apply" in one_line(result)
@@ -474,7 +477,7 @@ WARNED = {
 @pytest.mark.parametrize("command", list(WARNED))
 def test_train_eval_and_transfer_warn_about_a_broken_plugin(tmp_path, command) -> None:
     env = _exiting_plugin(tmp_path, "import")
-    result = kix(*WARNED[command](tmp_path), env=env)
+    result = kix_in_process(*WARNED[command](tmp_path), env=env)
     assert result.returncode == (0 if command == "eval" else 2), result.stderr
     warning = "skipped plugin 'exits' from kix-skill-exits (import-error): SystemExit: 7"
     assert warning in result.stderr.splitlines()[0]
@@ -522,7 +525,7 @@ NEEDS_OPEN = {
 @pytest.mark.parametrize("command", list(NEEDS_OPEN))
 def test_a_needed_skill_whose_plugin_failed_names_the_import_error(tmp_path, command) -> None:
     env = _broken_open(tmp_path)
-    result = kix(*NEEDS_OPEN[command](tmp_path), env=env)
+    result = kix_in_process(*NEEDS_OPEN[command](tmp_path), env=env)
     assert result.returncode == 1, result.stderr
     line = result.stderr.strip().splitlines()[-1]  # after the warning about the plugin
     assert "'open', which is not installed" in line and "kix_no_such_module_anywhere" in line
@@ -551,7 +554,7 @@ def test_a_plugin_duplicating_a_builtin_is_one_line_in_eval_and_train(tmp_path) 
         ["eval", "--ckpt", str(KIX_R), "--episodes", "1", "--workers", "1"],
         ["train", "--agent", "kix-r", "--frames", "64", "--out", str(tmp_path / "d.ckpt")],
     ):
-        result = kix(*command, env=env)
+        result = kix_in_process(*command, env=env)
         assert result.returncode == 1
         assert "registered by both" in one_line(result) and "kix-skill-myopen" in result.stderr
 
@@ -617,7 +620,7 @@ def test_an_unwritable_output_is_one_line_before_any_work(tmp_path, command, how
         pytest.skip("needs /proc")
     folder = _unwritable(tmp_path, how)
     try:
-        result = kix(*WRITERS[command](folder))
+        result = kix_in_process(*WRITERS[command](folder))
     finally:
         if how == "read-only":
             folder.chmod(0o700)
@@ -629,7 +632,9 @@ def test_an_unwritable_output_is_one_line_before_any_work(tmp_path, command, how
 def test_an_unreadable_skills_from_is_one_line(tmp_path) -> None:
     source = copy_run(KIX_R, tmp_path, "u.ckpt")
     source.chmod(0)
-    result = kix("transfer", "--skills-from", str(source), "--out", str(tmp_path / "t.ckpt"))
+    result = kix_in_process(
+        "transfer", "--skills-from", str(source), "--out", str(tmp_path / "t.ckpt")
+    )
     assert result.returncode == 1
     assert "cannot read it" in one_line(result)
 
@@ -648,7 +653,7 @@ def test_an_unknown_agent_in_a_checkpoint_is_refused_by_eval_and_resume(tmp_path
         ["eval", "--ckpt", str(edited), "--episodes", "1", "--workers", "1"],
         ["train", "--resume", str(edited), "--frames", "64"],
     ):
-        result = kix(*command)
+        result = kix_in_process(*command)
         assert result.returncode == 1
         assert "kix.agent is 'foo'" in one_line(result)
     assert edited.read_bytes() == before  # resume did not rewrite it as kix-r
@@ -668,12 +673,12 @@ def _reshaped(source: Path, out: Path, module: str) -> tuple[Path, str]:
 
 def test_a_wrong_shape_tensor_is_named_with_both_shapes(tmp_path, base_run) -> None:
     ckpt, name = _reshaped(KIX_R, tmp_path / "m.ckpt", "meta")
-    result = kix("eval", "--ckpt", str(ckpt), "--episodes", "1", "--workers", "1")
+    result = kix_in_process("eval", "--ckpt", str(ckpt), "--episodes", "1", "--workers", "1")
     line = one_line(result)
     assert result.returncode == 1 and "the meta-policy" in line and repr(name) in line
     assert "has shape [" in line and "expected [" in line
     run, name = _reshaped(base_run, tmp_path / "b.ckpt", "base")
-    resumed = kix("train", "--resume", str(run), "--frames", "512")
+    resumed = kix_in_process("train", "--resume", str(run), "--frames", "512")
     line = one_line(resumed)
     assert "module 'base'" in line and repr(name) in line and "expected [" in line
 
@@ -685,7 +690,7 @@ def test_export_is_all_or_nothing(tmp_path) -> None:
     last = load_checkpoint(KIX_R).skill_names()[-1]
     ckpt, _ = _reshaped(KIX_R, tmp_path / "bad.ckpt", f"skill/{last}")
     out = tmp_path / "weights"
-    result = kix("skills", "export", str(ckpt), "--out", str(out))
+    result = kix_in_process("skills", "export", str(ckpt), "--out", str(out))
     assert result.returncode == 1
     line = one_line(result)
     assert f"skill {last!r}" in line and "nothing was written" in line
@@ -699,7 +704,7 @@ def test_export_is_all_or_nothing(tmp_path) -> None:
 def test_resume_refuses_contradicting_flags_listing_them(base_run, tmp_path) -> None:
     run = copy_run(base_run, tmp_path)
     before = run.read_bytes()
-    result = kix(
+    result = kix_in_process(
         "train", "--resume", str(run), "--frames", "512", "--agent", "kix-r", "--envs", "8",
         "--seed", "0", "--env", "1dlhb",
     )  # fmt: skip
@@ -716,28 +721,30 @@ def test_resume_refuses_contradicting_flags_listing_them(base_run, tmp_path) -> 
 
 @pytest.mark.parametrize("frames", ["100", "256"])
 def test_a_resume_asking_for_no_more_frames_is_refused_writing_nothing(
-    base_run, tmp_path, capsys, frames
+    base_run, tmp_path, frames
 ) -> None:
     out = tmp_path / "b.ckpt"
     args = ("train", "--resume", str(base_run), "--frames", frames, "--out", str(out))
-    code, err = kix_in_process(capsys, *args)
-    line = one_line(SimpleNamespace(stderr=err))
+    result = kix_in_process(*args)
+    code = result.returncode
+    line = one_line(result)
     assert code == 2
     assert f"already has 256 frames; --frames {int(frames):,} asks for no more" in line
     assert list(tmp_path.iterdir()) == []  # no b.ckpt, no b.csv, no lock
 
 
 def test_saved_is_never_printed_when_no_checkpoint_was_written(
-    base_run, tmp_path, capsys, monkeypatch
+    base_run, tmp_path, monkeypatch
 ) -> None:
     from kix_cli.training import TrainingRun
 
     # Past the up-front check, a run with nothing to do still writes nothing: say so.
     monkeypatch.setattr(TrainingRun, "finished_stages", lambda self: None)
     out = tmp_path / "b.ckpt"
-    code, err = kix_in_process(
-        capsys, "train", "--resume", str(base_run), "--frames", "100", "--out", str(out)
+    result = kix_in_process(
+        "train", "--resume", str(base_run), "--frames", "100", "--out", str(out)
     )
+    code, err = result.returncode, result.stderr
     assert code == 1 and f"saved {out}" not in err
     assert f"nothing was left to train, so {out} was not written" in err
     assert not out.exists()
@@ -746,11 +753,12 @@ def test_saved_is_never_printed_when_no_checkpoint_was_written(
 # --- R2. export: all or nothing, also when a target cannot be replaced ----------------------
 
 
-def _export_folder(tmp_path: Path, capsys) -> tuple[Path, dict[str, bytes]]:
+def _export_folder(tmp_path: Path) -> tuple[Path, dict[str, bytes]]:
     """A folder holding an export of the base run's bundled KIX-R skills, edited so
     that a second export changes every file; and its contents."""
     out = tmp_path / "w"
-    code, err = kix_in_process(capsys, "skills", "export", str(KIX_R), "--out", str(out))
+    result = kix_in_process("skills", "export", str(KIX_R), "--out", str(out))
+    code, err = result.returncode, result.stderr
     assert code == 0, err
     for path in out.iterdir():
         path.write_bytes(path.read_bytes() + b"old")  # not what the next export writes
@@ -761,8 +769,8 @@ def _contents(folder: Path) -> dict[str, bytes]:
     return {p.name: p.read_bytes() for p in folder.iterdir()}
 
 
-def test_an_export_whose_last_move_fails_puts_every_file_back(tmp_path, capsys, monkeypatch):
-    out, before = _export_folder(tmp_path, capsys)
+def test_an_export_whose_last_move_fails_puts_every_file_back(tmp_path, monkeypatch):
+    out, before = _export_folder(tmp_path)
     last = out / sorted(before)[-1]
     real = os.replace
 
@@ -772,39 +780,42 @@ def test_an_export_whose_last_move_fails_puts_every_file_back(tmp_path, capsys, 
         return real(src, dst, *args, **kwargs)
 
     monkeypatch.setattr(os, "replace", replace)
-    code, err = kix_in_process(capsys, "skills", "export", str(KIX_R), "--out", str(out))
-    line = one_line(SimpleNamespace(stderr=err))
+    result = kix_in_process("skills", "export", str(KIX_R), "--out", str(out))
+    code = result.returncode
+    line = one_line(result)
     assert code == 1 and f"cannot write {last.name}" in line and "nothing was written" in line
     assert _contents(out) == before  # the files moved before it have their old bytes back
 
 
 @pytest.mark.skipif(not (ROOT and shutil.which("chattr")), reason="chattr +i needs root")
-def test_an_export_onto_an_immutable_file_leaves_the_folder_as_it_was(tmp_path, capsys):
-    out, before = _export_folder(tmp_path, capsys)
+def test_an_export_onto_an_immutable_file_leaves_the_folder_as_it_was(tmp_path):
+    out, before = _export_folder(tmp_path)
     locked = out / sorted(before)[len(before) // 2]
     if subprocess.run(["chattr", "+i", str(locked)], capture_output=True).returncode:
         pytest.skip("this filesystem has no immutable files")
     try:
-        code, err = kix_in_process(capsys, "skills", "export", str(KIX_R), "--out", str(out))
+        result = kix_in_process("skills", "export", str(KIX_R), "--out", str(out))
+        code = result.returncode
     finally:
         subprocess.run(["chattr", "-i", str(locked)], check=True)
-    assert code == 1 and locked.name in one_line(SimpleNamespace(stderr=err))
+    assert code == 1 and locked.name in one_line(result)
     assert _contents(out) == before
 
 
-def test_a_folder_in_the_way_of_an_export_is_refused_before_any_write(tmp_path, capsys):
-    out, before = _export_folder(tmp_path, capsys)
+def test_a_folder_in_the_way_of_an_export_is_refused_before_any_write(tmp_path):
+    out, before = _export_folder(tmp_path)
     blocked = out / sorted(before)[0]
     blocked.unlink()
     blocked.mkdir()
-    code, err = kix_in_process(capsys, "skills", "export", str(KIX_R), "--out", str(out))
-    line = one_line(SimpleNamespace(stderr=err))
+    result = kix_in_process("skills", "export", str(KIX_R), "--out", str(out))
+    code = result.returncode
+    line = one_line(result)
     assert code == 2 and f"{blocked.name} is in the way" in line
     assert sorted(p.name for p in out.iterdir()) == sorted(before)
     assert all((out / n).read_bytes() == b for n, b in before.items() if n != blocked.name)
 
 
-def test_a_failed_export_leaves_no_out_folder(tmp_path, capsys, monkeypatch):
+def test_a_failed_export_leaves_no_out_folder(tmp_path, monkeypatch):
     from kix_registry import weights
 
     def full(*args, **kwargs):
@@ -812,8 +823,9 @@ def test_a_failed_export_leaves_no_out_folder(tmp_path, capsys, monkeypatch):
 
     monkeypatch.setattr(weights, "atomic_write_bytes", full)
     out = tmp_path / "a" / "b"
-    code, err = kix_in_process(capsys, "skills", "export", str(KIX_R), "--out", str(out))
-    assert code == 1 and "No space left on device" in one_line(SimpleNamespace(stderr=err))
+    result = kix_in_process("skills", "export", str(KIX_R), "--out", str(out))
+    code = result.returncode
+    assert code == 1 and "No space left on device" in one_line(result)
     assert list(tmp_path.iterdir()) == []  # neither b nor a, which the export made
 
 
@@ -832,7 +844,7 @@ def _held_folder(path: Path):
 
 
 @pytest.mark.skipif(not LINUX, reason="flock on folders")
-def test_stale_staging_folders_are_removed_by_the_next_export_and_card(tmp_path, capsys):
+def test_stale_staging_folders_are_removed_by_the_next_export_and_card(tmp_path):
     out = tmp_path / "w"
     out.mkdir()
     stale, live = out / ".kix-export-dead", out / ".kix-export-live"
@@ -840,7 +852,8 @@ def test_stale_staging_folders_are_removed_by_the_next_export_and_card(tmp_path,
     (stale / "x.safetensors").write_bytes(b"x" * 100)  # left by kill -9: nobody holds it
     fd = _held_folder(live)
     try:
-        code, err = kix_in_process(capsys, "skills", "export", str(KIX_R), "--out", str(out))
+        result = kix_in_process("skills", "export", str(KIX_R), "--out", str(out))
+        code, err = result.returncode, result.stderr
         assert code == 0, err
         assert not stale.exists() and (live / "part").exists()
     finally:
@@ -851,7 +864,8 @@ def test_stale_staging_folders_are_removed_by_the_next_export_and_card(tmp_path,
     fd = _held_folder(live)
     try:
         args = ("ckpt", "card", str(KIX_R), "--out", str(card), "--episodes", "0", "--no-gif")
-        code, err = kix_in_process(capsys, *args)
+        result = kix_in_process(*args)
+        code, err = result.returncode, result.stderr
         assert code == 0, err
         assert not stale.exists() and (live / "part").exists() and card.is_dir()
     finally:
@@ -862,7 +876,7 @@ def test_stale_staging_folders_are_removed_by_the_next_export_and_card(tmp_path,
 
 
 def test_a_card_into_an_unwritable_empty_folder_is_refused_before_evaluating(
-    tmp_path, capsys, monkeypatch
+    tmp_path, monkeypatch
 ) -> None:
     from kix_cli import modelcard
 
@@ -881,10 +895,11 @@ def test_a_card_into_an_unwritable_empty_folder_is_refused_before_evaluating(
         undo = ["chmod", "755", str(out)]
     try:
         args = ("ckpt", "card", str(KIX_R), "--out", str(out), "--episodes", "2")
-        code, err = kix_in_process(capsys, *args)
+        result = kix_in_process(*args)
+        code = result.returncode
     finally:
         subprocess.run(undo, check=True)
-    line = one_line(SimpleNamespace(stderr=err))
+    line = one_line(result)
     assert code == 2 and f"--out {out}: cannot write in {out}" in line
     assert list(out.iterdir()) == [] and sorted(p.name for p in tmp_path.iterdir()) == ["card"]
 
@@ -926,7 +941,7 @@ def test_every_numeric_setting_declares_its_range() -> None:
             assert coerce(name, value) == value  # the default itself is inside
 
 
-def test_out_of_range_settings_are_one_line_and_exit_2(tmp_path, capsys) -> None:
+def test_out_of_range_settings_are_one_line_and_exit_2(tmp_path) -> None:
     """A deterministic sweep (bounded: a few seconds): for every setting with a declared
     range, values just and far outside it (and NaN, infinities for floats) are refused
     by ``--set`` and ``--config`` parsing; the first of each goes through ``kix train``
@@ -954,12 +969,14 @@ def test_out_of_range_settings_are_one_line_and_exit_2(tmp_path, capsys) -> None
                 read_config_file(toml)
             checked += 1
             if i == 0:
-                code, err = kix_in_process(capsys, "train", "--agent", "base", "--set",
-                                           f"{name}={text}", "--out", out)  # fmt: skip
-                line = one_line(SimpleNamespace(stderr=err))
+                result = kix_in_process("train", "--agent", "base", "--set",
+                                        f"{name}={text}", "--out", out)  # fmt: skip
+                code = result.returncode
+                line = one_line(result)
                 assert code == 2 and line.startswith(f"error: {name} must be"), (name, line)
-    code, err = kix_in_process(capsys, "train", "--config", str(toml), "--out", out)
-    assert code == 2 and f"--config {toml}: " in one_line(SimpleNamespace(stderr=err))
+    result = kix_in_process("train", "--config", str(toml), "--out", out)
+    code = result.returncode
+    assert code == 2 and f"--config {toml}: " in one_line(result)
     assert checked > 60 and not (tmp_path / "x.ckpt").exists()
     assert time.monotonic() - started < 30  # refusals come before any work
 
@@ -972,15 +989,16 @@ def test_out_of_range_settings_are_one_line_and_exit_2(tmp_path, capsys) -> None
         (["--interaction-cost", "-1"], "Invalid value"),  # typer's own range check
     ],
 )
-def test_flags_are_range_checked_like_settings(tmp_path, capsys, args, expected) -> None:
+def test_flags_are_range_checked_like_settings(tmp_path, args, expected) -> None:
     argv = ["train", "--agent", "base", "--envs", "2", *args, "--out", str(tmp_path / "x.ckpt")]
     if expected == "Invalid value":  # typer's usage panel: exit 2, no traceback
-        result = kix(*argv)
+        result = kix_in_process(*argv)
         assert result.returncode == 2 and expected in result.stderr
         assert "Traceback" not in result.stderr
         return
-    code, err = kix_in_process(capsys, *argv)
-    assert code == 2 and expected in one_line(SimpleNamespace(stderr=err))
+    result = kix_in_process(*argv)
+    code = result.returncode
+    assert code == 2 and expected in one_line(result)
     assert list(tmp_path.iterdir()) == []
 
 
@@ -1008,10 +1026,11 @@ def test_the_api_checks_ranges_too() -> None:
     ],
     ids=["eval", "render", "plan", "card", "train"],
 )
-def test_a_non_minigrid_env_is_one_line_everywhere(tmp_path, capsys, args) -> None:
+def test_a_non_minigrid_env_is_one_line_everywhere(tmp_path, args) -> None:
     argv = [a.replace("{tmp}", str(tmp_path)) for a in args]
-    code, err = kix_in_process(capsys, *argv)
-    line = one_line(SimpleNamespace(stderr=err))
+    result = kix_in_process(*argv)
+    code = result.returncode
+    line = one_line(result)
     assert code == 2 and "CartPole-v1 is not a MiniGrid environment" in line
     assert list(tmp_path.iterdir()) == []
 
@@ -1038,11 +1057,12 @@ def _full_disk_at_checkpoints(monkeypatch) -> None:
 
 
 def test_a_full_disk_is_one_line_and_the_last_checkpoint_stays(
-    base_run, tmp_path, capsys, monkeypatch
+    base_run, tmp_path, monkeypatch
 ) -> None:
     _full_disk_at_checkpoints(monkeypatch)
     new = tmp_path / "new.ckpt"
-    code, err = kix_in_process(capsys, "train", *BASE, "--frames", "128", "--out", str(new))
+    result = kix_in_process("train", *BASE, "--frames", "128", "--out", str(new))
+    code, err = result.returncode, result.stderr
     line = err.strip().splitlines()[-1]
     assert code == 1 and line.startswith("error: no space left on /")
     assert f"writing {new}; no checkpoint was saved" in line
@@ -1050,7 +1070,8 @@ def test_a_full_disk_is_one_line_and_the_last_checkpoint_stays(
     assert sorted(p.name for p in tmp_path.iterdir()) == ["new.csv"]  # no checkpoint, no .tmp
     run = copy_run(base_run, tmp_path)
     before = run.read_bytes()
-    code, err = kix_in_process(capsys, "train", "--resume", str(run), "--frames", "512")
+    result = kix_in_process("train", "--resume", str(run), "--frames", "512")
+    code, err = result.returncode, result.stderr
     line = err.strip().splitlines()[-1]
     assert code == 1 and f"writing {run}; the last checkpoint ({run}) is intact" in line
     assert "Traceback" not in err and "internal error" not in err
@@ -1058,9 +1079,7 @@ def test_a_full_disk_is_one_line_and_the_last_checkpoint_stays(
     assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
 
 
-def test_a_failing_tensorboard_writer_warns_once_and_the_run_goes_on(
-    tmp_path, capsys, monkeypatch
-) -> None:
+def test_a_failing_tensorboard_writer_warns_once_and_the_run_goes_on(tmp_path, monkeypatch) -> None:
     import errno
 
     pytest.importorskip("tensorboard")
@@ -1072,7 +1091,8 @@ def test_a_failing_tensorboard_writer_warns_once_and_the_run_goes_on(
     monkeypatch.setattr(event_file_writer._AsyncWriterThread, "_run", full)
     out, board = tmp_path / "t.ckpt", tmp_path / "tb"
     args = ("train", *BASE, "--frames", "256", "--out", str(out), "--tensorboard", str(board))
-    code, err = kix_in_process(capsys, *args)
+    result = kix_in_process(*args)
+    code, err = result.returncode, result.stderr
     assert code == 0, err
     assert err.count("warning: TensorBoard events stopped: No space left on device") == 1
     assert "Traceback" not in err and "Exception in thread" not in err
@@ -1100,7 +1120,7 @@ def test_sigterm_right_after_the_start_is_a_clean_interrupt(tmp_path) -> None:
     assert not lock.exists()
 
 
-def test_an_unreachable_ray_address_is_one_line_within_its_bound(monkeypatch, capsys) -> None:
+def test_an_unreachable_ray_address_is_one_line_within_its_bound(monkeypatch) -> None:
     pytest.importorskip("ray")
     monkeypatch.setenv("KIX_RAY_CONNECT_TIMEOUT", "1.5")
     for command in (
@@ -1108,22 +1128,23 @@ def test_an_unreachable_ray_address_is_one_line_within_its_bound(monkeypatch, ca
         ["train", "--agent", "base", "--rollout-workers", "2", "--envs", "2"],
     ):
         started = time.monotonic()
-        code, err = kix_in_process(
-            capsys, *command, "--backend", "ray", "--ray-address", "127.0.0.1:1"
-        )
-        line = one_line(SimpleNamespace(stderr=err))
+        result = kix_in_process(*command, "--backend", "ray", "--ray-address", "127.0.0.1:1")
+        code, err = result.returncode, result.stderr
+        line = one_line(result)
         assert code == 1 and "cannot reach the Ray cluster at 127.0.0.1:1 within 1.5 s" in line
         assert time.monotonic() - started < 15  # the bound, plus kix's own start
     monkeypatch.setenv("KIX_RAY_CONNECT_TIMEOUT", "soon")
-    code, err = kix_in_process(capsys, "eval", "--ckpt", "planner", "--env", "1dlhb",
-                               "--backend", "ray", "--ray-address", "127.0.0.1:1")  # fmt: skip
+    result = kix_in_process("eval", "--ckpt", "planner", "--env", "1dlhb",
+                            "--backend", "ray", "--ray-address", "127.0.0.1:1")  # fmt: skip
+    code, err = result.returncode, result.stderr
     assert code == 1 and "KIX_RAY_CONNECT_TIMEOUT must be a number of seconds" in err
 
 
-def test_the_planner_under_backend_ray_says_it_plays_here(capsys) -> None:
+def test_the_planner_under_backend_ray_says_it_plays_here() -> None:
     pytest.importorskip("ray")
-    code, err = kix_in_process(capsys, "eval", "--ckpt", "planner", "--env", "1dlhb",
-                               "--episodes", "1", "--backend", "ray")  # fmt: skip
+    result = kix_in_process("eval", "--ckpt", "planner", "--env", "1dlhb",
+                            "--episodes", "1", "--backend", "ray")  # fmt: skip
+    code, err = result.returncode, result.stderr
     assert code == 0, err
     assert "note: the planner plays its episodes in this process" in err
 
@@ -1225,10 +1246,11 @@ def test_sigterm_to_a_ray_evaluation_is_a_clean_interrupt() -> None:
         "card-out",
     ],  # fmt: skip
 )
-def test_bad_paths_are_exit_2_in_every_command(tmp_path, capsys, args, expected) -> None:
+def test_bad_paths_are_exit_2_in_every_command(tmp_path, args, expected) -> None:
     (tmp_path / "f").write_text("a file where a folder is wanted")
     argv = [a.replace("{tmp}", str(tmp_path)) for a in args]
-    code, err = kix_in_process(capsys, *argv)
-    line = one_line(SimpleNamespace(stderr=err))
+    result = kix_in_process(*argv)
+    code = result.returncode
+    line = one_line(result)
     assert code == 2 and expected.replace("{tmp}", str(tmp_path)) in line, line
     assert sorted(p.name for p in tmp_path.iterdir()) == ["f"]  # nothing written

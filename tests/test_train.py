@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from kix_cli.checkpoint import load_checkpoint
-from tests.conftest import TINY, kix, metrics, one_line
+from tests.conftest import TINY, kix_in_process, metrics, one_line
 
 
 def test_kix_r_runs_both_stages_and_saves_everything(kix_r_run) -> None:
@@ -59,7 +59,7 @@ def test_resume_continues_without_repeating_pretraining(kix_r_run, tmp_path) -> 
     copy.write_bytes(out.read_bytes())
     before = load_checkpoint(copy)
     target = before.counters["stage_frames"]["meta"] + 500
-    result = kix("train", "--resume", str(copy), "--frames", str(target), "--json")
+    result = kix_in_process("train", "--resume", str(copy), "--frames", str(target), "--json")
     assert result.returncode == 0, result.stderr
     after = load_checkpoint(copy)
     assert after.counters["stage_frames"]["skills"] == before.counters["stage_frames"]["skills"]
@@ -79,7 +79,7 @@ def test_base_runs_and_is_reproducible(tmp_path) -> None:
     runs = []
     for name in ("a", "b"):
         out = tmp_path / f"{name}.ckpt"
-        result = kix(
+        result = kix_in_process(
             "train", "--agent", "base", "--env", "1dlhb", "--frames", "512", "--seed", "3",
             "--out", str(out), "--json", *TINY,
         )  # fmt: skip
@@ -93,7 +93,7 @@ def test_base_runs_and_is_reproducible(tmp_path) -> None:
 
 def test_kix_a_has_no_reach_skill(tmp_path) -> None:
     out = tmp_path / "a.ckpt"
-    result = kix(
+    result = kix_in_process(
         "train", "--agent", "kix-a", "--frames", "300", "--pretrain-frames", "256",
         "--no-mask-preconditions", "--interaction-cost", "0", "--meta-discount", "decision",
         "--out", str(out), *TINY,
@@ -124,7 +124,7 @@ def test_resume_refuses_bad_files_with_one_line(kix_r_run, tmp_path) -> None:
     good, _ = kix_r_run
     for kind, path in _bad_files(tmp_path, good).items():
         before = path.read_bytes() if path.exists() else None
-        result = kix("train", "--resume", str(path))
+        result = kix_in_process("train", "--resume", str(path))
         assert result.returncode != 0, kind
         lines = result.stderr.strip().splitlines()
         assert len(lines) == 1 and "cannot resume" in lines[0], (kind, result.stderr)
@@ -134,7 +134,7 @@ def test_resume_refuses_bad_files_with_one_line(kix_r_run, tmp_path) -> None:
 def test_existing_output_is_not_overwritten(kix_r_run) -> None:
     good, _ = kix_r_run
     before = good.read_bytes()
-    result = kix("train", "--agent", "base", "--out", str(good))
+    result = kix_in_process("train", "--agent", "base", "--out", str(good))
     assert result.returncode == 2 and "--resume" in result.stderr
     assert good.read_bytes() == before
 
@@ -149,7 +149,7 @@ def test_existing_output_is_not_overwritten(kix_r_run) -> None:
     ],
 )
 def test_bad_flags_are_one_line_usage_errors(args, message, tmp_path) -> None:
-    result = kix("train", *args, "--out", str(tmp_path / "x.ckpt"))
+    result = kix_in_process("train", *args, "--out", str(tmp_path / "x.ckpt"))
     assert result.returncode == 2
     assert message in result.stderr and len(result.stderr.strip().splitlines()) == 1
 
@@ -169,7 +169,7 @@ def test_fast_observations_are_the_default() -> None:
 def test_skills_from_reuses_skills_without_pretraining(kix_r_run, tmp_path) -> None:
     source, _ = kix_r_run
     out = tmp_path / "full.ckpt"
-    result = kix(
+    result = kix_in_process(
         "train", "--agent", "kix-r", "--env", "full", "--frames", "200",
         "--skills-from", str(source), "--out", str(out), *TINY,
     )  # fmt: skip
@@ -185,7 +185,7 @@ def test_skills_from_reuses_skills_without_pretraining(kix_r_run, tmp_path) -> N
 
 def test_skills_from_refuses_another_variant(kix_r_run, tmp_path) -> None:
     source, _ = kix_r_run
-    result = kix(
+    result = kix_in_process(
         "train", "--agent", "kix-a", "--skills-from", str(source),
         "--out", str(tmp_path / "a.ckpt"), *TINY,
     )  # fmt: skip
@@ -198,7 +198,7 @@ def test_init_from_starts_from_every_network_under_new_settings(kix_r_run, tmp_p
     settings (another explore mode) apply, and the source's frames stay on record."""
     source, _ = kix_r_run
     out = tmp_path / "warm.ckpt"
-    result = kix(
+    result = kix_in_process(
         "train", "--agent", "kix-r", "--env", "1dlhb", "--frames", "64", "--init-from",
         str(source), "--explore-mode", "revisit", "--out", str(out), *TINY,
         # Learning rate 0: the networks after training are those it started from.
@@ -213,7 +213,7 @@ def test_init_from_starts_from_every_network_under_new_settings(kix_r_run, tmp_p
     assert after.counters["inherited_meta_frames"] == before.counters["stage_frames"]["meta"] > 0
     for key, tensor in before.modules["meta"].items():
         assert torch.equal(tensor, after.modules["meta"][key])
-    info = json.loads(kix("ckpt", "info", str(out), "--json").stdout)
+    info = json.loads(kix_in_process("ckpt", "info", str(out), "--json").stdout)
     assert info["frames"]["meta_inherited"] == before.counters["stage_frames"]["meta"]
     for name in before.skill_names():
         for key, tensor in before.skill_state(name).items():
@@ -222,7 +222,7 @@ def test_init_from_starts_from_every_network_under_new_settings(kix_r_run, tmp_p
 
 def test_init_from_refuses_a_meta_policy_of_other_features(kix_r_run, tmp_path) -> None:
     source, _ = kix_r_run
-    result = kix(
+    result = kix_in_process(
         "train", "--agent", "kix-r", "--frames", "64", "--init-from", str(source),
         "--history-features", "--out", str(tmp_path / "w.ckpt"), *TINY,
     )  # fmt: skip
@@ -265,7 +265,7 @@ def test_skills_from_bundled_starts_from_the_shipped_weights(tmp_path, agent) ->
     from kix_registry.weights import load_weights
 
     out = tmp_path / "b.ckpt"
-    result = kix(
+    result = kix_in_process(
         "train", "--agent", agent, "--frames", "100", "--skills-from", "bundled",
         "--out", str(out), *TINY,
     )  # fmt: skip
@@ -291,7 +291,7 @@ def test_meta_stage_logs_failed_interactions_and_in_situ_skill_success(kix_r_run
 
 def test_explore_option_and_relation_features_can_be_turned_off(tmp_path) -> None:
     out = tmp_path / "plain.ckpt"
-    result = kix(
+    result = kix_in_process(
         "train", "--agent", "kix-r", "--env", "1dlhb", "--skills-from", "bundled",
         "--frames", "300", "--no-explore-option", "--no-relation-features", "--out", str(out),
         *TINY,
@@ -299,14 +299,16 @@ def test_explore_option_and_relation_features_can_be_turned_off(tmp_path) -> Non
     assert result.returncode == 0, result.stderr
     config = load_checkpoint(out).module_specs["meta"]["config"]
     assert "explore" not in config["interactions"] and not config["relation_features"]
-    paper = kix(
+    paper = kix_in_process(
         "train", "--agent", "kix-r", "--env", "1dlhb", "--skills-from", "bundled",
         "--frames", "100", "--preset", "paper", "--out", str(tmp_path / "paper.ckpt"), *TINY,
     )  # fmt: skip
     assert paper.returncode == 0, paper.stderr
     config = load_checkpoint(tmp_path / "paper.ckpt").module_specs["meta"]["config"]
     assert "explore" not in config["interactions"] and not config["relation_features"]
-    evaluated = kix("eval", "--ckpt", str(out), "--episodes", "2", "--workers", "1", "--json")
+    evaluated = kix_in_process(
+        "eval", "--ckpt", str(out), "--episodes", "2", "--workers", "1", "--json"
+    )
     assert evaluated.returncode == 0, evaluated.stderr
     assert json.loads(evaluated.stdout)["agents"][0]["episodes"] == 2
 
@@ -316,7 +318,9 @@ def test_print_config_round_trips_and_set_reaches_the_checkpoint(tmp_path) -> No
     over the file; the run's checkpoint holds exactly the settings chosen."""
     from kix_cli.learning.config import TrainConfig
 
-    printed = kix("train", "--env", "full", "--set", "meta_ppo.lr=1e-4", "--print-config")
+    printed = kix_in_process(
+        "train", "--env", "full", "--set", "meta_ppo.lr=1e-4", "--print-config"
+    )
     assert printed.returncode == 0 and not printed.stderr.strip(), printed.stderr
     assert 'env = "KIX/ObstructedMaze-Full-Task0-v0"' in printed.stdout
     edited = printed.stdout.replace("\nenvs = 16\n", "\nenvs = 3\n")
@@ -329,7 +333,7 @@ def test_print_config_round_trips_and_set_reaches_the_checkpoint(tmp_path) -> No
     read_back = apply_settings(make_config(), read_config_file(config_file))
     assert to_toml(read_back) == edited  # nothing lost on the way back
     out = tmp_path / "b.ckpt"
-    result = kix(
+    result = kix_in_process(
         "train", "--config", str(config_file), "--envs", "2", "--frames", "256",
         "--set", "skill_ppo.epochs=1", "--set", "exp_size=64", "--out", str(out),
         "--save-every", "600",
@@ -361,10 +365,10 @@ def test_bad_settings_are_refused_with_the_fix(assignment, message) -> None:
 
 
 def test_bad_settings_are_one_line_usage_errors(tmp_path) -> None:
-    result = kix("train", "--set", "metappo.lr=1", "--out", str(tmp_path / "x.ckpt"))
+    result = kix_in_process("train", "--set", "metappo.lr=1", "--out", str(tmp_path / "x.ckpt"))
     assert result.returncode == 2
     assert "unknown setting 'metappo.lr': did you mean meta_ppo.lr" in one_line(result)
-    missing = kix("train", "--config", "no-such.toml", "--out", str(tmp_path / "x.ckpt"))
+    missing = kix_in_process("train", "--config", "no-such.toml", "--out", str(tmp_path / "x.ckpt"))
     assert missing.returncode == 2 and "--config no-such.toml: no such file" in one_line(missing)
     assert not list(tmp_path.iterdir())
 
@@ -372,11 +376,13 @@ def test_bad_settings_are_one_line_usage_errors(tmp_path) -> None:
 def test_resume_refuses_settings_that_contradict_the_run(kix_r_run, tmp_path) -> None:
     out, _ = kix_r_run
     before = out.read_bytes()
-    result = kix(
+    result = kix_in_process(
         "train", "--resume", str(out), "--set", "meta_ppo.lr=1", "--out", str(tmp_path / "r.ckpt")
     )
     assert result.returncode == 2
     assert "meta_ppo.lr=1.0 (checkpoint: " in one_line(result)
-    printed = kix("train", "--resume", str(out), "--set", "frames=9999", "--print-config")
+    printed = kix_in_process(
+        "train", "--resume", str(out), "--set", "frames=9999", "--print-config"
+    )
     assert printed.returncode == 0 and "\nframes = 9999\n" in printed.stdout  # may change
     assert out.read_bytes() == before

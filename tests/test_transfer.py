@@ -7,13 +7,13 @@ import json
 import torch
 
 from kix_cli.checkpoint import load_checkpoint
-from tests.conftest import kix
+from tests.conftest import kix_in_process
 
 
 def test_transfer_trains_a_new_meta_policy_over_frozen_skills(kix_r_run, tmp_path) -> None:
     source, _ = kix_r_run
     out = tmp_path / "t.ckpt"
-    result = kix(
+    result = kix_in_process(
         "transfer", "--skills-from", str(source), "--env", "full", "--frames", "200",
         "--envs", "2", "--episodes", "2", "--out", str(out), "--json",
     )  # fmt: skip
@@ -33,10 +33,10 @@ def test_transfer_swaps_in_one_exported_skill(kix_r_run, tmp_path) -> None:
 
     source, _ = kix_r_run
     exported = tmp_path / "exported"
-    assert kix("skills", "export", str(source), "--out", str(exported)).returncode == 0
+    assert kix_in_process("skills", "export", str(source), "--out", str(exported)).returncode == 0
     swap = exported / "open.kix-r.safetensors"
     out = tmp_path / "swapped.ckpt"
-    result = kix(
+    result = kix_in_process(
         "transfer", "--skills-from", "bundled", "--skill", f"open={swap}", "--frames", "100",
         "--envs", "2", "--episodes", "0", "--out", str(out),
     )  # fmt: skip
@@ -44,7 +44,9 @@ def test_transfer_swaps_in_one_exported_skill(kix_r_run, tmp_path) -> None:
     after = load_checkpoint(out)
     for key, tensor in load_weights(swap).module.state_dict().items():
         assert torch.equal(tensor, after.skill_state("open")[key])
-    bad = kix("transfer", "--skills-from", "bundled", "--skill", "open", "--out", str(out))
+    bad = kix_in_process(
+        "transfer", "--skills-from", "bundled", "--skill", "open", "--out", str(out)
+    )
     assert bad.returncode == 2 and "NAME=PATH" in bad.stderr
 
 
@@ -53,7 +55,7 @@ def test_transfer_takes_a_bundled_checkpoint_by_name(tmp_path) -> None:
     from kix_cli.checkpoints import BUNDLED_DIR
 
     out = tmp_path / "named.ckpt"
-    result = kix(
+    result = kix_in_process(
         "transfer", "--skills-from", "kix-r-task0", "--env", "1dlhb", "--frames", "100",
         "--envs", "2", "--episodes", "0", "--out", str(out),
     )  # fmt: skip
@@ -64,8 +66,10 @@ def test_transfer_takes_a_bundled_checkpoint_by_name(tmp_path) -> None:
             assert torch.equal(tensor, after.skill_state(name)[key])
     # Frames once: the skills' pretraining and the source's meta stage they were
     # fine-tuned on, not every fine-tuning frame again for each of the six skills.
-    info = json.loads(kix("ckpt", "info", str(out), "--json").stdout)["frames"]
-    source_info = json.loads(kix("ckpt", "info", "kix-r-task0", "--json").stdout)["frames"]
+    info = json.loads(kix_in_process("ckpt", "info", str(out), "--json").stdout)["frames"]
+    source_info = json.loads(kix_in_process("ckpt", "info", "kix-r-task0", "--json").stdout)[
+        "frames"
+    ]
     assert info["pretraining_inherited"] == source_info["pretraining_inherited"]
     assert info["finetuning_inherited"] == source_info["total"] + source_info["meta_inherited"]
     assert info["in_all"] == info["total"] + source_info["in_all"]

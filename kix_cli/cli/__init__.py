@@ -114,6 +114,7 @@ def main(argv: list[str] | None = None) -> None:
     from kix_cli.cli import display
 
     display.INTERRUPT_REPORTED.clear()
+    _State.debug = False  # until --debug is read: a usage error never sees the callback
     _wide_when_piped()
     try:
         previous = signal.signal(signal.SIGTERM, signal.default_int_handler)
