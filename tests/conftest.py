@@ -144,3 +144,16 @@ def kix_r_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
     return out, json.loads(result.stdout)
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    """A local Ray instance (``ray.init(num_cpus=2)``) for one test module, shut down
+    after it; one an earlier test left running is used and left as it was."""
+    ray = pytest.importorskip("ray", reason='the ray extra (pip install -e ".[ray]")')
+    started = not ray.is_initialized()
+    if started:
+        ray.init(num_cpus=2, include_dashboard=False, configure_logging=False, log_to_driver=False)
+    yield ray
+    if started:
+        ray.shutdown()

@@ -21,17 +21,6 @@ from typer.testing import CliRunner
 from kix_cli.learning.rollouts import ray_collectors, split_evenly
 
 
-@pytest.fixture(scope="module")
-def local_ray():
-    ray = pytest.importorskip("ray", reason='the ray extra (pip install -e ".[ray]")')
-    started = not ray.is_initialized()  # else kept as an earlier test left it
-    if started:
-        ray.init(num_cpus=2, include_dashboard=False, configure_logging=False, log_to_driver=False)
-    yield ray
-    if started:
-        ray.shutdown()
-
-
 def test_split_evenly_keeps_order_and_balances() -> None:
     assert split_evenly(list(range(5)), 2) == [[0, 1, 2], [3, 4]]
     assert split_evenly(list(range(4)), 3) == [[0, 1], [2], [3]]

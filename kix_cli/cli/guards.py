@@ -15,12 +15,11 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from kix_cli.cli.errors import fail
+from kix_cli.learning.ranges import MAX_SEED
 
 if TYPE_CHECKING:
     from kix_registry.manager import SkillRegistry
 
-# numpy seeds must stay below 2**32, and a run reseeds with seed + updates on resume.
-MAX_SEED = 2**31 - 1
 # Resets looked at before deciding that no skill can ever apply on an environment.
 PROBE_RESETS = 5
 

@@ -29,11 +29,6 @@ def locate(env: ObstructedMaze_Full_V1, obj: object) -> tuple[int, int] | None:
     return None
 
 
-def room_index(env: ObstructedMaze_Full_V1, room: Room) -> tuple[int, int]:
-    """(column, row) of ``room`` in the room grid."""
-    return room.top[0] // (env.room_size - 1), room.top[1] // (env.room_size - 1)
-
-
 def interior_room(env: ObstructedMaze_Full_V1, pos: tuple[int, int]) -> Room | None:
     """The room whose interior (walls and doorways excluded) contains ``pos``."""
     x, y = int(pos[0]), int(pos[1])

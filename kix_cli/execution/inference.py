@@ -54,15 +54,15 @@ class _NumpyKixCNN:
         self.critic_act = _HEADS[type(module.critic[1])]
         self._ptrs: tuple[int, ...] = ()
         self._arrays: list[np.ndarray] = []
-        # The Parameter objects stay the same for the module's life (optimiser steps,
-        # load_state_dict and share_memory_ change their data, not them), and walking
+        # The Parameter objects stay the same for the module's life (optimiser steps and
+        # load_state_dict change their data, not them), and walking
         # module.parameters() on every call cost a tenth of a rollout tick.
         self._params = list(module.parameters())
 
     def _weights(self) -> list[np.ndarray]:
         params = self._params
         ptrs = tuple(p.data_ptr() for p in params)
-        if ptrs != self._ptrs:  # storage moved (share_memory_, a reload): new views
+        if ptrs != self._ptrs:  # storage replaced (param.data = ...): new views
             self._arrays = [p.detach().numpy() for p in params]
             self._ptrs = ptrs
         return self._arrays

@@ -128,8 +128,8 @@ class Recommender:
         self._grid_ok = np.isin(rules, ("no", "any"))
         self._cache: dict[bytes, tuple[torch.Tensor, torch.Tensor]] = {}
         self._cache_version: tuple[int, ...] | None = None
-        # The Parameter objects stay the same for the module's life (optimiser steps,
-        # load_state_dict and share_memory_ change their data, not them): walking
+        # The Parameter objects stay the same for the module's life (optimiser steps and
+        # load_state_dict change their data, not them): walking
         # policy.parameters() for every decision's version check cost 20x more.
         self._params = list(policy.parameters())
         # Acting scores graphs in numpy (the same function, a few times faster on the

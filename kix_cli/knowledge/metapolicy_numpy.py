@@ -116,7 +116,7 @@ class NumpyMetaPolicy:
 
     def _weights(self) -> dict[str, np.ndarray]:
         ptrs = tuple(p.data_ptr() for p in self._params.values())
-        if ptrs != self._ptrs:  # storage moved (share_memory_, a reload): new views
+        if ptrs != self._ptrs:  # storage replaced (param.data = ...): new views
             self._arrays = {k: p.detach().numpy() for k, p in self._params.items()}
             self._ptrs = ptrs
         return self._arrays

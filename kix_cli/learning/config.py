@@ -20,11 +20,7 @@ from typing import Annotated, Any
 
 from kix_cli.learning.choices import PRESETS
 from kix_cli.learning.ppo import PPOConfig
-from kix_cli.learning.ranges import above, at_least, between
-
-# The largest seed: numpy's generators take 32 bits, and a resumed run reseeds with
-# seed + updates.
-MAX_SEED = 2**31 - 1
+from kix_cli.learning.ranges import MAX_SEED, above, at_least, between
 
 
 @dataclass

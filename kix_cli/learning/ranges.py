@@ -14,6 +14,10 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
+# The largest seed: numpy's generators take 32 bits, and a resumed run reseeds with
+# seed + updates. ``TrainConfig.seed`` and every command's ``--seed`` are checked against it.
+MAX_SEED = 2**31 - 1
+
 
 @dataclass(frozen=True)
 class Range:
