@@ -182,6 +182,35 @@ def test_directed_walk_faces_the_locked_door_of_the_key_in_hand(carried) -> None
     assert front is not None and front.type == "door" and front.is_locked
 
 
+@pytest.mark.parametrize("carried", ["red", None])
+def test_each_explore_mode_is_one_explorer_planning_on_the_same_map(carried) -> None:
+    """The four modes behind one interface: step never walks, frontier walks to the
+    nearest unseen cell, revisit too while there is one, and directed first walks to
+    the door of the key in hand (a walk new objects in view do not end)."""
+    from kix_cli.execution.exploration import EXPLORERS, Walk, explorer
+    from kix_cli.learning.choices import EXPLORE_MODES
+
+    assert tuple(EXPLORERS) == EXPLORE_MODES
+
+    def build(env):
+        for y in range(1, 10):
+            env.grid.set(7, y, Wall())
+        env.grid.set(7, 5, Door("red", is_locked=True))
+        env.agent_pos, env.agent_dir = (5, 5), 0
+
+    env, obs, ego = _walled_scene(build)
+    env.unwrapped.carrying = Key(carried) if carried else None
+    obs = _play(env, ego, obs, (0, 0, FORWARD, FORWARD, 0))
+    image = obs["image"]
+    frontier, unlock = ego.plan_frontier(), ego.plan_to_unlock(image)
+    assert frontier and bool(unlock) == (carried == "red")
+    assert explorer("step").plan(ego, image) is None
+    assert explorer("frontier").plan(ego, image) == Walk(frontier)
+    assert explorer("revisit").plan(ego, image) == Walk(frontier)
+    expected = Walk(unlock, interruptible=False) if unlock else Walk(frontier)
+    assert explorer("directed").plan(ego, image) == expected
+
+
 @pytest.mark.parametrize("mode", ["step", "frontier", "revisit", "directed"])
 def test_explore_modes_walk_only_where_they_say(mode: str) -> None:
     """Nothing to explore in a closed room: step and frontier take single random

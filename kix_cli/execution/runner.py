@@ -29,18 +29,14 @@ decisions. A meta-policy with the explore option (see
 visible; that choice is a meta decision of one step, rewarded only by the goal (and
 charged ``interaction_cost``).
 
-Directed exploration (``explore_mode="frontier"``, beyond the paper): instead of one
-random step, exploring walks the shortest known-free path to the nearest cell the
-agent has never seen, planned on its own dead-reckoned map
-(:class:`~kix_cli.knowledge.egomap.EgoMap`, built from its observations and moves
-only). The walk ends when it faces that cell, when an object it had not seen comes
-into view, or when the episode ends; chosen by the meta level it is one decision.
-With nothing left to explore it falls back to the random step, or, with
-``explore_mode="revisit"``, walks to the known free cell it saw longest ago, so that
-what it saw there (a locked door for the key now in hand) comes back into view.
-``explore_mode="directed"`` adds one more walk, before the others: with a key in
-hand and a locked door of its colour on the map, to face that door (not ended by
-objects coming into view on the way).
+Directed exploration (``explore_mode`` ``frontier``, ``revisit``, ``directed``,
+beyond the paper; :mod:`kix_cli.execution.exploration` has one class per mode):
+instead of one random step, exploring walks a path planned on the agent's own
+dead-reckoned map (:class:`~kix_cli.knowledge.egomap.EgoMap`, built from its
+observations and moves only). An interruptible walk ends when an object it had not
+seen comes into view; every walk ends when its plan is done or the episode ends.
+Chosen by the meta level a walk is one decision; with no walk to take the runner
+takes the random step.
 
 Failing fast (``fail_fast=True``, beyond the paper): an interaction whose declared
 preconditions visibly fail when it is recommended (``open`` on a locked door,
@@ -68,15 +64,14 @@ import torch
 from kix_registry import InteractionState, Skill
 from kix_registry.policy import encode_observation
 
+from kix_cli.execution.exploration import Exploration, explorer, random_step, recall
 from kix_cli.execution.inference import log_softmax, policy_forward
 from kix_cli.interaction.recommender import EXPLORE, Decision, Recommender
 from kix_cli.knowledge.egomap import EgoMap
 from kix_cli.knowledge.fast_graphs import GraphCache
 from kix_cli.knowledge.graphs import with_history
-from kix_cli.knowledge.memory import ObjectMemory, memory_cell, with_memory
-from kix_cli.learning.choices import EXPLORE_MODES
+from kix_cli.knowledge.memory import ObjectMemory, with_memory
 
-_EXPLORE_ACTIONS = (0, 1, 2)  # MiniGrid: left, right, forward
 _NOOP = 6  # MiniGrid's "done": changes nothing, costs one step
 # The share of attempts the feasibility head rates hopeless that run anyway.
 _TRY_HOPELESS = 0.2
@@ -87,20 +82,6 @@ _T = TypeVar("_T")
 #: A generator that yields ``(environment index, action)`` before each low-level step,
 #: is sent that step's :data:`StepOutcome` and returns ``T`` (see :meth:`KixRunner.steps`).
 Steps = Generator[tuple[int, int], StepOutcome, _T]
-
-
-@dataclass
-class Exploration:
-    """A frontier walk in progress: the planned actions left, and its meta decision
-    (``None`` when no object was visible and the runner explored on its own)."""
-
-    actions: list[int]
-    decision: Decision | None
-    known_ids: frozenset[int]
-    steps: int = 0
-    # False for a walk to a known place (the carried key's door): objects coming
-    # into view on the way do not end it.
-    interruptible: bool = True
 
 
 @dataclass
@@ -211,10 +192,7 @@ class KixRunner:
     ) -> None:
         if variant not in ("kix-a", "kix-r"):
             raise ValueError(f"unknown KIX variant {variant!r}")
-        if explore_mode not in EXPLORE_MODES:
-            raise ValueError(
-                f"unknown explore mode {explore_mode!r} (known: {', '.join(EXPLORE_MODES)})"
-            )
+        self.explorer = explorer(explore_mode)  # a ValueError for an unknown mode
         if variant == "kix-r" and "reach" not in policies:
             raise ValueError("kix-r needs a 'reach' skill")
         self.envs = list(envs)
@@ -410,8 +388,7 @@ class KixRunner:
         return [np.argmax(p / q, axis=1) for p, q in zip(probs, noise)]
 
     def _explore_action(self, i: int) -> int:
-        rng = self.rngs[i] if self.per_episode else self.rng
-        return int(rng.choice(_EXPLORE_ACTIONS))
+        return random_step(self.rngs[i] if self.per_episode else self.rng)
 
     def _explore(self, i: int, decision: Decision, result: TickResult) -> Steps[None]:
         """The explore option: one exploration step, then straight back to the meta
@@ -439,25 +416,15 @@ class KixRunner:
     def _begin_exploration(
         self, i: int, decision: Decision | None, result: TickResult
     ) -> Steps[bool]:
-        """Start a frontier walk and take its first step; False if there is none
+        """Start the explorer's walk and take its first step; False if there is none
         (random-step mode, or nothing left to explore)."""
         ego = self.maps[i]
         # Fail-fast and the reachability mask keep a map in step mode too; it still
         # explores by random steps.
-        if ego is None or self.explore_mode == "step":
+        walk = self.explorer.plan(ego, self.obs[i]["image"]) if ego is not None else None
+        if walk is None:
             return False
-        actions = []
-        if self.explore_mode == "directed":
-            actions = ego.plan_to_unlock(self.obs[i]["image"])
-        interruptible = not actions
-        if not actions:
-            actions = ego.plan_frontier()
-        if not actions and self.explore_mode in ("revisit", "directed"):
-            actions = ego.plan_revisit()
-        if not actions:
-            return False
-        known = frozenset(int(v) for v in np.unique(self.obs[i]["object_ids"]))
-        self.explorations[i] = Exploration(actions, decision, known, interruptible=interruptible)
+        self._walk(i, walk.actions, decision, walk.interruptible)
         yield from self._continue_exploration(i, result)
         return True
 
@@ -470,29 +437,27 @@ class KixRunner:
         """Walk, over the agent's own map, to face a remembered object's last known
         cell: one meta decision (an exploration), not ended by what comes into view.
         With no known way there it fails at once, after one no-op step."""
-        ego = self.maps[i]
-        actions = ego.plan_to_face_cell(*memory_cell(ego, instance, decision.target_node))
-        if not actions:
+        walk = recall(self.maps[i], instance, decision.target_node)
+        if walk is None:
             yield from self._fail_fast(i, decision, result)
             return
-        known = frozenset(int(v) for v in np.unique(self.obs[i]["object_ids"]))
-        self.explorations[i] = Exploration(actions, decision, known, interruptible=False)
+        self._walk(i, walk.actions, decision, walk.interruptible)
         yield from self._continue_exploration(i, result)
+
+    def _walk(
+        self, i: int, actions: list[int], decision: Decision | None, interruptible: bool
+    ) -> None:
+        self.explorations[i] = Exploration.start(
+            actions, decision, self.obs[i]["object_ids"], interruptible
+        )
 
     def _continue_exploration(self, i: int, result: TickResult) -> Steps[None]:
         walk = self.explorations[i]
-        action = walk.actions.pop(0)
-        reward, terminated, truncated, _ = yield from self._advance(i, action, result)
-        walk.steps += 1
+        reward, terminated, truncated, _ = yield from self._advance(i, walk.next_action(), result)
         self.explore_steps += 1
         ended = bool(terminated or truncated)
         goal = bool(terminated and reward > 0)
-        # A new object in view is something the meta level may want to act on.
-        ids = self.obs[i]["object_ids"]
-        new_object = walk.interruptible and bool(
-            np.any((ids != 0) & ~np.isin(ids, list(walk.known_ids)))
-        )
-        if not (ended or new_object or not walk.actions):
+        if not (walk.stepped(self.obs[i]["object_ids"]) or ended):
             return
         self.explorations[i] = None
         if walk.decision is not None:

@@ -85,7 +85,7 @@ class TrainConfig:
     default (not in the paper, whose preset turns it off): on 1Dlhb it learnt faster
     (see docs/results.md)."""
     explore_mode: str = "step"
-    """How exploring moves (see :mod:`kix_cli.execution.runner`): "step", one uniformly
+    """How exploring moves (see :mod:`kix_cli.execution.exploration`): "step", one uniformly
     random turn-or-forward step; "frontier", a walk to the nearest cell the agent has
     never seen, planned on its own dead-reckoned map (not in the paper); "revisit",
     frontier, and with nothing left unseen a walk back to the cell seen longest ago."""
