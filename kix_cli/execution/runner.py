@@ -66,6 +66,7 @@ from kix_registry.policy import encode_observation
 
 from kix_cli.execution.exploration import Exploration, explorer, random_step, recall
 from kix_cli.execution.inference import log_softmax, policy_forward
+from kix_cli.execution.reachability import reachable_mask, within_reach
 from kix_cli.interaction.recommender import EXPLORE, Decision, Recommender
 from kix_cli.knowledge.egomap import EgoMap
 from kix_cli.knowledge.fast_graphs import GraphCache
@@ -473,7 +474,7 @@ class KixRunner:
 
     def _feasible(self, i: int, instance: Any, decision: Decision) -> bool:
         """Could the recommended interaction succeed, as far as the agent can see?
-        Its target is within reach (:meth:`_within_reach`) and, with
+        Its target is within reach (:mod:`~kix_cli.execution.reachability`) and, with
         ``fail_fast_preconditions``, its declared preconditions hold."""
         node = decision.target_node
         if self.fail_fast_preconditions and not self.recommender.preconditions_hold(
@@ -481,26 +482,12 @@ class KixRunner:
         ):
             return False
         ego = self.maps[i]
-        return ego is None or self._within_reach(ego, instance, node)
-
-    @staticmethod
-    def _within_reach(
-        ego: EgoMap, instance: Any, node: int, reachable: set[tuple[int, int]] | None = None
-    ) -> bool:
-        """The node is the agent (explore), carried, in front, or beside a free cell
-        the agent's map knows a way to."""
-        right, forward = (int(v) for v in instance.positions[node])
-        if node == 0 or node == instance.carried or (right, forward) == (0, 1):
-            return True
-        return ego.approachable(*ego.to_map(right, forward), reachable)
+        return ego is None or within_reach(ego, instance, node)
 
     def _approachable(self, i: int, instance: Any) -> np.ndarray:
-        """(K,) bool over the recommender's candidates: :meth:`_within_reach`."""
-        ego = self.maps[i]
-        reachable = ego.reachable()
-        candidates = self.recommender.candidates(instance).tolist()
-        return np.array(
-            [self._within_reach(ego, instance, n, reachable) for n in candidates], dtype=bool
+        """(K,) bool over the recommender's candidates: which are within reach."""
+        return reachable_mask(
+            self.maps[i], instance, self.recommender.candidates(instance).tolist()
         )
 
     def _judged_hopeless(self, i: int, decision: Decision) -> bool:

@@ -1,0 +1,39 @@
+"""What the agent's own map says it can reach: the test behind failing fast and the
+reachability mask (``fail_fast``, ``mask_unreachable``; beyond the paper).
+
+A target is within reach when it is the agent itself (the explore option), is
+carried, is in front, or has a free cell beside it that the agent's dead-reckoned map
+(:class:`~kix_cli.knowledge.egomap.EgoMap`) knows a way to. Fail-fast ends an
+interaction on a target out of reach after one no-op step; the mask does not offer
+such targets at all. Both read the map only, never the hidden grid.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from kix_cli.knowledge.egomap import EgoMap
+
+
+def within_reach(
+    ego: EgoMap, instance: Any, node: int, reachable: set[tuple[int, int]] | None = None
+) -> bool:
+    """Node ``node`` of instance graph ``instance`` is the agent, carried, in front, or
+    beside a free cell the map knows a way to (``reachable``: the map's reachable
+    cells, when already computed)."""
+    right, forward = (int(v) for v in instance.positions[node])
+    if node == 0 or node == instance.carried or (right, forward) == (0, 1):
+        return True
+    return ego.approachable(*ego.to_map(right, forward), reachable)
+
+
+def reachable_mask(ego: EgoMap, instance: Any, candidates: Sequence[int]) -> np.ndarray:
+    """(K,) bool over the candidate nodes: :func:`within_reach` for each."""
+    reachable = ego.reachable()
+    return np.array([within_reach(ego, instance, n, reachable) for n in candidates], dtype=bool)
+
+
+__all__ = ["reachable_mask", "within_reach"]
