@@ -15,7 +15,8 @@ from tests.conftest import PNG_MAGIC, TINY, kix, kix_in_process, one_line
 def test_eval_reports_fixed_seed_episodes_reproducibly(kix_r_run) -> None:
     out, _ = kix_r_run
     args = ("eval", "--ckpt", str(out), "--episodes", "5", "--envs", "2", "--seed", "7", "--json")
-    first, second = kix(*args), kix(*args)
+    # One in a fresh process, one in this one: the same seeds give the same report.
+    first, second = kix(*args), kix_in_process(*args)
     assert first.returncode == 0, first.stderr
     (report,) = json.loads(first.stdout)["agents"]
     assert report["episodes"] == 5 and report["agent"] == "kix-r"
