@@ -111,13 +111,17 @@ def _hints(cls: type) -> dict[str, Any]:
 
 
 def _declared(owner: type, f: Any) -> tuple[str, Range | None]:
-    """The type name of field ``f`` (``int``, ``float``, ``bool``, ``str``) and the
+    """The type name of field ``f`` (``int``, ``float``, ``bool``, ``str``,
+    ``list[str]``) and the
     :class:`~kix_cli.learning.ranges.Range` its annotation declares, if any."""
     hint = _hints(owner)[f.name]
     valid = None
     if typing.get_origin(hint) is typing.Annotated:
         hint, *extras = typing.get_args(hint)
         valid = next((extra for extra in extras if isinstance(extra, Range)), None)
+    if typing.get_origin(hint) is list:  # list[str]: its name with the item type
+        (item,) = typing.get_args(hint)
+        return f"list[{item.__name__}]", valid
     return getattr(hint, "__name__", str(hint)), valid
 
 
