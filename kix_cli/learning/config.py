@@ -237,20 +237,13 @@ def preset(name: str) -> dict[str, Any]:
         # for. Kept: what applies to which object type, exploration on the agent's own
         # map (revisit), fail-fast and the mask on that map's reachability, the
         # agent's own decision history.
-        meta = PPOConfig(lr=3e-4, entropy_coef=0.01, value_coef=0.5, minibatch_size=64)
-        skill = PPOConfig(lr=2.5e-4, entropy_coef=0.01, value_coef=0.5, minibatch_size=256)
+        # The default's learning settings.
         return {
-            "meta_ppo": meta,
-            "skill_ppo": skill,
-            "meta_exp_size": 8,
-            "exp_size": 128,
+            **preset("default"),
             "meta_discount": "decision",
-            "explore_option": True,
-            "relation_features": True,
             "history_features": True,
             "focus_readout": True,
             "explore_mode": "revisit",
-            "fail_fast": True,
             "fail_fast_preconditions": False,
             "mask_preconditions": False,
             "mask_unreachable": True,
