@@ -26,8 +26,9 @@ from kix_cli.learning.ranges import above, at_least, between
 class PPOConfig:
     """Hyper-parameters of one PPO learner (the paper's Table 2 names in comments)."""
 
-    lr: Annotated[float, above(0)] = 2.5e-4
-    """Adam learning rate ("learning rate", "meta learning rate")."""
+    lr: Annotated[float, at_least(0)] = 2.5e-4
+    """Adam learning rate ("learning rate", "meta learning rate"); 0 keeps the
+    network as it starts (a warm start that only collects, a frozen level)."""
     gamma: Annotated[float, between(0, 1)] = 0.99
     """Discount ("gamma")."""
     gae_lambda: Annotated[float, between(0, 1)] = 0.95
