@@ -1,6 +1,6 @@
 """minigrid's observation image for many environments in one compiled call.
 
-The first kernel of the compiled collection engine (issue #25, docs/performance.md):
+The first kernel of the compiled collection engine (docs/performance.md):
 :func:`observe_images` computes ``gen_obs()["image"]`` for every environment of a
 batch at once, in numba, from the grid arrays each environment's
 :class:`~kix_cli.envs.fast_view.FastObservationWrapper` already keeps in sync (the
