@@ -251,6 +251,14 @@ def test_a_door_behind_its_blocking_ball_is_not_approachable() -> None:
     assert ego.approachable(*ego.to_map(int(key[0]), int(key[1])))
 
 
+def locked_door_ahead(env) -> None:
+    """A wall with a locked red door in it, right in front of the agent."""
+    for y in range(1, 10):
+        env.grid.set(7, y, Wall())
+    env.grid.set(7, 5, Door("red", is_locked=True))
+    env.agent_pos, env.agent_dir = (6, 5), 0
+
+
 def _skills_and_policies():
     registry = discover()
     names = registry.interaction_names("kix-r")
@@ -443,12 +451,6 @@ def test_failures_on_an_object_show_in_its_node(history: bool) -> None:
     from one try to the next; without them every decision sees the same graph."""
     from kix_cli.knowledge.graphs import HISTORY_CAP
 
-    def build(env):
-        for y in range(1, 10):
-            env.grid.set(7, y, Wall())
-        env.grid.set(7, 5, Door("red", is_locked=True))
-        env.agent_pos, env.agent_dir = (6, 5), 0
-
     skills, policies = _skills_and_policies()
     registry = discover()
     names = meta_interactions(registry, "kix-r")
@@ -456,7 +458,7 @@ def test_failures_on_an_object_show_in_its_node(history: bool) -> None:
     config = MetaPolicyConfig(interactions=names, history_features=history)
     recommender = Recommender.for_skills(MetaPolicy(config), skills)
     runner = KixRunner(
-        [FastObservationWrapper(Scene(build))],
+        [FastObservationWrapper(Scene(locked_door_ahead))],
         recommender,
         skills,
         policies,

@@ -159,13 +159,7 @@ def test_feasibility_head_learns_what_fails_from_outcomes_alone() -> None:
 def test_learned_fail_fast_cuts_what_the_head_rates_hopeless_and_tries_some() -> None:
     """A head sure that ``open`` fails: most opens end after one step, judged (no
     outcome for the head to learn from); about one in five runs its budget anyway."""
-    from tests.test_exploration import _skills_and_policies
-
-    def build(env):
-        for y in range(1, 10):
-            env.grid.set(7, y, Wall())
-        env.grid.set(7, 5, Door("red", is_locked=True))
-        env.agent_pos, env.agent_dir = (6, 5), 0
+    from tests.test_exploration import _skills_and_policies, locked_door_ahead
 
     skills, policies = _skills_and_policies()
     names, _ = _skills()
@@ -176,7 +170,7 @@ def test_learned_fail_fast_cuts_what_the_head_rates_hopeless_and_tries_some() ->
         policy.feasibility[2].bias[:] = -20.0  # every interaction: hopeless
     recommender = Recommender.for_skills(policy, skills)
     runner = KixRunner(
-        [FastObservationWrapper(Scene(build))],
+        [FastObservationWrapper(Scene(locked_door_ahead))],
         recommender,
         skills,
         policies,
