@@ -88,6 +88,14 @@ def test_a_second_trainer_on_the_same_out_is_refused_naming_the_first(tmp_path) 
         assert second.returncode == 1
         assert f"PID {first.pid}" in one_line(second)
         assert first.poll() is None  # the first run goes on
+        # Stopped before its first update, a run saves nothing (and says so): wait for
+        # the first update's metrics row, so the stop below has an update to save.
+        metrics = out.with_suffix(".csv")
+        wait_for(
+            lambda: metrics.exists() and len(metrics.read_text().splitlines()) > 1,
+            120,
+            "the first update",
+        )
     finally:
         first.send_signal(signal.SIGTERM)
         first.communicate(timeout=60)
