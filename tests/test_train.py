@@ -73,6 +73,39 @@ def test_resume_continues_without_repeating_pretraining(kix_r_run, tmp_path) -> 
         not torch.equal(t, after.modules["meta"][k]) for k, t in before.modules["meta"].items()
     )
     assert changed
+    # The statistics windows went on from the saved ones instead of restarting empty.
+    saved, resumed = before.extra["stats"], after.extra["stats"]
+    assert saved["stage"] == resumed["stage"] == "meta"
+    assert saved["decisions"] and saved["skill_outcomes"]
+    for kind in ("decisions", "skill_outcomes"):
+        for name, values in saved[kind].items():
+            assert _continues(values, resumed[kind][name], saved["window"]), (kind, name)
+    assert resumed["skill_outcomes"] != saved["skill_outcomes"]  # and recorded the new ones
+
+
+def _continues(saved: list, resumed: list, window: int) -> bool:
+    """``resumed`` is ``saved`` with newer entries after it, the oldest past ``window`` dropped."""
+    added = len(resumed) - len(saved)
+    if len(resumed) < window:
+        return added >= 0 and resumed[: len(saved)] == saved
+    return any(resumed[: len(saved) - d] == saved[d:] for d in range(len(saved)))
+
+
+def test_a_malformed_statistics_window_is_refused_naming_it() -> None:
+    from kix_cli.learning.stats import RunStats
+
+    stats = RunStats(window=3)
+    for i in range(5):
+        stats.add_episode(float(i), i % 2 == 0, 10 + i)
+        stats.add_decision("open", i % 2 == 1, i)
+    state = stats.to_dict()
+    restored = RunStats(window=3)
+    restored.load_dict(state)
+    assert restored.summary() == stats.summary()
+    assert list(restored.returns) == [2.0, 3.0, 4.0]
+    with pytest.raises(ValueError, match="malformed statistics window"):
+        restored.load_dict({**state, "lengths": ["ten"]})
+    assert restored.summary() == stats.summary()  # left as it was
 
 
 def test_base_runs_and_is_reproducible(tmp_path) -> None:

@@ -80,6 +80,50 @@ class RunStats:
             else:
                 self.add_outcome(*item)
 
+    def to_dict(self) -> dict[str, Any]:
+        """The windows, JSON-ready. A checkpoint carries them, so a resumed run's
+        success and return figures go on over the same recent episodes instead of
+        restarting from an empty window (which fills first with the short, successful
+        episodes and reads high)."""
+        return {
+            "window": self.window,
+            "returns": list(self.returns),
+            "successes": list(self.successes),
+            "lengths": list(self.lengths),
+            "meta_returns": list(self.meta_returns),
+            "skill_outcomes": {name: list(values) for name, values in self.skill_outcomes.items()},
+            "decisions": {
+                name: [[ok, steps] for ok, steps in made] for name, made in self.decisions.items()
+            },
+        }
+
+    def load_dict(self, state: dict[str, Any]) -> None:
+        """Fill the windows from :meth:`to_dict`'s output (the last ``window`` of each
+        kept). ``ValueError`` if it is malformed; the windows are then left as they were."""
+        window = self.window
+        try:
+            returns = [float(v) for v in state["returns"]][-window:]
+            successes = [float(v) for v in state["successes"]][-window:]
+            lengths = [int(v) for v in state["lengths"]][-window:]
+            meta_returns = [float(v) for v in state["meta_returns"]][-window:]
+            outcomes = {
+                str(name): [float(v) for v in values][-window:]
+                for name, values in state["skill_outcomes"].items()
+            }
+            decisions = {
+                str(name): [(bool(ok), int(steps)) for ok, steps in made][-window:]
+                for name, made in state["decisions"].items()
+            }
+        except (KeyError, TypeError, ValueError, AttributeError) as error:
+            what = f"{type(error).__name__}: {error}"
+            raise ValueError(f"malformed statistics window ({what})") from None
+        self.returns = deque(returns, maxlen=window)
+        self.successes = deque(successes, maxlen=window)
+        self.lengths = deque(lengths, maxlen=window)
+        self.meta_returns = deque(meta_returns, maxlen=window)
+        self.skill_outcomes = {k: deque(v, maxlen=window) for k, v in outcomes.items()}
+        self.decisions = {k: deque(v, maxlen=window) for k, v in decisions.items()}
+
     def summary(self) -> dict[str, float]:
         """Means over the windows (NaN where nothing was recorded yet); per skill its
         in-situ success; per interaction how often its decisions failed, the steps a

@@ -32,6 +32,7 @@ from kix_cli.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
 from kix_cli.frames import skill_finetuning, skill_pretraining
 from kix_cli.learning.config import TrainConfig
 from kix_cli.learning.ppo import adam, use_foreach
+from kix_cli.learning.stats import RunStats
 from kix_cli.training import stages
 from kix_cli.training.metrics import MetricsFile
 from kix_cli.training.stages import StageProgress
@@ -155,6 +156,10 @@ class TrainingRun:
         self.counters = RunCounters()
         self.optimizers: dict[str, torch.optim.Optimizer] = {}
         self.last_stats: dict[str, float] = {}
+        # The running stage's statistics windows (saved with the checkpoint), and the
+        # ones a resumed checkpoint carried until their stage starts again.
+        self._live_stats: tuple[str, RunStats] | None = None
+        self._saved_stats: dict[str, Any] | None = None
         self._started = time.monotonic()
         self._last_save = time.monotonic()
         self._wall_before = 0.0
@@ -254,6 +259,11 @@ class TrainingRun:
         extra: dict[str, Any] = {"skills_from": self.skills_from} if self.skills_from else {}
         if self.init_from:
             extra["init_from"] = self.init_from
+        if self._live_stats is not None:
+            stage, stats = self._live_stats
+            extra["stats"] = {"stage": stage, **stats.to_dict()}
+        elif self._saved_stats is not None:
+            extra["stats"] = self._saved_stats
         return Checkpoint(
             extra=extra,
             agent=self.config.agent,
@@ -404,7 +414,22 @@ class TrainingRun:
         self.counters = RunCounters.from_dict(ckpt.counters)
         self.skills_from = ckpt.extra.get("skills_from")
         self.init_from = ckpt.extra.get("init_from")
+        saved = ckpt.extra.get("stats")
+        self._saved_stats = saved if isinstance(saved, dict) else None
         self._wall_before = float(self.counters.wall_s)
+
+    def track_stats(self, stage: str, stats: RunStats) -> None:
+        """Save ``stats``' windows with every checkpoint from now on. Resumed into the
+        stage it was saved in, the run first fills them from the checkpoint, so its
+        success figures continue over the same recent episodes. A checkpoint written
+        before this feature carries none: the windows then start empty, as before."""
+        saved, self._saved_stats = self._saved_stats, None
+        if saved is not None and saved.get("stage") == stage:
+            try:
+                stats.load_dict(saved)
+            except ValueError as error:
+                raise TrainingError(f"checkpoint {self.out}: {error}") from None
+        self._live_stats = (stage, stats)
 
     # --------------------------------------------------------------- metrics
     def carry_metrics(self, source: Path) -> None:
