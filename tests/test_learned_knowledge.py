@@ -265,3 +265,53 @@ def test_only_the_objects_seen_last_are_remembered_nodes() -> None:
         memory.observe(ego, view)
     kept = memory.remembered(ego, np.array([0]), carried=None)
     assert [identity for identity, _, _ in kept] == [2, 3]
+
+
+def test_a_curriculum_plays_its_environments_first_then_the_task(tmp_path) -> None:
+    import csv
+
+    from kix_cli.checkpoint import load_checkpoint
+    from tests.conftest import TINY, kix_in_process
+
+    out = tmp_path / "c.ckpt"
+    result = kix_in_process(
+        "train", "--agent", "kix-r", "--env", "full", "--skills-from", "bundled",
+        "--frames", "1400", "--set", "meta_exp_size=4", "--set", 'curriculum=["1dlhb:600"]',
+        "--out", str(out), *TINY,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    rows = list(csv.DictReader(out.with_suffix(".csv").open()))
+    stages = [row["stage"] for row in rows]
+    first_task = stages.index("meta")
+    # The curriculum's phase first, up to its frames, then the task to the end.
+    assert set(stages[:first_task]) == {"meta:1dlhb"} and set(stages[first_task:]) == {"meta"}
+    assert 600 <= int(rows[first_task - 1]["frames"]) < 1400  # it stopped at its end
+    ckpt = load_checkpoint(out)
+    assert ckpt.counters["stage_frames"]["meta"] >= 1400
+    assert ckpt.config["curriculum"] == ["1dlhb:600"]
+    assert ckpt.env == "KIX/ObstructedMaze-Full-Task0-v0"
+
+
+@pytest.mark.parametrize(
+    ("items", "message"),
+    [
+        (["1dlhb"], "curriculum takes ENV:FRAMES items"),
+        (["1dlhb:0"], "curriculum takes ENV:FRAMES items"),
+        (["1dlhb:5000"], "leave none of frames"),
+        (["nowhere:10"], "unknown environment 'nowhere'"),
+    ],
+)
+def test_a_bad_curriculum_is_one_line_before_anything_runs(tmp_path, items, message) -> None:
+    import json
+
+    from tests.conftest import kix_in_process
+
+    out = tmp_path / "c.ckpt"
+    result = kix_in_process(
+        "train", "--agent", "kix-r", "--env", "full", "--skills-from", "bundled",
+        "--frames", "1000", "--set", f"curriculum={json.dumps(items)}", "--out", str(out),
+    )  # fmt: skip
+    assert result.returncode != 0
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0], result.stderr
+    assert not out.exists()

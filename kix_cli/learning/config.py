@@ -111,6 +111,12 @@ class TrainConfig:
     """Give each node of the meta-policy's type graph the agent's own record of this
     episode: how often each interaction failed and succeeded on that object (see
     :class:`~kix_cli.knowledge.metapolicy.MetaPolicyConfig`; not in the paper)."""
+    curriculum: list[str] = field(default_factory=list)
+    """Environments the meta stage plays first, in order, each ``"ENV:FRAMES"`` (a
+    short name or gymnasium ID and its meta frames, say ``"1dlhb:1000000"``), before
+    ``env`` for the rest of ``frames``: a curriculum over the ObstructedMaze family
+    (not in the paper). Their frames count in ``frames``; one process only (no Ray
+    collectors)."""
     object_memory: bool = False
     """Objects seen earlier in the episode and out of view now stay in the knowledge
     graphs as remembered nodes (their last known type, colour and state, read off the

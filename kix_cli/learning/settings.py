@@ -168,12 +168,39 @@ def check_config(config: TrainConfig) -> TrainConfig:
     for name in setting_names():
         group, _, sub = name.partition(".")
         coerce(name, values[group][sub] if sub else values[name])
+    _check_curriculum(config)
     if config.rollout_workers > config.envs:
         raise SettingsError(
             f"rollout_workers ({config.rollout_workers}) must be at most envs "
             f"({config.envs}): each collector steps at least one environment"
         )
     return config
+
+
+def _check_curriculum(config: TrainConfig) -> None:
+    """``curriculum``'s items are ``ENV:FRAMES`` and leave frames for ``env``; the
+    environments' names are resolved when the run is built."""
+    if not config.curriculum:
+        return
+    planned = 0
+    for item in config.curriculum:
+        name, sep, frames = item.rpartition(":")
+        if not sep or not name.strip() or not frames.isdigit() or int(frames) < 1:
+            raise SettingsError(
+                f"curriculum takes ENV:FRAMES items (say 1dlhb:1000000), got {item!r}"
+            )
+        planned += int(frames)
+    if config.agent == "base":
+        raise SettingsError("curriculum is for the meta stage: base has none")
+    if planned >= config.frames:
+        raise SettingsError(
+            f"curriculum's {planned:,} frames leave none of frames ({config.frames:,}) "
+            "for env: raise frames or shorten the curriculum"
+        )
+    if config.rollout_workers > 1 or config.overlap_rollouts:
+        raise SettingsError(
+            "curriculum runs in one process: drop rollout_workers and overlap_rollouts"
+        )
 
 
 def _article(kind: str) -> str:

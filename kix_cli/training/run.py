@@ -189,6 +189,7 @@ class TrainingRun:
                 from kix_registry.manager import discover
 
                 registry = discover()
+            stages.curriculum_phases(config)  # an unknown environment fails here, not later
             variant = config.agent
             names = variant_skills(registry, variant)
             if variant == "kix-r" and "reach" not in names:

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from kix_registry import Skill
 
-from kix_cli.envs.catalog import make_task_envs
+from kix_cli.envs.catalog import make_task_envs, resolve_env
 from kix_cli.learning.rollouts import ray_collectors, split_evenly, usable_workers
 from kix_cli.metric_names import current_name
 
@@ -370,6 +370,23 @@ def _ray_flat_rollouts(run: StageHost, module: str, seed: int) -> dict[str, Any]
     return {"remote": remote}
 
 
+# Runner seeds of a curriculum's phases are spaced by this (the last phase, ``env``,
+# keeps the stream a run without a curriculum has).
+PHASE_SEED_STRIDE = 7_919
+
+
+def curriculum_phases(config: Any) -> list[tuple[str, str, int]]:
+    """The meta stage's phases: (stage name, gymnasium ID, the meta frames it ends
+    at), the curriculum's environments in order (stage ``meta:NAME``), then ``env``
+    (stage ``meta``) up to ``frames``."""
+    phases, end = [], 0
+    for item in config.curriculum:
+        name, _, frames = item.rpartition(":")
+        end += int(frames)
+        phases.append((f"meta:{name.strip()}", resolve_env(name), end))
+    return [*phases, ("meta", config.env, config.frames)]
+
+
 def run_meta(run: StageHost) -> None:
     from kix_cli.agent import KixAgent
     from kix_cli.learning.kix import KixTrainer
@@ -397,28 +414,41 @@ def run_meta(run: StageHost) -> None:
 
     if config.overlap_rollouts:  # every environment in actors, none here
         trainer = KixTrainer(None, *learners(config.envs), rollouts=ray_meta_rollouts(run, None))
-    else:
-        # This process collects the first share; with --rollout-workers N, Ray actors
-        # the others.
-        envs = make_task_envs(config.env, _own_envs(config), config.reference_obs)
+        try:
+            _meta_loop(run, trainer, "meta", done, config.frames)
+        finally:
+            trainer.close()
+        return
+
+    def remote(collect_share: Callable[[], Any]) -> Any:
+        return ray_meta_rollouts(run, collect_share)
+
+    # This process collects the first share; with --rollout-workers N, Ray actors the
+    # others. A curriculum (one process) plays its environments first, each phase
+    # with its own environments and learners over the run's networks and optimisers.
+    phases = curriculum_phases(config)
+    for phase, (stage, env_id, end) in enumerate(phases):
+        if done >= end:
+            continue
+        envs = make_task_envs(env_id, _own_envs(config), config.reference_obs)
+        seed_offset = PHASE_SEED_STRIDE * (len(phases) - 1 - phase)
         runner = agent.runner(
             envs,
-            run.stream_seed(2),  # share 0's seed, as in ray_meta_rollouts
+            run.stream_seed(2) + seed_offset,  # share 0's seed, as in ray_meta_rollouts
             recommender=recommender,
             policies=policies,
             record_segments=lambda name: config.finetune_skills,
         )
-
-        def remote(collect_share: Callable[[], Any]) -> Any:
-            return ray_meta_rollouts(run, collect_share)
-
         trainer = KixTrainer(
             runner, *learners(len(envs)), remote=remote if ray_collectors(config) else None
         )
-    try:
-        _meta_loop(run, trainer, done)
-    finally:
-        trainer.close()
+        try:
+            _meta_loop(run, trainer, stage, done, end)
+        finally:
+            trainer.close()
+        done = run.counters.stage_frames["meta"]
+        if run.timed_out:
+            return
 
 
 def ray_meta_rollouts(run: StageHost, local: Callable[[], Any] | None) -> Any:
@@ -466,7 +496,7 @@ def _own_envs(config: Any) -> int:
     return len(split_evenly(list(range(config.envs)), _actors(config))[0])
 
 
-def _meta_loop(run: StageHost, trainer: Any, done: int) -> None:
+def _meta_loop(run: StageHost, trainer: Any, stage: str, done: int, total: int) -> None:
     config = run.config
     finetune = run.counters.finetune_frames
 
@@ -476,7 +506,7 @@ def _meta_loop(run: StageHost, trainer: Any, done: int) -> None:
             for name in run.skill_objects:
                 finetune[name] = finetune.get(name, 0) + step
 
-    stage_loop(run, "meta", trainer, config.frames, done, record)
+    stage_loop(run, stage, trainer, total, done, record)
 
 
 def run_base(run: StageHost) -> None:
