@@ -23,7 +23,7 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -144,6 +144,26 @@ def evaluate_planner(
     return result
 
 
+@dataclass(frozen=True)
+class EpisodePlan:
+    """What an evaluation plays, whichever process or Ray task plays it: ``episodes``
+    episodes reset with seeds ``seed`` onwards on ``env`` (None: the checkpoint's
+    own), ``envs`` of them in lockstep, with the trained or the uniform meta-policy,
+    sampling or greedy."""
+
+    env: str | None = None
+    episodes: int = 200
+    seed: int = 1_000_000
+    envs: int = 64
+    reference_obs: bool = False
+    meta_policy: str = "trained"
+    deterministic: bool = False
+
+    def share(self, start: int, stop: int) -> EpisodePlan:
+        """Episodes ``start`` .. ``stop - 1`` of this plan (a worker's seed range)."""
+        return replace(self, episodes=stop - start, seed=self.seed + start)
+
+
 def evaluate_checkpoint(
     path: str | Path,
     env: str | None = None,
@@ -169,68 +189,50 @@ def evaluate_checkpoint(
 
     Every episode samples from generators seeded by its own seed, so the result is
     the same for any number of workers and environments, and on either backend."""
+    plan = EpisodePlan(env, episodes, seed, envs, reference_obs, meta_policy, deterministic)
     if backend == "ray":
-        return _evaluate_ray(
-            path,
-            env,
-            episodes,
-            seed,
-            envs,
-            reference_obs,
-            workers,
-            on_episode,
-            ray_address,
-            meta_policy,
-            deterministic,
-        )
+        return _evaluate_ray(path, plan, workers, on_episode, ray_address)
     if workers > 1 and episodes > 1:
-        return _evaluate_parallel(
-            path, env, episodes, seed, envs, reference_obs, workers, on_episode, meta_policy,
-            deterministic,
-        )  # fmt: skip
+        return _evaluate_parallel(path, plan, workers, on_episode)
+    return _evaluate_here(path, plan, on_episode)
+
+
+def _evaluate_here(path: str | Path, plan: EpisodePlan, on_episode: OnEpisode | None) -> Evaluation:
+    """The plan's episodes in this process."""
     from kix_cli.envs.catalog import make_task_envs, resolve_env
     from kix_cli.learning.config import TrainConfig
 
     where = str(path)
     torch.set_num_threads(1)  # before loading: building the networks runs their init's QR
     ckpt = load_checkpoint(path, map_optimizers=False)
-    env_id = resolve_env(env) if env else ckpt.env
-    config = TrainConfig.from_dict({**ckpt.config, "env": env_id, "reference_obs": reference_obs})
-    n = max(1, min(envs, episodes))
+    env_id = resolve_env(plan.env) if plan.env else ckpt.env
+    config = TrainConfig.from_dict(
+        {**ckpt.config, "env": env_id, "reference_obs": plan.reference_obs}
+    )
+    n = max(1, min(plan.envs, plan.episodes))
     kix = ckpt.agent != "base"
     result = Evaluation(
-        ckpt=where, agent=ckpt.agent, env=env_id, meta_policy=meta_policy if kix else None
+        ckpt=where, agent=ckpt.agent, env=env_id, meta_policy=plan.meta_policy if kix else None
     )
-    tasks = make_task_envs(env_id, n, reference_obs)
+    tasks = make_task_envs(env_id, n, plan.reference_obs)
     if ckpt.agent == "base":
-        if meta_policy != "trained":
+        if plan.meta_policy != "trained":
             raise AgentError(f"{where} holds a BASE agent, which has no meta-policy to replace")
-        _evaluate_base(ckpt, tasks, episodes, seed, result, where, on_episode, deterministic)
+        _evaluate_base(ckpt, tasks, plan, result, where, on_episode)
     else:
-        _evaluate_kix(
-            ckpt, config, tasks, episodes, seed, result, where, on_episode, meta_policy,
-            deterministic,
-        )  # fmt: skip
+        _evaluate_kix(ckpt, config, tasks, plan, result, where, on_episode)
     return merge_evaluations([result])  # episodes in seed order
 
 
 def _evaluate_parallel(
-    path: str | Path,
-    env: str | None,
-    episodes: int,
-    seed: int,
-    envs: int,
-    reference_obs: bool,
-    workers: int,
-    on_episode: OnEpisode | None = None,
-    meta_policy: str = "trained",
-    deterministic: bool = False,
+    path: str | Path, plan: EpisodePlan, workers: int, on_episode: OnEpisode | None = None
 ) -> Evaluation:
+    """The plan's seed ranges over ``workers`` spawned processes."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, wait
 
-    workers = min(workers, episodes)
-    bounds = np.linspace(0, episodes, workers + 1).astype(int)
+    workers = min(workers, plan.episodes)
+    bounds = np.linspace(0, plan.episodes, workers + 1).astype(int)
     chunks = [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
     context = multiprocessing.get_context("spawn")  # no forked torch state
     # The workers put each finished episode on this queue (handed to them as they
@@ -244,20 +246,7 @@ def _evaluate_parallel(
             initargs=(queue, os.getpid()),
         )
         try:
-            futures = [
-                pool.submit(
-                    _evaluate_share,
-                    path,
-                    env,
-                    b - a,
-                    seed + a,
-                    envs,
-                    reference_obs,
-                    meta_policy,
-                    deterministic,
-                )  # fmt: skip
-                for a, b in chunks
-            ]
+            futures = [pool.submit(_evaluate_share, path, plan.share(a, b)) for a, b in chunks]
             if queue is not None and on_episode is not None:
                 waiting = set(futures)
                 while waiting:
@@ -286,16 +275,10 @@ RAY_EPISODES_PER_TASK = 25
 
 def _evaluate_ray(
     path: str | Path,
-    env: str | None,
-    episodes: int,
-    seed: int,
-    envs: int,
-    reference_obs: bool,
+    plan: EpisodePlan,
     workers: int,
     on_episode: OnEpisode | None,
     address: str | None,
-    meta_policy: str = "trained",
-    deterministic: bool = False,
 ) -> Evaluation:
     """Seed ranges as Ray tasks. The checkpoint travels as bytes through the object
     store (once), so the cluster's machines need no shared filesystem; each finished
@@ -306,21 +289,10 @@ def _evaluate_ray(
     ray = start_ray(address, num_cpus=None if address else max(1, workers))
     blob = ray.put(Path(path).read_bytes())
     task = ray.remote(num_cpus=1)(_ray_evaluate_share)
+    episodes = plan.episodes
     size = max(1, min(RAY_EPISODES_PER_TASK, -(-episodes // max(1, workers))))
     starts = range(0, episodes, size)
-    futures = {
-        task.remote(
-            blob,
-            env,
-            min(size, episodes - a),
-            seed + a,
-            envs,
-            reference_obs,
-            meta_policy,
-            deterministic,
-        ): a
-        for a in starts
-    }
+    futures = {task.remote(blob, plan.share(a, min(a + size, episodes))): a for a in starts}
     parts = []
     waiting = list(futures)
     while waiting:
@@ -337,26 +309,14 @@ def _evaluate_ray(
     return merged
 
 
-def _ray_evaluate_share(
-    blob: bytes,
-    env: str | None,
-    episodes: int,
-    seed: int,
-    envs: int,
-    reference_obs: bool,
-    meta_policy: str = "trained",
-    deterministic: bool = False,
-) -> Evaluation:
+def _ray_evaluate_share(blob: bytes, plan: EpisodePlan) -> Evaluation:
     """One Ray task's seed range, on a private copy of the checkpoint."""
     import tempfile
 
     with tempfile.TemporaryDirectory(prefix="kix-eval-") as folder:
         copy = Path(folder) / "agent.ckpt"
         copy.write_bytes(blob)
-        return evaluate_checkpoint(
-            copy, env, episodes, seed, envs, reference_obs, 1, meta_policy=meta_policy,
-            deterministic=deterministic,
-        )  # fmt: skip
+        return _evaluate_here(copy, plan, None)
 
 
 # A worker process's queue of finished episodes (set as it starts), or None.
@@ -398,22 +358,10 @@ def die_with_parent(parent: int) -> None:
     threading.Thread(target=watch, name="kix-parent-watch", daemon=True).start()
 
 
-def _evaluate_share(
-    path: str | Path,
-    env: str | None,
-    episodes: int,
-    seed: int,
-    envs: int,
-    reference_obs: bool,
-    meta_policy: str = "trained",
-    deterministic: bool = False,
-) -> Evaluation:
+def _evaluate_share(path: str | Path, plan: EpisodePlan) -> Evaluation:
     """One worker's seed range, reporting its episodes on the queue if it has one."""
     report = _episode_queue.put if _episode_queue is not None else None
-    return evaluate_checkpoint(
-        path, env, episodes, seed, envs, reference_obs, 1, report, meta_policy=meta_policy,
-        deterministic=deterministic,
-    )  # fmt: skip
+    return _evaluate_here(path, plan, report)
 
 
 def _drain(queue: Any, on_episode: OnEpisode) -> None:
@@ -485,19 +433,17 @@ def _evaluate_kix(
     ckpt: Checkpoint,
     config: Any,
     envs: list[Any],
-    episodes: int,
-    seed: int,
+    plan: EpisodePlan,
     result: Evaluation,
     where: str,
     on_episode: OnEpisode | None = None,
-    meta_policy: str = "trained",
-    deterministic: bool = False,
 ) -> None:
     from kix_cli.knowledge.graphs import NODE_TYPES
 
+    episodes, seed = plan.episodes, plan.seed
     wanted = set(range(seed, seed + episodes))
     runner = evaluation_runner(
-        ckpt, config, envs, seed, episodes, where, meta_policy, greedy=deterministic
+        ckpt, config, envs, seed, episodes, where, plan.meta_policy, greedy=plan.deterministic
     )
     # Recommendations and skill phases of each environment's current episode, kept
     # only if that episode is one of the evaluated seeds.
@@ -536,12 +482,10 @@ def _evaluate_kix(
 def _evaluate_base(
     ckpt: Checkpoint,
     envs: list[Any],
-    episodes: int,
-    seed: int,
+    plan: EpisodePlan,
     result: Evaluation,
     where: str,
     on_episode: OnEpisode | None = None,
-    deterministic: bool = False,
 ) -> None:
     from kix_registry.policy import PolicySpec
 
@@ -567,9 +511,9 @@ def _evaluate_base(
     # Each episode samples from its own generator, reseeded from its seed: it plays
     # the same whichever environment or worker runs it.
     wrapped = [ImageObservation(env) for env in envs]
-    logits_of = (lambda obs: greedy_logits(forward(obs)[0])) if deterministic else None
+    logits_of = (lambda obs: greedy_logits(forward(obs)[0])) if plan.deterministic else None
     logits_of = logits_of or (lambda obs: forward(obs)[0])
-    play_episodes(wrapped, logits_of, range(seed, seed + episodes), on_end)
+    play_episodes(wrapped, logits_of, range(plan.seed, plan.seed + plan.episodes), on_end)
 
 
 def greedy_logits(logits: np.ndarray) -> np.ndarray:

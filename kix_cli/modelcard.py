@@ -96,27 +96,9 @@ HIGHLIGHTS: tuple[str, ...] = (
     "meta_ppo.lr",
     "skill_ppo.lr",
 )
-_META_ONLY = {
-    "pretrain_frames",
-    "finetune_skills",
-    "meta_discount",
-    "explore_mode",
-    "explore_option",
-    "fail_fast",
-    "fail_fast_preconditions",
-    "mask_preconditions",
-    "mask_unreachable",
-    "relation_features",
-    "history_features",
-    "focus_readout",
-    "feasibility_head",
-    "feasibility_fail_fast",
-    "object_memory",
-    "curriculum",
-    "interaction_reward",
-    "meta_exp_size",
-    "meta_ppo.lr",
-}
+# The highlights a BASE run has (its PPO is skill_ppo's); the others are the meta level's.
+_BASE_HIGHLIGHTS = {"preset", "stage", "seed", "frames", "envs", "rollout_workers", "exp_size"}
+_META_ONLY = set(HIGHLIGHTS) - _BASE_HIGHLIGHTS - {"skill_ppo.lr"}
 
 Step = Callable[[str], AbstractContextManager[Any]]
 
