@@ -1,18 +1,22 @@
-"""One writer per output: an exclusive lock file held for the whole run.
+"""Outputs: one that can be written, and one writer per output.
 
-``kix train``, ``kix transfer`` and ``kix skills import`` hold ``<out>.lock`` (an
-``fcntl.flock`` on a file beside the output, with the holder's PID in it) from before
-they check the output until they exit. A second process on the same output is refused
-with one line naming the first one's PID, instead of both writing and the last save
-winning. The kernel drops the lock when the holder dies, even by ``kill -9``, so a
-crashed run never blocks the next one; a lock file left behind by a crash is simply
-taken over.
+:func:`check_output` refuses in one line an output whose folder cannot be created or
+written, before minutes of work.
+
+``kix train``, ``kix transfer``, ``kix skills import`` and :func:`kix_cli.api.train`
+hold ``<out>.lock`` (an ``fcntl.flock`` on a file beside the output, with the
+holder's PID in it) from before they check the output until they exit. A second
+process on the same output is refused with one line naming the first one's PID,
+instead of both writing and the last save winning. The kernel drops the lock when
+the holder dies, even by ``kill -9``, so a crashed run never blocks the next one; a
+lock file left behind by a crash is simply taken over.
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
+import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -26,6 +30,46 @@ except ImportError:  # Windows: no locking, as before
 
 class OutputLockedError(UserError, RuntimeError):
     """Another process holds the output's lock (the message is one line)."""
+
+
+class OutputPathError(UserError, ValueError):
+    """An output that cannot be written where it was asked for (bad input)."""
+
+    exit_code = 2
+
+
+def check_folder(folder: Path, flag: str, shown: Path | None = None) -> None:
+    """``folder`` exists or can be created, and a file can be written in it."""
+    shown = shown or folder
+    for above in (folder, *folder.parents):
+        if above.exists():
+            if not above.is_dir():
+                raise OutputPathError(
+                    f"{flag} {shown}: {above} is a file, not a folder; choose another path"
+                )
+            break
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        reason = error.strerror or type(error).__name__
+        raise OutputPathError(
+            f"{flag} {shown}: cannot create {folder} ({reason}); choose another path"
+        ) from None
+    try:  # the honest test: permissions, read-only mounts, /proc, full quotas
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError as error:
+        reason = error.strerror or type(error).__name__
+        raise OutputPathError(
+            f"{flag} {shown}: cannot write in {folder} ({reason}); choose another path"
+        ) from None
+
+
+def check_output(path: Path, flag: str = "--out") -> None:
+    """``path`` can be written: its folder exists or can be created and is writable."""
+    check_folder(path.parent, flag, shown=path)
+    if path.is_dir():
+        raise OutputPathError(f"{flag} {path} is a folder; give a file name")
 
 
 def lock_path(out: Path) -> Path:

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated
 
 import typer
 
 from kix_cli.cli.display import run_with_progress, stderr
-from kix_cli.cli.errors import fail, fail_from
+from kix_cli.cli.errors import fail
 from kix_cli.cli.options import (
     Backend,
     BackendOption,
@@ -279,9 +279,8 @@ def train_command(
     """Train a KIX-R, KIX-A or BASE agent: skill pretraining, then the meta stage."""
     from dataclasses import replace
 
-    from kix_cli.checkpoint import CheckpointError
     from kix_cli.envs.catalog import resolve_env, short_name
-    from kix_cli.learning.config import TrainConfig, make_config
+    from kix_cli.learning.config import make_config
     from kix_cli.learning.settings import CHOICES
 
     check_backend(backend, ray_address)
@@ -304,31 +303,17 @@ def train_command(
 
     import kix_cli.cli.guards as guards
     from kix_cli.learning import settings as run_settings
-    from kix_cli.training import load_for_resume
+    from kix_cli.training.start import RunRequest, default_output, read_resumed, resumed_config
 
     guards.check_seed(seed)
     from_file = run_settings.read_config_file(config_file) if config_file is not None else {}
     assigned = dict(run_settings.parse_assignment(text) for text in assignments or [])
     chosen = {**from_file, **assigned}
-    ckpt = None
+    typed = guards.given_on_command_line(ctx)
     if resume is not None:
-        try:
-            ckpt = load_for_resume(resume)
-        except CheckpointError as error:
-            raise fail_from(error, f"cannot resume: {error}") from None
-        try:
-            config = TrainConfig.from_dict(ckpt.config)
-        except (TypeError, ValueError) as error:
-            raise fail(f"cannot resume {resume}: its config is not valid ({error})") from None
-        if ckpt.agent not in CHOICES["agent"] or config.agent != ckpt.agent:
-            raise fail(
-                f"cannot resume {resume}: its agent is {ckpt.agent!r}, not one of "
-                f"{', '.join(CHOICES['agent'])}; it was not written by kix train"
-            )
+        _, config = read_resumed(resume)
         # Every option typed must agree with the run being continued.
-        conflicts = guards.resume_conflicts(
-            guards.given_on_command_line(ctx), config.to_dict(), {"env": resolve_env}
-        )
+        conflicts = guards.resume_conflicts(typed, config.to_dict(), {"env": resolve_env})
         if conflicts:
             raise fail(
                 f"--resume {resume} keeps its run's settings; these contradict it: "
@@ -346,28 +331,14 @@ def train_command(
         if overlap_rollouts is not None and overlap_rollouts != config.overlap_rollouts:
             flag = "--overlap-rollouts" if config.overlap_rollouts else "--no-overlap-rollouts"
             raise fail(f"{resume} runs with {flag}; a resumed run keeps it", usage=True)
-        # The same rule as for flags: only the run's length may change.
-        changing = {k: v for k, v in chosen.items() if k in guards.RESUME_MAY_CHANGE}
-        kept = {k: v for k, v in chosen.items() if k not in changing}
-        contradicting = run_settings.differences(config, kept)
-        if contradicting:
-            raise fail(
-                f"--resume {resume} keeps its run's settings; these contradict it: "
-                + "; ".join(contradicting)
-                + " (only frames and pretrain_frames may change)",
-                usage=True,
-            )
-        config = run_settings.apply_settings(config, changing)
-        if frames is not None:
-            config.frames = frames
-        if pretrain_frames is not None:
-            config.pretrain_frames = pretrain_frames
-        run_settings.check_config(config)  # the frames asked for, and the stored rest
+        # The same rule as for flags, for --set and --config; flags typed win.
+        length = {"frames": frames, "pretrain_frames": pretrain_frames}
+        asked = {**chosen, **{k: v for k, v in length.items() if v is not None}}
+        config = resumed_config(config, asked, resume)
         if print_config:
             print(run_settings.to_toml(config), end="")
             return
         out = out or resume
-        guards.check_resume_target(resume, out)
     else:
         flags = {
             "agent": agent,
@@ -394,7 +365,6 @@ def train_command(
             "rollout_workers": rollout_workers,
             "overlap_rollouts": overlap_rollouts,
         }
-        typed = guards.given_on_command_line(ctx)
         if config_file is not None:
             # The file decides what no typed flag does (flags' defaults do not count).
             option_of = {field: option for option, field in guards.CONFIG_FIELDS.items()}
@@ -412,89 +382,46 @@ def train_command(
             return
         if out is None:
             shown_env = env if config_file is None or "env" in typed else short_name(config.env)
-            short = shown_env.lower().replace("/", "-")
-            out = Path("runs") / f"{config.agent}-{short}.ckpt"
-        if out.exists():
-            raise fail(
-                f"{out} exists; pass --resume {out} to continue it or --out for a new file",
-                usage=True,
-            )
-    if out.suffix != ".ckpt":
-        raise fail(f"--out must end in .ckpt, got {out}", usage=True)
-    guards.check_ray_collectors(config, resume)
-    guards.check_output(out)
+            out = default_output(config, shown_env)
     if tensorboard is not None:
         guards.check_folder(tensorboard, "--tensorboard")
 
-    from kix_cli.training import TrainingError, TrainingRun
+    from kix_registry.errors import UserError
+
+    from kix_cli.training.start import start_run
 
     console = stderr()
-    if skills_from is not None and resume is not None:
-        raise fail("--skills-from starts a new run; it cannot be combined with --resume", True)
-    if skills_from is not None and agent == "base":
-        raise fail("--skills-from needs a KIX agent (kix-r or kix-a)", usage=True)
-    if init_from is not None and resume is not None:
-        raise fail("--init-from starts a new run; it cannot be combined with --resume", True)
-    if init_from is not None and skills_from is not None:
-        raise fail("--init-from already brings the skills; drop --skills-from", usage=True)
-    if init_from is not None and config.agent == "base":
-        raise fail("--init-from needs a KIX agent (kix-r or kix-a)", usage=True)
-    registry = guards.load_registry(console) if config.agent != "base" else None
-    if ckpt is None:
-        guards.check_env(config.env, config.agent, registry)
-    elif registry is not None:
-        guards.check_skills_installed(ckpt.skill_names(), registry, str(resume))
-    # Held until the command ends; checks again that a new run's --out is still free.
-    guards.lock_output(ctx, out, "kix train", new=ckpt is None)
+    request = RunRequest(
+        config,
+        out,
+        resume=resume,
+        skills_from=skills_from,
+        init_from=init_from,
+        # Broken plugins are warnings on the console; a conflict between two is one line.
+        load_registry=lambda: guards.load_registry(console),
+        holder="kix train",
+        frames_typed="frames" in typed,
+        save_every_s=save_every,
+        threads=threads,
+        backend=backend.value,
+        ray_address=ray_address,
+    )
     try:
-        run = TrainingRun(
-            config,
-            out,
-            registry=registry,
-            save_every_s=save_every,
-            threads=threads,
-            backend=backend.value,
-            ray_address=ray_address,
-        )
-        if ckpt is not None:
-            run.restore(ckpt)
-            _check_work_left(run, resume, "frames" in guards.given_on_command_line(ctx))
-            run.carry_metrics(resume.with_suffix(".csv"))
+        # The output stays locked until the command ends.
+        run = ctx.with_resource(start_run(request))
         if tensorboard is not None:
             run.metrics.add_tensorboard(tensorboard)
-        if skills_from is not None:
-            from kix_registry.weights import WeightsError
-
-            from kix_cli.checkpoints import resolve_checkpoint
-            from kix_cli.training import BUNDLED, bundled_skills_checkpoint
-
-            try:
-                if str(skills_from) == BUNDLED:
-                    source = bundled_skills_checkpoint(config.agent, registry)
-                else:
-                    source = load_for_resume(resolve_checkpoint(skills_from))
-            except (CheckpointError, WeightsError) as error:
-                raise fail_from(error, f"cannot read --skills-from: {error}") from None
-            # A skill whose plugin is missing or broken would silently be left out.
-            guards.check_skills_installed(source.skill_names(), registry, str(skills_from))
-            adopted = run.adopt_skills(source, str(skills_from))
-            console.print(f"skills from {skills_from}: {', '.join(adopted) or 'none'}")
-        if init_from is not None:
-            from kix_cli.checkpoints import resolve_checkpoint
-
-            try:
-                source = load_for_resume(resolve_checkpoint(init_from))
-            except CheckpointError as error:
-                raise fail_from(error, f"cannot read --init-from: {error}") from None
-            guards.check_skills_installed(source.skill_names(), registry, str(init_from))
-            adopted = run.adopt_networks(source, str(init_from))
-            console.print(f"meta-policy and skills ({', '.join(adopted)}) from {init_from}")
-    except TrainingError as error:
-        raise fail(str(error)) from None
+    except UserError:
+        raise
     except OSError as error:  # the metrics file carried over, a full disk
         from kix_cli.cli.display import write_failure
 
         raise write_failure(error, out) from None
+    if skills_from is not None:
+        console.print(f"skills from {skills_from}: {', '.join(run.adopted_skills) or 'none'}")
+    if init_from is not None:
+        adopted = ", ".join(run.adopted_skills)
+        console.print(f"meta-policy and skills ({adopted}) from {init_from}")
 
     summary = run_with_progress(run, out, console)
     if not run.saved:  # never "saved" for a file that is not there
@@ -521,26 +448,3 @@ def train_command(
             "mean_return",
         )
         print(json.dumps({**{k: summary[k] for k in keys}, "wall_s": summary["wall_s"]}))
-
-
-def _check_work_left(run: Any, resume: Path, typed_frames: bool) -> None:
-    """Refuse a resume that asks for no more frames than its checkpoint has: it would
-    train nothing and write nothing."""
-    finished = run.finished_stages()
-    if finished is None:
-        return
-    stage = "meta" if "meta" in finished else "base" if "base" in finished else None
-    if stage is None:
-        raise fail(
-            f"{resume} has finished its skill pretraining (--stage skills): nothing is "
-            "left to train",
-            usage=True,
-        )
-    done = finished[stage]
-    asked = f"--frames {run.config.frames:,}" if typed_frames else f"frames {run.config.frames:,}"
-    what = "frames" if stage == "base" else "meta-stage frames"
-    raise fail(
-        f"{resume} already has {done:,} {what}; {asked} asks for no more, so there is "
-        f"nothing to train (give --frames above {done:,})",
-        usage=True,
-    )

@@ -107,8 +107,9 @@ def transfer_command(
     from kix_cli.envs.catalog import resolve_env
     from kix_cli.learning.choices import PRESETS
     from kix_cli.learning.config import make_config
-    from kix_cli.training import BUNDLED, TrainingError, TrainingRun, bundled_skills_checkpoint
+    from kix_cli.training import BUNDLED, bundled_skills_checkpoint
     from kix_cli.training.run import variant_skills
+    from kix_cli.training.start import check_skills_installed
 
     if preset not in PRESETS:
         raise fail(f"--preset must be one of {', '.join(PRESETS)}, got {preset!r}", True)
@@ -132,7 +133,7 @@ def transfer_command(
     if agent not in KIX_AGENTS:
         raise fail(f"transfer needs KIX skills; {skills_from} holds a {agent} agent", True)
     # A skill whose plugin is missing or broken would silently drop out of the run.
-    guards.check_skills_installed(source.skill_names(), registry, str(skills_from))
+    check_skills_installed(source.skill_names(), registry, str(skills_from))
     installed = set(variant_skills(registry, agent))
     given = []
     for entry in skill or []:
@@ -179,17 +180,22 @@ def transfer_command(
         overlap_rollouts=overlap_rollouts,
     )
     from kix_cli.learning.settings import check_config
+    from kix_cli.training.start import RunRequest, start_run
 
     check_config(config)
-    guards.check_ray_collectors(config)
-    guards.check_output(out)
-    guards.check_env(env_id, agent, registry)
-    guards.lock_output(ctx, out, "kix transfer", new=True)
-    try:
-        run = TrainingRun(config, out, registry=registry, save_every_s=save_every, threads=threads)
-        adopted = run.adopt_skills(source, str(skills_from))
-    except TrainingError as error:
-        raise fail(str(error)) from None
+    request = RunRequest(
+        config,
+        out,
+        skills_from=str(skills_from),
+        skills=source,
+        load_registry=lambda: registry,
+        holder="kix transfer",
+        save_every_s=save_every,
+        threads=threads,
+    )
+    # The output stays locked until the command ends.
+    run = ctx.with_resource(start_run(request))
+    adopted = run.adopted_skills
     kept = [name for name in adopted if name not in given]
     console.print(f"skills from {skills_from} (frozen): {', '.join(kept) or 'none'}")
     if given:

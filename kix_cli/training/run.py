@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 import torch
 from kix_registry import Skill
+from kix_registry.errors import UserError
 from kix_registry.manager import SkillRegistry
 from kix_registry.policy import PolicySpec
 from kix_registry.weights import state_mismatch
@@ -39,8 +40,13 @@ from kix_cli.training.stages import StageProgress
 Logger = Callable[[str, dict[str, Any]], None]
 
 
-class TrainingError(RuntimeError):
-    """A run that cannot start or continue (reported as one line)."""
+class TrainingError(UserError, RuntimeError):
+    """A run that cannot start or continue (reported as one line, exit code 1 unless
+    ``exit_code`` says otherwise)."""
+
+    def __init__(self, message: str, exit_code: int = 1) -> None:
+        super().__init__(message)
+        self.exit_code = exit_code
 
 
 def meta_interactions(registry: SkillRegistry, variant: str) -> list[str]:
@@ -166,6 +172,8 @@ class TrainingRun:
         self.skill_objects: dict[str, Skill] = {}
         self.skills_from: str | None = None
         self.init_from: str | None = None
+        # The skills adopted from ``skills_from`` or ``init_from`` by this start.
+        self.adopted_skills: list[str] = []
         # Networks are built on one torch thread whatever ``threads`` says: the
         # orthogonal initialisation's QR takes about 250 ms a matrix on two threads
         # against 0.25 ms on one, and its result depends on the thread count, so a
@@ -354,6 +362,7 @@ class TrainingRun:
             self.counters.skill_success[name] = rate if rate is not None else float("nan")
             adopted.append(name)
         self.skills_from = source
+        self.adopted_skills = adopted
         return adopted
 
     def adopt_networks(self, ckpt: Checkpoint, source: str) -> list[str]:
