@@ -36,10 +36,11 @@ import torch
 from kix_cli.agent import AgentError, KixAgent, check_observations, load_state
 from kix_cli.checkpoint import CheckpointNotFoundError, load_checkpoint
 from kix_cli.checkpoints import BUNDLED_DIR
-from kix_cli.envs.catalog import make_task_envs, resolve_env, short_name
+from kix_cli.envs.catalog import make_task_envs, resolve_env
 from kix_cli.evaluate import PLANNER
 from kix_cli.learning.choices import META_POLICIES
 from kix_cli.learning.config import TrainConfig, make_config
+from kix_cli.learning.ranges import MAX_SEED
 
 __all__ = [
     "Agent",
@@ -59,8 +60,6 @@ __all__ = [
 ]
 
 _OBS_KEYS = frozenset({"image", "object_ids", "carried_id"})
-_MAX_SEED = 2**32 - 1  # numpy's seeds
-_MAX_RUN_SEED = 2**31 - 1  # kix train's: a resumed run reseeds with seed + updates
 
 
 class EnvObservationError(AgentError):
@@ -130,6 +129,7 @@ def train(
     config: TrainConfig | Mapping[str, Any] | None = None,
     *,
     out: str | Path | None = None,
+    resume: str | Path | None = None,
     skills_from: str | Path | None = None,
     init_from: str | Path | None = None,
     progress: bool = False,
@@ -144,61 +144,51 @@ def train(
     :func:`make_train_config`. ``out`` (default ``runs/<agent>-<env>.ckpt``, as the
     CLI) must not exist yet; it is locked for the run and written atomically every
     ``save_every`` seconds, after each stage, at the end and on Ctrl-C (which then
-    propagates), metrics in ``<out>.csv``. ``skills_from`` (a checkpoint or
-    ``"bundled"``) starts from those skills and skips their pretraining; ``init_from``
-    (a checkpoint of the same agent) starts from all its networks, meta-policy too.
-    ``progress=True`` shows a progress bar per stage on stderr."""
-    from kix_cli.runlock import output_lock
-    from kix_cli.training import (
-        BUNDLED,
-        TrainingRun,
-        bundled_skills_checkpoint,
-        load_for_resume,
+    propagates), metrics in ``<out>.csv``. ``resume`` (a checkpoint ``kix train`` or
+    this function wrote) continues that run, as ``kix train --resume`` does: its
+    settings are kept and only ``frames`` and ``pretrain_frames`` may change (any
+    other setting given must agree); it writes to ``resume`` unless ``out`` names a
+    new file. ``skills_from`` (a checkpoint or ``"bundled"``) starts from those
+    skills and skips their pretraining; ``init_from`` (a checkpoint of the same
+    agent) starts from all its networks, meta-policy too. ``progress=True`` shows a
+    progress bar per stage on stderr."""
+    from kix_cli.training.start import (
+        RunRequest,
+        default_output,
+        read_resumed,
+        resumed_config,
+        start_run,
     )
 
-    config = make_train_config(config, **settings)
-    if out is None:
-        short = short_name(config.env).lower().replace("/", "-")
-        out = Path("runs") / f"{config.agent}-{short}.ckpt"
-    out = Path(out)
-    if out.suffix != ".ckpt":
-        raise ValueError(f"out must end in .ckpt, got {out}")
-    if skills_from is not None and config.agent == "base":
-        raise ValueError("skills_from needs a KIX agent (kix-r or kix-a)")
-    if init_from is not None and (config.agent == "base" or skills_from is not None):
-        raise ValueError("init_from needs a KIX agent and brings its own skills")
-    if not 0 <= config.seed <= _MAX_RUN_SEED:
-        raise ValueError(f"seed must be between 0 and {_MAX_RUN_SEED}, got {config.seed}")
-    _check_minigrid(gym.make(config.env))  # before any file is written
-    from kix_cli.learning.rollouts import ray_collectors
-
-    option = ray_collectors(config)
-    if option is not None:  # Ray actors collect: without Ray, one line now
-        from kix_cli.learning.ray_rollouts import require_ray
-
-        require_ray(option)
-    registry = _registry() if config.agent != "base" else None
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with output_lock(out, "kix_cli.api.train"):
-        if out.exists():
-            raise FileExistsError(f"{out} exists; choose another out (resume with kix train)")
-        run = TrainingRun(config, out, registry=registry, save_every_s=save_every, threads=threads)
-        from kix_cli.agent import require_skills
-
-        if skills_from is not None:
-            if str(skills_from) == BUNDLED:
-                source = bundled_skills_checkpoint(config.agent, registry)
-            else:
-                source = load_for_resume(resolve_checkpoint(skills_from))
-            require_skills(source.skill_names(), registry, str(skills_from))
-            run.adopt_skills(source, str(skills_from))
-        if init_from is not None:
-            source = load_for_resume(resolve_checkpoint(init_from))
-            require_skills(source.skill_names(), registry, str(init_from))
-            run.adopt_networks(source, str(init_from))
-        with _progress_bars(run) if progress else contextlib.nullcontext():
-            run.run()
-    return out
+    if resume is not None:
+        resume = Path(resume)
+        if isinstance(config, TrainConfig):
+            raise ValueError(
+                "resume continues its checkpoint's config; give frames= or "
+                "pretrain_frames=, not a TrainConfig"
+            )
+        asked = {**_flat_settings(config or {}), **_flat_settings(settings)}
+        if "env" in asked:  # a short name means the gym ID the checkpoint stores
+            asked["env"] = resolve_env(asked["env"])
+        _, stored = read_resumed(resume)
+        config = resumed_config(stored, asked, resume)
+        out = resume if out is None else out
+    else:
+        config = make_train_config(config, **settings)
+    request = RunRequest(
+        config,
+        Path(out) if out is not None else default_output(config),
+        resume=resume,
+        skills_from=skills_from,
+        init_from=init_from,
+        load_registry=_registry,
+        holder="kix_cli.api.train",
+        save_every_s=save_every,
+        threads=threads,
+    )
+    with start_run(request) as run, _progress_bars(run) if progress else contextlib.nullcontext():
+        run.run()
+    return request.out
 
 
 def _registry() -> Any:
@@ -341,8 +331,8 @@ def evaluate(
 
 
 def _check_seed(seed: int) -> None:
-    if not 0 <= seed <= _MAX_SEED:
-        raise ValueError(f"seeds must be between 0 and {_MAX_SEED}, got {seed}")
+    if not 0 <= seed <= MAX_SEED:
+        raise ValueError(f"seeds must be between 0 and {MAX_SEED}, got {seed}")
 
 
 # ------------------------------------------------------------- environments

@@ -193,3 +193,43 @@ def test_train_without_ray_refuses_ray_collectors_before_writing(tmp_path, monke
     message = str(refused.value)
     assert "\n" not in message and "--rollout-workers 2" in message and "pip install" in message
     assert not list(tmp_path.iterdir())
+
+
+def _tensors(path: Path) -> dict:
+    from safetensors.torch import load_file
+
+    return load_file(str(path))
+
+
+def test_train_resumes_a_run_as_kix_train_resume_does(tmp_path) -> None:
+    """`train(resume=CKPT, frames=N)` continues the run in CKPT under its own settings
+    (only the length changes), bit for bit as `kix train --resume CKPT --frames N`."""
+    from kix_cli.training import RunRequestError
+    from tests.conftest import kix_in_process
+
+    out = tmp_path / "base.ckpt"
+    api.train(agent="base", env="1dlhb", frames=256, envs=2, seed=3, out=out, save_every=600)
+    first = load_checkpoint(out, map_optimizers=False)
+    twin = tmp_path / "twin.ckpt"
+    twin.write_bytes(out.read_bytes())
+    twin.with_suffix(".csv").write_bytes(out.with_suffix(".csv").read_bytes())
+
+    assert api.train(resume=out, frames=512, save_every=600) == out
+    resumed = load_checkpoint(out, map_optimizers=False)
+    assert first.counters["stage_frames"]["base"] < 512 <= resumed.counters["stage_frames"]["base"]
+    assert resumed.counters["frames"] > first.counters["frames"]
+    assert resumed.counters["updates"] > first.counters["updates"]
+    assert resumed.config == {**first.config, "frames": 512}  # seed, envs, env carried
+    done = kix_in_process("train", "--resume", str(twin), "--frames", "512")
+    assert done.returncode == 0, done.stderr
+    mine, theirs = _tensors(out), _tensors(twin)
+    assert mine.keys() == theirs.keys()
+    assert all(bool((mine[k] == theirs[k]).all()) for k in mine)
+
+    with pytest.raises(RunRequestError, match=r"contradict it: seed=4 \(checkpoint: 3\)"):
+        api.train(resume=out, frames=1024, seed=4)
+    with pytest.raises(RunRequestError, match="already has 512 frames; frames 512 asks"):
+        api.train(resume=out, frames=512)
+    with pytest.raises(FileExistsError, match="exists; --resume"):  # never over another run
+        api.train(resume=out, frames=1024, out=twin)
+    assert load_checkpoint(out, map_optimizers=False).counters == resumed.counters
