@@ -233,3 +233,18 @@ def test_train_resumes_a_run_as_kix_train_resume_does(tmp_path) -> None:
     with pytest.raises(FileExistsError, match="exists; --resume"):  # never over another run
         api.train(resume=out, frames=1024, out=twin)
     assert load_checkpoint(out, map_optimizers=False).counters == resumed.counters
+
+
+def test_train_refuses_what_kix_train_refuses_in_its_words(tmp_path) -> None:
+    """The rules of starting a run are kix train's, one line each, before any file."""
+    runs = tmp_path / "runs"
+    with pytest.raises(ValueError, match=r"^--out must end in \.ckpt, got "):
+        api.train(agent="base", env="1dlhb", frames=64, out=runs / "base.pt")
+    with pytest.raises(ValueError, match=r"^--skills-from needs a KIX agent \(kix-r or kix-a\)$"):
+        api.train(agent="base", env="1dlhb", skills_from="bundled", out=runs / "base.ckpt")
+    bundled = api.resolve_checkpoint("kix-r-1dlhb")
+    with pytest.raises(ValueError, match="^--init-from starts a new run; it cannot be combined"):
+        api.train(resume=bundled, init_from=bundled, out=runs / "kix.ckpt")
+    with pytest.raises(UserError, match="contradict it: envs=3"):
+        api.train(resume=bundled, envs=3, out=runs / "kix.ckpt")
+    assert not tmp_path.exists() or not list(tmp_path.iterdir())
