@@ -78,25 +78,23 @@ def _build_from_checkpoint(
 ) -> tuple[Any, dict[str, Any], dict[str, Any]]:
     """(meta-policy, skill predicates, skill policies), rebuilt from the checkpoint."""
     from kix_registry.manager import discover
-    from kix_registry.policy import PolicySpec
 
-    from kix_cli.knowledge.metapolicy import MetaPolicy, MetaPolicyConfig
+    from kix_cli.networks import build_modules
 
     check_observations(ckpt, where)
     registry = discover()  # once: it loads every plugin's entry point
     skills = _registry_skills(ckpt, registry, where)
-    builders = registry.builders()
     policies = {}
     for name in ckpt.skill_names():
         spec = ckpt.module_specs.get(f"skill/{name}") or ckpt.skills[name]
-        module = PolicySpec(spec["arch"], spec["config"]).build(builders)
+        module = build_modules({f"skill/{name}": spec}, registry)[f"skill/{name}"]
         load_state(module, ckpt.skill_state(name), f"skill {name!r}", where)
         policies[name] = module
     meta_spec = ckpt.module_specs.get("meta")
     if meta_spec is None or "meta" not in ckpt.modules:
         raise AgentError(f"{where} has no meta-policy (was its meta stage run?)")
     try:
-        meta = MetaPolicy(MetaPolicyConfig(**meta_spec["config"]))
+        meta = build_modules({"meta": meta_spec})["meta"]
     except (TypeError, ValueError) as error:
         raise AgentError(f"{where}: the meta-policy's config is not valid ({error})") from None
     load_state(meta, ckpt.modules["meta"], "the meta-policy", where)

@@ -590,14 +590,12 @@ class _BaseAgent(Agent):
     generator seeded with the episode's seed."""
 
     def __init__(self, ckpt: Any, where: str) -> None:
-        from kix_registry.policy import PolicySpec
-
         from kix_cli.execution.inference import policy_forward
+        from kix_cli.networks import build_modules
 
         super().__init__("base", where, ckpt.env)
         check_observations(ckpt, where)
-        spec = ckpt.module_specs["base"]
-        self.policy: torch.nn.Module = PolicySpec(spec["arch"], spec["config"]).build()
+        self.policy: torch.nn.Module = build_modules({"base": ckpt.module_specs["base"]})["base"]
         """BASE's CNN actor-critic."""
         load_state(self.policy, ckpt.modules["base"], "the BASE policy", where)
         self._forward = policy_forward(self.policy)

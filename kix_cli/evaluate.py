@@ -543,15 +543,13 @@ def _evaluate_base(
     on_episode: OnEpisode | None = None,
     deterministic: bool = False,
 ) -> None:
-    from kix_registry.policy import PolicySpec
-
     from kix_cli.execution.episodes import PlayedEpisode, play_episodes
     from kix_cli.execution.inference import policy_forward
     from kix_cli.learning.flat import ImageObservation
+    from kix_cli.networks import build_modules
 
     check_observations(ckpt, where)
-    spec = ckpt.module_specs["base"]
-    policy = PolicySpec(spec["arch"], spec["config"]).build()
+    policy = build_modules({"base": ckpt.module_specs["base"]})["base"]
     load_state(policy, ckpt.modules["base"], "the BASE policy", where)
     forward = policy_forward(policy)
 

@@ -33,6 +33,7 @@ from kix_cli.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
 from kix_cli.frames import skill_finetuning, skill_pretraining
 from kix_cli.learning.config import TrainConfig
 from kix_cli.learning.ppo import adam, use_foreach
+from kix_cli.networks import build_modules
 from kix_cli.training import stages
 from kix_cli.training.metrics import MetricsFile
 from kix_cli.training.stages import StageProgress
@@ -184,7 +185,6 @@ class TrainingRun:
         seed_everything(config.seed)  # before any network is initialised
         if config.agent == "base":
             spec = PolicySpec(config={"in_channels": 3})
-            self.modules["base"] = spec.build()
             self.specs["base"] = {"arch": spec.arch, "config": spec.resolved_config()}
             self.meta_names: list[str] = []
         else:
@@ -202,17 +202,15 @@ class TrainingRun:
                     f"--skill {unknown[0]}: no installed {variant} skill is called "
                     f"{unknown[0]!r} (kix skills list shows them)"
                 )
-            builders = registry.builders()
             for name in names:
                 skill = registry.get(name).skill
                 self.skill_objects[name] = skill
-                self.modules[f"skill/{name}"] = skill.policy.build(builders)
                 self.specs[f"skill/{name}"] = {
                     "arch": skill.policy.arch,
                     "config": skill.policy.resolved_config(),
                 }
             from kix_cli.interaction.recommender import EXPLORE
-            from kix_cli.knowledge.metapolicy import META_ARCH, MetaPolicy, MetaPolicyConfig
+            from kix_cli.knowledge.metapolicy import META_ARCH, MetaPolicyConfig
 
             self.meta_names = meta_interactions(registry, variant)
             if config.explore_option:
@@ -230,8 +228,9 @@ class TrainingRun:
                 memory_features=config.object_memory,
                 feasibility_head=config.feasibility_head,
             )
-            self.modules["meta"] = MetaPolicy(meta_config)
             self.specs["meta"] = {"arch": META_ARCH, "config": meta_config.to_dict()}
+        # In the specs' order, the skills before the meta-policy: the seed's weights.
+        self.modules = build_modules(self.specs, registry)
 
     # ----------------------------------------------------------- checkpoints
     def optimizer(self, module: str, lr: float) -> torch.optim.Optimizer:

@@ -243,23 +243,19 @@ def ray_meta_share(
     with every collection). Module-level, so Ray sends it by name and only plain data
     travels."""
     from kix_registry.manager import discover
-    from kix_registry.policy import PolicySpec
 
     from kix_cli.agent import KixAgent
-    from kix_cli.knowledge.metapolicy import MetaPolicy, MetaPolicyConfig
     from kix_cli.learning.config import TrainConfig
     from kix_cli.learning.kix import KixTrainer
+    from kix_cli.networks import build_modules
 
     run_config = TrainConfig.from_dict(config)
     registry = discover()
-    builders = registry.builders()
-    modules: dict[str, torch.nn.Module] = {
-        "meta": MetaPolicy(MetaPolicyConfig(**specs["meta"]["config"]))
-    }
     names = [key.split("/", 1)[1] for key in specs if key.startswith("skill/")]
-    for name in names:
-        spec = specs[f"skill/{name}"]
-        modules[f"skill/{name}"] = PolicySpec(spec["arch"], spec["config"]).build(builders)
+    # The meta-policy first, as the actors always built it (their weights arrive with
+    # every collection; the order keeps the torch generator's state after building).
+    skill_specs = {f"skill/{name}": specs[f"skill/{name}"] for name in names}
+    modules = build_modules({"meta": specs["meta"], **skill_specs}, registry)
     skills = {name: registry.get(name).skill for name in names}
     policies = {name: modules[f"skill/{name}"] for name in names}
     agent = KixAgent(run_config.agent, run_config, modules["meta"], skills, policies)
@@ -295,15 +291,14 @@ def ray_flat_share(
     :class:`~kix_cli.learning.flat.FlatPPO` share this process would collect as
     share ``stream``, environments ``first_env`` onwards."""
     from kix_registry.manager import discover
-    from kix_registry.policy import PolicySpec
 
     from kix_cli.learning.config import TrainConfig
     from kix_cli.learning.flat import FlatPPO, ImageObservation
+    from kix_cli.networks import build_modules
 
     run_config = TrainConfig.from_dict(config)
     registry = discover()
-    spec = specs[module]
-    policy = PolicySpec(spec["arch"], spec["config"]).build(registry.builders())
+    policy = build_modules({module: specs[module]}, registry)[module]
     if module == "base":
         tasks = make_task_envs(run_config.env, count, run_config.reference_obs)
         envs = [ImageObservation(env) for env in tasks]
