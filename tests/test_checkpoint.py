@@ -412,3 +412,26 @@ def test_cli_export_then_import_is_bit_identical(saved, tmp_path, monkeypatch):
     )
     assert isinstance(missing.exception, KixError) and missing.exception.exit_code == 2
     assert target.read_bytes() == bytes_before
+
+
+@pytest.mark.parametrize("name", ["kix-r-1dlhb", "kix-a-1dlhb", "base-1dlhb"])
+def test_the_networks_built_from_a_checkpoints_specs_take_its_weights(name) -> None:
+    """build_modules rebuilds every network a checkpoint stores, from its specs alone:
+    the same tensor names and shapes, so its weights load strictly."""
+    from kix_registry.manager import discover
+
+    from kix_cli.checkpoints import resolve_checkpoint
+    from kix_cli.networks import build_modules
+
+    ckpt = load_checkpoint(resolve_checkpoint(name), map_optimizers=False)
+    modules = build_modules(ckpt.module_specs, discover())
+    assert set(modules) == set(ckpt.modules) and modules
+    for key, module in modules.items():
+        module.load_state_dict(ckpt.modules[key], strict=True)
+    torch.manual_seed(0)
+    first = build_modules(ckpt.module_specs, discover())
+    torch.manual_seed(0)
+    again = build_modules(ckpt.module_specs, discover())
+    for key in first:  # a seed decides the initial weights
+        mine, theirs = first[key].state_dict(), again[key].state_dict()
+        assert all(torch.equal(mine[k], theirs[k]) for k in mine)
