@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 import torch
 from kix_registry import Skill
+from kix_registry.errors import UserError
 from kix_registry.manager import SkillRegistry
 from kix_registry.policy import PolicySpec
 from kix_registry.weights import state_mismatch
@@ -33,6 +34,7 @@ from kix_cli.frames import skill_finetuning, skill_pretraining
 from kix_cli.learning.config import TrainConfig
 from kix_cli.learning.ppo import adam, use_foreach
 from kix_cli.learning.stats import RunStats
+from kix_cli.networks import build_modules
 from kix_cli.training import stages
 from kix_cli.training.metrics import MetricsFile
 from kix_cli.training.stages import StageProgress
@@ -40,8 +42,13 @@ from kix_cli.training.stages import StageProgress
 Logger = Callable[[str, dict[str, Any]], None]
 
 
-class TrainingError(RuntimeError):
-    """A run that cannot start or continue (reported as one line)."""
+class TrainingError(UserError, RuntimeError):
+    """A run that cannot start or continue (reported as one line, exit code 1 unless
+    ``exit_code`` says otherwise)."""
+
+    def __init__(self, message: str, exit_code: int = 1) -> None:
+        super().__init__(message)
+        self.exit_code = exit_code
 
 
 def meta_interactions(registry: SkillRegistry, variant: str) -> list[str]:
@@ -171,6 +178,8 @@ class TrainingRun:
         self.skill_objects: dict[str, Skill] = {}
         self.skills_from: str | None = None
         self.init_from: str | None = None
+        # The skills adopted from ``skills_from`` or ``init_from`` by this start.
+        self.adopted_skills: list[str] = []
         # Networks are built on one torch thread whatever ``threads`` says: the
         # orthogonal initialisation's QR takes about 250 ms a matrix on two threads
         # against 0.25 ms on one, and its result depends on the thread count, so a
@@ -181,7 +190,6 @@ class TrainingRun:
         seed_everything(config.seed)  # before any network is initialised
         if config.agent == "base":
             spec = PolicySpec(config={"in_channels": 3})
-            self.modules["base"] = spec.build()
             self.specs["base"] = {"arch": spec.arch, "config": spec.resolved_config()}
             self.meta_names: list[str] = []
         else:
@@ -200,17 +208,15 @@ class TrainingRun:
                     f"--skill {unknown[0]}: no installed {variant} skill is called "
                     f"{unknown[0]!r} (kix skills list shows them)"
                 )
-            builders = registry.builders()
             for name in names:
                 skill = registry.get(name).skill
                 self.skill_objects[name] = skill
-                self.modules[f"skill/{name}"] = skill.policy.build(builders)
                 self.specs[f"skill/{name}"] = {
                     "arch": skill.policy.arch,
                     "config": skill.policy.resolved_config(),
                 }
             from kix_cli.interaction.recommender import EXPLORE
-            from kix_cli.knowledge.metapolicy import META_ARCH, MetaPolicy, MetaPolicyConfig
+            from kix_cli.knowledge.metapolicy import META_ARCH, MetaPolicyConfig
 
             self.meta_names = meta_interactions(registry, variant)
             if config.explore_option:
@@ -228,8 +234,9 @@ class TrainingRun:
                 memory_features=config.object_memory,
                 feasibility_head=config.feasibility_head,
             )
-            self.modules["meta"] = MetaPolicy(meta_config)
             self.specs["meta"] = {"arch": META_ARCH, "config": meta_config.to_dict()}
+        # In the specs' order, the skills before the meta-policy: the seed's weights.
+        self.modules = build_modules(self.specs, registry)
 
     # ----------------------------------------------------------- checkpoints
     def optimizer(self, module: str, lr: float) -> torch.optim.Optimizer:
@@ -365,6 +372,7 @@ class TrainingRun:
             self.counters.skill_success[name] = rate if rate is not None else float("nan")
             adopted.append(name)
         self.skills_from = source
+        self.adopted_skills = adopted
         return adopted
 
     def adopt_networks(self, ckpt: Checkpoint, source: str) -> list[str]:
