@@ -41,7 +41,7 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
-    _timed(flat.FlatPPO, "collect_share", "collect")
+    _timed(flat.FlatCollector, "collect_share", "collect")
     _timed(flat.FlatPPO, "update", "update")
     _timed(kix.KixTrainer, "collect_share", "collect")
     _timed(kix.MetaLearner, "optimize", "update")

@@ -2,8 +2,10 @@
 
 Both are "one CNN actor-critic, N environments, fixed-length rollouts": the
 environments return (C, 7, 7) float32 observations and take MiniGrid's discrete
-actions. :class:`FlatPPO` collects ``rollout_steps`` steps from every environment with
-one batched forward pass per step, then runs the shared PPO update.
+actions. :class:`FlatCollector` collects ``rollout_steps`` steps from every environment of a
+share with one batched forward pass per step; :class:`FlatPPO`, the learner, merges
+the shares and runs the shared PPO update (as the meta stage's
+:class:`~kix_cli.learning.kix.KixTrainer` keeps its runner and learners apart).
 """
 
 from __future__ import annotations
@@ -33,16 +35,10 @@ class ImageObservation(gym.ObservationWrapper):
         return np.ascontiguousarray(observation["image"].transpose(2, 0, 1), dtype=np.float32)
 
 
-class FlatPPO:
-    """A CNN actor-critic trained with PPO on a list of environments.
-
-    This process steps ``envs`` (environments ``first_env`` onwards of the run,
-    sampling from stream ``stream``). ``remote(collect_share)`` builds the collectors
-    of the run's other shares (Ray actors, :mod:`kix_cli.learning.ray_rollouts`),
-    which collect beside this one; ``rollouts`` collects every environment elsewhere
-    (overlapped actors) and ``envs`` is then empty. Call :meth:`close` when done to
-    stop them.
-    """
+class FlatCollector:
+    """One share's collection: ``rollout_steps`` steps of ``policy`` on ``envs``
+    (environments ``first_env`` onwards of the run), one batched forward pass per step,
+    actions drawn from ``generator``. What a Ray actor runs; :class:`FlatPPO` updates."""
 
     def __init__(
         self,
@@ -51,72 +47,30 @@ class FlatPPO:
         config: PPOConfig,
         rollout_steps: int,
         seed: int,
-        optimizer: torch.optim.Optimizer | None = None,
+        generator: torch.Generator,
         first_env: int = 0,
-        stream: int = 0,
-        remote: Callable[[Callable[[], Share]], Rollouts] | None = None,
-        rollouts: Rollouts | None = None,
     ) -> None:
-        if rollouts is not None and (envs or remote is not None):
-            raise ValueError("a FlatPPO collects with its environments or its rollouts, not both")
         self.envs = list(envs)
-        self.policy = policy
         self._forward = policy_forward(policy)  # numpy for the paper's CNN
         self.config = config
         self.rollout_steps = rollout_steps
-        self.optimizer = optimizer or torch.optim.Adam(policy.parameters(), lr=config.lr, eps=1e-5)
-        # Each share of the environments samples from its own stream.
-        self.generator = torch.Generator().manual_seed(seed + 104_729 * stream)
-        self.stats = RunStats()
-        # Episodes this process's share finished since its last collect_share().
+        self.generator = generator
+        # Episodes this share finished since its last collect_share().
         self._share_stats = RunStats()
-        self.frames = 0
-        self.updates = 0
-        self.rollouts: Rollouts
-        if rollouts is not None:
-            self.rollouts = rollouts
-            return
         # Environment i resets with seed + i however the environments are shared out.
         obs = [env.reset(seed=seed + first_env + i)[0] for i, env in enumerate(self.envs)]
         self._obs = np.stack(obs)
         self._episode_return = np.zeros(len(self.envs), dtype=np.float64)
         self._episode_length = np.zeros(len(self.envs), dtype=np.int64)
-        if remote is not None:
-            self.rollouts = remote(self.collect_share)
-        else:
-            self.rollouts = LocalRollouts(self.collect_share)
-
-    def close(self) -> None:
-        """Stop the collectors that are not this process (a no-op in-process)."""
-        self.rollouts.close()
 
     def _success(self, info: dict[str, Any], reward: float, terminated: bool) -> bool:
         if "success" in info:
             return bool(info["success"])
         return bool(terminated and reward > 0)  # MiniGrid rewards only reaching the goal
 
-    def collect(self) -> dict[str, torch.Tensor]:
-        """One rollout of ``rollout_steps`` steps from every environment (all shares).
-
-        With overlapped rollouts it is the rollout collected during the last update,
-        and the next one starts with the current weights."""
-        parts = []
-        for arrays, events, frames in self.rollouts.collect():
-            # An actor's arrays arrive read-only (Ray maps them from its object
-            # store): those are copied, this process's own are used as they are.
-            parts.append(
-                {k: torch.from_numpy(np.require(v, requirements="W")) for k, v in arrays.items()}
-            )
-            self.stats.replay(events)
-            self.frames += frames
-        self.stats.drain()
-        if len(parts) == 1:
-            return parts[0]
-        return {key: torch.cat([part[key] for part in parts]) for key in parts[0]}
-
     def collect_share(self) -> Share:
         """One rollout of this collector's environments: (arrays, statistics events,
-        frames), what :meth:`collect` merges from every share."""
+        frames), what :meth:`FlatPPO.collect` merges from every share."""
         steps, n = self.rollout_steps, len(self.envs)
         obs_buf = np.zeros((steps, n, *self._obs.shape[1:]), dtype=np.float32)
         actions = np.zeros((steps, n), dtype=np.int64)
@@ -159,6 +113,85 @@ class FlatPPO:
             "returns": returns.reshape(-1),
         }
         return arrays, self._share_stats.drain(), steps * n
+
+
+def stream_generator(seed: int, stream: int) -> torch.Generator:
+    """The generator of share ``stream``: each share of the environments samples from
+    its own stream, and the learner shuffles its minibatches with share 0's."""
+    return torch.Generator().manual_seed(seed + 104_729 * stream)
+
+
+class FlatPPO:
+    """A CNN actor-critic trained with PPO on a list of environments: the learner.
+
+    This process collects with a :class:`FlatCollector` of ``envs`` (environments
+    ``first_env`` onwards of the run, sampling from stream ``stream``).
+    ``remote(collect_share)`` builds the collectors of the run's other shares (Ray
+    actors, :mod:`kix_cli.learning.ray_rollouts`), which collect beside this one;
+    ``rollouts`` collects every environment elsewhere (overlapped actors) and ``envs``
+    is then empty. :meth:`collect` merges the shares, :meth:`update` is PPO. Call
+    :meth:`close` when done to stop the collectors.
+    """
+
+    def __init__(
+        self,
+        envs: list[gym.Env],
+        policy: nn.Module,
+        config: PPOConfig,
+        rollout_steps: int,
+        seed: int,
+        optimizer: torch.optim.Optimizer | None = None,
+        first_env: int = 0,
+        stream: int = 0,
+        remote: Callable[[Callable[[], Share]], Rollouts] | None = None,
+        rollouts: Rollouts | None = None,
+    ) -> None:
+        if rollouts is not None and (envs or remote is not None):
+            raise ValueError("a FlatPPO collects with its environments or its rollouts, not both")
+        self.policy = policy
+        self.config = config
+        self.optimizer = optimizer or torch.optim.Adam(policy.parameters(), lr=config.lr, eps=1e-5)
+        # One generator for this process's action draws and the update's shuffles, in
+        # the order they happen (a seed reproduces the run).
+        self.generator = stream_generator(seed, stream)
+        self.stats = RunStats()
+        self.frames = 0
+        self.updates = 0
+        self.collector: FlatCollector | None = None
+        self.rollouts: Rollouts
+        if rollouts is not None:
+            self.rollouts = rollouts
+            return
+        self.collector = FlatCollector(
+            envs, policy, config, rollout_steps, seed, self.generator, first_env
+        )
+        if remote is not None:
+            self.rollouts = remote(self.collector.collect_share)
+        else:
+            self.rollouts = LocalRollouts(self.collector.collect_share)
+
+    def close(self) -> None:
+        """Stop the collectors that are not this process (a no-op in-process)."""
+        self.rollouts.close()
+
+    def collect(self) -> dict[str, torch.Tensor]:
+        """One rollout of ``rollout_steps`` steps from every environment (all shares).
+
+        With overlapped rollouts it is the rollout collected during the last update,
+        and the next one starts with the current weights."""
+        parts = []
+        for arrays, events, frames in self.rollouts.collect():
+            # An actor's arrays arrive read-only (Ray maps them from its object
+            # store): those are copied, this process's own are used as they are.
+            parts.append(
+                {k: torch.from_numpy(np.require(v, requirements="W")) for k, v in arrays.items()}
+            )
+            self.stats.replay(events)
+            self.frames += frames
+        self.stats.drain()
+        if len(parts) == 1:
+            return parts[0]
+        return {key: torch.cat([part[key] for part in parts]) for key in parts[0]}
 
     def update(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
         """The PPO update on one collected batch."""

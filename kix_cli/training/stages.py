@@ -294,13 +294,13 @@ def ray_flat_share(
 ) -> tuple[Callable[[], Any], dict[str, torch.nn.Module]]:
     """One Ray actor's share of skill pretraining (``module`` ``skill/<name>``, on
     scenes) or of BASE (``module`` ``base``, on the task): the
-    :class:`~kix_cli.learning.flat.FlatPPO` share this process would collect as
+    :class:`~kix_cli.learning.flat.FlatCollector` share this process would collect as
     share ``stream``, environments ``first_env`` onwards."""
     from kix_registry.manager import discover
     from kix_registry.policy import PolicySpec
 
     from kix_cli.learning.config import TrainConfig
-    from kix_cli.learning.flat import FlatPPO, ImageObservation
+    from kix_cli.learning.flat import FlatCollector, ImageObservation, stream_generator
 
     run_config = TrainConfig.from_dict(config)
     registry = discover()
@@ -316,14 +316,14 @@ def ray_flat_share(
         shaped = run_config.shaped_skill_reward
         envs = [SkillSceneEnv(skill, run_config.agent, shaped=shaped) for _ in range(count)]
     # BASE and skill pretraining both train with skill_ppo, as in run_base/pretrain_skill.
-    share = FlatPPO(
+    share = FlatCollector(
         envs,
         policy,
         run_config.skill_ppo,
         run_config.exp_size,
         seed,
+        stream_generator(seed, stream),
         first_env=first_env,
-        stream=stream,
     )
     return share.collect_share, {module: policy}
 
