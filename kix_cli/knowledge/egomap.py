@@ -14,6 +14,10 @@ the sense of frontier-based exploration, the idea behind the "explore" subgoal o
 minigrid's ``baby_ai_bot``: walk to the nearest edge of what is known. Once nothing
 reachable is unseen, :meth:`EgoMap.plan_revisit` walks to the known free cell that
 was last in view longest ago.
+
+Observing, dead reckoning, reachability and the plans run compiled
+(:mod:`~kix_cli.knowledge.egomap_kernels`); :class:`ReferenceEgoMap` keeps the
+Python they replace, which the tests compare them with bit for bit.
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ from collections.abc import Iterator
 import numpy as np
 from minigrid.core.constants import DIR_TO_VEC, OBJECT_TO_IDX, STATE_TO_IDX
 
+from kix_cli.knowledge import egomap_kernels as kernels
 from kix_cli.knowledge.view import AGENT_VIEW_POS, VIEW_SIZE, view_to_world
 
 LEFT, RIGHT, FORWARD = 0, 1, 2
@@ -104,30 +109,19 @@ class EgoMap:
 
     def observe(self, image: np.ndarray) -> None:
         """Write the visible cells of one 7x7x3 observation at the current pose."""
-        dx, dy = _OFFSETS[self.dir]
-        xs, ys = dx + self.x, dy + self.y
-        cells = image.reshape(-1, 3)
-        seen = cells[:, 0] != _UNSEEN
-        # The agent's own cell shows what it carries; the cell itself is free.
-        seen[_AGENT_CELL] = False
-        inside = seen & (xs >= 0) & (xs < self.size) & (ys >= 0) & (ys < self.size)
-        self.cells[xs[inside], ys[inside]] = cells[inside]
-        self.cells[self.x, self.y] = (OBJECT_TO_IDX["empty"], 0, 0)
         self.clock += 1
-        self.seen_at[xs[inside], ys[inside]] = self.clock
-        self.seen_at[self.x, self.y] = self.clock
+        kernels.observe(
+            self.cells, self.seen_at, image, self.x, self.y, self.dir, self.clock,
+            kernels.VIEW_OFFSETS,
+        )  # fmt: skip
 
     def step(self, image_before: np.ndarray, action: int, image_after: np.ndarray) -> None:
         """Dead-reckon one low-level action, then observe its result."""
-        if action == LEFT:
-            self.dir = (self.dir - 1) % 4
-        elif action == RIGHT:
-            self.dir = (self.dir + 1) % 4
-        elif action == FORWARD and enterable(image_before[_FRONT]):
-            fx, fy = DIR_TO_VEC[self.dir]
-            self.x = min(max(self.x + int(fx), 0), self.size - 1)
-            self.y = min(max(self.y + int(fy), 0), self.size - 1)
-        self.observe(image_after)
+        self.clock += 1
+        self.x, self.y, self.dir = kernels.step(
+            self.cells, self.seen_at, image_before, int(action), image_after, self.x, self.y,
+            self.dir, self.clock, kernels.VIEW_OFFSETS, kernels.HEADINGS, kernels.ENTERABLE_KIND,
+        )  # fmt: skip
 
     def walkable(self, x: int, y: int) -> bool:
         if not (0 <= x < self.size and 0 <= y < self.size):
@@ -148,22 +142,126 @@ class EgoMap:
         fx, fy = (int(v) for v in DIR_TO_VEC[self.dir])
         return self.x + forward * fx - right * fy, self.y + forward * fy + right * fx
 
-    # The searches below read cells thousands of times, and a list lookup costs a
-    # fraction of a numpy scalar read: they take these nested lists, with a border of
-    # False around the map, so cell (x, y) is ``[x + 1][y + 1]``.
+    def reachable(self) -> set[tuple[int, int]]:
+        """Cells the agent can walk to over cells it knows to be free (its own too)."""
+        order = kernels.reachable(self.cells, self.x, self.y, kernels.WALKABLE_KIND)
+        # Inserted in the search's order, as the Python search does: the same set,
+        # iteration order included.
+        return set(zip(order[:, 0].tolist(), order[:, 1].tolist()))
+
+    def approachable(self, x: int, y: int, reachable: set[tuple[int, int]] | None = None) -> bool:
+        """Can the agent walk, over cells it knows to be free, to a cell beside (x, y)?
+
+        False for an object walled in by what the agent has seen: a door whose only
+        near-side cell holds a ball, a key behind another object. ``reachable``
+        (from :meth:`reachable`) saves the search when many targets are checked.
+        """
+        cells = self.reachable() if reachable is None else reachable
+        return any((x + dx, y + dy) in cells for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1)))
+
+    # Targets of the plans are marked on (size + 2, size + 2) bool grids with a border
+    # of False around the map, so cell (x, y) is ``[x + 1, y + 1]``.
+    def _plan_to_face(self, wanted: np.ndarray, max_actions: int) -> list[int]:
+        """The fewest actions that end facing a cell ``wanted`` marks (padded grid)."""
+        return kernels.plan_to_face(
+            self.cells, self.x, self.y, self.dir, wanted, max_actions, kernels.HEADINGS,
+            kernels.WALKABLE_KIND,
+        ).tolist()  # fmt: skip
+
+    def _unseen_grid(self) -> np.ndarray:
+        inner = slice(1, self.size + 1)
+        self._unseen[inner, inner] = self.cells[:, :, 0] == _UNSEEN
+        return self._unseen
+
+    def plan_frontier(self, max_actions: int = 64) -> list[int]:
+        """The fewest actions that end facing an unseen cell, over known free cells.
+
+        Empty when no frontier is in reach within ``max_actions`` (everything
+        reachable is known, e.g. behind closed doors).
+        """
+        return self._plan_to_face(self._unseen_grid(), max_actions)
+
+    def plan_revisit(self, max_actions: int = 64) -> list[int]:
+        """The fewest actions that end on the known free cell seen longest ago.
+
+        For when nothing reachable is unseen (:meth:`plan_frontier` is empty): the
+        agent goes back to the part of its map it has not looked at for longest, so
+        that what it saw there (a locked door, a key) comes back into view. Ties go to
+        the nearest; empty when the agent already stands on the stalest cell.
+        """
+        return kernels.plan_revisit(
+            self.cells, self.x, self.y, self.dir, self.seen_at, max_actions, kernels.HEADINGS,
+            kernels.WALKABLE_KIND,
+        ).tolist()  # fmt: skip
+
+    def plan_to_face(self, cell: tuple[int, int, int], max_actions: int = 256) -> list[int]:
+        """The fewest actions, over known free cells, that end facing a cell of the map
+        encoded ``cell`` (type, colour, state); empty if none is in reach or the agent
+        already faces one."""
+        wanted = np.all(self.cells == np.array(cell, dtype=np.uint8), axis=-1)
+        if not wanted.any():
+            return []
+        padded = np.zeros((self.size + 2, self.size + 2), dtype=bool)
+        padded[1:-1, 1:-1] = wanted
+        return self._plan_to_face(padded, max_actions)
+
+    def plan_to_face_cell(self, x: int, y: int, max_actions: int = 256) -> list[int]:
+        """The fewest actions, over known free cells, that end facing map cell (x, y)
+        (a remembered object's); empty if it is out of reach or already faced."""
+        if not (0 <= x < self.size and 0 <= y < self.size):
+            return []
+        wanted = np.zeros((self.size + 2, self.size + 2), dtype=bool)
+        wanted[x + 1, y + 1] = True
+        return self._plan_to_face(wanted, max_actions)
+
+    def plan_to_unlock(self, image: np.ndarray) -> list[int]:
+        """With a key in hand (the agent's own cell of its view shows what it carries),
+        the walk to face a locked door of the key's colour that the map holds; empty
+        when it carries no key, knows no such door, or already faces it."""
+        kind, colour, _ = (int(v) for v in image[AGENT_VIEW_POS[0], AGENT_VIEW_POS[1]])
+        if kind != _KEY:
+            return []
+        return self.plan_to_face((_DOOR, colour, _LOCKED))
+
+
+class ReferenceEgoMap(EgoMap):
+    """:class:`EgoMap` with its compiled parts in plain Python: the reference that
+    ``tests/test_egomap_kernels.py`` compares the kernels with."""
+
+    def observe(self, image: np.ndarray) -> None:
+        dx, dy = _OFFSETS[self.dir]
+        xs, ys = dx + self.x, dy + self.y
+        cells = image.reshape(-1, 3)
+        seen = cells[:, 0] != _UNSEEN
+        # The agent's own cell shows what it carries; the cell itself is free.
+        seen[_AGENT_CELL] = False
+        inside = seen & (xs >= 0) & (xs < self.size) & (ys >= 0) & (ys < self.size)
+        self.cells[xs[inside], ys[inside]] = cells[inside]
+        self.cells[self.x, self.y] = (OBJECT_TO_IDX["empty"], 0, 0)
+        self.clock += 1
+        self.seen_at[xs[inside], ys[inside]] = self.clock
+        self.seen_at[self.x, self.y] = self.clock
+
+    def step(self, image_before: np.ndarray, action: int, image_after: np.ndarray) -> None:
+        if action == LEFT:
+            self.dir = (self.dir - 1) % 4
+        elif action == RIGHT:
+            self.dir = (self.dir + 1) % 4
+        elif action == FORWARD and enterable(image_before[_FRONT]):
+            fx, fy = DIR_TO_VEC[self.dir]
+            self.x = min(max(self.x + int(fx), 0), self.size - 1)
+            self.y = min(max(self.y + int(fy), 0), self.size - 1)
+        self.observe(image_after)
+
+    # The searches read cells thousands of times, and a list lookup costs a fraction
+    # of a numpy scalar read: they take nested lists of the padded grids.
     def _walkable_lists(self) -> list[list[bool]]:
         kind, state = self.cells[:, :, 0], self.cells[:, :, 2]
         inner = slice(1, self.size + 1)
         self._walkable[inner, inner] = _WALKABLE_KIND[kind] | ((kind == _DOOR) & (state == _OPEN))
         return self._walkable.tolist()
 
-    def _unseen_lists(self) -> list[list[bool]]:
-        inner = slice(1, self.size + 1)
-        self._unseen[inner, inner] = self.cells[:, :, 0] == _UNSEEN
-        return self._unseen.tolist()
-
     def reachable(self) -> set[tuple[int, int]]:
-        """Cells the agent can walk to over cells it knows to be free (its own too)."""
         walkable = self._walkable_lists()
         start = (self.x, self.y)
         seen = {start}
@@ -176,16 +274,6 @@ class EgoMap:
                     seen.add(nxt)
                     queue.append(nxt)
         return seen
-
-    def approachable(self, x: int, y: int, reachable: set[tuple[int, int]] | None = None) -> bool:
-        """Can the agent walk, over cells it knows to be free, to a cell beside (x, y)?
-
-        False for an object walled in by what the agent has seen: a door whose only
-        near-side cell holds a ball, a key behind another object. ``reachable``
-        (from :meth:`reachable`) saves the search when many targets are checked.
-        """
-        cells = self.reachable() if reachable is None else reachable
-        return any((x + dx, y + dy) in cells for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1)))
 
     def _poses(self, max_actions: int) -> Iterator[tuple[Pose, dict[Pose, Step | None]]]:
         """Breadth-first over poses (x, y, heading) the agent can take by turning and
@@ -211,62 +299,18 @@ class EgoMap:
                     parents[nxt] = (state, action)
                     queue.append((nxt, depth + 1))
 
-    def _plan_to_face(self, wanted: list[list[bool]], max_actions: int) -> list[int]:
-        """The fewest actions that end facing a cell ``wanted`` marks (padded lists)."""
+    def _plan_to_face(self, wanted: np.ndarray, max_actions: int) -> list[int]:
+        marked = wanted.tolist()
         for (x, y, d), parents in self._poses(max_actions):
             fx, fy = _HEADINGS[d]
-            if wanted[x + fx + 1][y + fy + 1]:
+            if marked[x + fx + 1][y + fy + 1]:
                 return _actions_to(parents, (x, y, d))
         return []
 
-    def plan_frontier(self, max_actions: int = 64) -> list[int]:
-        """The fewest actions that end facing an unseen cell, over known free cells.
-
-        Empty when no frontier is in reach within ``max_actions`` (everything
-        reachable is known, e.g. behind closed doors).
-        """
-        return self._plan_to_face(self._unseen_lists(), max_actions)
-
     def plan_revisit(self, max_actions: int = 64) -> list[int]:
-        """The fewest actions that end on the known free cell seen longest ago.
-
-        For when nothing reachable is unseen (:meth:`plan_frontier` is empty): the
-        agent goes back to the part of its map it has not looked at for longest, so
-        that what it saw there (a locked door, a key) comes back into view. Ties go to
-        the nearest; empty when the agent already stands on the stalest cell.
-        """
         stamps = self.seen_at.tolist()
         best, oldest, links = (self.x, self.y, self.dir), stamps[self.x][self.y], None
         for (x, y, d), parents in self._poses(max_actions):
             if stamps[x][y] < oldest:
                 best, oldest, links = (x, y, d), stamps[x][y], parents
         return [] if links is None else _actions_to(links, best)
-
-    def plan_to_face(self, cell: tuple[int, int, int], max_actions: int = 256) -> list[int]:
-        """The fewest actions, over known free cells, that end facing a cell of the map
-        encoded ``cell`` (type, colour, state); empty if none is in reach or the agent
-        already faces one."""
-        wanted = np.all(self.cells == np.array(cell, dtype=np.uint8), axis=-1)
-        if not wanted.any():
-            return []
-        padded = np.zeros((self.size + 2, self.size + 2), dtype=bool)
-        padded[1:-1, 1:-1] = wanted
-        return self._plan_to_face(padded.tolist(), max_actions)
-
-    def plan_to_face_cell(self, x: int, y: int, max_actions: int = 256) -> list[int]:
-        """The fewest actions, over known free cells, that end facing map cell (x, y)
-        (a remembered object's); empty if it is out of reach or already faced."""
-        if not (0 <= x < self.size and 0 <= y < self.size):
-            return []
-        wanted = [[False] * (self.size + 2) for _ in range(self.size + 2)]
-        wanted[x + 1][y + 1] = True
-        return self._plan_to_face(wanted, max_actions)
-
-    def plan_to_unlock(self, image: np.ndarray) -> list[int]:
-        """With a key in hand (the agent's own cell of its view shows what it carries),
-        the walk to face a locked door of the key's colour that the map holds; empty
-        when it carries no key, knows no such door, or already faces it."""
-        kind, colour, _ = (int(v) for v in image[AGENT_VIEW_POS[0], AGENT_VIEW_POS[1]])
-        if kind != _KEY:
-            return []
-        return self.plan_to_face((_DOOR, colour, _LOCKED))

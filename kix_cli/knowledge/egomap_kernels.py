@@ -1,0 +1,220 @@
+"""The agent map's hot paths in numba: observing, dead reckoning and its searches.
+
+:class:`~kix_cli.knowledge.egomap.EgoMap` calls these; its subclass
+:class:`~kix_cli.knowledge.egomap.ReferenceEgoMap` keeps the Python they replace, and
+``tests/test_egomap_kernels.py`` checks the two bit for bit over random play (the
+same map arrays, the same reachable cells in the same order, the same plans).
+
+Every search visits in the Python's order: cells and poses breadth first, a pose's
+successors left, right, forward, a cell's neighbours east, west, south, north, so
+ties break the same way. Poses are numbered ``(x * size + y) * 4 + heading``.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+from minigrid.core.constants import DIR_TO_VEC, OBJECT_TO_IDX, STATE_TO_IDX
+
+from kix_cli.knowledge.view import AGENT_VIEW_POS, VIEW_SIZE, view_to_world
+
+# Integer globals are frozen into the compiled code; the tables below are passed in.
+_LEFT, _RIGHT, _FORWARD = 0, 1, 2
+_UNSEEN = OBJECT_TO_IDX["unseen"]
+_EMPTY = OBJECT_TO_IDX["empty"]
+_DOOR = OBJECT_TO_IDX["door"]
+_OPEN = STATE_TO_IDX["open"]
+_FRONT_I, _FRONT_J = AGENT_VIEW_POS[0], AGENT_VIEW_POS[1] - 1
+_AGENT_I, _AGENT_J = AGENT_VIEW_POS
+
+HEADINGS = np.asarray(DIR_TO_VEC, dtype=np.int64)  # (4, 2): east, south, west, north
+# (4, 7, 7, 2): the map offset of view cell (i, j) from the agent, per heading.
+VIEW_OFFSETS = np.zeros((4, VIEW_SIZE, VIEW_SIZE, 2), dtype=np.int64)
+for _d in range(4):
+    _i, _j = np.meshgrid(np.arange(VIEW_SIZE), np.arange(VIEW_SIZE), indexing="ij")
+    _dx, _dy = view_to_world((0, 0), _d, _i, _j)
+    VIEW_OFFSETS[_d, :, :, 0], VIEW_OFFSETS[_d, :, :, 1] = _dx, _dy
+# By encoded type: can ``forward`` enter it (lava too), may a plan walk onto it (not
+# lava). An open door is both, whatever this table says.
+ENTERABLE_KIND = np.zeros(256, dtype=np.bool_)
+ENTERABLE_KIND[[OBJECT_TO_IDX[t] for t in ("empty", "floor", "goal", "lava")]] = True
+WALKABLE_KIND = np.zeros(256, dtype=np.bool_)
+WALKABLE_KIND[[OBJECT_TO_IDX[t] for t in ("empty", "floor", "goal")]] = True
+
+
+@numba.njit(cache=True, nogil=True)
+def observe(cells, seen_at, image, x, y, heading, clock, offsets) -> None:
+    """Write the visible cells of ``image`` at pose (x, y, heading), stamped ``clock``;
+    the agent's own cell (which shows what it carries) is written as empty."""
+    size = cells.shape[0]
+    for i in range(image.shape[0]):
+        for j in range(image.shape[1]):
+            if (i == _AGENT_I and j == _AGENT_J) or image[i, j, 0] == _UNSEEN:
+                continue
+            cx = x + offsets[heading, i, j, 0]
+            cy = y + offsets[heading, i, j, 1]
+            if 0 <= cx < size and 0 <= cy < size:
+                cells[cx, cy, 0] = image[i, j, 0]
+                cells[cx, cy, 1] = image[i, j, 1]
+                cells[cx, cy, 2] = image[i, j, 2]
+                seen_at[cx, cy] = clock
+    cells[x, y, 0] = _EMPTY
+    cells[x, y, 1] = 0
+    cells[x, y, 2] = 0
+    seen_at[x, y] = clock
+
+
+@numba.njit(cache=True, nogil=True)
+def step(
+    cells, seen_at, image_before, action, image_after, x, y, heading, clock, offsets,
+    headings, enterable_kind,
+):  # fmt: skip
+    """Dead-reckon ``action`` from pose (x, y, heading), observe ``image_after`` there
+    stamped ``clock``; the new pose."""
+    if action == _LEFT:
+        heading = (heading - 1) % 4
+    elif action == _RIGHT:
+        heading = (heading + 1) % 4
+    elif action == _FORWARD:
+        kind = image_before[_FRONT_I, _FRONT_J, 0]
+        if enterable_kind[kind] or (kind == _DOOR and image_before[_FRONT_I, _FRONT_J, 2] == _OPEN):
+            last = cells.shape[0] - 1
+            x = min(max(x + headings[heading, 0], 0), last)
+            y = min(max(y + headings[heading, 1], 0), last)
+    observe(cells, seen_at, image_after, x, y, heading, clock, offsets)
+    return x, y, heading
+
+
+@numba.njit(cache=True, nogil=True)
+def walkable_grid(cells, walkable_kind):
+    """(size + 2, size + 2) bool: the cells a plan may walk onto, with a border of
+    False around the map, so that cell (x, y) is ``[x + 1, y + 1]``."""
+    size = cells.shape[0]
+    grid = np.zeros((size + 2, size + 2), dtype=np.bool_)
+    for x in range(size):
+        for y in range(size):
+            kind = cells[x, y, 0]
+            grid[x + 1, y + 1] = walkable_kind[kind] or (kind == _DOOR and cells[x, y, 2] == _OPEN)
+    return grid
+
+
+@numba.njit(cache=True, nogil=True)
+def reachable(cells, x, y, walkable_kind):
+    """(n, 2): the cells reachable from (x, y) over walkable cells, its own first, in
+    the order a breadth-first search finds them."""
+    walkable = walkable_grid(cells, walkable_kind)
+    size = cells.shape[0]
+    found = np.zeros((size, size), dtype=np.bool_)
+    order = np.empty((size * size, 2), dtype=np.int64)
+    order[0, 0], order[0, 1] = x, y
+    found[x, y] = True
+    head, tail = 0, 1
+    while head < tail:
+        cx, cy = order[head, 0], order[head, 1]
+        head += 1
+        for k in range(4):
+            # East, west, south, north: the order of the Python search.
+            nx = cx + (1 if k == 0 else -1 if k == 1 else 0)
+            ny = cy + (1 if k == 2 else -1 if k == 3 else 0)
+            if walkable[nx + 1, ny + 1] and not found[nx, ny]:
+                found[nx, ny] = True
+                order[tail, 0], order[tail, 1] = nx, ny
+                tail += 1
+    return order[:tail]
+
+
+@numba.njit(cache=True, nogil=True)
+def _search_poses(walkable, x, y, heading, max_actions, headings, wanted):
+    """Breadth first over poses reachable by turning and walking over walkable cells,
+    up to ``max_actions`` actions, stopping at the first pose taken from the queue
+    that faces a cell ``wanted`` marks (padded as :func:`walkable_grid`). Returns the
+    poses taken from the queue, in order (the stopping pose last), whether it
+    stopped, and each pose's parent (-1: the start; -2: not reached) and action."""
+    size = walkable.shape[0] - 2
+    count = size * size * 4
+    parent = np.full(count, -2, dtype=np.int64)
+    action = np.zeros(count, dtype=np.int64)
+    depth = np.zeros(count, dtype=np.int64)
+    queue = np.empty(count, dtype=np.int64)
+    start = (x * size + y) * 4 + heading
+    parent[start] = -1
+    queue[0] = start
+    head, tail = 0, 1
+    while head < tail:
+        pose = queue[head]
+        head += 1
+        d = pose % 4
+        cell = pose // 4
+        px, py = cell // size, cell % size
+        fx, fy = px + headings[d, 0], py + headings[d, 1]
+        if wanted[fx + 1, fy + 1]:
+            return queue[:head], True, parent, action
+        if depth[pose] >= max_actions:
+            continue
+        for move in range(3):
+            if move == _LEFT:
+                nxt = cell * 4 + (d - 1) % 4
+            elif move == _RIGHT:
+                nxt = cell * 4 + (d + 1) % 4
+            else:
+                if not walkable[fx + 1, fy + 1]:
+                    continue
+                nxt = (fx * size + fy) * 4 + d
+            if parent[nxt] == -2:
+                parent[nxt] = pose
+                action[nxt] = move
+                depth[nxt] = depth[pose] + 1
+                queue[tail] = nxt
+                tail += 1
+    return queue[:tail], False, parent, action
+
+
+@numba.njit(cache=True, nogil=True)
+def _actions_to(pose, parent, action):
+    """The actions from the search's start to ``pose``, following the parent links."""
+    length = 0
+    at = pose
+    while parent[at] >= 0:
+        length += 1
+        at = parent[at]
+    out = np.empty(length, dtype=np.int64)
+    at = pose
+    for k in range(length - 1, -1, -1):
+        out[k] = action[at]
+        at = parent[at]
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def plan_to_face(cells, x, y, heading, wanted, max_actions, headings, walkable_kind):
+    """The fewest actions that end facing a cell ``wanted`` marks (padded as
+    :func:`walkable_grid`), nearest pose first; empty if none is in reach."""
+    walkable = walkable_grid(cells, walkable_kind)
+    poses, found, parent, action = _search_poses(
+        walkable, x, y, heading, max_actions, headings, wanted
+    )
+    if not found:
+        return np.empty(0, dtype=np.int64)
+    return _actions_to(poses[-1], parent, action)
+
+
+@numba.njit(cache=True, nogil=True)
+def plan_revisit(cells, x, y, heading, seen_at, max_actions, headings, walkable_kind):
+    """The fewest actions that end on the reachable cell with the oldest ``seen_at``
+    (the first such pose found breaks ties); empty if that is where the agent stands."""
+    walkable = walkable_grid(cells, walkable_kind)
+    nothing = np.zeros_like(walkable)  # no pose ends the search early
+    size = cells.shape[0]
+    poses, _, parent, action = _search_poses(
+        walkable, x, y, heading, max_actions, headings, nothing
+    )
+    best = -1
+    oldest = seen_at[x, y]
+    for pose in poses:
+        cell = pose // 4
+        stamp = seen_at[cell // size, cell % size]
+        if stamp < oldest:
+            best, oldest = pose, stamp
+    if best < 0:
+        return np.empty(0, dtype=np.int64)
+    return _actions_to(best, parent, action)
