@@ -22,7 +22,7 @@ from kix_cli.envs.fast_view import FastObservationWrapper
 from kix_cli.knowledge.fast_graphs import fast_graphs
 from kix_cli.knowledge.graphs import activation_batch
 from kix_cli.knowledge.metapolicy import MetaPolicy, MetaPolicyConfig
-from kix_cli.knowledge.metapolicy_numpy import NumpyMetaPolicy, Segments
+from kix_cli.knowledge.metapolicy_numpy import NumpyMetaPolicy, Segments, _target_rows
 from kix_cli.training import meta_interactions
 
 # ------------------------------------------------------------- thread counts
@@ -99,6 +99,30 @@ def test_segment_sums_are_np_add_at_bit_for_bit(trailing: tuple[int, ...]) -> No
         assert got.dtype == expected.dtype
         assert np.array_equal(got, expected)
         assert not np.signbit(got[got == 0]).any()  # no -0.0 where np.add.at has +0.0
+
+
+def test_focus_rows_are_np_add_at_bit_for_bit() -> None:
+    """``_target_rows`` (the focus readout's rows) as it was with ``np.add.at``, on
+    graphs where some have no marked edge and some several."""
+    rng = np.random.default_rng(5)
+    for _ in range(200):
+        nodes, graphs, edges = (
+            int(rng.integers(1, 40)),
+            int(rng.integers(1, 6)),
+            int(rng.integers(0, 80)),
+        )
+        h = (rng.standard_normal((nodes, 8)) * 10.0 ** rng.uniform(-3, 3, (nodes, 1))).astype(
+            np.float32
+        )
+        edge_index = rng.integers(0, nodes, (2, edges))
+        edge_attr = (rng.random((edges, 3)) < 0.3).astype(np.float32)
+        batch = np.sort(rng.integers(0, graphs, nodes))
+        targets = edge_index[1][edge_attr[:, 1] > 0]
+        expected = np.zeros((graphs, 8), dtype=np.float32)
+        np.add.at(expected, batch[targets], h[targets])
+        got = _target_rows(h, edge_index, edge_attr, batch, graphs, 1)
+        assert got.dtype == np.float32
+        assert np.array_equal(got, expected)
 
 
 def _reference_forward(acting: NumpyMetaPolicy, x, edge_index, edge_attr, batch, num_graphs):

@@ -12,18 +12,18 @@ actor and critic heads. PPO's re-evaluation keeps the torch module. A test check
 both agree to float32 rounding on real graphs.
 
 Sums over edges (a node's incoming messages, the self-loops' mean attribute, the
-pool) are :class:`Segments` sums: each node's terms are added one after another in
-edge order, as ``np.add.at`` adds them, but for all nodes at once, one vectorised
-addition per position in the longest segment (an in-degree of about 6 on kix's
-graphs). The result is bit for bit ``np.add.at``'s (a test checks), at a fraction
-of its cost; ``np.add.reduceat`` and a one-hot matmul would be faster still, but they
-add in another order (pairwise, or BLAS's blocks) and so round differently.
+pool, the focus rows) are :class:`Segments` sums: a compiled loop that adds each
+term to its segment's total one after another in edge order, the very additions
+``np.add.at`` makes, so the result is bit for bit ``np.add.at``'s (a test checks), at
+a fraction of its cost; ``np.add.reduceat`` and a one-hot matmul add in another order
+(pairwise, or BLAS's blocks) and so round differently.
 """
 
 from __future__ import annotations
 
 from typing import Any
 
+import numba
 import numpy as np
 from torch import nn
 
@@ -68,40 +68,36 @@ def _target_rows(
 ) -> np.ndarray:
     """The rows of ``h`` that each graph's ``relation`` edge points to (zeros: none)."""
     targets = edge_index[1][edge_attr[:, relation] > 0]
-    out = np.zeros((num_graphs, h.shape[1]), dtype=np.float32)
-    np.add.at(out, batch[targets], h[targets])
+    return Segments(batch[targets], num_graphs).sum(h[targets].astype(np.float32, copy=False))
+
+
+@numba.njit(cache=True, nogil=True)
+def _add_in_order(index: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
+    """``out[index[j]] += values[j]`` for j = 0, 1, ...: ``np.add.at``'s additions,
+    one by one, in its order (no fastmath, so none is reordered or fused)."""
+    out = np.zeros((n, values.shape[1]), dtype=values.dtype)
+    for j in range(index.shape[0]):
+        row = index[j]
+        for k in range(values.shape[1]):
+            out[row, k] += values[j, k]
     return out
 
 
 class Segments:
-    """Where each of ``n`` segments' terms lie, for summing terms grouped by ``index``.
-
-    ``rows[k]`` holds, for every segment, the position of its ``k``-th term in
-    ``index`` order (stable), or ``len(index)``, a zero row, once the segment has
-    run out. :meth:`sum` adds the rows one after another: each segment's terms in
-    their order, from zero, exactly as ``np.add.at(out, index, values)`` does (the
-    trailing ``+ 0.0`` changes no sum: a sum from ``+0.0`` is never ``-0.0``).
-    """
+    """Terms grouped by ``index`` into ``n`` segments; :meth:`sum` sums each segment's
+    terms from zero in their order, exactly as ``np.add.at(out, index, values)`` does."""
 
     def __init__(self, index: np.ndarray, n: int) -> None:
-        counts = np.bincount(index, minlength=n)
-        order = np.argsort(index, kind="stable")
-        starts = np.cumsum(counts) - counts
+        self.index = index
         self.n = n
         self.count = len(index)
-        self.counts = counts
-        width = int(counts.max()) if n and len(index) else 0
-        rows = starts[None, :] + np.arange(width)[:, None]  # (width, n) into order
-        inside = np.arange(width)[:, None] < counts[None, :]
-        self.rows = np.where(inside, order[np.minimum(rows, max(len(order) - 1, 0))], len(index))
+        self.counts = np.bincount(index, minlength=n)
 
     def sum(self, values: np.ndarray) -> np.ndarray:
         """``out[i] = sum of values[j] over j with index[j] == i``, in ``np.add.at``'s order."""
-        padded = np.concatenate([values, np.zeros((1, *values.shape[1:]), dtype=values.dtype)])
-        out = np.zeros((self.n, *values.shape[1:]), dtype=values.dtype)
-        for row in self.rows:
-            out += padded[row]
-        return out
+        trailing = values.shape[1:]
+        flat = values.reshape(len(values), int(np.prod(trailing)))
+        return _add_in_order(self.index, flat, self.n).reshape((self.n, *trailing))
 
 
 class NumpyMetaPolicy:
