@@ -86,7 +86,8 @@ class EgoMap:
     def __init__(self, radius: int) -> None:
         self.size = 2 * int(radius) + 1
         self.cells = np.zeros((self.size, self.size, 3), dtype=np.uint8)
-        # Scratch grids of the searches, one cell of border (always False) around the map.
+        # Scratch grids (the frontier plan's targets; the reference searches' free cells),
+        # one cell of border (always False) around the map.
         self._walkable = np.zeros((self.size + 2, self.size + 2), dtype=bool)
         self._unseen = np.zeros((self.size + 2, self.size + 2), dtype=bool)
         # When each cell was last in view (observations since the episode began; 0:
