@@ -201,7 +201,7 @@ def test_overlapped_actors_lag_one_update_behind(local_ray, tmp_path: Path, work
     run = _base_run(tmp_path, envs=3, overlap_rollouts=True, rollout_workers=workers)
     state = {k: v.clone() for k, v in run.modules["base"].state_dict().items()}
     trainer = _trainer(run, seed=4)
-    assert trainer.envs == []  # every environment is an actor's
+    assert trainer.collector is None  # every environment is an actor's: none collected here
     try:
         first = trainer.collect()  # collected with the initial weights
         _force_forward(run.modules["base"])  # "the update", while the next is collected
