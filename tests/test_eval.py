@@ -15,6 +15,7 @@ from tests.conftest import PNG_MAGIC, TINY, kix, kix_in_process, one_line
 def test_eval_reports_fixed_seed_episodes_reproducibly(kix_r_run) -> None:
     out, _ = kix_r_run
     args = ("eval", "--ckpt", str(out), "--episodes", "5", "--envs", "2", "--seed", "7", "--json")
+    args = (*args, "--workers", "1")  # a pool's episodes: test_parallel_evaluation_equals_serial
     # One in a fresh process, one in this one: the same seeds give the same report.
     first, second = kix(*args), kix_in_process(*args)
     assert first.returncode == 0, first.stderr
@@ -103,7 +104,10 @@ def test_eval_reference_path_gives_the_same_result(kix_r_run) -> None:
     """The fast observation path is the default and changes nothing: minigrid's own
     observations with the reference Φ/Ψ give the same episodes, step for step."""
     out, _ = kix_r_run
-    args = ("eval", "--ckpt", str(out), "--episodes", "4", "--envs", "2", "--json")
+    # One worker, in this process: the path does not depend on the process pool (whose
+    # results equal serial ones: test_parallel_evaluation_equals_serial).
+    args = ("eval", "--ckpt", str(out), "--episodes", "4", "--envs", "2", "--workers", "1")
+    args = (*args, "--json")
     fast, reference = kix_in_process(*args), kix_in_process(*args, "--reference-obs")
     assert fast.returncode == 0 and reference.returncode == 0, reference.stderr
     assert json.loads(fast.stdout) == json.loads(reference.stdout)
@@ -134,7 +138,7 @@ def test_eval_planner_is_a_reference_row(kix_r_run) -> None:
     out, _ = kix_r_run
     result = kix_in_process(
         "eval", "--ckpt", "planner", "--ckpt", str(out), "--env", "1dlhb",
-        "--episodes", "3", "--envs", "2", "--top-k", "2", "--json",
+        "--episodes", "3", "--envs", "2", "--top-k", "2", "--workers", "1", "--json",
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
     planner, agent = json.loads(result.stdout)["agents"]
