@@ -1,16 +1,46 @@
-"""run_bench with a tiny budget: every measurement is present and positive (no speed asserts);
+"""One bench at the smallest budget, through ``kix bench --json``: every measurement is
+present and positive (no speed asserts) and the JSON is what ``run_bench`` returned;
 the Ray rows without the ray extra."""
 
 from __future__ import annotations
 
+import json
 import math
+from typing import Any
 
+import pytest
+
+import kix_cli.bench as bench
 from kix_cli.bench import ENV_ID, MEASUREMENTS, measure_sps, run_bench
+from tests.conftest import kix_in_process
 
 
-def test_run_bench_reports_every_measurement():
+@pytest.fixture(scope="module")
+def bench_run() -> tuple[dict[str, Any], list[str], Any]:
+    """(what run_bench returned, the measurements it announced, kix bench --json's
+    result): a bench costs a minute of training runs at any budget (each
+    measurement runs at least one update), so both tests read one."""
+    returned: list[dict[str, Any]] = []
     started: list[str] = []
-    result = run_bench(seconds=0.4, train_envs=2, on_measure=started.append)
+
+    def recorded(seconds: float, train_envs: int, on_measure) -> dict[str, Any]:
+        def both(name: str) -> None:
+            started.append(name)
+            on_measure(name)
+
+        returned.append(run_bench(seconds, train_envs=train_envs, on_measure=both))
+        return returned[-1]
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(bench, "run_bench", recorded)
+        shown = kix_in_process("bench", "--seconds", "1", "--envs", "2", "--json")
+    assert shown.returncode == 0, shown.stderr
+    (result,) = returned
+    return result, started, shown
+
+
+def test_run_bench_reports_every_measurement(bench_run):
+    result, started, _ = bench_run
     # kix bench's progress: one call as each measurement starts, each with its own name
     assert len(started) == MEASUREMENTS == len(set(started))
     assert result["env_id"] == ENV_ID
@@ -51,6 +81,20 @@ def test_run_bench_reports_every_measurement():
     )
 
 
+def test_bench_json_has_the_measurements_and_their_ratios(bench_run):
+    result, _, shown = bench_run
+    report = json.loads(shown.stdout)
+    assert report == result  # the JSON is run_bench's report, every value as measured
+    assert report["raw_minigrid_sps"] > 0 and report["kix_env_sps"] > 0
+    assert report["ratios"]["kix_env_vs_raw"] == pytest.approx(
+        report["kix_env_sps"] / report["raw_minigrid_sps"], rel=1e-6
+    )
+    assert report["train_fps"]["base"] > 0 and report["train_fps"]["kix-r"] > 0
+    assert report["ratios"]["train_kix-r_vs_raw"] == pytest.approx(
+        report["train_fps"]["kix-r"] / report["raw_minigrid_sps"], rel=1e-6
+    )
+
+
 def test_measure_sps_applies_the_callback_to_every_observation():
     from kix_cli.bench import _make_raw
 
@@ -61,8 +105,6 @@ def test_measure_sps_applies_the_callback_to_every_observation():
 
 
 def test_run_bench_rejects_a_non_positive_budget():
-    import pytest
-
     with pytest.raises(ValueError):
         run_bench(0)
 
@@ -91,7 +133,6 @@ def test_without_ray_the_actor_rows_are_not_measured(monkeypatch):
 
     from typer.testing import CliRunner
 
-    import kix_cli.bench as bench
     from kix_cli.cli import build_app
 
     monkeypatch.setitem(sys.modules, "ray", None)  # import ray now raises ImportError

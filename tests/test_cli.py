@@ -93,20 +93,6 @@ def test_unknown_skill_is_one_line_and_exit_2():
     assert len(result.stderr.strip().splitlines()) == 1
 
 
-def test_bench_json_has_the_measurements_and_their_ratios():
-    result = kix_in_process("bench", "--seconds", "1", "--envs", "2", "--json")
-    assert result.returncode == 0, result.stderr
-    report = json.loads(result.stdout)
-    assert report["raw_minigrid_sps"] > 0 and report["kix_env_sps"] > 0
-    assert report["ratios"]["kix_env_vs_raw"] == pytest.approx(
-        report["kix_env_sps"] / report["raw_minigrid_sps"], rel=1e-6
-    )
-    assert report["train_fps"]["base"] > 0 and report["train_fps"]["kix-r"] > 0
-    assert report["ratios"]["train_kix-r_vs_raw"] == pytest.approx(
-        report["train_fps"]["kix-r"] / report["raw_minigrid_sps"], rel=1e-6
-    )
-
-
 def test_version_and_shell_completion() -> None:
     from typer.testing import CliRunner
 
