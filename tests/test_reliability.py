@@ -84,7 +84,7 @@ def test_a_second_trainer_on_the_same_out_is_refused_naming_the_first(tmp_path) 
     try:
         lock = out.with_name("o.ckpt.lock")
         wait_for(lambda: lock.exists() and lock.read_text().strip(), 60, "the first lock")
-        second = kix("train", *BASE, "--frames", "256", "--out", str(out))
+        second = kix_in_process("train", *BASE, "--frames", "256", "--out", str(out))
         assert second.returncode == 1
         assert f"PID {first.pid}" in one_line(second)
         assert first.poll() is None  # the first run goes on
@@ -582,7 +582,8 @@ def test_a_plugin_duplicating_a_builtin_is_one_line_in_eval_and_train(tmp_path) 
     ],
 )
 def test_bad_values_are_one_line_usage_errors(args, expected, tmp_path) -> None:
-    result = kix(*args, "--out", str(tmp_path / "x.ckpt"))
+    # In this process: a real process's exit 2 is tests/test_cli.py's.
+    result = kix_in_process(*args, "--out", str(tmp_path / "x.ckpt"))
     assert result.returncode == 2
     assert expected in one_line(result)
     assert list(tmp_path.iterdir()) == []
