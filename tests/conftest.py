@@ -146,14 +146,48 @@ def kix_r_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
     return out, json.loads(result.stdout)
 
 
-@pytest.fixture(scope="module")
+# Whether the local Ray instance running now was started by the local_ray fixture.
+_RAY_STARTED: list[bool] = []
+
+
+@pytest.fixture
 def local_ray():
-    """A local Ray instance (``ray.init(num_cpus=2)``) for one test module, shut down
-    after it; one an earlier test left running is used and left as it was."""
+    """A local Ray instance with two CPUs, started as kix starts one (``start_ray``),
+    shared by every test that asks for it: they run one after another (see
+    :func:`pytest_collection_modifyitems`) and it is shut down after the last of them,
+    so the suite pays one Ray start-up. One an earlier test left running is used and
+    left as it was."""
     ray = pytest.importorskip("ray", reason='the ray extra (pip install -e ".[ray]")')
-    started = not ray.is_initialized()
-    if started:
-        ray.init(num_cpus=2, include_dashboard=False, configure_logging=False, log_to_driver=False)
-    yield ray
-    if started:
+    if not ray.is_initialized():
+        from kix_cli.learning.ray_rollouts import start_ray
+
+        start_ray(num_cpus=2)
+        _RAY_STARTED.append(True)
+    return ray
+
+
+def _uses_ray(item: pytest.Item | None) -> bool:
+    return item is not None and "local_ray" in getattr(item, "fixturenames", ())
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """The tests on the shared Ray instance move together, to where the first of them
+    is (in tests/test_ray.py and tests/test_workers.py); every other test keeps its
+    place. A Ray start-up takes seconds, and an idle instance costs CPU meanwhile."""
+    users = [item for item in items if _uses_ray(item)]
+    if not users:
+        return
+    first = items.index(users[0])
+    rest = [item for item in items if not _uses_ray(item)]
+    items[:] = [*rest[:first], *users, *rest[first:]]
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_teardown(item: pytest.Item, nextitem: pytest.Item | None):
+    yield
+    # After the last test on the shared instance (the next one does not use it).
+    if _RAY_STARTED and _uses_ray(item) and not _uses_ray(nextitem):
+        import ray
+
+        _RAY_STARTED.clear()
         ray.shutdown()
