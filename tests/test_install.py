@@ -1,7 +1,8 @@
 """kix installs without the Makefile: ``pip install ./registry ./skills .`` in a fresh venv.
 
 Marked slow (minutes: a venv, the CPU torch, every dependency); ``make
-test-install`` runs it and CI calls that after ``make test``.
+test-install`` runs it alone, and CI runs it with the other slow tests (``make
+test-slow``) after ``make test``.
 """
 
 from __future__ import annotations
