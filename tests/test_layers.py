@@ -157,7 +157,7 @@ def test_the_check_sees_the_imports_and_would_report_an_upward_one() -> None:
     assert ("kix_cli.learning.kix", "kix_cli.execution.runner") in edges
     assert ("kix_cli.envs.catalog", "kix_cli.knowledge") in edges  # inside a function
     assert ("kix_cli.cli", "kix_cli") in edges
-    assert ("kix_cli.api", "kix_cli.training") in edges
+    assert ("kix_cli.api", "kix_cli.training.start") in edges
 
     # An import of learning/ from execution/, inside a function, absolute and relative.
     runner = PACKAGE / "execution" / "runner.py"
