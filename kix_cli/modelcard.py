@@ -736,16 +736,14 @@ def check_card_output(out: Path, force: bool) -> None:
 
 
 def _check_writable(out: Path, folder: Path) -> None:
-    """A file can be made in ``folder`` (the honest test: permissions, read-only
-    mounts, immutable folders, root included)."""
-    try:
-        with tempfile.TemporaryFile(dir=folder):
-            pass
-    except OSError as error:
-        reason = error.strerror or type(error).__name__
+    """A file can be made in ``folder`` (:func:`kix_cli.runlock.unwritable_reason`)."""
+    from kix_cli.runlock import unwritable_reason
+
+    reason = unwritable_reason(folder)
+    if reason is not None:
         raise CardOutputError(
             f"--out {out}: cannot write in {folder} ({reason}); choose another path"
-        ) from None
+        )
 
 
 @contextlib.contextmanager

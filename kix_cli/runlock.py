@@ -55,14 +55,23 @@ def check_folder(folder: Path, flag: str, shown: Path | None = None) -> None:
         raise OutputPathError(
             f"{flag} {shown}: cannot create {folder} ({reason}); choose another path"
         ) from None
-    try:  # the honest test: permissions, read-only mounts, /proc, full quotas
+    reason = unwritable_reason(folder)
+    if reason is not None:
+        raise OutputPathError(
+            f"{flag} {shown}: cannot write in {folder} ({reason}); choose another path"
+        )
+
+
+def unwritable_reason(folder: Path) -> str | None:
+    """Why no file can be made in the existing ``folder``, or None if one can. The
+    honest test (making one): permissions, read-only mounts, /proc, full quotas,
+    immutable folders, root included."""
+    try:
         with tempfile.TemporaryFile(dir=folder):
             pass
     except OSError as error:
-        reason = error.strerror or type(error).__name__
-        raise OutputPathError(
-            f"{flag} {shown}: cannot write in {folder} ({reason}); choose another path"
-        ) from None
+        return error.strerror or type(error).__name__
+    return None
 
 
 def check_output(path: Path, flag: str = "--out") -> None:
