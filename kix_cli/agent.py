@@ -31,7 +31,7 @@ if TYPE_CHECKING:
     from kix_cli.checkpoint import Checkpoint
     from kix_cli.execution.runner import KixRunner
     from kix_cli.interaction.recommender import Recommender
-    from kix_cli.learning.config import TrainConfig
+    from kix_cli.learning.config import AgentConfig
 
 
 class AgentError(UserError, ValueError):
@@ -134,8 +134,9 @@ class KixAgent:
 
     variant: str
     """kix-r (a separate reach skill) or kix-a (reaching inside every skill)."""
-    config: TrainConfig
-    """The run's config: how the recommender masks and how the runner executes."""
+    config: AgentConfig
+    """What acting needs of the run's config: how the recommender masks and how the
+    runner executes (no training setting)."""
     meta: torch.nn.Module
     """The meta-policy over type graphs."""
     skills: Mapping[str, Skill]
@@ -178,7 +179,7 @@ class KixAgent:
         overrides["reference_obs"] = reference_obs
         if env is not None:
             overrides["env"] = env
-        config = TrainConfig.from_dict({**ckpt.config, **overrides})
+        config = TrainConfig.from_dict({**ckpt.config, **overrides}).acting()
         meta, skills, policies = _build_from_checkpoint(ckpt, where)
         return cls(ckpt.agent, config, meta, skills, policies, meta_policy)
 
@@ -215,7 +216,6 @@ class KixAgent:
         fine-tuning; ``greedy`` takes the most likely object, interaction and action
         instead of sampling them (``kix eval --deterministic``)."""
         from kix_cli.execution.runner import KixRunner, reference_graphs
-        from kix_cli.learning.config import runner_options
 
         return KixRunner(
             list(envs),
@@ -224,7 +224,7 @@ class KixAgent:
             dict(policies if policies is not None else self.policies),
             self.variant,
             seed,
-            **runner_options(self.config),
+            **self.config.runner_options(),
             record_segments=record_segments or (lambda name: False),
             episode_seeds=episode_seeds,
             graphs=reference_graphs if self.config.reference_obs else None,

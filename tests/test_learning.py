@@ -645,3 +645,28 @@ def test_every_setting_has_one_help_string() -> None:
         key = f"ppo.{name.split('.', 1)[1]}" if "." in name else name
         assert docs.get(key), name
     assert to_toml(TrainConfig()).count("\n# ") >= len(setting_names()) - 2
+
+
+def test_an_agent_keeps_the_acting_settings_and_no_training_one() -> None:
+    """KixAgent's config is an AgentConfig: what the recommender and the runner read,
+    taken from the run's TrainConfig, with none of the training settings."""
+    from dataclasses import fields
+
+    from kix_cli.agent import KixAgent
+    from kix_cli.checkpoint import load_checkpoint
+    from kix_cli.checkpoints import resolve_checkpoint
+    from kix_cli.learning.config import AgentConfig, TrainConfig
+
+    acting = {f.name for f in fields(AgentConfig)}
+    training = {f.name for f in fields(TrainConfig)} - acting
+    assert {"explore_mode", "mask_preconditions", "fail_fast", "env"} <= acting
+    assert {"frames", "seed", "meta_ppo", "finetune_skills", "curriculum"} <= training
+    ckpt = load_checkpoint(resolve_checkpoint("kix-r-task0"), map_optimizers=False)
+    agent = KixAgent.from_checkpoint(ckpt, fail_fast=False)
+    assert type(agent.config) is AgentConfig
+    stored = TrainConfig.from_dict(ckpt.config)
+    for name in acting - {"fail_fast"}:
+        assert getattr(agent.config, name) == getattr(stored, name), name
+    assert stored.fail_fast and not agent.config.fail_fast  # the override reached it
+    # Every runner keyword comes from the acting part alone.
+    assert set(agent.config.runner_options()) <= acting

@@ -24,13 +24,86 @@ from kix_cli.learning.ranges import MAX_SEED, above, at_least, between
 
 
 @dataclass
-class TrainConfig:
-    """Everything a training run depends on (besides the installed skills)."""
+class AgentConfig:
+    """What acting needs: which agent plays which task, how the recommender masks, how
+    the runner executes and rewards its decisions. The networks' shapes are not here but
+    in their specs (a checkpoint's ``modules``). :class:`TrainConfig` holds these fields
+    beside the training ones, so a checkpoint's config stays one flat table;
+    :class:`~kix_cli.agent.KixAgent` keeps only this part (:meth:`TrainConfig.acting`)."""
 
     agent: str = "kix-r"
     """kix-r (separate reach skill), kix-a (reaching inside every skill) or base."""
     env: str = "KIX/ObstructedMaze-1Dlhb-v0"
     """Gymnasium ID of the task the meta level (or BASE) trains on."""
+    interaction_reward: Annotated[float, at_least(0)] = 0.1
+    """Meta reward of a successful interaction (the paper's 0.1)."""
+    interaction_cost: Annotated[float, at_least(0)] = 0.0
+    """Meta reward subtracted for every recommendation, successful or not (not in the
+    paper). Meant against pickup-and-drop cycles; off by default, as the 1Dlhb run
+    with 0.01 learnt slower (see docs/results.md)."""
+    reward_repeats: bool = False
+    """Reward every successful interaction, as the paper does; by default only the first
+    success of each (object, interaction) in an episode earns it."""
+    mask_preconditions: bool = False
+    """Mask interactions whose declared preconditions visibly fail (pickup with full
+    hands, open on a locked door, open-with-key without a key of the door's colour),
+    instead of leaving the meta-policy to learn them. On in the default preset since
+    it, frontier exploration and fail-fast lifted Task 0; off in the paper preset (on
+    1Dlhb alone, without the other two, it learnt slower: see docs/results.md)."""
+    explore_mode: str = "step"
+    """How exploring moves (see :mod:`kix_cli.execution.exploration`): "step", one uniformly
+    random turn-or-forward step; "frontier", a walk to the nearest cell the agent has
+    never seen, planned on its own dead-reckoned map (not in the paper); "revisit",
+    frontier, and with nothing left unseen a walk back to the cell seen longest ago."""
+    fail_fast: bool = False
+    """End an interaction that visibly cannot succeed at once, after one no-op step,
+    instead of running its reach and skill budget (not in the paper): its target has
+    no free cell beside it that the agent's own map knows a way to, or (with
+    ``fail_fast_preconditions``) its declared preconditions visibly fail."""
+    fail_fast_preconditions: bool = True
+    """With ``fail_fast``, also fail fast on the skills' declared preconditions (a key
+    of the door's colour, a closed door, empty hands). False leaves only the agent's
+    own map as the test, so no written rule about objects decides (the learned
+    preset)."""
+    mask_unreachable: bool = False
+    """Do not offer interactions with targets that have no free cell beside them the
+    agent's own map knows a way to (a door behind its blocking ball); not in the
+    paper."""
+    object_memory: bool = False
+    """Objects seen earlier in the episode and out of view now stay in the knowledge
+    graphs as remembered nodes (their last known type, colour and state, read off the
+    agent's own map); the meta level may choose to walk back to one, with the
+    explore option (see :mod:`kix_cli.knowledge.memory`; not in the paper)."""
+    feasibility_fail_fast: Annotated[float, between(0, 1)] = 0.0
+    """With the feasibility head, an interaction it rates below this chance of success
+    fails at once, after one no-op step (a learned fail-fast); one in five runs
+    anyway, so the head keeps learning from real outcomes. 0 turns it off."""
+    object_temperature: Annotated[float, above(0)] = 1.0
+    """Temperature of the softmax over candidate activation values."""
+    reference_obs: bool = False
+    """Use minigrid's own observations and the reference Phi/Psi (slow, for checks)."""
+
+    def runner_options(self) -> dict[str, Any]:
+        """The :class:`~kix_cli.execution.runner.KixRunner` keywords this config sets, so
+        training, evaluation and replays build the same agent."""
+        return {
+            "interaction_reward": self.interaction_reward,
+            "reward_repeats": self.reward_repeats,
+            "interaction_cost": self.interaction_cost,
+            "explore_mode": self.explore_mode,
+            "fail_fast": self.fail_fast,
+            "fail_fast_preconditions": self.fail_fast_preconditions,
+            "feasibility_fail_fast": self.feasibility_fail_fast,
+            "object_memory": self.object_memory,
+            "mask_unreachable": self.mask_unreachable,
+        }
+
+
+@dataclass
+class TrainConfig(AgentConfig):
+    """Everything a training run depends on (besides the installed skills): the acting
+    settings of :class:`AgentConfig`, then how the run learns."""
+
     frames: Annotated[int, at_least(1)] = 1_000_000
     """Environment frames of the meta stage (BASE: of the whole run)."""
     envs: Annotated[int, at_least(1)] = 16
@@ -61,48 +134,14 @@ class TrainConfig:
     The others keep the weights they start with: adopted, or untrained."""
     finetune_skills: bool = False
     """Keep training the skills during the meta stage (else they are frozen)."""
-    interaction_reward: Annotated[float, at_least(0)] = 0.1
-    """Meta reward of a successful interaction (the paper's 0.1)."""
-    interaction_cost: Annotated[float, at_least(0)] = 0.0
-    """Meta reward subtracted for every recommendation, successful or not (not in the
-    paper). Meant against pickup-and-drop cycles; off by default, as the 1Dlhb run
-    with 0.01 learnt slower (see docs/results.md)."""
-    reward_repeats: bool = False
-    """Reward every successful interaction, as the paper does; by default only the first
-    success of each (object, interaction) in an episode earns it."""
     meta_discount: str = "steps"
     """How the meta level discounts: "steps" (gamma to the power of the low-level steps
     an interaction took, SMDP-style) or "decision" (gamma per recommendation)."""
-    mask_preconditions: bool = False
-    """Mask interactions whose declared preconditions visibly fail (pickup with full
-    hands, open on a locked door, open-with-key without a key of the door's colour),
-    instead of leaving the meta-policy to learn them. On in the default preset since
-    it, frontier exploration and fail-fast lifted Task 0; off in the paper preset (on
-    1Dlhb alone, without the other two, it learnt slower: see docs/results.md)."""
     explore_option: bool = True
     """Let the meta level choose one exploration step while objects are visible (the
     agent node becomes a candidate; see :mod:`kix_cli.interaction.recommender`). On by
     default (not in the paper, whose preset turns it off): on 1Dlhb it learnt faster
     (see docs/results.md)."""
-    explore_mode: str = "step"
-    """How exploring moves (see :mod:`kix_cli.execution.exploration`): "step", one uniformly
-    random turn-or-forward step; "frontier", a walk to the nearest cell the agent has
-    never seen, planned on its own dead-reckoned map (not in the paper); "revisit",
-    frontier, and with nothing left unseen a walk back to the cell seen longest ago."""
-    fail_fast: bool = False
-    """End an interaction that visibly cannot succeed at once, after one no-op step,
-    instead of running its reach and skill budget (not in the paper): its target has
-    no free cell beside it that the agent's own map knows a way to, or (with
-    ``fail_fast_preconditions``) its declared preconditions visibly fail."""
-    fail_fast_preconditions: bool = True
-    """With ``fail_fast``, also fail fast on the skills' declared preconditions (a key
-    of the door's colour, a closed door, empty hands). False leaves only the agent's
-    own map as the test, so no written rule about objects decides (the learned
-    preset)."""
-    mask_unreachable: bool = False
-    """Do not offer interactions with targets that have no free cell beside them the
-    agent's own map knows a way to (a door behind its blocking ball); not in the
-    paper."""
     relation_features: bool = True
     """Give the meta-policy's nodes counts of their incoming and outgoing relations
     (see :class:`~kix_cli.knowledge.metapolicy.MetaPolicyConfig`). On by default with
@@ -117,11 +156,6 @@ class TrainConfig:
     ``env`` for the rest of ``frames``: a curriculum over the ObstructedMaze family
     (not in the paper). Their frames count in ``frames``; one process only (no Ray
     collectors)."""
-    object_memory: bool = False
-    """Objects seen earlier in the episode and out of view now stay in the knowledge
-    graphs as remembered nodes (their last known type, colour and state, read off the
-    agent's own map); the meta level may choose to walk back to one, with the
-    explore option (see :mod:`kix_cli.knowledge.memory`; not in the paper)."""
     focus_readout: bool = False
     """The meta-policy's heads read the activated object's own embedding beside the
     pooled graph, so they can tell which of two doors they score (see
@@ -131,16 +165,8 @@ class TrainConfig:
     agent's own attempts (an auxiliary head of the meta-policy trained on every
     attempt's outcome), and lean the policy towards what is likely to work (see
     :class:`~kix_cli.knowledge.metapolicy.MetaPolicyConfig`; not in the paper)."""
-    feasibility_fail_fast: Annotated[float, between(0, 1)] = 0.0
-    """With the feasibility head, an interaction it rates below this chance of success
-    fails at once, after one no-op step (a learned fail-fast); one in five runs
-    anyway, so the head keeps learning from real outcomes. 0 turns it off."""
-    object_temperature: Annotated[float, above(0)] = 1.0
-    """Temperature of the softmax over candidate activation values."""
     shaped_skill_reward: bool = False
     """Pretraining reward 1 - 0.9 * steps / budget instead of the paper's 1."""
-    reference_obs: bool = False
-    """Use minigrid's own observations and the reference Phi/Psi (slow, for checks)."""
     meta_exp_size: Annotated[int, at_least(1)] = 8
     """Meta decisions per environment per meta update ("meta exp size")."""
     exp_size: Annotated[int, at_least(1)] = 128
@@ -169,6 +195,10 @@ class TrainConfig:
     @property
     def variant(self) -> str | None:
         return self.agent if self.agent in ("kix-a", "kix-r") else None
+
+    def acting(self) -> AgentConfig:
+        """The part of this config an agent acts on, without the training settings."""
+        return AgentConfig(**{f.name: getattr(self, f.name) for f in fields(AgentConfig)})
 
 
 # Behaviour of runs whose stored config predates a field.
@@ -251,22 +281,6 @@ def preset(name: str) -> dict[str, Any]:
             "mask_unreachable": True,
         }
     raise ValueError(f"unknown preset {name!r} (known: {', '.join(PRESETS)})")
-
-
-def runner_options(config: TrainConfig) -> dict[str, Any]:
-    """The :class:`~kix_cli.execution.runner.KixRunner` keywords a config sets, so
-    training, evaluation and replays build the same agent."""
-    return {
-        "interaction_reward": config.interaction_reward,
-        "reward_repeats": config.reward_repeats,
-        "interaction_cost": config.interaction_cost,
-        "explore_mode": config.explore_mode,
-        "fail_fast": config.fail_fast,
-        "fail_fast_preconditions": config.fail_fast_preconditions,
-        "feasibility_fail_fast": config.feasibility_fail_fast,
-        "object_memory": config.object_memory,
-        "mask_unreachable": config.mask_unreachable,
-    }
 
 
 def make_config(preset_name: str = "default", **overrides: Any) -> TrainConfig:

@@ -29,7 +29,7 @@ import tomllib
 from kix_registry.errors import UserError
 
 from kix_cli.learning.choices import AGENTS, EXPLORE_MODES, META_DISCOUNTS, PRESETS, STAGES
-from kix_cli.learning.config import TrainConfig
+from kix_cli.learning.config import AgentConfig, TrainConfig
 from kix_cli.learning.ppo import PPOConfig
 from kix_cli.learning.ranges import Range
 
@@ -52,7 +52,18 @@ class SettingsError(UserError, ValueError):
 
 @cache
 def field_docs(cls: type) -> dict[str, str]:
-    """The docstring written under each field of dataclass ``cls``, by field name."""
+    """The docstring written under each field of dataclass ``cls`` (and of the
+    dataclasses it extends: TrainConfig's acting fields are AgentConfig's), by field
+    name."""
+    docs: dict[str, str] = {}
+    for owner in reversed(cls.__mro__):
+        if owner is not object and "__dataclass_fields__" in vars(owner):
+            docs.update(_own_field_docs(owner))
+    return docs
+
+
+def _own_field_docs(cls: type) -> dict[str, str]:
+    """The field docstrings in the body of ``cls`` itself."""
     tree = ast.parse(inspect.getsource(cls))
     body = tree.body[0].body  # type: ignore[attr-defined]
     docs = {}
@@ -292,11 +303,11 @@ def to_toml(config: TrainConfig) -> str:
     """The config as a TOML file that ``--config`` reads back, each setting under its
     help as a comment."""
 
-    def block(cls: type, values: dict[str, Any]) -> list[str]:
+    def block(cls: type, values: dict[str, Any], skip: frozenset[str] = frozenset()) -> list[str]:
         lines = []
         docs = field_docs(cls)
         for f in fields(cls):
-            if f.name in PPO_GROUPS:
+            if f.name in PPO_GROUPS or f.name in skip:
                 continue
             if f.name in docs:
                 lines += textwrap.wrap(
@@ -307,7 +318,11 @@ def to_toml(config: TrainConfig) -> str:
 
     data = config.to_dict()
     lines = ["# kix train --config: every setting of a run (kix train --print-config)", ""]
-    lines += block(TrainConfig, data)
+    acting = frozenset(f.name for f in fields(AgentConfig))
+    lines += ["# --- how the agent acts (what evaluation uses too) ---", ""]
+    lines += block(AgentConfig, data)
+    lines += ["", "# --- how the run learns ---", ""]
+    lines += block(TrainConfig, data, skip=acting)
     for group in PPO_GROUPS:
         lines += ["", f"[{group}]"] + block(PPOConfig, data[group])
     return "\n".join(lines) + "\n"

@@ -260,7 +260,7 @@ def ray_meta_share(
     modules = build_modules({"meta": specs["meta"], **skill_specs}, registry)
     skills = {name: registry.get(name).skill for name in names}
     policies = {name: modules[f"skill/{name}"] for name in names}
-    agent = KixAgent(run_config.agent, run_config, modules["meta"], skills, policies)
+    agent = KixAgent(run_config.agent, run_config.acting(), modules["meta"], skills, policies)
     recommender = agent.recommender(modules["meta"])
     runner = agent.runner(
         make_task_envs(run_config.env, count, run_config.reference_obs),
@@ -392,7 +392,7 @@ def run_meta(run: StageHost) -> None:
         return
     skills = run.skill_objects
     policies = {name: run.modules[f"skill/{name}"] for name in skills}
-    agent = KixAgent(config.agent, config, run.modules["meta"], skills, policies)
+    agent = KixAgent(config.agent, config.acting(), run.modules["meta"], skills, policies)
     recommender = agent.recommender(run.modules["meta"])
 
     def learners(n_envs: int) -> tuple[Any, dict[str, Any]]:
