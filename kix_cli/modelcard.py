@@ -31,6 +31,7 @@ from kix_registry.errors import UserError
 from kix_cli.checkpoint import read_checkpoint_info
 from kix_cli.checkpoints import BUNDLED_DIR, bundled_names, resolve_checkpoint
 from kix_cli.frames import frame_summary, skill_finetuning, skill_pretraining
+from kix_cli.learning import flags
 from kix_cli.provenance import COMMIT, RECORDED
 
 MODEL_FILE = "model.safetensors"
@@ -66,39 +67,10 @@ AGENT_DESCRIPTIONS: dict[str, str] = {
     ),
 }
 
-# The settings ``kix ckpt info`` shows in its table (all of them are in --json).
-HIGHLIGHTS: tuple[str, ...] = (
-    "preset",
-    "stage",
-    "seed",
-    "frames",
-    "pretrain_frames",
-    "envs",
-    "rollout_workers",
-    "finetune_skills",
-    "meta_discount",
-    "explore_mode",
-    "explore_option",
-    "fail_fast",
-    "fail_fast_preconditions",
-    "mask_preconditions",
-    "mask_unreachable",
-    "relation_features",
-    "history_features",
-    "focus_readout",
-    "feasibility_head",
-    "feasibility_fail_fast",
-    "object_memory",
-    "curriculum",
-    "interaction_reward",
-    "exp_size",
-    "meta_exp_size",
-    "meta_ppo.lr",
-    "skill_ppo.lr",
-)
-# The highlights a BASE run has (its PPO is skill_ppo's); the others are the meta level's.
-_BASE_HIGHLIGHTS = {"preset", "stage", "seed", "frames", "envs", "rollout_workers", "exp_size"}
-_META_ONLY = set(HIGHLIGHTS) - _BASE_HIGHLIGHTS - {"skill_ppo.lr"}
+# The settings ``kix ckpt info`` shows in its table (all of them are in --json), and
+# those a BASE run has (the others are the meta level's): the everyday settings' table.
+HIGHLIGHTS: tuple[str, ...] = flags.HIGHLIGHTS
+_META_ONLY = set(HIGHLIGHTS) - set(flags.BASE_HIGHLIGHTS)
 
 Step = Callable[[str], AbstractContextManager[Any]]
 

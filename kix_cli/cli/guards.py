@@ -13,6 +13,7 @@ from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any
 
 from kix_cli.cli.errors import fail
+from kix_cli.learning.flags import OPTION_SETTINGS
 from kix_cli.learning.ranges import MAX_SEED
 
 # Every command's output checks are kix_cli.runlock's, re-exported here.
@@ -42,8 +43,9 @@ def check_minigrid(env_id: str, flag: str = "--env") -> Any:
 RESUME_MAY_CHANGE = frozenset(
     {"frames", "pretrain_frames", "out", "resume", "save_every", "threads", "as_json"}
 )
-# Option name -> config field, where they differ.
-CONFIG_FIELDS = {"skill_eval_episodes": "pretrain_eval_episodes", "only_skills": "pretrain_only"}
+# Option name -> config field, where they differ (--skill-eval-episodes sets
+# pretrain_eval_episodes): the everyday settings' table says.
+CONFIG_FIELDS = OPTION_SETTINGS
 
 
 def _flag(name: str) -> str:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
@@ -14,82 +14,29 @@ from kix_cli.cli.options import (
     Backend,
     BackendOption,
     JsonSummaryOption,
-    OverlapRolloutsOption,
     RayAddressOption,
-    RolloutWorkersOption,
     SaveEveryOption,
     ThreadsOption,
     check_backend,
-    choices,
+    check_choices,
+    setting_flags,
+    typed_settings,
 )
-from kix_cli.learning.choices import AGENTS, EXPLORE_MODES, META_DISCOUNTS, PRESETS, STAGES
-
-Panel = "Run"
-Learning = "Learning"
+from kix_cli.learning.flags import FLAGS, LEARNING
 
 
+# The everyday settings' flags (--agent, --seed, --explore-mode, ...) are the table's
+# in kix_cli/learning/flags.py, listed after --resume; they arrive in **settings.
+@setting_flags(FLAGS, after="resume")
 def train_command(
     ctx: typer.Context,
-    agent: Annotated[
-        str,
-        typer.Option(
-            "--agent",
-            help="kix-r, kix-a or base.",
-            rich_help_panel=Panel,
-            **choices(*AGENTS),
-        ),
-    ] = "kix-r",
-    env: Annotated[
-        str,
-        typer.Option(
-            "--env", help="Task: full, task1-3, 1dlhb or a gym ID.", rich_help_panel=Panel
-        ),
-    ] = "1dlhb",
-    frames: Annotated[
-        int | None,
-        typer.Option(
-            "--frames",
-            min=1,
-            help="Environment frames of the meta stage (BASE: the whole run), what --json's "
-            "frames counts. Default 1,000,000.",
-            rich_help_panel=Panel,
-        ),
+    out: Annotated[
+        Path | None,
+        typer.Option("--out", help="Checkpoint to write (default runs/<agent>-<env>.ckpt)."),
     ] = None,
-    pretrain_frames: Annotated[
-        int | None,
-        typer.Option(
-            "--pretrain-frames",
-            min=0,
-            help="Most pretraining frames per skill (stops at 97% success). Default 1,000,000.",
-            rich_help_panel=Learning,
-        ),
-    ] = None,
-    skill_eval_episodes: Annotated[
-        int,
-        typer.Option(
-            "--skill-eval-episodes",
-            min=0,
-            help="Scene episodes measuring each skill after pretraining.",
-            rich_help_panel=Learning,
-        ),
-    ] = 200,
-    stage: Annotated[
-        str,
-        typer.Option(
-            "--stage",
-            help="all, skills (pretraining only) or meta.",
-            rich_help_panel=Learning,
-            **choices(*STAGES),
-        ),
-    ] = "all",
-    only_skills: Annotated[
-        list[str] | None,
-        typer.Option(
-            "--skill",
-            help="Pretrain only this skill (repeatable); the others keep the weights they "
-            "start with. With --stage skills, a plugin's skill alone.",
-            rich_help_panel=Learning,
-        ),
+    resume: Annotated[
+        Path | None,
+        typer.Option("--resume", help="Continue the run saved in this checkpoint."),
     ] = None,
     skills_from: Annotated[
         Path | None,
@@ -98,7 +45,7 @@ def train_command(
             help="Start from the skills of this checkpoint (a path or a bundled name, same "
             "agent), or 'bundled' for the installed skills' weights, and skip their "
             "pretraining.",
-            rich_help_panel=Learning,
+            rich_help_panel=LEARNING,
         ),
     ] = None,
     init_from: Annotated[
@@ -108,136 +55,11 @@ def train_command(
             help="Start from every network of this checkpoint (a path or a bundled name, "
             "same agent): its meta-policy and skills go on training under this run's "
             "settings; optimisers and counters start afresh.",
-            rich_help_panel=Learning,
+            rich_help_panel=LEARNING,
         ),
     ] = None,
-    meta_discount: Annotated[
-        str | None,
-        typer.Option(
-            "--meta-discount",
-            **choices(*META_DISCOUNTS),
-            help="steps (gamma per low-level step, the default preset) or decision "
-            "(gamma per recommendation, the paper's).",
-            rich_help_panel=Learning,
-        ),
-    ] = None,
-    mask_preconditions: Annotated[
-        bool | None,
-        typer.Option(
-            "--mask-preconditions/--no-mask-preconditions",
-            help="Mask interactions whose declared preconditions visibly fail.",
-            rich_help_panel=Learning,
-        ),
-    ] = None,
-    explore_option: Annotated[
-        bool | None,
-        typer.Option(
-            "--explore-option/--no-explore-option",
-            help="Let the meta level choose an exploration step while objects are visible.",
-            rich_help_panel=Learning,
-        ),
-    ] = None,
-    explore_mode: Annotated[
-        str | None,
-        typer.Option(
-            "--explore-mode",
-            **choices(*EXPLORE_MODES),
-            help="How exploring moves: step (one random step, the paper-era default), "
-            "frontier (walk to the nearest cell never seen, on the agent's own map) or "
-            "revisit (frontier, then, with nothing left unseen, walk back to the cell "
-            "seen longest ago).",
-            rich_help_panel=Learning,
-        ),
-    ] = None,
-    fail_fast: Annotated[
-        bool | None,
-        typer.Option(
-            "--fail-fast/--no-fail-fast",
-            help="End an interaction whose preconditions visibly fail after one step.",
-            rich_help_panel=Learning,
-        ),
-    ] = None,
-    mask_unreachable: Annotated[
-        bool | None,
-        typer.Option(
-            "--mask-unreachable/--no-mask-unreachable",
-            help="Do not offer targets the agent's own map knows no way to.",
-            rich_help_panel=Learning,
-        ),
-    ] = None,
-    relation_features: Annotated[
-        bool | None,
-        typer.Option(
-            "--relation-features/--no-relation-features",
-            help="Give the meta-policy's nodes counts of their relations by type.",
-            rich_help_panel=Learning,
-        ),
-    ] = None,
-    history_features: Annotated[
-        bool | None,
-        typer.Option(
-            "--history-features/--no-history-features",
-            help="Give the meta-policy each object's failed and successful interactions "
-            "so far in the episode (its own decisions).",
-            rich_help_panel=Learning,
-        ),
-    ] = None,
-    interaction_reward: Annotated[
-        float | None,
-        typer.Option(
-            "--interaction-reward",
-            min=0.0,
-            help="Meta reward of a successful interaction (the paper's 0.1).",
-            rich_help_panel=Learning,
-        ),
-    ] = None,
-    interaction_cost: Annotated[
-        float | None,
-        typer.Option(
-            "--interaction-cost",
-            min=0.0,
-            help="Meta reward subtracted per recommendation (default 0).",
-            rich_help_panel=Learning,
-        ),
-    ] = None,
-    finetune_skills: Annotated[
-        bool,
-        typer.Option(
-            "--finetune-skills/--freeze-skills",
-            help="Keep training the skills in the meta stage.",
-            rich_help_panel=Learning,
-        ),
-    ] = False,
-    envs: Annotated[
-        int, typer.Option("--envs", min=1, help="Parallel environments.", rich_help_panel=Panel)
-    ] = 16,
-    seed: Annotated[int, typer.Option("--seed", help="Run seed.", rich_help_panel=Panel)] = 0,
-    preset: Annotated[
-        str,
-        typer.Option(
-            "--preset",
-            help="default (declared preconditions and directed walks), paper (Table 2) or "
-            "learned (no knowledge of what works on what is written in).",
-            rich_help_panel=Learning,
-            **choices(*PRESETS),
-        ),
-    ] = "default",
-    out: Annotated[
-        Path | None,
-        typer.Option("--out", help="Checkpoint to write (default runs/<agent>-<env>.ckpt)."),
-    ] = None,
-    resume: Annotated[
-        Path | None,
-        typer.Option("--resume", help="Continue the run saved in this checkpoint."),
-    ] = None,
-    reference_obs: Annotated[
-        bool,
-        typer.Option("--reference-obs", help="Use minigrid's own observations (slow)."),
-    ] = False,
     save_every: SaveEveryOption = 120.0,
     threads: ThreadsOption = 1,
-    rollout_workers: RolloutWorkersOption = None,
-    overlap_rollouts: OverlapRolloutsOption = None,
     backend: BackendOption = Backend.local,
     ray_address: RayAddressOption = None,
     config_file: Annotated[
@@ -245,7 +67,7 @@ def train_command(
         typer.Option(
             "--config",
             help="TOML file of settings (as --print-config writes); flags typed win.",
-            rich_help_panel=Learning,
+            rich_help_panel=LEARNING,
         ),
     ] = None,
     assignments: Annotated[
@@ -254,7 +76,7 @@ def train_command(
             "--set",
             help="Any setting, KEY=VALUE (meta_ppo.lr=1e-4, exp_size=64; repeatable; "
             "names: kix train --print-config).",
-            rich_help_panel=Learning,
+            rich_help_panel=LEARNING,
         ),
     ] = None,
     print_config: Annotated[
@@ -262,7 +84,7 @@ def train_command(
         typer.Option(
             "--print-config",
             help="Print the effective settings as TOML (with --resume: the run's) and exit.",
-            rich_help_panel=Learning,
+            rich_help_panel=LEARNING,
         ),
     ] = False,
     tensorboard: Annotated[
@@ -275,14 +97,16 @@ def train_command(
         ),
     ] = None,
     as_json: JsonSummaryOption = False,
+    **settings: Any,
 ) -> None:
     """Train a KIX-R, KIX-A or BASE agent: skill pretraining, then the meta stage."""
     from dataclasses import replace
 
     from kix_cli.envs.catalog import resolve_env, short_name
     from kix_cli.learning.config import make_config
-    from kix_cli.learning.settings import CHOICES
 
+    flags = typed_settings(FLAGS, settings)
+    env, preset, seed = flags["env"], flags["preset"], flags["seed"]
     check_backend(backend, ray_address)
     if tensorboard is not None:
         from kix_cli.training.metrics import MetricsError, require_tensorboard
@@ -291,15 +115,7 @@ def train_command(
             require_tensorboard()  # before anything is read or written
         except MetricsError as error:
             raise fail(f"--tensorboard: {error}") from None
-    named = {"agent": agent, "stage": stage, "preset": preset}
-    for name, value in {
-        **named,
-        "meta_discount": meta_discount,
-        "explore_mode": explore_mode,
-    }.items():
-        if value is not None and value not in CHOICES[name]:
-            flag = "--" + name.replace("_", "-")
-            raise fail(f"{flag} must be one of {', '.join(CHOICES[name])}, got {value!r}", True)
+    check_choices(flags, FLAGS)
 
     import kix_cli.cli.guards as guards
     from kix_cli.learning import settings as run_settings
@@ -322,6 +138,7 @@ def train_command(
                 usage=True,
             )
         # Only the length of the run may change when resuming.
+        rollout_workers, overlap_rollouts = flags["rollout_workers"], flags["overlap_rollouts"]
         if rollout_workers is not None and rollout_workers != config.rollout_workers:
             raise fail(
                 f"{resume} runs with --rollout-workers {config.rollout_workers}; "
@@ -332,7 +149,7 @@ def train_command(
             flag = "--overlap-rollouts" if config.overlap_rollouts else "--no-overlap-rollouts"
             raise fail(f"{resume} runs with {flag}; a resumed run keeps it", usage=True)
         # The same rule as for flags, for --set and --config; flags typed win.
-        length = {"frames": frames, "pretrain_frames": pretrain_frames}
+        length = {"frames": flags["frames"], "pretrain_frames": flags["pretrain_frames"]}
         asked = {**chosen, **{k: v for k, v in length.items() if v is not None}}
         config = resumed_config(config, asked, resume)
         if print_config:
@@ -340,35 +157,10 @@ def train_command(
             return
         out = out or resume
     else:
-        flags = {
-            "agent": agent,
-            "env": resolve_env(env),
-            "frames": frames,
-            "pretrain_frames": pretrain_frames,
-            "pretrain_eval_episodes": skill_eval_episodes,
-            "envs": envs,
-            "seed": seed,
-            "stage": stage,
-            "pretrain_only": list(only_skills) if only_skills else None,
-            "finetune_skills": finetune_skills,
-            "reference_obs": reference_obs,
-            "meta_discount": meta_discount,
-            "mask_preconditions": mask_preconditions,
-            "explore_mode": explore_mode,
-            "fail_fast": fail_fast,
-            "mask_unreachable": mask_unreachable,
-            "interaction_reward": interaction_reward,
-            "interaction_cost": interaction_cost,
-            "relation_features": relation_features,
-            "history_features": history_features,
-            "explore_option": explore_option,
-            "rollout_workers": rollout_workers,
-            "overlap_rollouts": overlap_rollouts,
-        }
+        flags["env"] = resolve_env(env)
         if config_file is not None:
             # The file decides what no typed flag does (flags' defaults do not count).
-            option_of = {field: option for option, field in guards.CONFIG_FIELDS.items()}
-            flags = {f: v for f, v in flags.items() if option_of.get(f, f) in typed}
+            flags = {row.setting: flags[row.setting] for row in FLAGS if row.param in typed}
             if "preset" not in typed:
                 preset = from_file.get("preset", preset)
         # preset < --config < flags typed < --set

@@ -12,23 +12,49 @@ evaluated at once.
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
 from kix_cli.cli.errors import fail, fail_from
 from kix_cli.cli.options import (
     JsonSummaryOption,
-    OverlapRolloutsOption,
-    RolloutWorkersOption,
     SaveEveryOption,
     ThreadsOption,
+    check_choices,
+    setting_flags,
+    typed_settings,
 )
+from kix_cli.learning.flags import CONFIG_DEFAULT, row
 
 KIX_AGENTS = ("kix-r", "kix-a")
 
+# The everyday settings transfer takes as kix train does (kix_cli/learning/flags.py),
+# some worded for transfer, none in a panel. --agent, --env, --skill and
+# --pretrain-frames mean other things here, so they are transfer's own.
+TRANSFER_FLAGS = (
+    replace(
+        row("frames"),
+        help="Environment frames of the meta stage (what --json's frames counts).",
+        panel=None,
+        default=CONFIG_DEFAULT,  # a new run's length: the field's, shown
+    ),
+    replace(
+        row("pretrain_eval_episodes"),
+        help="Scene episodes measuring each skill pretrained here.",
+        panel=None,
+    ),
+    replace(row("envs"), panel=None),
+    replace(row("seed"), panel=None),
+    replace(row("preset"), help="default, paper or learned (see kix train --help).", panel=None),
+    row("rollout_workers"),
+    row("overlap_rollouts"),
+)
 
+
+@setting_flags(TRANSFER_FLAGS, after="skill")
 def transfer_command(
     ctx: typer.Context,
     skills_from: Annotated[
@@ -52,14 +78,6 @@ def transfer_command(
             "a skill the source lacks is added.",
         ),
     ] = None,
-    frames: Annotated[
-        int,
-        typer.Option(
-            "--frames",
-            min=1,
-            help="Environment frames of the meta stage (what --json's frames counts).",
-        ),
-    ] = 1_000_000,
     pretrain_frames: Annotated[
         int | None,
         typer.Option(
@@ -69,28 +87,14 @@ def transfer_command(
             "no --skill gives (default: the preset's, 1,000,000).",
         ),
     ] = None,
-    skill_eval_episodes: Annotated[
-        int,
-        typer.Option(
-            "--skill-eval-episodes",
-            min=0,
-            help="Scene episodes measuring each skill pretrained here.",
-        ),
-    ] = 200,
-    envs: Annotated[int, typer.Option("--envs", min=1, help="Parallel environments.")] = 16,
-    seed: Annotated[int, typer.Option("--seed", help="Run seed.")] = 0,
-    preset: Annotated[
-        str, typer.Option("--preset", help="default, paper or learned (see kix train --help).")
-    ] = "default",
     episodes: Annotated[
         int, typer.Option("--episodes", min=0, help="Evaluation episodes afterwards.")
     ] = 200,
     out: Annotated[Path | None, typer.Option("--out", help="Checkpoint to write.")] = None,
     save_every: SaveEveryOption = 120.0,
     threads: ThreadsOption = 1,
-    rollout_workers: RolloutWorkersOption = None,
-    overlap_rollouts: OverlapRolloutsOption = None,
     as_json: JsonSummaryOption = False,
+    **settings: Any,
 ) -> None:
     """Train a new meta-policy on ENV over frozen skills from another run."""
     from kix_registry.weights import WeightsError, load_weights
@@ -105,21 +109,20 @@ def transfer_command(
     from kix_cli.checkpoints import resolve_checkpoint
     from kix_cli.cli.display import progress, run_with_progress, stderr
     from kix_cli.envs.catalog import resolve_env
-    from kix_cli.learning.choices import PRESETS
     from kix_cli.learning.config import make_config
     from kix_cli.training import BUNDLED, bundled_skills_checkpoint
     from kix_cli.training.run import variant_skills
     from kix_cli.training.start import check_skills_installed
 
-    if preset not in PRESETS:
-        raise fail(f"--preset must be one of {', '.join(PRESETS)}, got {preset!r}", True)
+    values = typed_settings(TRANSFER_FLAGS, settings)
+    check_choices(values, TRANSFER_FLAGS)
     if agent is not None and agent not in KIX_AGENTS:
         raise fail(
             f"--agent must be one of {', '.join(KIX_AGENTS)} (transfer reuses KIX skills), "
             f"got {agent!r}",
             usage=True,
         )
-    guards.check_seed(seed)
+    guards.check_seed(values["seed"])
     console = stderr()
     registry = guards.load_registry(console)
     try:
@@ -166,18 +169,13 @@ def transfer_command(
     if out.exists():
         raise fail(f"{out} exists; choose another --out", usage=True)
     config = make_config(
-        preset,
+        values["preset"],
+        **values,
         agent=agent,
         env=env_id,
-        frames=frames,
-        envs=envs,
-        seed=seed,
         # Skills the source lacks are pretrained first; adopted ones are skipped.
         stage="all" if new_skills else "meta",
         pretrain_frames=pretrain_frames,
-        pretrain_eval_episodes=skill_eval_episodes,
-        rollout_workers=rollout_workers,
-        overlap_rollouts=overlap_rollouts,
     )
     from kix_cli.learning.settings import check_config
     from kix_cli.training.start import RunRequest, start_run
@@ -220,7 +218,7 @@ def transfer_command(
         with progress(console, unit="episodes") as bars:
             on_episode = bars.episodes(f"evaluating {out.name} on {env}", episodes)
             evaluation = evaluate_checkpoint(
-                out, episodes=episodes, envs=envs, on_episode=on_episode
+                out, episodes=episodes, envs=values["envs"], on_episode=on_episode
             )
         result["eval"] = evaluation.summary()
         rate = result["eval"]["success_rate"]

@@ -28,20 +28,12 @@ from typing import Any
 import tomllib
 from kix_registry.errors import UserError
 
-from kix_cli.learning.choices import AGENTS, EXPLORE_MODES, META_DISCOUNTS, PRESETS, STAGES
+from kix_cli.learning.choices import CHOICES as CHOICES  # settings that take one of a few names
 from kix_cli.learning.config import TrainConfig
 from kix_cli.learning.ppo import PPOConfig
 from kix_cli.learning.ranges import Range
 
 PPO_GROUPS = ("meta_ppo", "skill_ppo")
-# Settings that take one of a few names.
-CHOICES: dict[str, tuple[str, ...]] = {
-    "agent": AGENTS,
-    "stage": STAGES,
-    "preset": PRESETS,
-    "meta_discount": META_DISCOUNTS,
-    "explore_mode": EXPLORE_MODES,
-}
 
 
 class SettingsError(UserError, ValueError):

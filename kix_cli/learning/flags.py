@@ -1,0 +1,358 @@
+"""The everyday settings: the table of which settings have a flag of their own on
+``kix train`` and which ones ``kix ckpt info`` shows.
+
+Each row names one setting (a :class:`~kix_cli.learning.config.TrainConfig` field,
+or ``meta_ppo.lr`` and the like) and says how it appears: its flag's spelling, help
+panel and one-line help, and whether the model card highlights it (for BASE runs
+too, or only for the KIX agents, whose meta level the others are about). The flag's
+type, default, range and choices are not written here: they are the field's, as
+:mod:`kix_cli.learning.config` declares them and ``CHOICES`` lists them.
+
+``kix train`` builds its everyday options from this table and maps what was typed
+into settings by it (:func:`kix_cli.cli.options.setting_flags`); the model card's highlights
+(:mod:`kix_cli.modelcard`) and ``--resume``'s option-to-setting names
+(:mod:`kix_cli.cli.guards`) are read from it. Every other setting is
+``--set KEY=VALUE`` or ``--config`` only. A new everyday flag is one row here.
+
+This module imports nothing heavy: the command line reads it to build ``--help``.
+"""
+
+from __future__ import annotations
+
+import ast
+import importlib.util
+import typing
+from dataclasses import dataclass
+from functools import cache
+from pathlib import Path
+from typing import Annotated, Any
+
+from kix_cli.learning import ranges
+from kix_cli.learning.ranges import Range
+
+# Help panels of kix train --help; a row without one is under typer's "Options".
+RUN = "Run"
+LEARNING = "Learning"
+
+
+class _ConfigDefault:
+    def __repr__(self) -> str:
+        return "CONFIG_DEFAULT"
+
+
+#: A flag whose default is its field's (shown in ``--help``). Other rows' flags
+#: default to None, "not typed": the preset, ``--config`` or the checkpoint decides.
+CONFIG_DEFAULT: Any = _ConfigDefault()
+
+
+@dataclass(frozen=True)
+class Everyday:
+    """One everyday setting."""
+
+    setting: str
+    """The setting's name (``TrainConfig`` field, or ``meta_ppo.<field>`` etc.)."""
+    flag: str | None = None
+    """kix train's spelling (``--seed``; ``--on/--off`` for a switch); None: no flag."""
+    help: str = ""
+    panel: str | None = None
+    default: Any = None
+    """What the flag gives when not typed: None, or :data:`CONFIG_DEFAULT`, or a value
+    in the flag's own form (``--env``'s short name)."""
+    flag_range: bool = True
+    """The flag refuses values outside the field's range itself (False: the command
+    checks them, in its own words)."""
+    highlight: bool = False
+    """``kix ckpt info`` shows it (every setting is in its ``--json``)."""
+    base: bool = False
+    """...for BASE runs too (the highlights without it are the meta level's)."""
+
+    @property
+    def option(self) -> str:
+        """The flag's first spelling (``--finetune-skills`` of a switch's two)."""
+        if self.flag is None:
+            raise ValueError(f"{self.setting} has no flag")
+        return self.flag.split("/")[0]
+
+    @property
+    def param(self) -> str:
+        """The option's Python name, as typer's context and ``--resume``'s check know it."""
+        return self.option.removeprefix("--").replace("-", "_")
+
+
+EVERYDAY: tuple[Everyday, ...] = (
+    Everyday("agent", "--agent", "kix-r, kix-a or base.", RUN, default=CONFIG_DEFAULT),
+    # The flag takes a short name (1dlhb, task2); the setting is its gymnasium ID.
+    Everyday("env", "--env", "Task: full, task1-3, 1dlhb or a gym ID.", RUN, default="1dlhb"),
+    Everyday(
+        "preset",
+        "--preset",
+        "default (declared preconditions and directed walks), paper (Table 2) or "
+        "learned (no knowledge of what works on what is written in).",
+        LEARNING,
+        default=CONFIG_DEFAULT,
+        highlight=True,
+        base=True,
+    ),
+    Everyday(
+        "stage",
+        "--stage",
+        "all, skills (pretraining only) or meta.",
+        LEARNING,
+        default=CONFIG_DEFAULT,
+        highlight=True,
+        base=True,
+    ),
+    # guards.check_seed refuses a bad seed in the words every command's --seed uses.
+    Everyday(
+        "seed",
+        "--seed",
+        "Run seed.",
+        RUN,
+        default=CONFIG_DEFAULT,
+        flag_range=False,
+        highlight=True,
+        base=True,
+    ),
+    # Not typed is not the default here: a resumed run keeps its own length.
+    Everyday(
+        "frames",
+        "--frames",
+        "Environment frames of the meta stage (BASE: the whole run), what --json's "
+        "frames counts. Default 1,000,000.",
+        RUN,
+        highlight=True,
+        base=True,
+    ),
+    Everyday(
+        "pretrain_frames",
+        "--pretrain-frames",
+        "Most pretraining frames per skill (stops at 97% success). Default 1,000,000.",
+        LEARNING,
+        highlight=True,
+    ),
+    Everyday(
+        "pretrain_eval_episodes",
+        "--skill-eval-episodes",
+        "Scene episodes measuring each skill after pretraining.",
+        LEARNING,
+        default=CONFIG_DEFAULT,
+    ),
+    Everyday(
+        "pretrain_only",
+        "--skill",
+        "Pretrain only this skill (repeatable); the others keep the weights they start "
+        "with. With --stage skills, a plugin's skill alone.",
+        LEARNING,
+    ),
+    Everyday(
+        "envs",
+        "--envs",
+        "Parallel environments.",
+        RUN,
+        default=CONFIG_DEFAULT,
+        highlight=True,
+        base=True,
+    ),
+    Everyday(
+        "rollout_workers",
+        "--rollout-workers",
+        "Collectors, each with a share of the environments (default 1: this process "
+        "alone). N > 1: this process and N - 1 Ray actors, on this machine's cores unless "
+        "--backend ray --ray-address (needs the ray extra).",
+        highlight=True,
+        base=True,
+    ),
+    Everyday(
+        "overlap_rollouts",
+        "--overlap-rollouts/--no-overlap-rollouts",
+        "Ray actors collect the next batch while this process updates on the last "
+        "(asynchronous PPO, one update of policy lag; needs the ray extra; default off).",
+    ),
+    Everyday(
+        "reference_obs",
+        "--reference-obs",
+        "Use minigrid's own observations (slow).",
+        default=CONFIG_DEFAULT,
+    ),
+    Everyday(
+        "finetune_skills",
+        "--finetune-skills/--freeze-skills",
+        "Keep training the skills in the meta stage.",
+        LEARNING,
+        default=CONFIG_DEFAULT,
+        highlight=True,
+    ),
+    Everyday(
+        "meta_discount",
+        "--meta-discount",
+        "steps (gamma per low-level step, the default preset) or decision (gamma per "
+        "recommendation, the paper's).",
+        LEARNING,
+        highlight=True,
+    ),
+    Everyday(
+        "explore_mode",
+        "--explore-mode",
+        "How exploring moves: step (one random step, the paper-era default), frontier "
+        "(walk to the nearest cell never seen, on the agent's own map) or revisit "
+        "(frontier, then, with nothing left unseen, walk back to the cell seen longest "
+        "ago).",
+        LEARNING,
+        highlight=True,
+    ),
+    Everyday(
+        "explore_option",
+        "--explore-option/--no-explore-option",
+        "Let the meta level choose an exploration step while objects are visible.",
+        LEARNING,
+        highlight=True,
+    ),
+    Everyday(
+        "fail_fast",
+        "--fail-fast/--no-fail-fast",
+        "End an interaction whose preconditions visibly fail after one step.",
+        LEARNING,
+        highlight=True,
+    ),
+    Everyday("fail_fast_preconditions", highlight=True),
+    Everyday(
+        "mask_preconditions",
+        "--mask-preconditions/--no-mask-preconditions",
+        "Mask interactions whose declared preconditions visibly fail.",
+        LEARNING,
+        highlight=True,
+    ),
+    Everyday(
+        "mask_unreachable",
+        "--mask-unreachable/--no-mask-unreachable",
+        "Do not offer targets the agent's own map knows no way to.",
+        LEARNING,
+        highlight=True,
+    ),
+    Everyday(
+        "relation_features",
+        "--relation-features/--no-relation-features",
+        "Give the meta-policy's nodes counts of their relations by type.",
+        LEARNING,
+        highlight=True,
+    ),
+    Everyday(
+        "history_features",
+        "--history-features/--no-history-features",
+        "Give the meta-policy each object's failed and successful interactions so far in "
+        "the episode (its own decisions).",
+        LEARNING,
+        highlight=True,
+    ),
+    Everyday("focus_readout", highlight=True),
+    Everyday("feasibility_head", highlight=True),
+    Everyday("feasibility_fail_fast", highlight=True),
+    Everyday("object_memory", highlight=True),
+    Everyday("curriculum", highlight=True),
+    Everyday(
+        "interaction_reward",
+        "--interaction-reward",
+        "Meta reward of a successful interaction (the paper's 0.1).",
+        LEARNING,
+        highlight=True,
+    ),
+    Everyday(
+        "interaction_cost",
+        "--interaction-cost",
+        "Meta reward subtracted per recommendation (default 0).",
+        LEARNING,
+    ),
+    Everyday("exp_size", highlight=True, base=True),
+    Everyday("meta_exp_size", highlight=True),
+    Everyday("meta_ppo.lr", highlight=True),
+    # BASE's PPO is skill_ppo's.
+    Everyday("skill_ppo.lr", highlight=True, base=True),
+)
+
+#: The rows with a kix train flag, in the table's order (the order of ``--help``).
+FLAGS: tuple[Everyday, ...] = tuple(row for row in EVERYDAY if row.flag is not None)
+#: The settings ``kix ckpt info`` shows, in its order.
+HIGHLIGHTS: tuple[str, ...] = tuple(row.setting for row in EVERYDAY if row.highlight)
+#: The highlights a BASE run has.
+BASE_HIGHLIGHTS: tuple[str, ...] = tuple(row.setting for row in EVERYDAY if row.base)
+#: Option name -> setting, where they differ (``skill_eval_episodes`` ->
+#: ``pretrain_eval_episodes``).
+OPTION_SETTINGS: dict[str, str] = {
+    row.param: row.setting for row in FLAGS if row.param != row.setting
+}
+
+
+def row(setting: str) -> Everyday:
+    """The table's row of ``setting``."""
+    for candidate in EVERYDAY:
+        if candidate.setting == setting:
+            return candidate
+    raise KeyError(setting)
+
+
+@dataclass(frozen=True)
+class Declared:
+    """A ``TrainConfig`` field as its source declares it."""
+
+    kind: Any
+    """``int``, ``float``, ``bool``, ``str`` or ``list[str]``."""
+    valid: Range | None
+    default: Any
+
+
+@cache
+def declared_fields() -> dict[str, Declared]:
+    """``TrainConfig``'s fields (type, range, default) read from the source of
+    :mod:`kix_cli.learning.config` rather than by importing it: it imports torch,
+    seconds that ``kix --help`` must not spend. Fields whose annotation names
+    anything else (the PPO groups) are left out."""
+    spec = importlib.util.find_spec("kix_cli.learning.config")
+    assert spec is not None and spec.origin is not None
+    tree = ast.parse(Path(spec.origin).read_text(encoding="utf-8"))
+    (body,) = (
+        node.body
+        for node in tree.body
+        if isinstance(node, ast.ClassDef) and node.name == "TrainConfig"
+    )
+    # What the fields' annotations may name: the builtin types and ranges' helpers.
+    names: dict[str, Any] = {"Annotated": Annotated, "list": list}
+    names.update({kind.__name__: kind for kind in (int, float, bool, str)})
+    names.update({name: getattr(ranges, name) for name in dir(ranges) if name[0] != "_"})
+    found = {}
+    for node in body:
+        if not (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)):
+            continue
+        try:
+            hint = eval(ast.unparse(node.annotation), {"__builtins__": {}}, names)
+        except NameError:
+            continue
+        valid = None
+        if typing.get_origin(hint) is Annotated:
+            hint, *extras = typing.get_args(hint)
+            valid = next((extra for extra in extras if isinstance(extra, Range)), None)
+        found[node.target.id] = Declared(hint, valid, _default(node.value))
+    return found
+
+
+def _default(node: ast.expr | None) -> Any:
+    """A field's default: a literal, or ``field(default_factory=list)``'s empty list."""
+    if isinstance(node, ast.Call):  # field(default_factory=...)
+        (factory,) = (k.value for k in node.keywords if k.arg == "default_factory")
+        return [] if isinstance(factory, ast.Name) and factory.id == "list" else None
+    return ast.literal_eval(node) if node is not None else None
+
+
+__all__ = [
+    "BASE_HIGHLIGHTS",
+    "CONFIG_DEFAULT",
+    "EVERYDAY",
+    "FLAGS",
+    "HIGHLIGHTS",
+    "LEARNING",
+    "OPTION_SETTINGS",
+    "RUN",
+    "Declared",
+    "Everyday",
+    "declared_fields",
+    "row",
+]
