@@ -19,6 +19,7 @@ from kix_cli.learning.flags import (
     FLAGS,
     HIGHLIGHTS,
     Everyday,
+    declared,
     declared_fields,
 )
 from tests.conftest import kix_in_process
@@ -81,7 +82,7 @@ def _other_value(row: Everyday, now: Any) -> tuple[list[str], Any]:
     from kix_cli.envs.catalog import resolve_env
     from kix_cli.learning.choices import CHOICES
 
-    kind = declared_fields()[row.setting].kind
+    kind = declared(row.setting).kind
     if row.setting == "env":
         return [row.flag, "task2"], resolve_env("task2")
     if row.setting in CHOICES:
@@ -142,7 +143,7 @@ def test_defaults_shown_are_the_config_s() -> None:
     for row in FLAGS:
         default = flag_option(row).default
         if row.default is CONFIG_DEFAULT:
-            assert default == declared_fields()[row.setting].default, row.setting
+            assert default == declared(row.setting).default, row.setting
         else:
             assert default == row.default
 
@@ -191,3 +192,11 @@ def test_transfer_takes_the_table_s_flags() -> None:
     for row in TRANSFER_FLAGS:
         assert row.option in shown
     assert "[default: 1000000]" in shown and "default|paper|learned" in shown
+
+
+def test_a_field_the_source_reader_misses_is_asked_of_the_class(monkeypatch) -> None:
+    import kix_cli.learning.flags as flags
+
+    read = {name: declared(name) for name in ("envs", "seed", "pretrain_only", "explore_mode")}
+    monkeypatch.setattr(flags, "declared_fields", dict)  # reads nothing
+    assert {name: declared(name) for name in read} == read

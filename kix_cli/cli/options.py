@@ -16,7 +16,7 @@ import typer
 
 from kix_cli.cli.errors import fail
 from kix_cli.learning.choices import CHOICES
-from kix_cli.learning.flags import CONFIG_DEFAULT, Everyday, declared_fields
+from kix_cli.learning.flags import CONFIG_DEFAULT, Everyday, declared
 
 TASKS = (0, 1, 2, 3)
 
@@ -122,13 +122,13 @@ def command_group(name: str, help_text: str, completion: bool = False) -> typer.
 
 def flag_option(row: Everyday) -> inspect.Parameter:
     """The keyword parameter that gives ``row``'s setting its typer option."""
-    declared = declared_fields()[row.setting]
-    kind = declared.kind
-    default = declared.default if row.default is CONFIG_DEFAULT else row.default
+    field = declared(row.setting)
+    kind = field.kind
+    default = field.default if row.default is CONFIG_DEFAULT else row.default
     extra: dict[str, Any] = {}
     if row.setting in CHOICES:
         extra.update(choices(*CHOICES[row.setting]))
-    valid = declared.valid
+    valid = field.valid
     if valid is not None and row.flag_range:
         # typer has no open end; check_config refuses such a value in one line.
         if valid.low is not None and not valid.low_open:

@@ -8,8 +8,9 @@ too, or only for the KIX agents, whose meta level the others are about). The fla
 type, default, range and choices are not written here: they are the field's, as
 :mod:`kix_cli.learning.config` declares them and ``CHOICES`` lists them.
 
-``kix train`` builds its everyday options from this table and maps what was typed
-into settings by it (:func:`kix_cli.cli.options.setting_flags`); the model card's highlights
+``kix train`` (and ``kix transfer``, for the rows it shares) builds its everyday
+options from this table and maps what was typed into settings by it
+(:func:`kix_cli.cli.options.setting_flags`); the model card's highlights
 (:mod:`kix_cli.modelcard`) and ``--resume``'s option-to-setting names
 (:mod:`kix_cli.cli.guards`) are read from it. Every other setting is
 ``--set KEY=VALUE`` or ``--config`` only. A new everyday flag is one row here.
@@ -79,6 +80,7 @@ class Everyday:
         return self.option.removeprefix("--").replace("-", "_")
 
 
+# The rows' order is kix ckpt info's order, and kix train --help's within each panel.
 EVERYDAY: tuple[Everyday, ...] = (
     Everyday("agent", "--agent", "kix-r, kix-a or base.", RUN, default=CONFIG_DEFAULT),
     # The flag takes a short name (1dlhb, task2); the setting is its gymnasium ID.
@@ -304,42 +306,76 @@ class Declared:
 def declared_fields() -> dict[str, Declared]:
     """``TrainConfig``'s fields (type, range, default) read from the source of
     :mod:`kix_cli.learning.config` rather than by importing it: it imports torch,
-    seconds that ``kix --help`` must not spend. Fields whose annotation names
-    anything else (the PPO groups) are left out."""
+    seconds that ``kix --help`` must not spend. A field whose annotation or default
+    names anything but the builtin types and the ranges' helpers (the PPO groups) is
+    left out; :func:`declared` asks the class itself for those."""
     spec = importlib.util.find_spec("kix_cli.learning.config")
-    assert spec is not None and spec.origin is not None
+    if spec is None or spec.origin is None:
+        return {}
     tree = ast.parse(Path(spec.origin).read_text(encoding="utf-8"))
-    (body,) = (
-        node.body
-        for node in tree.body
-        if isinstance(node, ast.ClassDef) and node.name == "TrainConfig"
-    )
-    # What the fields' annotations may name: the builtin types and ranges' helpers.
-    names: dict[str, Any] = {"Annotated": Annotated, "list": list}
-    names.update({kind.__name__: kind for kind in (int, float, bool, str)})
-    names.update({name: getattr(ranges, name) for name in dir(ranges) if name[0] != "_"})
+    classes = [n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "TrainConfig"]
     found = {}
-    for node in body:
+    for node in classes[0].body if classes else []:
         if not (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)):
             continue
         try:
-            hint = eval(ast.unparse(node.annotation), {"__builtins__": {}}, names)
-        except NameError:
+            hint = _evaluate(node.annotation)
+            default = _default(node.value)
+        except (NameError, KeyError, ValueError, TypeError, AttributeError, SyntaxError):
             continue
         valid = None
         if typing.get_origin(hint) is Annotated:
             hint, *extras = typing.get_args(hint)
             valid = next((extra for extra in extras if isinstance(extra, Range)), None)
-        found[node.target.id] = Declared(hint, valid, _default(node.value))
+        found[node.target.id] = Declared(hint, valid, default)
     return found
 
 
+def declared(setting: str) -> Declared:
+    """Field ``setting`` of ``TrainConfig`` as it declares it; from its source when
+    :func:`declared_fields` could read it, else from the class (which imports torch)."""
+    found = declared_fields().get(setting)
+    if found is not None:
+        return found
+    from dataclasses import MISSING, fields
+
+    from kix_cli.learning.config import TrainConfig
+
+    (f,) = (f for f in fields(TrainConfig) if f.name == setting)
+    hint = typing.get_type_hints(TrainConfig, include_extras=True)[setting]
+    valid = None
+    if typing.get_origin(hint) is Annotated:
+        hint, *extras = typing.get_args(hint)
+        valid = next((extra for extra in extras if isinstance(extra, Range)), None)
+    default = f.default_factory() if f.default_factory is not MISSING else f.default
+    return Declared(hint, valid, default)
+
+
+# What a field's annotation and default may name when read from the source: the
+# builtin types and the ranges' helpers. The text evaluated is kix's own source.
+_NAMES: dict[str, Any] = {
+    "Annotated": Annotated,
+    "list": list,
+    **{kind.__name__: kind for kind in (int, float, bool, str)},
+    **{name: getattr(ranges, name) for name in dir(ranges) if not name.startswith("_")},
+}
+
+
+def _evaluate(node: ast.expr) -> Any:
+    return eval(ast.unparse(node), {"__builtins__": {}}, _NAMES)
+
+
 def _default(node: ast.expr | None) -> Any:
-    """A field's default: a literal, or ``field(default_factory=list)``'s empty list."""
-    if isinstance(node, ast.Call):  # field(default_factory=...)
-        (factory,) = (k.value for k in node.keywords if k.arg == "default_factory")
-        return [] if isinstance(factory, ast.Name) and factory.id == "list" else None
-    return ast.literal_eval(node) if node is not None else None
+    """A field's default: its value, or what ``field(default_factory=list)`` gives."""
+    if node is None:
+        raise ValueError("no default")
+    if isinstance(node, ast.Call):  # field(default=...) or field(default_factory=...)
+        given = {keyword.arg: keyword.value for keyword in node.keywords}
+        if "default" in given:
+            return _evaluate(given["default"])
+        factory = _evaluate(given["default_factory"])  # list; NameError for a class
+        return factory()
+    return _evaluate(node)
 
 
 __all__ = [
@@ -353,6 +389,7 @@ __all__ = [
     "RUN",
     "Declared",
     "Everyday",
+    "declared",
     "declared_fields",
     "row",
 ]
