@@ -20,14 +20,19 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
+from kix_registry.weights import remove_unheld
+
 try:
     import fcntl
 except ImportError:  # pragma: no cover - Windows
     fcntl = None  # type: ignore[assignment]
 
 
+_FOLDER_FLAGS = os.O_RDONLY | getattr(os, "O_DIRECTORY", 0)
+
+
 def _open_folder(path: Path) -> int:
-    return os.open(path, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    return os.open(path, _FOLDER_FLAGS)
 
 
 def remove_stale_staging(parent: Path, prefix: str, suffix: str = "") -> list[Path]:
@@ -44,25 +49,11 @@ def remove_stale_staging(parent: Path, prefix: str, suffix: str = "") -> list[Pa
         ]
     except OSError:
         return removed
-    for candidate in candidates:
-        try:
-            fd = _open_folder(candidate)
-        except OSError:
-            continue  # removed or renamed meanwhile
-        try:
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except OSError:
-                continue  # a live process is using it
-            # The name may have been renamed into place since it was opened.
-            if os.stat(candidate).st_ino == os.fstat(fd).st_ino:
-                shutil.rmtree(candidate, ignore_errors=True)
-                removed.append(candidate)
-        except OSError:
-            continue
-        finally:
-            os.close(fd)
-    return removed
+    return remove_unheld(candidates, _remove_folder, _FOLDER_FLAGS)
+
+
+def _remove_folder(path: Path) -> None:
+    shutil.rmtree(path, ignore_errors=True)
 
 
 @contextlib.contextmanager

@@ -271,17 +271,28 @@ def remove_stale_temporaries(path: Path) -> list[Path]:
         candidates = list(path.parent.glob(f".{glob.escape(path.name)}.*.tmp"))
     except OSError:
         return removed
+    return remove_unheld(candidates, Path.unlink)
+
+
+def remove_unheld(
+    candidates: list[Path], remove: Callable[[Path], Any], flags: int = os.O_RDONLY
+) -> list[Path]:
+    """``remove`` each of ``candidates`` that no process holds an ``flock`` on (each
+    opened with ``flags``, locked without waiting, and removed only while the name is
+    still what was locked); returns what was removed. Where ``fcntl`` does not exist,
+    everything counts as unheld: callers check first."""
+    removed: list[Path] = []
     for candidate in candidates:
         try:
-            fd = os.open(candidate, os.O_RDONLY)
+            fd = os.open(candidate, flags)
         except OSError:
             continue  # renamed or removed meanwhile
         try:
             if not _try_lock(fd):
-                continue  # a live writer
-            # The name may have been renamed onto the target since we opened it.
+                continue  # a live process holds it
+            # The name may have been renamed into place since it was opened.
             if os.stat(candidate).st_ino == os.fstat(fd).st_ino:
-                candidate.unlink()
+                remove(candidate)
                 removed.append(candidate)
         except OSError:
             continue
