@@ -122,16 +122,19 @@ def test_the_example_imports_nothing_from_kix_itself():
     assert imports <= {"__future__", "collections.abc", "typing", "kix_registry"}
 
 
+def _skills_cli(monkeypatch, root: Path, plugin: str, module: str, source: str, *args: str):
+    """``kix skills ARGS`` with the built-in skills and ``kix-skill-PLUGIN`` (``module``,
+    of ``source``) installed under ``root``, and only those selected."""
+    monkeypatch.setenv("KIX_PLUGINS", f"kix-skills,kix-skill-{plugin}")
+    write_dist(root, f"kix-skill-{plugin}", {plugin: module}, {f"{module}.py": source})
+    with on_sys_path(root):
+        return CliRunner().invoke(build_skills_app(), list(args))
+
+
 def test_cli_warns_about_a_broken_plugin_and_lists_the_rest(tmp_path, monkeypatch):
-    monkeypatch.setenv("KIX_PLUGINS", "kix-skills,kix-skill-broken")
-    write_dist(
-        tmp_path,
-        "kix-skill-broken",
-        {"broken": "kix_broken_cli_plugin"},
-        {"kix_broken_cli_plugin.py": "raise RuntimeError('half-written plugin')\n"},
-    )
-    with on_sys_path(tmp_path):
-        result = CliRunner().invoke(build_skills_app(), ["list", "--json"])
+    source = "raise RuntimeError('half-written plugin')\n"
+    module = "kix_broken_cli_plugin"
+    result = _skills_cli(monkeypatch, tmp_path, "broken", module, source, "list", "--json")
     assert result.exit_code == 0
     assert [row["name"] for row in json.loads(result.stdout)] == BUILTINS
     assert "kix-skill-broken" in result.stderr and "half-written plugin" in result.stderr
@@ -140,23 +143,15 @@ def test_cli_warns_about_a_broken_plugin_and_lists_the_rest(tmp_path, monkeypatc
 def test_cli_duplicate_skill_is_a_one_line_user_error(tmp_path, monkeypatch):
     from kix_cli.cli.errors import KixError
 
-    monkeypatch.setenv("KIX_PLUGINS", "kix-skills,kix-skill-pickup2")
-    write_dist(
-        tmp_path,
-        "kix-skill-pickup2",
-        {"pickup2": "kix_pickup2_plugin"},
-        {
-            "kix_pickup2_plugin.py": (
-                "from kix_registry import hookimpl\n"
-                "from kix_skills.pickup import Pickup\n"
-                "@hookimpl\n"
-                "def register_skills(register):\n"
-                "    register(Pickup())\n"
-            )
-        },
+    source = (
+        "from kix_registry import hookimpl\n"
+        "from kix_skills.pickup import Pickup\n"
+        "@hookimpl\n"
+        "def register_skills(register):\n"
+        "    register(Pickup())\n"
     )
-    with on_sys_path(tmp_path):
-        result = CliRunner().invoke(build_skills_app(), ["list"])
+    module = "kix_pickup2_plugin"
+    result = _skills_cli(monkeypatch, tmp_path, "pickup2", module, source, "list")
     assert isinstance(result.exception, KixError) and result.exception.exit_code == 1
     message = str(result.exception)
     assert "\n" not in message and "kix-skills" in message and "kix-skill-pickup2" in message

@@ -24,7 +24,7 @@ from kix_registry.manager import (
 from kix_registry.skill import SkillContractError, check_skill
 from kix_registry.state import OBJECT_TYPES
 
-from tests.plugins.fakedist import on_sys_path, write_dist
+from tests.plugins.fakedist import on_sys_path, write_builtin_duplicate, write_dist
 
 BUILTINS = ["reach", "open", "open-with-key", "reveal", "pickup", "drop"]
 DOCS = Path(__file__).resolve().parents[1] / "docs"
@@ -204,21 +204,7 @@ def test_duplicate_skill_name_names_both_distributions():
 
 
 def test_duplicate_of_a_builtin_entry_point_skill(tmp_path):
-    write_dist(
-        tmp_path,
-        "kix-skill-myopen",
-        {"myopen": "kix_myopen_plugin"},
-        {
-            "kix_myopen_plugin.py": """
-            from kix_registry import hookimpl
-            from kix_skills.open import Open
-
-            @hookimpl
-            def register_skills(register):
-                register(Open())
-            """
-        },
-    )
+    write_builtin_duplicate(tmp_path)
     with on_sys_path(tmp_path), pytest.raises(DuplicateSkillError, match="kix-skill-myopen"):
         discover(only=["kix-skills", "myopen"])
 

@@ -21,7 +21,7 @@ import torch
 
 from kix_cli.checkpoint import load_checkpoint, save_checkpoint
 from tests.conftest import kix, kix_in_process, one_line, popen_kix
-from tests.plugins.fakedist import write_dist
+from tests.plugins.fakedist import write_builtin_duplicate, write_dist
 
 BUNDLED = Path(__file__).resolve().parents[1] / "kix_cli" / "checkpoints"
 KIX_R = BUNDLED / "kix-r-1dlhb.ckpt"
@@ -360,17 +360,23 @@ def _descendants(pid: int) -> list[int]:
     return found
 
 
-def _actors(pid: int) -> list[int]:
-    """The Ray rollout actors among ``pid``'s descendants (Ray names their processes)."""
+def _running(pid: int, name: bytes) -> list[int]:
+    """The descendants of ``pid`` whose command line holds ``name`` (Ray names its
+    worker processes after what they run)."""
     found = []
     for child in _descendants(pid):
         try:
             command = Path(f"/proc/{child}/cmdline").read_bytes()
         except OSError:
             continue
-        if b"_ShareActor" in command:
+        if name in command:
             found.append(child)
     return found
+
+
+def _actors(pid: int) -> list[int]:
+    """The Ray rollout actors among ``pid``'s descendants."""
+    return _running(pid, b"_ShareActor")
 
 
 def _alive(pid: int) -> bool:
@@ -471,14 +477,9 @@ WARNED = {
     # These two are refused afterwards for their environment, but warn first.
     "train": lambda d: ["train", "--env", "MiniGrid-Empty-5x5-v0", "--out", str(d / "n.ckpt")],
     "transfer": lambda d: [
-        "transfer",
-        "--skills-from",
-        "bundled",
-        "--env",
-        "MiniGrid-Empty-5x5-v0",
-        "--out",
+        *["transfer", "--skills-from", "bundled", "--env", "MiniGrid-Empty-5x5-v0", "--out"],
         str(d / "n.ckpt"),
-    ],  # fmt: skip
+    ],
 }
 
 
@@ -506,27 +507,12 @@ def _broken_open(root: Path) -> dict:
     }
 
 
+FROM_KIX_R = ["--skills-from", str(KIX_R), "--frames", "64"]
 NEEDS_OPEN = {
     "eval": lambda d: ["eval", "--ckpt", str(KIX_R), "--episodes", "1", "--workers", "1"],
     "resume": lambda d: ["train", "--resume", str(copy_run(KIX_R, d)), "--frames", "64"],
-    "skills-from": lambda d: [
-        "train",
-        "--skills-from",
-        str(KIX_R),
-        "--frames",
-        "64",
-        "--out",
-        str(d / "s.ckpt"),
-    ],  # fmt: skip
-    "transfer": lambda d: [
-        "transfer",
-        "--skills-from",
-        str(KIX_R),
-        "--frames",
-        "64",
-        "--out",
-        str(d / "t.ckpt"),
-    ],  # fmt: skip
+    "skills-from": lambda d: ["train", *FROM_KIX_R, "--out", str(d / "s.ckpt")],
+    "transfer": lambda d: ["transfer", *FROM_KIX_R, "--out", str(d / "t.ckpt")],
 }
 
 
@@ -542,21 +528,7 @@ def test_a_needed_skill_whose_plugin_failed_names_the_import_error(tmp_path, com
 
 
 def test_a_plugin_duplicating_a_builtin_is_one_line_in_eval_and_train(tmp_path) -> None:
-    write_dist(
-        tmp_path,
-        "kix-skill-myopen",
-        {"myopen": "kix_myopen_plugin"},
-        {
-            "kix_myopen_plugin.py": """
-            from kix_registry import hookimpl
-            from kix_skills.open import Open
-
-            @hookimpl
-            def register_skills(register):
-                register(Open())
-            """
-        },
-    )
+    write_builtin_duplicate(tmp_path)
     env = {"PYTHONPATH": f"{tmp_path}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
     for command in (
         ["eval", "--ckpt", str(KIX_R), "--episodes", "1", "--workers", "1"],
@@ -1180,15 +1152,7 @@ def test_sigterm_to_a_ray_run_saves_and_says_how_to_resume(tmp_path) -> None:
 
 def _ray_tasks(pid: int) -> list[int]:
     """Ray worker processes running an evaluation share among ``pid``'s descendants."""
-    found = []
-    for child in _descendants(pid):
-        try:
-            command = Path(f"/proc/{child}/cmdline").read_bytes()
-        except OSError:
-            continue
-        if b"_ray_evaluate_share" in command:
-            found.append(child)
-    return found
+    return _running(pid, b"_ray_evaluate_share")
 
 
 @pytest.mark.slow  # Ray's start takes ~20 s on two cores

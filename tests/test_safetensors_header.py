@@ -361,17 +361,22 @@ def truncated(request: pytest.FixtureRequest, tmp_path: Path) -> tuple[Path, str
     return path, expected
 
 
-@pytest.mark.parametrize("read", [read_checkpoint_info, load_checkpoint])
-def test_checkpoint_reports_a_truncated_file(
-    truncated: tuple[Path, str], read: Callable[[Path], Any]
-) -> None:
-    path, _ = truncated
-    with pytest.raises(TruncatedCheckpointError) as caught:
+def _one_line_error(read: Callable[[Path], Any], path: Path, error: type[Exception]) -> str:
+    """What ``read(path)`` raises: ``error``, a user error of one line naming ``path``."""
+    with pytest.raises(error) as caught:
         read(path)
     message = str(caught.value)
     assert isinstance(caught.value, UserError)
     assert "\n" not in message
     assert str(path) in message
+    return message
+
+
+@pytest.mark.parametrize("read", [read_checkpoint_info, load_checkpoint])
+def test_checkpoint_reports_a_truncated_file(
+    truncated: tuple[Path, str], read: Callable[[Path], Any]
+) -> None:
+    message = _one_line_error(read, truncated[0], TruncatedCheckpointError)
     assert "truncated" in message
     assert "copy it again" in message
 
@@ -381,10 +386,5 @@ def test_weights_report_a_truncated_file(
     truncated: tuple[Path, str], read: Callable[[Path], Any]
 ) -> None:
     path, reason = truncated
-    with pytest.raises(TruncatedWeightsError) as caught:
-        read(path)
-    message = str(caught.value)
-    assert isinstance(caught.value, UserError)
-    assert "\n" not in message
-    assert str(path) in message
+    message = _one_line_error(read, path, TruncatedWeightsError)
     assert ("ends at byte" if reason == "past_end" else "header needs") in message

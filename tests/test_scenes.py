@@ -152,14 +152,19 @@ def _front_touches_door(scene) -> bool:
     return False
 
 
+def _drop_scenes(skills: dict[str, Skill]):
+    """Drop's KIX-R scene reset with each of SEEDS in turn: (seed, env, scene)."""
+    env = SkillSceneEnv(skills["drop"], "kix-r")
+    for seed in SEEDS:
+        env.reset(seed=seed)
+        yield seed, env, env.scene
+
+
 def test_drop_succeeds_when_facing_an_empty_cell_away_from_doors(
     skills: dict[str, Skill],
 ) -> None:
-    env = SkillSceneEnv(skills["drop"], "kix-r")
     blocked = before_door = 0
-    for seed in SEEDS:
-        env.reset(seed=seed)
-        scene = env.scene
+    for seed, env, scene in _drop_scenes(skills):
         before_door += scene.grid.get(*scene.front_pos) is None and _front_touches_door(scene)
         steps = 0
         while scene.grid.get(*scene.front_pos) is not None or _front_touches_door(scene):
@@ -178,11 +183,8 @@ def test_drop_succeeds_when_facing_an_empty_cell_away_from_doors(
 
 
 def test_drop_next_to_a_door_is_not_a_success(skills: dict[str, Skill]) -> None:
-    env = SkillSceneEnv(skills["drop"], "kix-r")
     tried = 0
-    for seed in SEEDS:
-        env.reset(seed=seed)
-        scene = env.scene
+    for _, env, scene in _drop_scenes(skills):
         if scene.grid.get(*scene.front_pos) is None and _front_touches_door(scene):
             _, reward, terminated, _, _ = env.step(DROP)
             assert reward == 0.0 and not terminated  # dropped, but blocking a doorway
@@ -193,11 +195,8 @@ def test_drop_next_to_a_door_is_not_a_success(skills: dict[str, Skill]) -> None:
 def test_drop_sometimes_starts_in_an_open_doorway(skills: dict[str, Skill]) -> None:
     # Where a door has just been opened with a key: no drop is clean from the doorway
     # itself, so the skill must learn to step into a room first.
-    env = SkillSceneEnv(skills["drop"], "kix-r")
     in_doorway = 0
-    for seed in SEEDS:
-        env.reset(seed=seed)
-        scene = env.scene
+    for seed, env, scene in _drop_scenes(skills):
         cell = scene.grid.get(*scene.agent_pos)
         if cell is None or cell.type != "door":
             continue

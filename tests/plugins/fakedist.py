@@ -53,3 +53,22 @@ def on_sys_path(root: Path) -> Iterator[Path]:
             if origin.startswith(str(root)):
                 del sys.modules[name]
         importlib.invalidate_caches()
+
+
+def write_builtin_duplicate(root: Path) -> Path:
+    """``kix-skill-myopen``: a plugin registering the built-in ``Open`` skill again."""
+    return write_dist(
+        root,
+        "kix-skill-myopen",
+        {"myopen": "kix_myopen_plugin"},
+        {
+            "kix_myopen_plugin.py": """
+            from kix_registry import hookimpl
+            from kix_skills.open import Open
+
+            @hookimpl
+            def register_skills(register):
+                register(Open())
+            """
+        },
+    )
