@@ -233,16 +233,7 @@ def test_explore_modes_walk_only_where_they_say(mode: str) -> None:
 
 
 def test_a_door_behind_its_blocking_ball_is_not_approachable() -> None:
-    def build(env):
-        # A wall across x = 8 with a door; the only near-side cell beside it holds a ball.
-        for y in range(1, 10):
-            env.grid.set(8, y, Wall())
-        env.grid.set(8, 5, Door("red", is_locked=True))
-        env.grid.set(7, 5, Ball("green"))
-        env.grid.set(5, 3, Key("red"))
-        env.agent_pos, env.agent_dir = (4, 5), 0
-
-    env, obs, ego = _walled_scene(build)
+    env, obs, ego = _walled_scene(_door_behind_a_ball(key=(5, 3)))
     graph, _ = fast_graphs(obs)
     nodes = {graph.node(k)["type"]: k for k in range(1, graph.num_nodes)}
     door, ball, key = (graph.positions[nodes[t]] for t in ("door", "ball", "key"))
@@ -265,6 +256,27 @@ def _skills_and_policies():
     skills = {n: registry.get(n).skill for n in names}
     policies = {n: FixedAction(FORWARD) for n in names}
     return skills, policies
+
+
+def scene_runner(build, recommender, skills, policies, **options) -> KixRunner:
+    """A KIX-R runner on one ``Scene(build)`` (seed 0)."""
+    env = FastObservationWrapper(Scene(build))
+    return KixRunner([env], recommender, skills, policies, "kix-r", seed=0, **options)
+
+
+def _door_behind_a_ball(key: tuple[int, int]):
+    """A wall across x = 8 with a locked red door; the only near-side cell beside the
+    door holds a ball, a red key lies at ``key``."""
+
+    def build(env):
+        for y in range(1, 10):
+            env.grid.set(8, y, Wall())
+        env.grid.set(8, 5, Door("red", is_locked=True))
+        env.grid.set(7, 5, Ball("green"))
+        env.grid.set(*key, Key("red"))
+        env.agent_pos, env.agent_dir = (4, 5), 0
+
+    return build
 
 
 def _recommender(explore: bool) -> Recommender:
@@ -370,29 +382,13 @@ def test_interaction_statistics_report_failures_and_their_steps() -> None:
 def test_unreachable_targets_are_not_offered(masked: bool) -> None:
     """A locked door behind its blocking ball, a key in reach: with the affordance mask
     the door is never recommended (open-with-key would apply once the key is held)."""
-
-    def build(env):
-        for y in range(1, 10):
-            env.grid.set(8, y, Wall())
-        env.grid.set(8, 5, Door("red", is_locked=True))
-        env.grid.set(7, 5, Ball("green"))
-        env.grid.set(5, 4, Key("red"))
-        env.agent_pos, env.agent_dir = (4, 5), 0
-
     registry = discover()
     names = registry.interaction_names("kix-r")
     skills = {n: registry.get(n).skill for n in names}
     policies = {n: FixedAction(6) for n in names}  # "done": nothing ever changes
     policies["pickup"] = FixedAction(3)
-    runner = KixRunner(
-        [FastObservationWrapper(Scene(build))],
-        _recommender(False),
-        skills,
-        policies,
-        "kix-r",
-        seed=0,
-        mask_unreachable=masked,
-    )
+    build = _door_behind_a_ball(key=(5, 4))
+    runner = scene_runner(build, _recommender(False), skills, policies, mask_unreachable=masked)
     targets = []
     for _ in range(400):
         for _, t in runner.tick().transitions:
@@ -410,15 +406,7 @@ def test_a_batch_ending_mid_walk_bootstraps_from_the_walk_decision() -> None:
         env.grid.set(6, 5, Key("red"))
 
     skills, policies = _skills_and_policies()
-    runner = KixRunner(
-        [FastObservationWrapper(Scene(build))],
-        _recommender(True),
-        skills,
-        policies,
-        "kix-r",
-        seed=0,
-        explore_mode="frontier",
-    )
+    runner = scene_runner(build, _recommender(True), skills, policies, explore_mode="frontier")
     for _ in range(300):
         runner.tick()
         walk = runner.explorations[0]
@@ -457,15 +445,7 @@ def test_failures_on_an_object_show_in_its_node(history: bool) -> None:
     torch.manual_seed(0)
     config = MetaPolicyConfig(interactions=names, history_features=history)
     recommender = Recommender.for_skills(MetaPolicy(config), skills)
-    runner = KixRunner(
-        [FastObservationWrapper(Scene(locked_door_ahead))],
-        recommender,
-        skills,
-        policies,
-        "kix-r",
-        0,
-        fail_fast=True,
-    )
+    runner = scene_runner(locked_door_ahead, recommender, skills, policies, fail_fast=True)
     decisions = []
     while len(decisions) < 8:
         decisions += [t.decision for _, t in runner.tick().transitions]

@@ -159,7 +159,7 @@ def test_feasibility_head_learns_what_fails_from_outcomes_alone() -> None:
 def test_learned_fail_fast_cuts_what_the_head_rates_hopeless_and_tries_some() -> None:
     """A head sure that ``open`` fails: most opens end after one step, judged (no
     outcome for the head to learn from); about one in five runs its budget anyway."""
-    from tests.test_exploration import _skills_and_policies, locked_door_ahead
+    from tests.test_exploration import _skills_and_policies, locked_door_ahead, scene_runner
 
     skills, policies = _skills_and_policies()
     names, _ = _skills()
@@ -169,14 +169,8 @@ def test_learned_fail_fast_cuts_what_the_head_rates_hopeless_and_tries_some() ->
     with torch.no_grad():
         policy.feasibility[2].bias[:] = -20.0  # every interaction: hopeless
     recommender = Recommender.for_skills(policy, skills)
-    runner = KixRunner(
-        [FastObservationWrapper(Scene(locked_door_ahead))],
-        recommender,
-        skills,
-        policies,
-        "kix-r",
-        seed=0,
-        feasibility_fail_fast=0.5,
+    runner = scene_runner(
+        locked_door_ahead, recommender, skills, policies, feasibility_fail_fast=0.5
     )
     transitions = []
     while len(transitions) < 60:

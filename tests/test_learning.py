@@ -555,6 +555,18 @@ def test_configs_stored_before_an_option_existed_keep_it_off() -> None:
     assert not make_config("paper").explore_option
 
 
+def scaled_meta_policy(seed: int, **options) -> MetaPolicy:
+    """A KIX-R meta-policy (explore included) made after ``torch.manual_seed(seed)``,
+    its weights tripled: larger than at initialisation, so differences show."""
+    names = meta_interactions(discover(), "kix-r")
+    torch.manual_seed(seed)
+    policy = MetaPolicy(MetaPolicyConfig(interactions=[*names, "explore"], **options))
+    with torch.no_grad():
+        for p in policy.parameters():
+            p.mul_(3.0)
+    return policy
+
+
 @pytest.mark.parametrize(
     ("relation_features", "focus", "feasibility_head"),
     [(False, False, False), (True, False, False), (True, True, True)],
@@ -566,18 +578,12 @@ def test_numpy_meta_policy_matches_torch_on_real_graphs(
     from kix_cli.knowledge.graphs import activation_batch
     from kix_cli.knowledge.metapolicy_numpy import NumpyMetaPolicy, compatible
 
-    names = meta_interactions(discover(), "kix-r")
-    torch.manual_seed(1)
-    config = MetaPolicyConfig(
-        interactions=[*names, "explore"],
+    policy = scaled_meta_policy(
+        1,
         relation_features=relation_features,
         focus_readout=focus,
         feasibility_head=feasibility_head,
     )
-    policy = MetaPolicy(config)
-    with torch.no_grad():  # larger weights than at initialisation, so differences show
-        for p in policy.parameters():
-            p.mul_(3.0)
     assert compatible(policy)
     policy.fused = False  # compare with torch-geometric's own GATv2Conv
     acting = NumpyMetaPolicy(policy)
@@ -606,13 +612,7 @@ def test_fused_gatv2_matches_torch_geometric_with_gradients(relation_features: b
     from kix_cli.envs.catalog import make_env
     from kix_cli.knowledge.graphs import activation_batch
 
-    names = meta_interactions(discover(), "kix-r")
-    torch.manual_seed(2)
-    config = MetaPolicyConfig(interactions=[*names, "explore"], relation_features=relation_features)
-    policy = MetaPolicy(config)
-    with torch.no_grad():
-        for p in policy.parameters():
-            p.mul_(3.0)
+    policy = scaled_meta_policy(2, relation_features=relation_features)
     env = FastObservationWrapper(make_env("full"))
     obs, _ = env.reset(seed=7)
     rng = np.random.default_rng(7)

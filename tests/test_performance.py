@@ -24,6 +24,7 @@ from kix_cli.knowledge.graphs import activation_batch
 from kix_cli.knowledge.metapolicy import MetaPolicy, MetaPolicyConfig
 from kix_cli.knowledge.metapolicy_numpy import NumpyMetaPolicy, Segments, _target_rows
 from kix_cli.training import meta_interactions
+from tests.test_learning import scaled_meta_policy
 
 # ------------------------------------------------------------- thread counts
 
@@ -184,13 +185,7 @@ def _reference_forward(acting: NumpyMetaPolicy, x, edge_index, edge_attr, batch,
 @pytest.mark.parametrize("relation_features", [False, True])
 def test_numpy_meta_policy_is_its_add_at_version_bit_for_bit(relation_features: bool) -> None:
     """On a tick's worth of real activated graphs at once (several environments)."""
-    names = meta_interactions(discover(), "kix-r")
-    torch.manual_seed(3)
-    config = MetaPolicyConfig(interactions=[*names, "explore"], relation_features=relation_features)
-    policy = MetaPolicy(config)
-    with torch.no_grad():
-        for p in policy.parameters():
-            p.mul_(3.0)
+    policy = scaled_meta_policy(3, relation_features=relation_features)
     acting = NumpyMetaPolicy(policy)
     envs = [FastObservationWrapper(make_env(env)) for env in ("full", "1dlhb", "full")]
     observations = [env.reset(seed=10 + i)[0] for i, env in enumerate(envs)]
@@ -320,10 +315,9 @@ def _reference_info(obj):
     return ObjectInfo(type=obj.type, color=obj.color, state=state, contains=contains)
 
 
-def _reference_state(env, target, previous=None):
-    """InteractionState.from_env as it was, through Grid.get."""
-    from kix_registry import InteractionState
-
+def _reference_state(env, target, previous=None) -> dict:
+    """The fields InteractionState.from_env gave as it was, through Grid.get
+    (``previous`` is the reference's last snapshot of ``target``)."""
     vectors = ((1, 0), (0, 1), (-1, 0), (0, -1))
     base = env.unwrapped
     grid = base.grid
@@ -344,30 +338,24 @@ def _reference_state(env, target, previous=None):
         if obj is target:
             target_pos = (index % grid.width, index // grid.width)
             break
-    cell_pos = target_pos if target_pos is not None else (previous and previous.cell_pos)
+    cell_pos = target_pos if target_pos is not None else (previous or {}).get("cell_pos")
     cell = _reference_info(grid.get(*cell_pos)) if cell_pos is not None else None
-    next_to_door = False
-    for dx, dy in vectors:
-        nx, ny = fx + dx, fy + dy
-        if 0 <= nx < grid.width and 0 <= ny < grid.height:
-            neighbour = grid.get(nx, ny)
-            if neighbour is not None and neighbour.type == "door":
-                next_to_door = True
-                break
-    return InteractionState(
-        agent_pos=(ax, ay),
-        agent_dir=direction,
-        front_pos=(fx, fy),
-        front=_reference_info(front),
-        carrying=_reference_info(base.carrying),
-        target=_reference_info(target),
-        target_pos=target_pos,
-        target_carried=base.carrying is target and target is not None,
-        target_in_front=front is target and target is not None,
-        cell_pos=cell_pos,
-        cell=cell,
-        front_next_to_door=next_to_door,
-    )
+    around = [(fx + dx, fy + dy) for dx, dy in vectors]
+    neighbours = [grid.get(x, y) for x, y in around if 0 <= x < grid.width and 0 <= y < grid.height]
+    return {
+        "agent_pos": (ax, ay),
+        "agent_dir": direction,
+        "front_pos": (fx, fy),
+        "front": _reference_info(front),
+        "carrying": _reference_info(base.carrying),
+        "target": _reference_info(target),
+        "target_pos": target_pos,
+        "target_carried": base.carrying is target and target is not None,
+        "target_in_front": front is target and target is not None,
+        "cell_pos": cell_pos,
+        "cell": cell,
+        "front_next_to_door": any(n is not None and n.type == "door" for n in neighbours),
+    }
 
 
 def _interaction_states_match(steps: int) -> int:
@@ -394,7 +382,7 @@ def _interaction_states_match(steps: int) -> int:
                 new_before, old_before = previous.get(id(target), (None, None))
                 new = InteractionState.from_env(env, target, previous=new_before)
                 old = _reference_state(env, target, previous=old_before)
-                assert new == old, (spec.name, step)
+                assert new == InteractionState(**old), (spec.name, step)
                 previous[id(target)] = (new, old)
                 checked += 1
     return checked
