@@ -54,26 +54,16 @@ def bench_command(
         ("kix env path: fast obs + cached Φ/Ψ", result["kix_env_sps"]),
         ("kix env path: fast obs + uncached Φ/Ψ", result["kix_env_uncached_sps"]),
         ("minigrid obs + ObjectViewWrapper + Φ/Ψ", result["reference_env_sps"]),
-        ("kix train --agent base (frames/s)", result["train_fps"]["base"]),
-        ("kix train --agent kix-r (frames/s)", result["train_fps"]["kix-r"]),
-        (
-            "kix train --agent base --rollout-workers 2 (+1 Ray actor)",
-            result["train_fps_two_workers"]["base"],
+        *(
+            (f"kix train --agent {agent}{flags}", result[key][agent])
+            for key, flags in (
+                ("train_fps", " (frames/s)"),
+                ("train_fps_two_workers", " --rollout-workers 2 (+1 Ray actor)"),
+                ("train_fps_overlap", " --overlap-rollouts (1 Ray actor)"),
+                ("train_fps_two_threads", " --threads 2"),
+            )
+            for agent in ("base", "kix-r")
         ),
-        (
-            "kix train --agent kix-r --rollout-workers 2 (+1 Ray actor)",
-            result["train_fps_two_workers"]["kix-r"],
-        ),
-        (
-            "kix train --agent base --overlap-rollouts (1 Ray actor)",
-            result["train_fps_overlap"]["base"],
-        ),
-        (
-            "kix train --agent kix-r --overlap-rollouts (1 Ray actor)",
-            result["train_fps_overlap"]["kix-r"],
-        ),
-        ("kix train --agent base --threads 2", result["train_fps_two_threads"]["base"]),
-        ("kix train --agent kix-r --threads 2", result["train_fps_two_threads"]["kix-r"]),
         (
             "meta stage, bundled skills: 1dlhb",
             result["workload_fps"]["meta_1dlhb"],
