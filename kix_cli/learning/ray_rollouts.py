@@ -251,6 +251,7 @@ class RayRollouts:
         timeout_s: float = DEFAULT_TIMEOUT_S,
         local: Callable[[], Share] | None = None,
     ) -> None:
+        self._check(shares, local)
         self._local = local
         self.learner = learner
         self.actors: list[Any] = []
@@ -282,6 +283,9 @@ class RayRollouts:
             num_returns=len(self.actors),
             timeout=timeout_s,
         )
+
+    def _check(self, shares: list[dict[str, Any]], local: Callable[[], Share] | None) -> None:
+        """Refuse, before Ray starts, what this kind of collection cannot do."""
 
     def _spawn(self, kwargs: dict[str, Any]) -> Any:
         return self._remote.remote(self._builder, kwargs)
@@ -362,19 +366,13 @@ class OverlappedRayRollouts(RayRollouts):
     with: each batch comes from the weights one update before those it updates.
     """
 
-    def __init__(
-        self,
-        learner: dict[str, torch.nn.Module],
-        builder: ShareBuilder,
-        shares: list[dict[str, Any]],
-        reseed: Callable[[dict[str, Any], int], dict[str, Any]] = lambda kwargs, n: kwargs,
-        address: str | None = None,
-        timeout_s: float = DEFAULT_TIMEOUT_S,
-    ) -> None:
+    _pending: dict[int, Any] | None = None  # the batch being collected
+
+    def _check(self, shares: list[dict[str, Any]], local: Callable[[], Share] | None) -> None:
         if not shares:
             raise ValueError("overlapped rollouts need at least one actor's share")
-        super().__init__(learner, builder, shares, reseed, address, timeout_s)
-        self._pending: dict[int, Any] | None = None  # the batch being collected
+        if local is not None:
+            raise ValueError("overlapped rollouts collect nothing in this process")
 
     def collect(self) -> list[Share]:
         pending = self._pending if self._pending is not None else self._start()
