@@ -125,6 +125,16 @@ def _python_default_filters(warnings) -> None:
         warnings.filterwarnings("ignore", category=category)
 
 
+def invoke_kix(*args: str):
+    """``kix ARGS`` through click's test runner: the result keeps the exception a
+    command raised (``.exception``) besides its exit code and output."""
+    from typer.testing import CliRunner
+
+    from kix_cli.cli import build_app
+
+    return CliRunner().invoke(build_app(), list(args))
+
+
 def metrics(path: Path) -> dict[str, list[float]]:
     """A run's metrics CSV as {metric: values in row order}."""
     out: dict[str, list[float]] = {}

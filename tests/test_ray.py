@@ -12,7 +12,8 @@ import sys
 from pathlib import Path
 
 import pytest
-from typer.testing import CliRunner
+
+from tests.conftest import invoke_kix
 
 ray = pytest.importorskip("ray", reason='the ray extra (pip install -e ".[ray]")')
 
@@ -34,24 +35,19 @@ TINY_META = {
 pytestmark = pytest.mark.usefixtures("local_ray")  # tests/conftest.py
 
 
-def _kix(*args: str):
-    from kix_cli.cli import build_app
-
-    return CliRunner().invoke(build_app(), list(args))
-
-
+@pytest.mark.slow  # ~1 min on two cores; tests/test_workers.py trains through the CLI on Ray
 def test_train_resume_and_evaluate_through_the_command_line(tmp_path: Path) -> None:
     """Overlapped rollouts on --backend ray: an actor collects while this process
     updates; the checkpoint keeps the setting and the resumed run overlaps again."""
     out = tmp_path / "r.ckpt"
     common = ["--backend", "ray", "--json"]
-    first = _kix(
+    first = invoke_kix(
         "train", "--agent", "kix-r", "--env", "1dlhb", "--skills-from", "bundled",
         "--frames", "200", "--envs", "2", "--overlap-rollouts", "--out", str(out), *common,
     )  # fmt: skip
     assert first.exit_code == 0, first.output
     assert json.loads(first.stdout)["frames"] >= 200
-    resumed = _kix("train", "--resume", str(out), "--frames", "400", *common)
+    resumed = invoke_kix("train", "--resume", str(out), "--frames", "400", *common)
     assert resumed.exit_code == 0, resumed.output
     assert json.loads(resumed.stdout)["frames"] >= 400
     csv_frames = [
@@ -60,12 +56,13 @@ def test_train_resume_and_evaluate_through_the_command_line(tmp_path: Path) -> N
     assert csv_frames == sorted(csv_frames) and csv_frames[-1] >= 400  # one continued log
 
     episodes = ["--ckpt", str(out), "--env", "1dlhb", "--episodes", "4", "--envs", "2", "--json"]
-    on_ray = _kix("eval", *episodes, "--backend", "ray", "--workers", "2")
-    local = _kix("eval", *episodes, "--workers", "1")
+    on_ray = invoke_kix("eval", *episodes, "--backend", "ray", "--workers", "2")
+    local = invoke_kix("eval", *episodes, "--workers", "1")
     assert on_ray.exit_code == 0 and local.exit_code == 0, on_ray.output + local.output
     assert json.loads(on_ray.stdout) == json.loads(local.stdout)  # identical to a local run
 
 
+@pytest.mark.slow  # ~1 min; tests/test_workers.py replaces a killed overlapped actor
 def test_a_killed_actor_is_replaced_and_collection_goes_on(tmp_path: Path) -> None:
     from kix_cli.learning import ray_rollouts
     from kix_cli.training.stages import ray_meta_rollouts
@@ -109,21 +106,22 @@ def test_without_ray_the_backend_says_how_to_install_it(tmp_path: Path, monkeypa
         (["--rollout-workers", "2"], "--rollout-workers 2 collects in Ray actors and needs Ray"),
         (["--overlap-rollouts"], "--overlap-rollouts collects in Ray actors and needs Ray"),
     ]:
-        result = _kix(*train, *asked)
+        result = invoke_kix(*train, *asked)
         assert isinstance(result.exception, UserError), result.output
         message = str(result.exception)
         assert message.startswith(line) and "\n" not in message, message
         assert 'pip install -e ".[ray]"' in message
         assert not out.exists()
     transfer = ["transfer", "--skills-from", "bundled", "--out", str(out), "--overlap-rollouts"]
-    message = str(_kix(*transfer).exception)
+    message = str(invoke_kix(*transfer).exception)
     assert message.startswith("--overlap-rollouts collects in Ray actors") and not out.exists()
-    resumed = _kix("train", "--resume", str(old), "--frames", "128")
+    resumed = invoke_kix("train", "--resume", str(old), "--frames", "128")
     assert str(resumed.exception).startswith(f"{old} runs with --rollout-workers 2, which")
-    address = _kix("eval", "--env", "1dlhb", "--ray-address", "auto")
+    address = invoke_kix("eval", "--env", "1dlhb", "--ray-address", "auto")
     assert "--ray-address needs --backend ray" in str(address.exception)
 
 
+@pytest.mark.slow  # a second Ray start, in a fresh process: ~30 s
 def test_local_ray_workers_run_at_the_drivers_priority() -> None:
     """Ray starts workers 15 nice levels down by default; kix's collectors are half of
     a run and must not lose their core to whatever else runs on the machine."""

@@ -323,22 +323,16 @@ def test_meta_stage_logs_failed_interactions_and_in_situ_skill_success(kix_r_run
 
 
 def test_explore_option_and_relation_features_can_be_turned_off(tmp_path) -> None:
+    bundled = ["train", "--agent", "kix-r", "--env", "1dlhb", "--skills-from", "bundled"]
+    for name, flags in (
+        ("plain", ["--frames", "300", "--no-explore-option", "--no-relation-features"]),
+        ("paper", ["--frames", "100", "--preset", "paper"]),
+    ):
+        trained = kix_in_process(*bundled, *flags, "--out", str(tmp_path / f"{name}.ckpt"), *TINY)
+        assert trained.returncode == 0, trained.stderr
+        config = load_checkpoint(tmp_path / f"{name}.ckpt").module_specs["meta"]["config"]
+        assert "explore" not in config["interactions"] and not config["relation_features"], name
     out = tmp_path / "plain.ckpt"
-    result = kix_in_process(
-        "train", "--agent", "kix-r", "--env", "1dlhb", "--skills-from", "bundled",
-        "--frames", "300", "--no-explore-option", "--no-relation-features", "--out", str(out),
-        *TINY,
-    )  # fmt: skip
-    assert result.returncode == 0, result.stderr
-    config = load_checkpoint(out).module_specs["meta"]["config"]
-    assert "explore" not in config["interactions"] and not config["relation_features"]
-    paper = kix_in_process(
-        "train", "--agent", "kix-r", "--env", "1dlhb", "--skills-from", "bundled",
-        "--frames", "100", "--preset", "paper", "--out", str(tmp_path / "paper.ckpt"), *TINY,
-    )  # fmt: skip
-    assert paper.returncode == 0, paper.stderr
-    config = load_checkpoint(tmp_path / "paper.ckpt").module_specs["meta"]["config"]
-    assert "explore" not in config["interactions"] and not config["relation_features"]
     evaluated = kix_in_process(
         "eval", "--ckpt", str(out), "--episodes", "2", "--workers", "1", "--json"
     )

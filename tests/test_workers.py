@@ -16,9 +16,9 @@ from typing import Any
 
 import pytest
 import torch
-from typer.testing import CliRunner
 
 from kix_cli.learning.rollouts import ray_collectors, split_evenly
+from tests.conftest import invoke_kix
 
 
 def test_split_evenly_keeps_order_and_balances() -> None:
@@ -81,6 +81,7 @@ class _InProcessOverlapped(_InProcess):
         return batch
 
 
+SLOW = pytest.mark.slow
 TINY = {"env": "KIX/ObstructedMaze-1Dlhb-v0", "envs": 4, "exp_size": 64, "seed": 2}
 KIX_R = {"agent": "kix-r", "frames": 900, "pretrain_frames": 0, "pretrain_eval_episodes": 0}
 
@@ -105,12 +106,20 @@ def _train(config: Any, out: Path) -> tuple[dict[str, torch.Tensor], list[tuple]
 @pytest.mark.parametrize(
     "settings",
     [
-        {**KIX_R, "rollout_workers": 2},
-        {**KIX_R, "overlap_rollouts": True},
-        {**KIX_R, "overlap_rollouts": True, "rollout_workers": 2, "finetune_skills": True},
-        {"agent": "base", "frames": 1200, "overlap_rollouts": True},
+        pytest.param({**KIX_R, "rollout_workers": 2}, id="meta-workers-2"),
+        # ~30-40 s each on two cores:
+        pytest.param({**KIX_R, "overlap_rollouts": True}, id="meta-overlap", marks=SLOW),
+        pytest.param(
+            {**KIX_R, "overlap_rollouts": True, "rollout_workers": 2, "finetune_skills": True},
+            id="meta-overlap-2-finetune",
+            marks=SLOW,
+        ),
+        pytest.param(
+            {"agent": "base", "frames": 1200, "overlap_rollouts": True},
+            id="base-overlap",
+            marks=SLOW,
+        ),
     ],
-    ids=["meta-workers-2", "meta-overlap", "meta-overlap-2-finetune", "base-overlap"],
 )
 def test_ray_collectors_equal_the_same_shares_collected_here(
     local_ray, settings: dict, tmp_path: Path, monkeypatch
@@ -180,6 +189,7 @@ def _trainer(run: Any, seed: int) -> Any:
     return FlatPPO(envs, policy, config.skill_ppo, config.exp_size, seed, **collectors)
 
 
+@pytest.mark.slow  # ~30 s on two cores; meta-workers-2 above sends weights each update too
 def test_actors_act_with_the_current_weights(local_ray, tmp_path: Path) -> None:
     run = _base_run(tmp_path, rollout_workers=2)
     state = {k: v.clone() for k, v in run.modules["base"].state_dict().items()}
@@ -196,7 +206,7 @@ def test_actors_act_with_the_current_weights(local_ray, tmp_path: Path) -> None:
     assert forced["actions"].eq(2).all(), forced["actions"].unique()
 
 
-@pytest.mark.parametrize("workers", [1, 2])
+@pytest.mark.parametrize("workers", [pytest.param(1, marks=SLOW), 2])  # 1: ~30 s
 def test_overlapped_actors_lag_one_update_behind(local_ray, tmp_path: Path, workers: int) -> None:
     run = _base_run(tmp_path, envs=3, overlap_rollouts=True, rollout_workers=workers)
     state = {k: v.clone() for k, v in run.modules["base"].state_dict().items()}
@@ -284,12 +294,6 @@ def test_a_killed_overlapped_actor_is_replaced(local_ray) -> None:
 # --- the command line -------------------------------------------------------------------
 
 
-def _kix(*args: str) -> Any:
-    from kix_cli.cli import build_app
-
-    return CliRunner().invoke(build_app(), list(args))
-
-
 def test_rollout_workers_train_and_resume_through_the_command_line(local_ray, tmp_path) -> None:
     """--rollout-workers 2 on the default backend collects in a Ray actor; the
     checkpoint keeps it, and resuming continues on Ray."""
@@ -297,17 +301,17 @@ def test_rollout_workers_train_and_resume_through_the_command_line(local_ray, tm
 
     out = tmp_path / "w.ckpt"
     tiny = ["--envs", "4", "--save-every", "600", "--json"]
-    first = _kix(
+    first = invoke_kix(
         "train", "--agent", "base", "--env", "1dlhb", "--frames", "600", "--seed", "2",
         "--rollout-workers", "2", "--out", str(out), *tiny,
     )  # fmt: skip
     assert first.exit_code == 0, first.output
     ckpt = load_checkpoint(out)
     assert ckpt.config["rollout_workers"] == 2 and ckpt.config["overlap_rollouts"] is False
-    resumed = _kix("train", "--resume", str(out), "--frames", "1200", "--json")
+    resumed = invoke_kix("train", "--resume", str(out), "--frames", "1200", "--json")
     assert resumed.exit_code == 0, resumed.output
     assert json.loads(resumed.stdout)["frames"] >= 1200
-    refused = _kix("train", "--resume", str(out), "--rollout-workers", "1")
+    refused = invoke_kix("train", "--resume", str(out), "--rollout-workers", "1")
     assert "--rollout-workers 1 (checkpoint: 2)" in str(refused.exception)
 
 
