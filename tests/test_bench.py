@@ -39,6 +39,7 @@ def bench_run() -> tuple[dict[str, Any], list[str], Any]:
     return result, started, shown
 
 
+@pytest.mark.slow  # the bench: a minute of training runs
 def test_run_bench_reports_every_measurement(bench_run):
     result, started, _ = bench_run
     # kix bench's progress: one call as each measurement starts, each with its own name
@@ -81,6 +82,7 @@ def test_run_bench_reports_every_measurement(bench_run):
     )
 
 
+@pytest.mark.slow  # the same bench as the test above
 def test_bench_json_has_the_measurements_and_their_ratios(bench_run):
     result, _, shown = bench_run
     report = json.loads(shown.stdout)

@@ -15,6 +15,11 @@ from kix_cli.envs.planner import PrivilegedPlanner, run_planner_episode
 from kix_cli.envs.tasks import CENTRAL_ROOM, interior_room, locate
 
 SEEDS = range(200)
+# Seed sweeps: the first 40 seeds by default, all 200 with the slow tests.
+SEED_SPLIT = [
+    pytest.param(SEEDS[:40], id="first-40"),
+    pytest.param(SEEDS[40:], id="the-rest", marks=pytest.mark.slow),
+]
 
 
 def _layout(env: gym.Env) -> np.ndarray:
@@ -135,9 +140,10 @@ def test_task2_central_doors_locked_with_loose_matching_keys_reachable():
                 assert cell.contains not in keys
 
 
-def test_task3_goal_moves_once_on_first_entry_to_a_neighbouring_room():
+@pytest.mark.parametrize("seeds", SEED_SPLIT)
+def test_task3_goal_moves_once_on_first_entry_to_a_neighbouring_room(seeds):
     env = make_env(3)
-    for seed in SEEDS:
+    for seed in seeds:
         env.reset(seed=seed)
         base = env.unwrapped
         planner = PrivilegedPlanner(env)
@@ -172,10 +178,11 @@ def test_task3_goal_moves_once_on_first_entry_to_a_neighbouring_room():
         assert new_room in joined
 
 
+@pytest.mark.parametrize("seeds", SEED_SPLIT)
 @pytest.mark.parametrize("env_name", ["full", "task1", "task2", "task3", "1dlhb"])
-def test_planner_solves_every_seed(env_name):
+def test_planner_solves_every_seed(env_name, seeds):
     env = make_env(env_name)
-    for seed in SEEDS:
+    for seed in seeds:
         episode = run_planner_episode(env, seed)
         assert episode.success, f"{env_name} seed {seed}: {episode}"
         max_steps = env.unwrapped.max_steps

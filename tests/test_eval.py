@@ -14,13 +14,13 @@ from tests.conftest import PNG_MAGIC, TINY, kix, kix_in_process, one_line
 
 def test_eval_reports_fixed_seed_episodes_reproducibly(kix_r_run) -> None:
     out, _ = kix_r_run
-    args = ("eval", "--ckpt", str(out), "--episodes", "5", "--envs", "2", "--seed", "7", "--json")
+    args = ("eval", "--ckpt", str(out), "--episodes", "3", "--envs", "2", "--seed", "7", "--json")
     args = (*args, "--workers", "1")  # a pool's episodes: test_parallel_evaluation_equals_serial
     # One in a fresh process, one in this one: the same seeds give the same report.
     first, second = kix(*args), kix_in_process(*args)
     assert first.returncode == 0, first.stderr
     (report,) = json.loads(first.stdout)["agents"]
-    assert report["episodes"] == 5 and report["agent"] == "kix-r"
+    assert report["episodes"] == 3 and report["agent"] == "kix-r"
     low, high = report["success_ci95"]
     assert 0.0 <= low <= report["success_rate"] <= high <= 1.0
     assert set(report["skill_success"]) <= {
@@ -172,7 +172,10 @@ def test_eval_task_all_reports_every_task_and_draws_the_bar_chart(tmp_path) -> N
     assert json.loads(single.stdout)["task"] == 2
 
 
-@pytest.mark.parametrize("agent_run", ["kix_r_run", "base"])
+@pytest.mark.parametrize(
+    "agent_run",
+    ["kix_r_run", pytest.param("base", marks=pytest.mark.slow)],  # a pool: ~30 s
+)
 def test_parallel_evaluation_equals_serial(agent_run, request, tmp_path) -> None:
     from kix_cli.evaluate import evaluate_checkpoint
 
@@ -184,11 +187,19 @@ def test_parallel_evaluation_equals_serial(agent_run, request, tmp_path) -> None
         assert trained.returncode == 0, trained.stderr
     else:
         path, _ = request.getfixturevalue(agent_run)
-    serial = evaluate_checkpoint(path, episodes=6, seed=40, envs=3, workers=1)
-    parallel = evaluate_checkpoint(path, episodes=6, seed=40, envs=2, workers=2)
-    assert serial.seeds == parallel.seeds == list(range(40, 46))
+    serial = evaluate_checkpoint(path, episodes=4, seed=40, envs=3, workers=1)
+    seen: list = []  # kix eval's progress: each episode as a worker process finishes it
+    parallel = evaluate_checkpoint(
+        path, episodes=4, seed=40, envs=2, workers=2, on_episode=seen.append
+    )
+    assert serial.seeds == parallel.seeds == list(range(40, 44))
     assert serial.returns == parallel.returns and serial.lengths == parallel.lengths
     assert serial.summary() == parallel.summary()
+    by_seed = {episode.seed: episode for episode in seen}
+    assert sorted(by_seed) == serial.seeds and len(seen) == len(serial.seeds)
+    assert [by_seed[s].success for s in serial.seeds] == serial.successes
+    assert [by_seed[s].episode_return for s in serial.seeds] == serial.returns
+    assert [by_seed[s].length for s in serial.seeds] == serial.lengths
 
 
 def test_eval_without_ckpt_uses_the_bundled_checkpoints() -> None:

@@ -22,20 +22,11 @@ def test_plot_refuses_a_file_that_is_not_kix_metrics(tmp_path) -> None:
     assert missing.returncode == 2 and "no such metrics file" in missing.stderr
 
 
-def test_plot_takes_a_bundled_name_and_writes_here(tmp_path) -> None:
+def test_plot_takes_a_bundled_name_and_writes_here(tmp_path, monkeypatch) -> None:
     """Every other command takes bundled names; the plot lands in the working folder,
     not inside the installed package."""
-    import os
-    import subprocess
-    import sys
-
-    result = subprocess.run(
-        [sys.executable, "-m", "kix_cli", "plot", "kix-r-1dlhb"],
-        cwd=tmp_path,
-        capture_output=True,
-        text=True,
-        env=os.environ,
-    )
+    monkeypatch.chdir(tmp_path)
+    result = kix_in_process("plot", "kix-r-1dlhb")
     assert result.returncode == 0, result.stderr
     assert (tmp_path / "kix-r-1dlhb.png").read_bytes()[:8] == PNG_MAGIC
 

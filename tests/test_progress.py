@@ -109,14 +109,14 @@ def test_evaluation_with_the_callback_equals_evaluation_without() -> None:
         assert [by_seed[s].episode_return for s in plain.seeds] == plain.returns
         assert [by_seed[s].length for s in plain.seeds] == plain.lengths
 
+    # From worker processes too: tests/test_eval.py::test_parallel_evaluation_equals_serial.
     kix_r = BUNDLED / "kix-r-1dlhb.ckpt"
     plain = evaluate_checkpoint(kix_r, episodes=4, seed=40, envs=3, workers=1)
-    for workers in (1, 2):  # 2: the episodes come back from the worker processes
-        seen: list = []
-        watched = evaluate_checkpoint(
-            kix_r, episodes=4, seed=40, envs=2, workers=workers, on_episode=seen.append
-        )
-        check(plain, watched, seen)
+    seen: list = []
+    watched = evaluate_checkpoint(
+        kix_r, episodes=4, seed=40, envs=2, workers=1, on_episode=seen.append
+    )
+    check(plain, watched, seen)
     base = BUNDLED / "base-1dlhb.ckpt"
     seen = []
     watched = evaluate_checkpoint(base, episodes=3, seed=5, envs=2, on_episode=seen.append)

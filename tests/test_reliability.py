@@ -388,7 +388,13 @@ def _alive(pid: int) -> bool:
 
 
 @pytest.mark.skipif(not LINUX, reason="reads /proc")
-@pytest.mark.parametrize("mode", [["--rollout-workers", "2"], ["--overlap-rollouts"]])
+@pytest.mark.parametrize(
+    "mode",
+    [
+        pytest.param(["--rollout-workers", "2"], marks=pytest.mark.slow),  # ~35 s, as the next
+        ["--overlap-rollouts"],
+    ],
+)
 def test_rollout_processes_exit_when_the_trainer_is_killed(tmp_path, mode) -> None:
     pytest.importorskip("ray", reason="rollout actors run on Ray")
     trainer = popen_kix(
