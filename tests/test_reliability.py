@@ -413,7 +413,10 @@ def test_rollout_processes_exit_when_the_trainer_is_killed(tmp_path, mode) -> No
 
 
 @pytest.mark.skipif(not LINUX, reason="reads /proc")
-@pytest.mark.parametrize("how", [signal.SIGTERM, signal.SIGKILL])
+@pytest.mark.parametrize(
+    "how",
+    [pytest.param(signal.SIGTERM, marks=pytest.mark.slow), signal.SIGKILL],  # ~12 s each
+)
 def test_evaluation_workers_exit_when_kix_eval_is_stopped(how) -> None:
     """A stopped `kix eval --workers 2` must not leave its worker processes computing
     episodes nobody will read (they used to run on, orphaned, to the end)."""
