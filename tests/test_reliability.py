@@ -163,6 +163,7 @@ for _ in range(int(sys.argv[3])):
 """
 
 
+@pytest.mark.slow  # ~5 s: two processes racing 40 saves each
 def test_two_processes_saving_one_plot_in_a_loop_never_fail(tmp_path) -> None:
     target = tmp_path / "same.png"
     procs = [
@@ -391,8 +392,8 @@ def _alive(pid: int) -> bool:
 @pytest.mark.parametrize(
     "mode",
     [
-        pytest.param(["--rollout-workers", "2"], marks=pytest.mark.slow),  # ~35 s, as the next
-        ["--overlap-rollouts"],
+        pytest.param(["--rollout-workers", "2"], marks=pytest.mark.slow),  # ~35 s
+        pytest.param(["--overlap-rollouts"], marks=pytest.mark.slow),  # ~17 s
     ],
 )
 def test_rollout_processes_exit_when_the_trainer_is_killed(tmp_path, mode) -> None:

@@ -106,8 +106,8 @@ def _train(config: Any, out: Path) -> tuple[dict[str, torch.Tensor], list[tuple]
 @pytest.mark.parametrize(
     "settings",
     [
-        pytest.param({**KIX_R, "rollout_workers": 2}, id="meta-workers-2"),
-        # ~30-40 s each on two cores:
+        # ~7 s, and ~30-40 s each of the others on two cores:
+        pytest.param({**KIX_R, "rollout_workers": 2}, id="meta-workers-2", marks=SLOW),
         pytest.param({**KIX_R, "overlap_rollouts": True}, id="meta-overlap", marks=SLOW),
         pytest.param(
             {**KIX_R, "overlap_rollouts": True, "rollout_workers": 2, "finetune_skills": True},
@@ -206,7 +206,8 @@ def test_actors_act_with_the_current_weights(local_ray, tmp_path: Path) -> None:
     assert forced["actions"].eq(2).all(), forced["actions"].unique()
 
 
-@pytest.mark.parametrize("workers", [pytest.param(1, marks=SLOW), 2])  # 1: ~30 s
+@SLOW  # ~6 s (1 worker: ~30 s); Ray's default-suite test is the command line's below
+@pytest.mark.parametrize("workers", [1, 2])
 def test_overlapped_actors_lag_one_update_behind(local_ray, tmp_path: Path, workers: int) -> None:
     run = _base_run(tmp_path, envs=3, overlap_rollouts=True, rollout_workers=workers)
     state = {k: v.clone() for k, v in run.modules["base"].state_dict().items()}
@@ -231,6 +232,7 @@ def test_overlapped_actors_lag_one_update_behind(local_ray, tmp_path: Path, work
 # --- failures -------------------------------------------------------------------------
 
 
+@SLOW  # ~13 s: four actors start
 def test_a_failing_dying_or_silent_actor_is_one_clear_error(local_ray, monkeypatch) -> None:
     from kix_cli.learning import ray_rollouts
     from kix_cli.learning.rollouts import CollectorError
@@ -266,6 +268,7 @@ def test_a_failing_dying_or_silent_actor_is_one_clear_error(local_ray, monkeypat
         assert time.monotonic() - started < 60  # never hangs
 
 
+@SLOW  # ~7 s
 def test_a_killed_overlapped_actor_is_replaced(local_ray) -> None:
     from kix_cli.learning.ray_rollouts import OverlappedRayRollouts
 
