@@ -44,7 +44,9 @@ preconditions visibly fail when it is recommended (``open`` on a locked door,
 target has no free cell beside it that the agent's own map knows a way to (a door
 behind its blocking ball), is not executed: the agent spends one no-op step and the
 meta level gets the failure at once, instead of after the reach and the skill's
-whole budget. ``mask_unreachable=True`` goes further and does not offer such
+whole budget; with ``feasibility_fail_fast``, so is one the learned feasibility head
+rates hopeless. :mod:`~kix_cli.execution.fail_fast` gives the verdicts, the runner
+carries them out. ``mask_unreachable=True`` goes further and does not offer such
 targets at all (an affordance read off the agent's own map).
 
 Decision history (the meta-policy's ``history_features``, beyond the paper): the
@@ -65,8 +67,9 @@ from kix_registry import InteractionState, Skill
 from kix_registry.policy import encode_observation
 
 from kix_cli.execution.exploration import Exploration, explorer, random_step, recall
+from kix_cli.execution.fail_fast import FailFast
 from kix_cli.execution.inference import log_softmax, policy_forward
-from kix_cli.execution.reachability import reachable_mask, within_reach
+from kix_cli.execution.reachability import reachable_mask
 from kix_cli.interaction.recommender import EXPLORE, Decision, Recommender
 from kix_cli.knowledge.egomap import EgoMap
 from kix_cli.knowledge.fast_graphs import GraphCache
@@ -74,8 +77,6 @@ from kix_cli.knowledge.graphs import with_history
 from kix_cli.knowledge.memory import ObjectMemory, with_memory
 
 _NOOP = 6  # MiniGrid's "done": changes nothing, costs one step
-# The share of attempts the feasibility head rates hopeless that run anyway.
-_TRY_HOPELESS = 0.2
 
 #: What ``env.step`` returns: observation, reward, terminated, truncated, info.
 StepOutcome = tuple[dict[str, Any], float, bool, bool, dict[str, Any]]
@@ -210,9 +211,7 @@ class KixRunner:
         self.record_segments = record_segments
         self.greedy = greedy
         self.explore_mode = explore_mode
-        self.fail_fast = fail_fast
-        self.fail_fast_preconditions = fail_fast_preconditions
-        self.feasibility_fail_fast = feasibility_fail_fast
+        self.failing = FailFast(fail_fast, fail_fast_preconditions, feasibility_fail_fast)
         self.object_memory = object_memory
         self.mask_unreachable = mask_unreachable
         self.generator = torch.Generator().manual_seed(seed)
@@ -330,9 +329,13 @@ class KixRunner:
                         yield from self._recall(i, instance, decision, result)
                     elif not (yield from self._begin_exploration(i, decision, result)):
                         yield from self._explore(i, decision, result)
-                elif self.fail_fast and not self._feasible(i, instance, decision):
+                elif self.failing.cannot_succeed(
+                    self.recommender, self.maps[i], instance, decision
+                ):
                     yield from self._fail_fast(i, decision, result)
-                elif self._judged_hopeless(i, decision):
+                elif self.failing.judged_hopeless(
+                    decision, self.rngs[i] if self.per_episode else self.rng
+                ):
                     yield from self._fail_fast(i, decision, result, judged=True)
                 else:
                     self._start(i, decision)
@@ -472,32 +475,11 @@ class KixRunner:
         if ended:
             self._end_episode(i, goal, result)
 
-    def _feasible(self, i: int, instance: Any, decision: Decision) -> bool:
-        """Could the recommended interaction succeed, as far as the agent can see?
-        Its target is within reach (:mod:`~kix_cli.execution.reachability`) and, with
-        ``fail_fast_preconditions``, its declared preconditions hold."""
-        node = decision.target_node
-        if self.fail_fast_preconditions and not self.recommender.preconditions_hold(
-            instance, node, decision.interaction
-        ):
-            return False
-        ego = self.maps[i]
-        return ego is None or within_reach(ego, instance, node)
-
     def _approachable(self, i: int, instance: Any) -> np.ndarray:
         """(K,) bool over the recommender's candidates: which are within reach."""
         return reachable_mask(
             self.maps[i], instance, self.recommender.candidates(instance).tolist()
         )
-
-    def _judged_hopeless(self, i: int, decision: Decision) -> bool:
-        """The learned fail-fast: the feasibility head rates the interaction below
-        ``feasibility_fail_fast``. One such attempt in :data:`_TRY_HOPELESS` runs
-        anyway, so the head keeps learning from real outcomes."""
-        if not decision.feasibility < self.feasibility_fail_fast:  # nan: no head
-            return False
-        rng = self.rngs[i] if self.per_episode else self.rng
-        return bool(rng.random() >= _TRY_HOPELESS)
 
     def _fail_fast(
         self, i: int, decision: Decision, result: TickResult, judged: bool = False
