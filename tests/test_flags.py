@@ -20,7 +20,6 @@ from kix_cli.learning.flags import (
     HIGHLIGHTS,
     Everyday,
     declared,
-    declared_fields,
 )
 from tests.conftest import kix_in_process
 
@@ -45,20 +44,18 @@ def test_every_row_names_a_setting_once() -> None:
     assert len(FLAGS) >= 22  # kix train's everyday flags
 
 
-def test_fields_read_from_the_source_are_the_config_s() -> None:
-    """--help reads the fields' types, ranges and defaults from config.py's source (no
-    torch); they are what importing TrainConfig gives."""
+def test_declared_fields_are_the_config_s() -> None:
+    """The flags' types, ranges and defaults are what TrainConfig declares, as the
+    settings read them."""
     from kix_cli.learning.config import TrainConfig
     from kix_cli.learning.settings import _declared
 
-    declared = declared_fields()
     defaults = TrainConfig().to_dict()
     for f in fields(TrainConfig):
         if f.name in ("meta_ppo", "skill_ppo"):
-            assert f.name not in declared
             continue
         kind, valid = _declared(TrainConfig, f)
-        read = declared[f.name]
+        read = declared(f.name)
         assert (str(read.kind) if kind == "list[str]" else read.kind.__name__) == kind
         assert read.valid == valid and read.default == defaults[f.name], f.name
 
@@ -192,11 +189,3 @@ def test_transfer_takes_the_table_s_flags() -> None:
     for row in TRANSFER_FLAGS:
         assert row.option in shown
     assert "[default: 1000000]" in shown and "default|paper|learned" in shown
-
-
-def test_a_field_the_source_reader_misses_is_asked_of_the_class(monkeypatch) -> None:
-    import kix_cli.learning.flags as flags
-
-    read = {name: declared(name) for name in ("envs", "seed", "pretrain_only", "explore_mode")}
-    monkeypatch.setattr(flags, "declared_fields", dict)  # reads nothing
-    assert {name: declared(name) for name in read} == read

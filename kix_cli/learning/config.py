@@ -19,7 +19,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Annotated, Any
 
 from kix_cli.learning.choices import PRESETS
-from kix_cli.learning.ppo import PPOConfig
+from kix_cli.learning.ppo_config import PPOConfig
 from kix_cli.learning.ranges import MAX_SEED, above, at_least, between
 
 

@@ -15,21 +15,17 @@ options from this table and maps what was typed into settings by it
 (:mod:`kix_cli.cli.guards`) are read from it. Every other setting is
 ``--set KEY=VALUE`` or ``--config`` only. A new everyday flag is one row here.
 
-This module imports nothing heavy: the command line reads it to build ``--help``.
+This module and the config it reads import nothing heavy: the command line reads
+them to build ``--help``.
 """
 
 from __future__ import annotations
 
-import ast
-import importlib.util
 import typing
-from dataclasses import dataclass
-from functools import cache
-from pathlib import Path
-from typing import Annotated, Any
+from dataclasses import MISSING, dataclass, fields
+from typing import Any
 
-from kix_cli.learning import ranges
-from kix_cli.learning.ranges import Range
+from kix_cli.learning.ranges import Range, declared_range
 
 # Help panels of kix train --help; a row without one is under typer's "Options".
 RUN = "Run"
@@ -294,7 +290,7 @@ def row(setting: str) -> Everyday:
 
 @dataclass(frozen=True)
 class Declared:
-    """A ``TrainConfig`` field as its source declares it."""
+    """A ``TrainConfig`` field as it declares itself."""
 
     kind: Any
     """``int``, ``float``, ``bool``, ``str`` or ``list[str]``."""
@@ -302,83 +298,15 @@ class Declared:
     default: Any
 
 
-@cache
-def declared_fields() -> dict[str, Declared]:
-    """``TrainConfig``'s fields (type, range, default; its own and ``AgentConfig``'s)
-    read from the source of :mod:`kix_cli.learning.config` rather than by importing
-    it: it imports torch,
-    seconds that ``kix --help`` must not spend. A field whose annotation or default
-    names anything but the builtin types and the ranges' helpers (the PPO groups) is
-    left out; :func:`declared` asks the class itself for those."""
-    spec = importlib.util.find_spec("kix_cli.learning.config")
-    if spec is None or spec.origin is None:
-        return {}
-    tree = ast.parse(Path(spec.origin).read_text(encoding="utf-8"))
-    # TrainConfig's fields are its own and those it extends AgentConfig with.
-    owners = ("AgentConfig", "TrainConfig")
-    classes = [n for n in tree.body if isinstance(n, ast.ClassDef) and n.name in owners]
-    found = {}
-    for node in (node for owner in classes for node in owner.body):
-        if not (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)):
-            continue
-        try:
-            hint = _evaluate(node.annotation)
-            default = _default(node.value)
-        except (NameError, KeyError, ValueError, TypeError, AttributeError, SyntaxError):
-            continue
-        valid = None
-        if typing.get_origin(hint) is Annotated:
-            hint, *extras = typing.get_args(hint)
-            valid = next((extra for extra in extras if isinstance(extra, Range)), None)
-        found[node.target.id] = Declared(hint, valid, default)
-    return found
-
-
 def declared(setting: str) -> Declared:
-    """Field ``setting`` of ``TrainConfig`` as it declares it; from its source when
-    :func:`declared_fields` could read it, else from the class (which imports torch)."""
-    found = declared_fields().get(setting)
-    if found is not None:
-        return found
-    from dataclasses import MISSING, fields
-
+    """Field ``setting`` of ``TrainConfig``: its type, range and default (the config
+    imports no torch, so ``--help`` may read it)."""
     from kix_cli.learning.config import TrainConfig
 
     (f,) = (f for f in fields(TrainConfig) if f.name == setting)
-    hint = typing.get_type_hints(TrainConfig, include_extras=True)[setting]
-    valid = None
-    if typing.get_origin(hint) is Annotated:
-        hint, *extras = typing.get_args(hint)
-        valid = next((extra for extra in extras if isinstance(extra, Range)), None)
+    kind, valid = declared_range(typing.get_type_hints(TrainConfig, include_extras=True)[setting])
     default = f.default_factory() if f.default_factory is not MISSING else f.default
-    return Declared(hint, valid, default)
-
-
-# What a field's annotation and default may name when read from the source: the
-# builtin types and the ranges' helpers. The text evaluated is kix's own source.
-_NAMES: dict[str, Any] = {
-    "Annotated": Annotated,
-    "list": list,
-    **{kind.__name__: kind for kind in (int, float, bool, str)},
-    **{name: getattr(ranges, name) for name in dir(ranges) if not name.startswith("_")},
-}
-
-
-def _evaluate(node: ast.expr) -> Any:
-    return eval(ast.unparse(node), {"__builtins__": {}}, _NAMES)
-
-
-def _default(node: ast.expr | None) -> Any:
-    """A field's default: its value, or what ``field(default_factory=list)`` gives."""
-    if node is None:
-        raise ValueError("no default")
-    if isinstance(node, ast.Call):  # field(default=...) or field(default_factory=...)
-        given = {keyword.arg: keyword.value for keyword in node.keywords}
-        if "default" in given:
-            return _evaluate(given["default"])
-        factory = _evaluate(given["default_factory"])  # list; NameError for a class
-        return factory()
-    return _evaluate(node)
+    return Declared(kind, valid, default)
 
 
 __all__ = [
@@ -393,6 +321,5 @@ __all__ = [
     "Declared",
     "Everyday",
     "declared",
-    "declared_fields",
     "row",
 ]

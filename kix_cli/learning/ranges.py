@@ -11,6 +11,7 @@ setting, its range and the value. Floats must also be finite.
 from __future__ import annotations
 
 import math
+import typing
 from dataclasses import dataclass
 from typing import Any
 
@@ -52,6 +53,15 @@ class Range:
 
     def _wanted(self) -> str:
         return f" {self.describe()}" if self.low is not None or self.high is not None else ""
+
+
+def declared_range(hint: Any) -> tuple[Any, Range | None]:
+    """A field's annotation as (its type, the :class:`Range` it declares or None):
+    ``Annotated[int, at_least(1)]`` is ``(int, Range(1))``, ``bool`` ``(bool, None)``."""
+    if typing.get_origin(hint) is not typing.Annotated:
+        return hint, None
+    kind, *extras = typing.get_args(hint)
+    return kind, next((extra for extra in extras if isinstance(extra, Range)), None)
 
 
 def _text(value: float | None) -> str:

@@ -30,8 +30,8 @@ from kix_registry.errors import UserError
 
 from kix_cli.learning.choices import CHOICES as CHOICES  # settings that take one of a few names
 from kix_cli.learning.config import AgentConfig, TrainConfig
-from kix_cli.learning.ppo import PPOConfig
-from kix_cli.learning.ranges import Range
+from kix_cli.learning.ppo_config import PPOConfig
+from kix_cli.learning.ranges import Range, declared_range
 
 PPO_GROUPS = ("meta_ppo", "skill_ppo")
 
@@ -117,11 +117,7 @@ def _declared(owner: type, f: Any) -> tuple[str, Range | None]:
     """The type name of field ``f`` (``int``, ``float``, ``bool``, ``str``,
     ``list[str]``) and the
     :class:`~kix_cli.learning.ranges.Range` its annotation declares, if any."""
-    hint = _hints(owner)[f.name]
-    valid = None
-    if typing.get_origin(hint) is typing.Annotated:
-        hint, *extras = typing.get_args(hint)
-        valid = next((extra for extra in extras if isinstance(extra, Range)), None)
+    hint, valid = declared_range(_hints(owner)[f.name])
     if typing.get_origin(hint) is list:  # list[str]: its name with the item type
         (item,) = typing.get_args(hint)
         return f"list[{item.__name__}]", valid
