@@ -25,13 +25,13 @@ import torch
 
 from kix_cli.agent import KixAgent
 from kix_cli.envs.catalog import resolve_env
-from kix_cli.knowledge.graphs import CARRYING, COLORS, NODE_TYPES, STATES
+from kix_cli.knowledge.graphs import CARRYING, COLORS, NODE_TYPES, STATES, TypeGraph
 
 SEED = 1_000_000
 _TYPES, _COLORS = len(NODE_TYPES), len(COLORS)
 
 
-def seen_at_decision(interaction: str, graph, target: int) -> str | None:  # noqa: ANN001
+def seen_at_decision(interaction: str, graph: TypeGraph, target: int) -> str | None:
     """What the type graph showed of the chosen interaction's preconditions: the
     door's state and what the agent carried against the door's colour (or, for a
     pickup, whether its hands were full); None for the other interactions."""
