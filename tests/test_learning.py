@@ -198,7 +198,7 @@ def test_no_candidate_means_no_decision() -> None:
 # ------------------------------------------------------------------------ runner
 
 
-def _key_runner(reward_repeats: bool) -> KixRunner:
+def _key_runner(reward_repeats: bool, pickup_action: int = 3) -> KixRunner:
     def build(env):
         env.agent_pos, env.agent_dir = (5, 5), 0
         env.grid.set(6, 5, Key("red"))  # right in front of the agent
@@ -207,7 +207,7 @@ def _key_runner(reward_repeats: bool) -> KixRunner:
     names = registry.interaction_names("kix-r")
     skills = {n: registry.get(n).skill for n in names}
     policies = {n: FixedAction(6) for n in names}  # "done": does nothing
-    policies["pickup"], policies["drop"] = FixedAction(3), FixedAction(4)
+    policies["pickup"], policies["drop"] = FixedAction(pickup_action), FixedAction(4)
     env = FastObservationWrapper(Scene(build))
     return KixRunner(
         [env], _recommender(), skills, policies, "kix-r", seed=0, reward_repeats=reward_repeats
@@ -416,6 +416,31 @@ def test_interaction_cost_is_charged_for_every_recommendation() -> None:
     rewards = [t.reward for t in transitions]
     assert rewards[:2] == pytest.approx([0.09, 0.09])
     assert rewards[2:] == pytest.approx([-0.01] * (len(rewards) - 2))
+
+
+def test_failure_cost_is_charged_only_for_failed_interactions() -> None:
+    """Pickup's policy does nothing here, so every pickup fails (its budget runs out)
+    and pays the failure cost; drop is never reached. With the cost off the same
+    failures are free."""
+
+    def rewards(cost: float) -> list[tuple[bool, float]]:
+        runner = _key_runner(reward_repeats=False, pickup_action=6)  # "done"
+        runner.failure_cost = cost
+        out = []
+        for _ in range(60):
+            out += [(t.success, t.reward) for _, t in runner.tick().transitions]
+        return out
+
+    charged, free = rewards(0.05), rewards(0.0)
+    assert charged and all(not ok for ok, _ in charged)
+    assert [r for _, r in charged] == pytest.approx([-0.05] * len(charged))
+    assert [r for _, r in free] == pytest.approx([0.0] * len(free))
+    # A success is not charged: the pickup-and-drop cycle keeps its rewards.
+    runner = _key_runner(reward_repeats=False)
+    runner.failure_cost = 0.05
+    transitions = [t for _ in range(8) for _, t in runner.tick().transitions]
+    assert all(t.success for t in transitions)
+    assert [t.reward for t in transitions][:2] == pytest.approx([0.1, 0.1])
 
 
 def test_relation_features_count_each_nodes_relations() -> None:

@@ -19,7 +19,8 @@ that object and interaction succeed in an episode, so picking a key up and dropp
 it again cannot farm reward; ``reward_repeats=True`` is the paper's rule) plus
 ``1 + r`` when the environment's goal is reached, r being the environment's return,
 minus ``interaction_cost`` for every recommendation (0 in the paper; a small cost
-stops the meta level from looping through free pickup-and-drop cycles).
+stops the meta level from looping through free pickup-and-drop cycles), and minus
+``failure_cost`` for every interaction that fails (0 in the paper).
 
 Exploration: when no visible object has an applicable interaction, the environment
 takes one uniformly random action among turn left, turn right and forward, and
@@ -181,6 +182,7 @@ class KixRunner:
         interaction_reward: float = 0.1,
         reward_repeats: bool = False,
         interaction_cost: float = 0.0,
+        failure_cost: float = 0.0,
         record_segments: Callable[[str], bool] = lambda name: False,
         greedy: bool = False,
         episode_seeds: Iterator[int] | None = None,
@@ -208,6 +210,7 @@ class KixRunner:
         self.interaction_reward = interaction_reward
         self.reward_repeats = reward_repeats
         self.interaction_cost = interaction_cost
+        self.failure_cost = failure_cost
         self.record_segments = record_segments
         self.greedy = greedy
         self.explore_mode = explore_mode
@@ -489,7 +492,7 @@ class KixRunner:
         interaction = self.interactions[decision.interaction]
         reward, terminated, truncated, _ = yield from self._advance(i, _NOOP, result)
         ended = bool(terminated or truncated)
-        meta_reward = -self.interaction_cost
+        meta_reward = -self.interaction_cost - self.failure_cost
         self._meta_return[i] += meta_reward
         self._interactions[i] += 1
         self.fast_failures += 1
@@ -603,9 +606,10 @@ class KixRunner:
         # The attempt is over: hand its status to the meta level.
         interaction = attempt.phases[-1]
         success = succeeded and attempt.phase == len(attempt.phases) - 1
+        meta_reward = -self.interaction_cost
         if not success:
             self._count_failure(interaction, attempt.total_steps)
-        meta_reward = -self.interaction_cost
+            meta_reward -= self.failure_cost
         if success:
             key = (attempt.decision.target_id, interaction)
             if self.reward_repeats or key not in self._succeeded[i]:

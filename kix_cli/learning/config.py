@@ -41,6 +41,11 @@ class AgentConfig:
     """Meta reward subtracted for every recommendation, successful or not (not in the
     paper). Meant against pickup-and-drop cycles; off by default, as the 1Dlhb run
     with 0.01 learnt slower (see docs/results.md)."""
+    failure_cost: Annotated[float, at_least(0)] = 0.0
+    """Meta reward subtracted for every interaction that fails (its reach or skill
+    failed, or it failed fast), on top of ``interaction_cost``; exploring is not
+    charged (not in the paper). The interaction's own success signal, so a futile
+    attempt costs the meta level something under a per-decision discount; 0 is off."""
     reward_repeats: bool = False
     """Reward every successful interaction, as the paper does; by default only the first
     success of each (object, interaction) in an episode earns it."""
@@ -90,6 +95,7 @@ class AgentConfig:
             "interaction_reward": self.interaction_reward,
             "reward_repeats": self.reward_repeats,
             "interaction_cost": self.interaction_cost,
+            "failure_cost": self.failure_cost,
             "explore_mode": self.explore_mode,
             "fail_fast": self.fail_fast,
             "fail_fast_preconditions": self.fail_fast_preconditions,
@@ -207,6 +213,7 @@ ADDED_FIELDS: dict[str, Any] = {
     "overlap_rollouts": False,
     "mask_preconditions": False,
     "interaction_cost": 0.0,
+    "failure_cost": 0.0,
     "relation_features": False,
     "explore_option": False,
     "explore_mode": "step",

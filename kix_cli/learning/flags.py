@@ -260,6 +260,13 @@ EVERYDAY: tuple[Everyday, ...] = (
         "Meta reward subtracted per recommendation (default 0).",
         LEARNING,
     ),
+    Everyday(
+        "failure_cost",
+        "--failure-cost",
+        "Meta reward subtracted per failed interaction (default 0).",
+        LEARNING,
+        highlight=True,
+    ),
     Everyday("exp_size", highlight=True, base=True),
     Everyday("meta_exp_size", highlight=True),
     Everyday("meta_ppo.lr", highlight=True),
