@@ -50,3 +50,20 @@ def test_a_restored_optimiser_is_switched_to_foreach() -> None:
     assert restored.param_groups[0]["foreach"] is None
     use_foreach(restored)
     assert restored.param_groups[0]["foreach"] is True
+
+
+def test_categorical_logprob_entropy_is_torchs_distribution_bit_for_bit() -> None:
+    from kix_cli.learning.ppo import categorical_logprob_entropy
+
+    generator = torch.Generator().manual_seed(3)
+    raw = torch.randn(257, 7, generator=generator) * 4
+    raw[0, 2] = -1e9  # an action the policy all but rules out
+    actions = torch.randint(0, 7, (257,), generator=generator)
+    mine, reference = raw.clone().requires_grad_(True), raw.clone().requires_grad_(True)
+    logprobs, entropy = categorical_logprob_entropy(mine, actions)
+    dist = torch.distributions.Categorical(logits=reference)
+    expected_logprobs, expected_entropy = dist.log_prob(actions), dist.entropy()
+    assert torch.equal(logprobs, expected_logprobs) and torch.equal(entropy, expected_entropy)
+    (logprobs * 0.3 + entropy).sum().backward()
+    (expected_logprobs * 0.3 + expected_entropy).sum().backward()
+    assert torch.equal(mine.grad, reference.grad)

@@ -71,6 +71,21 @@ def segment_gae(
 Evaluate = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor, torch.Tensor]]
 
 
+def categorical_logprob_entropy(
+    logits: torch.Tensor, actions: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``Categorical(logits=logits)``'s ``log_prob(actions)`` and ``entropy()``, the
+    same operations bit for bit (values and gradients; a test checks) without the
+    distribution object, whose construction and argument checks cost as much again
+    as the arithmetic on a minibatch."""
+    normalized = logits - logits.logsumexp(dim=-1, keepdim=True)
+    logprobs = normalized.gather(-1, actions.long().unsqueeze(-1)).squeeze(-1)
+    probs = torch.softmax(normalized, dim=-1)
+    floor = torch.finfo(normalized.dtype).min
+    entropy = -(torch.clamp(normalized, min=floor) * probs).sum(-1)
+    return logprobs, entropy
+
+
 def categorical_evaluate(
     policy: torch.nn.Module, obs: torch.Tensor, actions: torch.Tensor
 ) -> Evaluate:
@@ -78,8 +93,8 @@ def categorical_evaluate(
 
     def evaluate(idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         logits, value = policy(obs[idx])
-        dist = torch.distributions.Categorical(logits=logits)
-        return dist.log_prob(actions[idx]), dist.entropy(), value
+        logprobs, entropy = categorical_logprob_entropy(logits, actions[idx])
+        return logprobs, entropy, value
 
     return evaluate
 
