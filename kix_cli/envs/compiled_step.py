@@ -1,0 +1,644 @@
+"""minigrid's step for many environments in one compiled call, on array state.
+
+The second kernel of the compiled collection engine (docs/performance.md).
+:class:`CompiledGrids` loads a batch of reset minigrid environments into arrays and
+:meth:`CompiledGrids.step` advances all of them by one action each in one numba call
+(``cache=True, nogil=True``): ``MiniGridEnv.step`` (turns, forward through what
+``can_overlap``, goal and lava, pickup of what ``can_pickup`` into empty hands, drop
+onto an empty cell, toggle of doors and boxes), ``ObstructedMazeEnv.step`` (success
+on picking up ``env.obj``), Task 3's moving goal (``MovingGoalTask.step``) and the
+``TimeLimit`` wrapper's truncation, with reward, terminated and truncated as minigrid
+computes them. Tasks 1 and 2 only change the layout, so they step as Task 0.
+
+State, per environment, in the wall-padded layout of
+:class:`~kix_cli.envs.fast_view.FastObservationWrapper` (cell ``(x, y)`` at flat index
+``(x + PAD) * (height + 2 * PAD) + y + PAD``), so that the observation kernel of
+:mod:`kix_cli.envs.compiled_view` reads it as it is (:meth:`CompiledGrids.images`):
+
+* every object gets an integer id at load (1, 2, ... in grid order, then box contents,
+  then what the agent carries; 0 is nothing) and ``objects(n)[id]`` is the minigrid
+  object behind it, so callers can map back;
+* per cell: the id of the object there, its encoding (type, colour, state) and whether
+  it blocks sight; per object: its encoding and the id of what it contains;
+* the agent's (x, y, direction), the id it carries, the step count and limits, the id
+  whose pickup ends the episode, and for Task 3 the cells of the goal's room and the
+  random draws of its one move.
+
+Task 3's move is random (``_rand_elem`` and ``place_obj`` on the environment's
+generator). Nothing else in an episode draws from that generator, so the draws are
+made at load on a copy of it, as minigrid would make them: the room, then the 1,001
+candidate cells ``place_obj(max_tries=1000)`` can try; the kernel takes the first one
+that is free when the move happens. A copy of the generator kept per environment is
+advanced by the draws the move used (:meth:`CompiledGrids.rng_state`), so a later
+unseeded reset can start where minigrid's would.
+
+minigrid stays the reference and keeps doing resets: reset it, then :meth:`load` the
+environment again. :func:`grid_state` reads a minigrid environment into the form
+:meth:`CompiledGrids.state` gives, which ``tests/test_compiled_step.py`` compares
+after every step of random and planned play on every task. Collection does not use
+it yet.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Sequence
+from typing import Any, NamedTuple
+
+import gymnasium as gym
+import numba
+import numpy as np
+from minigrid.core.constants import DIR_TO_VEC, OBJECT_TO_IDX
+from minigrid.core.world_object import Ball, Box, Door, Floor, Goal, Key, Lava, Wall
+from minigrid.envs.obstructedmaze import ObstructedMazeEnv
+from minigrid.minigrid_env import MiniGridEnv
+
+from kix_cli.envs.compiled_view import _observe
+from kix_cli.envs.fast_view import PAD
+from kix_cli.envs.tasks import MovingGoalTask
+from kix_cli.knowledge.view import VIEW_SIZE
+
+_DIRS = np.asarray(DIR_TO_VEC, dtype=np.int64)  # (4, 2): east, south, west, north
+_EMPTY = OBJECT_TO_IDX["empty"]
+_WALL = OBJECT_TO_IDX["wall"]
+_FLOOR = OBJECT_TO_IDX["floor"]
+_DOOR = OBJECT_TO_IDX["door"]
+_KEY = OBJECT_TO_IDX["key"]
+_BALL = OBJECT_TO_IDX["ball"]
+_BOX = OBJECT_TO_IDX["box"]
+_GOAL = OBJECT_TO_IDX["goal"]
+_LAVA = OBJECT_TO_IDX["lava"]
+_OPEN, _CLOSED, _LOCKED = 0, 1, 2  # a door's state byte, as Door.encode gives it
+_WALL_ENCODING = Wall().encode()
+# Exactly these classes: a subclass could change what can_overlap/toggle/... do.
+_KNOWN_OBJECTS = (Wall, Floor, Door, Key, Ball, Box, Goal, Lava)
+_MOVE_TRIES = 1001  # place_obj(max_tries=1000) draws up to 1,001 cells, then raises
+_ERRORS = {
+    1: "the goal is not on the grid when it must move (minigrid asserts)",
+    2: "no free cell for the moving goal in 1,001 tries (minigrid raises RecursionError)",
+}
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _put(cells, enc, opaque, obj_enc, n, k, obj) -> None:
+    """Object ``obj`` (0: nothing) into flat cell ``k`` of environment ``n``."""
+    cells[n, k] = obj
+    if obj == 0:
+        enc[n, k, 0] = _EMPTY
+        enc[n, k, 1] = 0
+        enc[n, k, 2] = 0
+        opaque[n, k] = False
+    else:
+        t = obj_enc[n, obj, 0]
+        for c in range(3):
+            enc[n, k, c] = obj_enc[n, obj, c]
+        opaque[n, k] = t == _WALL or (t == _DOOR and obj_enc[n, obj, 2] != _OPEN)
+
+
+@numba.njit(cache=True, nogil=True)
+def _step(
+    actions,
+    cells,
+    enc,
+    opaque,
+    heights,
+    obj_enc,
+    contains,
+    agent,
+    carrying,
+    carried_enc,
+    step_count,
+    max_steps,
+    limit,
+    target,
+    moving,
+    goal_room,
+    draws,
+    dirs,
+    reward,
+    terminated,
+    truncated,
+    goal_moved,
+    used,
+    status,
+) -> None:
+    """One step of every environment; the order of minigrid's checks is kept."""
+    for n in range(actions.shape[0]):
+        a = actions[n]
+        step_count[n] += 1
+        count = step_count[n]
+        r = 0.0
+        term = False
+        hp = heights[n]
+        x, y, d = agent[n, 0], agent[n, 1], agent[n, 2]
+        fx = x + dirs[d, 0]
+        fy = y + dirs[d, 1]
+        k = (fx + PAD) * hp + fy + PAD
+        front = cells[n, k]
+        ftype = obj_enc[n, front, 0]  # row 0 is all zeros: nothing there
+        if a == 0:
+            agent[n, 2] = d + 3 if d == 0 else d - 1
+        elif a == 1:
+            agent[n, 2] = (d + 1) % 4
+        elif a == 2:
+            # can_overlap: nothing there, goal, floor, lava, an open door
+            overlap = ftype in (_GOAL, _FLOOR, _LAVA)
+            if front == 0 or overlap or (ftype == _DOOR and obj_enc[n, front, 2] == _OPEN):
+                agent[n, 0] = fx
+                agent[n, 1] = fy
+            if ftype == _GOAL:
+                term = True
+                r = 1 - 0.9 * (count / max_steps[n])
+            if ftype == _LAVA:
+                term = True
+        elif a == 3:
+            if ftype in (_KEY, _BALL, _BOX) and carrying[n] == 0:  # can_pickup
+                carrying[n] = front
+                _put(cells, enc, opaque, obj_enc, n, k, 0)
+        elif a == 4:
+            if front == 0 and carrying[n] != 0:
+                _put(cells, enc, opaque, obj_enc, n, k, carrying[n])
+                carrying[n] = 0
+        elif a == 5:
+            if ftype == _DOOR:
+                state = obj_enc[n, front, 2]
+                if state == _LOCKED:
+                    held = carrying[n]
+                    if (
+                        held != 0
+                        and obj_enc[n, held, 0] == _KEY
+                        and obj_enc[n, held, 1] == obj_enc[n, front, 1]
+                    ):
+                        obj_enc[n, front, 2] = _OPEN
+                else:
+                    obj_enc[n, front, 2] = _CLOSED if state == _OPEN else _OPEN
+                _put(cells, enc, opaque, obj_enc, n, k, front)
+            elif ftype == _BOX:  # Box.toggle: the box becomes its contents
+                _put(cells, enc, opaque, obj_enc, n, k, contains[n, front])
+        # a == 6 (done) changes nothing
+        trunc = count >= limit[n]
+        # ObstructedMazeEnv.step: picking up (holding, after a pickup) the goal wins.
+        if a == 3 and target[n] != 0 and carrying[n] == target[n]:
+            r = 1 - 0.9 * (count / max_steps[n])
+            term = True
+        moved = False
+        # MovingGoalTask.step: once, on first entering the goal's room, unless won.
+        if moving[n] and not term:
+            ax, ay = agent[n, 0], agent[n, 1]
+            if goal_room[n, (ax + PAD) * hp + ay + PAD]:
+                moving[n] = False
+                moved = True
+                old = -1
+                for kk in range(cells.shape[1]):
+                    if cells[n, kk] == target[n]:
+                        old = kk
+                        break
+                if old < 0:
+                    status[n] = 1
+                else:
+                    _put(cells, enc, opaque, obj_enc, n, old, 0)
+                    used[n] = draws.shape[1]
+                    status[n] = 2
+                    for t in range(draws.shape[1]):
+                        px, py = draws[n, t, 0], draws[n, t, 1]
+                        kk = (px + PAD) * hp + py + PAD
+                        if cells[n, kk] != 0 or (px == ax and py == ay):
+                            continue
+                        _put(cells, enc, opaque, obj_enc, n, kk, target[n])
+                        used[n] = t + 1
+                        status[n] = 0
+                        break
+        held = carrying[n]
+        if held == 0:
+            carried_enc[n, 0] = _EMPTY
+            carried_enc[n, 1] = 0
+            carried_enc[n, 2] = 0
+        else:
+            for c in range(3):
+                carried_enc[n, c] = obj_enc[n, held, c]
+        reward[n] = r
+        terminated[n] = term
+        truncated[n] = trunc
+        goal_moved[n] = moved
+
+
+class StepResult(NamedTuple):
+    """What one :meth:`CompiledGrids.step` returns, one entry per environment."""
+
+    reward: np.ndarray  # float64
+    terminated: np.ndarray  # bool
+    truncated: np.ndarray  # bool
+    goal_moved: np.ndarray  # bool: Task 3's info["goal_moved"] (False elsewhere)
+
+
+class _Loaded(NamedTuple):
+    """One environment read into arrays (not yet in the batch's)."""
+
+    width: int
+    height: int
+    cells: np.ndarray  # (padded cells,) int32
+    obj_enc: np.ndarray  # (objects + 1, 3) uint8
+    contains: np.ndarray  # (objects + 1,) int32
+    objects: list[Any]
+    agent: tuple[int, int, int]
+    carrying: int
+    step_count: int
+    max_steps: int
+    limit: int
+    target: int
+    moving: bool
+    goal_room: np.ndarray  # (padded cells,) bool
+    draws: np.ndarray  # (_MOVE_TRIES, 2) int64
+    room_choices: int  # how many rooms the move chose from
+    ranges: tuple[int, int, int, int]  # the chosen room's x and y draw ranges
+    rng: np.random.Generator | None
+    see_through: bool
+    view_size: int
+
+
+def _base(env: gym.Env) -> tuple[MiniGridEnv, int | None]:
+    """The minigrid environment under the wrappers, and the TimeLimit's limit if any.
+
+    Wrappers that change actions or rewards are refused: the kernel would not
+    reproduce them. Observation wrappers change nothing the step computes.
+    """
+    limit = None
+    layer: Any = env
+    while isinstance(layer, gym.Wrapper):
+        if isinstance(layer, gym.RewardWrapper | gym.ActionWrapper):
+            raise ValueError(
+                f"{type(layer).__name__} changes rewards or actions; the compiled step "
+                "reproduces minigrid's"
+            )
+        if isinstance(layer, gym.wrappers.TimeLimit):
+            elapsed = layer._elapsed_steps
+            if elapsed is not None and elapsed != layer.unwrapped.step_count:
+                raise ValueError("the TimeLimit counts other steps than minigrid's step_count")
+            wrapped = layer._max_episode_steps
+            limit = wrapped if limit is None else min(limit, wrapped)
+        layer = layer.env
+    if not isinstance(layer, MiniGridEnv):
+        raise ValueError(f"{type(layer).__name__} is not a minigrid environment")
+    return layer, limit
+
+
+def _rules(base: MiniGridEnv) -> tuple[bool, bool]:
+    """(wins on picking up env.obj, has Task 3's moving goal), or refused."""
+    step = type(base).step
+    if step is MiniGridEnv.step:
+        return False, False
+    if step is ObstructedMazeEnv.step:
+        return True, False
+    if step is MovingGoalTask.step:
+        return True, True
+    raise ValueError(
+        f"{type(base).__name__} has its own step rules; the compiled step reproduces "
+        "MiniGridEnv's, ObstructedMazeEnv's and MovingGoalTask's"
+    )
+
+
+def _read(env: gym.Env) -> _Loaded:
+    base, time_limit = _base(env)
+    wins, moves = _rules(base)
+    grid = base.grid
+    w, h = grid.width, grid.height
+    hp = h + 2 * PAD
+    size = (w + 2 * PAD) * hp
+    numbers: dict[int, int] = {}
+    objects: list[Any] = [None]
+
+    def number(obj: Any) -> int:
+        if obj is None:
+            return 0
+        if type(obj) not in _KNOWN_OBJECTS:
+            raise ValueError(f"the compiled step does not know {type(obj).__name__} objects")
+        if id(obj) in numbers:
+            raise ValueError(f"one {obj.type} object is in two places")
+        if isinstance(obj, Door) and obj.is_open and obj.is_locked:
+            raise ValueError("a door both open and locked has no state byte of its own")
+        numbers[id(obj)] = len(objects)
+        objects.append(obj)
+        return numbers[id(obj)]
+
+    cells = np.zeros(size, dtype=np.int32)
+    for y in range(h):
+        for x in range(w):
+            cells[(x + PAD) * hp + y + PAD] = number(grid.get(x, y))
+    carrying = number(base.carrying)
+    contains = [0] * len(objects)
+    # Box contents (and theirs) after everything in view, so grid ids come first.
+    i = 1
+    while i < len(objects):
+        obj = objects[i]
+        if isinstance(obj, Box) and obj.contains is not None:
+            contains[i] = number(obj.contains)
+            contains.extend([0] * (len(objects) - len(contains)))
+        i += 1
+    obj_enc = np.zeros((len(objects), 3), dtype=np.uint8)
+    for i, obj in enumerate(objects[1:], start=1):
+        obj_enc[i] = obj.encode()
+    max_steps = int(base.max_steps)
+    limit = max_steps if time_limit is None else min(max_steps, int(time_limit))
+    target = 0
+    if wins:
+        target = numbers.get(id(base.obj), 0)
+    goal_room = np.zeros(size, dtype=np.bool_)
+    draws = np.zeros((_MOVE_TRIES, 2), dtype=np.int64)
+    choices, ranges, rng = 0, (0, 0, 0, 0), None
+    moving = moves and base.goal_move is None
+    if moving:
+        room = base.goal_room
+        left, top = room.top
+        rw, rh = room.size
+        for x in range(left + 1, left + rw - 1):
+            for y in range(top + 1, top + rh - 1):
+                goal_room[(x + PAD) * hp + y + PAD] = True
+        for pos, door in zip(room.door_pos, room.doors):
+            if door is not None:
+                goal_room[(int(pos[0]) + PAD) * hp + int(pos[1]) + PAD] = True
+        neighbours = [
+            other
+            for other, door in zip(room.neighbors, room.doors)
+            if other is not None and door is not None
+        ]
+        rng = copy.deepcopy(base.np_random)
+        ahead = copy.deepcopy(rng)
+        # MovingGoalTask._move_goal's calls, in its order: _rand_elem, then place_obj.
+        choices = len(neighbours)
+        chosen = neighbours[int(ahead.integers(0, choices))]
+        x0, y0 = max(chosen.top[0], 0), max(chosen.top[1], 0)
+        ranges = (x0, min(x0 + chosen.size[0], w), y0, min(y0 + chosen.size[1], h))
+        for t in range(_MOVE_TRIES):
+            draws[t, 0] = ahead.integers(ranges[0], ranges[1])
+            draws[t, 1] = ahead.integers(ranges[2], ranges[3])
+    x, y = base.agent_pos
+    return _Loaded(
+        width=w,
+        height=h,
+        cells=cells,
+        obj_enc=obj_enc,
+        contains=np.asarray(contains, dtype=np.int32),
+        objects=objects,
+        agent=(int(x), int(y), int(base.agent_dir)),
+        carrying=carrying,
+        step_count=int(base.step_count),
+        max_steps=max_steps,
+        limit=limit,
+        target=target,
+        moving=moving,
+        goal_room=goal_room,
+        draws=draws,
+        room_choices=choices,
+        ranges=ranges,
+        rng=rng,
+        see_through=bool(base.see_through_walls),
+        view_size=int(base.agent_view_size),
+    )
+
+
+class CompiledGrids:
+    """A batch of minigrid environments as arrays, stepped by one compiled call.
+
+    ``CompiledGrids(envs)`` loads every environment as it is now (reset them first);
+    :meth:`load` reloads one after minigrid has reset it. The compiled state is a copy:
+    :meth:`step` does not touch the minigrid environments.
+    """
+
+    def __init__(self, envs: Sequence[gym.Env]) -> None:
+        n = len(envs)
+        self._size = 0
+        self._capacity = 0
+        self._allocate(n, 1, 1)
+        self._objects: list[list[Any]] = [[None] for _ in range(n)]
+        self._rngs: list[np.random.Generator | None] = [None] * n
+        self._moves: list[tuple[int, tuple[int, int, int, int]]] = [(0, (0, 0, 0, 0))] * n
+        for i, env in enumerate(envs):
+            self.load(i, env)
+
+    def __len__(self) -> int:
+        return len(self.agent)
+
+    # ------------------------------------------------------------------ arrays
+    def _allocate(self, n: int, size: int, capacity: int) -> None:
+        """Batch arrays for ``size`` padded cells and ``capacity`` object rows,
+        keeping what is already loaded."""
+        old = self.__dict__.copy()
+        self.cells = np.zeros((n, size), dtype=np.int32)
+        self.enc = np.zeros((n, size, 3), dtype=np.uint8)
+        self.enc[:] = _WALL_ENCODING
+        self.opaque = np.ones((n, size), dtype=np.bool_)
+        self.goal_room = np.zeros((n, size), dtype=np.bool_)
+        self.obj_enc = np.zeros((n, capacity, 3), dtype=np.uint8)
+        self.contains = np.zeros((n, capacity), dtype=np.int32)
+        if self._size:
+            s, c = self._size, self._capacity
+            for name in ("cells", "enc", "opaque", "goal_room"):
+                getattr(self, name)[:, :s] = old[name]
+            self.obj_enc[:, :c] = old["obj_enc"]
+            self.contains[:, :c] = old["contains"]
+        else:
+            self.widths = np.zeros(n, dtype=np.int64)
+            self.heights = np.zeros(n, dtype=np.int64)  # padded heights
+            self.agent = np.zeros((n, 3), dtype=np.int64)  # x, y, direction
+            self.carrying = np.zeros(n, dtype=np.int32)
+            self.carried_enc = np.zeros((n, 3), dtype=np.uint8)
+            self.step_count = np.zeros(n, dtype=np.int64)
+            self.max_steps = np.ones(n, dtype=np.int64)
+            self.limit = np.ones(n, dtype=np.int64)
+            self.target = np.zeros(n, dtype=np.int32)
+            self.moving = np.zeros(n, dtype=np.bool_)
+            self.moved = np.zeros(n, dtype=np.bool_)
+            self.draws = np.zeros((n, _MOVE_TRIES, 2), dtype=np.int64)
+            self.see_through = np.zeros(n, dtype=np.bool_)
+            self.view_sizes = np.zeros(n, dtype=np.int64)
+        self._size, self._capacity = size, capacity
+
+    def load(self, n: int, env: gym.Env) -> None:
+        """Read environment ``env`` into slot ``n`` (after minigrid reset it)."""
+        loaded = _read(env)
+        size, objects = len(loaded.cells), len(loaded.objects)
+        if size > self._size or objects > self._capacity:
+            self._allocate(len(self), max(size, self._size), max(objects, self._capacity))
+        self.cells[n] = 0
+        self.cells[n, :size] = loaded.cells
+        self.enc[n] = _WALL_ENCODING
+        self.opaque[n] = True
+        self.obj_enc[n] = 0
+        self.obj_enc[n, :objects] = loaded.obj_enc
+        self.contains[n] = 0
+        self.contains[n, :objects] = loaded.contains
+        hp = loaded.height + 2 * PAD
+        for x in range(loaded.width):
+            k = (x + PAD) * hp + PAD
+            ids = loaded.cells[k : k + loaded.height]
+            self.enc[n, k : k + loaded.height] = loaded.obj_enc[ids]
+            types = loaded.obj_enc[ids, 0]
+            nothing = ids == 0
+            self.enc[n, k : k + loaded.height][nothing] = (_EMPTY, 0, 0)
+            self.opaque[n, k : k + loaded.height] = (types == _WALL) | (
+                (types == _DOOR) & (loaded.obj_enc[ids, 2] != _OPEN)
+            )
+        self.goal_room[n] = False
+        self.goal_room[n, :size] = loaded.goal_room
+        self.widths[n] = loaded.width
+        self.heights[n] = hp
+        self.agent[n] = loaded.agent
+        self.carrying[n] = loaded.carrying
+        held = loaded.carrying
+        self.carried_enc[n] = loaded.obj_enc[held] if held else (_EMPTY, 0, 0)
+        self.step_count[n] = loaded.step_count
+        self.max_steps[n] = loaded.max_steps
+        self.limit[n] = loaded.limit
+        self.target[n] = loaded.target
+        self.moving[n] = loaded.moving
+        self.moved[n] = isinstance(env.unwrapped, MovingGoalTask) and not loaded.moving
+        self.draws[n] = loaded.draws
+        self.see_through[n] = loaded.see_through
+        self.view_sizes[n] = loaded.view_size
+        self._objects[n] = loaded.objects
+        self._rngs[n] = loaded.rng
+        self._moves[n] = (loaded.room_choices, loaded.ranges)
+
+    # -------------------------------------------------------------------- step
+    def step(self, actions: np.ndarray | Sequence[int]) -> StepResult:
+        """Advance every environment by its action (0-6, minigrid's ``Actions``)."""
+        actions = np.asarray(actions, dtype=np.int64)
+        n = len(self)
+        if actions.shape != (n,):
+            raise ValueError(f"expected {n} actions, got shape {actions.shape}")
+        if n and (actions.min() < 0 or actions.max() > 6):
+            raise ValueError(f"unknown action among {actions.tolist()}: actions are 0 to 6")
+        result = StepResult(
+            np.zeros(n, dtype=np.float64),
+            np.zeros(n, dtype=np.bool_),
+            np.zeros(n, dtype=np.bool_),
+            np.zeros(n, dtype=np.bool_),
+        )
+        used = np.zeros(n, dtype=np.int64)
+        status = np.zeros(n, dtype=np.int8)
+        _step(
+            actions,
+            self.cells,
+            self.enc,
+            self.opaque,
+            self.heights,
+            self.obj_enc,
+            self.contains,
+            self.agent,
+            self.carrying,
+            self.carried_enc,
+            self.step_count,
+            self.max_steps,
+            self.limit,
+            self.target,
+            self.moving,
+            self.goal_room,
+            self.draws,
+            _DIRS,
+            *result,
+            used,
+            status,
+        )
+        if status.any():
+            i = int(np.flatnonzero(status)[0])
+            raise RuntimeError(f"environment {i}: {_ERRORS[int(status[i])]}")
+        for i in np.flatnonzero(result.goal_moved):
+            self.moved[i] = True
+            self._advance_rng(int(i), int(used[i]))
+        return result
+
+    def _advance_rng(self, n: int, tries: int) -> None:
+        """The generator's draws of Task 3's move: the room, then ``tries`` cells."""
+        rng = self._rngs[n]
+        assert rng is not None
+        choices, (x0, x1, y0, y1) = self._moves[n]
+        rng.integers(0, choices)
+        for _ in range(tries):
+            rng.integers(x0, x1)
+            rng.integers(y0, y1)
+
+    # ----------------------------------------------------------- observation
+    def images(self) -> np.ndarray:
+        """(N, 7, 7, 3) uint8: each environment's ``gen_obs()["image"]`` in this state."""
+        if np.any(self.view_sizes != VIEW_SIZE):
+            raise ValueError(f"only agent_view_size={VIEW_SIZE} is supported")
+        out = np.empty((len(self), VIEW_SIZE, VIEW_SIZE, 3), dtype=np.uint8)
+        _observe(
+            self.enc,
+            self.opaque,
+            self.heights,
+            self.agent,
+            self.carried_enc,
+            self.see_through,
+            _DIRS,
+            out,
+        )
+        return out
+
+    # ------------------------------------------------------------ read back
+    def objects(self, n: int) -> list[Any]:
+        """The minigrid objects of environment ``n`` as loaded, indexed by id."""
+        return self._objects[n]
+
+    def ids(self, n: int) -> np.ndarray:
+        """(width, height) int32: the id of the object in each cell (0: empty)."""
+        w = int(self.widths[n])
+        hp = int(self.heights[n])
+        h = hp - 2 * PAD
+        padded = self.cells[n, : (w + 2 * PAD) * hp].reshape(w + 2 * PAD, hp)
+        return padded[PAD : PAD + w, PAD : PAD + h].copy()
+
+    def rng_state(self, n: int) -> dict[str, Any] | None:
+        """The state minigrid's generator has after the draws made so far (Task 3's
+        move is the only step rule that draws); None for environments without it."""
+        rng = self._rngs[n]
+        return None if rng is None else rng.bit_generator.state
+
+    def state(self, n: int) -> dict[str, Any]:
+        """Environment ``n`` in the form :func:`grid_state` reads from minigrid."""
+        ids = self.ids(n)
+        obj_enc, contains = self.obj_enc[n], self.contains[n]
+        held = int(self.carrying[n])
+        inner = contains[ids]
+        return {
+            "grid": np.where((ids == 0)[..., None], _EMPTY_CELL, obj_enc[ids]),
+            "contents": np.where((inner == 0)[..., None], 0, obj_enc[inner]).astype(np.uint8),
+            "agent": self.agent[n].copy(),
+            "carrying": obj_enc[held].copy(),
+            "carried_contents": obj_enc[contains[held]].copy(),
+            "step_count": int(self.step_count[n]),
+            "goal_moved": bool(self.moved[n]),
+        }
+
+
+_EMPTY_CELL = np.array([_EMPTY, 0, 0], dtype=np.uint8)
+
+
+def grid_state(env: gym.Env) -> dict[str, Any]:
+    """A minigrid environment's step state, read from its objects: the grid as
+    ``Grid.encode()`` gives it, each box's contents (zeros where there are none), the
+    agent's (x, y, direction), what it carries and what that contains (zeros for
+    nothing), the step count and whether Task 3's goal has moved."""
+    base = env.unwrapped
+    grid = base.grid
+    contents = np.zeros((grid.width, grid.height, 3), dtype=np.uint8)
+    for y in range(grid.height):
+        for x in range(grid.width):
+            cell = grid.get(x, y)
+            if isinstance(cell, Box) and cell.contains is not None:
+                contents[x, y] = cell.contains.encode()
+    carried = base.carrying
+    inner = getattr(carried, "contains", None) if isinstance(carried, Box) else None
+    x, y = base.agent_pos
+    return {
+        "grid": grid.encode(),
+        "contents": contents,
+        "agent": np.array([x, y, base.agent_dir], dtype=np.int64),
+        "carrying": np.array(carried.encode() if carried else (0, 0, 0), dtype=np.uint8),
+        "carried_contents": np.array(inner.encode() if inner else (0, 0, 0), dtype=np.uint8),
+        "step_count": int(base.step_count),
+        "goal_moved": getattr(base, "goal_move", None) is not None,
+    }
+
+
+__all__ = ["CompiledGrids", "StepResult", "grid_state"]
