@@ -231,3 +231,30 @@ def test_reload_grows_the_batch() -> None:
         big.step(action)
         _assert_same(compiled, 0, small[0], "kept, stepped")
         _assert_same(compiled, 1, big, "loaded, stepped")
+
+
+def test_stepping_on_after_the_end() -> None:
+    """Without a reset, minigrid keeps stepping: holding the goal wins again on every
+    pickup (ObstructedMazeEnv checks what is carried), on no other action, and
+    truncation keeps being reported."""
+    envs = [make_env("1dlhb") for _ in range(2)]
+    for env in envs:
+        env.reset(seed=7)
+    compiled = CompiledGrids(envs)
+    planner = PrivilegedPlanner(envs[0])
+    won = 0
+    for tick in range(400):
+        action = (0, 2, 3, 5, 4, 3, 1, 3)[tick % 8] if won else planner.act()
+        actions = [action, (2, 0, 5, 3)[tick % 4]]
+        result = compiled.step(actions)
+        for n, env in enumerate(envs):
+            _, reward, terminated, truncated, _ = env.step(actions[n])
+            where = f"env {n} tick {tick}"
+            assert result.reward[n] == reward, where
+            assert result.terminated[n] == terminated, where
+            assert result.truncated[n] == truncated, where
+            _assert_same(compiled, n, env, where)
+            if n == 0 and terminated:
+                won += 1
+    assert won > 10  # the first win and the pickups after it
+    assert result.truncated.all()  # 400 steps, past 1Dlhb's 288

@@ -183,6 +183,9 @@ def _step(
             term = True
         moved = False
         # MovingGoalTask.step: once, on first entering the goal's room, unless won.
+        # Its checks are kept as they are, though in Task 3's layouts neither bites:
+        # the agent enters by moving, not by a winning pickup, and a cell of the
+        # neighbouring room can hold the agent only in a doorway, which its door fills.
         if moving[n] and not term:
             ax, ay = agent[n, 0], agent[n, 1]
             if goal_room[n, (ax + PAD) * hp + ay + PAD]:
