@@ -15,9 +15,9 @@ State, per environment, in the wall-padded layout of
 ``(x + PAD) * (height + 2 * PAD) + y + PAD``), so that the observation kernel of
 :mod:`kix_cli.envs.compiled_view` reads it as it is (:meth:`CompiledGrids.images`):
 
-* every object gets an integer id at load (1, 2, ... in grid order, then box contents,
-  then what the agent carries; 0 is nothing) and ``objects(n)[id]`` is the minigrid
-  object behind it, so callers can map back;
+* every object gets an integer id at load (1, 2, ... in the grid's order, then what
+  the agent carries, then box contents; 0 is nothing), kept for the episode, and
+  ``objects(n)[id]`` is the minigrid object behind it, so callers can map back;
 * per cell: the id of the object there, its encoding (type, colour, state) and whether
   it blocks sight; per object: its encoding and the id of what it contains;
 * the agent's (x, y, direction), the id it carries, the step count and limits, the id
@@ -329,7 +329,7 @@ def _read(env: gym.Env) -> _Loaded:
             cells[(x + PAD) * hp + y + PAD] = number(grid.get(x, y))
     carrying = number(base.carrying)
     contains = [0] * len(objects)
-    # Box contents (and theirs) after everything in view, so grid ids come first.
+    # Box contents (and theirs) last: they are numbered as the boxes are met.
     i = 1
     while i < len(objects):
         obj = objects[i]
@@ -504,7 +504,11 @@ class CompiledGrids:
 
     # -------------------------------------------------------------------- step
     def step(self, actions: np.ndarray | Sequence[int]) -> StepResult:
-        """Advance every environment by its action (0-6, minigrid's ``Actions``)."""
+        """Advance every environment by its action (0-6, minigrid's ``Actions``).
+
+        Bad actions are refused before anything moves. Raises RuntimeError where
+        minigrid would raise (Task 3's goal with nowhere to go).
+        """
         actions = np.asarray(actions, dtype=np.int64)
         n = len(self)
         if actions.shape != (n,):
