@@ -48,15 +48,17 @@ from typing import Any, NamedTuple
 import gymnasium as gym
 import numba
 import numpy as np
+from kix_registry.state import InteractionState
 from minigrid.core.constants import DIR_TO_VEC, OBJECT_TO_IDX
 from minigrid.core.world_object import Ball, Box, Door, Floor, Goal, Key, Lava, Wall
 from minigrid.envs.obstructedmaze import ObstructedMazeEnv
 from minigrid.minigrid_env import MiniGridEnv
 
+from kix_cli.envs import compiled_obs
 from kix_cli.envs.compiled_view import _observe
-from kix_cli.envs.fast_view import PAD
+from kix_cli.envs.fast_view import PAD, FastObservationWrapper
 from kix_cli.envs.tasks import MovingGoalTask
-from kix_cli.knowledge.view import VIEW_SIZE
+from kix_cli.knowledge.view import VIEW_SIZE, ObjectViewWrapper
 
 _DIRS = np.asarray(DIR_TO_VEC, dtype=np.int64)  # (4, 2): east, south, west, north
 _EMPTY = OBJECT_TO_IDX["empty"]
@@ -225,6 +227,17 @@ def _step(
         goal_moved[n] = moved
 
 
+class Observations(NamedTuple):
+    """What :meth:`CompiledGrids.observations` returns: ``FastObservationWrapper``'s
+    observation dict for every environment, as batch arrays."""
+
+    image: np.ndarray  # (N, 7, 7, 3) uint8
+    direction: np.ndarray  # (N,) int64
+    object_ids: np.ndarray  # (N, 7, 7) int32
+    carried_id: np.ndarray  # (N,) int32
+    mission: list[str]
+
+
 class StepResult(NamedTuple):
     """What one :meth:`CompiledGrids.step` returns, one entry per environment."""
 
@@ -257,6 +270,9 @@ class _Loaded(NamedTuple):
     rng: np.random.Generator | None
     see_through: bool
     view_size: int
+    mission: str
+    identities: np.ndarray  # (objects + 1,) int32: identity given so far, -1 for none
+    next_identity: int
 
 
 def _base(env: gym.Env) -> tuple[MiniGridEnv, int | None]:
@@ -300,6 +316,27 @@ def _rules(base: MiniGridEnv) -> tuple[bool, bool]:
     )
 
 
+def _identities(env: gym.Env, objects: list[Any]) -> tuple[np.ndarray, int]:
+    """The identities an observation wrapper in ``env`` has given ``objects`` this
+    episode (-1 for none) and the next one it would give; none given without one."""
+    given = np.full(len(objects), -1, dtype=np.int32)
+    given[0] = 0
+    layer: Any = env
+    while isinstance(layer, gym.Wrapper):
+        if isinstance(layer, FastObservationWrapper):
+            next_identity = layer._next_identity
+            break
+        if isinstance(layer, ObjectViewWrapper):
+            next_identity = len(layer.identities._ids) + 1
+            break
+        layer = layer.env
+    else:
+        return given, 1
+    for i, obj in enumerate(objects[1:], start=1):
+        given[i] = layer.identity_of(obj) or -1
+    return given, next_identity
+
+
 def _read(env: gym.Env) -> _Loaded:
     base, time_limit = _base(env)
     wins, moves = _rules(base)
@@ -340,6 +377,10 @@ def _read(env: gym.Env) -> _Loaded:
     obj_enc = np.zeros((len(objects), 3), dtype=np.uint8)
     for i, obj in enumerate(objects[1:], start=1):
         obj_enc[i] = obj.encode()
+        if compiled_obs.nesting(contains, i) > compiled_obs.MAX_NESTING:
+            deep = compiled_obs.MAX_NESTING
+            raise ValueError(f"boxes nested more than {deep} deep have no description code")
+    identities, next_identity = _identities(env, objects)
     max_steps = int(base.max_steps)
     limit = max_steps if time_limit is None else min(max_steps, int(time_limit))
     target = 0
@@ -396,6 +437,9 @@ def _read(env: gym.Env) -> _Loaded:
         rng=rng,
         see_through=bool(base.see_through_walls),
         view_size=int(base.agent_view_size),
+        mission=base.mission,
+        identities=identities,
+        next_identity=next_identity,
     )
 
 
@@ -405,6 +449,13 @@ class CompiledGrids:
     ``CompiledGrids(envs)`` loads every environment as it is now (reset them first);
     :meth:`load` reloads one after minigrid has reset it. The compiled state is a copy:
     :meth:`step` does not touch the minigrid environments.
+
+    Object identities (:meth:`observations`) are given as ``FastObservationWrapper``
+    gives them when it observes every state: a state :meth:`step` leaves behind
+    without an :meth:`observations` call is observed before the next step, so the
+    numbering does not depend on which states the caller looked at. A load starts
+    the numbering afresh, or goes on with the one of an observation wrapper
+    (``FastObservationWrapper``, ``ObjectViewWrapper``) found in the environment.
     """
 
     def __init__(self, envs: Sequence[gym.Env]) -> None:
@@ -433,12 +484,15 @@ class CompiledGrids:
         self.goal_room = np.zeros((n, size), dtype=np.bool_)
         self.obj_enc = np.zeros((n, capacity, 3), dtype=np.uint8)
         self.contains = np.zeros((n, capacity), dtype=np.int32)
+        self.ident = np.full((n, capacity), -1, dtype=np.int32)  # per id, -1: not seen
+        self.ident[:, 0] = 0
         if self._size:
             s, c = self._size, self._capacity
             for name in ("cells", "enc", "opaque", "goal_room"):
                 getattr(self, name)[:, :s] = old[name]
             self.obj_enc[:, :c] = old["obj_enc"]
             self.contains[:, :c] = old["contains"]
+            self.ident[:, :c] = old["ident"]
         else:
             self.widths = np.zeros(n, dtype=np.int64)
             self.heights = np.zeros(n, dtype=np.int64)  # padded heights
@@ -454,6 +508,10 @@ class CompiledGrids:
             self.draws = np.zeros((n, _MOVE_TRIES, 2), dtype=np.int64)
             self.see_through = np.zeros(n, dtype=np.bool_)
             self.view_sizes = np.zeros(n, dtype=np.int64)
+            self.object_counts = np.zeros(n, dtype=np.int64)  # ids 1 .. count - 1
+            self.next_identity = np.ones(n, dtype=np.int32)
+            self.observed = np.zeros(n, dtype=np.bool_)  # identities given for this state
+            self.missions = [""] * n
         self._size, self._capacity = size, capacity
 
     def load(self, n: int, env: gym.Env) -> None:
@@ -470,6 +528,12 @@ class CompiledGrids:
         self.obj_enc[n, :objects] = loaded.obj_enc
         self.contains[n] = 0
         self.contains[n, :objects] = loaded.contains
+        self.ident[n] = -1
+        self.ident[n, :objects] = loaded.identities
+        self.next_identity[n] = loaded.next_identity
+        self.observed[n] = False
+        self.object_counts[n] = objects
+        self.missions[n] = loaded.mission
         hp = loaded.height + 2 * PAD
         for x in range(loaded.width):
             k = (x + PAD) * hp + PAD
@@ -521,6 +585,8 @@ class CompiledGrids:
             np.zeros(n, dtype=np.bool_),
             np.zeros(n, dtype=np.bool_),
         )
+        if not self.observed.all():
+            self._observe(~self.observed)
         used = np.zeros(n, dtype=np.int64)
         status = np.zeros(n, dtype=np.int8)
         _step(
@@ -546,6 +612,7 @@ class CompiledGrids:
             used,
             status,
         )
+        self.observed[:] = False
         if status.any():
             i = int(np.flatnonzero(status)[0])
             raise RuntimeError(f"environment {i}: {_ERRORS[int(status[i])]}")
@@ -581,6 +648,127 @@ class CompiledGrids:
             out,
         )
         return out
+
+    def _observe(self, active: np.ndarray) -> Observations:
+        """Run the observation kernel on the ``active`` environments (the others'
+        rows of the result are left as allocated)."""
+        if np.any(self.view_sizes != VIEW_SIZE):
+            raise ValueError(f"only agent_view_size={VIEW_SIZE} is supported")
+        n = len(self)
+        image = np.empty((n, VIEW_SIZE, VIEW_SIZE, 3), dtype=np.uint8)
+        object_ids = np.empty((n, VIEW_SIZE, VIEW_SIZE), dtype=np.int32)
+        carried_id = np.empty(n, dtype=np.int32)
+        compiled_obs.observe(
+            active,
+            self.cells,
+            self.enc,
+            self.opaque,
+            self.heights,
+            self.agent,
+            self.carrying,
+            self.carried_enc,
+            self.obj_enc,
+            self.ident,
+            self.next_identity,
+            self.see_through,
+            _DIRS,
+            image,
+            object_ids,
+            carried_id,
+        )
+        self.observed |= active
+        return Observations(image, self.agent[:, 2].copy(), object_ids, carried_id, self.missions)
+
+    def observations(self) -> Observations:
+        """Every environment's observation in this state, one compiled call: the image,
+        direction, ``object_ids`` and ``carried_id`` of ``FastObservationWrapper``,
+        identities given to objects seen for the first time as it gives them."""
+        return self._observe(np.ones(len(self), dtype=np.bool_))
+
+    def observation_dicts(self) -> list[dict[str, Any]]:
+        """:meth:`observations` as one ``FastObservationWrapper.observation()`` dict
+        per environment (the arrays are views into the batch's)."""
+        obs = self.observations()
+        return [
+            {
+                "image": obs.image[n],
+                "direction": obs.direction[n],
+                "mission": obs.mission[n],
+                "object_ids": obs.object_ids[n],
+                "carried_id": obs.carried_id[n],
+            }
+            for n in range(len(self))
+        ]
+
+    def identity(self, n: int, obj: int) -> int:
+        """The identity object id ``obj`` of environment ``n`` has been given this
+        episode, 0 if it has not been seen (``FastObservationWrapper.identity_of``)."""
+        return max(int(self.ident[n, obj]), 0)
+
+    def object_id(self, n: int, identity: int) -> int:
+        """The object id behind an identity of environment ``n``'s episode, 0 for none
+        (``FastObservationWrapper.object_of``)."""
+        if identity <= 0:
+            return 0
+        found = np.flatnonzero(self.ident[n, : self.object_counts[n]] == identity)
+        return int(found[0]) if found.size else 0
+
+    # ----------------------------------------------------------- interaction
+    def snapshots(
+        self,
+        envs: np.ndarray | Sequence[int],
+        targets: np.ndarray | Sequence[int],
+        previous: np.ndarray | Sequence[InteractionState | None] | None = None,
+    ) -> np.ndarray:
+        """(Q, 16) int64: one row of ``compiled_obs.SNAPSHOT_FIELDS`` per pair of
+        environment ``envs[q]`` and target object id ``targets[q]``, one compiled call.
+
+        ``previous`` gives each pair's last snapshot (or its ``cell_pos`` as a (Q, 2)
+        array, -1 for none), whose ``cell_pos`` is kept once the target has left the
+        grid. :meth:`interaction_states` converts the rows losslessly.
+        """
+        envs = np.asarray(envs, dtype=np.int64)
+        targets = np.asarray(targets, dtype=np.int32)
+        count = len(envs)
+        if envs.shape != (count,) or targets.shape != (count,):
+            raise ValueError("envs and targets must be one-dimensional and of one length")
+        if count and (envs.min() < 0 or envs.max() >= len(self)):
+            raise ValueError(f"environment index out of range among {envs.tolist()}")
+        if count and (targets.min() < 1 or np.any(targets >= self.object_counts[envs])):
+            # Id 0 is no object: from_env would take an empty cell for the target.
+            raise ValueError(f"targets must be object ids of their environment: {targets}")
+        if previous is None:
+            cells = np.full((count, 2), -1, dtype=np.int64)
+        elif isinstance(previous, np.ndarray):
+            cells = np.asarray(previous, dtype=np.int64).reshape(count, 2)
+        else:
+            cells = compiled_obs.previous_cells(previous)
+        out = np.empty((count, len(compiled_obs.SNAPSHOT_FIELDS)), dtype=np.int64)
+        compiled_obs.snapshot(
+            envs,
+            targets,
+            cells,
+            self.cells,
+            self.widths,
+            self.heights,
+            self.agent,
+            self.carrying,
+            self.obj_enc,
+            self.contains,
+            _DIRS,
+            out,
+        )
+        return out
+
+    def interaction_states(
+        self,
+        envs: np.ndarray | Sequence[int],
+        targets: np.ndarray | Sequence[int],
+        previous: Sequence[InteractionState | None] | None = None,
+    ) -> list[InteractionState]:
+        """``InteractionState.from_env(env, target, previous)`` for every pair of
+        environment and target object id (see :meth:`snapshots`), from the arrays."""
+        return compiled_obs.interaction_states(self.snapshots(envs, targets, previous))
 
     # ------------------------------------------------------------ read back
     def objects(self, n: int) -> list[Any]:
@@ -648,4 +836,4 @@ def grid_state(env: gym.Env) -> dict[str, Any]:
     }
 
 
-__all__ = ["CompiledGrids", "StepResult", "grid_state"]
+__all__ = ["CompiledGrids", "Observations", "StepResult", "grid_state"]
