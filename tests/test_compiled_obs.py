@@ -339,3 +339,42 @@ def test_nested_boxes_and_refusals() -> None:
     base.grid.set(4, 4, deep)
     with pytest.raises(ValueError, match="nested more than 5"):
         CompiledGrids([env])
+
+
+def test_carried_identity_follows_the_view() -> None:
+    """An object carried from the start and never seen gets its identity after the
+    view's new ones, as the wrapper gives it."""
+    ref = FastObservationWrapper(gym.make("MiniGrid-Empty-8x8-v0"))
+    ref.reset(seed=0)
+    base = ref.unwrapped
+    base.agent_pos, base.agent_dir = (1, 1), 0
+    base.grid.set(3, 1, Ball("blue"))
+    base.grid.set(2, 2, Box("red", contains=Key("green")))
+    base.carrying = Key("yellow")
+    ref.resync()
+    compiled = CompiledGrids([ref])
+    got = compiled.observation_dicts()[0]
+    expected = ref.observation()
+    _assert_same_obs(got, expected, "carrying from the start")
+    assert int(expected["carried_id"]) == 3  # after the ball and the box
+
+
+def test_growing_the_batch_keeps_identities() -> None:
+    """Loading a bigger grid into a batch sized for smaller ones keeps the other
+    environments' identities and the numbering they go on with."""
+    refs = [FastObservationWrapper(make_env("1dlhb")) for _ in range(2)]
+    for seed, ref in enumerate(refs):
+        ref.reset(seed=seed)
+    compiled = CompiledGrids([ref.env for ref in refs])
+    actions = np.random.default_rng(1).choice(7, size=(200, 2), p=_BIAS).tolist()
+    for tick, pair in enumerate(actions):
+        if tick == 100:
+            big = FastObservationWrapper(make_env("full"))
+            big.reset(seed=3)
+            compiled.load(1, big)
+            refs[1] = big
+        compiled.step(pair)
+        got = compiled.observation_dicts()
+        for n, (ref, action) in enumerate(zip(refs, pair)):
+            _assert_same_obs(got[n], ref.step(action)[0], f"env {n} tick {tick}")
+    assert int(compiled.next_identity[0]) > 2  # env 0 had identities to keep
