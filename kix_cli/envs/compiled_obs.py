@@ -26,6 +26,7 @@ arrays of :class:`~kix_cli.envs.compiled_step.CompiledGrids`:
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from types import SimpleNamespace
 
@@ -256,37 +257,68 @@ def describe(code: int) -> ObjectInfo | None:
     return info
 
 
+_NONE = (-1, -1)
+
+
 def previous_cells(previous: Sequence[InteractionState | None]) -> np.ndarray:
     """(Q, 2) int64: each previous snapshot's ``cell_pos`` (-1, -1 for None)."""
-    out = np.full((len(previous), 2), -1, dtype=np.int64)
-    for q, state in enumerate(previous):
-        if state is not None and state.cell_pos is not None:
-            out[q] = state.cell_pos
-    return out
+    cells = [_NONE if s is None or s.cell_pos is None else s.cell_pos for s in previous]
+    return np.array(cells, dtype=np.int64).reshape(len(cells), 2)
+
+
+_FIELDS = (
+    "agent_pos",
+    "agent_dir",
+    "front_pos",
+    "front",
+    "carrying",
+    "target",
+    "target_pos",
+    "target_carried",
+    "target_in_front",
+    "cell_pos",
+    "cell",
+    "front_next_to_door",
+)
+# A frozen dataclass's __init__ sets each field through object.__setattr__, which is
+# most of a snapshot's cost; filling the instance's __dict__ gives the same object
+# (fields, equality, hash, repr) in 40% of the time. Only where that holds: a
+# dataclass with exactly these fields in its __dict__ and nothing run after __init__.
+_FILL = (
+    dataclasses.is_dataclass(InteractionState)
+    and tuple(f.name for f in dataclasses.fields(InteractionState)) == _FIELDS
+    and not hasattr(InteractionState, "__post_init__")
+    and not hasattr(InteractionState, "__slots__")
+)
 
 
 def interaction_states(rows: np.ndarray) -> list[InteractionState]:
     """Snapshot rows as :class:`InteractionState`, field for field (lossless)."""
     info = _INFOS.get
+    new = object.__new__
     states = []
     for row in rows.tolist():
         ax, ay, d, fx, fy, front, held, target, tx, ty, tc, tf, cx, cy, cell, door = row
-        states.append(
-            InteractionState(
-                agent_pos=(ax, ay),
-                agent_dir=d,
-                front_pos=(fx, fy),
-                front=info(front) or describe(front),
-                carrying=info(held) or describe(held),
-                target=info(target) or describe(target),
-                target_pos=None if tx < 0 else (tx, ty),
-                target_carried=tc == 1,
-                target_in_front=tf == 1,
-                cell_pos=None if cx < 0 else (cx, cy),
-                cell=(info(cell) or describe(cell)) if cx >= 0 else None,
-                front_next_to_door=door == 1,
-            )
-        )
+        fields = {
+            "agent_pos": (ax, ay),
+            "agent_dir": d,
+            "front_pos": (fx, fy),
+            "front": info(front) or describe(front),
+            "carrying": info(held) or describe(held),
+            "target": info(target) or describe(target),
+            "target_pos": None if tx < 0 else (tx, ty),
+            "target_carried": tc == 1,
+            "target_in_front": tf == 1,
+            "cell_pos": None if cx < 0 else (cx, cy),
+            "cell": (info(cell) or describe(cell)) if cx >= 0 else None,
+            "front_next_to_door": door == 1,
+        }
+        if _FILL:
+            state = new(InteractionState)
+            state.__dict__.update(fields)
+        else:
+            state = InteractionState(**fields)
+        states.append(state)
     return states
 
 
