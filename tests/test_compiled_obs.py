@@ -21,6 +21,7 @@ happened, so a quiet run cannot pass for a checked one.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 from collections import Counter
 from typing import Any
 
@@ -31,6 +32,7 @@ from kix_registry.state import InteractionState, ObjectInfo
 from minigrid.core.constants import OBJECT_TO_IDX
 from minigrid.core.world_object import Ball, Box, Door, Key
 
+from kix_cli.envs import compiled_obs
 from kix_cli.envs.catalog import ENVS, make_env
 from kix_cli.envs.compiled_obs import SNAPSHOT_FIELDS
 from kix_cli.envs.compiled_step import CompiledGrids
@@ -293,9 +295,10 @@ def test_numbering_without_observations() -> None:
     assert int(compiled.next_identity.min()) > 8
 
 
-def test_nested_boxes_and_refusals() -> None:
+def test_nested_boxes_and_refusals(monkeypatch: pytest.MonkeyPatch) -> None:
     """A box within a box is described to the bottom; targets that are no object,
-    and boxes nested past what a description holds, are refused."""
+    and boxes nested past what a description holds, are refused. The snapshots are
+    InteractionState's in every way (equality, hash, repr), built either way."""
     env = gym.make("MiniGrid-Empty-8x8-v0")
     env.reset(seed=0)
     base = env.unwrapped
@@ -310,8 +313,15 @@ def test_nested_boxes_and_refusals() -> None:
     objects = compiled.objects(0)
     targets = list(range(1, int(compiled.object_counts[0])))
     states = compiled.interaction_states([0] * len(targets), targets)
-    for target, state in zip(targets, states):
-        assert state == InteractionState.from_env(env, objects[target]), target
+    monkeypatch.setattr(compiled_obs, "_FILL", False)  # through InteractionState(...)
+    built = compiled.interaction_states([0] * len(targets), targets)
+    for target, state, other in zip(targets, states, built):
+        expected = InteractionState.from_env(env, objects[target])
+        assert state == expected == other, target
+        assert hash(state) == hash(expected) and repr(state) == repr(expected), target
+        assert type(state) is InteractionState
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            state.agent_dir = 3  # type: ignore[misc]
     outer_state = states[objects.index(outer) - 1]
     assert outer_state.target == ObjectInfo(
         "box", "red", contains=ObjectInfo("box", "green", contains=ObjectInfo("key", "yellow"))
