@@ -689,15 +689,16 @@ class CompiledGrids:
         """:meth:`observations` as one ``FastObservationWrapper.observation()`` dict
         per environment (the arrays are views into the batch's)."""
         obs = self.observations()
+        # Iterating an array gives its rows (views) and scalars faster than indexing.
         return [
             {
-                "image": obs.image[n],
-                "direction": obs.direction[n],
-                "mission": obs.mission[n],
-                "object_ids": obs.object_ids[n],
-                "carried_id": obs.carried_id[n],
+                "image": image,
+                "direction": direction,
+                "mission": mission,
+                "object_ids": ids,
+                "carried_id": carried,
             }
-            for n in range(len(self))
+            for image, direction, ids, carried, mission in zip(*obs)
         ]
 
     def identity(self, n: int, obj: int) -> int:
