@@ -32,6 +32,10 @@ that is free when the move happens. A copy of the generator kept per environment
 advanced by the draws the move used (:meth:`CompiledGrids.rng_state`), so a later
 unseeded reset can start where minigrid's would.
 
+:meth:`CompiledGrids.observations` and :meth:`CompiledGrids.interaction_states` give
+the agent's observation dict (object identities included) and the skills'
+``InteractionState`` from the same arrays (:mod:`kix_cli.envs.compiled_obs`).
+
 minigrid stays the reference and keeps doing resets: reset it, then :meth:`load` the
 environment again. :func:`grid_state` reads a minigrid environment into the form
 :meth:`CompiledGrids.state` gives, which ``tests/test_compiled_step.py`` compares
