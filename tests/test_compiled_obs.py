@@ -349,6 +349,17 @@ def test_nested_boxes_and_refusals(monkeypatch: pytest.MonkeyPatch) -> None:
     base.grid.set(4, 4, deep)
     with pytest.raises(ValueError, match="nested more than 5"):
         CompiledGrids([env])
+    # Other view sizes step as before; only their observations are refused.
+    narrow = gym.make("MiniGrid-Empty-5x5-v0", agent_view_size=5)
+    narrow.reset(seed=0)
+    compiled = CompiledGrids([narrow])
+    compiled.step([2])
+    narrow.step(2)
+    assert compiled.interaction_states([0], [1])[0] == InteractionState.from_env(
+        narrow, compiled.objects(0)[1]
+    )
+    with pytest.raises(ValueError, match="agent_view_size=7"):
+        compiled.observations()
 
 
 def test_carried_identity_follows_the_view() -> None:

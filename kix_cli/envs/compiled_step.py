@@ -460,6 +460,8 @@ class CompiledGrids:
     numbering does not depend on which states the caller looked at. A load starts
     the numbering afresh, or goes on with the one of an observation wrapper
     (``FastObservationWrapper``, ``ObjectViewWrapper``) found in the environment.
+    Observations are for 7x7 views only; environments with other view sizes step
+    and give snapshots, without identities.
     """
 
     def __init__(self, envs: Sequence[gym.Env]) -> None:
@@ -590,7 +592,8 @@ class CompiledGrids:
             np.zeros(n, dtype=np.bool_),
         )
         if not self.observed.all():
-            self._observe(~self.observed)
+            # Identities exist for 7x7 views only; other environments just step.
+            self._observe(~self.observed & (self.view_sizes == VIEW_SIZE))
         used = np.zeros(n, dtype=np.int64)
         status = np.zeros(n, dtype=np.int8)
         _step(
@@ -656,8 +659,6 @@ class CompiledGrids:
     def _observe(self, active: np.ndarray) -> Observations:
         """Run the observation kernel on the ``active`` environments (the others'
         rows of the result are left as allocated)."""
-        if np.any(self.view_sizes != VIEW_SIZE):
-            raise ValueError(f"only agent_view_size={VIEW_SIZE} is supported")
         n = len(self)
         image = np.empty((n, VIEW_SIZE, VIEW_SIZE, 3), dtype=np.uint8)
         object_ids = np.empty((n, VIEW_SIZE, VIEW_SIZE), dtype=np.int32)
@@ -687,6 +688,8 @@ class CompiledGrids:
         """Every environment's observation in this state, one compiled call: the image,
         direction, ``object_ids`` and ``carried_id`` of ``FastObservationWrapper``,
         identities given to objects seen for the first time as it gives them."""
+        if np.any(self.view_sizes != VIEW_SIZE):
+            raise ValueError(f"only agent_view_size={VIEW_SIZE} is supported")
         return self._observe(np.ones(len(self), dtype=np.bool_))
 
     def observation_dicts(self) -> list[dict[str, Any]]:
