@@ -295,6 +295,44 @@ def test_numbering_without_observations() -> None:
     assert int(compiled.next_identity.min()) > 8
 
 
+class _Sparse(FastObservationWrapper):
+    """The wrapper observing only the states :meth:`observe` is called on."""
+
+    def observation(self) -> Any:  # type: ignore[override]
+        return None
+
+    def observe(self) -> dict[str, Any]:
+        return FastObservationWrapper.observation(self)
+
+
+def test_numbering_over_the_observed_states_only() -> None:
+    """With observe_every_state off, identities are given over the states observed,
+    as a wrapper that observes only those gives them (and differ from the numbering
+    over every state)."""
+    names = ("full", "task2")
+    sparse = [_Sparse(make_env(name)) for name in names]
+    every = [FastObservationWrapper(make_env(name)) for name in names]
+    for seed, (ref, other) in enumerate(zip(sparse, every)):
+        ref.reset(seed=seed)
+        ref.observe()
+        other.reset(seed=seed)
+    compiled = CompiledGrids([ref.env for ref in sparse], observe_every_state=False)
+    compiled.observations()  # the reset states, which the wrappers observed
+    rng = np.random.default_rng(0)
+    differ = 0
+    for tick in range(300):
+        actions = rng.choice(7, size=len(names), p=_BIAS).tolist()
+        compiled.step(actions)
+        full = [other.step(action)[0] for other, action in zip(every, actions)]
+        for ref, action in zip(sparse, actions):
+            ref.step(action)
+        if tick % 50 == 49:
+            for n, got in enumerate(compiled.observation_dicts()):
+                _assert_same_obs(got, sparse[n].observe(), f"env {n} tick {tick}")
+                differ += not np.array_equal(got["object_ids"], full[n]["object_ids"])
+    assert differ > 0
+
+
 def test_nested_boxes_and_refusals(monkeypatch: pytest.MonkeyPatch) -> None:
     """A box within a box is described to the bottom; targets that are no object,
     and boxes nested past what a description holds, are refused. The snapshots are

@@ -457,14 +457,18 @@ class CompiledGrids:
     Object identities (:meth:`observations`) are given as ``FastObservationWrapper``
     gives them when it observes every state: a state :meth:`step` leaves behind
     without an :meth:`observations` call is observed before the next step, so the
-    numbering does not depend on which states the caller looked at. A load starts
+    numbering does not depend on which states the caller looked at. With
+    ``observe_every_state=False`` that is left out (a caller that only steps pays no
+    observation): identities are then given over the states :meth:`observations`
+    is called on, as a wrapper observing only those would give them. A load starts
     the numbering afresh, or goes on with the one of an observation wrapper
     (``FastObservationWrapper``, ``ObjectViewWrapper``) found in the environment.
     Observations are for 7x7 views only; environments with other view sizes step
     and give snapshots, without identities.
     """
 
-    def __init__(self, envs: Sequence[gym.Env]) -> None:
+    def __init__(self, envs: Sequence[gym.Env], observe_every_state: bool = True) -> None:
+        self.observe_every_state = observe_every_state
         n = len(envs)
         self._size = 0
         self._capacity = 0
@@ -591,7 +595,7 @@ class CompiledGrids:
             np.zeros(n, dtype=np.bool_),
             np.zeros(n, dtype=np.bool_),
         )
-        if not self.observed.all():
+        if self.observe_every_state and not self.observed.all():
             # Identities exist for 7x7 views only; other environments just step.
             self._observe(~self.observed & (self.view_sizes == VIEW_SIZE))
         used = np.zeros(n, dtype=np.int64)
