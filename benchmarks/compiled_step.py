@@ -7,8 +7,11 @@ resets through each of:
 * minigrid: ``env.step`` of the gymnasium environment (its ``gen_obs`` included);
 * minigrid + fast view: ``FastObservationWrapper.step`` (minigrid's step logic, the
   image and object identities from the synced arrays: today's collection path);
-* compiled step: ``CompiledGrids.step`` (no observation);
+* compiled step: ``CompiledGrids.step`` (no observation: ``observe_every_state``
+  off, so no state is observed for the object identities);
 * compiled step + image: ``CompiledGrids.step`` then ``CompiledGrids.images``.
+
+``benchmarks/compiled_obs.py`` times the observation dict with the identities.
 
 Resets and loading are outside the timed loop. Rounds alternate the variants
 (A B C D A B C D ...); each figure is the best of the rounds, in process_time µs per
@@ -54,7 +57,8 @@ def _round(batch: int, actions: np.ndarray, variant: str) -> float:
         envs = [FastObservationWrapper(env) for env in envs]
     for seed, env in enumerate(envs):
         env.reset(seed=seed)
-    grids = CompiledGrids(envs) if variant.startswith("compiled") else None
+    compiled = variant.startswith("compiled")
+    grids = CompiledGrids(envs, observe_every_state=False) if compiled else None
     start = time.process_time()
     if grids is None:
         _minigrid(envs, actions)
