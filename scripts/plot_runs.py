@@ -1,13 +1,16 @@
 """Draw several runs' training success against frames, one line each.
 
-Usage: .venv/bin/python scripts/plot_runs.py OUT.png LABEL=RUN.csv[@F1,F2] [...]
+Usage: .venv/bin/python scripts/plot_runs.py [--task-frames] OUT.png LABEL=RUN.csv[@F1,F2] [...]
 
 Reads each metrics CSV's ``charts/success_rate`` (over the run's window of recent
 episodes) and draws its running mean over 20 rows against the run's meta frames: how
 far each lever has got at the same frame count. The window starts empty when a run
 starts or resumes, and fills first with the short episodes, the successful ones: the
 :data:`SETTLE` frames after the start and after each resume at F1, F2, ... (meta
-frames) are left out.
+frames) are left out. A curriculum's first environments are not drawn (only the
+``meta`` stage, the task itself); ``--task-frames`` counts frames from where each run
+reached the task instead of from its start, so runs with curricula of different
+lengths line up.
 """
 
 from __future__ import annotations
@@ -21,7 +24,9 @@ import numpy as np
 SETTLE = 100_000
 
 
-def success_curve(path: str, resumes: list[float]) -> tuple[np.ndarray, np.ndarray]:
+def success_curve(
+    path: str, resumes: list[float], task_frames: bool = False
+) -> tuple[np.ndarray, np.ndarray]:
     frames, success = [], []
     with open(path, newline="") as handle:
         rows = [r for r in csv.DictReader(handle) if r["metric"] == "charts/success_rate"]
@@ -33,12 +38,17 @@ def success_curve(path: str, resumes: list[float]) -> tuple[np.ndarray, np.ndarr
         frames.append(at)
         success.append(float(row["value"]))
     frames_a, success_a = np.asarray(frames), np.asarray(success)
+    if task_frames:
+        first_task_row = next((float(r["frames"]) for r in rows if r["stage"] == "meta"), 0.0)
+        frames_a = frames_a - first_task_row
     window = min(20, len(success_a)) or 1
     smooth = np.convolve(success_a, np.ones(window) / window, mode="valid")
     return frames_a[window - 1 :], smooth
 
 
 def main(argv: list[str]) -> None:
+    task_frames = bool(argv) and argv[0] == "--task-frames"
+    argv = argv[1:] if task_frames else argv
     if len(argv) < 2:
         sys.exit(__doc__.strip().splitlines()[2])
     import matplotlib
@@ -51,9 +61,9 @@ def main(argv: list[str]) -> None:
         label, _, where = spec.partition("=")
         path, _, marks = where.partition("@")
         resumes = [float(m) for m in marks.split(",") if m]
-        frames, success = success_curve(path, resumes)
+        frames, success = success_curve(path, resumes, task_frames)
         ax.plot(frames / 1e6, success, label=label)
-    ax.set_xlabel("meta frames (millions)")
+    ax.set_xlabel("meta frames on the task (millions)" if task_frames else "meta frames (millions)")
     ax.set_ylabel("training success (running mean of 20 updates)")
     ax.set_ylim(0, 1)
     ax.grid(alpha=0.3)
