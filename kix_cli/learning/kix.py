@@ -6,11 +6,21 @@ sequence of recommendations; an unfinished recommendation is carried over to the
 next batch and bootstraps the sequence before it. Skill phases that finished are
 the interaction policies' experience: each skill has its own PPO learner, its own
 optimiser, and updates when it has gathered enough steps (or never, when frozen).
+
+The meta update and the skills' updates touch disjoint parameters, optimisers and
+generators, and nothing collects while they run, so with two cores to spare they run
+side by side in two threads (torch releases the GIL in its kernels): the meta update
+in the calling thread, the skills' in a worker, which hands back to the calling
+thread those it has not started when the meta update is done. Each update does the
+same operations in the same order on one torch thread as it would alone, so the
+results are the same bit for bit (``tests/test_update_threads.py``).
 """
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor, wait
 from typing import Any
 
 import numpy as np
@@ -251,6 +261,42 @@ def _ppo(
     return logs
 
 
+Update = Callable[[], dict[str, float]]
+
+
+def cores_for_overlap() -> bool:
+    """Whether the cores this process may run on hold two updates side by side, each
+    with torch's intra-op threads: on fewer, the two would share a core and gain
+    nothing."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # no affinity outside Linux
+        cores = os.cpu_count() or 1
+    return cores >= 2 * torch.get_num_threads()
+
+
+def _disjoint(meta: MetaLearner | None, skills: dict[str, SkillLearner]) -> bool:
+    """No parameter, optimiser or generator is shared by two learners."""
+    learners: list[MetaLearner | SkillLearner] = [*skills.values()]
+    modules = [learner.policy for learner in learners]
+    if meta is not None:
+        learners.append(meta)
+        modules.append(meta.recommender.policy)
+    params = [id(p) for module in modules for p in module.parameters()]
+    states = [
+        id(p)
+        for learner in learners
+        for group in learner.optimizer.param_groups
+        for p in group["params"]
+    ]
+    return (
+        len(set(params)) == len(params)
+        and len(set(states)) == len(states)
+        and len({id(learner.optimizer) for learner in learners}) == len(learners)
+        and len({id(learner.generator) for learner in learners}) == len(learners)
+    )
+
+
 class KixTrainer:
     """Meta-policy (and optionally skill) learning on N environments.
 
@@ -260,6 +306,10 @@ class KixTrainer:
     :mod:`kix_cli.learning.ray_rollouts`), which collect beside it; or ``rollouts``
     collects every environment elsewhere (overlapped actors, while this trainer
     updates) and ``runner`` is ``None``. Call :meth:`close` when done to stop them.
+
+    ``overlap_updates``: run the meta update and the skills' updates in two threads
+    (same results); ``None`` does when :func:`cores_for_overlap` says the cores allow,
+    asked at every update.
     """
 
     def __init__(
@@ -269,6 +319,7 @@ class KixTrainer:
         skills: dict[str, SkillLearner],
         rollouts: Rollouts | None = None,
         remote: Callable[[Callable[[], Share]], Rollouts] | None = None,
+        overlap_updates: bool | None = None,
     ) -> None:
         if (runner is None) == (rollouts is None):
             raise ValueError("a KixTrainer collects with its runner or its rollouts, not both")
@@ -279,6 +330,11 @@ class KixTrainer:
         # What this trainer's own share recorded since its last collect_share().
         self._share_stats = RunStats()
         self.frames = 0
+        self.overlap_updates = overlap_updates
+        # Started at the first overlapped update (a collecting actor's trainer never
+        # updates), kept until close().
+        self._pool: ThreadPoolExecutor | None = None
+        self._learners_disjoint = _disjoint(meta, skills)
         self.rollouts: Rollouts
         if rollouts is not None:
             self.rollouts = rollouts
@@ -288,7 +344,11 @@ class KixTrainer:
             self.rollouts = LocalRollouts(self.collect_share)
 
     def close(self) -> None:
-        """Stop the collectors that are not this process (a no-op in-process)."""
+        """Stop the collectors that are not this process (a no-op in-process) and the
+        update thread."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
         self.rollouts.close()
 
     def collect_share(self) -> Share:
@@ -336,11 +396,61 @@ class KixTrainer:
         for result in self.rollouts.collect():
             self._take(result, prepared)
         self.stats.drain()
-        logs: dict[str, float] = {}
+        updates: list[Update] = []
         if self.meta is not None:
-            logs.update(self.meta.optimize(prepared))
-        for learner in self.skills.values():
-            if learner.ready():
-                logs.update(learner.update())
+            meta = self.meta
+            updates.append(lambda: meta.optimize(prepared))
+        # A skill's readiness is its own segments': no other update changes it.
+        updates.extend(learner.update for learner in self.skills.values() if learner.ready())
+        logs: dict[str, float] = {}
+        for update_logs in self._run_updates(updates):  # in the order a single thread runs them
+            logs.update(update_logs)
         logs.update({f"charts/{k}": v for k, v in self.stats.summary().items()})
         return logs
+
+    def _overlap(self) -> bool:
+        wanted = self.overlap_updates
+        if wanted is None:
+            wanted = cores_for_overlap()
+        return wanted and self._learners_disjoint
+
+    def _run_updates(self, updates: list[Update]) -> list[dict[str, float]]:
+        """Each update's logs, in order. Overlapped: the first (the meta update) here,
+        the others in the worker from the front, while this thread, once done, takes
+        those not yet started from the back. Every update has finished (or never
+        started) when this returns or raises, so nothing writes parameters while a
+        checkpoint is saved or weights are sent to collectors."""
+        if len(updates) < 2 or not self._overlap():
+            return [update() for update in updates]
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="kix-update")
+        threads = torch.get_num_threads()
+
+        def beside(update: Update) -> Update:
+            def run() -> dict[str, float]:
+                # Under OpenMP the intra-op thread count is per thread: a worker keeps
+                # the count it first saw, and a different count changes reductions.
+                if torch.get_num_threads() != threads:
+                    torch.set_num_threads(threads)
+                return update()
+
+            return run
+
+        futures: list[Future[dict[str, float]]] = [
+            self._pool.submit(beside(update)) for update in updates[1:]
+        ]
+        done: dict[int, dict[str, float]] = {}
+        try:
+            done[0] = updates[0]()
+            for index in range(len(futures) - 1, -1, -1):
+                if not futures[index].cancel():  # started: so are those before it
+                    break
+                done[index + 1] = updates[index + 1]()
+            for index, future in enumerate(futures):
+                if index + 1 not in done:
+                    done[index + 1] = future.result()
+        finally:
+            for future in futures:
+                future.cancel()
+            wait(futures)
+        return [done[index] for index in range(len(updates))]
