@@ -26,7 +26,7 @@ _TIMING_METRICS = ("charts/SPS",)
 def _train(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, overlap: bool, *args: str):
     """Run ``kix train ARGS`` with the overlap on or off (whatever this machine's
     cores); returns the checkpoint and the names of the threads that ran skill updates."""
-    monkeypatch.setattr(kix, "cores_for_overlap", lambda: overlap)
+    monkeypatch.setattr(kix.KixTrainer, "overlap_updates", overlap)
     threads: list[str] = []
     original = kix.SkillLearner.update
 
@@ -115,9 +115,9 @@ def _trainer(overlap: bool | None = True) -> kix.KixTrainer:
     """A trainer with no learners, whose ``_run_updates`` the tests below call."""
     from kix_cli.learning.rollouts import LocalRollouts
 
-    return kix.KixTrainer(
-        None, None, {}, rollouts=LocalRollouts(lambda: None), overlap_updates=overlap
-    )
+    trainer = kix.KixTrainer(None, None, {}, rollouts=LocalRollouts(lambda: None))
+    trainer.overlap_updates = overlap
+    return trainer
 
 
 def _recorder(log: list[tuple[str, str]], name: str):
@@ -218,12 +218,16 @@ def test_an_update_that_fails_raises_once_the_other_thread_is_done() -> None:
         trainer.close()
 
 
-def test_without_the_overlap_every_update_runs_in_the_caller() -> None:
-    log: list[tuple[str, str]] = []
-    trainer = _trainer(overlap=False)
-    trainer._run_updates([_recorder(log, name) for name in ("meta", "a", "b")])
-    assert log == [("meta", "MainThread"), ("a", "MainThread"), ("b", "MainThread")]
-    assert trainer._pool is None
+def test_without_the_overlap_every_update_runs_in_the_caller(monkeypatch) -> None:
+    """Off unless asked for; asked for with ``None``, off where the cores do not allow."""
+    assert kix.KixTrainer.overlap_updates is False
+    monkeypatch.setattr(kix, "cores_for_overlap", lambda: False)
+    for overlap in (False, None):
+        log: list[tuple[str, str]] = []
+        trainer = _trainer(overlap)
+        trainer._run_updates([_recorder(log, name) for name in ("meta", "a", "b")])
+        assert log == [("meta", "MainThread"), ("a", "MainThread"), ("b", "MainThread")]
+        assert trainer._pool is None
 
 
 def test_the_overlap_needs_two_cores_per_torch_thread(monkeypatch) -> None:

@@ -8,12 +8,14 @@ the interaction policies' experience: each skill has its own PPO learner, its ow
 optimiser, and updates when it has gathered enough steps (or never, when frozen).
 
 The meta update and the skills' updates touch disjoint parameters, optimisers and
-generators, and nothing collects while they run, so with two cores to spare they run
-side by side in two threads (torch releases the GIL in its kernels): the meta update
-in the calling thread, the skills' in a worker, which hands back to the calling
-thread those it has not started when the meta update is done. Each update does the
-same operations in the same order on one torch thread as it would alone, so the
-results are the same bit for bit (``tests/test_update_threads.py``).
+generators, and nothing collects while they run, so they can run side by side in two
+threads (torch releases the GIL in its kernels): the meta update in the calling
+thread, the skills' in a worker, which hands back to the calling thread those it has
+not started when the meta update is done. Each update does the same operations in
+the same order on one torch thread as it would alone, so the results are the same
+bit for bit (``tests/test_update_threads.py``). It is off
+(:attr:`KixTrainer.overlap_updates`): on a machine whose cores are taken by other
+runs it was no faster (docs/performance.md).
 """
 
 from __future__ import annotations
@@ -306,11 +308,13 @@ class KixTrainer:
     :mod:`kix_cli.learning.ray_rollouts`), which collect beside it; or ``rollouts``
     collects every environment elsewhere (overlapped actors, while this trainer
     updates) and ``runner`` is ``None``. Call :meth:`close` when done to stop them.
-
-    ``overlap_updates``: run the meta update and the skills' updates in two threads
-    (same results); ``None`` does when :func:`cores_for_overlap` says the cores allow,
-    asked at every update.
     """
+
+    #: Run the meta update and the skills' updates in two threads (the same results).
+    #: ``None``: when :func:`cores_for_overlap` says the cores allow, asked at every
+    #: update. Off: it measured no faster with other runs on the cores
+    #: (docs/performance.md), and it cannot be measured here on a free one.
+    overlap_updates: bool | None = False
 
     def __init__(
         self,
@@ -319,7 +323,6 @@ class KixTrainer:
         skills: dict[str, SkillLearner],
         rollouts: Rollouts | None = None,
         remote: Callable[[Callable[[], Share]], Rollouts] | None = None,
-        overlap_updates: bool | None = None,
     ) -> None:
         if (runner is None) == (rollouts is None):
             raise ValueError("a KixTrainer collects with its runner or its rollouts, not both")
@@ -330,7 +333,6 @@ class KixTrainer:
         # What this trainer's own share recorded since its last collect_share().
         self._share_stats = RunStats()
         self.frames = 0
-        self.overlap_updates = overlap_updates
         # Started at the first overlapped update (a collecting actor's trainer never
         # updates), kept until close().
         self._pool: ThreadPoolExecutor | None = None
