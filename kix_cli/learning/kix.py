@@ -312,8 +312,8 @@ class KixTrainer:
 
     #: Run the meta update and the skills' updates in two threads (the same results).
     #: ``None``: when :func:`cores_for_overlap` says the cores allow, asked at every
-    #: update. Off: it measured no faster with other runs on the cores
-    #: (docs/performance.md), and it cannot be measured here on a free one.
+    #: update. Off: with other runs on the cores it measured no faster
+    #: (docs/performance.md), and it has not been measured with a core free.
     overlap_updates: bool | None = False
 
     def __init__(
