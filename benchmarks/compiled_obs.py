@@ -32,6 +32,9 @@ import time
 from typing import Any
 
 import numpy as np
+
+# benchmarks/ is on sys.path when this file runs as a script, as its Run line says.
+from compiled_step import print_header
 from kix_registry.state import InteractionState
 
 from kix_cli.envs.catalog import make_env
@@ -139,13 +142,7 @@ def main(rounds: int = 5) -> None:
             for variant in variants:
                 for call, cost in _round(batch, actions, variant).items():
                     results.setdefault((batch, variant, call), []).append(cost)
-    load_after = os.getloadavg()
-    print(f"Task 0, {_TICKS} steps per environment, best of {rounds} (process_time)")
-    print(
-        "load average (1, 5, 15 min): "
-        f"before {', '.join(f'{v:.2f}' for v in load_before)}; "
-        f"after {', '.join(f'{v:.2f}' for v in load_after)}; {os.cpu_count()} cores"
-    )
+    print_header(_TICKS, rounds, load_before)
     columns = (
         ("fast view", "observation", "observation()"),
         ("compiled", "observation", "observation_dicts()"),

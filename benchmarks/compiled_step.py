@@ -73,6 +73,18 @@ def _round(batch: int, actions: np.ndarray, variant: str) -> float:
     return spent / actions.size * 1e6
 
 
+def print_header(ticks: int, rounds: int, load_before: tuple[float, float, float]) -> None:
+    """The figures' title and the machine's load average before the rounds and now;
+    ``benchmarks/compiled_obs.py`` prints the same."""
+    load_after = os.getloadavg()
+    print(f"Task 0, {ticks} steps per environment, best of {rounds} (process_time)")
+    print(
+        "load average (1, 5, 15 min): "
+        f"before {', '.join(f'{v:.2f}' for v in load_before)}; "
+        f"after {', '.join(f'{v:.2f}' for v in load_after)}; {os.cpu_count()} cores"
+    )
+
+
 def main(rounds: int = 5) -> None:
     variants = ("minigrid", "fast view", "compiled step", "compiled step + image")
     warm = [make_env("full") for _ in range(2)]
@@ -89,13 +101,7 @@ def main(rounds: int = 5) -> None:
             for variant in variants:
                 cost = _round(batch, actions, variant)
                 results.setdefault((batch, variant), []).append(cost)
-    load_after = os.getloadavg()
-    print(f"Task 0, {_TICKS} steps per environment, best of {rounds} (process_time)")
-    print(
-        "load average (1, 5, 15 min): "
-        f"before {', '.join(f'{v:.2f}' for v in load_before)}; "
-        f"after {', '.join(f'{v:.2f}' for v in load_after)}; {os.cpu_count()} cores"
-    )
+    print_header(_TICKS, rounds, load_before)
     print(f"{'batch':>5} " + " ".join(f"{v:>22}" for v in variants))
     for batch in (16, 64):
         cells = [f"{min(results[batch, v]):19.2f} µs" for v in variants]

@@ -20,7 +20,6 @@ happened, so a quiet run cannot pass for a checked one.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 from collections import Counter
 from typing import Any
@@ -33,16 +32,13 @@ from minigrid.core.constants import OBJECT_TO_IDX
 from minigrid.core.world_object import Ball, Box, Door, Key
 
 from kix_cli.envs import compiled_obs
-from kix_cli.envs.catalog import ENVS, make_env
+from kix_cli.envs.catalog import make_env
 from kix_cli.envs.compiled_obs import SNAPSHOT_FIELDS
 from kix_cli.envs.compiled_step import CompiledGrids
 from kix_cli.envs.fast_view import PAD, FastObservationWrapper
-from kix_cli.envs.planner import PlannerError, PrivilegedPlanner
 from kix_cli.knowledge import ObjectViewWrapper
+from tests.compiled_play import BIAS, Play, assert_seen, catalogue, long_play
 
-# left, right, forward, pickup, drop, toggle, done
-_BIAS = np.array([0.12, 0.12, 0.3, 0.16, 0.08, 0.2, 0.02])
-_PLANNER_NOISE = 0.1  # share of random actions in the planned episodes
 _SKIP_OBSERVATION = 0.1  # share of steps whose compiled observation is not asked for
 _DOOR, _BOX = OBJECT_TO_IDX["door"], OBJECT_TO_IDX["box"]
 _DIRS = ((1, 0), (0, 1), (-1, 0), (0, -1))
@@ -116,17 +112,10 @@ def _events(before: InteractionState, after: InteractionState, seen: Counter[str
 
 def _play(ticks: int, seed: int) -> Counter[str]:
     """The batch's comparison over ``ticks`` steps; returns the events it saw."""
-    names = [spec.name for spec in ENVS for _ in range(2)]
+    names = catalogue()
     refs = [FastObservationWrapper(make_env(name)) for name in names]
-    planners: list[PrivilegedPlanner | None] = [
-        PrivilegedPlanner(ref) if i % 2 else None for i, ref in enumerate(refs)
-    ]
-    episode = seed * 10_000
-    first = []
-    for ref in refs:
-        obs, _ = ref.reset(seed=episode)
-        first.append(obs)
-        episode += 1
+    play = Play(refs, seed)
+    first = [play.reset(n) for n in range(len(refs))]
     # Loaded from under the wrappers: the compiled numbering starts on its own.
     compiled = CompiledGrids([ref.env for ref in refs])
     for n, obs in enumerate(compiled.observation_dicts()):
@@ -138,12 +127,7 @@ def _play(ticks: int, seed: int) -> Counter[str]:
     identities = [int(compiled.next_identity[n]) for n in range(len(refs))]
     seen: Counter[str] = Counter()
     for tick in range(ticks):
-        actions = rng.choice(7, size=len(refs), p=_BIAS)
-        for i, planner in enumerate(planners):
-            if planner is not None and rng.random() >= _PLANNER_NOISE:
-                # A random action may have left a layout the planner cannot solve.
-                with contextlib.suppress(PlannerError):
-                    actions[i] = planner.act()
+        actions = play.actions(rng)
         result = compiled.step(actions)
         observe = rng.random() >= _SKIP_OBSERVATION
         dicts = compiled.observation_dicts() if observe else None
@@ -191,19 +175,11 @@ def _play(ticks: int, seed: int) -> Counter[str]:
             seen["target in front"] += state.target_in_front
         for n, ref in enumerate(refs):
             _, reward, terminated, truncated, _ = steps[n]
-            seen["goal moved"] += int(result.goal_moved[n])
-            if terminated:
-                seen["success" if reward > 0 else "terminated"] += 1
-            if truncated:
-                seen["truncated"] += 1
-            if terminated or truncated:
-                obs, _ = ref.reset(seed=episode)
-                episode += 1
+            obs = play.end(n, reward, terminated, truncated, result.goal_moved[n], seen)
+            if obs is not None:
                 # From the wrapper (its numbering goes on) or from under it (afresh).
-                compiled.load(n, ref if episode % 2 else ref.env)
+                compiled.load(n, ref if play.episode % 2 else ref.env)
                 seen["reset"] += 1
-                if planners[n] is not None:
-                    planners[n].reset()
                 _assert_same_obs(compiled.observation_dicts()[n], obs, f"{names[n]} reset")
                 followed[n] = _followed(compiled, n, rng)
                 last[n], current[n] = {}, []
@@ -233,18 +209,12 @@ _EVENTS = (
 
 
 def test_compiled_observation_and_snapshot() -> None:
-    seen = _play(400, seed=0)  # 4,000 steps
-    for event in _EVENTS:
-        assert seen[event] > 0, (event, dict(seen))
+    assert_seen(_play(400, seed=0), _EVENTS)  # 4,000 steps
 
 
 @pytest.mark.slow
 def test_compiled_observation_and_snapshot_long() -> None:
-    seen: Counter[str] = Counter()
-    for seed in (1, 2, 3, 4):
-        seen += _play(2600, seed=seed)  # 104,000 steps in all
-    for event in _EVENTS:
-        assert seen[event] > 0, (event, dict(seen))
+    assert_seen(long_play(_play), _EVENTS)
 
 
 @pytest.mark.parametrize("wrapper", [FastObservationWrapper, ObjectViewWrapper])
@@ -253,7 +223,7 @@ def test_load_goes_on_with_a_wrappers_numbering(wrapper: type[gym.Wrapper]) -> N
     identities it gave are kept and new ones follow its last."""
     ref = wrapper(make_env("full"))
     ref.reset(seed=5)
-    actions = np.random.default_rng(5).choice(7, size=600, p=_BIAS).tolist()
+    actions = np.random.default_rng(5).choice(7, size=600, p=BIAS).tolist()
     for action in actions[:200]:
         ref.step(action)
     given = ref.identity_of
@@ -285,7 +255,7 @@ def test_numbering_without_observations() -> None:
     compiled = CompiledGrids([ref.env for ref in refs])
     rng = np.random.default_rng(0)
     for tick in range(300):
-        actions = rng.choice(7, size=len(refs), p=_BIAS).tolist()
+        actions = rng.choice(7, size=len(refs), p=BIAS).tolist()
         compiled.step(actions)
         steps = [ref.step(action) for ref, action in zip(refs, actions)]
         if tick % 50 == 49:
@@ -321,7 +291,7 @@ def test_numbering_over_the_observed_states_only() -> None:
     rng = np.random.default_rng(0)
     differ = 0
     for tick in range(300):
-        actions = rng.choice(7, size=len(names), p=_BIAS).tolist()
+        actions = rng.choice(7, size=len(names), p=BIAS).tolist()
         compiled.step(actions)
         full = [other.step(action)[0] for other, action in zip(every, actions)]
         for ref, action in zip(sparse, actions):
@@ -425,7 +395,7 @@ def test_growing_the_batch_keeps_identities() -> None:
     for seed, ref in enumerate(refs):
         ref.reset(seed=seed)
     compiled = CompiledGrids([ref.env for ref in refs])
-    actions = np.random.default_rng(1).choice(7, size=(200, 2), p=_BIAS).tolist()
+    actions = np.random.default_rng(1).choice(7, size=(200, 2), p=BIAS).tolist()
     for tick, pair in enumerate(actions):
         if tick == 100:
             big = FastObservationWrapper(make_env("full"))

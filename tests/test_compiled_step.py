@@ -14,7 +14,6 @@ happened, so a quiet run cannot pass for a checked one.
 
 from __future__ import annotations
 
-import contextlib
 from collections import Counter
 from typing import Any
 
@@ -24,13 +23,11 @@ import pytest
 from minigrid.core.constants import OBJECT_TO_IDX
 from minigrid.core.world_object import Box
 
-from kix_cli.envs.catalog import ENVS, make_env
+from kix_cli.envs.catalog import make_env
 from kix_cli.envs.compiled_step import CompiledGrids, grid_state
-from kix_cli.envs.planner import PlannerError, PrivilegedPlanner
+from kix_cli.envs.planner import PrivilegedPlanner
+from tests.compiled_play import Play, assert_seen, catalogue, long_play
 
-# left, right, forward, pickup, drop, toggle, done
-_BIAS = np.array([0.12, 0.12, 0.3, 0.16, 0.08, 0.2, 0.02])
-_PLANNER_NOISE = 0.1  # share of random actions in the planned episodes
 _DOOR, _BOX = OBJECT_TO_IDX["door"], OBJECT_TO_IDX["box"]
 _PICKUP, _DROP, _TOGGLE = 3, 4, 5
 
@@ -78,28 +75,16 @@ def _events(before: dict[str, Any], after: dict[str, Any], action: int) -> list[
 
 def _play(ticks: int, seed: int) -> Counter[str]:
     """The batch's comparison over ``ticks`` steps; returns the events it saw."""
-    envs = [make_env(spec.name) for spec in ENVS for _ in range(2)]
-    names = [spec.name for spec in ENVS for _ in range(2)]
-    planners: list[PrivilegedPlanner | None] = [
-        PrivilegedPlanner(env) if i % 2 else None for i, env in enumerate(envs)
-    ]
-    episode = seed * 10_000
-    images = []
-    for env in envs:
-        obs, _ = env.reset(seed=episode)
-        images.append(obs["image"])
-        episode += 1
+    names = catalogue()
+    envs = [make_env(name) for name in names]
+    play = Play(envs, seed)
+    images = [play.reset(n)["image"] for n in range(len(envs))]
     compiled = CompiledGrids(envs)
     assert np.array_equal(compiled.images(), np.stack(images))
     rng = np.random.default_rng(seed)
     seen: Counter[str] = Counter()
     for tick in range(ticks):
-        actions = rng.choice(7, size=len(envs), p=_BIAS)
-        for i, planner in enumerate(planners):
-            if planner is not None and rng.random() >= _PLANNER_NOISE:
-                # A random action may have left a layout the planner cannot solve.
-                with contextlib.suppress(PlannerError):
-                    actions[i] = planner.act()
+        actions = play.actions(rng)
         before = [grid_state(env) for env in envs]
         result = compiled.step(actions)
         assert result.reward.dtype == np.float64
@@ -114,17 +99,9 @@ def _play(ticks: int, seed: int) -> Counter[str]:
             _assert_same(compiled, n, env, where)
             assert np.array_equal(images[n], obs["image"]), f"image {where}"
             seen.update(_events(before[n], grid_state(env), int(actions[n])))
-            seen["goal moved"] += int(result.goal_moved[n])
-            if terminated:
-                seen["success" if reward > 0 else "terminated"] += 1
-            if truncated:
-                seen["truncated"] += 1
-            if terminated or truncated:
-                obs, _ = env.reset(seed=episode)
-                episode += 1
+            obs = play.end(n, reward, terminated, truncated, result.goal_moved[n], seen)
+            if obs is not None:
                 compiled.load(n, env)
-                if planners[n] is not None:
-                    planners[n].reset()
                 _assert_same(compiled, n, env, f"{where} after reset")
                 assert np.array_equal(compiled.images()[n], obs["image"]), f"reset {where}"
     return seen
@@ -144,18 +121,12 @@ _EVENTS = (
 
 
 def test_compiled_step_is_minigrids() -> None:
-    seen = _play(320, seed=0)  # 3,200 steps
-    for event in _EVENTS:
-        assert seen[event] > 0, (event, dict(seen))
+    assert_seen(_play(320, seed=0), _EVENTS)  # 3,200 steps
 
 
 @pytest.mark.slow
 def test_compiled_step_is_minigrids_long() -> None:
-    seen: Counter[str] = Counter()
-    for seed in (1, 2, 3, 4):
-        seen += _play(2600, seed=seed)  # 104,000 steps in all
-    for event in _EVENTS:
-        assert seen[event] > 0, (event, dict(seen))
+    assert_seen(long_play(_play), _EVENTS)
 
 
 @pytest.mark.parametrize(

@@ -35,7 +35,7 @@ import numpy as np
 from kix_registry.state import InteractionState, ObjectInfo
 from minigrid.core.constants import IDX_TO_COLOR, IDX_TO_OBJECT, OBJECT_TO_IDX
 
-from kix_cli.envs.compiled_view import _process_vis
+from kix_cli.envs.compiled_view import _view, _view_buffers
 from kix_cli.envs.fast_view import PAD
 
 _DOOR = OBJECT_TO_IDX["door"]
@@ -100,27 +100,12 @@ def observe(
     """Image, object identities and carried identity of every ``active`` environment."""
     size = image.shape[1]
     ax, ay = size // 2, size - 1
-    opaque_view = np.empty((size, size), dtype=np.bool_)
-    mask = np.empty((size, size), dtype=np.bool_)
-    index = np.empty((size, size), dtype=np.int64)
+    index, opaque_view, mask = _view_buffers(size)
     for n in range(image.shape[0]):
         if not active[n]:
             continue
-        hp = heights[n]
         x, y, d = agent[n, 0], agent[n, 1], agent[n, 2]
-        fx, fy = dirs[d, 0], dirs[d, 1]
-        rx, ry = -fy, fx
-        for i in range(size):
-            for j in range(size):
-                forward = ay - j
-                right = i - ax
-                k = (x + PAD + forward * fx + right * rx) * hp + y + PAD + forward * fy + right * ry
-                index[i, j] = k
-                opaque_view[i, j] = opaque[n, k]
-        if see_through[n]:
-            mask[:, :] = True
-        else:
-            _process_vis(opaque_view, mask)
+        _view(opaque[n], heights[n], x, y, d, see_through[n], dirs, index, opaque_view, mask)
         # (column, row) order: the order np.nonzero gives the wrapper's new identities.
         for i in range(size):
             for j in range(size):

@@ -52,32 +52,49 @@ def _process_vis(opaque: np.ndarray, mask: np.ndarray) -> None:
 
 
 @numba.njit(cache=True, nogil=True)
+def _view_buffers(size):
+    """The arrays :func:`_view` fills for a ``size`` x ``size`` view: index, opaque, mask."""
+    index = np.empty((size, size), dtype=np.int64)
+    opaque = np.empty((size, size), dtype=np.bool_)
+    mask = np.empty((size, size), dtype=np.bool_)
+    return index, opaque, mask
+
+
+@numba.njit(cache=True, nogil=True)
+def _view(opacity, hp, x, y, d, see_through, dirs, index, opaque, mask) -> None:
+    """The (7, 7) [column, row] view of the agent at ``x, y`` facing ``d`` in one
+    environment's padded cells (``hp`` rows a column, ``opacity`` per cell): each view
+    cell's padded cell into ``index``, its opacity into ``opaque``, whether it is
+    visible into ``mask`` (minigrid's slice, rotation and ``process_vis``)."""
+    size = index.shape[0]
+    ax, ay = size // 2, size - 1
+    fx, fy = dirs[d, 0], dirs[d, 1]
+    rx, ry = -fy, fx
+    for i in range(size):
+        for j in range(size):
+            forward = ay - j
+            right = i - ax
+            cx = x + PAD + forward * fx + right * rx
+            cy = y + PAD + forward * fy + right * ry
+            k = cx * hp + cy
+            index[i, j] = k
+            opaque[i, j] = opacity[k]
+    if see_through:
+        mask[:, :] = True
+    else:
+        _process_vis(opaque, mask)
+
+
+@numba.njit(cache=True, nogil=True)
 def _observe(encodings, opacities, heights, poses, carried, see_through, dirs, out) -> None:
     """Every environment's image into ``out`` (N, 7, 7, 3)."""
     size = out.shape[1]
     ax, ay = size // 2, size - 1
-    opaque = np.empty((size, size), dtype=np.bool_)
-    mask = np.empty((size, size), dtype=np.bool_)
-    index = np.empty((size, size), dtype=np.int64)
+    index, opaque, mask = _view_buffers(size)
     for n in range(out.shape[0]):
         enc = encodings[n]
-        hp = heights[n]
         x, y, d = poses[n, 0], poses[n, 1], poses[n, 2]
-        fx, fy = dirs[d, 0], dirs[d, 1]
-        rx, ry = -fy, fx
-        for i in range(size):
-            for j in range(size):
-                forward = ay - j
-                right = i - ax
-                cx = x + PAD + forward * fx + right * rx
-                cy = y + PAD + forward * fy + right * ry
-                k = cx * hp + cy
-                index[i, j] = k
-                opaque[i, j] = opacities[n][k]
-        if see_through[n]:
-            mask[:, :] = True
-        else:
-            _process_vis(opaque, mask)
+        _view(opacities[n], heights[n], x, y, d, see_through[n], dirs, index, opaque, mask)
         for i in range(size):
             for j in range(size):
                 if mask[i, j]:
