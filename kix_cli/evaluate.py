@@ -227,20 +227,20 @@ def _evaluate_here(path: str | Path, plan: EpisodePlan, on_episode: OnEpisode | 
 def _evaluate_parallel(
     path: str | Path, plan: EpisodePlan, workers: int, on_episode: OnEpisode | None = None
 ) -> Evaluation:
-    """The plan's seed ranges over ``workers`` spawned processes."""
+    """The plan's seed ranges over ``workers`` spawned processes, as a queue of
+    shares (:func:`worker_shares`) that each worker takes the next of when it is done."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, wait
 
     workers = min(workers, plan.episodes)
-    bounds = np.linspace(0, plan.episodes, workers + 1).astype(int)
-    chunks = [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+    chunks = worker_shares(plan.episodes, workers)
     context = multiprocessing.get_context("spawn")  # no forked torch state
     # The workers put each finished episode on this queue (handed to them as they
     # start); this process passes them on to on_episode while it waits.
     queue = context.SimpleQueue() if on_episode is not None else None
     try:
         pool = ProcessPoolExecutor(
-            max_workers=len(chunks),
+            max_workers=workers,
             mp_context=context,
             initializer=_start_worker,
             initargs=(queue, os.getpid()),
@@ -266,6 +266,22 @@ def _evaluate_parallel(
         if queue is not None:
             queue.close()
     return merge_evaluations(parts)
+
+
+#: Shares per worker of a local parallel evaluation: with one seed range each, a
+#: worker whose range happened to hold short episodes sat idle while the other
+#: finished its long ones (Task 0's failures run to 3,600 steps).
+SHARES_PER_WORKER = 4
+
+
+def worker_shares(episodes: int, workers: int) -> list[tuple[int, int]]:
+    """Contiguous (start, stop) episode ranges, about ``SHARES_PER_WORKER`` per
+    worker and in seed order, for the pool to hand out as workers come free. Each
+    share pays one checkpoint load (under a second), so none is made smaller than
+    needed to keep every worker busy to the end."""
+    count = min(episodes, max(1, workers) * SHARES_PER_WORKER) if workers > 1 else 1
+    bounds = np.linspace(0, episodes, count + 1).astype(int)
+    return [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
 
 
 #: Episodes per Ray evaluation task: small enough for progress to move, large enough

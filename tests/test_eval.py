@@ -202,6 +202,21 @@ def test_parallel_evaluation_equals_serial(agent_run, request, tmp_path) -> None
     assert [by_seed[s].length for s in serial.seeds] == serial.lengths
 
 
+def test_parallel_evaluation_hands_out_more_shares_than_workers() -> None:
+    """Each worker gets several seed ranges in turn, so one that drew short episodes
+    takes the next range instead of idling; the ranges cover every episode once."""
+    from kix_cli.evaluate import SHARES_PER_WORKER, worker_shares
+
+    for episodes, workers in [(400, 2), (7, 2), (3, 4), (1000, 3), (5, 1)]:
+        shares = worker_shares(episodes, workers)
+        covered = [e for a, b in shares for e in range(a, b)]
+        assert covered == list(range(episodes))
+        expected = 1 if workers == 1 else min(episodes, workers * SHARES_PER_WORKER)
+        assert len(shares) == expected
+        sizes = [b - a for a, b in shares]
+        assert max(sizes) - min(sizes) <= 1
+
+
 def test_eval_without_ckpt_uses_the_bundled_checkpoints() -> None:
     result = kix_in_process("eval", "--env", "1dlhb", "--episodes", "2", "--workers", "1", "--json")
     assert result.returncode == 0, result.stderr
