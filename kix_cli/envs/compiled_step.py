@@ -128,9 +128,16 @@ def _step(
     used,
     status,
 ) -> None:
-    """One step of every environment; the order of minigrid's checks is kept."""
+    """One step of every environment whose action is not -1 (those are left as
+    they are); the order of minigrid's checks is kept."""
     for n in range(actions.shape[0]):
         a = actions[n]
+        if a < 0:
+            reward[n] = 0.0
+            terminated[n] = False
+            truncated[n] = False
+            goal_moved[n] = False
+            continue
         step_count[n] += 1
         count = step_count[n]
         r = 0.0
@@ -578,7 +585,8 @@ class CompiledGrids:
 
     # -------------------------------------------------------------------- step
     def step(self, actions: np.ndarray | Sequence[int]) -> StepResult:
-        """Advance every environment by its action (0-6, minigrid's ``Actions``).
+        """Advance every environment by its action (0-6, minigrid's ``Actions``;
+        -1 leaves an environment as it is, with no reward and neither flag).
 
         Bad actions are refused before anything moves. Raises RuntimeError where
         minigrid would raise (Task 3's goal with nowhere to go).
@@ -587,8 +595,10 @@ class CompiledGrids:
         n = len(self)
         if actions.shape != (n,):
             raise ValueError(f"expected {n} actions, got shape {actions.shape}")
-        if n and (actions.min() < 0 or actions.max() > 6):
-            raise ValueError(f"unknown action among {actions.tolist()}: actions are 0 to 6")
+        if n and (actions.min() < -1 or actions.max() > 6):
+            raise ValueError(
+                f"unknown action among {actions.tolist()}: actions are 0 to 6 (-1: no step)"
+            )
         result = StepResult(
             np.zeros(n, dtype=np.float64),
             np.zeros(n, dtype=np.bool_),
@@ -623,7 +633,7 @@ class CompiledGrids:
             used,
             status,
         )
-        self.observed[:] = False
+        self.observed[actions >= 0] = False
         if status.any():
             i = int(np.flatnonzero(status)[0])
             raise RuntimeError(f"environment {i}: {_ERRORS[int(status[i])]}")
@@ -710,6 +720,26 @@ class CompiledGrids:
                 "carried_id": carried,
             }
             for image, direction, ids, carried, mission in zip(*obs)
+        ]
+
+    def observation_dicts_of(self, envs: Sequence[int]) -> list[dict[str, Any]]:
+        """:meth:`observation_dicts` of the environments ``envs`` alone (in that
+        order), one compiled call; the others are not observed, and give no
+        identities."""
+        active = np.zeros(len(self), dtype=np.bool_)
+        active[list(envs)] = True
+        if np.any(self.view_sizes[active] != VIEW_SIZE):
+            raise ValueError(f"only agent_view_size={VIEW_SIZE} is supported")
+        image, direction, object_ids, carried_id, missions = self._observe(active)
+        return [
+            {
+                "image": image[n],
+                "direction": direction[n],
+                "mission": missions[n],
+                "object_ids": object_ids[n],
+                "carried_id": carried_id[n],
+            }
+            for n in envs
         ]
 
     def identity(self, n: int, obj: int) -> int:
