@@ -14,8 +14,10 @@ the agent acts through a runner that steps the environments itself.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -32,6 +34,11 @@ if TYPE_CHECKING:
     from kix_cli.execution.runner import KixRunner
     from kix_cli.interaction.recommender import Recommender
     from kix_cli.learning.config import AgentConfig
+
+
+#: ``KIX_ENGINE=minigrid`` runs every agent on minigrid's own step instead of the
+#: compiled engine (:meth:`KixAgent.compiled_engine_applies`).
+ENGINE_ENV = "KIX_ENGINE"
 
 
 class AgentError(UserError, ValueError):
@@ -206,6 +213,7 @@ class KixAgent:
         policies: Mapping[str, torch.nn.Module] | None = None,
         record_segments: Callable[[str], bool] | None = None,
         greedy: bool = False,
+        compiled: bool = False,
     ) -> KixRunner:
         """A runner that plays ``envs`` with this agent, as the config says.
 
@@ -214,8 +222,17 @@ class KixAgent:
         ``recommender``/``policies`` replace the agent's own (acting copies in a
         rollout process); ``record_segments`` says which skills' steps to keep for
         fine-tuning; ``greedy`` takes the most likely object, interaction and action
-        instead of sampling them (``kix eval --deterministic``)."""
+        instead of sampling them (``kix eval --deterministic``); ``compiled`` steps
+        them with the compiled engine (:meth:`compiled_engine_applies` says where it
+        can)."""
         from kix_cli.execution.runner import KixRunner, reference_graphs
+
+        engine: Callable[[list[Any]], Any] | None = None
+        if compiled:
+            from kix_cli.envs.compiled_step import CompiledGrids  # numba: only when used
+
+            # The runner observes every state it steps into, so the grids need not.
+            engine = partial(CompiledGrids, observe_every_state=False)
 
         return KixRunner(
             list(envs),
@@ -229,6 +246,21 @@ class KixAgent:
             episode_seeds=episode_seeds,
             graphs=reference_graphs if self.config.reference_obs else None,
             greedy=greedy,
+            engine=engine,
+        )
+
+    def compiled_engine_applies(self) -> bool:
+        """Can :meth:`runner` step this agent's environments with the compiled
+        engine? Its observations are the fast path's (not ``reference_obs``), and
+        every skill is a built-in one, whose success and failure tests read the
+        snapshot alone; a plugin skill may read the minigrid object, which the
+        engine does not keep up to date, so its agent runs on minigrid.
+        ``KIX_ENGINE=minigrid`` in the environment turns the engine off (the same
+        results, tested; for checking and profiling)."""
+        if os.environ.get(ENGINE_ENV, "compiled") == "minigrid":
+            return False
+        return not self.config.reference_obs and all(
+            type(skill).__module__.startswith("kix_skills.") for skill in self.skills.values()
         )
 
     def task_envs(self, count: int) -> list[Any]:

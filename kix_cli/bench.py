@@ -232,7 +232,12 @@ def eval_sps(seconds: float, envs: int = 64, seed: int = EVAL_SEED) -> float:
         )
         tasks = make_task_envs(env_id, envs, False)
         # as kix eval's runner, with episodes that never run out
-        runner = agent.runner(tasks, seed, episode_seeds=itertools.count(seed))
+        runner = agent.runner(
+            tasks,
+            seed,
+            episode_seeds=itertools.count(seed),
+            compiled=agent.compiled_engine_applies(),
+        )
         frames = 0
         start = time.perf_counter()
         deadline = start + seconds

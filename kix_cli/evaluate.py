@@ -442,7 +442,13 @@ def evaluation_runner(
         where=where,
         meta_policy=meta_policy,
     )
-    return agent.runner(envs, seed, episode_seeds=iter(range(seed, seed + episodes)), greedy=greedy)
+    return agent.runner(
+        envs,
+        seed,
+        episode_seeds=iter(range(seed, seed + episodes)),
+        greedy=greedy,
+        compiled=agent.compiled_engine_applies(),
+    )
 
 
 def _evaluate_kix(

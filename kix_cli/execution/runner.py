@@ -107,7 +107,7 @@ class Attempt:
     """A recommended interaction being executed."""
 
     decision: Decision
-    target: Any  # the MiniGrid WorldObj
+    target: Any  # the MiniGrid WorldObj (its object id in a compiled runner)
     phases: list[str]  # skill names in order
     phase: int = 0
     steps: int = 0  # steps of the current phase
@@ -193,6 +193,7 @@ class KixRunner:
         fail_fast_preconditions: bool = True,
         feasibility_fail_fast: float = 0.0,
         object_memory: bool = False,
+        engine: Callable[[list[Any]], Any] | None = None,
     ) -> None:
         if variant not in ("kix-a", "kix-r"):
             raise ValueError(f"unknown KIX variant {variant!r}")
@@ -254,6 +255,13 @@ class KixRunner:
             self._remember(i)
         self.explorations: list[Exploration | None] = [None] * n
         self.attempts: list[Attempt | None] = [None] * n
+        # A compiled engine (``engine(envs)`` after the resets: a CompiledGrids that
+        # observes only what it is asked to): the environments' state as arrays, every
+        # step of a tick in one call (tick_batched), the observations and the skills'
+        # snapshots from the same arrays; minigrid only resets. Attempts' targets are
+        # then object ids, not minigrid objects.
+        self._grids: Any = engine(self.envs) if engine is not None else None
+        self._after: dict[int, InteractionState] = {}
         self._episode_return = np.zeros(n)
         self._meta_return = np.zeros(n)
         self._length = np.zeros(n, dtype=np.int64)
@@ -276,6 +284,8 @@ class KixRunner:
     # ------------------------------------------------------------------ ticks
     def tick(self) -> TickResult:
         """One recommendation round for deciding environments, one step for the rest."""
+        if self._grids is not None:
+            return self.tick_batched(self._compiled_steps)
         ticking = self.steps()
         try:
             i, action = next(ticking)
@@ -294,10 +304,87 @@ class KixRunner:
         Each environment takes at most one step per tick, none when an interaction
         has just been recommended (its skill acts from the next tick). Driven by
         ``envs[i].step`` it is exactly :meth:`tick`."""
+        if self._grids is not None:
+            raise RuntimeError("a compiled runner steps its environments itself: call tick()")
         result = TickResult()
+        for job in self._jobs(result):
+            yield from job
+        return result
+
+    def tick_batched(
+        self, step_all: Callable[[list[tuple[int, int]]], Sequence[StepOutcome]]
+    ) -> TickResult:
+        """:meth:`tick` with the tick's steps taken together: every environment's
+        work up to its step first, then ``step_all([(i, action), ...])`` (the
+        outcomes in the same order), then each one's work after its step, in the
+        order :meth:`tick` does it. The same result as :meth:`tick` when
+        ``step_all`` steps each ``envs[i]``: every random draw of a tick (decisions,
+        skill actions, random and judged steps) comes before any of its steps, and
+        what comes after a step touches only its own environment, the counters and
+        the result, in the same order (``tests/test_runner_batched.py``). A compiled
+        engine can take all of a tick's steps in one call here."""
+        result = TickResult()
+        pending: list[tuple[Steps[None], int, int]] = []
+        for job in self._jobs(result):
+            try:
+                i, action = next(job)
+            except StopIteration:
+                continue  # decided on an interaction: its skill acts from the next tick
+            pending.append((job, i, action))
+        outcomes = step_all([(i, action) for _, i, action in pending])
+        if len(outcomes) != len(pending):
+            raise ValueError(f"{len(pending)} steps taken, {len(outcomes)} outcomes given")
+        for (job, i, _), outcome in zip(pending, outcomes):
+            try:
+                job.send(outcome)
+            except StopIteration:
+                continue
+            raise RuntimeError(f"environment {i} asked for a second step in one tick")
+        return result
+
+    def _compiled_steps(self, pairs: list[tuple[int, int]]) -> list[StepOutcome]:
+        """A tick's steps in one compiled call, with the stepped environments'
+        observations, and the snapshots that executing ones' skills judge, each in one
+        call too (kept for :meth:`_execute`)."""
+        grids = self._grids
+        assert grids is not None
+        indices = [i for i, _ in pairs]
+        actions = np.full(len(self.envs), -1, dtype=np.int64)
+        actions[indices] = [action for _, action in pairs]
+        stepped = grids.step(actions)
+        observations = grids.observation_dicts_of(indices)
+        executing = [i for i in indices if self.attempts[i] is not None]
+        if executing:
+            attempts = [self.attempts[i] for i in executing]
+            states = grids.interaction_states(
+                executing, [a.target for a in attempts], [a.before for a in attempts]
+            )
+            self._after = dict(zip(executing, states))
+        return [
+            (
+                obs,
+                float(stepped.reward[i]),
+                bool(stepped.terminated[i]),
+                bool(stepped.truncated[i]),
+                {},
+            )
+            for obs, i in zip(observations, indices)
+        ]
+
+    def _state(self, i: int, target: Any) -> InteractionState:
+        """The interaction snapshot of ``target`` in environment ``i`` now."""
+        if self._grids is None:
+            return InteractionState.from_env(self.envs[i], target)
+        return self._grids.interaction_states([i], [target])[0]
+
+    def _jobs(self, result: TickResult) -> Generator[Steps[None], None, None]:
+        """Each environment's share of one tick, in order, as a generator that
+        yields its one step (or none). A job is finished before the next is taken
+        when :meth:`steps` drives them; :meth:`tick_batched` takes each to its step
+        first."""
         walking = [i for i, e in enumerate(self.explorations) if e is not None]
         for i in walking:
-            yield from self._continue_exploration(i, result)
+            yield self._continue_exploration(i, result)
         busy = set(walking)
         deciding = [i for i, a in enumerate(self.attempts) if a is None and i not in busy]
         if deciding:
@@ -324,24 +411,7 @@ class KixRunner:
                 graphs, generator, greedy=self.greedy, allowed=allowed
             )
             for i, (instance, _), decision in zip(deciding, graphs, decisions):
-                if decision is None:
-                    if not (yield from self._begin_exploration(i, None, result)):
-                        yield from self._step(i, self._explore_action(i), result)
-                elif self.interactions[decision.interaction] == EXPLORE:
-                    if decision.target_node != 0:  # a remembered object: go and look
-                        yield from self._recall(i, instance, decision, result)
-                    elif not (yield from self._begin_exploration(i, decision, result)):
-                        yield from self._explore(i, decision, result)
-                elif self.failing.cannot_succeed(
-                    self.recommender, self.maps[i], instance, decision
-                ):
-                    yield from self._fail_fast(i, decision, result)
-                elif self.failing.judged_hopeless(
-                    decision, self.rngs[i] if self.per_episode else self.rng
-                ):
-                    yield from self._fail_fast(i, decision, result, judged=True)
-                else:
-                    self._start(i, decision)
+                yield self._decide(i, instance, decision, result)
         just_decided = set(deciding)
         executing = [
             i for i, a in enumerate(self.attempts) if a is not None and i not in just_decided
@@ -367,8 +437,27 @@ class KixRunner:
                     segment.actions.append(int(actions[row]))
                     segment.logprobs.append(float(logprobs[row]))
                     segment.values.append(float(values[row]))
-                yield from self._execute(i, int(actions[row]), result)
-        return result
+                yield self._execute(i, int(actions[row]), result)
+
+    def _decide(
+        self, i: int, instance: Any, decision: Decision | None, result: TickResult
+    ) -> Steps[None]:
+        """Carry out a deciding environment's recommendation: explore, walk, fail
+        fast (each one step this tick), or start the interaction (no step)."""
+        if decision is None:
+            if not (yield from self._begin_exploration(i, None, result)):
+                yield from self._step(i, self._explore_action(i), result)
+        elif self.interactions[decision.interaction] == EXPLORE:
+            if decision.target_node != 0:  # a remembered object: go and look
+                yield from self._recall(i, instance, decision, result)
+            elif not (yield from self._begin_exploration(i, decision, result)):
+                yield from self._explore(i, decision, result)
+        elif self.failing.cannot_succeed(self.recommender, self.maps[i], instance, decision):
+            yield from self._fail_fast(i, decision, result)
+        elif self.failing.judged_hopeless(decision, self.rngs[i] if self.per_episode else self.rng):
+            yield from self._fail_fast(i, decision, result, judged=True)
+        else:
+            self._start(i, decision)
 
     def _skill_actions(
         self, groups: Sequence[Sequence[int]], logits: Sequence[np.ndarray]
@@ -527,12 +616,14 @@ class KixRunner:
         )
 
     def _start(self, i: int, decision: Decision) -> None:
-        env = self.envs[i]
-        target = env.object_of(decision.target_id)
+        if self._grids is None:
+            target = self.envs[i].object_of(decision.target_id)
+        else:
+            target = self._grids.object_id(i, decision.target_id)
         interaction = self.interactions[decision.interaction]
         phases = [interaction]
         if self.variant == "kix-r":
-            state = InteractionState.from_env(env, target)
+            state = self._state(i, target)
             if not (state.target_in_front or state.target_carried):
                 phases.insert(0, "reach")
         attempt = Attempt(decision=decision, target=target, phases=phases)
@@ -542,7 +633,7 @@ class KixRunner:
     def _begin_phase(self, i: int) -> None:
         attempt = self.attempts[i]
         name = attempt.phases[attempt.phase]
-        attempt.before = InteractionState.from_env(self.envs[i], attempt.target)
+        attempt.before = self._state(i, attempt.target)
         attempt.steps = 0
         attempt.segment = Segment(name, record=self.record_segments(name), env=i)
         self.skill_attempts[name] += 1
@@ -575,13 +666,15 @@ class KixRunner:
 
     def _execute(self, i: int, action: int, result: TickResult) -> Steps[None]:
         attempt = self.attempts[i]
-        env = self.envs[i]
         name = attempt.phases[attempt.phase]
         skill = self.skills[name]
         reward, terminated, truncated, _ = yield from self._step(i, action, result)
         attempt.steps += 1
         attempt.total_steps += 1
-        after = InteractionState.from_env(env, attempt.target, previous=attempt.before)
+        if self._grids is None:
+            after = InteractionState.from_env(self.envs[i], attempt.target, previous=attempt.before)
+        else:
+            after = self._after.pop(i)
         succeeded = skill.succeeded(attempt.before, after, attempt.target)
         ended = terminated or truncated
         failed = not succeeded and (
@@ -664,7 +757,15 @@ class KixRunner:
         self._succeeded[i].clear()
         self._history[i].clear()
         self.seed_of[i] = self._next_seed(None)
+        if self._grids is not None and self.seed_of[i] is None:
+            # An unseeded reset goes on with minigrid's generator: give it the draws
+            # the compiled steps made (Task 3's move of the goal) before it resets.
+            state = self._grids.rng_state(i)
+            if state is not None:
+                self.envs[i].unwrapped.np_random.bit_generator.state = state
         self.obs[i], _ = self.envs[i].reset(seed=self.seed_of[i])
+        if self._grids is not None:
+            self._grids.load(i, self.envs[i])
         if self.maps[i] is not None:
             self.maps[i].reset(self.obs[i]["image"])
         if self.memories[i] is not None:

@@ -1,0 +1,193 @@
+"""``KixRunner.tick_batched``: a tick's steps taken together (the seam for a compiled
+engine) plays exactly what ``tick`` plays, step for step, for the agents of both
+presets and every helper they use: directed walks, masks and fail-fast (the bundled
+KIX-R), the learned feasibility head and its judged fail-fast, frontier and revisit
+walks, the explore option (the learned preset), and object memory with its recalls."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from kix_cli.agent import KixAgent
+from kix_cli.checkpoint import load_checkpoint
+from kix_cli.checkpoints import resolve_checkpoint
+from kix_cli.envs.catalog import make_task_envs
+from tests.conftest import kix_in_process
+
+LEARNED = Path(__file__).parent.parent / "experiments" / "learned-task0"
+
+AGENTS = {
+    "default preset": resolve_checkpoint("kix-r-task0"),
+    "learned, feasibility head": LEARNED / "feas-c200k-s0.ckpt",
+    "learned, object memory": LEARNED / "memory-s0.ckpt",
+}
+
+
+def _record(result, played: list) -> None:
+    played += [
+        (i, t.decision.logprob, t.decision.target_id, t.interaction, t.reward, t.steps, t.judged)
+        for i, t in result.transitions
+    ]
+    played += [
+        (s.env, s.skill, s.success, tuple(s.actions), tuple(s.logprobs)) for s in result.segments
+    ]
+    played += [(e.env, e.seed, e.success, e.length, e.env_return) for e in result.episodes]
+    played.append(("frames", result.frames))
+
+
+def _play(
+    agent: KixAgent, batched: bool, per_episode: bool, ticks: int, env: str | None = None
+) -> list:
+    envs = make_task_envs(env or agent.config.env, 6, False)
+    seeds = iter(range(700, 800)) if per_episode else None
+    runner = agent.runner(envs, 11, episode_seeds=seeds, record_segments=lambda name: True)
+    played: list = []
+
+    def step_all(pairs: list[tuple[int, int]]) -> list:
+        played.append(tuple(pairs))
+        return [runner.envs[i].step(action) for i, action in pairs]
+
+    for _ in range(ticks):
+        if batched:
+            result = runner.tick_batched(step_all)
+        else:
+            pairs: list[tuple[int, int]] = []
+            stepping = runner.steps()
+            try:
+                i, action = next(stepping)
+                while True:
+                    pairs.append((i, action))
+                    i, action = stepping.send(runner.envs[i].step(action))
+            except StopIteration as done:
+                result = done.value
+            played.append(tuple(pairs))
+        _record(result, played)
+    played.append((runner.skill_attempts, runner.skill_successes, runner.fast_failures))
+    return played
+
+
+@pytest.mark.parametrize("per_episode", [False, True], ids=["training", "evaluation"])
+@pytest.mark.parametrize("name", list(AGENTS))
+def test_batched_ticks_play_what_ticks_play(name: str, per_episode: bool) -> None:
+    agent = KixAgent.from_checkpoint(load_checkpoint(AGENTS[name], map_optimizers=False))
+    stepwise = _play(agent, batched=False, per_episode=per_episode, ticks=400)
+    batched = _play(agent, batched=True, per_episode=per_episode, ticks=400)
+    assert sum(1 for row in stepwise if row and row[0] == "frames") == 400
+    transitions = [row for row in stepwise if len(row) == 7]
+    assert len(transitions) > 20  # decisions were made and concluded, not only steps
+    assert stepwise == batched
+
+
+def test_a_batched_tick_refuses_a_short_list_of_outcomes() -> None:
+    agent = KixAgent.from_checkpoint(load_checkpoint(resolve_checkpoint("kix-r-task0")))
+    runner = agent.runner(make_task_envs(agent.config.env, 2, False), 0)
+    with pytest.raises(ValueError, match="2 steps taken, 0 outcomes"):
+        for _ in range(3):  # the first tick only decides: its skills act from the next
+            runner.tick_batched(lambda pairs: [])
+
+
+def _play_compiled(agent: KixAgent, per_episode: bool, ticks: int, env: str | None = None) -> list:
+    """What :func:`_play` records, from a runner on the compiled engine."""
+    envs = make_task_envs(env or agent.config.env, 6, False)
+    seeds = iter(range(700, 800)) if per_episode else None
+    runner = agent.runner(
+        envs, 11, episode_seeds=seeds, record_segments=lambda name: True, compiled=True
+    )
+    played: list = []
+    step_all = runner._compiled_steps
+
+    def recorded(pairs: list[tuple[int, int]]) -> list:
+        played.append(tuple(pairs))
+        return step_all(pairs)
+
+    runner._compiled_steps = recorded
+    for _ in range(ticks):
+        _record(runner.tick(), played)
+    played.append((runner.skill_attempts, runner.skill_successes, runner.fast_failures))
+    return played
+
+
+@pytest.mark.parametrize("per_episode", [False, True], ids=["training", "evaluation"])
+@pytest.mark.parametrize("name", list(AGENTS))
+def test_the_compiled_engine_plays_what_minigrid_plays(name: str, per_episode: bool) -> None:
+    """Step, observations, identities, snapshots and resets from the engine's
+    arrays: the same steps, decisions, rewards, skill segments and episodes."""
+    agent = KixAgent.from_checkpoint(load_checkpoint(AGENTS[name], map_optimizers=False))
+    assert agent.compiled_engine_applies()
+    reference = _play(agent, batched=False, per_episode=per_episode, ticks=400)
+    compiled = _play_compiled(agent, per_episode=per_episode, ticks=400)
+    assert reference == compiled
+
+
+@pytest.mark.parametrize("env", ["task1", "task2", "task3", "1dlhb"])
+def test_the_compiled_engine_plays_every_task_as_minigrid(env: str) -> None:
+    """The bundled KIX-R on the other tasks (Task 3: the goal that moves once) and
+    the transfer maze, unseeded resets included (the training mode)."""
+    agent = KixAgent.from_checkpoint(load_checkpoint(resolve_checkpoint("kix-r-task0")))
+    for per_episode in (False, True):
+        reference = _play(agent, batched=False, per_episode=per_episode, ticks=300, env=env)
+        assert reference == _play_compiled(agent, per_episode=per_episode, ticks=300, env=env)
+    if env == "1dlhb":  # short episodes: the resets are played too
+        ended = [row for row in reference if len(row) == 5 and isinstance(row[2], bool)]
+        assert len([row for row in ended if not isinstance(row[1], str)]) >= 5
+
+
+def test_a_compiled_runner_refuses_to_be_stepped_from_outside() -> None:
+    agent = KixAgent.from_checkpoint(load_checkpoint(resolve_checkpoint("kix-r-task0")))
+    runner = agent.runner(make_task_envs(agent.config.env, 2, False), 0, compiled=True)
+    with pytest.raises(RuntimeError, match="tick"):
+        next(runner.steps())
+
+
+def test_kix_engine_minigrid_turns_the_engine_off(monkeypatch) -> None:
+    agent = KixAgent.from_checkpoint(load_checkpoint(resolve_checkpoint("kix-r-task0")))
+    assert agent.compiled_engine_applies()
+    monkeypatch.setenv("KIX_ENGINE", "minigrid")
+    assert not agent.compiled_engine_applies()
+
+
+def test_evaluation_gives_the_same_episodes_on_either_engine(monkeypatch) -> None:
+    """``kix eval``'s path end to end, per-skill figures and recommendations too."""
+    from kix_cli.evaluate import evaluate_checkpoint
+
+    args = dict(env="1dlhb", episodes=6, seed=30, envs=3, workers=1)
+    compiled = evaluate_checkpoint(resolve_checkpoint("kix-r-task0"), **args)
+    monkeypatch.setenv("KIX_ENGINE", "minigrid")
+    reference = evaluate_checkpoint(resolve_checkpoint("kix-r-task0"), **args)
+    assert compiled.summary() == reference.summary()
+    assert compiled.lengths == reference.lengths and compiled.returns == reference.returns
+
+
+def test_training_gives_the_same_run_on_either_engine(tmp_path, monkeypatch) -> None:
+    """``kix train`` of the learned preset with fine-tuned skills, the feasibility
+    head and its judged fail-fast over a curriculum phase (1Dlhb, then Task 0): every
+    tensor, optimiser state, counter and metric the same on the compiled engine as
+    on minigrid's step."""
+    from tests.test_update_threads import TINY, _assert_same_run
+
+    args = ["train", "--agent", "kix-r", "--env", "full", "--preset", "learned"]
+    args += ["--skills-from", "bundled", "--finetune-skills", "--seed", "5", "--frames", "3000"]
+    args += ["--set", 'curriculum=["1dlhb:1500"]', "--set", "feasibility_head=true"]
+    args += ["--set", "feasibility_fail_fast=0.1", *TINY, "--save-every", "600"]
+    from kix_cli.envs.compiled_step import CompiledGrids
+
+    built: list[int] = []
+    original = CompiledGrids.__init__
+
+    def counted(self, envs, **kwargs) -> None:
+        built.append(len(envs))
+        original(self, envs, **kwargs)
+
+    monkeypatch.setattr(CompiledGrids, "__init__", counted)
+    runs = []
+    for engine in ("compiled", "minigrid"):
+        monkeypatch.setenv("KIX_ENGINE", engine)
+        out = tmp_path / f"{engine}.ckpt"
+        result = kix_in_process(*args, "--out", str(out))
+        assert result.returncode == 0, result.stderr
+        runs.append(out)
+        # One engine per curriculum phase on the compiled run, none on minigrid's.
+        assert built == [2, 2]
+    _assert_same_run(*runs)
