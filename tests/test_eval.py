@@ -231,7 +231,12 @@ def test_bundled_task0_checkpoint_is_found_for_every_task() -> None:
 
     for task in ("full", "task1", "task2", "task3"):
         names = [p.name for p in bundled_checkpoints(task)]
-        assert names == ["base-task0.ckpt", "kix-a-task0.ckpt", "kix-r-task0.ckpt"]
+        assert names == [
+            "base-task0.ckpt",
+            "kix-a-task0.ckpt",
+            "kix-r-task0-learned.ckpt",
+            "kix-r-task0.ckpt",
+        ]
 
 
 def test_eval_and_render_take_bundled_checkpoints_by_name(tmp_path) -> None:

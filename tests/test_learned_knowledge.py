@@ -309,3 +309,18 @@ def test_a_bad_curriculum_is_one_line_before_anything_runs(tmp_path, items, mess
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and message in lines[0], result.stderr
     assert not out.exists()
+
+
+def test_the_bundled_learned_agent_is_given_no_declared_knowledge() -> None:
+    """``kix-r-task0-learned`` was trained and plays with nothing written in about
+    what works on what: no precondition masks, no fail-fast on them, no directed walk
+    (its exploration knows nothing of keys and doors); its feasibility is learnt."""
+    from kix_cli.checkpoint import read_checkpoint_info
+    from kix_cli.checkpoints import resolve_checkpoint
+
+    config = read_checkpoint_info(resolve_checkpoint("kix-r-task0-learned"))["config"]
+    assert config["preset"] == "learned"
+    assert config["mask_preconditions"] is False
+    assert config["fail_fast_preconditions"] is False
+    assert config["explore_mode"] in ("frontier", "revisit")
+    assert config["feasibility_head"] is True
