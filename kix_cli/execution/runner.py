@@ -348,6 +348,8 @@ class KixRunner:
         call too (kept for :meth:`_execute`)."""
         grids = self._grids
         assert grids is not None
+        if not pairs:  # every environment just decided on an interaction
+            return []
         indices = [i for i, _ in pairs]
         actions = np.full(len(self.envs), -1, dtype=np.int64)
         actions[indices] = [action for _, action in pairs]
