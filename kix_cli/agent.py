@@ -223,12 +223,12 @@ class KixAgent:
         rollout process); ``record_segments`` says which skills' steps to keep for
         fine-tuning; ``greedy`` takes the most likely object, interaction and action
         instead of sampling them (``kix eval --deterministic``); ``compiled`` steps
-        them with the compiled engine (:meth:`compiled_engine_applies` says where it
-        can)."""
+        them with the compiled engine where it applies
+        (:meth:`compiled_engine_applies`), else on minigrid."""
         from kix_cli.execution.runner import KixRunner, reference_graphs
 
         engine: Callable[[list[Any]], Any] | None = None
-        if compiled:
+        if compiled and self.compiled_engine_applies():
             from kix_cli.envs.compiled_step import CompiledGrids  # numba: only when used
 
             # The runner observes every state it steps into, so the grids need not.

@@ -236,7 +236,7 @@ def eval_sps(seconds: float, envs: int = 64, seed: int = EVAL_SEED) -> float:
             tasks,
             seed,
             episode_seeds=itertools.count(seed),
-            compiled=agent.compiled_engine_applies(),
+            compiled=True,
         )
         frames = 0
         start = time.perf_counter()

@@ -447,7 +447,7 @@ def evaluation_runner(
         seed,
         episode_seeds=iter(range(seed, seed + episodes)),
         greedy=greedy,
-        compiled=agent.compiled_engine_applies(),
+        compiled=True,
     )
 
 

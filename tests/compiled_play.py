@@ -25,6 +25,20 @@ BIAS = np.array([0.12, 0.12, 0.3, 0.16, 0.08, 0.2, 0.02])
 _PLANNER_NOISE = 0.1  # share of random actions in the planned episodes
 
 
+def tick_stepwise(runner: Any) -> tuple[Any, list[tuple[int, int]]]:
+    """One ``runner.steps()`` tick driven by ``runner.envs[i].step``, as ``tick``
+    drives it: its ``TickResult`` and the ``(environment, action)`` steps asked for."""
+    pairs: list[tuple[int, int]] = []
+    stepping = runner.steps()
+    try:
+        i, action = next(stepping)
+        while True:
+            pairs.append((i, action))
+            i, action = stepping.send(runner.envs[i].step(action))
+    except StopIteration as done:
+        return done.value, pairs
+
+
 def catalogue() -> list[str]:
     """Every environment of the catalogue twice: random, then planned play."""
     return [spec.name for spec in ENVS for _ in range(2)]

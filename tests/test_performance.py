@@ -24,6 +24,7 @@ from kix_cli.knowledge.graphs import activation_batch
 from kix_cli.knowledge.metapolicy import MetaPolicy, MetaPolicyConfig
 from kix_cli.knowledge.metapolicy_numpy import NumpyMetaPolicy, Segments, _target_rows
 from kix_cli.training import meta_interactions
+from tests.compiled_play import tick_stepwise
 from tests.test_learning import scaled_meta_policy
 
 # ------------------------------------------------------------- thread counts
@@ -264,14 +265,8 @@ def _played(runner, ticks: int) -> list:
     """Every step a runner asks for, and every transition's and segment's numbers."""
     played: list = []
     for _ in range(ticks):
-        stepping = runner.steps()
-        try:
-            i, action = next(stepping)
-            while True:
-                played.append((i, action))
-                i, action = stepping.send(runner.envs[i].step(action))
-        except StopIteration as done:
-            result = done.value
+        result, pairs = tick_stepwise(runner)
+        played += pairs
         played += [(i, t.decision.logprob, t.reward, t.steps) for i, t in result.transitions]
         played += [(s.env, s.skill, tuple(s.actions), tuple(s.logprobs)) for s in result.segments]
     return played

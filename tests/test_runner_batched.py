@@ -14,6 +14,7 @@ from kix_cli.agent import KixAgent
 from kix_cli.checkpoint import load_checkpoint
 from kix_cli.checkpoints import resolve_checkpoint
 from kix_cli.envs.catalog import make_task_envs
+from tests.compiled_play import tick_stepwise
 from tests.conftest import kix_in_process
 
 LEARNED = Path(__file__).parent.parent / "experiments" / "learned-task0"
@@ -53,15 +54,7 @@ def _play(
         if batched:
             result = runner.tick_batched(step_all)
         else:
-            pairs: list[tuple[int, int]] = []
-            stepping = runner.steps()
-            try:
-                i, action = next(stepping)
-                while True:
-                    pairs.append((i, action))
-                    i, action = stepping.send(runner.envs[i].step(action))
-            except StopIteration as done:
-                result = done.value
+            result, pairs = tick_stepwise(runner)
             played.append(tuple(pairs))
         _record(result, played)
     played.append((runner.skill_attempts, runner.skill_successes, runner.fast_failures))

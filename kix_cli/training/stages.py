@@ -268,7 +268,7 @@ def ray_meta_share(
         recommender=recommender,
         policies=policies,
         record_segments=lambda name: run_config.finetune_skills,
-        compiled=agent.compiled_engine_applies(),
+        compiled=True,
     )
     meta, learners = share_learners(run_config, recommender, policies, count, meta_seed, skill_seed)
     return KixTrainer(runner, meta, learners).collect_share, modules
@@ -434,7 +434,7 @@ def run_meta(run: StageHost) -> None:
             recommender=recommender,
             policies=policies,
             record_segments=lambda name: config.finetune_skills,
-            compiled=agent.compiled_engine_applies(),
+            compiled=True,
         )
         trainer = KixTrainer(
             runner, *learners(len(envs)), remote=remote if ray_collectors(config) else None
