@@ -110,6 +110,9 @@ def test_learned_preset_declares_no_knowledge_of_what_works_on_what() -> None:
     assert not learned.mask_preconditions and not learned.fail_fast_preconditions
     assert learned.explore_mode in ("frontier", "revisit")  # no walk that knows keys
     assert learned.fail_fast and learned.mask_unreachable and learned.history_features
+    # What works on what is learnt instead: the feasibility head and its fail-fast.
+    assert learned.feasibility_head and learned.feasibility_fail_fast > 0
+    assert not default.feasibility_head and default.feasibility_fail_fast == 0
     assert default.mask_preconditions and default.fail_fast_preconditions
     assert default.explore_mode == "directed"
 

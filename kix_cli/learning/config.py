@@ -275,13 +275,18 @@ def preset(name: str) -> dict[str, Any]:
         # no precondition masks, no fail-fast on them, no walk that knows what a key is
         # for. Kept: what applies to which object type, exploration on the agent's own
         # map (revisit), fail-fast and the mask on that map's reachability, the
-        # agent's own decision history.
+        # agent's own decision history. What works on what is learnt: each
+        # interaction's chance of success from the agent's own attempts (the
+        # feasibility head), and a fail-fast on that learnt chance. Measured on Task 0
+        # (docs/knowledge.md): with the head, three seeds solve 92.5/91.8/91.5%.
         # The default's learning settings.
         return {
             **preset("default"),
             "meta_discount": "decision",
             "history_features": True,
             "focus_readout": True,
+            "feasibility_head": True,
+            "feasibility_fail_fast": 0.1,
             "explore_mode": "revisit",
             "fail_fast_preconditions": False,
             "mask_preconditions": False,
