@@ -182,7 +182,8 @@ class Checkpoint:
             if shape is not None and shape != image:
                 return f"the BASE policy reads images of shape {shape}; kix feeds {image}"
         meta = (self.module_specs.get("meta") or {}).get("config", {})
-        for key, fed_width in (("node_features", TYPE_FEATURES), ("edge_features", len(RELATIONS))):
+        edges = len(RELATIONS) + int(bool(meta.get("colour_relation", False)))
+        for key, fed_width in (("node_features", TYPE_FEATURES), ("edge_features", edges)):
             if key in meta and meta[key] != fed_width:
                 return (
                     f"the meta-policy reads {meta[key]} {key.replace('_', ' ')}; "

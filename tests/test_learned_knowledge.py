@@ -159,6 +159,67 @@ def test_feasibility_head_learns_what_fails_from_outcomes_alone() -> None:
     assert chance("locked", "open") < before / 2
 
 
+def test_the_colour_relation_joins_objects_of_one_colour_both_ways() -> None:
+    """A red key, a locked red door and a closed blue door in view: the key and the
+    red door are joined each way by ``same-colour``, the blue door by nothing new;
+    every other edge keeps its relation, and the activated copies stay one-hot."""
+    from kix_cli.knowledge.graphs import (
+        ACTIVATED,
+        RELATIONS,
+        SAME_COLOUR,
+        activation_batch,
+        with_colour_relation,
+    )
+
+    instance, types = _graphs()
+    coloured = with_colour_relation(types, instance.colors)
+    e = types.edge_index.shape[1]
+    np.testing.assert_array_equal(coloured.edge_index[:, :e], types.edge_index)
+    np.testing.assert_array_equal(coloured.edge_attr[:e, : len(RELATIONS)], types.edge_attr)
+    assert not coloured.edge_attr[:e, SAME_COLOUR].any()
+    added = {(int(s), int(d)) for s, d in coloured.edge_index[:, e:].T}
+    assert coloured.edge_attr[e:, SAME_COLOUR].all()
+    assert coloured.edge_attr[e:].sum() == len(added)
+    red = {i for i in range(instance.num_nodes) if instance.node(i)["color"] == "red"}
+    assert len(red) == 2 and added == {(a, b) for a in red for b in red if a != b}
+    batch = activation_batch(coloured, [1, 2])
+    assert batch.edge_attr.shape[1] == len(RELATIONS) + 1
+    np.testing.assert_array_equal(batch.edge_attr.sum(axis=1), 1.0)
+    assert batch.edge_attr[:, ACTIVATED].sum() == 2
+    with pytest.raises(ValueError, match="without it"):
+        with_colour_relation(coloured, instance.colors)
+
+
+def test_a_meta_policy_with_the_colour_relation_scores_alike_in_numpy_and_torch() -> None:
+    """The acting path (numpy) and PPO's (torch) agree on graphs with five relations,
+    and a network built for four refuses to be told it has five."""
+    from kix_cli.knowledge.graphs import with_colour_relation
+    from kix_cli.knowledge.metapolicy import edge_width
+
+    names, skills = _skills()
+    torch.manual_seed(0)
+    config = MetaPolicyConfig(
+        interactions=[*names, EXPLORE],
+        relation_features=True,
+        focus_readout=True,
+        feasibility_head=True,
+        colour_relation=True,
+        edge_features=edge_width(True),
+    )
+    recommender = Recommender.for_skills(MetaPolicy(config), skills)
+    assert recommender._acting is not None
+    instance, types = _graphs()
+    coloured = with_colour_relation(types, instance.colors)
+    candidates = recommender.candidates(instance)
+    acting, acting_values, _ = recommender._scores([coloured], [candidates], acting=True)
+    with torch.no_grad():
+        torch_logits, torch_values, _ = recommender._scores([coloured], [candidates])
+    torch.testing.assert_close(acting, torch_logits, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(acting_values, torch_values, rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match="edge_features"):
+        MetaPolicy(MetaPolicyConfig(interactions=names, colour_relation=True))
+
+
 def test_learned_fail_fast_cuts_what_the_head_rates_hopeless_and_tries_some() -> None:
     """A head sure that ``open`` fails: most opens end after one step, judged (no
     outcome for the head to learn from); about one in five runs its budget anyway."""

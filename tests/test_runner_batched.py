@@ -155,15 +155,16 @@ def test_evaluation_gives_the_same_episodes_on_either_engine(monkeypatch) -> Non
 
 def test_training_gives_the_same_run_on_either_engine(tmp_path, monkeypatch) -> None:
     """``kix train`` of the learned preset with fine-tuned skills, the feasibility
-    head and its judged fail-fast over a curriculum phase (1Dlhb, then Task 0): every
-    tensor, optimiser state, counter and metric the same on the compiled engine as
-    on minigrid's step."""
+    head and its judged fail-fast over a curriculum phase (1Dlhb, then Task 0), the
+    type graphs with the same-colour relation: every tensor, optimiser state, counter
+    and metric the same on the compiled engine as on minigrid's step."""
     from tests.test_update_threads import TINY, _assert_same_run
 
     args = ["train", "--agent", "kix-r", "--env", "full", "--preset", "learned"]
     args += ["--skills-from", "bundled", "--finetune-skills", "--seed", "5", "--frames", "3000"]
     args += ["--set", 'curriculum=["1dlhb:1500"]', "--set", "feasibility_head=true"]
-    args += ["--set", "feasibility_fail_fast=0.1", *TINY, "--save-every", "600"]
+    args += ["--set", "feasibility_fail_fast=0.1", "--set", "colour_relation=true"]
+    args += [*TINY, "--save-every", "600"]
     from kix_cli.envs.compiled_step import CompiledGrids
 
     built: list[int] = []

@@ -54,6 +54,9 @@ Decision history (the meta-policy's ``history_features``, beyond the paper): the
 runner counts, per object identity it has seen, how often each interaction failed and
 succeeded in this episode, and appends those counts to the object's node in G_K
 (:func:`~kix_cli.knowledge.graphs.with_history`) before the meta level scores it.
+With the meta-policy's ``colour_relation``, G_K also gets the ``same-colour`` edges
+between objects of one colour (:func:`~kix_cli.knowledge.graphs.with_colour_relation`),
+after the remembered objects join it and before the history.
 """
 
 from __future__ import annotations
@@ -74,7 +77,7 @@ from kix_cli.execution.reachability import reachable_mask
 from kix_cli.interaction.recommender import EXPLORE, Decision, Recommender
 from kix_cli.knowledge.egomap import EgoMap
 from kix_cli.knowledge.fast_graphs import GraphCache
-from kix_cli.knowledge.graphs import with_history
+from kix_cli.knowledge.graphs import with_colour_relation, with_history
 from kix_cli.knowledge.memory import ObjectMemory, with_memory
 
 _NOOP = 6  # MiniGrid's "done": changes nothing, costs one step
@@ -270,6 +273,7 @@ class KixRunner:
         # The decision history the meta-policy reads (with history_features): per
         # environment, object identity -> (failures, successes) x interaction counts.
         self.history_features = recommender.policy.config.history_features
+        self.colour_relation = recommender.policy.config.colour_relation
         self._history: list[dict[int, np.ndarray]] = [{} for _ in range(n)]
         # Per-skill counters over the whole run: attempts and successes.
         self.skill_attempts: dict[str, int] = {name: 0 for name in policies}
@@ -396,6 +400,8 @@ class KixRunner:
                     with_memory(g, t, self.memories[i], self.maps[i])
                     for i, (g, t) in zip(deciding, graphs)
                 ]
+            if self.colour_relation:
+                graphs = [(g, with_colour_relation(t, g.colors)) for g, t in graphs]
             if self.history_features:
                 graphs = [
                     (g, with_history(t, g.ids, self._history[i], len(self.interactions)))

@@ -14,6 +14,11 @@ Relations, each its own edge type:
 ``carrying``   agent -> carried object
 ``activated``  agent -> a candidate object, added by the recommender
 
+One more relation is optional (the meta-policy's ``colour_relation``, beyond the
+paper): ``same-colour`` between every two objects of one colour, both directions
+(:func:`with_colour_relation`), as a fifth edge attribute. It is what the agent
+sees (two objects look alike), not what it may do with them.
+
 Ψ keeps the structure and replaces each node's attributes with abstract type
 information only (type, colour and state one-hots: no identity, no position). Edge
 attributes are one-hot relation types.
@@ -43,6 +48,9 @@ STATES: tuple[str, ...] = ("none", "open", "closed", "locked")
 RELATIONS: tuple[str, ...] = ("visible", "adjacent", "carrying", "activated")
 
 VISIBLE, ADJACENT, CARRYING, ACTIVATED = range(len(RELATIONS))
+#: The optional relation's name and edge-attribute column (after RELATIONS').
+SAME_COLOUR_RELATION = "same-colour"
+SAME_COLOUR = len(RELATIONS)
 NO_COLOR = -1
 TYPE_FEATURES = len(NODE_TYPES) + len(COLORS) + len(STATES)
 INSTANCE_FEATURES = TYPE_FEATURES + 2  # + egocentric (right, forward), scaled to [-1, 1]
@@ -130,11 +138,44 @@ class TypeGraph:
         if not 0 <= node < self.num_nodes:
             raise ValueError(f"node {node} is not a node of this graph")
         edge_index = np.concatenate([self.edge_index, [[0], [node]]], axis=1)
-        edge_attr = np.concatenate([self.edge_attr, _ACTIVATED_ATTR], axis=0)
+        edge_attr = np.concatenate([self.edge_attr, _activated_attr(self.edge_attr)], axis=0)
         return TypeGraph(self.x, edge_index, edge_attr)
 
 
 _ACTIVATED_ATTR = np.eye(len(RELATIONS), dtype=np.float32)[[ACTIVATED]]
+_ACTIVATED_ATTR_WITH_COLOUR = np.eye(len(RELATIONS) + 1, dtype=np.float32)[[ACTIVATED]]
+
+
+def _activated_attr(edge_attr: np.ndarray) -> np.ndarray:
+    """(1, width) the ``activated`` one-hot for graphs with ``edge_attr``'s width."""
+    if edge_attr.shape[1] == len(RELATIONS):
+        return _ACTIVATED_ATTR
+    return _ACTIVATED_ATTR_WITH_COLOUR
+
+
+def with_colour_relation(graph: TypeGraph, colours: np.ndarray) -> TypeGraph:
+    """G_K with the ``same-colour`` relation: an edge each way between every two
+    object nodes of one colour (``colours``: each node's colour index, as
+    :attr:`InstanceGraph.colors`; the agent has none). Every edge attribute gains a
+    fifth column, 1 on these edges alone. Colour is in each node's type features
+    already, but a GATv2 layer compares two nodes only along an edge: with one, a
+    key and a door of its colour are neighbours, so the meta-policy can read that
+    they match off one edge instead of learning to compare two nodes' colours."""
+    colours = np.asarray(colours)
+    same = (colours[:, None] == colours[None, :]) & (colours[:, None] != NO_COLOR)
+    np.fill_diagonal(same, False)
+    sources, targets = np.nonzero(same)  # row-major: the same order every time
+    width = graph.edge_attr.shape[1]
+    if width != len(RELATIONS):
+        raise ValueError("the colour relation goes on a type graph without it")
+    attr = np.zeros((graph.edge_attr.shape[0] + len(sources), width + 1), dtype=np.float32)
+    attr[: graph.edge_attr.shape[0], :width] = graph.edge_attr
+    attr[graph.edge_attr.shape[0] :, SAME_COLOUR] = 1.0
+    edge_index = np.concatenate(
+        [graph.edge_index, np.stack([sources, targets]).astype(graph.edge_index.dtype)], axis=1
+    )
+    return TypeGraph(graph.x, edge_index, attr)
+
 
 #: Counts of the decision history saturate here: 0, 1, 2 and "3 or more" times.
 HISTORY_CAP = 3
@@ -314,13 +355,14 @@ def activation_batch(graph: TypeGraph, candidates: Sequence[int] | np.ndarray) -
     if np.any((candidates < 0) | (candidates >= n)):
         raise ValueError(f"candidates must be nodes 0..{n - 1}, got {candidates.tolist()}")
     offsets = np.arange(k, dtype=np.int64) * n
+    activated_attr = _activated_attr(graph.edge_attr)
     base = graph.edge_index[:, None, :] + offsets[None, :, None]  # (2, k, e)
     activated = np.stack([offsets, offsets + candidates])[:, :, None]  # (2, k, 1)
     edge_index = np.concatenate([base, activated], axis=2).reshape(2, k * (e + 1))
     attr = np.concatenate(
         [
             np.broadcast_to(graph.edge_attr, (k, e, graph.edge_attr.shape[1])),
-            np.broadcast_to(_ACTIVATED_ATTR, (k, 1, _ACTIVATED_ATTR.shape[1])),
+            np.broadcast_to(activated_attr, (k, 1, activated_attr.shape[1])),
         ],
         axis=1,
     ).reshape(k * (e + 1), -1)

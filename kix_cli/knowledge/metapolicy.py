@@ -80,6 +80,13 @@ class MetaPolicyConfig:
     node feature after the type features (:mod:`kix_cli.knowledge.memory`, beyond the
     paper). False (what checkpoints without this key were trained with): no flag."""
 
+    colour_relation: bool = False
+    """Type graphs carry the ``same-colour`` relation between every two objects of one
+    colour (:func:`~kix_cli.knowledge.graphs.with_colour_relation`, beyond the paper),
+    so ``edge_features`` is one more than the paper's relations. What two objects
+    look like, not what they are for. False (what checkpoints without this key were
+    trained with): the paper's relations alone."""
+
     @property
     def history_width(self) -> int:
         """Node features the runner appends to each type graph (0 without history)."""
@@ -94,6 +101,12 @@ class MetaPolicyConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+def edge_width(colour_relation: bool) -> int:
+    """Edge attributes of the type graphs: the paper's relations, and ``same-colour``
+    with ``colour_relation``."""
+    return len(RELATIONS) + int(colour_relation)
 
 
 def _orthogonal(layer: nn.Linear, gain: float) -> nn.Linear:
@@ -116,6 +129,12 @@ class MetaPolicy(nn.Module):
         self.config = config
         if config.feasibility_head and not config.activation_score:
             raise ValueError("the feasibility head needs activation_score")
+        if config.edge_features != edge_width(config.colour_relation):
+            raise ValueError(
+                f"edge_features is {config.edge_features}; the type graphs have "
+                f"{edge_width(config.colour_relation)} relations "
+                f"(colour_relation={config.colour_relation})"
+            )
         self.n_outputs = len(config.interactions) + int(config.activation_score)
         width = config.heads * config.head_dim
         common = {"heads": config.heads, "edge_dim": config.edge_features, "share_weights": True}

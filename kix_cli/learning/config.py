@@ -166,6 +166,11 @@ class TrainConfig(AgentConfig):
     """The meta-policy's heads read the activated object's own embedding beside the
     pooled graph, so they can tell which of two doors they score (see
     :class:`~kix_cli.knowledge.metapolicy.MetaPolicyConfig`; not in the paper)."""
+    colour_relation: bool = False
+    """Give the type graphs a ``same-colour`` relation between every two observed
+    objects of one colour (what the agent sees, not what a key is for), so the
+    meta-policy reads a key and a door alike off one edge (see
+    :class:`~kix_cli.knowledge.metapolicy.MetaPolicyConfig`; not in the paper)."""
     feasibility_head: bool = False
     """Learn each interaction's chance of success on the activated object from the
     agent's own attempts (an auxiliary head of the meta-policy trained on every
@@ -225,6 +230,7 @@ ADDED_FIELDS: dict[str, Any] = {
     "object_memory": False,
     "feasibility_head": False,
     "feasibility_fail_fast": 0.0,
+    "colour_relation": False,
 }
 
 

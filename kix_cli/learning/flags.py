@@ -246,6 +246,7 @@ EVERYDAY: tuple[Everyday, ...] = (
     Everyday("feasibility_head", highlight=True),
     Everyday("feasibility_fail_fast", highlight=True),
     Everyday("object_memory", highlight=True),
+    Everyday("colour_relation", highlight=True),
     Everyday("curriculum", highlight=True),
     Everyday(
         "interaction_reward",

@@ -216,7 +216,7 @@ class TrainingRun:
                     "config": skill.policy.resolved_config(),
                 }
             from kix_cli.interaction.recommender import EXPLORE
-            from kix_cli.knowledge.metapolicy import META_ARCH, MetaPolicyConfig
+            from kix_cli.knowledge.metapolicy import META_ARCH, MetaPolicyConfig, edge_width
 
             self.meta_names = meta_interactions(registry, variant)
             if config.explore_option:
@@ -233,6 +233,8 @@ class TrainingRun:
                 focus_readout=config.focus_readout,
                 memory_features=config.object_memory,
                 feasibility_head=config.feasibility_head,
+                colour_relation=config.colour_relation,
+                edge_features=edge_width(config.colour_relation),
             )
             self.specs["meta"] = {"arch": META_ARCH, "config": meta_config.to_dict()}
         # In the specs' order, the skills before the meta-policy: the seed's weights.
