@@ -610,7 +610,7 @@ def test_numpy_meta_policy_matches_torch_on_real_graphs(
         feasibility_head=feasibility_head,
     )
     assert compatible(policy)
-    policy.fused = False  # compare with torch-geometric's own GATv2Conv
+    policy.fused = False  # compare with torch-geometric's own GATv2Conv (reference_gatv2)
     acting = NumpyMetaPolicy(policy)
     env = FastObservationWrapper(make_env("full"))
     obs, _ = env.reset(seed=5)

@@ -4,8 +4,9 @@ As the paper specifies: two GATv2 layers with 4 heads of 16 dimensions (64 in al
 weights shared between source and target nodes (``share_weights=True``), the relation
 one-hots as edge attributes, a global add pool as the graph readout, and fully
 connected actor and critic heads. The actor scores every registered interaction
-type, the critic gives one value per graph. torch and torch-geometric are imported
-here only, so listing commands stay fast.
+type, the critic gives one value per graph. torch is imported here only, so listing
+commands stay fast; torch-geometric only where a test runs the reference layer
+(:mod:`kix_cli.knowledge.gatv2` says why).
 """
 
 from __future__ import annotations
@@ -15,8 +16,8 @@ from dataclasses import asdict, dataclass, field
 
 import torch
 from torch import nn
-from torch_geometric.nn import GATv2Conv, global_add_pool
 
+from kix_cli.knowledge.gatv2 import GATv2Layer, add_pool, reference_gatv2
 from kix_cli.knowledge.graphs import ACTIVATED, CARRYING, RELATIONS, TYPE_FEATURES
 
 META_ARCH = "kix-gatv2"
@@ -137,9 +138,9 @@ class MetaPolicy(nn.Module):
             )
         self.n_outputs = len(config.interactions) + int(config.activation_score)
         width = config.heads * config.head_dim
-        common = {"heads": config.heads, "edge_dim": config.edge_features, "share_weights": True}
-        self.gat1 = GATv2Conv(config.input_features, config.head_dim, **common)
-        self.gat2 = GATv2Conv(width, config.head_dim, **common)
+        common = {"heads": config.heads, "edge_dim": config.edge_features}
+        self.gat1 = GATv2Layer(config.input_features, config.head_dim, **common)
+        self.gat2 = GATv2Layer(width, config.head_dim, **common)
         gain = math.sqrt(2)
         readout = width
         if config.focus_readout:
@@ -166,8 +167,8 @@ class MetaPolicy(nn.Module):
             )
 
     #: Compute each GATv2 layer with :func:`fused_gatv2` (the same function of the same
-    #: parameters) instead of torch-geometric's message passing. False runs the
-    #: reference, which a test compares it with.
+    #: parameters) instead of torch-geometric's ``GATv2Conv`` message passing. False
+    #: runs that reference (it imports torch-geometric), which a test compares it with.
     fused: bool = True
 
     def forward(
@@ -185,9 +186,9 @@ class MetaPolicy(nn.Module):
             h = nn.functional.elu(fused_gatv2(self.gat1, x, *edges))
             h = nn.functional.elu(fused_gatv2(self.gat2, h, *edges))
         else:
-            h = nn.functional.elu(self.gat1(x, edge_index, edge_attr))
-            h = nn.functional.elu(self.gat2(h, edge_index, edge_attr))
-        pooled = global_add_pool(h, batch, size=num_graphs)
+            h = nn.functional.elu(reference_gatv2(self.gat1, x, edge_index, edge_attr))
+            h = nn.functional.elu(reference_gatv2(self.gat2, h, edge_index, edge_attr))
+        pooled = add_pool(h, batch, size=num_graphs)
         if self.config.focus_readout:
             focus = _target_rows(h, edge_index, edge_attr, batch, num_graphs, ACTIVATED)
             pooled = torch.cat(
@@ -235,7 +236,7 @@ def _with_mean_self_loops(
 
 
 def fused_gatv2(
-    conv: GATv2Conv, x: torch.Tensor, src: torch.Tensor, dst: torch.Tensor, attr: torch.Tensor
+    conv: GATv2Layer, x: torch.Tensor, src: torch.Tensor, dst: torch.Tensor, attr: torch.Tensor
 ) -> torch.Tensor:
     """``conv(x, edge_index, edge_attr)`` for the layout :class:`MetaPolicy` builds
     (shared weights, concatenated heads, edge attributes, no dropout), on edges that

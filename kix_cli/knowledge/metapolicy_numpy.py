@@ -36,22 +36,15 @@ def _elu(x: np.ndarray) -> np.ndarray:
 
 def compatible(module: Any) -> bool:
     """Is this the MetaPolicy layout the numpy pass implements?"""
+    from kix_cli.knowledge.gatv2 import GATv2Layer
     from kix_cli.knowledge.metapolicy import MetaPolicy
 
     if type(module) is not MetaPolicy:
         return False
-    for conv in (module.gat1, module.gat2):
-        if not (
-            conv.share_weights
-            and conv.concat
-            and conv.add_self_loops
-            and conv.fill_value == "mean"
-            and conv.lin_edge is not None
-            and conv.bias is not None
-            and getattr(conv, "res", None) is None
-            and conv.dropout == 0.0
-        ):
-            return False
+    # GATv2Layer has one layout (shared weights, concatenated heads, mean-filled
+    # self-loops, edge attributes, a bias, no dropout, no residual): this one.
+    if not all(type(conv) is GATv2Layer for conv in (module.gat1, module.gat2)):
+        return False
     heads = [module.actor, module.critic]
     if module.config.feasibility_head:
         heads.append(module.feasibility)
