@@ -183,11 +183,16 @@ def _reference_forward(acting: NumpyMetaPolicy, x, edge_index, edge_attr, batch,
     return logits, values
 
 
+@pytest.mark.parametrize("compiled", [True, False])
 @pytest.mark.parametrize("relation_features", [False, True])
-def test_numpy_meta_policy_is_its_add_at_version_bit_for_bit(relation_features: bool) -> None:
-    """On a tick's worth of real activated graphs at once (several environments)."""
+def test_numpy_meta_policy_is_its_add_at_version_bit_for_bit(
+    relation_features: bool, compiled: bool
+) -> None:
+    """On a tick's worth of real activated graphs at once (several environments),
+    with the layers' compiled kernels and with their numpy operations."""
     policy = scaled_meta_policy(3, relation_features=relation_features)
     acting = NumpyMetaPolicy(policy)
+    acting.compiled = compiled
     envs = [FastObservationWrapper(make_env(env)) for env in ("full", "1dlhb", "full")]
     observations = [env.reset(seed=10 + i)[0] for i, env in enumerate(envs)]
     rng = np.random.default_rng(7)
@@ -235,6 +240,72 @@ def test_the_score_cache_sees_a_change_to_any_parameter() -> None:
     again = recommender.recommend(graphs, torch.Generator().manual_seed(1), greedy=True)
     assert recommender._cache_version != version
     assert again[0] is not None and again[0].value != first[0].value
+
+
+def _uncached_decision(recommender, graphs, mask, noise, greedy):
+    """(choice, interaction, logprob, value, feasibility) as ``recommend`` computed
+    them before decision tables: every torch operation on every decision."""
+    from kix_cli.interaction.recommender import score_key
+
+    instance, types = graphs
+    candidates = recommender.candidates(instance)
+    key = score_key(types, candidates)
+    logits, values = recommender._cache[key]
+    torch_mask = torch.from_numpy(mask)
+    log_object, log_interaction = recommender._distributions(logits, values, torch_mask)
+    object_probs = log_object.exp()
+    value = float((object_probs * values).sum())
+    if greedy:
+        k = int(object_probs.argmax())
+        p = int(log_interaction[k].argmax())
+    else:
+        k = int(np.argmax(object_probs.numpy() / noise[0]))
+        p = int(np.argmax(log_interaction[k].exp().numpy() / noise[1]))
+    n = mask.shape[1]
+    feasible = float(torch.sigmoid(logits[k, n + 1 + p])) if recommender._feasibility else None
+    return k, p, float(log_object[k] + log_interaction[k, p]), value, feasible
+
+
+@pytest.mark.parametrize("feasibility_head", [False, True])
+def test_decision_tables_give_the_uncached_decisions_bit_for_bit(feasibility_head: bool) -> None:
+    """Decisions drawn from cached tables (the same room seen again, one mask ruling a
+    candidate out) equal those every torch operation would draw, to the last bit."""
+    from kix_cli.interaction.recommender import Recommender, exponential_noise
+
+    names = meta_interactions(discover(), "kix-r")
+    torch.manual_seed(4)
+    config = MetaPolicyConfig(
+        interactions=names, activation_score=feasibility_head, feasibility_head=feasibility_head
+    )
+    policy = MetaPolicy(config)
+    registry = discover()
+    recommender = Recommender.for_skills(policy, {n: registry.get(n).skill for n in names})
+    env = FastObservationWrapper(make_env("full"))
+    obs, _ = env.reset(seed=8)
+    rng = np.random.default_rng(8)
+    decisions = 0
+    for step in range(120):
+        obs, *_ = env.step(int(rng.choice([0, 1, 2, 2, 3, 4, 5])))
+        graphs = fast_graphs(obs)
+        candidates = recommender.candidates(graphs[0])
+        allowed = np.ones(len(candidates), dtype=bool)
+        if step % 3 == 0 and len(candidates) > 1:
+            allowed[-1] = False  # the same graphs under another mask
+        greedy = step % 5 == 0
+        seed = 100 + step
+        got = recommender.recommend(
+            [graphs], [torch.Generator().manual_seed(seed)], greedy=greedy, allowed=[allowed]
+        )[0]
+        if got is None:
+            continue
+        mask = got.mask
+        noise = exponential_noise([mask.shape], [torch.Generator().manual_seed(seed)])[0]
+        expected = _uncached_decision(recommender, graphs, mask, noise, greedy)
+        feasible = got.feasibility if feasibility_head else None
+        assert (got.choice, got.interaction, got.logprob, got.value, feasible) == expected
+        decisions += 1
+    assert decisions > 60
+    assert len(recommender._tables) < decisions  # tables were reused, not only built
 
 
 # ------------------------------------------------------ skill action sampling

@@ -83,6 +83,40 @@ class Decision:
     feasibility: float = float("nan")
 
 
+class _DecisionTable:
+    """What sampling one decision reads, for one (activated graphs, mask) pair: the
+    distributions of :meth:`Recommender._distributions` and the numbers drawn from
+    them, each computed by the same torch operations as before, once.
+
+    Decisions repeat (the same room, the same candidates, the same mask) far more
+    often than the weights change, and a decision's torch arithmetic on these
+    few-element tensors cost more than its scores did. Rows are filled on first use,
+    with the very operation on the very row the uncached path ran, so a cached
+    decision is bit for bit the uncached one."""
+
+    __slots__ = ("log_object", "log_interaction", "object_probs", "value", "_rows")
+
+    def __init__(
+        self, log_object: torch.Tensor, log_interaction: torch.Tensor, values: torch.Tensor
+    ) -> None:
+        self.log_object = log_object
+        self.log_interaction = log_interaction
+        probs = log_object.exp()
+        self.object_probs = probs.numpy()
+        self.value = float((probs * values).sum())
+        self._rows: dict[int, np.ndarray] = {}
+
+    def interaction_probs(self, k: int) -> np.ndarray:
+        """(P,) p(interaction | candidate k)."""
+        row = self._rows.get(k)
+        if row is None:
+            row = self._rows[k] = self.log_interaction[k].exp().numpy()
+        return row
+
+    def logprob(self, k: int, p: int) -> float:
+        return float(self.log_object[k] + self.log_interaction[k, p])
+
+
 class Recommender:
     """Scores activated type graphs with a :class:`MetaPolicy` and samples decisions."""
 
@@ -127,6 +161,8 @@ class Recommender:
         self._carried_ok = np.isin(rules, ("only", "any"))
         self._grid_ok = np.isin(rules, ("no", "any"))
         self._cache: dict[bytes, tuple[torch.Tensor, torch.Tensor]] = {}
+        # (score key, mask) -> the decision's distributions; emptied with _cache.
+        self._tables: dict[tuple[bytes, bytes], _DecisionTable] = {}
         self._cache_version: tuple[int, ...] | None = None
         # The Parameter objects stay the same for the module's life (optimiser steps and
         # load_state_dict change their data, not them): walking
@@ -283,8 +319,9 @@ class Recommender:
             for i, rng in zip(active, rngs):
                 decisions[i] = self._uniform_decision(graphs[i], candidates[i], masks[i], rng)
             return decisions
+        keys = [score_key(graphs[i][1], candidates[i]) for i in active]
         scored = self._cached_scores(
-            [graphs[i][1] for i in active], [candidates[i] for i in active]
+            [graphs[i][1] for i in active], [candidates[i] for i in active], keys
         )
         noise: list[tuple[np.ndarray, np.ndarray]] = []
         if not greedy:
@@ -293,19 +330,17 @@ class Recommender:
             noise = exponential_noise(sizes, rngs)
         for j, (i, (logits, values)) in enumerate(zip(active, scored)):
             instance, types = graphs[i]
-            mask = torch.from_numpy(masks[i])
-            log_object, log_interaction = self._distributions(logits, values, mask)
-            object_probs = log_object.exp()
-            state_value = float((object_probs * values).sum())
+            table = self._table(keys[j], masks[i], logits, values)
+            object_probs = table.object_probs
             if greedy:
                 k = int(object_probs.argmax())
-                p = int(log_interaction[k].argmax())
+                p = int(table.log_interaction[k].argmax())
             else:  # torch.multinomial's draws, from noise drawn for all decisions at once
                 object_noise, interaction_noise = noise[j]
-                k = int(np.argmax(object_probs.numpy() / object_noise))
-                p = int(np.argmax(log_interaction[k].exp().numpy() / interaction_noise))
+                k = int(np.argmax(object_probs / object_noise))
+                p = int(np.argmax(table.interaction_probs(k) / interaction_noise))
             node = int(candidates[i][k])
-            n = mask.shape[1]
+            n = masks[i].shape[1]
             feasible = float(torch.sigmoid(logits[k, n + 1 + p])) if self._feasibility else np.nan
             decisions[i] = Decision(
                 type_graph=types,
@@ -313,13 +348,28 @@ class Recommender:
                 mask=masks[i],
                 choice=k,
                 interaction=p,
-                logprob=float(log_object[k] + log_interaction[k, p]),
-                value=state_value,
+                logprob=table.logprob(k, p),
+                value=table.value,
                 target_node=node,
                 target_id=int(instance.ids[node]),
                 feasibility=feasible,
             )
         return decisions
+
+    def _table(
+        self, key: bytes, mask: np.ndarray, logits: torch.Tensor, values: torch.Tensor
+    ) -> _DecisionTable:
+        """The decision table of these scores under ``mask``, built on first use.
+        :meth:`_cached_scores`, just called, has emptied the tables if the weights
+        changed."""
+        table_key = (key, mask.tobytes())
+        table = self._tables.get(table_key)
+        if table is None:
+            log_object, log_interaction = self._distributions(
+                logits, values, torch.from_numpy(mask)
+            )
+            table = self._tables[table_key] = _DecisionTable(log_object, log_interaction, values)
+        return table
 
     def _uniform_decision(
         self,
@@ -351,10 +401,14 @@ class Recommender:
         its trainer updates the shared weights in another process, which bumps no
         version counter here."""
         self._cache.clear()
+        self._tables.clear()
         self._cache_version = None
 
     def _cached_scores(
-        self, graphs: Sequence[TypeGraph], candidates: Sequence[np.ndarray]
+        self,
+        graphs: Sequence[TypeGraph],
+        candidates: Sequence[np.ndarray],
+        keys: Sequence[bytes] | None = None,
     ) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """(logits, values) of each graph's activated copies, from one batched pass over
         the graphs not seen since the weights last changed.
@@ -364,10 +418,16 @@ class Recommender:
         ``load_state_dict``) bumps its version counter and empties the cache.
         """
         version = tuple(p._version for p in self._params)
-        if version != self._cache_version or len(self._cache) > _CACHE_LIMIT:
+        if (
+            version != self._cache_version
+            or len(self._cache) > _CACHE_LIMIT
+            or len(self._tables) > _CACHE_LIMIT
+        ):
             self._cache.clear()
+            self._tables.clear()
             self._cache_version = version
-        keys = [score_key(g, c) for g, c in zip(graphs, candidates)]
+        if keys is None:
+            keys = [score_key(g, c) for g, c in zip(graphs, candidates)]
         missing: dict[bytes, int] = {}
         for j, key in enumerate(keys):
             if key not in self._cache and key not in missing:

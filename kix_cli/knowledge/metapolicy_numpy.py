@@ -76,6 +76,98 @@ def _add_in_order(index: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
     return out
 
 
+@numba.njit(cache=True, nogil=True)
+def _pairwise_dot(m: np.ndarray, att: np.ndarray) -> np.float32:
+    """``(m * att).sum()`` over one head's ``dim`` values as numpy sums a contiguous
+    float32 row: below 8 terms one after another; up to 128, eight running sums
+    (term i into sum i % 8) joined as ((0+1)+(2+3))+((4+5)+(6+7)), then the rest."""
+    n = m.shape[0]
+    if n < 8:
+        total = np.float32(-0.0)
+        for i in range(n):
+            total += m[i] * att[i]
+        return total
+    r = np.empty(8, dtype=np.float32)
+    for j in range(8):
+        r[j] = m[j] * att[j]
+    i = 8
+    while i < n - (n % 8):
+        for j in range(8):
+            r[j] += m[i + j] * att[i + j]
+        i += 8
+    total = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]))
+    while i < n:
+        total += m[i] * att[i]
+        i += 1
+    return total
+
+
+@numba.njit(cache=True, nogil=True)
+def _shifted_scores(
+    h: np.ndarray,
+    edge: np.ndarray,
+    src: np.ndarray,
+    dst: np.ndarray,
+    att: np.ndarray,
+    slope: np.float32,
+    starts: np.ndarray,
+) -> np.ndarray:
+    """(E, H) each edge's attention score less its target's largest: the numpy
+    layer's ``m = h[src] + h[dst] + edge``, leaky ReLU, ``(m * att).sum(-1)`` and
+    ``score - peak[dst]``, the same float32 operations in the same order, without
+    the (E, H, D) temporaries. ``starts``: each target's first edge (edges sorted by
+    target, one run each)."""
+    edges, heads, dim = edge.shape
+    score = np.empty((edges, heads), dtype=np.float32)
+    m = np.empty(dim, dtype=np.float32)
+    for e in range(edges):
+        s, d = src[e], dst[e]
+        for k in range(heads):
+            for j in range(dim):
+                v = (h[s, k, j] + h[d, k, j]) + edge[e, k, j]
+                m[j] = v if v > 0 else slope * v
+            score[e, k] = _pairwise_dot(m, att[k])
+    nodes = starts.shape[0]
+    for t in range(nodes):
+        first = starts[t]
+        last = starts[t + 1] if t + 1 < nodes else edges
+        for k in range(heads):
+            peak = score[first, k]
+            for e in range(first + 1, last):
+                if score[e, k] > peak:
+                    peak = score[e, k]
+            for e in range(first, last):
+                score[e, k] = score[e, k] - peak
+    return score
+
+
+@numba.njit(cache=True, nogil=True)
+def _attend(
+    weight: np.ndarray, h: np.ndarray, src: np.ndarray, dst: np.ndarray, bias: np.ndarray
+) -> np.ndarray:
+    """(N, H * D) the numpy layer's softmax and aggregation: ``total`` summed per
+    target in edge order, ``alpha = weight / (total[dst] + 1e-16)``, then
+    ``h[src] * alpha`` summed per target in edge order, plus the bias."""
+    edges, heads = weight.shape
+    nodes, _, dim = h.shape
+    total = np.zeros((nodes, heads), dtype=np.float32)
+    for e in range(edges):
+        for k in range(heads):
+            total[dst[e], k] += weight[e, k]
+    tiny = np.float32(1e-16)
+    out = np.zeros((nodes, heads * dim), dtype=np.float32)
+    for e in range(edges):
+        s, d = src[e], dst[e]
+        for k in range(heads):
+            alpha = weight[e, k] / (total[d, k] + tiny)
+            for j in range(dim):
+                out[d, k * dim + j] += h[s, k, j] * alpha
+    for i in range(nodes):
+        for c in range(heads * dim):
+            out[i, c] = out[i, c] + bias[c]
+    return out
+
+
 class Segments:
     """Terms grouped by ``index`` into ``n`` segments; :meth:`sum` sums each segment's
     terms from zero in their order, exactly as ``np.add.at(out, index, values)`` does."""
@@ -95,6 +187,10 @@ class Segments:
 
 class NumpyMetaPolicy:
     """``(x, edge_index, edge_attr, batch, num_graphs) -> (logits, values)`` in numpy."""
+
+    #: Compute the layers' attention and aggregation with the numba kernels (the same
+    #: float32 operations in the same order); False runs them as numpy operations.
+    compiled: bool = True
 
     def __init__(self, module: Any) -> None:
         self.module = module
@@ -129,6 +225,29 @@ class NumpyMetaPolicy:
         n = x.shape[0]
         h = (x @ w[f"{name}.lin_l.weight"].T + w[f"{name}.lin_l.bias"]).reshape(n, heads, dim)
         edge = (attr @ w[f"{name}.lin_edge.weight"].T).reshape(-1, heads, dim)
+        if not self.compiled:
+            return self._gat_numpy(w, name, h, edge, src, dst, slope, incoming, starts)
+        att = w[f"{name}.att"].reshape(heads, dim)
+        shifted = _shifted_scores(h, edge, src, dst, att, np.float32(slope), starts)
+        # exp stays numpy's (its float32 exp rounds as no libm call is promised to)
+        return _attend(np.exp(shifted), h, src, dst, w[f"{name}.bias"])
+
+    def _gat_numpy(
+        self,
+        w: dict[str, np.ndarray],
+        name: str,
+        h: np.ndarray,
+        edge: np.ndarray,
+        src: np.ndarray,
+        dst: np.ndarray,
+        slope: float,
+        incoming: Segments,
+        starts: np.ndarray,
+    ) -> np.ndarray:
+        """The layer after its two matmuls in numpy operations: the reference the
+        compiled kernels equal bit for bit (``tests/test_performance.py``)."""
+        heads, dim = self.config.heads, self.config.head_dim
+        n = h.shape[0]
         m = h[src] + h[dst] + edge
         m = np.where(m > 0, m, slope * m)
         score = (m * w[f"{name}.att"].reshape(1, heads, dim)).sum(-1)  # (E, H)
