@@ -308,6 +308,32 @@ def test_decision_tables_give_the_uncached_decisions_bit_for_bit(feasibility_hea
     assert len(recommender._tables) < decisions  # tables were reused, not only built
 
 
+def test_full_decision_tables_are_dropped_without_the_scores(monkeypatch) -> None:
+    """Past their own limit the tables are emptied and rebuilt; the score cache,
+    which costs forward passes to refill, stays."""
+    from kix_cli.interaction import recommender as module
+
+    names = meta_interactions(discover(), "kix-r")
+    torch.manual_seed(6)
+    policy = MetaPolicy(MetaPolicyConfig(interactions=names))
+    registry = discover()
+    recommender = module.Recommender.for_skills(policy, {n: registry.get(n).skill for n in names})
+    env = FastObservationWrapper(make_env("full"))
+    obs, _ = env.reset(seed=9)
+    graphs = [fast_graphs(obs)]
+    first = recommender.recommend(graphs, [torch.Generator().manual_seed(2)])
+    scores = dict(recommender._cache)
+    (table,) = recommender._tables.values()
+    monkeypatch.setattr(module, "_TABLE_LIMIT", 0)
+    again = recommender.recommend(graphs, [torch.Generator().manual_seed(2)])
+    fields = [(d.choice, d.interaction, d.logprob, d.value) for d in (*first, *again)]
+    assert first[0] is not None and fields[0] == fields[1]
+    assert recommender._cache.keys() == scores.keys()
+    assert all(recommender._cache[k] is scores[k] for k in scores)
+    (rebuilt,) = recommender._tables.values()  # emptied, then this decision's rebuilt
+    assert rebuilt is not table
+
+
 # ------------------------------------------------------ skill action sampling
 
 

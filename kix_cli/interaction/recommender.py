@@ -61,6 +61,7 @@ from kix_cli.knowledge.metapolicy_numpy import compatible as numpy_compatible
 _NEG = -1e9
 
 _CACHE_LIMIT = 100_000  # scored type graphs kept between weight changes
+_TABLE_LIMIT = 20_000  # decision tables kept (about 1.5 kB each)
 
 #: The meta level's built-in explore option: one exploration step, no skill.
 EXPLORE = "explore"
@@ -418,14 +419,12 @@ class Recommender:
         ``load_state_dict``) bumps its version counter and empties the cache.
         """
         version = tuple(p._version for p in self._params)
-        if (
-            version != self._cache_version
-            or len(self._cache) > _CACHE_LIMIT
-            or len(self._tables) > _CACHE_LIMIT
-        ):
+        if version != self._cache_version or len(self._cache) > _CACHE_LIMIT:
             self._cache.clear()
             self._tables.clear()
             self._cache_version = version
+        elif len(self._tables) > _TABLE_LIMIT:
+            self._tables.clear()  # they are rebuilt from the cached scores
         if keys is None:
             keys = [score_key(g, c) for g, c in zip(graphs, candidates)]
         missing: dict[bytes, int] = {}
