@@ -89,9 +89,9 @@ class _DecisionTable:
     distributions of :meth:`Recommender._distributions` and the numbers drawn from
     them, each computed by the same torch operations as before, once.
 
-    Decisions repeat (the same room, the same candidates, the same mask) far more
-    often than the weights change, and a decision's torch arithmetic on these
-    few-element tensors cost more than its scores did. Rows are filled on first use,
+    With fixed weights decisions repeat (the same room, the same candidates, the
+    same mask: about one in four of an evaluation's), and each repeat then skips a
+    dozen torch operations on few-element tensors. Rows are filled on first use,
     with the very operation on the very row the uncached path ran, so a cached
     decision is bit for bit the uncached one."""
 
