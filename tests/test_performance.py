@@ -215,6 +215,51 @@ def test_numpy_meta_policy_is_its_add_at_version_bit_for_bit(
             assert np.array_equal(got, expected)
 
 
+@pytest.mark.parametrize("colour_relation", [False, True])
+def test_compiled_and_numpy_layers_agree_bit_for_bit_with_every_readout(
+    colour_relation: bool,
+) -> None:
+    """The kernels (self-loops, attention, aggregation, focus rows) against the numpy
+    operations, with relation features, the focus readout and the feasibility head,
+    on real activated graphs of several environments at once."""
+    from kix_cli.knowledge.graphs import with_colour_relation
+    from kix_cli.knowledge.metapolicy import edge_width
+
+    policy = scaled_meta_policy(
+        4,
+        relation_features=True,
+        focus_readout=True,
+        activation_score=True,
+        feasibility_head=True,
+        colour_relation=colour_relation,
+        edge_features=edge_width(colour_relation),
+    )
+    compiled, plain = NumpyMetaPolicy(policy), NumpyMetaPolicy(policy)
+    plain.compiled = False
+    envs = [FastObservationWrapper(make_env(env)) for env in ("full", "1dlhb")]
+    observations = [env.reset(seed=20 + i)[0] for i, env in enumerate(envs)]
+    rng = np.random.default_rng(9)
+    for _ in range(40):
+        parts = []
+        for i, env in enumerate(envs):
+            observations[i], *_ = env.step(int(rng.choice([0, 1, 2, 2, 3, 4, 5])))
+            graph, types = fast_graphs(observations[i])
+            if colour_relation:
+                types = with_colour_relation(types, graph.colors)
+            parts.append(activation_batch(types, np.arange(graph.num_nodes)))
+        offsets = np.cumsum([0, *[b.x.shape[0] for b in parts[:-1]]])
+        graph_offsets = np.cumsum([0, *[b.num_graphs for b in parts[:-1]]])
+        args = (
+            np.concatenate([b.x for b in parts]),
+            np.concatenate([b.edge_index + o for b, o in zip(parts, offsets)], 1),
+            np.concatenate([b.edge_attr for b in parts]),
+            np.concatenate([b.batch + o for b, o in zip(parts, graph_offsets)]),
+            sum(b.num_graphs for b in parts),
+        )
+        for got, expected in zip(compiled(*args), plain(*args)):
+            assert np.array_equal(got, expected)
+
+
 # ------------------------------------------------------- the recommender's cache
 
 

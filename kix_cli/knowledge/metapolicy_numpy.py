@@ -168,6 +168,70 @@ def _attend(
     return out
 
 
+@numba.njit(cache=True, nogil=True)
+def _with_self_loops(
+    src: np.ndarray, dst: np.ndarray, attr: np.ndarray, n: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The numpy path's edges after ``remove_self_loops`` and one self-loop per node
+    whose attribute is the mean of its incoming ones (summed in edge order, divided
+    in float32), stably sorted by target: each node's edges in their order, its
+    self-loop last. Also each target's first edge."""
+    edges, width = attr.shape
+    count = np.zeros(n, dtype=np.int64)
+    loop_attr = np.zeros((n, width), dtype=np.float32)
+    for e in range(edges):
+        if src[e] != dst[e]:
+            t = dst[e]
+            count[t] += 1
+            for r in range(width):
+                loop_attr[t, r] += attr[e, r]
+    for t in range(n):
+        divisor = np.float32(max(count[t], 1))
+        for r in range(width):
+            loop_attr[t, r] = loop_attr[t, r] / divisor
+    starts = np.empty(n, dtype=np.int64)
+    total = 0
+    for t in range(n):
+        starts[t] = total
+        total += count[t] + 1
+    out_src = np.empty(total, dtype=src.dtype)
+    out_dst = np.empty(total, dtype=dst.dtype)
+    out_attr = np.empty((total, width), dtype=np.float32)
+    fill = starts.copy()
+    for e in range(edges):
+        if src[e] != dst[e]:
+            t = dst[e]
+            j = fill[t]
+            fill[t] += 1
+            out_src[j] = src[e]
+            out_dst[j] = t
+            for r in range(width):
+                out_attr[j, r] = attr[e, r]
+    for t in range(n):
+        j = fill[t]
+        out_src[j] = t
+        out_dst[j] = t
+        for r in range(width):
+            out_attr[j, r] = loop_attr[t, r]
+    return out_src, out_dst, out_attr, starts
+
+
+@numba.njit(cache=True, nogil=True)
+def _focus_rows(
+    h: np.ndarray, dst: np.ndarray, attr: np.ndarray, relation: int, batch: np.ndarray, graphs: int
+) -> np.ndarray:
+    """:func:`_target_rows` in one loop: per graph, the rows of ``h`` its ``relation``
+    edges point to, summed in edge order."""
+    out = np.zeros((graphs, h.shape[1]), dtype=np.float32)
+    for e in range(dst.shape[0]):
+        if attr[e, relation] > 0:
+            t = dst[e]
+            g = batch[t]
+            for c in range(h.shape[1]):
+                out[g, c] += h[t, c]
+    return out
+
+
 class Segments:
     """Terms grouped by ``index`` into ``n`` segments; :meth:`sum` sums each segment's
     terms from zero in their order, exactly as ``np.add.at(out, index, values)`` does."""
@@ -183,6 +247,29 @@ class Segments:
         trailing = values.shape[1:]
         flat = values.reshape(len(values), int(np.prod(trailing)))
         return _add_in_order(self.index, flat, self.n).reshape((self.n, *trailing))
+
+
+def _with_self_loops_numpy(
+    src: np.ndarray, dst: np.ndarray, attr: np.ndarray, n: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, Segments, np.ndarray]:
+    """:func:`_with_self_loops` in numpy operations (and the targets' segments)."""
+    # remove_self_loops, then one self-loop per node with the mean incoming attribute
+    keep = src != dst
+    src, dst, attr = src[keep], dst[keep], attr[keep]
+    into = Segments(dst, n)
+    loop_attr = into.sum(attr)
+    loop_attr /= np.maximum(into.counts.astype(np.float32), 1.0)[:, None]
+    nodes = np.arange(n)
+    src = np.concatenate([src, nodes])
+    dst = np.concatenate([dst, nodes])
+    attr = np.concatenate([attr, loop_attr])
+    # Sorted by target (stably: each node's edges in their order, its self-loop
+    # last, the order np.add.at summed them in), so a target's edges are one run.
+    order = np.argsort(dst, kind="stable")
+    src, dst, attr = src[order], dst[order], attr[order]
+    targets = Segments(dst, n)
+    starts = np.cumsum(targets.counts) - targets.counts
+    return src, dst, attr, targets, starts
 
 
 class NumpyMetaPolicy:
@@ -206,6 +293,19 @@ class NumpyMetaPolicy:
             self._ptrs = ptrs
         return self._arrays
 
+    def _target_rows(
+        self,
+        h: np.ndarray,
+        edge_index: np.ndarray,
+        edge_attr: np.ndarray,
+        batch: np.ndarray,
+        num_graphs: int,
+        relation: int,
+    ) -> np.ndarray:
+        if not self.compiled:
+            return _target_rows(h, edge_index, edge_attr, batch, num_graphs, relation)
+        return _focus_rows(h, edge_index[1], edge_attr, relation, batch, num_graphs)
+
     def _gat(
         self,
         w: dict[str, np.ndarray],
@@ -215,17 +315,18 @@ class NumpyMetaPolicy:
         dst: np.ndarray,
         attr: np.ndarray,
         slope: float,
-        incoming: Segments,
+        incoming: Segments | None,
         starts: np.ndarray,
     ) -> np.ndarray:
-        """One GATv2 layer; ``incoming`` groups the edges by target, ``starts`` are
+        """One GATv2 layer; ``incoming`` groups the edges by target (None: the compiled
+        kernels, which read ``starts`` alone), ``starts`` are
         each target's first edge (the edges are sorted by target: every node has one,
         its self-loop)."""
         heads, dim = self.config.heads, self.config.head_dim
         n = x.shape[0]
         h = (x @ w[f"{name}.lin_l.weight"].T + w[f"{name}.lin_l.bias"]).reshape(n, heads, dim)
         edge = (attr @ w[f"{name}.lin_edge.weight"].T).reshape(-1, heads, dim)
-        if not self.compiled:
+        if incoming is not None:  # the numpy path
             return self._gat_numpy(w, name, h, edge, src, dst, slope, incoming, starts)
         att = w[f"{name}.att"].reshape(heads, dim)
         shifted = _shifted_scores(h, edge, src, dst, att, np.float32(slope), starts)
@@ -274,22 +375,11 @@ class NumpyMetaPolicy:
             incoming = Segments(dst, n).sum(attr)
             outgoing = Segments(src, n).sum(attr)
             x = np.concatenate([x, incoming, outgoing], axis=1)
-        # remove_self_loops, then one self-loop per node with the mean incoming attribute
-        keep = src != dst
-        src, dst, attr = src[keep], dst[keep], attr[keep]
-        into = Segments(dst, n)
-        loop_attr = into.sum(attr)
-        loop_attr /= np.maximum(into.counts.astype(np.float32), 1.0)[:, None]
-        nodes = np.arange(n)
-        src = np.concatenate([src, nodes])
-        dst = np.concatenate([dst, nodes])
-        attr = np.concatenate([attr, loop_attr])
-        # Sorted by target (stably: each node's edges in their order, its self-loop
-        # last, the order np.add.at summed them in), so a target's edges are one run.
-        order = np.argsort(dst, kind="stable")
-        src, dst, attr = src[order], dst[order], attr[order]
-        targets = Segments(dst, n)
-        starts = np.cumsum(targets.counts) - targets.counts
+        targets: Segments | None = None  # the numpy layer's sums; the kernels need none
+        if self.compiled:
+            src, dst, attr, starts = _with_self_loops(src, dst, attr, n)
+        else:
+            src, dst, attr, targets, starts = _with_self_loops_numpy(src, dst, attr, n)
         slope1 = float(self.module.gat1.negative_slope)
         slope2 = float(self.module.gat2.negative_slope)
         x = x.astype(np.float32, copy=False)
@@ -297,7 +387,7 @@ class NumpyMetaPolicy:
         h = _elu(self._gat(w, "gat2", h, src, dst, attr, slope2, targets, starts))
         pooled = Segments(batch, num_graphs).sum(h)
         if self.config.focus_readout:
-            focus = _target_rows(h, edge_index, edge_attr, batch, num_graphs, ACTIVATED)
+            focus = self._target_rows(h, edge_index, edge_attr, batch, num_graphs, ACTIVATED)
             joined = np.concatenate([pooled, focus], axis=1)
             mean = joined.mean(axis=1, keepdims=True)
             var = ((joined - mean) ** 2).mean(axis=1, keepdims=True)
@@ -307,8 +397,8 @@ class NumpyMetaPolicy:
             pooled = np.concatenate(
                 [
                     joined,
-                    _target_rows(x, edge_index, edge_attr, batch, num_graphs, ACTIVATED),
-                    _target_rows(x, edge_index, edge_attr, batch, num_graphs, CARRYING),
+                    self._target_rows(x, edge_index, edge_attr, batch, num_graphs, ACTIVATED),
+                    self._target_rows(x, edge_index, edge_attr, batch, num_graphs, CARRYING),
                 ],
                 axis=1,
             )
