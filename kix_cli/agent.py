@@ -41,6 +41,11 @@ if TYPE_CHECKING:
 ENGINE_ENV = "KIX_ENGINE"
 
 
+def compiled_engine_enabled() -> bool:
+    """False where ``KIX_ENGINE=minigrid`` turns the compiled engine off."""
+    return os.environ.get(ENGINE_ENV, "compiled") != "minigrid"
+
+
 class AgentError(UserError, ValueError):
     """A checkpoint that cannot be made into an agent here (one line): no meta stage,
     a skill that is not installed, weights that do not fit their specs."""
@@ -257,7 +262,7 @@ class KixAgent:
         engine does not keep up to date, so its agent runs on minigrid.
         ``KIX_ENGINE=minigrid`` in the environment turns the engine off (the same
         results, tested; for checking and profiling)."""
-        if os.environ.get(ENGINE_ENV, "compiled") == "minigrid":
+        if not compiled_engine_enabled():
             return False
         return not self.config.reference_obs and all(
             type(skill).__module__.startswith("kix_skills.") for skill in self.skills.values()

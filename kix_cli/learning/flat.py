@@ -49,6 +49,7 @@ class FlatCollector:
         seed: int,
         generator: torch.Generator,
         first_env: int = 0,
+        compiled: bool = False,
     ) -> None:
         self.envs = list(envs)
         self._forward = policy_forward(policy)  # numpy for the paper's CNN
@@ -60,6 +61,14 @@ class FlatCollector:
         # Environment i resets with seed + i however the environments are shared out.
         obs = [env.reset(seed=seed + first_env + i)[0] for i, env in enumerate(self.envs)]
         self._obs = np.stack(obs)
+        # The compiled engine steps every environment in one call (minigrid still
+        # resets them), for image observations of task environments (BASE): the same
+        # observations, rewards and ends as their own steps.
+        self._grids: Any = None
+        if compiled:
+            from kix_cli.envs.compiled_step import CompiledGrids  # numba: only when used
+
+            self._grids = CompiledGrids(self.envs, observe_every_state=False)
         self._episode_return = np.zeros(len(self.envs), dtype=np.float64)
         self._episode_length = np.zeros(len(self.envs), dtype=np.int64)
 
@@ -67,6 +76,37 @@ class FlatCollector:
         if "success" in info:
             return bool(info["success"])
         return bool(terminated and reward > 0)  # MiniGrid rewards only reaching the goal
+
+    def _step(self, actions: np.ndarray) -> list[tuple[Any, float, bool, bool, dict]]:
+        """Every environment's step by its action: minigrid's, or one compiled call."""
+        if self._grids is None:
+            return [env.step(int(a)) for env, a in zip(self.envs, actions)]
+        stepped = self._grids.step(actions)
+        # ImageObservation's (3, 7, 7) float32 of every environment's view
+        images = np.ascontiguousarray(self._grids.images().transpose(0, 3, 1, 2), np.float32)
+        return [
+            (
+                images[i],
+                float(stepped.reward[i]),
+                bool(stepped.terminated[i]),
+                bool(stepped.truncated[i]),
+                {},
+            )
+            for i in range(len(self.envs))
+        ]
+
+    def _reset(self, i: int) -> tuple[np.ndarray, dict]:
+        """Environment ``i``'s next episode, on minigrid (and reloaded into the
+        compiled grids, after giving minigrid's generator the draws they made)."""
+        env = self.envs[i]
+        if self._grids is None:
+            return env.reset()
+        state = self._grids.rng_state(i)
+        if state is not None:  # Task 3's move of the goal draws from it
+            env.unwrapped.np_random.bit_generator.state = state
+        reset = env.reset()
+        self._grids.load(i, env)
+        return reset
 
     def collect_share(self) -> Share:
         """One rollout of this collector's environments: (arrays, statistics events,
@@ -83,8 +123,8 @@ class FlatCollector:
             logits, values[t] = self._forward(self._obs)
             actions[t] = _sample(torch.from_numpy(logits), self.generator).numpy()
             logprobs[t] = log_softmax(logits)[np.arange(n), actions[t]]
-            for i, env in enumerate(self.envs):
-                obs, reward, terminated, truncated, info = env.step(int(actions[t, i]))
+            outcomes = self._step(actions[t])
+            for i, (obs, reward, terminated, truncated, info) in enumerate(outcomes):
                 rewards[t, i] = reward
                 self._episode_return[i] += reward
                 self._episode_length[i] += 1
@@ -96,7 +136,7 @@ class FlatCollector:
                     )
                     self._episode_return[i] = 0.0
                     self._episode_length[i] = 0
-                    obs, _ = env.reset()
+                    obs, _ = self._reset(i)
                     # Truncation is treated as an end too: the time limit is part of
                     # the task (an interaction's budget, an episode's max_steps).
                     dones[t, i] = 1.0
@@ -145,6 +185,7 @@ class FlatPPO:
         stream: int = 0,
         remote: Callable[[Callable[[], Share]], Rollouts] | None = None,
         rollouts: Rollouts | None = None,
+        compiled: bool = False,
     ) -> None:
         if rollouts is not None and (envs or remote is not None):
             raise ValueError("a FlatPPO collects with its environments or its rollouts, not both")
@@ -163,7 +204,7 @@ class FlatPPO:
             self.rollouts = rollouts
             return
         self.collector = FlatCollector(
-            envs, policy, config, rollout_steps, seed, self.generator, first_env
+            envs, policy, config, rollout_steps, seed, self.generator, first_env, compiled
         )
         if remote is not None:
             self.rollouts = remote(self.collector.collect_share)

@@ -320,6 +320,7 @@ def ray_flat_share(
         seed,
         stream_generator(seed, stream),
         first_env=first_env,
+        compiled=module == "base" and base_engine_applies(run_config),
     )
     return share.collect_share, {module: policy}
 
@@ -506,6 +507,15 @@ def _meta_loop(run: StageHost, trainer: Any, stage: str, done: int, total: int) 
     stage_loop(run, stage, trainer, total, done, record)
 
 
+def base_engine_applies(config: Any) -> bool:
+    """Does BASE collect on the compiled engine? On the fast observations (not
+    ``reference_obs``) unless ``KIX_ENGINE=minigrid``: the same steps either way
+    (``tests/test_compiled_flat.py``). Skill pretraining's scenes stay on minigrid."""
+    from kix_cli.agent import compiled_engine_enabled
+
+    return compiled_engine_enabled() and not config.reference_obs
+
+
 def run_base(run: StageHost) -> None:
     from kix_cli.learning.flat import FlatPPO, ImageObservation
 
@@ -523,6 +533,7 @@ def run_base(run: StageHost) -> None:
         config.exp_size,
         seed,
         optimizer=run.optimizer("base", config.skill_ppo.lr),
+        compiled=base_engine_applies(config),
         **_ray_flat_rollouts(run, "base", seed),
     )
     try:
