@@ -11,6 +11,7 @@ checks every observation against the reference wrapper.
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import gymnasium as gym
@@ -79,8 +80,10 @@ def visibility(opaque: np.ndarray) -> np.ndarray:
 
 
 # ------------------------------------------------------------------ view geometry
+@functools.cache
 def _view_offsets(padded_height: int) -> np.ndarray:
-    """(4, 7, 7) flat offsets, relative to the agent's cell, of each view cell.
+    """(4, 7, 7) flat offsets, relative to the agent's cell, of each view cell
+    (read-only: one array per grid height, shared by every episode).
 
     Reproduces ``get_view_exts`` + ``slice`` + ``(dir + 1) x rotate_left``: view cell
     (i, j) lies ``6 - j`` cells ahead of the agent and ``i - 3`` cells to its right.
@@ -95,6 +98,7 @@ def _view_offsets(padded_height: int) -> np.ndarray:
         dx = forward * fx + right * rx
         dy = forward * fy + right * ry
         out[d] = dx * padded_height + dy
+    out.setflags(write=False)
     return out
 
 
@@ -217,14 +221,17 @@ class FastObservationWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         opaque = np.ones(size + 1, dtype=bool)
         self._objcode = np.zeros(size + 1, dtype=np.intp)
         self._enc, self._opaque = enc, opaque
+        # minigrid's cells row by row (y, then x): the order object numbers are given
+        # in. Read per cell in Python, written into the padded arrays at once, where
+        # cell (x, y) sits at (x + PAD) * hp + y + PAD.
         cells = grid.grid
-        for y in range(h):
-            for x in range(w):
-                cell = cells[y * w + x]
-                k = (x + PAD) * hp + y + PAD
-                enc[k] = _encode(cell)
-                opaque[k] = _opaque(cell)
-                self._objcode[k] = self._number(cell)
+        inner = (slice(PAD, PAD + w), slice(PAD, PAD + h))
+        codes = np.array([_encode(cell) for cell in cells], dtype=np.uint8).reshape(h, w, 3)
+        enc[:size].reshape(w + 2 * PAD, hp, 3)[inner] = codes.transpose(1, 0, 2)
+        blocked = np.array([_opaque(cell) for cell in cells], dtype=bool).reshape(h, w)
+        opaque[:size].reshape(w + 2 * PAD, hp)[inner] = blocked.T
+        numbers = np.array([self._number(cell) for cell in cells], dtype=np.intp)
+        self._objcode[:size].reshape(w + 2 * PAD, hp)[inner] = numbers.reshape(h, w).T
         self._offsets = _view_offsets(hp)
         self._views: dict[tuple[int, int, int], np.ndarray] = {}
 
