@@ -209,12 +209,13 @@ class SkillScene(RoomGrid):
         """
         i, j = self._rand_elem(self.active) if room is None else room
         r = self.get_room(i, j)
-        fronts = [p for p in self._door_fronts() if r.pos_inside(*p) and self.grid.get(*p) is None]
+        door_fronts = self._door_fronts()
+        fronts = [p for p in door_fronts if r.pos_inside(*p) and self.grid.get(*p) is None]
         if fronts and self._rand_int(0, 4) == 0:
             pos = self._rand_elem(fronts)
             self.put_obj(obj, *pos)
             return pos
-        all_fronts = set(self._door_fronts())
+        all_fronts = set(door_fronts)
         try:
             pos = self.place_obj(
                 obj, r.top, r.size, reject_fn=lambda _, p: tuple(p) in all_fronts, max_tries=200
