@@ -12,11 +12,15 @@ actor and critic heads. PPO's re-evaluation keeps the torch module. A test check
 both agree to float32 rounding on real graphs.
 
 Sums over edges (a node's incoming messages, the self-loops' mean attribute, the
-pool, the focus rows) are :class:`Segments` sums: a compiled loop that adds each
-term to its segment's total one after another in edge order, the very additions
-``np.add.at`` makes, so the result is bit for bit ``np.add.at``'s (a test checks), at
-a fraction of its cost; ``np.add.reduceat`` and a one-hot matmul add in another order
-(pairwise, or BLAS's blocks) and so round differently.
+pool, the focus rows) add each term to its segment's total one after another in edge
+order, the very additions ``np.add.at`` makes, so the result is bit for bit
+``np.add.at``'s (a test checks), at a fraction of its cost; ``np.add.reduceat`` and a
+one-hot matmul add in another order (pairwise, or BLAS's blocks) and so round
+differently. Between its two matmuls (numpy's, BLAS) each GATv2 layer runs as numba
+kernels (``compiled``, the default) that make the numpy operations' float32
+additions and products in the same order, numpy's pairwise sum of a row included;
+the exponentials stay numpy's. ``compiled = False`` runs the numpy operations
+(:class:`Segments` sums), and the tests hold the two to the same bits.
 """
 
 from __future__ import annotations
