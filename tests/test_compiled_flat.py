@@ -8,16 +8,20 @@ import torch
 from kix_registry.nets import KixCNNPolicy
 
 from kix_cli.envs.catalog import make_task_envs
+from kix_cli.learning.config import TrainConfig
 from kix_cli.learning.flat import FlatCollector, ImageObservation, stream_generator
 from kix_cli.learning.ppo import PPOConfig
+from kix_cli.training.stages import base_engine
 
 
 def _collector(env: str, compiled: bool, count: int) -> FlatCollector:
     torch.manual_seed(0)
     policy = KixCNNPolicy(in_channels=3)
     envs = [ImageObservation(e) for e in make_task_envs(env, count)]
+    engine = base_engine(TrainConfig()) if compiled else None
+    assert not compiled or engine is not None
     return FlatCollector(
-        envs, policy, PPOConfig(), 96, seed=11, generator=stream_generator(11, 0), compiled=compiled
+        envs, policy, PPOConfig(), 96, seed=11, generator=stream_generator(11, 0), engine=engine
     )
 
 

@@ -49,7 +49,7 @@ class FlatCollector:
         seed: int,
         generator: torch.Generator,
         first_env: int = 0,
-        compiled: bool = False,
+        engine: Callable[[list[gym.Env]], Any] | None = None,
     ) -> None:
         self.envs = list(envs)
         self._forward = policy_forward(policy)  # numpy for the paper's CNN
@@ -61,14 +61,11 @@ class FlatCollector:
         # Environment i resets with seed + i however the environments are shared out.
         obs = [env.reset(seed=seed + first_env + i)[0] for i, env in enumerate(self.envs)]
         self._obs = np.stack(obs)
-        # The compiled engine steps every environment in one call (minigrid still
-        # resets them), for image observations of task environments (BASE): the same
-        # observations, rewards and ends as their own steps.
-        self._grids: Any = None
-        if compiled:
-            from kix_cli.envs.compiled_step import CompiledGrids  # numba: only when used
-
-            self._grids = CompiledGrids(self.envs, observe_every_state=False)
+        # A compiled engine (``engine(envs)`` after the resets: the stage hands in a
+        # CompiledGrids, from envs/) steps every environment in one call, minigrid
+        # still resetting them, for image observations of task environments (BASE):
+        # the same observations, rewards and ends as their own steps.
+        self._grids: Any = engine(self.envs) if engine is not None else None
         self._episode_return = np.zeros(len(self.envs), dtype=np.float64)
         self._episode_length = np.zeros(len(self.envs), dtype=np.int64)
 
@@ -185,7 +182,7 @@ class FlatPPO:
         stream: int = 0,
         remote: Callable[[Callable[[], Share]], Rollouts] | None = None,
         rollouts: Rollouts | None = None,
-        compiled: bool = False,
+        engine: Callable[[list[gym.Env]], Any] | None = None,
     ) -> None:
         if rollouts is not None and (envs or remote is not None):
             raise ValueError("a FlatPPO collects with its environments or its rollouts, not both")
@@ -204,7 +201,7 @@ class FlatPPO:
             self.rollouts = rollouts
             return
         self.collector = FlatCollector(
-            envs, policy, config, rollout_steps, seed, self.generator, first_env, compiled
+            envs, policy, config, rollout_steps, seed, self.generator, first_env, engine
         )
         if remote is not None:
             self.rollouts = remote(self.collector.collect_share)

@@ -16,6 +16,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import partial
 from typing import Any, Protocol
 
 import numpy as np
@@ -320,7 +321,7 @@ def ray_flat_share(
         seed,
         stream_generator(seed, stream),
         first_env=first_env,
-        compiled=module == "base" and base_engine_applies(run_config),
+        engine=base_engine(run_config) if module == "base" else None,
     )
     return share.collect_share, {module: policy}
 
@@ -507,13 +508,18 @@ def _meta_loop(run: StageHost, trainer: Any, stage: str, done: int, total: int) 
     stage_loop(run, stage, trainer, total, done, record)
 
 
-def base_engine_applies(config: Any) -> bool:
-    """Does BASE collect on the compiled engine? On the fast observations (not
-    ``reference_obs``) unless ``KIX_ENGINE=minigrid``: the same steps either way
-    (``tests/test_compiled_flat.py``). Skill pretraining's scenes stay on minigrid."""
+def base_engine(config: Any) -> Callable[[list[Any]], Any] | None:
+    """The compiled engine BASE collects on: on the fast observations (not
+    ``reference_obs``) unless ``KIX_ENGINE=minigrid``; None for minigrid's steps. The
+    same steps either way (``tests/test_compiled_flat.py``). Skill pretraining's
+    scenes stay on minigrid."""
     from kix_cli.agent import compiled_engine_enabled
 
-    return compiled_engine_enabled() and not config.reference_obs
+    if not compiled_engine_enabled() or config.reference_obs:
+        return None
+    from kix_cli.envs.compiled_step import CompiledGrids  # numba: only when used
+
+    return partial(CompiledGrids, observe_every_state=False)
 
 
 def run_base(run: StageHost) -> None:
@@ -533,7 +539,7 @@ def run_base(run: StageHost) -> None:
         config.exp_size,
         seed,
         optimizer=run.optimizer("base", config.skill_ppo.lr),
-        compiled=base_engine_applies(config),
+        engine=base_engine(config),
         **_ray_flat_rollouts(run, "base", seed),
     )
     try:
