@@ -183,6 +183,36 @@ def _reference_forward(acting: NumpyMetaPolicy, x, edge_index, edge_attr, batch,
     return logits, values
 
 
+def _tick_batches(
+    env_names: tuple[str, ...], seed: int, steps: int, rng_seed: int, colour_relation: bool = False
+):
+    """A tick's worth of real activated graphs per step: every environment takes a
+    random step, and their activation batches are joined into the forward's arguments
+    ``(x, edge_index, edge_attr, batch, num_graphs)``, as the recommender joins them."""
+    from kix_cli.knowledge.graphs import with_colour_relation
+
+    envs = [FastObservationWrapper(make_env(env)) for env in env_names]
+    observations = [env.reset(seed=seed + i)[0] for i, env in enumerate(envs)]
+    rng = np.random.default_rng(rng_seed)
+    for _ in range(steps):
+        parts = []
+        for i, env in enumerate(envs):
+            observations[i], *_ = env.step(int(rng.choice([0, 1, 2, 2, 3, 4, 5])))
+            graph, types = fast_graphs(observations[i])
+            if colour_relation:
+                types = with_colour_relation(types, graph.colors)
+            parts.append(activation_batch(types, np.arange(graph.num_nodes)))
+        offsets = np.cumsum([0, *[b.x.shape[0] for b in parts[:-1]]])
+        graph_offsets = np.cumsum([0, *[b.num_graphs for b in parts[:-1]]])
+        yield (
+            np.concatenate([b.x for b in parts]),
+            np.concatenate([b.edge_index + o for b, o in zip(parts, offsets)], 1),
+            np.concatenate([b.edge_attr for b in parts]),
+            np.concatenate([b.batch + o for b, o in zip(parts, graph_offsets)]),
+            sum(b.num_graphs for b in parts),
+        )
+
+
 @pytest.mark.parametrize("compiled", [True, False])
 @pytest.mark.parametrize("relation_features", [False, True])
 def test_numpy_meta_policy_is_its_add_at_version_bit_for_bit(
@@ -193,24 +223,7 @@ def test_numpy_meta_policy_is_its_add_at_version_bit_for_bit(
     policy = scaled_meta_policy(3, relation_features=relation_features)
     acting = NumpyMetaPolicy(policy)
     acting.compiled = compiled
-    envs = [FastObservationWrapper(make_env(env)) for env in ("full", "1dlhb", "full")]
-    observations = [env.reset(seed=10 + i)[0] for i, env in enumerate(envs)]
-    rng = np.random.default_rng(7)
-    for _ in range(60):
-        parts = []
-        for i, env in enumerate(envs):
-            observations[i], *_ = env.step(int(rng.choice([0, 1, 2, 2, 3, 4, 5])))
-            graph, types = fast_graphs(observations[i])
-            parts.append(activation_batch(types, np.arange(graph.num_nodes)))
-        offsets = np.cumsum([0, *[b.x.shape[0] for b in parts[:-1]]])
-        graph_offsets = np.cumsum([0, *[b.num_graphs for b in parts[:-1]]])
-        args = (
-            np.concatenate([b.x for b in parts]),
-            np.concatenate([b.edge_index + o for b, o in zip(parts, offsets)], 1),
-            np.concatenate([b.edge_attr for b in parts]),
-            np.concatenate([b.batch + o for b, o in zip(parts, graph_offsets)]),
-            sum(b.num_graphs for b in parts),
-        )
+    for args in _tick_batches(("full", "1dlhb", "full"), seed=10, steps=60, rng_seed=7):
         for got, expected in zip(acting(*args), _reference_forward(acting, *args)):
             assert np.array_equal(got, expected)
 
@@ -222,7 +235,6 @@ def test_compiled_and_numpy_layers_agree_bit_for_bit_with_every_readout(
     """The kernels (self-loops, attention, aggregation, focus rows) against the numpy
     operations, with relation features, the focus readout and the feasibility head,
     on real activated graphs of several environments at once."""
-    from kix_cli.knowledge.graphs import with_colour_relation
     from kix_cli.knowledge.metapolicy import edge_width
 
     policy = scaled_meta_policy(
@@ -236,26 +248,10 @@ def test_compiled_and_numpy_layers_agree_bit_for_bit_with_every_readout(
     )
     compiled, plain = NumpyMetaPolicy(policy), NumpyMetaPolicy(policy)
     plain.compiled = False
-    envs = [FastObservationWrapper(make_env(env)) for env in ("full", "1dlhb")]
-    observations = [env.reset(seed=20 + i)[0] for i, env in enumerate(envs)]
-    rng = np.random.default_rng(9)
-    for _ in range(40):
-        parts = []
-        for i, env in enumerate(envs):
-            observations[i], *_ = env.step(int(rng.choice([0, 1, 2, 2, 3, 4, 5])))
-            graph, types = fast_graphs(observations[i])
-            if colour_relation:
-                types = with_colour_relation(types, graph.colors)
-            parts.append(activation_batch(types, np.arange(graph.num_nodes)))
-        offsets = np.cumsum([0, *[b.x.shape[0] for b in parts[:-1]]])
-        graph_offsets = np.cumsum([0, *[b.num_graphs for b in parts[:-1]]])
-        args = (
-            np.concatenate([b.x for b in parts]),
-            np.concatenate([b.edge_index + o for b, o in zip(parts, offsets)], 1),
-            np.concatenate([b.edge_attr for b in parts]),
-            np.concatenate([b.batch + o for b, o in zip(parts, graph_offsets)]),
-            sum(b.num_graphs for b in parts),
-        )
+    batches = _tick_batches(
+        ("full", "1dlhb"), seed=20, steps=40, rng_seed=9, colour_relation=colour_relation
+    )
+    for args in batches:
         for got, expected in zip(compiled(*args), plain(*args)):
             assert np.array_equal(got, expected)
 
