@@ -220,6 +220,38 @@ def test_a_meta_policy_with_the_colour_relation_scores_alike_in_numpy_and_torch(
         MetaPolicy(MetaPolicyConfig(interactions=names, colour_relation=True))
 
 
+def test_without_the_object_bias_the_head_leans_the_interactions_alone() -> None:
+    """``feasibility_object_bias=False``: a head sure that nothing works on one object
+    leaves that object's chance as it was (the default takes it to almost nothing),
+    and either way a hopeless interaction loses its share within its object."""
+    names, skills = _skills()
+    p = len(names) + 1
+    torch.manual_seed(0)
+    likely = torch.randn(3, 2 * p + 1)
+    likely[:, p + 1 :] = 20.0  # the head: everything works (log-chances near 0)
+    hopeless = likely.clone()
+    hopeless[0, p + 1 :] = -20.0  # nothing works on object 0
+    hopeless[1, p + 1] = -20.0  # the first interaction fails on object 1
+    mask = torch.ones(3, p, dtype=torch.bool)
+    mask[:, -1] = False  # no explore: its log-chance is 0 whatever the head says
+    values = torch.zeros(3)
+    for on_objects in (True, False):
+        config = MetaPolicyConfig(
+            interactions=[*names, EXPLORE],
+            focus_readout=True,
+            feasibility_head=True,
+            feasibility_object_bias=on_objects,
+        )
+        recommender = Recommender.for_skills(MetaPolicy(config), skills)
+        log_object, log_interaction = recommender._distributions(likely, values, mask)
+        log_object_h, log_interaction_h = recommender._distributions(hopeless, values, mask)
+        assert log_interaction_h[1, 0] < log_interaction[1, 0] - 10
+        if on_objects:
+            assert log_object_h[0] < log_object[0] - 10
+        else:
+            torch.testing.assert_close(log_object_h, log_object, rtol=0, atol=1e-6)
+
+
 def test_learned_fail_fast_cuts_what_the_head_rates_hopeless_and_tries_some() -> None:
     """A head sure that ``open`` fails: most opens end after one step, judged (no
     outcome for the head to learn from); about one in five runs its budget anyway."""

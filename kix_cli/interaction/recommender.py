@@ -147,6 +147,7 @@ class Recommender:
             raise ValueError("one applies_to entry per interaction type is needed")
         self.policy = policy
         self._feasibility = bool(policy.config.feasibility_head)
+        self._feasibility_on_objects = bool(policy.config.feasibility_object_bias)
         self.temperature = float(temperature)
         n_types = len(NODE_TYPES)
         # (node type, interaction) -> applicable by type; carried rules per interaction.
@@ -268,7 +269,8 @@ class Recommender:
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """(object scores (K,), interaction logits (K, P)) of the candidates, with the
         feasibility head's log-chances added when the policy has one: log p(success)
-        to each interaction, and the best applicable one's to its object's score."""
+        to each interaction, and (``feasibility_object_bias``) the best applicable
+        one's to its object's score."""
         n = mask.shape[1]
         scores = logits[:, n] if logits.shape[1] > n else values
         scores = scores / self.temperature
@@ -276,7 +278,8 @@ class Recommender:
         if self._feasibility:
             bias = feasibility_bias(logits, n, self.explore)
             interaction = interaction + bias
-            scores = scores + torch.where(mask, bias, _NEG).amax(dim=1)
+            if self._feasibility_on_objects:
+                scores = scores + torch.where(mask, bias, _NEG).amax(dim=1)
         return scores, interaction
 
     def _distributions(

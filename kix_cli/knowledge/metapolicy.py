@@ -76,6 +76,14 @@ class MetaPolicyConfig:
     leans away from what its own experience says fails. Needs ``activation_score``.
     False (what checkpoints without this key were trained with) has no such head."""
 
+    feasibility_object_bias: bool = True
+    """With ``feasibility_head``, the best applicable interaction's log-chance is also
+    added to the object's score. False keeps the head's bias on the interactions
+    alone, so the object is chosen by the policy's own score: an agent whose skill
+    always succeeds on some object (KIX-A's pickup swaps what it holds) is otherwise
+    pulled to that object whatever it earns. True (what checkpoints without this key
+    were trained with) biases both."""
+
     memory_features: bool = False
     """Type graphs carry remembered objects out of view as nodes, flagged by one more
     node feature after the type features (:mod:`kix_cli.knowledge.memory`, beyond the

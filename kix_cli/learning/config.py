@@ -176,6 +176,10 @@ class TrainConfig(AgentConfig):
     agent's own attempts (an auxiliary head of the meta-policy trained on every
     attempt's outcome), and lean the policy towards what is likely to work (see
     :class:`~kix_cli.knowledge.metapolicy.MetaPolicyConfig`; not in the paper)."""
+    feasibility_object_bias: bool = True
+    """With the feasibility head, also lean the choice of object towards the one whose
+    best interaction is likely to work (False: the head biases the interactions only;
+    see :class:`~kix_cli.knowledge.metapolicy.MetaPolicyConfig`)."""
     shaped_skill_reward: bool = False
     """Pretraining reward 1 - 0.9 * steps / budget instead of the paper's 1."""
     meta_exp_size: Annotated[int, at_least(1)] = 8
@@ -231,6 +235,7 @@ ADDED_FIELDS: dict[str, Any] = {
     "feasibility_head": False,
     "feasibility_fail_fast": 0.0,
     "colour_relation": False,
+    "feasibility_object_bias": True,
 }
 
 

@@ -245,6 +245,7 @@ EVERYDAY: tuple[Everyday, ...] = (
     Everyday("focus_readout", highlight=True),
     Everyday("feasibility_head", highlight=True),
     Everyday("feasibility_fail_fast", highlight=True),
+    Everyday("feasibility_object_bias", highlight=True),
     Everyday("object_memory", highlight=True),
     Everyday("colour_relation", highlight=True),
     Everyday("curriculum", highlight=True),

@@ -233,6 +233,7 @@ class TrainingRun:
                 focus_readout=config.focus_readout,
                 memory_features=config.object_memory,
                 feasibility_head=config.feasibility_head,
+                feasibility_object_bias=config.feasibility_object_bias,
                 colour_relation=config.colour_relation,
                 edge_features=edge_width(config.colour_relation),
             )
