@@ -1,4 +1,5 @@
-"""Compare the ``default`` and ``paper`` presets on skill pretraining at equal frames.
+"""Compare the ``declared`` (once ``default``) and ``paper`` presets on skill pretraining
+at equal frames.
 
 Usage: .venv/bin/python benchmarks/presets.py [--skill reach] [--frames 200000]
 
@@ -30,7 +31,7 @@ def main() -> None:
 
     torch.set_num_threads(1)
     skill = discover().get(args.skill).skill
-    for name in ("default", "paper"):
+    for name in ("declared", "paper"):
         config = make_config(name)
         seed_everything(args.seed)
         policy = skill.policy.build()

@@ -38,7 +38,7 @@ from kix_cli.checkpoint import CheckpointNotFoundError, load_checkpoint
 from kix_cli.checkpoints import BUNDLED_DIR
 from kix_cli.envs.catalog import make_task_envs, resolve_env
 from kix_cli.evaluate import PLANNER
-from kix_cli.learning.choices import META_POLICIES
+from kix_cli.learning.choices import DEFAULT_PRESET, META_POLICIES
 from kix_cli.learning.config import TrainConfig, make_config
 from kix_cli.learning.ranges import MAX_SEED
 
@@ -93,7 +93,7 @@ def make_train_config(
 
     ``config`` is a config (``settings`` then replace its fields) or a mapping of
     settings; mappings and ``settings`` are applied over the preset they name
-    (``preset``, default ``"default"``) and checked like ``--set`` (names, types,
+    (``preset``, default ``"learned"``) and checked like ``--set`` (names, types,
     choices; :class:`~kix_cli.learning.settings.SettingsError` otherwise). PPO
     settings are dotted (``"meta_ppo.lr"``) or nested (``meta_ppo={"lr": 1e-4}``)."""
     from kix_cli.learning.settings import apply_settings, check_config, coerce
@@ -104,7 +104,7 @@ def make_train_config(
     if isinstance(config, TrainConfig):
         base = config
     else:
-        base = make_config(coerce("preset", values.pop("preset", "default")))
+        base = make_config(coerce("preset", values.pop("preset", DEFAULT_PRESET)))
     built = apply_settings(base, values)
     return check_config(replace(built, env=resolve_env(built.env)))  # ranges too
 

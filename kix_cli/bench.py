@@ -160,7 +160,10 @@ def train_fps(
     from kix_cli.learning.config import make_config
     from kix_cli.training import StageProgress, TrainingRun, bundled_skills_checkpoint
 
+    # The declared preset, as every bench row was measured before learned became the
+    # default: its ratios stay comparable across the history in docs/performance.md.
     config = make_config(
+        "declared",
         agent=agent,
         env=resolve_env(env),
         frames=10**12,

@@ -110,9 +110,11 @@ class Evaluation:
                 for name, count in sorted(self.skill_attempts.items())
                 if count
             }
+            # Ties by name: the counter's own order is the order pairs were first seen,
+            # which depends on how the episodes were split over workers.
+            ranked = sorted(self.recommendations.items(), key=lambda item: (-item[1], item[0]))
             out["top_recommendations"] = [
-                {"object": obj, "interaction": inter, "count": n}
-                for (obj, inter), n in self.recommendations.most_common(5)
+                {"object": obj, "interaction": inter, "count": n} for (obj, inter), n in ranked[:5]
             ]
         return out
 

@@ -188,4 +188,4 @@ def test_transfer_takes_the_table_s_flags() -> None:
     shown = CliRunner().invoke(build_app(), ["transfer", "--help"], env={"COLUMNS": "250"}).output
     for row in TRANSFER_FLAGS:
         assert row.option in shown
-    assert "[default: 1000000]" in shown and "default|paper|learned" in shown
+    assert "[default: 1000000]" in shown and "learned|declared|paper" in shown

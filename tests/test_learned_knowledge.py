@@ -106,7 +106,7 @@ def test_uniform_meta_policy_ignores_the_network() -> None:
 
 
 def test_learned_preset_declares_no_knowledge_of_what_works_on_what() -> None:
-    learned, default = make_config("learned"), make_config("default")
+    learned, default = make_config("learned"), make_config("declared")
     assert not learned.mask_preconditions and not learned.fail_fast_preconditions
     assert learned.explore_mode in ("frontier", "revisit")  # no walk that knows keys
     assert learned.fail_fast and learned.mask_unreachable and learned.history_features
@@ -115,6 +115,26 @@ def test_learned_preset_declares_no_knowledge_of_what_works_on_what() -> None:
     assert not default.feasibility_head and default.feasibility_fail_fast == 0
     assert default.mask_preconditions and default.fail_fast_preconditions
     assert default.explore_mode == "directed"
+
+
+def test_learned_is_the_default_and_the_old_default_is_called_declared(tmp_path) -> None:
+    """``kix train`` without ``--preset`` trains the learned preset; a checkpoint or
+    config file that says ``default`` means what is now ``declared``, and typing the
+    old name says so in one line."""
+    from kix_cli.learning.config import TrainConfig
+    from tests.conftest import kix_in_process, one_line
+
+    assert make_config() == make_config("learned")
+    assert make_config().colour_relation and make_config().feasibility_head
+    old = {**make_config("declared").to_dict(), "preset": "default"}
+    restored = TrainConfig.from_dict(old)
+    assert restored == make_config("declared")
+    with pytest.raises(ValueError, match="now called 'declared'"):
+        make_config("default")
+    result = kix_in_process("train", "--preset", "default", "--out", str(tmp_path / "x.ckpt"))
+    assert result.returncode == 2, result.stderr
+    assert "now called 'declared'" in one_line(result)
+    assert not (tmp_path / "x.ckpt").exists()
 
 
 def test_feasibility_head_learns_what_fails_from_outcomes_alone() -> None:

@@ -275,7 +275,7 @@ def test_a_run_failing_before_its_first_update_writes_nothing(tmp_path, monkeypa
     from kix_cli.training import TrainingRun, stages
 
     out = tmp_path / "f.ckpt"
-    run = TrainingRun(make_config("default", agent="base", envs=1), out)
+    run = TrainingRun(make_config("declared", agent="base", envs=1), out)
 
     def broken(run: TrainingRun) -> None:
         raise RuntimeError("the environment failed")

@@ -257,7 +257,7 @@ def test_init_from_refuses_a_meta_policy_of_other_features(kix_r_run, tmp_path) 
     source, _ = kix_r_run
     result = kix_in_process(
         "train", "--agent", "kix-r", "--frames", "64", "--init-from", str(source),
-        "--history-features", "--out", str(tmp_path / "w.ckpt"), *TINY,
+        "--no-history-features", "--out", str(tmp_path / "w.ckpt"), *TINY,
     )  # fmt: skip
     assert result.returncode == 1
     assert "meta-policy in" in result.stderr and "does not match" in result.stderr

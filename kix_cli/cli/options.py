@@ -15,7 +15,7 @@ from typing import Annotated, Any
 import typer
 
 from kix_cli.cli.errors import fail
-from kix_cli.learning.choices import CHOICES
+from kix_cli.learning.choices import CHOICES, renamed_hint
 from kix_cli.learning.flags import CONFIG_DEFAULT, Everyday, declared
 
 TASKS = (0, 1, 2, 3)
@@ -191,4 +191,5 @@ def check_choices(settings: Mapping[str, Any], rows: Iterable[Everyday]) -> None
         known = CHOICES.get(row.setting)
         value = settings.get(row.setting)
         if row.flag is not None and known is not None and value is not None and value not in known:
-            raise fail(f"{row.option} must be one of {', '.join(known)}, got {value!r}", True)
+            hint = renamed_hint(row.setting, value)
+            raise fail(f"{row.option} must be one of {', '.join(known)}, got {value!r}{hint}", True)

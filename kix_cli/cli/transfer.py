@@ -48,7 +48,7 @@ TRANSFER_FLAGS = (
     ),
     replace(row("envs"), panel=None),
     replace(row("seed"), panel=None),
-    replace(row("preset"), help="default, paper or learned (see kix train --help).", panel=None),
+    replace(row("preset"), help="learned, declared or paper (see kix train --help).", panel=None),
     row("rollout_workers"),
     row("overlap_rollouts"),
 )

@@ -6,7 +6,7 @@ Two verdicts, each on what the agent has, never on the hidden grid:
 - **it cannot succeed, visibly** (``fail_fast``): its target is out of reach on the
   agent's own map (:mod:`~kix_cli.execution.reachability`), or, with
   ``fail_fast_preconditions``, the skill's declared preconditions visibly fail (a
-  rule written for the skill: the default preset's, not the learned one's);
+  rule written for the skill: the declared preset's, not the learned one's);
 - **it is judged hopeless** (``feasibility_fail_fast``): the meta-policy's learned
   feasibility head rates it below the threshold. One such attempt in
   :data:`TRY_HOPELESS` runs anyway, so the head keeps learning from real outcomes.

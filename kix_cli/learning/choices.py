@@ -5,7 +5,12 @@ from __future__ import annotations
 
 AGENTS: tuple[str, ...] = ("kix-r", "kix-a", "base")
 STAGES: tuple[str, ...] = ("all", "skills", "meta")
-PRESETS: tuple[str, ...] = ("default", "paper", "learned")
+#: The presets; the first is the default. ``declared`` was called ``default`` before
+#: ``learned`` became the default (checkpoints that say ``default`` mean ``declared``).
+PRESETS: tuple[str, ...] = ("learned", "declared", "paper")
+DEFAULT_PRESET = PRESETS[0]
+#: Former preset names, and what they are called now.
+RENAMED_PRESETS: dict[str, str] = {"default": "declared"}
 META_DISCOUNTS: tuple[str, ...] = ("steps", "decision")
 EXPLORE_MODES: tuple[str, ...] = ("step", "frontier", "revisit", "directed")
 #: What decides at the meta level when acting: the trained network, or the uniform
@@ -20,3 +25,14 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "meta_discount": META_DISCOUNTS,
     "explore_mode": EXPLORE_MODES,
 }
+
+
+def renamed_hint(setting: str, value: object) -> str:
+    """What to add to the complaint about a value outside a setting's choices when it
+    is a former name (``--preset default``): its name now."""
+    if setting == "preset" and isinstance(value, str) and value in RENAMED_PRESETS:
+        return (
+            f" (the preset {value!r} is now called {RENAMED_PRESETS[value]!r}; "
+            f"the default is now {DEFAULT_PRESET!r})"
+        )
+    return ""

@@ -1,16 +1,14 @@
 """Training configuration and presets; a checkpoint stores the whole config as JSON.
 
-``paper`` is Table 2 of the paper. ``default`` is what learns faster on a 2-core
-machine: larger learning rates and entropy bonus for both levels, longer skill
-rollouts, and the helpers beyond the paper (the explore option, relation features,
-directed exploration, fail-fast, precondition masks; docs/training.md has what each
-preset sets, docs/results.md the comparisons). Two of those helpers are declared
-knowledge of the task: the precondition masks (and fail-fast on them) say which
-interaction works on which object in which state, and the directed walk carries a
-key to its door.
-``learned`` keeps the default's learning rates and the knowledge-free helpers
-(exploration and fail-fast on the agent's own map, its decision history) and writes
-in none of that: the meta-policy has to learn it.
+``learned``, the default, writes in no knowledge of which interaction works on which
+object in which state: the meta-policy has to learn it, with the help of a learnt
+feasibility head, the ``same-colour`` relation (what two objects look like), and the
+knowledge-free helpers (exploration and fail-fast on the agent's own map, its
+decision history). ``declared`` (called ``default`` before ``learned`` was) adds what
+learns fastest with that knowledge given: precondition masks (and fail-fast on them)
+that say which interaction works on what, and the directed walk that carries a key
+to its door. ``paper`` is Table 2 of the paper. docs/training.md has what each preset
+sets, docs/knowledge.md and docs/results.md the comparisons.
 """
 
 from __future__ import annotations
@@ -18,7 +16,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Annotated, Any
 
-from kix_cli.learning.choices import PRESETS
+from kix_cli.learning.choices import DEFAULT_PRESET, PRESETS, RENAMED_PRESETS
 from kix_cli.learning.ppo_config import PPOConfig
 from kix_cli.learning.ranges import MAX_SEED, above, at_least, between
 
@@ -52,7 +50,7 @@ class AgentConfig:
     mask_preconditions: bool = False
     """Mask interactions whose declared preconditions visibly fail (pickup with full
     hands, open on a locked door, open-with-key without a key of the door's colour),
-    instead of leaving the meta-policy to learn them. On in the default preset since
+    instead of leaving the meta-policy to learn them. On in the declared preset since
     it, frontier exploration and fail-fast lifted Task 0; off in the paper preset (on
     1Dlhb alone, without the other two, it learnt slower: see docs/results.md)."""
     explore_mode: str = "step"
@@ -123,8 +121,9 @@ class TrainConfig(AgentConfig):
     (asynchronous PPO: each batch comes from the weights one update back)."""
     seed: Annotated[int, between(0, MAX_SEED)] = 0
     """Seeds every generator: networks, environments, sampling."""
-    preset: str = "default"
-    """default (what learns fastest here) or paper (the paper's Table 2); the fields a
+    preset: str = DEFAULT_PRESET
+    """learned (nothing written says what works on what), declared (declared
+    preconditions and directed walks) or paper (the paper's Table 2); the fields a
     preset sets are the starting point that settings given explicitly override."""
     stage: str = "all"
     """all: skill pretraining then the meta stage; skills or meta: that stage alone."""
@@ -202,6 +201,9 @@ class TrainConfig(AgentConfig):
         if unknown:
             raise ValueError(f"unknown config keys {unknown}")
         values = {**ADDED_FIELDS, **data}
+        # A config written before a preset was renamed names it by its old name.
+        if values.get("preset") in RENAMED_PRESETS:
+            values["preset"] = RENAMED_PRESETS[values["preset"]]
         for key in ("meta_ppo", "skill_ppo"):
             if key in values and isinstance(values[key], dict):
                 values[key] = PPOConfig(**values[key])
@@ -260,7 +262,7 @@ def preset(name: str) -> dict[str, Any]:
             "fail_fast_preconditions": True,
             "mask_unreachable": False,
         }
-    if name == "default":
+    if name == "declared":
         meta = PPOConfig(lr=3e-4, entropy_coef=0.01, value_coef=0.5, minibatch_size=64)
         skill = PPOConfig(lr=2.5e-4, entropy_coef=0.01, value_coef=0.5, minibatch_size=256)
         return {
@@ -288,11 +290,14 @@ def preset(name: str) -> dict[str, Any]:
         # map (revisit), fail-fast and the mask on that map's reachability, the
         # agent's own decision history. What works on what is learnt: each
         # interaction's chance of success from the agent's own attempts (the
-        # feasibility head), and a fail-fast on that learnt chance. Measured on Task 0
-        # (docs/knowledge.md): with the head, three seeds solve 92.5/91.8/91.5%.
-        # The default's learning settings.
+        # feasibility head), and a fail-fast on that learnt chance; and the same-colour
+        # relation in the type graph (what two objects look like, not what a key opens).
+        # Measured on Task 0 (docs/knowledge.md), three seeds each: the head alone
+        # 92.5/91.8/91.5% at 5.1M meta frames, 44-50 points over the uniform control;
+        # with the colour relation MEASURED.
+        # The declared preset's learning settings.
         return {
-            **preset("default"),
+            **preset("declared"),
             "meta_discount": "decision",
             "history_features": True,
             "focus_readout": True,
@@ -302,11 +307,17 @@ def preset(name: str) -> dict[str, Any]:
             "fail_fast_preconditions": False,
             "mask_preconditions": False,
             "mask_unreachable": True,
+            "colour_relation": True,
         }
+    if name in RENAMED_PRESETS:
+        raise ValueError(
+            f"the preset {name!r} is now called {RENAMED_PRESETS[name]!r} (the default "
+            f"preset is now {DEFAULT_PRESET!r}); use --preset {RENAMED_PRESETS[name]}"
+        )
     raise ValueError(f"unknown preset {name!r} (known: {', '.join(PRESETS)})")
 
 
-def make_config(preset_name: str = "default", **overrides: Any) -> TrainConfig:
+def make_config(preset_name: str = DEFAULT_PRESET, **overrides: Any) -> TrainConfig:
     """A config from a preset with explicit overrides on top."""
     config = replace(TrainConfig(preset=preset_name), **preset(preset_name))
     return replace(config, **{k: v for k, v in overrides.items() if v is not None})

@@ -84,8 +84,9 @@ EVERYDAY: tuple[Everyday, ...] = (
     Everyday(
         "preset",
         "--preset",
-        "default (declared preconditions and directed walks), paper (Table 2) or "
-        "learned (no knowledge of what works on what is written in).",
+        "learned (no knowledge of what works on what is written in), declared "
+        "(declared preconditions and directed walks; once called default) or paper "
+        "(Table 2).",
         LEARNING,
         default=CONFIG_DEFAULT,
         highlight=True,
@@ -183,7 +184,7 @@ EVERYDAY: tuple[Everyday, ...] = (
     Everyday(
         "meta_discount",
         "--meta-discount",
-        "steps (gamma per low-level step, the default preset) or decision (gamma per "
+        "steps (gamma per low-level step, the declared preset) or decision (gamma per "
         "recommendation, the paper's).",
         LEARNING,
         highlight=True,

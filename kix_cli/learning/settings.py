@@ -29,6 +29,7 @@ import tomllib
 from kix_registry.errors import UserError
 
 from kix_cli.learning.choices import CHOICES as CHOICES  # settings that take one of a few names
+from kix_cli.learning.choices import RENAMED_PRESETS, renamed_hint
 from kix_cli.learning.config import AgentConfig, TrainConfig
 from kix_cli.learning.ppo_config import PPOConfig
 from kix_cli.learning.ranges import Range, declared_range
@@ -151,7 +152,10 @@ def coerce(name: str, value: Any) -> Any:
     if ok is None or not ok(value):
         raise SettingsError(f"{name} takes {_article(kind)}, got {value!r}")
     if name in CHOICES and value not in CHOICES[name]:
-        raise SettingsError(f"{name} must be one of {', '.join(CHOICES[name])}, got {value!r}")
+        known = ", ".join(CHOICES[name])
+        raise SettingsError(
+            f"{name} must be one of {known}, got {value!r}{renamed_hint(name, value)}"
+        )
     value = float(value) if kind == "float" else value
     problem = valid.problem(value) if valid is not None else None
     if problem:
@@ -223,7 +227,8 @@ def parse_assignment(text: str) -> tuple[str, Any]:
 def read_config_file(path: Path) -> dict[str, Any]:
     """The settings of a TOML file: top-level keys, and ``[meta_ppo]``/``[skill_ppo]``
     tables (or dotted keys), flattened to dotted names and checked. A ``.json`` file
-    (a model card's ``config.json``, a checkpoint's config) is read the same way."""
+    (a model card's ``config.json``, a checkpoint's config) is read the same way. A
+    file that names a preset by its former name (``default``) means what it meant."""
     is_json = Path(path).suffix.lower() == ".json"
     try:
         text = Path(path).read_text(encoding="utf-8")
@@ -247,6 +252,8 @@ def read_config_file(path: Path) -> dict[str, Any]:
                 flat[f"{key}.{sub}"] = inner
         else:
             flat[key] = value
+    if flat.get("preset") in RENAMED_PRESETS:  # written before the preset was renamed
+        flat["preset"] = RENAMED_PRESETS[flat["preset"]]
     try:
         return {key: coerce(key, value) for key, value in flat.items()}
     except SettingsError as error:
