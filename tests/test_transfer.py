@@ -7,7 +7,7 @@ import json
 import torch
 
 from kix_cli.checkpoint import load_checkpoint
-from tests.conftest import kix_in_process
+from tests.conftest import kix_in_process, one_line
 
 
 def test_transfer_trains_a_new_meta_policy_over_frozen_skills(kix_r_run, tmp_path) -> None:
@@ -73,3 +73,29 @@ def test_transfer_takes_a_bundled_checkpoint_by_name(tmp_path) -> None:
     assert info["pretraining_inherited"] == source_info["pretraining_inherited"]
     assert info["finetuning_inherited"] == source_info["total"] + source_info["meta_inherited"]
     assert info["in_all"] == info["total"] + source_info["in_all"]
+
+
+def test_transfer_takes_set_but_not_for_what_it_sets_itself(tmp_path) -> None:
+    """``--set`` reaches the new meta-policy's config (here a setting the preset turns
+    on, turned off); a setting transfer decides, or one of its own flags, is refused
+    in one line and nothing is written."""
+    out = tmp_path / "set.ckpt"
+    result = kix_in_process(
+        "transfer", "--skills-from", "bundled", "--env", "1dlhb", "--frames", "100",
+        "--envs", "2", "--episodes", "0", "--set", "colour_relation=false",
+        "--out", str(out),
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    after = load_checkpoint(out)
+    assert after.config["colour_relation"] is False
+    assert after.config["feasibility_head"] is True  # the rest is the preset's
+    refusals = (("env=full", "--env"), ("seed=1", "--seed"), ("stage=meta", "meta stage"))
+    for setting, hint in refusals:
+        key = setting.split("=")[0]
+        refused = kix_in_process(
+            "transfer", "--skills-from", "bundled", "--set", setting,
+            "--out", str(tmp_path / f"{key}.ckpt"),
+        )  # fmt: skip
+        assert refused.returncode == 2, refused.stderr
+        assert hint in one_line(refused)
+        assert not (tmp_path / f"{key}.ckpt").exists()

@@ -53,6 +53,15 @@ TRANSFER_FLAGS = (
     row("overlap_rollouts"),
 )
 
+# Settings transfer decides itself, and what to type instead of --set (its flags' too).
+TRANSFER_OWN = {
+    "agent": "use --agent",
+    "env": "use --env",
+    "stage": "it pretrains only the skills the source lacks, then trains the meta stage",
+    "pretrain_frames": "use --pretrain-frames",
+    "preset": "use --preset",
+}
+
 
 @setting_flags(TRANSFER_FLAGS, after="skill")
 def transfer_command(
@@ -91,6 +100,14 @@ def transfer_command(
         int, typer.Option("--episodes", min=0, help="Evaluation episodes afterwards.")
     ] = 200,
     out: Annotated[Path | None, typer.Option("--out", help="Checkpoint to write.")] = None,
+    assignments: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--set",
+            help="Any other setting of the new meta-policy's run, KEY=VALUE (repeatable; "
+            "names: kix train --print-config); not the ones transfer sets itself.",
+        ),
+    ] = None,
     save_every: SaveEveryOption = 120.0,
     threads: ThreadsOption = 1,
     as_json: JsonSummaryOption = False,
@@ -163,6 +180,14 @@ def transfer_command(
         except (WeightsError, CheckpointError) as error:
             raise fail_from(error, f"--skill {name}: {error}") from None
     new_skills = sorted(installed - set(source.skill_names()))
+    from kix_cli.learning import settings as run_settings
+
+    assigned = dict(run_settings.parse_assignment(text) for text in assignments or [])
+    own = {row.setting: f"use {row.option}" for row in TRANSFER_FLAGS} | TRANSFER_OWN
+    clashes = sorted(set(assigned) & set(own))
+    if clashes:
+        key = clashes[0]
+        raise fail(f"--set {key}: kix transfer sets it itself; {own[key]}", usage=True)
     env_id = resolve_env(env)
     if out is None:
         out = Path("runs") / f"transfer-{agent}-{env.lower().replace('/', '-')}.ckpt"
@@ -177,10 +202,9 @@ def transfer_command(
         stage="all" if new_skills else "meta",
         pretrain_frames=pretrain_frames,
     )
-    from kix_cli.learning.settings import check_config
     from kix_cli.training.start import RunRequest, start_run
 
-    check_config(config)
+    config = run_settings.check_config(run_settings.apply_settings(config, assigned))
     request = RunRequest(
         config,
         out,
