@@ -233,6 +233,7 @@ def test_bundled_task0_checkpoint_is_found_for_every_task() -> None:
         names = [p.name for p in bundled_checkpoints(task)]
         assert names == [
             "base-task0.ckpt",
+            "kix-a-task0-learned.ckpt",
             "kix-a-task0.ckpt",
             "kix-r-task0-learned.ckpt",
             "kix-r-task0.ckpt",

@@ -427,14 +427,15 @@ def test_a_bad_curriculum_is_one_line_before_anything_runs(tmp_path, items, mess
     assert not out.exists()
 
 
-def test_the_bundled_learned_agent_is_given_no_declared_knowledge() -> None:
-    """``kix-r-task0-learned`` was trained and plays with nothing written in about
+@pytest.mark.parametrize("name", ["kix-r-task0-learned", "kix-a-task0-learned"])
+def test_the_bundled_learned_agents_are_given_no_declared_knowledge(name) -> None:
+    """The bundled learned agents were trained and play with nothing written in about
     what works on what: no precondition masks, no fail-fast on them, no directed walk
-    (its exploration knows nothing of keys and doors); its feasibility is learnt."""
+    (their exploration knows nothing of keys and doors); their feasibility is learnt."""
     from kix_cli.checkpoint import read_checkpoint_info
     from kix_cli.checkpoints import resolve_checkpoint
 
-    config = read_checkpoint_info(resolve_checkpoint("kix-r-task0-learned"))["config"]
+    config = read_checkpoint_info(resolve_checkpoint(name))["config"]
     assert config["preset"] == "learned"
     assert config["mask_preconditions"] is False
     assert config["fail_fast_preconditions"] is False

@@ -294,7 +294,7 @@ def preset(name: str) -> dict[str, Any]:
         # relation in the type graph (what two objects look like, not what a key opens).
         # Measured on Task 0 (docs/knowledge.md), three seeds each: the head alone
         # 92.5/91.8/91.5% at 5.1M meta frames, 44-50 points over the uniform control;
-        # with the colour relation MEASURED.
+        # with the colour relation 96.2/96.5/98.2% at 3.5M, 60-67 points over it.
         # The declared preset's learning settings.
         return {
             **preset("declared"),
