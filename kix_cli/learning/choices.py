@@ -27,6 +27,12 @@ CHOICES: dict[str, tuple[str, ...]] = {
 }
 
 
+def current_preset_name(name: object) -> object:
+    """A preset's name now: a stored config or file written before a rename means the
+    preset it named then (``default`` is ``declared``); any other value as it is."""
+    return RENAMED_PRESETS.get(name, name) if isinstance(name, str) else name
+
+
 def renamed_hint(setting: str, value: object) -> str:
     """What to add to the complaint about a value outside a setting's choices when it
     is a former name (``--preset default``): its name now."""

@@ -16,7 +16,12 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Annotated, Any
 
-from kix_cli.learning.choices import DEFAULT_PRESET, PRESETS, RENAMED_PRESETS
+from kix_cli.learning.choices import (
+    DEFAULT_PRESET,
+    PRESETS,
+    current_preset_name,
+    renamed_hint,
+)
 from kix_cli.learning.ppo_config import PPOConfig
 from kix_cli.learning.ranges import MAX_SEED, above, at_least, between
 
@@ -201,9 +206,8 @@ class TrainConfig(AgentConfig):
         if unknown:
             raise ValueError(f"unknown config keys {unknown}")
         values = {**ADDED_FIELDS, **data}
-        # A config written before a preset was renamed names it by its old name.
-        if values.get("preset") in RENAMED_PRESETS:
-            values["preset"] = RENAMED_PRESETS[values["preset"]]
+        if "preset" in values:
+            values["preset"] = current_preset_name(values["preset"])
         for key in ("meta_ppo", "skill_ppo"):
             if key in values and isinstance(values[key], dict):
                 values[key] = PPOConfig(**values[key])
@@ -309,12 +313,8 @@ def preset(name: str) -> dict[str, Any]:
             "mask_unreachable": True,
             "colour_relation": True,
         }
-    if name in RENAMED_PRESETS:
-        raise ValueError(
-            f"the preset {name!r} is now called {RENAMED_PRESETS[name]!r} (the default "
-            f"preset is now {DEFAULT_PRESET!r}); use --preset {RENAMED_PRESETS[name]}"
-        )
-    raise ValueError(f"unknown preset {name!r} (known: {', '.join(PRESETS)})")
+    known = ", ".join(PRESETS)
+    raise ValueError(f"unknown preset {name!r} (known: {known}){renamed_hint('preset', name)}")
 
 
 def make_config(preset_name: str = DEFAULT_PRESET, **overrides: Any) -> TrainConfig:

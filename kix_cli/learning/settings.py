@@ -29,7 +29,7 @@ import tomllib
 from kix_registry.errors import UserError
 
 from kix_cli.learning.choices import CHOICES as CHOICES  # settings that take one of a few names
-from kix_cli.learning.choices import RENAMED_PRESETS, renamed_hint
+from kix_cli.learning.choices import current_preset_name, renamed_hint
 from kix_cli.learning.config import AgentConfig, TrainConfig
 from kix_cli.learning.ppo_config import PPOConfig
 from kix_cli.learning.ranges import Range, declared_range
@@ -252,8 +252,8 @@ def read_config_file(path: Path) -> dict[str, Any]:
                 flat[f"{key}.{sub}"] = inner
         else:
             flat[key] = value
-    if flat.get("preset") in RENAMED_PRESETS:  # written before the preset was renamed
-        flat["preset"] = RENAMED_PRESETS[flat["preset"]]
+    if "preset" in flat:  # a file written before a preset was renamed means that one
+        flat["preset"] = current_preset_name(flat["preset"])
     try:
         return {key: coerce(key, value) for key, value in flat.items()}
     except SettingsError as error:
