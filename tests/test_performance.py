@@ -103,6 +103,27 @@ def test_segment_sums_are_np_add_at_bit_for_bit(trailing: tuple[int, ...]) -> No
         assert not np.signbit(got[got == 0]).any()  # no -0.0 where np.add.at has +0.0
 
 
+def test_compiled_elu_is_numpys_bit_for_bit() -> None:
+    """The acting paths' ELU against ``np.where(x > 0, x, np.expm1(np.minimum(x, 0)))``
+    on every scale, signed zeros, NaN and the infinities; the kernel itself too,
+    wherever its probe found it agrees (it does on this project's machines)."""
+    from kix_cli.numeric import _elu_float32, elu, kernel_agrees, numpy_elu
+
+    rng = np.random.default_rng(11)
+    scale = 10.0 ** rng.uniform(-40, 2, (3000, 1))
+    x = (rng.standard_normal((3000, 16)) * scale).astype(np.float32)
+    x[0, :6] = [0.0, -0.0, np.nan, np.inf, -np.inf, -1e-45]
+    expected = numpy_elu(x).view(np.int32)
+    assert np.array_equal(elu(x).view(np.int32), expected)
+    assert np.array_equal(elu(x.astype(np.float64)), numpy_elu(x.astype(np.float64)), True)
+    assert np.array_equal(elu(x[:, ::2]).view(np.int32), numpy_elu(x[:, ::2]).view(np.int32))
+    if kernel_agrees():
+        out = np.empty_like(x)
+        _elu_float32(x.reshape(-1), out.reshape(-1))
+        assert np.array_equal(out.view(np.int32), expected)
+        assert not np.signbit(out[0, 1])  # -0.0 becomes +0.0, as np.minimum makes it
+
+
 def test_focus_rows_are_np_add_at_bit_for_bit() -> None:
     """``_target_rows`` (the focus readout's rows) as it was with ``np.add.at``, on
     graphs where some have no marked edge and some several."""

@@ -20,13 +20,11 @@ import torch
 from kix_registry.nets import KixCNNPolicy
 from torch import nn
 
+from kix_cli.numeric import elu
+
 Forward = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 
 _HEADS = {nn.Tanh: np.tanh, nn.ReLU: lambda x: np.maximum(x, 0.0)}
-
-
-def _elu(x: np.ndarray) -> np.ndarray:
-    return np.where(x > 0, x, np.expm1(np.minimum(x, 0.0)))
 
 
 def _conv2x2(x: np.ndarray, weight: np.ndarray, bias: np.ndarray) -> np.ndarray:
@@ -70,8 +68,8 @@ class _NumpyKixCNN:
     def __call__(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         c1, b1, c2, b2, c3, b3, a1, ab1, a2, ab2, v1, vb1, v2, vb2 = self._weights()
         x = np.ascontiguousarray(obs, dtype=np.float32).transpose(0, 2, 3, 1)
-        y = _pool2x2(_elu(_conv2x2(x, c1, b1)))
-        y = _elu(_conv2x2(_elu(_conv2x2(y, c2, b2)), c3, b3))
+        y = _pool2x2(elu(_conv2x2(x, c1, b1)))
+        y = elu(_conv2x2(elu(_conv2x2(y, c2, b2)), c3, b3))
         features = y.transpose(0, 3, 1, 2).reshape(y.shape[0], -1)  # torch's flatten order
         logits = self.actor_act(features @ a1.T + ab1) @ a2.T + ab2
         values = (self.critic_act(features @ v1.T + vb1) @ v2.T + vb2)[:, 0]

@@ -366,15 +366,13 @@ class KixRunner:
                 executing, [a.target for a in attempts], [a.before for a in attempts]
             )
             self._after = dict(zip(executing, states))
+        # Python floats and bools read once per tick (tolist), not per environment.
+        rewards = stepped.reward[indices].tolist()
+        terminated = stepped.terminated[indices].tolist()
+        truncated = stepped.truncated[indices].tolist()
         return [
-            (
-                obs,
-                float(stepped.reward[i]),
-                bool(stepped.terminated[i]),
-                bool(stepped.truncated[i]),
-                {},
-            )
-            for obs, i in zip(observations, indices)
+            (obs, reward, done, cut, {})
+            for obs, reward, done, cut in zip(observations, rewards, terminated, truncated)
         ]
 
     def _state(self, i: int, target: Any) -> InteractionState:

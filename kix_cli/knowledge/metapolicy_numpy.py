@@ -32,10 +32,7 @@ import numpy as np
 from torch import nn
 
 from kix_cli.knowledge.graphs import ACTIVATED, CARRYING
-
-
-def _elu(x: np.ndarray) -> np.ndarray:
-    return np.where(x > 0, x, np.expm1(np.minimum(x, 0.0)))
+from kix_cli.numeric import elu, numpy_elu
 
 
 def compatible(module: Any) -> bool:
@@ -91,15 +88,22 @@ def _pairwise_dot(m: np.ndarray, att: np.ndarray) -> np.float32:
         for i in range(n):
             total += m[i] * att[i]
         return total
-    r = np.empty(8, dtype=np.float32)
-    for j in range(8):
-        r[j] = m[j] * att[j]
+    # eight scalars, not an 8-element array: an allocation per (edge, head) was most
+    # of the kernel's time
+    r0, r1, r2, r3 = m[0] * att[0], m[1] * att[1], m[2] * att[2], m[3] * att[3]
+    r4, r5, r6, r7 = m[4] * att[4], m[5] * att[5], m[6] * att[6], m[7] * att[7]
     i = 8
     while i < n - (n % 8):
-        for j in range(8):
-            r[j] += m[i + j] * att[i + j]
+        r0 += m[i] * att[i]
+        r1 += m[i + 1] * att[i + 1]
+        r2 += m[i + 2] * att[i + 2]
+        r3 += m[i + 3] * att[i + 3]
+        r4 += m[i + 4] * att[i + 4]
+        r5 += m[i + 5] * att[i + 5]
+        r6 += m[i + 6] * att[i + 6]
+        r7 += m[i + 7] * att[i + 7]
         i += 8
-    total = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]))
+    total = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
     while i < n:
         total += m[i] * att[i]
         i += 1
@@ -387,8 +391,9 @@ class NumpyMetaPolicy:
         slope1 = float(self.module.gat1.negative_slope)
         slope2 = float(self.module.gat2.negative_slope)
         x = x.astype(np.float32, copy=False)
-        h = _elu(self._gat(w, "gat1", x, src, dst, attr, slope1, targets, starts))
-        h = _elu(self._gat(w, "gat2", h, src, dst, attr, slope2, targets, starts))
+        act = elu if self.compiled else numpy_elu
+        h = act(self._gat(w, "gat1", x, src, dst, attr, slope1, targets, starts))
+        h = act(self._gat(w, "gat2", h, src, dst, attr, slope2, targets, starts))
         pooled = Segments(batch, num_graphs).sum(h)
         if self.config.focus_readout:
             focus = self._target_rows(h, edge_index, edge_attr, batch, num_graphs, ACTIVATED)
