@@ -18,10 +18,12 @@ from kix_cli.knowledge import (
     TYPE_FEATURES,
     ObjectViewWrapper,
     activation_batch,
+    activation_batches,
     collate,
     phi,
     psi,
     view_to_world,
+    with_colour_relation,
 )
 
 from .scenes import scene
@@ -216,6 +218,42 @@ def test_activation_batch_equals_one_activated_copy_per_candidate():
         assert triples(fast) == triples(slow)
         activated = fast.edge_attr[:, RELATIONS.index("activated")] == 1
         assert activated.sum() == len(candidates)
+
+
+def _stacked(batches):
+    """The activated copies of many graphs stacked as the recommender stacked them
+    before :func:`activation_batches`: one concatenation per field, with offsets."""
+    nodes = np.cumsum([0, *[b.x.shape[0] for b in batches[:-1]]])
+    graphs = np.cumsum([0, *[b.num_graphs for b in batches[:-1]]])
+    return (
+        np.concatenate([b.x for b in batches]),
+        np.concatenate([b.edge_index + o for b, o in zip(batches, nodes)], 1),
+        np.concatenate([b.edge_attr for b in batches]),
+        np.concatenate([b.batch + o for b, o in zip(batches, graphs)]),
+    )
+
+
+@pytest.mark.parametrize("colour", [False, True])
+def test_activation_batches_are_the_stacked_activation_batches(colour: bool):
+    rng = np.random.default_rng(2)
+    graphs = _real_type_graphs(30)
+    if colour:
+        graphs = [with_colour_relation(g, rng.integers(0, 3, g.num_nodes)) for g in graphs]
+    for start in range(0, 30, 7):
+        chosen = graphs[start : start + 1 + start % 5]
+        candidates = [rng.choice(g.num_nodes, 1 + rng.integers(g.num_nodes), False) for g in chosen]
+        batch, sizes = activation_batches(chosen, candidates)
+        expected = _stacked([activation_batch(g, c) for g, c in zip(chosen, candidates)])
+        assert sizes == [len(c) for c in candidates]
+        assert batch.num_graphs == sum(sizes)
+        for got, want in zip((batch.x, batch.edge_index, batch.edge_attr, batch.batch), expected):
+            assert got.dtype == want.dtype
+            assert np.array_equal(got, want)
+    graph = graphs[0]
+    with pytest.raises(ValueError, match="candidates must be nodes"):
+        activation_batches([graph, graph], [np.array([0]), np.array([graph.num_nodes])])
+    with pytest.raises(ValueError, match="no candidate"):
+        activation_batches([graph], [np.array([], dtype=np.int64)])
 
 
 def test_activation_rejects_missing_nodes_and_loops_on_the_agent():

@@ -52,7 +52,7 @@ from kix_cli.knowledge.graphs import (
     GraphBatch,
     InstanceGraph,
     TypeGraph,
-    activation_batch,
+    activation_batches,
 )
 from kix_cli.knowledge.metapolicy import MetaPolicy
 from kix_cli.knowledge.metapolicy_numpy import NumpyMetaPolicy
@@ -243,7 +243,10 @@ class Recommender:
         (``acting``: without gradients, in numpy when the network allows). ``batches``
         are the graphs' :func:`activation_batch` when the caller has them already."""
         if batches is None:
-            batches = [activation_batch(g, c) for g, c in zip(graphs, candidates)]
+            batch, sizes = activation_batches(graphs, candidates)
+            return self._forward(
+                batch.x, batch.edge_index, batch.edge_attr, batch.batch, sizes, acting
+            )
         x = np.concatenate([b.x for b in batches])
         sizes = [b.num_graphs for b in batches]
         node_counts = [b.x.shape[0] for b in batches]
@@ -252,6 +255,17 @@ class Recommender:
         edge_index = np.concatenate([b.edge_index + o for b, o in zip(batches, node_offsets)], 1)
         edge_attr = np.concatenate([b.edge_attr for b in batches])
         batch = np.concatenate([b.batch + o for b, o in zip(batches, graph_offsets)])
+        return self._forward(x, edge_index, edge_attr, batch, sizes, acting)
+
+    def _forward(
+        self,
+        x: np.ndarray,
+        edge_index: np.ndarray,
+        edge_attr: np.ndarray,
+        batch: np.ndarray,
+        sizes: list[int],
+        acting: bool,
+    ) -> tuple[torch.Tensor, torch.Tensor, list[int]]:
         if acting and self._acting is not None:
             logits_np, values_np = self._acting(x, edge_index, edge_attr, batch, int(sum(sizes)))
             return torch.from_numpy(logits_np), torch.from_numpy(values_np), sizes

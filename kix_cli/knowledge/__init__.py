@@ -10,9 +10,11 @@ from kix_cli.knowledge.graphs import (
     InstanceGraph,
     TypeGraph,
     activation_batch,
+    activation_batches,
     collate,
     phi,
     psi,
+    with_colour_relation,
 )
 from kix_cli.knowledge.view import ObjectViewWrapper, view_to_world
 
@@ -27,8 +29,10 @@ __all__ = [
     "ObjectViewWrapper",
     "TypeGraph",
     "activation_batch",
+    "activation_batches",
     "collate",
     "phi",
     "psi",
     "view_to_world",
+    "with_colour_relation",
 ]

@@ -25,7 +25,9 @@ attributes are one-hot relation types.
 
 Graphs are plain numpy. :func:`collate` and :func:`activation_batch` stack many small
 graphs with index offsets in a few vectorised operations, instead of building one
-``torch_geometric.data.Data`` per graph and calling ``Batch.from_data_list``.
+``torch_geometric.data.Data`` per graph and calling ``Batch.from_data_list``;
+:func:`activation_batches` builds every activated copy of many graphs in one
+compiled pass (a decision round's batch).
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any, NamedTuple
 
+import numba
 import numpy as np
 from minigrid.core.constants import IDX_TO_COLOR, IDX_TO_OBJECT, STATE_TO_IDX
 
@@ -373,3 +376,94 @@ def activation_batch(graph: TypeGraph, candidates: Sequence[int] | np.ndarray) -
         batch=np.repeat(np.arange(k, dtype=np.int64), n),
         num_graphs=k,
     )
+
+
+def activation_batches(
+    graphs: Sequence[TypeGraph], candidates: Sequence[np.ndarray]
+) -> tuple[GraphBatch, list[int]]:
+    """Every graph's :func:`activation_batch`, stacked as the recommender stacks them
+    (copies of one graph after another, node and graph indices offset), and each
+    graph's number of copies: the same arrays, in one compiled pass instead of a
+    handful of numpy calls per graph and four concatenations."""
+    if not graphs:
+        raise ValueError("cannot batch an empty list of graphs")
+    cands = [np.asarray(c, dtype=np.int64) for c in candidates]
+    nodes = np.array([g.x.shape[0] for g in graphs], dtype=np.int64)
+    copies = np.array([len(c) for c in cands], dtype=np.int64)
+    if (copies == 0).any():
+        raise ValueError("no candidate objects to activate")
+    flat = np.concatenate(cands)
+    owner = np.repeat(nodes, copies)
+    if np.any((flat < 0) | (flat >= owner)):
+        bad = int(np.flatnonzero((flat < 0) | (flat >= owner))[0])
+        graph = int(np.searchsorted(np.cumsum(copies), bad, side="right"))
+        raise ValueError(
+            f"candidates must be nodes 0..{nodes[graph] - 1}, got {cands[graph].tolist()}"
+        )
+    width = graphs[0].edge_attr.shape[1]
+    if any(g.edge_attr.shape[1] != width for g in graphs):
+        raise ValueError("graphs with different edge attributes cannot share a batch")
+    edges = np.array([g.edge_index.shape[1] for g in graphs], dtype=np.int64)
+    x, edge_index, edge_attr, batch = _activated_copies(
+        np.concatenate([g.x for g in graphs]),
+        np.concatenate([g.edge_index for g in graphs], axis=1),
+        np.concatenate([g.edge_attr for g in graphs]).astype(np.float32, copy=False),
+        nodes,
+        edges,
+        flat,
+        copies,
+        _activated_attr(graphs[0].edge_attr)[0],
+    )
+    return GraphBatch(x, edge_index, edge_attr, batch, int(copies.sum())), copies.tolist()
+
+
+@numba.njit(cache=True, nogil=True)
+def _activated_copies(
+    x: np.ndarray,
+    edge_index: np.ndarray,
+    edge_attr: np.ndarray,
+    nodes: np.ndarray,
+    edges: np.ndarray,
+    candidates: np.ndarray,
+    copies: np.ndarray,
+    activated: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The arrays of :func:`activation_batches`: graph g's ``copies[g]`` copies, each
+    its nodes, its edges and then agent -> candidate ``activated``."""
+    graphs = nodes.shape[0]
+    total_nodes = 0
+    total_edges = 0
+    for g in range(graphs):
+        total_nodes += copies[g] * nodes[g]
+        total_edges += copies[g] * (edges[g] + 1)
+    features, width = x.shape[1], edge_attr.shape[1]
+    out_x = np.empty((total_nodes, features), dtype=x.dtype)
+    out_index = np.empty((2, total_edges), dtype=np.int64)
+    out_attr = np.empty((total_edges, width), dtype=np.float32)
+    out_batch = np.empty(total_nodes, dtype=np.int64)
+    node_in = 0  # the graph's first node and edge in the inputs
+    edge_in = 0
+    cand = 0
+    node_out = 0  # the copy's first node and edge in the outputs
+    edge_out = 0
+    copy = 0
+    for g in range(graphs):
+        n, e = nodes[g], edges[g]
+        for _ in range(copies[g]):
+            for i in range(n):
+                out_x[node_out + i, :] = x[node_in + i, :]
+                out_batch[node_out + i] = copy
+            for j in range(e):
+                out_index[0, edge_out + j] = edge_index[0, edge_in + j] + node_out
+                out_index[1, edge_out + j] = edge_index[1, edge_in + j] + node_out
+                out_attr[edge_out + j, :] = edge_attr[edge_in + j, :]
+            out_index[0, edge_out + e] = node_out
+            out_index[1, edge_out + e] = node_out + candidates[cand]
+            out_attr[edge_out + e, :] = activated
+            cand += 1
+            copy += 1
+            node_out += n
+            edge_out += e + 1
+        node_in += n
+        edge_in += e
+    return out_x, out_index, out_attr, out_batch
