@@ -18,7 +18,9 @@ import pytest
 
 from kix_cli.envs.catalog import ENVS, make_env
 from kix_cli.envs.fast_view import FastObservationWrapper
+from kix_cli.execution.reachability import reachable_mask, within_reach
 from kix_cli.knowledge.egomap import EgoMap, ReferenceEgoMap
+from kix_cli.knowledge.fast_graphs import fast_graphs
 
 _BUDGETS = (0, 1, 3, 8, 64)
 
@@ -51,6 +53,11 @@ def _same_answers(fast: EgoMap, slow: ReferenceEgoMap, image: np.ndarray, rng) -
         if 0 <= x < fast.size and 0 <= y < fast.size:
             cell = tuple(int(v) for v in fast.cells[x, y])
             plans.append((fast.plan_to_face(cell, 16), slow.plan_to_face(cell, 16)))
+    cells = rng.integers(-2, fast.size + 2, size=(12, 2))
+    approachable = fast.approachable_cells(cells)
+    assert approachable.dtype == bool
+    assert approachable.tolist() == slow.approachable_cells(cells).tolist()
+    assert approachable.tolist() == [slow.approachable(int(x), int(y)) for x, y in cells]
     for got, expected in plans:
         assert got == expected
         assert all(type(a) is int for a in got)
@@ -72,6 +79,11 @@ def _play(spec_name: str, steps: int, seed: int, radius: int | None = None) -> i
     for t in range(steps):
         if t % 7 == 0:
             planned += _same_answers(fast, slow, obs["image"], rng)
+            graph, _ = fast_graphs(obs)
+            nodes = list(range(graph.num_nodes))
+            assert reachable_mask(fast, graph, nodes).tolist() == [
+                within_reach(slow, graph, n) for n in nodes
+            ]
         if not walk and rng.random() < 0.15:
             walk = fast.plan_frontier() or fast.plan_revisit()
         action = walk.pop(0) if walk else int(rng.choice([0, 1, 2, 2, 2, 3, 4, 5]))

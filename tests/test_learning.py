@@ -355,6 +355,51 @@ def test_gae_with_per_step_discounts() -> None:
     np.testing.assert_allclose(adv[:, 0], [d0 + 0.5 * d1, d1], rtol=1e-6)
 
 
+@pytest.mark.parametrize("explore", [False, True])
+def test_batched_masks_are_each_graphs_mask(explore: bool) -> None:
+    """``Recommender.masks`` over a tick's graphs against ``mask`` graph by graph, on
+    graphs from the planner's play on Task 0 (keys carried, doors of every state),
+    with and without the declared preconditions, with remembered objects in some."""
+    from kix_cli.envs.catalog import make_env
+    from kix_cli.envs.planner import PrivilegedPlanner
+    from kix_cli.interaction.recommender import EXPLORE
+
+    registry = discover()
+    names = meta_interactions(registry, "kix-r")
+    skills = [registry.get(n).skill for n in names]
+    policy = MetaPolicy(MetaPolicyConfig(interactions=[*names, EXPLORE] if explore else names))
+    rules = [s.applies_to for s in skills], [s.carried for s in skills]
+    recommenders = [
+        Recommender(policy, *rules),
+        Recommender(policy, *rules, requires=[s.requires for s in skills]),
+    ]
+    env = FastObservationWrapper(make_env(0))
+    obs, _ = env.reset(seed=3)
+    planner = PrivilegedPlanner(env)
+    rng = np.random.default_rng(0)
+    graphs = []
+    for t in range(600):
+        graph, _ = fast_graphs(obs)
+        if t % 3 == 0:
+            remembered = rng.random(graph.num_nodes) < 0.3
+            remembered[0] = False
+            graph = dataclasses.replace(graph, remembered=remembered)
+        graphs.append(graph)
+        obs, _, terminated, truncated, _ = env.step(planner.act())
+        if terminated or truncated:
+            obs, _ = env.reset(seed=4 + t)
+    assert any(g.carried is not None for g in graphs)
+    for recommender in recommenders:
+        for start in range(0, len(graphs), 37):
+            chunk = graphs[start : start + 1 + start % 23]
+            got = recommender.masks(chunk)
+            assert len(got) == len(chunk)
+            for mask, graph in zip(got, chunk):
+                expected = recommender.mask(graph)
+                assert mask.dtype == expected.dtype and np.array_equal(mask, expected)
+    assert recommenders[0].masks([]) == []
+
+
 def test_precondition_masks_follow_what_the_agent_carries() -> None:
     registry = discover()
     names = meta_interactions(registry, "kix-r")

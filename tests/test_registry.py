@@ -542,3 +542,18 @@ def test_no_pickle_or_torch_load_in_the_sdk():
     for source in root.glob("*.py"):
         text = source.read_text()
         assert "torch.load(" not in text and "import pickle" not in text, source.name
+
+
+def test_encode_observations_is_each_encode_observation_stacked():
+    import numpy as np
+    from kix_registry.policy import encode_observation, encode_observations
+
+    rng = np.random.default_rng(0)
+    images = [rng.integers(0, 11, (7, 7, 3)).astype(np.uint8) for _ in range(5)]
+    ids = [rng.integers(0, 4, (7, 7)).astype(np.int32) for _ in range(5)]
+    targets = [0, 1, 2, 3, 2]
+    got = encode_observations(images, ids, targets)
+    expected = np.stack([encode_observation(*args) for args in zip(images, ids, targets)])
+    assert got.dtype == np.float32 and got.flags.c_contiguous
+    assert np.array_equal(got, expected)
+    assert got[0, 3].sum() == 0 and got[1, 3].sum() == (ids[1] == 1).sum() > 0

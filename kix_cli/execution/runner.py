@@ -68,7 +68,7 @@ from typing import Any, TypeVar
 import numpy as np
 import torch
 from kix_registry import InteractionState, Skill
-from kix_registry.policy import encode_observation
+from kix_registry.policy import encode_observations
 
 from kix_cli.execution.exploration import Exploration, explorer, random_step, recall
 from kix_cli.execution.fail_fast import FailFast
@@ -430,7 +430,7 @@ class KixRunner:
         # environments), then all its actions from one draw of noise for the tick.
         groups = []
         for name, indices in by_skill.items():
-            obs4 = np.stack([self._skill_obs(i) for i in indices])
+            obs4 = self._skill_obs_batch(indices)
             groups.append((indices, obs4, *self._forwards[name](obs4)))
         sampled = self._skill_actions([g[0] for g in groups], [g[2] for g in groups])
         for (indices, obs4, logits_np, values), actions in zip(groups, sampled):
@@ -615,10 +615,13 @@ class KixRunner:
         self.failed_attempts[interaction] = self.failed_attempts.get(interaction, 0) + 1
         self.failed_steps[interaction] = self.failed_steps.get(interaction, 0) + steps
 
-    def _skill_obs(self, i: int) -> np.ndarray:
-        obs = self.obs[i]
-        return encode_observation(
-            obs["image"], obs["object_ids"], self.attempts[i].decision.target_id
+    def _skill_obs_batch(self, indices: list[int]) -> np.ndarray:
+        """(B, 4, 7, 7) each environment's skill input: its view and its target
+        (:func:`~kix_registry.policy.encode_observation`), stacked."""
+        return encode_observations(
+            [self.obs[i]["image"] for i in indices],
+            [self.obs[i]["object_ids"] for i in indices],
+            [self.attempts[i].decision.target_id for i in indices],
         )
 
     def _start(self, i: int, decision: Decision) -> None:

@@ -95,7 +95,15 @@ class _DecisionTable:
     with the very operation on the very row the uncached path ran, so a cached
     decision is bit for bit the uncached one."""
 
-    __slots__ = ("log_object", "log_interaction", "object_probs", "value", "_rows")
+    __slots__ = (
+        "log_object",
+        "log_interaction",
+        "object_probs",
+        "value",
+        "_rows",
+        "_log_object",
+        "_log_interaction",
+    )
 
     def __init__(
         self, log_object: torch.Tensor, log_interaction: torch.Tensor, values: torch.Tensor
@@ -106,6 +114,10 @@ class _DecisionTable:
         self.object_probs = probs.numpy()
         self.value = float((probs * values).sum())
         self._rows: dict[int, np.ndarray] = {}
+        # numpy views for logprob: a float32 sum of two numpy scalars rounds as the
+        # torch one does, without two tensor indexings and a tensor add
+        self._log_object = log_object.numpy()
+        self._log_interaction = log_interaction.numpy()
 
     def interaction_probs(self, k: int) -> np.ndarray:
         """(P,) p(interaction | candidate k)."""
@@ -115,7 +127,7 @@ class _DecisionTable:
         return row
 
     def logprob(self, k: int, p: int) -> float:
-        return float(self.log_object[k] + self.log_interaction[k, p])
+        return float(self._log_object[k] + self._log_interaction[k, p])
 
 
 class Recommender:
@@ -227,6 +239,59 @@ class Recommender:
                 mask[remembered, -1] = True
         return mask
 
+    def masks(self, graphs: Sequence[InstanceGraph]) -> list[np.ndarray]:
+        """:meth:`mask` of each graph, computed over all their candidates at once
+        (views into one array; the same values, which a test checks)."""
+        if not graphs:
+            return []
+        first = 0 if self.explore else 1  # candidates are nodes first..N-1
+        nodes = np.array([g.num_nodes for g in graphs], dtype=np.int64)
+        counts = np.maximum(nodes - first, 0)
+        offsets = np.cumsum(nodes) - nodes
+        owner = np.repeat(np.arange(len(graphs)), counts)
+        # each candidate's node index into the concatenated graphs
+        rows = np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts, counts)
+        rows += np.repeat(offsets, counts) + first
+        types = np.concatenate([g.types for g in graphs])
+        carried = np.array(
+            [-1 if g.carried is None else g.carried + o for g, o in zip(graphs, offsets)],
+            dtype=np.int64,
+        )
+        is_carried = rows == carried[owner]
+        mask = self._by_type[types[rows]]
+        mask &= np.where(is_carried[:, None], self._carried_ok, self._grid_ok)
+        if self._requires is not None and any(self._requires):
+            colors = np.concatenate([g.colors for g in graphs])
+            states = np.concatenate([g.states for g in graphs])
+            holding = carried >= 0
+            held = carried[holding]
+            key_colour = np.full(len(graphs), -1, dtype=np.int64)
+            is_key = types[held] == _KEY
+            key_colour[np.flatnonzero(holding)[is_key]] = colors[held[is_key]]
+            for p, needs in enumerate(self._requires):
+                if needs:
+                    ok = np.ones(len(rows), dtype=bool)
+                    if "empty-hands" in needs:
+                        ok &= ~holding[owner]
+                    if "matching-key" in needs:
+                        ok &= colors[rows] == key_colour[owner]
+                    if "closed-door" in needs:
+                        ok &= states[rows] == _STATE_CLOSED
+                    if "locked-door" in needs:
+                        ok &= states[rows] == _STATE_LOCKED
+                    mask[:, p] &= ok
+        if any(g.remembered is not None for g in graphs):
+            remembered = np.concatenate(
+                [
+                    np.zeros(g.num_nodes, dtype=bool) if g.remembered is None else g.remembered
+                    for g in graphs
+                ]
+            )[rows]
+            mask[remembered] = False
+            if self.explore:
+                mask[remembered, -1] = True
+        return np.split(mask, np.cumsum(counts)[:-1])
+
     def preconditions_hold(self, graph: InstanceGraph, node: int, interaction: int) -> bool:
         """Do the declared preconditions of ``interaction`` visibly hold for ``node``?"""
         needs = self._preconditions[interaction]
@@ -324,7 +389,7 @@ class Recommender:
         :meth:`candidates` (the runner's affordances from the agent's own map).
         """
         own = not isinstance(generator, torch.Generator)
-        masks = [self.mask(g) for g, _ in graphs]
+        masks = self.masks([g for g, _ in graphs])
         if allowed is not None:
             masks = [m if a is None else m & a[:, None] for m, a in zip(masks, allowed)]
         active = [i for i, m in enumerate(masks) if self._decides(m)]
@@ -559,6 +624,7 @@ def score_key(graph: TypeGraph, candidates: np.ndarray) -> bytes:
     )
 
 
+_KEY = NODE_TYPES.index("key")
 _STATE_CLOSED = STATES.index("closed")
 _STATE_LOCKED = STATES.index("locked")
 

@@ -160,6 +160,12 @@ class EgoMap:
         cells = self.reachable() if reachable is None else reachable
         return any((x + dx, y + dy) in cells for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1)))
 
+    def approachable_cells(self, cells: np.ndarray) -> np.ndarray:
+        """(T,) bool: :meth:`approachable` for each row (x, y) of ``cells``, from one
+        search."""
+        targets = np.ascontiguousarray(cells, dtype=np.int64).reshape(-1, 2)
+        return kernels.approachable(self.cells, self.x, self.y, kernels.WALKABLE_KIND, targets)
+
     # Targets of the plans are marked on (size + 2, size + 2) bool grids with a border
     # of False around the map, so cell (x, y) is ``[x + 1, y + 1]``.
     def _plan_to_face(self, wanted: np.ndarray, max_actions: int) -> list[int]:
@@ -307,6 +313,11 @@ class ReferenceEgoMap(EgoMap):
             if marked[x + fx + 1][y + fy + 1]:
                 return _actions_to(parents, (x, y, d))
         return []
+
+    def approachable_cells(self, cells: np.ndarray) -> np.ndarray:
+        reachable = self.reachable()
+        rows = np.asarray(cells, dtype=np.int64).reshape(-1, 2).tolist()
+        return np.array([self.approachable(x, y, reachable) for x, y in rows], dtype=bool)
 
     def plan_revisit(self, max_actions: int = 64) -> list[int]:
         stamps = self.seen_at.tolist()

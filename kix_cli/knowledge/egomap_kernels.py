@@ -124,6 +124,28 @@ def reachable(cells, x, y, walkable_kind):
 
 
 @numba.njit(cache=True, nogil=True)
+def approachable(cells, x, y, walkable_kind, targets):
+    """(T,) bool: for each target cell (a row of ``targets``, map coordinates), is a
+    cell beside it among those :func:`reachable` finds from (x, y)? (Cells off the
+    map are never reachable.)"""
+    order = reachable(cells, x, y, walkable_kind)
+    size = cells.shape[0]
+    found = np.zeros((size, size), dtype=np.bool_)
+    for k in range(order.shape[0]):
+        found[order[k, 0], order[k, 1]] = True
+    out = np.zeros(targets.shape[0], dtype=np.bool_)
+    for t in range(targets.shape[0]):
+        tx, ty = targets[t, 0], targets[t, 1]
+        for k in range(4):
+            nx = tx + (1 if k == 0 else -1 if k == 1 else 0)
+            ny = ty + (1 if k == 2 else -1 if k == 3 else 0)
+            if 0 <= nx < size and 0 <= ny < size and found[nx, ny]:
+                out[t] = True
+                break
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
 def _search_poses(walkable, x, y, heading, max_actions, headings, wanted):
     """Breadth first over poses reachable by turning and walking over walkable cells,
     up to ``max_actions`` actions, stopping at the first pose taken from the queue

@@ -9,7 +9,7 @@ interaction policy (see :mod:`kix_registry.nets`); a plugin may add others throu
 from __future__ import annotations
 
 import json
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -115,3 +115,15 @@ def encode_observation(image: np.ndarray, object_ids: np.ndarray, target_id: int
     target = (np.asarray(object_ids) == target_id) & (target_id != 0)
     stacked = np.concatenate([np.asarray(image), target[..., None]], axis=-1)
     return np.ascontiguousarray(stacked.transpose(2, 0, 1), dtype=np.float32)
+
+
+def encode_observations(
+    images: Sequence[np.ndarray], object_ids: Sequence[np.ndarray], target_ids: Sequence[int]
+) -> np.ndarray:
+    """(B, 4, 7, 7): :func:`encode_observation` of each (image, identities, target),
+    stacked, in a few array operations for the batch instead of four per observation."""
+    targets = np.asarray(target_ids, dtype=np.int64)[:, None, None]
+    ids = np.stack([np.asarray(o) for o in object_ids])
+    marked = (ids == targets) & (targets != 0)
+    stacked = np.concatenate([np.stack([np.asarray(i) for i in images]), marked[..., None]], -1)
+    return np.ascontiguousarray(stacked.transpose(0, 3, 1, 2), dtype=np.float32)
