@@ -53,11 +53,14 @@ def _same_answers(fast: EgoMap, slow: ReferenceEgoMap, image: np.ndarray, rng) -
         if 0 <= x < fast.size and 0 <= y < fast.size:
             cell = tuple(int(v) for v in fast.cells[x, y])
             plans.append((fast.plan_to_face(cell, 16), slow.plan_to_face(cell, 16)))
-    cells = rng.integers(-2, fast.size + 2, size=(12, 2))
-    approachable = fast.approachable_cells(cells)
-    assert approachable.dtype == bool
-    assert approachable.tolist() == slow.approachable_cells(cells).tolist()
-    assert approachable.tolist() == [slow.approachable(int(x), int(y)) for x, y in cells]
+    # View positions (right, forward), some far beyond the view and off the map.
+    positions = rng.integers(-fast.size, fast.size, size=(12, 2))
+    positions[1] = (0, 1)  # in front
+    nodes = rng.permutation(12)
+    for carried in (-1, 3):
+        reach = fast.within_reach(positions, nodes, carried)
+        assert reach.dtype == bool
+        assert reach.tolist() == slow.within_reach(positions, nodes, carried).tolist()
     for got, expected in plans:
         assert got == expected
         assert all(type(a) is int for a in got)

@@ -14,7 +14,6 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
-from minigrid.core.constants import DIR_TO_VEC
 
 from kix_cli.knowledge.egomap import EgoMap
 
@@ -32,15 +31,10 @@ def within_reach(
 
 
 def reachable_mask(ego: EgoMap, instance: Any, candidates: Sequence[int]) -> np.ndarray:
-    """(K,) bool over the candidate nodes: :func:`within_reach` for each, from one
-    compiled search of the map."""
-    nodes = np.asarray(candidates, dtype=np.int64)
-    right, forward = instance.positions[nodes, 0], instance.positions[nodes, 1]
+    """(K,) bool over the candidate nodes: :func:`within_reach` for each, in one
+    compiled pass over the map (:meth:`EgoMap.within_reach`)."""
     carried = instance.carried if instance.carried is not None else -1
-    given = (nodes == 0) | (nodes == carried) | ((right == 0) & (forward == 1))
-    fx, fy = (int(v) for v in DIR_TO_VEC[ego.dir])
-    cells = np.stack([ego.x + forward * fx - right * fy, ego.y + forward * fy + right * fx], 1)
-    return given | ego.approachable_cells(cells)
+    return ego.within_reach(instance.positions, np.asarray(candidates), carried)
 
 
 __all__ = ["reachable_mask", "within_reach"]

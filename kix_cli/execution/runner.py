@@ -575,9 +575,7 @@ class KixRunner:
 
     def _approachable(self, i: int, instance: Any) -> np.ndarray:
         """(K,) bool over the recommender's candidates: which are within reach."""
-        return reachable_mask(
-            self.maps[i], instance, self.recommender.candidates(instance).tolist()
-        )
+        return reachable_mask(self.maps[i], instance, self.recommender.candidates(instance))
 
     def _fail_fast(
         self, i: int, decision: Decision, result: TickResult, judged: bool = False

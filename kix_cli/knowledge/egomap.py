@@ -160,11 +160,16 @@ class EgoMap:
         cells = self.reachable() if reachable is None else reachable
         return any((x + dx, y + dy) in cells for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1)))
 
-    def approachable_cells(self, cells: np.ndarray) -> np.ndarray:
-        """(T,) bool: :meth:`approachable` for each row (x, y) of ``cells``, from one
-        search."""
-        targets = np.ascontiguousarray(cells, dtype=np.int64).reshape(-1, 2)
-        return kernels.approachable(self.cells, self.x, self.y, kernels.WALKABLE_KIND, targets)
+    def within_reach(self, positions: np.ndarray, nodes: np.ndarray, carried: int) -> np.ndarray:
+        """(K,) bool: each of the current view's ``nodes`` (``positions``: every node's
+        (right, forward), as an instance graph holds them) is the agent (node 0), the
+        ``carried`` node, in front, or :meth:`approachable`, from one search."""
+        fx, fy = _HEADINGS[self.dir]
+        return kernels.within_reach(
+            self.cells, self.x, self.y, fx, fy, kernels.WALKABLE_KIND,
+            np.ascontiguousarray(positions, dtype=np.int64),
+            np.ascontiguousarray(nodes, dtype=np.int64), int(carried),
+        )  # fmt: skip
 
     # Targets of the plans are marked on (size + 2, size + 2) bool grids with a border
     # of False around the map, so cell (x, y) is ``[x + 1, y + 1]``.
@@ -314,10 +319,14 @@ class ReferenceEgoMap(EgoMap):
                 return _actions_to(parents, (x, y, d))
         return []
 
-    def approachable_cells(self, cells: np.ndarray) -> np.ndarray:
+    def within_reach(self, positions: np.ndarray, nodes: np.ndarray, carried: int) -> np.ndarray:
         reachable = self.reachable()
-        rows = np.asarray(cells, dtype=np.int64).reshape(-1, 2).tolist()
-        return np.array([self.approachable(x, y, reachable) for x, y in rows], dtype=bool)
+        out = []
+        for node in np.asarray(nodes).tolist():
+            right, forward = (int(v) for v in positions[node])
+            given = node in (0, carried) or (right, forward) == (0, 1)
+            out.append(given or self.approachable(*self.to_map(right, forward), reachable))
+        return np.array(out, dtype=bool)
 
     def plan_revisit(self, max_actions: int = 64) -> list[int]:
         stamps = self.seen_at.tolist()

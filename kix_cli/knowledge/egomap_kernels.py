@@ -124,6 +124,33 @@ def reachable(cells, x, y, walkable_kind):
 
 
 @numba.njit(cache=True, nogil=True)
+def within_reach(cells, x, y, fx, fy, walkable_kind, positions, nodes, carried):
+    """(K,) bool: each of the view's ``nodes`` (rows of ``positions``: right, forward)
+    is the agent (node 0), ``carried``, in front, or has a cell beside it that
+    :func:`reachable` finds; (fx, fy) is the heading's vector. The search runs only
+    when some node needs it."""
+    out = np.zeros(nodes.shape[0], dtype=np.bool_)
+    targets = np.empty((nodes.shape[0], 2), dtype=np.int64)
+    rows = np.empty(nodes.shape[0], dtype=np.int64)
+    wanted = 0
+    for k in range(nodes.shape[0]):
+        node = nodes[k]
+        right, forward = positions[node, 0], positions[node, 1]
+        if node == 0 or node == carried or (right == 0 and forward == 1):
+            out[k] = True
+        else:
+            targets[wanted, 0] = x + forward * fx - right * fy
+            targets[wanted, 1] = y + forward * fy + right * fx
+            rows[wanted] = k
+            wanted += 1
+    if wanted:
+        found = approachable(cells, x, y, walkable_kind, targets[:wanted])
+        for j in range(wanted):
+            out[rows[j]] = found[j]
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
 def approachable(cells, x, y, walkable_kind, targets):
     """(T,) bool: for each target cell (a row of ``targets``, map coordinates), is a
     cell beside it among those :func:`reachable` finds from (x, y)? (Cells off the
