@@ -164,10 +164,13 @@ def reference_graphs(obs: dict[str, Any]) -> tuple[Any, Any]:
     return graph, psi(graph)
 
 
+_TORCH_DTYPES = {np.dtype(np.float32): torch.float32, np.dtype(np.float64): torch.float64}
+
+
 def _exponential(n: int, like: np.ndarray, generator: torch.Generator) -> np.ndarray:
     """``n`` Exp(1) draws in ``like``'s dtype (``torch.multinomial`` draws in the
     probabilities' dtype, and the stream depends on it)."""
-    dtype = torch.from_numpy(like).dtype
+    dtype = _TORCH_DTYPES.get(like.dtype) or torch.from_numpy(like).dtype
     return torch.empty(n, dtype=dtype).exponential_(1, generator=generator).numpy()
 
 
