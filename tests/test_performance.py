@@ -370,6 +370,66 @@ def test_decision_tables_give_the_uncached_decisions_bit_for_bit(feasibility_hea
     assert len(recommender._tables) < decisions  # tables were reused, not only built
 
 
+@pytest.mark.parametrize(
+    ("activation_score", "feasibility_head"), [(False, False), (True, False), (True, True)]
+)
+def test_a_rounds_decision_tables_built_together_are_the_uncached_ones(
+    activation_score: bool, feasibility_head: bool
+) -> None:
+    """Many environments deciding in one round: the tables built in one pass over all
+    their decisions (repeats and another mask on the same graphs among them) give
+    the decisions every torch operation would, to the last bit."""
+    from kix_cli.interaction.recommender import Recommender, exponential_noise
+
+    names = meta_interactions(discover(), "kix-r")
+    torch.manual_seed(5)
+    config = MetaPolicyConfig(
+        interactions=names, activation_score=activation_score, feasibility_head=feasibility_head
+    )
+    registry = discover()
+    recommender = Recommender.for_skills(
+        MetaPolicy(config), {n: registry.get(n).skill for n in names}, temperature=0.7
+    )
+    built = []
+    build_tables = recommender._build_tables
+    recommender._build_tables = lambda *args: built.append(len(args[0])) or build_tables(*args)
+    env = FastObservationWrapper(make_env("full"))
+    obs, _ = env.reset(seed=9)
+    rng = np.random.default_rng(9)
+    seen = []
+    for _ in range(90):
+        obs, *_ = env.step(int(rng.choice([0, 1, 2, 2, 3, 4, 5])))
+        seen.append(fast_graphs(obs))
+    decisions = 0
+    for start in range(0, 90, 9):
+        graphs = seen[start : start + 9] + seen[start : start + 2]  # two repeated
+        allowed = [np.ones(len(recommender.candidates(g)), dtype=bool) for g, _ in graphs]
+        if len(allowed[-1]) > 1:
+            allowed[-1][0] = False  # the same graphs under another mask
+        seeds = [1000 * start + j for j in range(len(graphs))]
+        got = recommender.recommend(
+            graphs, [torch.Generator().manual_seed(s) for s in seeds], allowed=allowed
+        )
+        for decision, graph, seed in zip(got, graphs, seeds):
+            if decision is None:
+                continue
+            mask = decision.mask
+            noise = exponential_noise([mask.shape], [torch.Generator().manual_seed(seed)])[0]
+            expected = _uncached_decision(recommender, graph, mask, noise, False)
+            feasible = decision.feasibility if feasibility_head else None
+            assert (
+                decision.choice,
+                decision.interaction,
+                decision.logprob,
+                decision.value,
+                feasible,
+            ) == expected
+            decisions += 1
+    assert decisions > 60
+    # built together, several to a pass, except with the feasibility head
+    assert (max(built, default=0) > 3) != feasibility_head
+
+
 def test_full_decision_tables_are_dropped_without_the_scores(monkeypatch) -> None:
     """Past their own limit the tables are emptied and rebuilt; the score cache,
     which costs forward passes to refill, stays."""
@@ -380,6 +440,9 @@ def test_full_decision_tables_are_dropped_without_the_scores(monkeypatch) -> Non
     policy = MetaPolicy(MetaPolicyConfig(interactions=names))
     registry = discover()
     recommender = module.Recommender.for_skills(policy, {n: registry.get(n).skill for n in names})
+    built = []
+    build_tables = recommender._build_tables
+    recommender._build_tables = lambda *args: built.append(len(args[0])) or build_tables(*args)
     env = FastObservationWrapper(make_env("full"))
     obs, _ = env.reset(seed=9)
     graphs = [fast_graphs(obs)]

@@ -411,9 +411,10 @@ class Recommender:
             sizes = [(len(candidates[i]), masks[i].shape[1]) for i in active]
             rngs = [generator[i] for i in active] if own else generator
             noise = exponential_noise(sizes, rngs)
-        for j, (i, (logits, values)) in enumerate(zip(active, scored)):
+        tables = self._tables_for(keys, [masks[i] for i in active], scored)
+        for j, (i, (logits, _)) in enumerate(zip(active, scored)):
             instance, types = graphs[i]
-            table = self._table(keys[j], masks[i], logits, values)
+            table = tables[j]
             object_probs = table.object_probs
             if greedy:
                 k = int(object_probs.argmax())
@@ -438,6 +439,52 @@ class Recommender:
                 feasibility=feasible,
             )
         return decisions
+
+    def _tables_for(
+        self,
+        keys: Sequence[bytes],
+        masks: Sequence[np.ndarray],
+        scored: Sequence[tuple[torch.Tensor, torch.Tensor]],
+    ) -> list[_DecisionTable]:
+        """Each decision's table (:meth:`_table`), those not kept built together: the
+        masks, heads and interaction softmaxes of all of them in one pass (row-wise
+        operations, so each row is what its own decision's pass gives), the object
+        softmax per decision. With the feasibility head, whose log-sigmoid is not
+        promised to round alike at every position of a tensor, one by one."""
+        table_keys = [(key, mask.tobytes()) for key, mask in zip(keys, masks)]
+        missing: dict[tuple[bytes, bytes], int] = {}
+        for j, table_key in enumerate(table_keys):
+            if table_key not in self._tables and table_key not in missing:
+                missing[table_key] = j
+        if len(missing) == 1 or (missing and self._feasibility):
+            for j in missing.values():
+                self._table(keys[j], masks[j], *scored[j])
+        elif missing:
+            rows = list(missing.values())
+            built = self._build_tables([masks[j] for j in rows], [scored[j] for j in rows])
+            self._tables.update(zip(missing, built))
+        return [self._tables[table_key] for table_key in table_keys]
+
+    def _build_tables(
+        self, masks: Sequence[np.ndarray], scored: Sequence[tuple[torch.Tensor, torch.Tensor]]
+    ) -> list[_DecisionTable]:
+        """:meth:`_distributions` of many decisions at once (no feasibility head)."""
+        logits = torch.cat([s[0] for s in scored])
+        values = torch.cat([s[1] for s in scored])
+        mask = torch.from_numpy(np.concatenate(masks))
+        usable = mask.any(dim=1)
+        scores, interaction = self._heads(logits, values, mask)
+        object_logits = torch.where(usable, scores, torch.full_like(scores, _NEG))
+        masked = torch.where(mask, interaction, torch.full_like(interaction, _NEG))
+        log_interaction = torch.log_softmax(masked, dim=1)
+        tables = []
+        start = 0
+        for m in masks:
+            end = start + m.shape[0]
+            log_object = torch.log_softmax(object_logits[start:end], dim=0)
+            tables.append(_DecisionTable(log_object, log_interaction[start:end], values[start:end]))
+            start = end
+        return tables
 
     def _table(
         self, key: bytes, mask: np.ndarray, logits: torch.Tensor, values: torch.Tensor
