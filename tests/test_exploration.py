@@ -432,6 +432,33 @@ def test_history_counts_are_per_object_capped_and_nameless() -> None:
     assert not wide.x[[0, 2], 4:].any()  # the agent and object 9 have no history yet
 
 
+def test_history_features_are_each_nodes_capped_counts_bit_for_bit() -> None:
+    """with_history against the node-by-node computation it replaced, on float32
+    counts as the runner keeps them (repeated identities, absent ones, none at all)."""
+    from kix_cli.knowledge.graphs import HISTORY_CAP, TypeGraph, with_history
+
+    rng = np.random.default_rng(1)
+    for _ in range(200):
+        n = int(rng.integers(1, 9))
+        graph = TypeGraph(
+            rng.random((n, 5)).astype(np.float32),
+            np.zeros((2, 0), dtype=np.int64),
+            np.zeros((0, 4), dtype=np.float32),
+        )
+        ids = rng.integers(0, 6, n)
+        counts = {
+            int(i): rng.integers(0, 6, (2, 3)).astype(np.float32)
+            for i in rng.choice(8, int(rng.integers(0, 5)), replace=False)
+        }
+        expected = np.zeros((n, 6), dtype=np.float32)
+        for node, identity in enumerate(ids.tolist()):
+            if identity in counts:
+                expected[node] = np.minimum(counts[identity], HISTORY_CAP).reshape(-1) / HISTORY_CAP
+        got = with_history(graph, ids, counts, interactions=3)
+        assert got.x.dtype == np.float32
+        assert np.array_equal(got.x, np.concatenate([graph.x, expected], axis=1))
+
+
 @pytest.mark.parametrize("history", [False, True])
 def test_failures_on_an_object_show_in_its_node(history: bool) -> None:
     """A locked door and no key: every recommendation fails fast. With history
@@ -465,3 +492,26 @@ def test_failures_on_an_object_show_in_its_node(history: bool) -> None:
     # The policy reads the wider graphs, in numpy (acting) as in torch (PPO).
     logprob, *_ = recommender.evaluate(decisions)
     assert torch.isfinite(logprob).all()
+
+
+def test_a_walk_ends_when_an_identity_not_known_at_its_start_comes_into_view() -> None:
+    """``Exploration.stepped`` against the ``np.isin`` test it replaces, on random
+    views: identities above, below and among the known ones, no object (0) at all."""
+    from kix_cli.execution.exploration import Exploration
+
+    rng = np.random.default_rng(3)
+    ended = [0, 0]
+    for trial in range(500):
+        start = rng.integers(0, 12, (7, 7)) * (rng.random((7, 7)) < 0.4)
+        walk = Exploration.start([2] * 5, None, start, interruptible=trial % 7 != 0)
+        view = rng.integers(0, 15, (7, 7)) * (rng.random((7, 7)) < rng.random())
+        known = list(walk.known_ids)
+        new = bool(np.any((view != 0) & ~np.isin(view, known)))
+        expected = (walk.interruptible and new) or len(walk.actions) == 0
+        assert walk.stepped(view) == expected
+        ended[expected] += 1
+    assert min(ended) > 50  # both outcomes seen
+    walk = Exploration.start([2], None, np.zeros((7, 7), dtype=np.int64), interruptible=True)
+    walk.actions.append(2)
+    assert not walk.stepped(np.zeros((7, 7), dtype=np.int64))
+    assert walk.stepped(np.full((7, 7), 3))

@@ -21,7 +21,7 @@ New ways of exploring are one more class here and one more name in
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -44,6 +44,17 @@ class Exploration:
     # False for a walk to a known place (the carried key's door, a remembered
     # object): objects coming into view on the way do not end it.
     interruptible: bool = True
+    # known_ids as a lookup table over identities 0..max (0, no object, counts as
+    # known): one gather per step instead of np.isin against a list
+    _known: np.ndarray | None = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        self._known = None
+        if min(self.known_ids, default=0) >= 0:
+            known = np.zeros(max(self.known_ids, default=0) + 1, dtype=bool)
+            known[0] = True
+            known[list(self.known_ids)] = True
+            self._known = known
 
     @classmethod
     def start(
@@ -61,10 +72,16 @@ class Exploration:
         (interruptible) an object not seen at its start is in view, something the meta
         level may want to act on."""
         self.steps += 1
-        new_object = self.interruptible and bool(
-            np.any((object_ids != 0) & ~np.isin(object_ids, list(self.known_ids)))
-        )
-        return new_object or not self.actions
+        return (self.interruptible and self._new_object(object_ids)) or not self.actions
+
+    def _new_object(self, object_ids: np.ndarray) -> bool:
+        """Does the view show an identity not known at the walk's start?"""
+        known = self._known
+        if known is None or object_ids.min() < 0:  # not identities: the general test
+            return bool(np.any((object_ids != 0) & ~np.isin(object_ids, list(self.known_ids))))
+        if int(object_ids.max()) >= len(known):
+            return True
+        return not bool(known[object_ids].all())
 
 
 @dataclass(frozen=True)

@@ -197,10 +197,12 @@ def with_history(
     enters; like the type features, the result names no identity.
     """
     extra = np.zeros((graph.num_nodes, 2 * interactions), dtype=np.float32)
-    for node, identity in enumerate(ids.tolist()):
-        seen = counts.get(identity)
-        if seen is not None:
-            extra[node] = np.minimum(seen, HISTORY_CAP).reshape(-1) / HISTORY_CAP
+    if counts:
+        found = [(node, counts.get(i)) for node, i in enumerate(ids.tolist())]
+        found = [(node, seen) for node, seen in found if seen is not None]
+        if found:  # the same elementwise operations, on the found nodes' rows at once
+            seen = np.stack([c for _, c in found]).reshape(len(found), -1)
+            extra[[node for node, _ in found]] = np.minimum(seen, HISTORY_CAP) / HISTORY_CAP
     return TypeGraph(np.concatenate([graph.x, extra], axis=1), graph.edge_index, graph.edge_attr)
 
 
