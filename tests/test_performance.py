@@ -107,7 +107,7 @@ def test_compiled_elu_is_numpys_bit_for_bit() -> None:
     """The acting paths' ELU against ``np.where(x > 0, x, np.expm1(np.minimum(x, 0)))``
     on every scale, signed zeros, NaN and the infinities; the kernel itself too,
     wherever its probe found it agrees (it does on this project's machines)."""
-    from kix_cli.numeric import _elu_float32, elu, kernel_agrees, numpy_elu
+    from kix_cli.knowledge.numeric import _elu_float32, elu, kernel_agrees, numpy_elu
 
     rng = np.random.default_rng(11)
     scale = 10.0 ** rng.uniform(-40, 2, (3000, 1))

@@ -20,7 +20,7 @@ import torch
 from kix_registry.nets import KixCNNPolicy
 from torch import nn
 
-from kix_cli.numeric import elu
+from kix_cli.knowledge.numeric import elu
 
 Forward = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 

@@ -32,7 +32,7 @@ import numpy as np
 from torch import nn
 
 from kix_cli.knowledge.graphs import ACTIVATED, CARRYING
-from kix_cli.numeric import elu, numpy_elu
+from kix_cli.knowledge.numeric import elu, numpy_elu
 
 
 def compatible(module: Any) -> bool:
