@@ -328,11 +328,24 @@ def _uncached_decision(recommender, graphs, mask, noise, greedy):
     return k, p, float(log_object[k] + log_interaction[k, p]), value, feasible
 
 
+def _assert_uncached(recommender, decision, graphs, seed, greedy, feasibility_head) -> None:
+    """``decision`` (drawn with a generator seeded ``seed``) is the one every torch
+    operation would draw from the same noise."""
+    from kix_cli.interaction.recommender import exponential_noise
+
+    mask = decision.mask
+    noise = exponential_noise([mask.shape], [torch.Generator().manual_seed(seed)])[0]
+    expected = _uncached_decision(recommender, graphs, mask, noise, greedy)
+    feasible = decision.feasibility if feasibility_head else None
+    got = (decision.choice, decision.interaction, decision.logprob, decision.value, feasible)
+    assert got == expected
+
+
 @pytest.mark.parametrize("feasibility_head", [False, True])
 def test_decision_tables_give_the_uncached_decisions_bit_for_bit(feasibility_head: bool) -> None:
     """Decisions drawn from cached tables (the same room seen again, one mask ruling a
     candidate out) equal those every torch operation would draw, to the last bit."""
-    from kix_cli.interaction.recommender import Recommender, exponential_noise
+    from kix_cli.interaction.recommender import Recommender
 
     names = meta_interactions(discover(), "kix-r")
     torch.manual_seed(4)
@@ -360,11 +373,7 @@ def test_decision_tables_give_the_uncached_decisions_bit_for_bit(feasibility_hea
         )[0]
         if got is None:
             continue
-        mask = got.mask
-        noise = exponential_noise([mask.shape], [torch.Generator().manual_seed(seed)])[0]
-        expected = _uncached_decision(recommender, graphs, mask, noise, greedy)
-        feasible = got.feasibility if feasibility_head else None
-        assert (got.choice, got.interaction, got.logprob, got.value, feasible) == expected
+        _assert_uncached(recommender, got, graphs, seed, greedy, feasibility_head)
         decisions += 1
     assert decisions > 60
     assert len(recommender._tables) < decisions  # tables were reused, not only built
@@ -379,7 +388,7 @@ def test_a_rounds_decision_tables_built_together_are_the_uncached_ones(
     """Many environments deciding in one round: the tables built in one pass over all
     their decisions (repeats and another mask on the same graphs among them) give
     the decisions every torch operation would, to the last bit."""
-    from kix_cli.interaction.recommender import Recommender, exponential_noise
+    from kix_cli.interaction.recommender import Recommender
 
     names = meta_interactions(discover(), "kix-r")
     torch.manual_seed(5)
@@ -413,17 +422,7 @@ def test_a_rounds_decision_tables_built_together_are_the_uncached_ones(
         for decision, graph, seed in zip(got, graphs, seeds):
             if decision is None:
                 continue
-            mask = decision.mask
-            noise = exponential_noise([mask.shape], [torch.Generator().manual_seed(seed)])[0]
-            expected = _uncached_decision(recommender, graph, mask, noise, False)
-            feasible = decision.feasibility if feasibility_head else None
-            assert (
-                decision.choice,
-                decision.interaction,
-                decision.logprob,
-                decision.value,
-                feasible,
-            ) == expected
+            _assert_uncached(recommender, decision, graph, seed, False, feasibility_head)
             decisions += 1
     assert decisions > 60
     # built together, several to a pass, except with the feasibility head

@@ -18,16 +18,10 @@ import numpy as np
 from kix_cli.knowledge.egomap import EgoMap
 
 
-def within_reach(
-    ego: EgoMap, instance: Any, node: int, reachable: set[tuple[int, int]] | None = None
-) -> bool:
+def within_reach(ego: EgoMap, instance: Any, node: int) -> bool:
     """Node ``node`` of instance graph ``instance`` is the agent, carried, in front, or
-    beside a free cell the map knows a way to (``reachable``: the map's reachable
-    cells, when already computed)."""
-    right, forward = (int(v) for v in instance.positions[node])
-    if node == 0 or node == instance.carried or (right, forward) == (0, 1):
-        return True
-    return ego.approachable(*ego.to_map(right, forward), reachable)
+    beside a free cell the map knows a way to."""
+    return bool(reachable_mask(ego, instance, [node])[0])
 
 
 def reachable_mask(ego: EgoMap, instance: Any, candidates: Sequence[int]) -> np.ndarray:

@@ -222,26 +222,12 @@ class Recommender:
 
     def mask(self, graph: InstanceGraph) -> np.ndarray:
         """(K, P) applicability of each interaction to each candidate of ``graph``."""
-        candidates = self.candidates(graph)
-        mask = self._by_type[graph.types[candidates]].copy()
-        carried = candidates == (graph.carried if graph.carried is not None else -1)
-        mask[carried] &= self._carried_ok
-        mask[~carried] &= self._grid_ok
-        if self._requires is not None:
-            for p, needs in enumerate(self._requires):
-                if needs:
-                    mask[:, p] &= _holds(graph, candidates, needs)
-        if graph.remembered is not None:
-            # A remembered object out of view: the only thing to do is go and look.
-            remembered = graph.remembered[candidates]
-            mask[remembered] = False
-            if self.explore:
-                mask[remembered, -1] = True
-        return mask
+        return self.masks([graph])[0]
 
     def masks(self, graphs: Sequence[InstanceGraph]) -> list[np.ndarray]:
         """:meth:`mask` of each graph, computed over all their candidates at once
-        (views into one array; the same values, which a test checks)."""
+        (views into one array): the type and carried rules, the declared
+        preconditions when they mask, and a remembered object's only option, looking."""
         if not graphs:
             return []
         first = 0 if self.explore else 1  # candidates are nodes first..N-1
@@ -270,16 +256,9 @@ class Recommender:
             key_colour[np.flatnonzero(holding)[is_key]] = colors[held[is_key]]
             for p, needs in enumerate(self._requires):
                 if needs:
-                    ok = np.ones(len(rows), dtype=bool)
-                    if "empty-hands" in needs:
-                        ok &= ~holding[owner]
-                    if "matching-key" in needs:
-                        ok &= colors[rows] == key_colour[owner]
-                    if "closed-door" in needs:
-                        ok &= states[rows] == _STATE_CLOSED
-                    if "locked-door" in needs:
-                        ok &= states[rows] == _STATE_LOCKED
-                    mask[:, p] &= ok
+                    mask[:, p] &= _holds_rows(
+                        needs, holding[owner], key_colour[owner], colors[rows], states[rows]
+                    )
         if any(g.remembered is not None for g in graphs):
             remembered = np.concatenate(
                 [
@@ -287,6 +266,7 @@ class Recommender:
                     for g in graphs
                 ]
             )[rows]
+            # A remembered object out of view: the only thing to do is go and look.
             mask[remembered] = False
             if self.explore:
                 mask[remembered, -1] = True
@@ -703,16 +683,35 @@ def exponential_noise(
 
 def _holds(graph: InstanceGraph, candidates: np.ndarray, needs: Sequence[str]) -> np.ndarray:
     """(K,) bool: the preconditions ``needs`` visibly hold for each candidate node."""
-    ok = np.ones(len(candidates), dtype=bool)
     holding = graph.carried is not None
-    if "empty-hands" in needs and holding:
-        ok[:] = False
+    key = holding and int(graph.types[graph.carried]) == _KEY
+    colour = int(graph.colors[graph.carried]) if key else -1
+    return _holds_rows(
+        needs,
+        np.full(len(candidates), holding),
+        colour,
+        graph.colors[candidates],
+        graph.states[candidates],
+    )
+
+
+def _holds_rows(
+    needs: Sequence[str],
+    holding: np.ndarray,
+    key_colour: np.ndarray | int,
+    colors: np.ndarray,
+    states: np.ndarray,
+) -> np.ndarray:
+    """(K,) bool: ``needs`` hold for candidates of these colours and states, in graphs
+    where the agent holds something (``holding``) and a key of ``key_colour`` (-1:
+    none), per candidate."""
+    ok = np.ones(len(colors), dtype=bool)
+    if "empty-hands" in needs:
+        ok &= ~holding
     if "matching-key" in needs:
-        key = holding and NODE_TYPES[graph.types[graph.carried]] == "key"
-        colour = graph.colors[graph.carried] if key else -1
-        ok &= graph.colors[candidates] == colour
+        ok &= colors == key_colour
     if "closed-door" in needs:
-        ok &= graph.states[candidates] == _STATE_CLOSED
+        ok &= states == _STATE_CLOSED
     if "locked-door" in needs:
-        ok &= graph.states[candidates] == _STATE_LOCKED
+        ok &= states == _STATE_LOCKED
     return ok
