@@ -316,3 +316,25 @@ def test_bad_arguments(skills: dict[str, Skill]) -> None:
         SkillScene("open", "kix-x")
     with pytest.raises(ValueError, match="object types"):
         SkillScene("kick", applies_to=("lava",))
+
+
+@pytest.mark.parametrize("name", ["reach", "pickup", "open"])
+def test_compiled_sight_check_is_minigrids(name: str) -> None:
+    """``sees_cell`` (every candidate start pose's view in one compiled call) says
+    what minigrid's own ``agent_sees`` says, for every pose on every free cell."""
+    from kix_cli.envs.compiled_view import sees_cell
+
+    checked = seen = 0
+    for seed in range(12):
+        scene = SkillScene(name, "kix-a")
+        scene.reset(seed=seed)
+        target = tuple(int(v) for v in scene.target.cur_pos)
+        opaque = scene._opaque_grid()
+        poses = [(*pos, d) for pos in scene._free_cells(scene.active) for d in range(4)]
+        verdicts = sees_cell(opaque, np.array(poses), target)
+        for (x, y, d), verdict in zip(poses, verdicts.tolist()):
+            scene.agent_pos, scene.agent_dir = np.array((x, y)), d
+            assert verdict == bool(scene.agent_sees(*target)), (seed, x, y, d)
+            checked += 1
+            seen += verdict
+    assert checked > 1000 and 0 < seen < checked  # both answers occur

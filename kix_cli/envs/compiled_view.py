@@ -107,6 +107,39 @@ def _observe(encodings, opacities, heights, poses, carried, see_through, dirs, o
             out[n, ax, ay, c] = carried[n, c]
 
 
+@numba.njit(cache=True, nogil=True)
+def _sees_cell(opacity, hp, poses, target, dirs, out) -> None:
+    """For each pose (x, y, d) of ``poses``, whether padded cell ``target`` is a
+    visible cell of its view other than the agent's own, into ``out``."""
+    size = VIEW_SIZE
+    ax, ay = size // 2, size - 1
+    index, opaque, mask = _view_buffers(size)
+    for m in range(poses.shape[0]):
+        _view(opacity, hp, poses[m, 0], poses[m, 1], poses[m, 2], False, dirs, index, opaque, mask)
+        seen = False
+        for i in range(size):
+            for j in range(size):
+                if index[i, j] == target and mask[i, j] and not (i == ax and j == ay):
+                    seen = True
+        out[m] = seen
+
+
+def sees_cell(opaque: np.ndarray, poses: np.ndarray, cell: tuple[int, int]) -> np.ndarray:
+    """(M,) bool: whether ``cell`` is in the observation from each agent pose of
+    ``poses`` (M, 3: x, y, direction) on a grid whose (width, height) ``opaque`` says
+    which cells block sight, as minigrid's ``gen_obs`` would show it (cells outside
+    the grid are walls, the agent's own cell does not count). One compiled call for
+    every pose; poses must lie inside the grid."""
+    width, height = opaque.shape
+    padded = np.ones((width + 2 * PAD, height + 2 * PAD), dtype=np.bool_)
+    padded[PAD : PAD + width, PAD : PAD + height] = opaque
+    hp = height + 2 * PAD
+    target = (cell[0] + PAD) * hp + cell[1] + PAD
+    out = np.empty(len(poses), dtype=np.bool_)
+    _sees_cell(padded.ravel(), hp, np.ascontiguousarray(poses, dtype=np.int64), target, _DIRS, out)
+    return out
+
+
 class CompiledViews:
     """The images of a fixed set of :class:`FastObservationWrapper` environments,
     one compiled call for all of them (:meth:`images`)."""
@@ -158,4 +191,4 @@ class CompiledViews:
 
 assert AGENT_VIEW_POS == (VIEW_SIZE // 2, VIEW_SIZE - 1)
 
-__all__ = ["CompiledViews"]
+__all__ = ["CompiledViews", "sees_cell"]

@@ -34,7 +34,8 @@ from minigrid.core.mission import MissionSpace
 from minigrid.core.roomgrid import Room, RoomGrid
 from minigrid.core.world_object import Ball, Box, Door, Key, Wall, WorldObj
 
-from kix_cli.envs.fast_view import FastObservationWrapper, visibility
+from kix_cli.envs.compiled_view import sees_cell
+from kix_cli.envs.fast_view import FastObservationWrapper
 
 #: Skills with a dedicated scene builder; any other name gets a generic scene.
 SCENE_SKILLS: tuple[str, ...] = ("reach", "open", "open-with-key", "reveal", "pickup", "drop")
@@ -44,12 +45,6 @@ VIEW_SIZE = 7
 N_ACTIONS = 7  # MiniGrid's actions, "done" included
 _MAX_ATTEMPTS = 200
 _DOOR_STATES = ("open", "closed", "locked")
-
-# View cell (i, j) lies 6 - j cells ahead of the agent and i - 3 cells to its right.
-_VI, _VJ = np.meshgrid(np.arange(VIEW_SIZE), np.arange(VIEW_SIZE), indexing="ij")
-_FORWARD = VIEW_SIZE - 1 - _VJ
-_RIGHT = _VI - VIEW_SIZE // 2
-_AGENT_VIEW = (VIEW_SIZE // 2, VIEW_SIZE - 1)
 
 
 class _Retry(Exception):
@@ -376,14 +371,15 @@ class SkillScene(RoomGrid):
                 r for door, beyond in neighbours if door.is_open for r in beyond if r not in rooms
             ]
         reachable = self._cells_reaching(target_pos)
-        opaque = self._opaque_grid()
+        tried = [(pos, d) for pos in self._free_cells(rooms) if pos in reachable for d in range(4)]
+        # Every pose's view in one compiled call (a Python view per pose was a fifth
+        # of reach's pretraining time).
+        views = np.array([(*pos, d) for pos, d in tried]).reshape(-1, 3)
+        seen = sees_cell(self._opaque_grid(), views, target_pos)
         poses = [
             (pos, d)
-            for pos in self._free_cells(rooms)
-            if pos in reachable
-            for d in range(4)
-            if self._sees(opaque, pos, d, target_pos)
-            and (allow_in_front or self._front(pos, d) != target_pos)
+            for (pos, d), sees in zip(tried, seen.tolist())
+            if sees and (allow_in_front or self._front(pos, d) != target_pos)
         ]
         if not poses:
             raise _Retry
@@ -481,26 +477,6 @@ class SkillScene(RoomGrid):
             if cell is not None and not cell.see_behind():
                 opaque[index % w, index // w] = True
         return opaque
-
-    def _sees(
-        self, opaque: np.ndarray, pos: tuple[int, int], d: int, target_pos: tuple[int, int]
-    ) -> bool:
-        """Would the target be in the observation from pose (pos, d)? MiniGrid's own
-        ``process_vis`` rules, via :func:`kix_cli.envs.fast_view.visibility`.
-        """
-        fx, fy = DIR_TO_VEC[d]
-        wx = pos[0] + _FORWARD * fx - _RIGHT * fy
-        wy = pos[1] + _FORWARD * fy + _RIGHT * fx
-        hit = (wx == target_pos[0]) & (wy == target_pos[1])
-        if not hit.any():
-            return False
-        w, h = opaque.shape
-        inside = (wx >= 0) & (wx < w) & (wy >= 0) & (wy < h)
-        view = np.ones((VIEW_SIZE, VIEW_SIZE), dtype=bool)  # outside the grid: walls
-        view[inside] = opaque[wx[inside], wy[inside]]
-        mask = visibility(view)
-        mask[_AGENT_VIEW] = False
-        return bool((mask & hit).any())
 
 
 class SkillSceneEnv(gym.Env):
