@@ -117,20 +117,37 @@ def reference_env_sps(seconds: float, seed: int = 0) -> float:
     return measure_sps(ObjectViewWrapper(_make_raw()), seconds, lambda o: psi(phi(o)), seed)
 
 
+_META_1DLHB = {"agent": "kix-r", "env": "1dlhb", "stage": "meta", "skills": "bundled"}
+_META_TASK0 = {**_META_1DLHB, "env": "full", "meta_discount": "decision"}
+#: The wide rows' environments, as a multiple of ``kix bench --envs``. Each gathers
+#: that many times fewer decisions (the declared preset's 8 become 2), so an update
+#: sees as many decisions as at the default width: one tick then serves four times
+#: the environments.
+WIDE = 4
+_WIDE = {"envs_times": WIDE, "meta_exp_size": 8 // WIDE}
+
 # The ``kix train`` runs behind ``workload_fps``: TrainConfig fields, plus ``skills``
-# ("bundled": start the meta stage from the installed skills' weights).
+# ("bundled": start the meta stage from the installed skills' weights) and
+# ``envs_times`` (environments as a multiple of ``kix bench --envs``). Those with
+# ``overlap`` collect in a Ray actor.
 WORKLOADS: dict[str, dict[str, Any]] = {
-    "meta_1dlhb": {"agent": "kix-r", "env": "1dlhb", "stage": "meta", "skills": "bundled"},
-    "meta_task0": {
-        "agent": "kix-r",
-        "env": "full",
-        "stage": "meta",
-        "skills": "bundled",
-        "meta_discount": "decision",
-    },
+    "meta_1dlhb": _META_1DLHB,
+    "meta_task0": _META_TASK0,
     # Never stops early (target above 1), so the whole share is PPO on scenes.
     "skill_pretraining": {"agent": "kix-r", "stage": "skills", "pretrain_target": 2.0},
+    "meta_1dlhb_wide": {**_META_1DLHB, **_WIDE},
+    "meta_task0_wide": {**_META_TASK0, **_WIDE},
+    "meta_1dlhb_wide_overlap": {**_META_1DLHB, **_WIDE, "overlap": True},
+    "meta_task0_wide_overlap": {**_META_TASK0, **_WIDE, "overlap": True},
 }
+
+
+def workload_fps(name: str, seconds: float, envs: int = 16) -> float:
+    """:func:`train_fps` of workload ``name`` of :data:`WORKLOADS` at ``envs``
+    environments (times its ``envs_times``)."""
+    spec = dict(WORKLOADS[name])
+    envs *= spec.pop("envs_times", 1)
+    return train_fps(seconds=seconds, envs=envs, **spec)
 
 
 def train_fps(
@@ -269,11 +286,11 @@ def run_bench(
 
     The four environment paths get one share each; the eight training runs (BASE
     and KIX-R: as ``kix train`` runs by default, with two rollout workers, with
-    overlapped rollouts and with two torch threads), the three further workloads
-    and the evaluation get two shares each (a training iteration is long, so a short
-    share is noisier).
-    The two-worker and overlapped rows collect in Ray actors; a Ray this process has
-    not already joined is started for them and shut down after them.
+    overlapped rollouts and with two torch threads), the further workloads
+    (:data:`WORKLOADS`) and the evaluation get two shares each (a training iteration
+    is long, so a short share is noisier). The two-worker and overlapped rows (the
+    workloads with ``overlap`` among them) collect in Ray actors; a Ray this process
+    has not already joined is started for them and shut down after them.
     """
     if seconds <= 0:
         raise ValueError("seconds must be positive")
@@ -299,25 +316,31 @@ def run_bench(
             for agent in agents
         }
 
+    def workload(name: str) -> float:
+        return measure(name, lambda: workload_fps(name, 2 * share, train_envs))
+
+    on_ray = [name for name, spec in WORKLOADS.items() if spec.get("overlap")]
     trained = rows("")
+    workloads: dict[str, float | None] = {}
     ray = _start_ray()
     try:
-        if ray is None:  # no ray extra: these two rows are not measured
+        if ray is None:  # no ray extra: these rows are not measured
             for name in ("two workers", "overlap"):
                 for agent in agents:
                     measure(f"train {agent}, {name}: needs the ray extra", lambda: None)
             two_workers = overlap = dict.fromkeys(agents)
+            for name in on_ray:
+                workloads[name] = measure(f"{name}: needs the ray extra", lambda: None)
         else:
             two_workers = rows(", 2 rollout workers", workers=2)
             overlap = rows(", overlapped rollouts", overlap=True)
+            workloads.update((name, workload(name)) for name in on_ray)
     finally:
         if ray is not None and ray.started_here:
             ray.module.shutdown()
     two_threads = rows(", 2 threads", threads=2)
-    workloads = {
-        name: measure(name, lambda s=spec: train_fps(seconds=2 * share, envs=train_envs, **s))
-        for name, spec in WORKLOADS.items()
-    }
+    workloads.update((name, workload(name)) for name in WORKLOADS if name not in on_ray)
+    workloads = {name: workloads[name] for name in WORKLOADS}  # the table's order
     workloads["base"] = trained["base"]
     evaluation = measure(f"kix eval {EVAL_CKPT}", lambda: eval_sps(2 * share))
     return {
@@ -347,7 +370,7 @@ def run_bench(
             **{
                 f"train_{agent}_two_threads_vs_raw": fps / raw for agent, fps in two_threads.items()
             },
-            **{f"workload_{name}_vs_raw": fps / raw for name, fps in workloads.items()},
+            **{f"workload_{name}_vs_raw": _ratio(fps, raw) for name, fps in workloads.items()},
             "eval_kix-r_task0_vs_raw": evaluation / raw,
         },
     }
@@ -381,6 +404,7 @@ def _ratio(fps: float | None, raw: float) -> float | None:
 __all__ = [
     "ENV_ID",
     "MEASUREMENTS",
+    "WIDE",
     "WORKLOADS",
     "eval_sps",
     "kix_env_sps",
@@ -389,4 +413,5 @@ __all__ = [
     "reference_env_sps",
     "run_bench",
     "train_fps",
+    "workload_fps",
 ]

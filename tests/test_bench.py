@@ -61,15 +61,22 @@ def test_run_bench_reports_every_measurement(bench_run):
         "train_kix-r_overlap_vs_raw",
         "train_base_two_threads_vs_raw",
         "train_kix-r_two_threads_vs_raw",
-        "workload_meta_1dlhb_vs_raw",
-        "workload_meta_task0_vs_raw",
-        "workload_skill_pretraining_vs_raw",
+        *(f"workload_{name}_vs_raw" for name in bench.WORKLOADS),
         "workload_base_vs_raw",
         "eval_kix-r_task0_vs_raw",
     }
     assert result["eval_sps"] > 0
     workloads = result["workload_fps"]
-    assert set(workloads) == {"meta_1dlhb", "meta_task0", "skill_pretraining", "base"}
+    assert set(workloads) == {
+        "meta_1dlhb",
+        "meta_task0",
+        "skill_pretraining",
+        "meta_1dlhb_wide",
+        "meta_task0_wide",
+        "meta_1dlhb_wide_overlap",
+        "meta_task0_wide_overlap",
+        "base",
+    }
     assert all(fps > 0 for fps in workloads.values())
     # BASE is one measurement under two names.
     assert workloads["base"] == result["train_fps"]["base"]
@@ -150,7 +157,15 @@ def test_without_ray_the_actor_rows_are_not_measured(monkeypatch):
         "train_fps_two_workers": {"base": None, "kix-r": None},
         "train_fps_overlap": {"base": None, "kix-r": None},
         "train_fps_two_threads": {"base": 70.0, "kix-r": 50.0},
-        "workload_fps": {"meta_1dlhb": 1.0, "meta_task0": 1.0, "skill_pretraining": 1.0},
+        "workload_fps": {
+            "meta_1dlhb": 1.0,
+            "meta_task0": 1.0,
+            "skill_pretraining": 1.0,
+            "meta_1dlhb_wide": 2.0,
+            "meta_task0_wide": 2.0,
+            "meta_1dlhb_wide_overlap": None,
+            "meta_task0_wide_overlap": None,
+        },
         "eval_sps": 20.0,
     }
 
@@ -169,7 +184,9 @@ def test_without_ray_the_actor_rows_are_not_measured(monkeypatch):
     # off a terminal the progress is plain lines on stderr, ending at every measurement
     assert f"{bench.MEASUREMENTS}/{bench.MEASUREMENTS} measurements" in shown.stderr
     rows = [line for line in shown.stdout.splitlines() if "Ray actor" in line]
-    assert len(rows) == 4 and all("needs the ray extra" in row for row in rows)
+    assert len(rows) == 6 and all("needs the ray extra" in row for row in rows)
+    wide = [line for line in shown.stdout.splitlines() if "--envs 64 --set meta_exp_size=2" in line]
+    assert len(wide) == 4 and sum("0.02x" in line for line in wide) == 2
     evaluation = [line for line in shown.stdout.splitlines() if "kix eval" in line]
     assert len(evaluation) == 1 and "0.20x" in evaluation[0]
 
@@ -178,3 +195,21 @@ def test_the_evaluation_row_plays_the_bundled_agent():
     from kix_cli.bench import eval_sps
 
     assert eval_sps(0.0, envs=2) > 0  # at least one step, even past the budget
+
+
+def test_the_wide_workloads_gather_as_many_decisions_per_update(monkeypatch):
+    """A wide row runs WIDE times the environments with as many decisions an update
+    as the row it widens (the declared preset's, which every bench row trains with)."""
+    from kix_cli.learning.config import make_config
+
+    calls: list[dict[str, Any]] = []
+    monkeypatch.setattr(bench, "train_fps", lambda **kwargs: calls.append(kwargs) or 1.0)
+    for name in ("meta_1dlhb", "meta_1dlhb_wide", "meta_task0_wide_overlap"):
+        bench.workload_fps(name, 1.0, envs=16)
+    plain, wide, overlapped = calls
+    per_env = make_config("declared", agent="kix-r").meta_exp_size
+    assert plain["envs"] == 16 and "meta_exp_size" not in plain
+    assert wide["envs"] == 16 * bench.WIDE and not wide.get("overlap")
+    assert wide["envs"] * wide["meta_exp_size"] == 16 * per_env
+    assert overlapped["overlap"] and overlapped["env"] == "full"
+    assert overlapped["envs"] * overlapped["meta_exp_size"] == 16 * per_env

@@ -25,7 +25,7 @@ def bench_command(
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON on stdout.")] = False,
 ) -> None:
     """Measure environment and training throughput against raw minigrid, in one run."""
-    from kix_cli.bench import MEASUREMENTS, run_bench
+    from kix_cli.bench import MEASUREMENTS, WIDE, run_bench
     from kix_cli.cli.display import progress
 
     # Progress like every long command: a live bar on a terminal, plain lines otherwise.
@@ -46,6 +46,8 @@ def bench_command(
     from rich.table import Table
 
     raw = result["raw_minigrid_sps"]
+    # Four times the environments, a quarter of the decisions each: updates as large.
+    wide = f", --envs {WIDE * envs} --set meta_exp_size={8 // WIDE}"
     table = Table(title=f"kix bench on {result['env_id']}, one process unless a row says")
     for column in ("path", "steps/s", "vs raw minigrid"):
         table.add_column(column, justify="left" if column == "path" else "right")
@@ -64,13 +66,17 @@ def bench_command(
             )
             for agent in ("base", "kix-r")
         ),
-        (
-            "meta stage, bundled skills: 1dlhb",
-            result["workload_fps"]["meta_1dlhb"],
-        ),
-        (
-            "meta stage, bundled skills: full, --meta-discount decision",
-            result["workload_fps"]["meta_task0"],
+        *(
+            (f"meta stage, bundled skills: {label}{how}", result["workload_fps"][name + suffix])
+            for suffix, how in (
+                ("", ""),
+                ("_wide", wide),
+                ("_wide_overlap", f"{wide}, --overlap-rollouts (1 Ray actor)"),
+            )
+            for name, label in (
+                ("meta_1dlhb", "1dlhb"),
+                ("meta_task0", "full, --meta-discount decision"),
+            )
         ),
         ("skill pretraining (kix-r, first skill)", result["workload_fps"]["skill_pretraining"]),
         ("kix eval --ckpt kix-r-task0 --task 0 --workers 1 (steps/s)", result["eval_sps"]),
