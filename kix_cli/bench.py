@@ -119,6 +119,7 @@ def reference_env_sps(seconds: float, seed: int = 0) -> float:
 
 _META_1DLHB = {"agent": "kix-r", "env": "1dlhb", "stage": "meta", "skills": "bundled"}
 _META_TASK0 = {**_META_1DLHB, "env": "full", "meta_discount": "decision"}
+_PRETRAINING = {"agent": "kix-r", "stage": "skills", "pretrain_target": 2.0}
 #: The wide rows' environments, as a multiple of ``kix bench --envs``. Each gathers
 #: that many times fewer decisions (the declared preset's 8 become 2), so an update
 #: sees as many decisions as at the default width: one tick then serves four times
@@ -134,11 +135,12 @@ WORKLOADS: dict[str, dict[str, Any]] = {
     "meta_1dlhb": _META_1DLHB,
     "meta_task0": _META_TASK0,
     # Never stops early (target above 1), so the whole share is PPO on scenes.
-    "skill_pretraining": {"agent": "kix-r", "stage": "skills", "pretrain_target": 2.0},
+    "skill_pretraining": _PRETRAINING,
     "meta_1dlhb_wide": {**_META_1DLHB, **_WIDE},
     "meta_task0_wide": {**_META_TASK0, **_WIDE},
     "meta_1dlhb_wide_overlap": {**_META_1DLHB, **_WIDE, "overlap": True},
     "meta_task0_wide_overlap": {**_META_TASK0, **_WIDE, "overlap": True},
+    "skill_pretraining_overlap": {**_PRETRAINING, "overlap": True},
 }
 
 

@@ -75,6 +75,7 @@ def test_run_bench_reports_every_measurement(bench_run):
         "meta_task0_wide",
         "meta_1dlhb_wide_overlap",
         "meta_task0_wide_overlap",
+        "skill_pretraining_overlap",
         "base",
     }
     assert all(fps > 0 for fps in workloads.values())
@@ -165,6 +166,7 @@ def test_without_ray_the_actor_rows_are_not_measured(monkeypatch):
             "meta_task0_wide": 2.0,
             "meta_1dlhb_wide_overlap": None,
             "meta_task0_wide_overlap": None,
+            "skill_pretraining_overlap": None,
         },
         "eval_sps": 20.0,
     }
@@ -184,7 +186,7 @@ def test_without_ray_the_actor_rows_are_not_measured(monkeypatch):
     # off a terminal the progress is plain lines on stderr, ending at every measurement
     assert f"{bench.MEASUREMENTS}/{bench.MEASUREMENTS} measurements" in shown.stderr
     rows = [line for line in shown.stdout.splitlines() if "Ray actor" in line]
-    assert len(rows) == 6 and all("needs the ray extra" in row for row in rows)
+    assert len(rows) == 7 and all("needs the ray extra" in row for row in rows)
     wide = [line for line in shown.stdout.splitlines() if "--envs 64 --set meta_exp_size=2" in line]
     assert len(wide) == 4 and sum("0.02x" in line for line in wide) == 2
     evaluation = [line for line in shown.stdout.splitlines() if "kix eval" in line]

@@ -79,6 +79,10 @@ def bench_command(
             )
         ),
         ("skill pretraining (kix-r, first skill)", result["workload_fps"]["skill_pretraining"]),
+        (
+            "skill pretraining (kix-r, first skill), --overlap-rollouts (1 Ray actor)",
+            result["workload_fps"]["skill_pretraining_overlap"],
+        ),
         ("kix eval --ckpt kix-r-task0 --task 0 --workers 1 (steps/s)", result["eval_sps"]),
     ]
     for name, sps in rows:
