@@ -214,6 +214,7 @@ class KixAgent:
         seed: int,
         *,
         episode_seeds: Iterator[int] | None = None,
+        stop_after_seeds: bool = False,
         recommender: Recommender | None = None,
         policies: Mapping[str, torch.nn.Module] | None = None,
         record_segments: Callable[[str], bool] | None = None,
@@ -224,6 +225,8 @@ class KixAgent:
 
         ``episode_seeds`` gives every episode its own seed (evaluation); without it
         each environment is seeded once and continues its stream (training).
+        ``stop_after_seeds`` stops an environment once they run out, instead of
+        letting it play unseeded episodes (evaluation, whose seeds are finite).
         ``recommender``/``policies`` replace the agent's own (acting copies in a
         rollout process); ``record_segments`` says which skills' steps to keep for
         fine-tuning; ``greedy`` takes the most likely object, interaction and action
@@ -249,6 +252,7 @@ class KixAgent:
             **self.config.runner_options(),
             record_segments=record_segments or (lambda name: False),
             episode_seeds=episode_seeds,
+            stop_after_seeds=stop_after_seeds,
             graphs=reference_graphs if self.config.reference_obs else None,
             greedy=greedy,
             engine=engine,

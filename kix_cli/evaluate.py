@@ -448,6 +448,7 @@ def evaluation_runner(
         envs,
         seed,
         episode_seeds=iter(range(seed, seed + episodes)),
+        stop_after_seeds=True,
         greedy=greedy,
         compiled=True,
     )

@@ -185,3 +185,37 @@ def test_training_gives_the_same_run_on_either_engine(tmp_path, monkeypatch) -> 
         # One engine per curriculum phase on the compiled run, none on minigrid's.
         assert built == [2, 2]
     _assert_same_run(*runs)
+
+
+def test_an_evaluation_runner_stops_environments_whose_seeds_ran_out() -> None:
+    """With ``stop_after_seeds`` an environment plays no unseeded episode once the
+    seeds are gone: the frames are the seeded episodes' own, and those episodes are
+    the ones a runner that keeps every environment playing gives."""
+    agent = KixAgent.from_checkpoint(
+        load_checkpoint(resolve_checkpoint("kix-r-1dlhb"), map_optimizers=False)
+    )
+
+    def play(stop: bool) -> tuple[dict, int, object]:
+        envs = make_task_envs(agent.config.env, 3, False)
+        runner = agent.runner(
+            envs, 5, episode_seeds=iter(range(900, 905)), stop_after_seeds=stop, compiled=True
+        )
+        episodes: dict = {}
+        frames = 0
+        while len(episodes) < 5:
+            result = runner.tick()
+            frames += result.frames
+            for e in result.episodes:
+                if e.seed is not None:
+                    episodes[e.seed] = (e.success, e.length, e.env_return, e.interactions)
+        return episodes, frames, runner
+
+    stopping, frames, runner = play(stop=True)
+    playing, more_frames, _ = play(stop=False)
+    assert stopping == playing and sorted(stopping) == list(range(900, 905))
+    assert frames == sum(length for _, length, _, _ in stopping.values()) < more_frames
+    assert runner.stopped == [True, True, True]
+    after = runner.tick()
+    assert after.frames == 0 and not after.episodes and not after.transitions
+    with pytest.raises(ValueError, match="needs episode_seeds"):
+        agent.runner(make_task_envs(agent.config.env, 1, False), 5, stop_after_seeds=True)

@@ -192,6 +192,7 @@ class KixRunner:
         record_segments: Callable[[str], bool] = lambda name: False,
         greedy: bool = False,
         episode_seeds: Iterator[int] | None = None,
+        stop_after_seeds: bool = False,
         graphs: Callable[[dict[str, Any]], tuple[Any, Any]] | None = None,
         explore_mode: str = "step",
         fail_fast: bool = False,
@@ -238,7 +239,20 @@ class KixRunner:
         # Evaluation passes episode_seeds so every episode has its own seed; training
         # seeds each environment once and lets it continue its own stream.
         self.episode_seeds = episode_seeds
-        self.seed_of: list[int | None] = [self._next_seed(seed + i) for i in range(len(envs))]
+        # With stop_after_seeds an environment whose episode seeds have run out plays
+        # no further episode: it is never ticked again. An evaluation otherwise kept
+        # every environment playing unseeded episodes, thrown away, until its last
+        # seeded one ended (a 3,600-step failure, say).
+        if stop_after_seeds and episode_seeds is None:
+            raise ValueError("stop_after_seeds needs episode_seeds")
+        self.stop_after_seeds = stop_after_seeds
+        self.stopped = [False] * len(self.envs)
+        self.seed_of: list[int | None] = []
+        for i in range(len(self.envs)):
+            self.seed_of.append(self._next_seed(None))
+            if self.seed_of[i] is None:
+                self.stopped[i] = stop_after_seeds
+                self.seed_of[i] = seed + i  # as before: seeded by its place
         self.obs: list[dict[str, Any]] = [
             env.reset(seed=s)[0] for env, s in zip(self.envs, self.seed_of)
         ]
@@ -389,11 +403,14 @@ class KixRunner:
         yields its one step (or none). A job is finished before the next is taken
         when :meth:`steps` drives them; :meth:`tick_batched` takes each to its step
         first."""
-        walking = [i for i, e in enumerate(self.explorations) if e is not None]
+        stopped = self.stopped
+        walking = [i for i, e in enumerate(self.explorations) if e is not None and not stopped[i]]
         for i in walking:
             yield self._continue_exploration(i, result)
         busy = set(walking)
-        deciding = [i for i, a in enumerate(self.attempts) if a is None and i not in busy]
+        deciding = [
+            i for i, a in enumerate(self.attempts) if a is None and i not in busy and not stopped[i]
+        ]
         if deciding:
             graphs = [self.graphs(self.obs[i]) for i in deciding]
             if self.object_memory:
@@ -423,7 +440,9 @@ class KixRunner:
                 yield self._decide(i, instance, decision, result)
         just_decided = set(deciding)
         executing = [
-            i for i, a in enumerate(self.attempts) if a is not None and i not in just_decided
+            i
+            for i, a in enumerate(self.attempts)
+            if a is not None and i not in just_decided and not stopped[i]
         ]
         by_skill: dict[str, list[int]] = {}
         for i in executing:
@@ -767,6 +786,10 @@ class KixRunner:
         self._succeeded[i].clear()
         self._history[i].clear()
         self.seed_of[i] = self._next_seed(None)
+        if self.seed_of[i] is None and self.stop_after_seeds:
+            # Reset all the same, so every per-environment field stays a valid
+            # episode's; it is just never ticked again.
+            self.stopped[i] = True
         if self._grids is not None and self.seed_of[i] is None:
             # An unseeded reset goes on with minigrid's generator: give it the draws
             # the compiled steps made (Task 3's move of the goal) before it resets.
