@@ -22,7 +22,7 @@ import sys
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -162,7 +162,7 @@ class EpisodePlan:
     deterministic: bool = False
 
     def share(self, start: int, stop: int) -> EpisodePlan:
-        """Episodes ``start`` .. ``stop - 1`` of this plan (a Ray task's seed range)."""
+        """Episodes ``start`` .. ``stop - 1`` of this plan (a worker's seed range)."""
         return replace(self, episodes=stop - start, seed=self.seed + start)
 
 
@@ -199,14 +199,8 @@ def evaluate_checkpoint(
     return _evaluate_here(path, plan, on_episode)
 
 
-def _evaluate_here(
-    path: str | Path,
-    plan: EpisodePlan,
-    on_episode: OnEpisode | None,
-    seeds: Iterator[int] | None = None,
-) -> Evaluation:
-    """The plan's episodes in this process, or those of ``seeds`` (the episodes this
-    worker claims of a parallel evaluation's)."""
+def _evaluate_here(path: str | Path, plan: EpisodePlan, on_episode: OnEpisode | None) -> Evaluation:
+    """The plan's episodes in this process."""
     from kix_cli.envs.catalog import make_task_envs, resolve_env
     from kix_cli.learning.config import TrainConfig
 
@@ -223,45 +217,38 @@ def _evaluate_here(
         ckpt=where, agent=ckpt.agent, env=env_id, meta_policy=plan.meta_policy if kix else None
     )
     tasks = make_task_envs(env_id, n, plan.reference_obs)
-    if seeds is None:
-        seeds = iter(range(plan.seed, plan.seed + plan.episodes))
     if ckpt.agent == "base":
         if plan.meta_policy != "trained":
             raise AgentError(f"{where} holds a BASE agent, which has no meta-policy to replace")
-        _evaluate_base(ckpt, tasks, plan, seeds, result, where, on_episode)
+        _evaluate_base(ckpt, tasks, plan, result, where, on_episode)
     else:
-        _evaluate_kix(ckpt, config, tasks, plan, seeds, result, where, on_episode)
+        _evaluate_kix(ckpt, config, tasks, plan, result, where, on_episode)
     return merge_evaluations([result])  # episodes in seed order
 
 
 def _evaluate_parallel(
     path: str | Path, plan: EpisodePlan, workers: int, on_episode: OnEpisode | None = None
 ) -> Evaluation:
-    """The plan's episodes over ``workers`` spawned processes. Each environment of
-    each worker claims the next unplayed episode from a shared counter whenever it
-    is free (:func:`claimed_seeds`), so both cores stay busy until the last episodes
-    are under way, and each worker's environments run out of episodes once, at the
-    end (fixed seed ranges left one core idle, or paid that tail once per range)."""
+    """The plan's seed ranges over ``workers`` spawned processes, as a queue of
+    shares (:func:`worker_shares`) that each worker takes the next of when it is done."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, wait
 
     workers = min(workers, plan.episodes)
+    chunks = worker_shares(plan.episodes, workers)
     context = multiprocessing.get_context("spawn")  # no forked torch state
     # The workers put each finished episode on this queue (handed to them as they
     # start); this process passes them on to on_episode while it waits.
     queue = context.SimpleQueue() if on_episode is not None else None
-    claimed = context.Value("q", 0)  # episodes claimed so far, under its lock
-    # No worker holds more environments than its part of the episodes could fill.
-    share = replace(plan, envs=min(plan.envs, -(-plan.episodes // workers)))
     try:
         pool = ProcessPoolExecutor(
             max_workers=workers,
             mp_context=context,
             initializer=_start_worker,
-            initargs=(queue, claimed, os.getpid()),
+            initargs=(queue, os.getpid()),
         )
         try:
-            futures = [pool.submit(_evaluate_claims, path, share) for _ in range(workers)]
+            futures = [pool.submit(_evaluate_share, path, plan.share(a, b)) for a, b in chunks]
             if queue is not None and on_episode is not None:
                 waiting = set(futures)
                 while waiting:
@@ -283,17 +270,20 @@ def _evaluate_parallel(
     return merge_evaluations(parts)
 
 
-def claimed_seeds(claimed: Any, plan: EpisodePlan) -> Iterator[int]:
-    """The seeds of the plan's episodes that this process claims, one at a time as
-    it asks, from ``claimed`` (a shared ``multiprocessing.Value`` counting the
-    episodes claimed by every process): each episode is claimed exactly once."""
-    while True:
-        with claimed.get_lock():
-            index = claimed.value
-            if index >= plan.episodes:
-                return
-            claimed.value = index + 1
-        yield plan.seed + index
+#: Shares per worker of a local parallel evaluation: with one seed range each, a
+#: worker whose range happened to hold short episodes sat idle while the other
+#: finished its long ones (Task 0's failures run to 3,600 steps).
+SHARES_PER_WORKER = 4
+
+
+def worker_shares(episodes: int, workers: int) -> list[tuple[int, int]]:
+    """Contiguous (start, stop) episode ranges, about ``SHARES_PER_WORKER`` per
+    worker and in seed order, for the pool to hand out as workers come free. Each
+    share pays one checkpoint load (under a second), so none is made smaller than
+    needed to keep every worker busy to the end."""
+    count = min(episodes, max(1, workers) * SHARES_PER_WORKER) if workers > 1 else 1
+    bounds = np.linspace(0, episodes, count + 1).astype(int)
+    return [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
 
 
 #: Episodes per Ray evaluation task: small enough for progress to move, large enough
@@ -347,17 +337,14 @@ def _ray_evaluate_share(blob: bytes, plan: EpisodePlan) -> Evaluation:
         return _evaluate_here(copy, plan, None)
 
 
-# A worker process's queue of finished episodes (set as it starts), or None, and the
-# counter of claimed episodes it shares with the other workers.
+# A worker process's queue of finished episodes (set as it starts), or None.
 _episode_queue: Any = None
-_claimed: Any = None
 
 
-def _start_worker(queue: Any, claimed: Any, parent: int) -> None:
-    """An evaluation process's set-up: its episode queue, the shared counter of
-    claimed episodes, and an end with its parent."""
-    global _episode_queue, _claimed
-    _episode_queue, _claimed = queue, claimed
+def _start_worker(queue: Any, parent: int) -> None:
+    """An evaluation process's set-up: its episode queue, and an end with its parent."""
+    global _episode_queue
+    _episode_queue = queue
     die_with_parent(parent)
 
 
@@ -389,10 +376,10 @@ def die_with_parent(parent: int) -> None:
     threading.Thread(target=watch, name="kix-parent-watch", daemon=True).start()
 
 
-def _evaluate_claims(path: str | Path, plan: EpisodePlan) -> Evaluation:
-    """The episodes this worker claims, reported on the queue if it has one."""
+def _evaluate_share(path: str | Path, plan: EpisodePlan) -> Evaluation:
+    """One worker's seed range, reporting its episodes on the queue if it has one."""
     report = _episode_queue.put if _episode_queue is not None else None
-    return _evaluate_here(path, plan, report, seeds=claimed_seeds(_claimed, plan))
+    return _evaluate_here(path, plan, report)
 
 
 def _drain(queue: Any, on_episode: OnEpisode) -> None:
@@ -441,14 +428,13 @@ def evaluation_runner(
     config: Any,
     envs: list[Any],
     seed: int,
-    seeds: Iterator[int],
+    episodes: int,
     where: str,
     meta_policy: str = "trained",
     greedy: bool = False,
 ) -> Any:
     """A :class:`~kix_cli.execution.runner.KixRunner` of the checkpoint's agent that
-    plays one episode for each of ``seeds``, each environment stopping once they run
-    out (``seed`` seeds the runner itself)."""
+    plays the episodes seeded ``seed`` .. ``seed + episodes - 1``."""
     from kix_cli.agent import KixAgent
 
     agent = KixAgent.from_checkpoint(
@@ -461,7 +447,7 @@ def evaluation_runner(
     return agent.runner(
         envs,
         seed,
-        episode_seeds=seeds,
+        episode_seeds=iter(range(seed, seed + episodes)),
         stop_after_seeds=True,
         greedy=greedy,
         compiled=True,
@@ -473,21 +459,22 @@ def _evaluate_kix(
     config: Any,
     envs: list[Any],
     plan: EpisodePlan,
-    seeds: Iterator[int],
     result: Evaluation,
     where: str,
     on_episode: OnEpisode | None = None,
 ) -> None:
     from kix_cli.knowledge.graphs import NODE_TYPES
 
+    episodes, seed = plan.episodes, plan.seed
+    wanted = set(range(seed, seed + episodes))
     runner = evaluation_runner(
-        ckpt, config, envs, plan.seed, seeds, where, plan.meta_policy, greedy=plan.deterministic
+        ckpt, config, envs, seed, episodes, where, plan.meta_policy, greedy=plan.deterministic
     )
-    # Recommendations and skill phases of each environment's current episode. Every
-    # episode that ends is one of the seeds: an environment stops once they run out.
+    # Recommendations and skill phases of each environment's current episode, kept
+    # only if that episode is one of the evaluated seeds.
     pending: dict[int, list[tuple[str, str]]] = {}
     phases: dict[int, list[tuple[str, bool]]] = {}
-    while not all(runner.stopped):
+    while len(result.seeds) < episodes:
         out = runner.tick()
         for i, transition in out.transitions:
             d = transition.decision
@@ -498,29 +485,29 @@ def _evaluate_kix(
         for episode in out.episodes:
             played = pending.pop(episode.env, [])
             ran = phases.pop(episode.env, [])
-            assert episode.seed is not None
-            result.seeds.append(int(episode.seed))
-            result.successes.append(episode.success)
-            result.returns.append(episode.env_return)
-            result.lengths.append(episode.length)
-            result.interactions.append(episode.interactions)
-            result.recommendations.update(played)
-            for skill, success in ran:
-                result.skill_attempts[skill] = result.skill_attempts.get(skill, 0) + 1
-                result.skill_successes[skill] = result.skill_successes.get(skill, 0) + success
-            if on_episode is not None:
-                on_episode(
-                    EpisodeDone(
-                        int(episode.seed), episode.success, episode.env_return, episode.length
+            if episode.seed in wanted:
+                wanted.discard(episode.seed)
+                result.seeds.append(int(episode.seed))
+                result.successes.append(episode.success)
+                result.returns.append(episode.env_return)
+                result.lengths.append(episode.length)
+                result.interactions.append(episode.interactions)
+                result.recommendations.update(played)
+                for skill, success in ran:
+                    result.skill_attempts[skill] = result.skill_attempts.get(skill, 0) + 1
+                    result.skill_successes[skill] = result.skill_successes.get(skill, 0) + success
+                if on_episode is not None:
+                    on_episode(
+                        EpisodeDone(
+                            int(episode.seed), episode.success, episode.env_return, episode.length
+                        )
                     )
-                )
 
 
 def _evaluate_base(
     ckpt: Checkpoint,
     envs: list[Any],
     plan: EpisodePlan,
-    seeds: Iterator[int],
     result: Evaluation,
     where: str,
     on_episode: OnEpisode | None = None,
@@ -549,7 +536,7 @@ def _evaluate_base(
     wrapped = [ImageObservation(env) for env in envs]
     logits_of = (lambda obs: greedy_logits(forward(obs)[0])) if plan.deterministic else None
     logits_of = logits_of or (lambda obs: forward(obs)[0])
-    play_episodes(wrapped, logits_of, seeds, on_end)
+    play_episodes(wrapped, logits_of, range(plan.seed, plan.seed + plan.episodes), on_end)
 
 
 def greedy_logits(logits: np.ndarray) -> np.ndarray:
