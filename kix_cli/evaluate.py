@@ -189,8 +189,13 @@ def evaluate_checkpoint(
     ``deterministic`` takes the most likely choice at every level (object,
     interaction, action) instead of sampling, as SB3's ``predict(deterministic=True)``.
 
-    Every episode samples from generators seeded by its own seed, so the result is
-    the same for any number of workers and environments, and on either backend."""
+    Every episode samples from generators seeded by its own seed, so its draws do not
+    depend on the worker or environment that plays it, and small evaluations give the
+    same result for any number of workers and environments, on either backend
+    (tested). The numpy networks' batched arithmetic can round a row differently with
+    the batch it is in, so over many thousands of episodes a choice between two
+    probabilities equal to the last bits may go the other way with other
+    ``envs``/``workers``; the same arguments always give the same result."""
     plan = EpisodePlan(env, episodes, seed, envs, reference_obs, meta_policy, deterministic)
     if backend == "ray":
         return _evaluate_ray(path, plan, workers, on_episode, ray_address)
