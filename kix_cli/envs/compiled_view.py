@@ -8,7 +8,10 @@ wall-padded encoding and opacity of every cell). The view's geometry is
 ``get_view_exts`` + ``slice`` + ``rotate_left``, its visibility ``Grid.process_vis``
 verbatim (both sweeps, diagonal leaks included), the agent's cell what it carries.
 ``tests/test_compiled_view.py`` checks it bit for bit against minigrid's own
-``gen_obs`` over random play on every task. Collection does not use it yet.
+``gen_obs`` over random play on every task; the compiled grid step
+(:mod:`~kix_cli.envs.compiled_step`) observes with its ``_observe``.
+:func:`sees_cell` asks the same view, for many poses at once, whether one cell is in
+sight (the pretraining scenes' start poses).
 """
 
 from __future__ import annotations
