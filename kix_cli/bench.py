@@ -125,7 +125,9 @@ _PRETRAINING = {"agent": "kix-r", "stage": "skills", "pretrain_target": 2.0}
 #: sees as many decisions as at the default width: one tick then serves four times
 #: the environments.
 WIDE = 4
-_WIDE = {"envs_times": WIDE, "meta_exp_size": 8 // WIDE}
+#: The meta decisions per environment of a wide row (the declared preset's 8 / WIDE).
+WIDE_META_EXP_SIZE = 8 // WIDE
+_WIDE = {"envs_times": WIDE, "meta_exp_size": WIDE_META_EXP_SIZE}
 
 # The ``kix train`` runs behind ``workload_fps``: TrainConfig fields, plus ``skills``
 # ("bundled": start the meta stage from the installed skills' weights) and
@@ -407,6 +409,7 @@ __all__ = [
     "ENV_ID",
     "MEASUREMENTS",
     "WIDE",
+    "WIDE_META_EXP_SIZE",
     "WORKLOADS",
     "eval_sps",
     "kix_env_sps",

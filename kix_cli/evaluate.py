@@ -471,12 +471,11 @@ def _evaluate_kix(
     from kix_cli.knowledge.graphs import NODE_TYPES
 
     episodes, seed = plan.episodes, plan.seed
-    wanted = set(range(seed, seed + episodes))
     runner = evaluation_runner(
         ckpt, config, envs, seed, episodes, where, plan.meta_policy, greedy=plan.deterministic
     )
-    # Recommendations and skill phases of each environment's current episode, kept
-    # only if that episode is one of the evaluated seeds.
+    # Recommendations and skill phases of each environment's current episode. Every
+    # episode that ends is one of the seeds: an environment stops once they run out.
     pending: dict[int, list[tuple[str, str]]] = {}
     phases: dict[int, list[tuple[str, bool]]] = {}
     while len(result.seeds) < episodes:
@@ -490,23 +489,22 @@ def _evaluate_kix(
         for episode in out.episodes:
             played = pending.pop(episode.env, [])
             ran = phases.pop(episode.env, [])
-            if episode.seed in wanted:
-                wanted.discard(episode.seed)
-                result.seeds.append(int(episode.seed))
-                result.successes.append(episode.success)
-                result.returns.append(episode.env_return)
-                result.lengths.append(episode.length)
-                result.interactions.append(episode.interactions)
-                result.recommendations.update(played)
-                for skill, success in ran:
-                    result.skill_attempts[skill] = result.skill_attempts.get(skill, 0) + 1
-                    result.skill_successes[skill] = result.skill_successes.get(skill, 0) + success
-                if on_episode is not None:
-                    on_episode(
-                        EpisodeDone(
-                            int(episode.seed), episode.success, episode.env_return, episode.length
-                        )
+            assert episode.seed is not None
+            result.seeds.append(int(episode.seed))
+            result.successes.append(episode.success)
+            result.returns.append(episode.env_return)
+            result.lengths.append(episode.length)
+            result.interactions.append(episode.interactions)
+            result.recommendations.update(played)
+            for skill, success in ran:
+                result.skill_attempts[skill] = result.skill_attempts.get(skill, 0) + 1
+                result.skill_successes[skill] = result.skill_successes.get(skill, 0) + success
+            if on_episode is not None:
+                on_episode(
+                    EpisodeDone(
+                        int(episode.seed), episode.success, episode.env_return, episode.length
                     )
+                )
 
 
 def _evaluate_base(

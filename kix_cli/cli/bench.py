@@ -25,7 +25,7 @@ def bench_command(
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON on stdout.")] = False,
 ) -> None:
     """Measure environment and training throughput against raw minigrid, in one run."""
-    from kix_cli.bench import MEASUREMENTS, WIDE, run_bench
+    from kix_cli.bench import MEASUREMENTS, WIDE, WIDE_META_EXP_SIZE, run_bench
     from kix_cli.cli.display import progress
 
     # Progress like every long command: a live bar on a terminal, plain lines otherwise.
@@ -47,7 +47,7 @@ def bench_command(
 
     raw = result["raw_minigrid_sps"]
     # Four times the environments, a quarter of the decisions each: updates as large.
-    wide = f", --envs {WIDE * envs} --set meta_exp_size={8 // WIDE}"
+    wide = f", --envs {WIDE * envs} --set meta_exp_size={WIDE_META_EXP_SIZE}"
     table = Table(title=f"kix bench on {result['env_id']}, one process unless a row says")
     for column in ("path", "steps/s", "vs raw minigrid"):
         table.add_column(column, justify="left" if column == "path" else "right")
