@@ -674,34 +674,115 @@ def test_numpy_meta_policy_matches_torch_on_real_graphs(
     assert checked > 200
 
 
-@pytest.mark.parametrize("relation_features", [False, True])
-def test_fused_gatv2_matches_torch_geometric_with_gradients(relation_features: bool) -> None:
-    """PPO trains through the fused layers: outputs and every parameter's gradient
-    equal torch-geometric's GATv2Conv on real activated graphs (explore's self-loop
-    on the agent included)."""
+def _real_activated_graphs(seed: int, steps: int) -> list:
+    """Activated copies of every node of the type graphs along a random walk on Task 0."""
     from kix_cli.envs.catalog import make_env
     from kix_cli.knowledge.graphs import activation_batch
 
-    policy = scaled_meta_policy(2, relation_features=relation_features)
     env = FastObservationWrapper(make_env("full"))
-    obs, _ = env.reset(seed=7)
-    rng = np.random.default_rng(7)
+    obs, _ = env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
     batches = []
-    for _ in range(60):
+    for _ in range(steps):
         obs, *_ = env.step(int(rng.choice([0, 1, 2, 2, 3, 4, 5])))
         graph, types = fast_graphs(obs)
         batches.append(activation_batch(types, np.arange(graph.num_nodes)))
+    return batches
+
+
+def _outputs_and_gradients(policy: MetaPolicy, batches: list, dtype: torch.dtype) -> list:
+    """Logits, values and every parameter's gradient of a fixed loss over ``batches``."""
+    policy.to(dtype)
+    policy.zero_grad()
+    outputs = []
+    for b in batches:
+        x, edge_index, edge_attr, batch = b.to_torch()
+        outputs.append(policy(x.to(dtype), edge_index, edge_attr.to(dtype), batch, b.num_graphs))
+    logits = torch.cat([out[0] for out in outputs])
+    values = torch.cat([out[1] for out in outputs])
+    (logits.square().sum() + values.sum()).backward()
+    return [logits.detach(), values.detach(), *(p.grad.clone() for p in policy.parameters())]
+
+
+@pytest.mark.parametrize("relation_features", [False, True])
+def test_compiled_gatv2_matches_torch_geometric_to_float32_rounding(
+    relation_features: bool,
+) -> None:
+    """The compiled kernels' layers (the default) against torch-geometric's GATv2Conv
+    in float64, outputs and every parameter's gradient, on real activated graphs:
+    within float32 rounding of the exact figures, as torch's own float32 layers are.
+    (They add in another order than torch's, so they are not held to torch's float32
+    bits; both sit within a few millionths of each tensor's largest entry.)"""
+    batches = _real_activated_graphs(7, 60)
+    policy = scaled_meta_policy(2, relation_features=relation_features)
+    policy.fused = False
+    exact = _outputs_and_gradients(policy, batches, torch.float64)
+    policy.fused, policy.compiled = True, True
+    compiled = _outputs_and_gradients(policy, batches, torch.float32)
+    policy.compiled = False
+    torch_float32 = _outputs_and_gradients(policy, batches, torch.float32)
+    for reference, ours, theirs in zip(exact, compiled, torch_float32):
+        scale = float(reference.abs().max())
+        error = float((ours.double() - reference).abs().max())
+        torch_error = float((theirs.double() - reference).abs().max())
+        assert error <= 2e-5 * scale, (error, scale)
+        assert error <= 3 * torch_error + 1e-7 * scale, (error, torch_error)
+
+
+@pytest.mark.parametrize("relation_features", [False, True])
+def test_fused_gatv2_matches_torch_geometric_with_gradients(relation_features: bool) -> None:
+    """torch's fused layers (``compiled = False``): outputs and every parameter's
+    gradient equal torch-geometric's GATv2Conv on real activated graphs (explore's
+    self-loop on the agent included), both in float32, the same sums."""
+    policy = scaled_meta_policy(2, relation_features=relation_features)
+    policy.compiled = False
+    batches = _real_activated_graphs(7, 60)
     results = []
     for fused in (False, True):
         policy.fused = fused
-        policy.zero_grad()
-        outputs = [policy(*b.to_torch(), b.num_graphs) for b in batches]
-        logits = torch.cat([out[0] for out in outputs])
-        values = torch.cat([out[1] for out in outputs])
-        (logits.square().sum() + values.sum()).backward()
-        results.append([logits.detach(), values.detach(), *(p.grad for p in policy.parameters())])
+        results.append(_outputs_and_gradients(policy, batches, torch.float32))
     for reference, fused in zip(*results):
         torch.testing.assert_close(fused, reference, rtol=1e-4, atol=1e-4)
+
+
+def test_compiled_gatv2_gradient_is_the_derivative() -> None:
+    """The kernels' hand-written backward, checked against finite differences in
+    float64 (``gradcheck``) for every input with a gradient: the layer's input
+    through ``lin_l``, ``lin_edge``, ``att`` and the bias. Edges include a target
+    with several sources, self-loops with mean attributes and negative messages,
+    so every branch of the leaky ReLU and the softmax's Jacobian is exercised."""
+    from kix_cli.knowledge.gatv2 import GATv2Layer
+    from kix_cli.knowledge.gatv2_kernels import compiled_gatv2
+    from kix_cli.knowledge.metapolicy import _with_mean_self_loops
+
+    torch.manual_seed(3)
+    layer = GATv2Layer(5, 3, heads=2, edge_dim=4).double()
+    with torch.no_grad():
+        for p in layer.parameters():
+            p.mul_(3.0)
+    edge_index = torch.tensor([[0, 0, 0, 1, 2, 3, 4, 1], [1, 2, 3, 2, 1, 0, 0, 4]])
+    edge_attr = torch.nn.functional.one_hot(torch.tensor([0, 1, 2, 3, 0, 1, 2, 3]), 4).double()
+    src, dst, attr = _with_mean_self_loops(5, edge_index, edge_attr)
+    x = torch.randn(5, 5, dtype=torch.float64, requires_grad=True)
+    lin_l, lin_edge = layer.lin_l, layer.lin_edge
+    parameters = (lin_l.weight, lin_l.bias, lin_edge.weight, layer.att, layer.bias)
+
+    out = compiled_gatv2(layer, x, src, dst, attr)
+    assert (out < 0).any() and (out > 0).any()
+    assert torch.autograd.gradcheck(
+        lambda x: compiled_gatv2(layer, x, src, dst, attr), (x,), eps=1e-6, atol=1e-6
+    )
+    # and the parameters' gradients against torch's fused layer, in float64
+    from kix_cli.knowledge.metapolicy import fused_gatv2
+
+    grads = []
+    for layer_fn in (fused_gatv2, compiled_gatv2):
+        layer.zero_grad()
+        x.grad = None
+        (layer_fn(layer, x, src, dst, attr) * torch.linspace(-1, 2, 6)).sum().backward()
+        grads.append([x.grad.clone(), *(p.grad.clone() for p in parameters)])
+    for reference, compiled in zip(*grads):
+        torch.testing.assert_close(compiled, reference, rtol=1e-10, atol=1e-10)
 
 
 def test_every_setting_has_one_help_string() -> None:

@@ -18,6 +18,7 @@ import torch
 from torch import nn
 
 from kix_cli.knowledge.gatv2 import GATv2Layer, add_pool, reference_gatv2
+from kix_cli.knowledge.gatv2_kernels import compiled_gatv2
 from kix_cli.knowledge.graphs import ACTIVATED, CARRYING, RELATIONS, TYPE_FEATURES
 
 META_ARCH = "kix-gatv2"
@@ -178,6 +179,11 @@ class MetaPolicy(nn.Module):
     #: parameters) instead of torch-geometric's ``GATv2Conv`` message passing. False
     #: runs that reference (it imports torch-geometric), which a test compares it with.
     fused: bool = True
+    #: Run each fused layer's attention and its gradient in the numba kernels of
+    #: :func:`~kix_cli.knowledge.gatv2_kernels.compiled_gatv2` (about half the time
+    #: of PPO's update on Task 0); False computes it with torch operations
+    #: (:func:`fused_gatv2`), which agree to float32 rounding (tested).
+    compiled: bool = True
 
     def forward(
         self,
@@ -191,8 +197,9 @@ class MetaPolicy(nn.Module):
             x = torch.cat([x, *_relation_counts(x.shape[0], edge_index, edge_attr)], dim=1)
         if self.fused:
             edges = _with_mean_self_loops(x.shape[0], edge_index, edge_attr)
-            h = nn.functional.elu(fused_gatv2(self.gat1, x, *edges))
-            h = nn.functional.elu(fused_gatv2(self.gat2, h, *edges))
+            layer = compiled_gatv2 if self.compiled else fused_gatv2
+            h = nn.functional.elu(layer(self.gat1, x, *edges))
+            h = nn.functional.elu(layer(self.gat2, h, *edges))
         else:
             h = nn.functional.elu(reference_gatv2(self.gat1, x, edge_index, edge_attr))
             h = nn.functional.elu(reference_gatv2(self.gat2, h, edge_index, edge_attr))
