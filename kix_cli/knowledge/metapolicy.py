@@ -197,7 +197,8 @@ class MetaPolicy(nn.Module):
             x = torch.cat([x, *_relation_counts(x.shape[0], edge_index, edge_attr)], dim=1)
         if self.fused:
             edges = _with_mean_self_loops(x.shape[0], edge_index, edge_attr)
-            layer = compiled_gatv2 if self.compiled else fused_gatv2
+            # the kernels read CPU memory; a module moved to another device runs torch's
+            layer = compiled_gatv2 if self.compiled and x.device.type == "cpu" else fused_gatv2
             h = nn.functional.elu(layer(self.gat1, x, *edges))
             h = nn.functional.elu(layer(self.gat2, h, *edges))
         else:
