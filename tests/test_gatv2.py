@@ -85,3 +85,45 @@ def test_building_and_running_an_agent_does_not_import_torch_geometric() -> None
         [sys.executable, "-c", code], capture_output=True, text=True, check=True
     )
     assert result.stdout.strip() == "False"
+
+
+def test_compiled_gatv2_gradient_is_the_derivative() -> None:
+    """The kernels' hand-written backward against finite differences in float64
+    (``gradcheck``), for every input with a gradient: the layer's input and
+    ``lin_l`` (through torch's ``Linear``), ``lin_edge``, ``att`` and the bias. The
+    edges include a target with several sources, self-loops with mean attributes and
+    negative messages, so both branches of the leaky ReLU and the softmax's Jacobian
+    count. Then the layer's output and gradients against torch's fused layer."""
+    from kix_cli.knowledge.gatv2_kernels import _GATv2Attention, compiled_gatv2
+    from kix_cli.knowledge.metapolicy import _with_mean_self_loops, fused_gatv2
+
+    torch.manual_seed(3)
+    layer = GATv2Layer(5, 3, heads=2, edge_dim=4).double()
+    with torch.no_grad():
+        for p in layer.parameters():
+            p.mul_(3.0)
+    edge_index = torch.tensor([[0, 0, 0, 1, 2, 3, 4, 1], [1, 2, 3, 2, 1, 0, 0, 4]])
+    edge_attr = torch.nn.functional.one_hot(torch.tensor([0, 1, 2, 3, 0, 1, 2, 3]), 4).double()
+    src, dst, attr = _with_mean_self_loops(5, edge_index, edge_attr)
+    x = torch.randn(5, 5, dtype=torch.float64, requires_grad=True)
+    lin_l, lin_edge = layer.lin_l, layer.lin_edge
+    parameters = (lin_l.weight, lin_l.bias, lin_edge.weight, layer.att, layer.bias)
+
+    def attention(x, weight, bias, edge_weight, att, out_bias):
+        h = torch.nn.functional.linear(x, weight, bias)
+        return _GATv2Attention.apply(h, edge_weight, att, out_bias, attr, src, dst, 0.2, 2)
+
+    inputs = (x, *(p.detach().clone().requires_grad_() for p in parameters))
+    out = attention(*inputs)
+    assert (out < 0).any() and (out > 0).any()
+    assert torch.autograd.gradcheck(attention, inputs, eps=1e-6, atol=1e-6)
+
+    grads = []
+    for layer_fn in (fused_gatv2, compiled_gatv2):
+        layer.zero_grad()
+        x.grad = None
+        out = layer_fn(layer, x, src, dst, attr)
+        (out * torch.linspace(-1, 2, 6)).sum().backward()
+        grads.append([out.detach(), x.grad.clone(), *(p.grad.clone() for p in parameters)])
+    for reference, compiled in zip(*grads):
+        torch.testing.assert_close(compiled, reference, rtol=1e-10, atol=1e-10)

@@ -745,46 +745,6 @@ def test_fused_gatv2_matches_torch_geometric_with_gradients(relation_features: b
         torch.testing.assert_close(fused, reference, rtol=1e-4, atol=1e-4)
 
 
-def test_compiled_gatv2_gradient_is_the_derivative() -> None:
-    """The kernels' hand-written backward, checked against finite differences in
-    float64 (``gradcheck``) for every input with a gradient: the layer's input
-    through ``lin_l``, ``lin_edge``, ``att`` and the bias. Edges include a target
-    with several sources, self-loops with mean attributes and negative messages,
-    so every branch of the leaky ReLU and the softmax's Jacobian is exercised."""
-    from kix_cli.knowledge.gatv2 import GATv2Layer
-    from kix_cli.knowledge.gatv2_kernels import compiled_gatv2
-    from kix_cli.knowledge.metapolicy import _with_mean_self_loops
-
-    torch.manual_seed(3)
-    layer = GATv2Layer(5, 3, heads=2, edge_dim=4).double()
-    with torch.no_grad():
-        for p in layer.parameters():
-            p.mul_(3.0)
-    edge_index = torch.tensor([[0, 0, 0, 1, 2, 3, 4, 1], [1, 2, 3, 2, 1, 0, 0, 4]])
-    edge_attr = torch.nn.functional.one_hot(torch.tensor([0, 1, 2, 3, 0, 1, 2, 3]), 4).double()
-    src, dst, attr = _with_mean_self_loops(5, edge_index, edge_attr)
-    x = torch.randn(5, 5, dtype=torch.float64, requires_grad=True)
-    lin_l, lin_edge = layer.lin_l, layer.lin_edge
-    parameters = (lin_l.weight, lin_l.bias, lin_edge.weight, layer.att, layer.bias)
-
-    out = compiled_gatv2(layer, x, src, dst, attr)
-    assert (out < 0).any() and (out > 0).any()
-    assert torch.autograd.gradcheck(
-        lambda x: compiled_gatv2(layer, x, src, dst, attr), (x,), eps=1e-6, atol=1e-6
-    )
-    # and the parameters' gradients against torch's fused layer, in float64
-    from kix_cli.knowledge.metapolicy import fused_gatv2
-
-    grads = []
-    for layer_fn in (fused_gatv2, compiled_gatv2):
-        layer.zero_grad()
-        x.grad = None
-        (layer_fn(layer, x, src, dst, attr) * torch.linspace(-1, 2, 6)).sum().backward()
-        grads.append([x.grad.clone(), *(p.grad.clone() for p in parameters)])
-    for reference, compiled in zip(*grads):
-        torch.testing.assert_close(compiled, reference, rtol=1e-10, atol=1e-10)
-
-
 def test_every_setting_has_one_help_string() -> None:
     """--print-config documents each setting from the docstring under its field."""
     from kix_cli.learning.config import TrainConfig

@@ -651,18 +651,21 @@ class KixRunner:
             target = self._grids.object_id(i, decision.target_id)
         interaction = self.interactions[decision.interaction]
         phases = [interaction]
+        state = None
         if self.variant == "kix-r":
             state = self._state(i, target)
             if not (state.target_in_front or state.target_carried):
                 phases.insert(0, "reach")
         attempt = Attempt(decision=decision, target=target, phases=phases)
         self.attempts[i] = attempt
-        self._begin_phase(i)
+        self._begin_phase(i, state)
 
-    def _begin_phase(self, i: int) -> None:
+    def _begin_phase(self, i: int, now: InteractionState | None = None) -> None:
+        """Start the attempt's current phase; ``now``: the target's snapshot taken
+        at this very moment (no step since), which is what the phase starts from."""
         attempt = self.attempts[i]
         name = attempt.phases[attempt.phase]
-        attempt.before = self._state(i, attempt.target)
+        attempt.before = now if now is not None else self._state(i, attempt.target)
         attempt.steps = 0
         attempt.segment = Segment(name, record=self.record_segments(name), env=i)
         self.skill_attempts[name] += 1
@@ -723,7 +726,10 @@ class KixRunner:
             self.skill_successes[name] += 1
         if succeeded and attempt.phase + 1 < len(attempt.phases) and not ended:
             attempt.phase += 1
-            self._begin_phase(i)
+            # A snapshot depends on the previous one only through the target's last
+            # known cell, once it has left the grid: with the target in the grid,
+            # ``after`` is the fresh snapshot the next phase starts from.
+            self._begin_phase(i, after if after.target_pos is not None else None)
             return
         # The attempt is over: hand its status to the meta level.
         interaction = attempt.phases[-1]
