@@ -21,7 +21,9 @@ kernels, so its gradient (and the gradient into the layer below) is autograd's.
 Not bit for bit :func:`fused_gatv2`: the kernels add in another order (per edge, one
 after another, where torch's ``index_add_`` and matmuls block and vectorise), so
 outputs and gradients agree to float32 rounding, which ``tests/test_learning.py``
-checks, beside a float64 ``gradcheck`` of the hand-written backward. Acting does not
+checks on real graphs; ``tests/test_gatv2.py`` holds the hand-written backward to a
+float64 ``gradcheck``. (The slope and the softmax's 1e-16 are Python floats, so those
+products and sums are made in float64 and rounded as they are stored.) Acting does not
 use them: :mod:`~kix_cli.knowledge.metapolicy_numpy` has its own kernels, held bit for
 bit to its numpy reference.
 """
