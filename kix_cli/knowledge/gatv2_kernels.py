@@ -38,21 +38,27 @@ import torch
 
 
 @numba.njit(cache=True, nogil=True)
-def _leaky_messages(
+def _attention_forward(
     h: np.ndarray,
     attr: np.ndarray,
     edge_weight_t: np.ndarray,
+    att: np.ndarray,
+    bias: np.ndarray,
     src: np.ndarray,
     dst: np.ndarray,
     slope: float,
-) -> np.ndarray:
-    """(E, C) each edge's ``leaky(h[src] + h[dst] + attr @ W_edge.T)``, ``h = lin_l(x)``
+    heads: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(out (N, C), alpha (E, H), leaky(m) (E, C)) of one layer, ``h = lin_l(x)``
     given; ``edge_weight_t`` is ``lin_edge.weight`` transposed, (relations, C)."""
+    nodes, width = h.shape
     edges, relations = attr.shape
-    width = h.shape[1]
+    dim = width // heads
     zero = np.zeros(1, h.dtype)[0]
     negative_slope = zero + slope
     activated = np.empty((edges, width), dtype=h.dtype)
+    alpha = np.empty((edges, heads), dtype=h.dtype)
+    peak = np.full((nodes, heads), -np.inf, dtype=h.dtype)
     for e in range(edges):
         s, t = src[e], dst[e]
         row = activated[e]
@@ -66,86 +72,32 @@ def _leaky_messages(
         for c in range(width):
             m = (h[s, c] + h[t, c]) + row[c]
             row[c] = m if m > 0 else negative_slope * m
-    return activated
-
-
-@numba.njit(cache=True, nogil=True)
-def _less_peak(scores: np.ndarray, dst: np.ndarray, nodes: int) -> np.ndarray:
-    """``scores`` (E, H), in place, less the largest score among its target's edges."""
-    edges, heads = scores.shape
-    peak = np.full((nodes, heads), -np.inf, dtype=scores.dtype)
-    for e in range(edges):
-        t = dst[e]
         for k in range(heads):
-            if scores[e, k] > peak[t, k]:
-                peak[t, k] = scores[e, k]
-    for e in range(edges):
-        t = dst[e]
-        for k in range(heads):
-            scores[e, k] -= peak[t, k]
-    return scores
-
-
-@numba.njit(cache=True, nogil=True)
-def _aggregate(
-    weight: np.ndarray, h: np.ndarray, bias: np.ndarray, src: np.ndarray, dst: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """(out (N, C), alpha (E, H)) from the exponentiated scores ``weight`` (turned
-    into alpha in place): the softmax's totals per target, then ``out[dst] += alpha *
-    h[src]`` per head, plus the bias."""
-    nodes, width = h.shape
-    edges, heads = weight.shape
-    dim = width // heads
-    zero = np.zeros(1, h.dtype)[0]
+            score = zero
+            for c in range(k * dim, (k + 1) * dim):
+                score += row[c] * att[c]
+            alpha[e, k] = score
+            if score > peak[t, k]:
+                peak[t, k] = score
     total = np.zeros((nodes, heads), dtype=h.dtype)
     for e in range(edges):
         t = dst[e]
         for k in range(heads):
-            total[t, k] += weight[e, k]
+            weight = np.exp(alpha[e, k] - peak[t, k])
+            alpha[e, k] = weight
+            total[t, k] += weight
     tiny = zero + 1e-16
     out = np.zeros((nodes, width), dtype=h.dtype)
     for e in range(edges):
         s, t = src[e], dst[e]
         for k in range(heads):
-            a = weight[e, k] / (total[t, k] + tiny)
-            weight[e, k] = a
+            a = alpha[e, k] / (total[t, k] + tiny)
+            alpha[e, k] = a
             for c in range(k * dim, (k + 1) * dim):
                 out[t, c] += a * h[s, c]
     for i in range(nodes):
         for c in range(width):
             out[i, c] += bias[c]
-    return out, weight
-
-
-def _head_columns(att: np.ndarray, heads: int) -> np.ndarray:
-    """(C, H): ``att`` per head in its own column, zeros elsewhere, so that
-    ``leaky @ _head_columns(att)`` is every edge's per-head score in one matmul."""
-    width = att.shape[0]
-    dim = width // heads
-    columns = np.zeros((width, heads), dtype=att.dtype)
-    for k in range(heads):
-        columns[k * dim : (k + 1) * dim, k] = att[k * dim : (k + 1) * dim]
-    return columns
-
-
-def _attention_forward(
-    h: np.ndarray,
-    attr: np.ndarray,
-    edge_weight_t: np.ndarray,
-    att: np.ndarray,
-    bias: np.ndarray,
-    src: np.ndarray,
-    dst: np.ndarray,
-    slope: float,
-    heads: int,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(out (N, C), alpha (E, H), leaky(m) (E, C)) of one layer. The per-head scores
-    are one BLAS matmul (a per-edge sum of 16 products is a chain of dependent
-    additions, most of the messages' time in a loop) and the exponentials numpy's
-    vectorised ``exp``."""
-    activated = _leaky_messages(h, attr, edge_weight_t, src, dst, slope)
-    scores = _less_peak(activated @ _head_columns(att, heads), dst, h.shape[0])
-    out, alpha = _aggregate(np.exp(scores), h, bias, src, dst)
     return out, alpha, activated
 
 
