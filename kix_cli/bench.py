@@ -275,7 +275,11 @@ def eval_sps(seconds: float, envs: int = 64, seed: int = EVAL_SEED) -> float:
 
 
 #: How many measurements :func:`run_bench` makes (what ``on_measure`` counts up to).
-MEASUREMENTS = 4 + 8 + len(WORKLOADS) + 1
+MEASUREMENTS = 4 + 8 + len(WORKLOADS) + 1 + 1  # ... and raw minigrid again, at the end
+#: How far raw minigrid's rate may move between the run's start and end before
+#: ``kix bench`` warns that its ratios moved with it (this machine's own noise
+#: between runs is about 10%).
+RAW_DRIFT_WARNING = 0.1
 
 
 def run_bench(
@@ -295,10 +299,15 @@ def run_bench(
     is long, so a short share is noisier). The two-worker and overlapped rows (the
     workloads with ``overlap`` among them) collect in Ray actors; a Ray this process
     has not already joined is started for them and shut down after them.
+
+    Raw minigrid is measured first, and every ratio divides by that; it is measured
+    again last (``raw_minigrid_sps_end``, one share), so a run says when the
+    machine's own speed moved while it ran (``raw_minigrid_end_vs_start``), which
+    changes every ratio measured since by as much.
     """
     if seconds <= 0:
         raise ValueError("seconds must be positive")
-    share = seconds / (4 + 2 * (8 + len(WORKLOADS) + 1))
+    share = seconds / (4 + 2 * (8 + len(WORKLOADS) + 1) + 1)
 
     def measure(name: str, run: Callable[[], Any]) -> Any:
         if on_measure is not None:
@@ -347,10 +356,12 @@ def run_bench(
     workloads = {name: workloads[name] for name in WORKLOADS}  # the table's order
     workloads["base"] = trained["base"]
     evaluation = measure(f"kix eval {EVAL_CKPT}", lambda: eval_sps(2 * share))
+    raw_end = measure("raw minigrid, again", lambda: raw_minigrid_sps(share))
     return {
         "env_id": ENV_ID,
         "seconds": seconds,
         "raw_minigrid_sps": raw,
+        "raw_minigrid_sps_end": raw_end,
         "kix_env_sps": kix,
         "kix_env_uncached_sps": uncached,
         "reference_env_sps": reference,
@@ -376,6 +387,7 @@ def run_bench(
             },
             **{f"workload_{name}_vs_raw": _ratio(fps, raw) for name, fps in workloads.items()},
             "eval_kix-r_task0_vs_raw": evaluation / raw,
+            "raw_minigrid_end_vs_start": raw_end / raw,
         },
     }
 
@@ -408,6 +420,7 @@ def _ratio(fps: float | None, raw: float) -> float | None:
 __all__ = [
     "ENV_ID",
     "MEASUREMENTS",
+    "RAW_DRIFT_WARNING",
     "WIDE",
     "WIDE_META_EXP_SIZE",
     "WORKLOADS",

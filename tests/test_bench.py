@@ -45,7 +45,13 @@ def test_run_bench_reports_every_measurement(bench_run):
     # kix bench's progress: one call as each measurement starts, each with its own name
     assert len(started) == MEASUREMENTS == len(set(started))
     assert result["env_id"] == ENV_ID
-    for key in ("raw_minigrid_sps", "kix_env_sps", "kix_env_uncached_sps", "reference_env_sps"):
+    for key in (
+        "raw_minigrid_sps",
+        "raw_minigrid_sps_end",
+        "kix_env_sps",
+        "kix_env_uncached_sps",
+        "reference_env_sps",
+    ):
         assert math.isfinite(result[key]) and result[key] > 0, key
     assert 0 <= result["graph_cache_hit_rate"] <= 1
     ratios = result["ratios"]
@@ -64,7 +70,11 @@ def test_run_bench_reports_every_measurement(bench_run):
         *(f"workload_{name}_vs_raw" for name in bench.WORKLOADS),
         "workload_base_vs_raw",
         "eval_kix-r_task0_vs_raw",
+        "raw_minigrid_end_vs_start",
     }
+    assert ratios["raw_minigrid_end_vs_start"] == pytest.approx(
+        result["raw_minigrid_sps_end"] / result["raw_minigrid_sps"]
+    )
     assert result["eval_sps"] > 0
     workloads = result["workload_fps"]
     assert set(workloads) == {
@@ -150,6 +160,7 @@ def test_without_ray_the_actor_rows_are_not_measured(monkeypatch):
     result = {
         "env_id": ENV_ID,
         "raw_minigrid_sps": 100.0,
+        "raw_minigrid_sps_end": 80.0,
         "kix_env_sps": 50.0,
         "kix_env_uncached_sps": 40.0,
         "reference_env_sps": 10.0,
@@ -185,6 +196,9 @@ def test_without_ray_the_actor_rows_are_not_measured(monkeypatch):
     assert shown.exit_code == 0, shown.output
     # off a terminal the progress is plain lines on stderr, ending at every measurement
     assert f"{bench.MEASUREMENTS}/{bench.MEASUREMENTS} measurements" in shown.stderr
+    # raw minigrid fell by a fifth between the start and the end: said, with a warning
+    assert "raw minigrid 100 steps/s at the start, 80 at the end (0.80x)" in shown.stderr
+    assert "the machine's speed moved during the run" in shown.stderr
     rows = [line for line in shown.stdout.splitlines() if "Ray actor" in line]
     assert len(rows) == 7 and all("needs the ray extra" in row for row in rows)
     wide = [line for line in shown.stdout.splitlines() if "--envs 64 --set meta_exp_size=2" in line]

@@ -25,7 +25,13 @@ def bench_command(
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON on stdout.")] = False,
 ) -> None:
     """Measure environment and training throughput against raw minigrid, in one run."""
-    from kix_cli.bench import MEASUREMENTS, WIDE, WIDE_META_EXP_SIZE, run_bench
+    from kix_cli.bench import (
+        MEASUREMENTS,
+        RAW_DRIFT_WARNING,
+        WIDE,
+        WIDE_META_EXP_SIZE,
+        run_bench,
+    )
     from kix_cli.cli.display import progress
 
     # Progress like every long command: a live bar on a terminal, plain lines otherwise.
@@ -92,3 +98,13 @@ def bench_command(
             table.add_row(name, f"{sps:,.0f}", f"{sps / raw:.2f}x")
     Console().print(table)
     stderr().print(f"graph cache hit rate {result['graph_cache_hit_rate']:.0%}")
+    end = result.get("raw_minigrid_sps_end")
+    if end is not None:
+        drift = end / raw
+        line = f"raw minigrid {raw:,.0f} steps/s at the start, {end:,.0f} at the end ({drift:.2f}x)"
+        if abs(drift - 1) > RAW_DRIFT_WARNING:
+            line += (
+                ": the machine's speed moved during the run, and the ratios with it;"
+                " compare rows measured side by side, or run again"
+            )
+        stderr().print(line)
