@@ -274,8 +274,13 @@ def eval_sps(seconds: float, envs: int = 64, seed: int = EVAL_SEED) -> float:
         torch.set_num_threads(before)
 
 
+# run_bench's measurements of one share (raw minigrid, the three env paths, raw
+# minigrid again at the end) and of two (the eight training rows, the workloads and
+# the evaluation).
+_ONE_SHARE = 5
+_TWO_SHARES = 8 + len(WORKLOADS) + 1
 #: How many measurements :func:`run_bench` makes (what ``on_measure`` counts up to).
-MEASUREMENTS = 4 + 8 + len(WORKLOADS) + 1 + 1  # ... and raw minigrid again, at the end
+MEASUREMENTS = _ONE_SHARE + _TWO_SHARES
 #: How far raw minigrid's rate may move between the run's start and end before
 #: ``kix bench`` warns that its ratios moved with it (this machine's own noise
 #: between runs is about 10%).
@@ -307,7 +312,7 @@ def run_bench(
     """
     if seconds <= 0:
         raise ValueError("seconds must be positive")
-    share = seconds / (4 + 2 * (8 + len(WORKLOADS) + 1) + 1)
+    share = seconds / (_ONE_SHARE + 2 * _TWO_SHARES)
 
     def measure(name: str, run: Callable[[], Any]) -> Any:
         if on_measure is not None:

@@ -98,13 +98,12 @@ def bench_command(
             table.add_row(name, f"{sps:,.0f}", f"{sps / raw:.2f}x")
     Console().print(table)
     stderr().print(f"graph cache hit rate {result['graph_cache_hit_rate']:.0%}")
-    end = result.get("raw_minigrid_sps_end")
-    if end is not None:
-        drift = end / raw
-        line = f"raw minigrid {raw:,.0f} steps/s at the start, {end:,.0f} at the end ({drift:.2f}x)"
-        if abs(drift - 1) > RAW_DRIFT_WARNING:
-            line += (
-                ": the machine's speed moved during the run, and the ratios with it;"
-                " compare rows measured side by side, or run again"
-            )
-        stderr().print(line)
+    end = result["raw_minigrid_sps_end"]
+    drift = end / raw
+    line = f"raw minigrid {raw:,.0f} steps/s at the start, {end:,.0f} at the end ({drift:.2f}x)"
+    if abs(drift - 1) > RAW_DRIFT_WARNING:
+        line += (
+            ": the machine's speed moved during the run, and the ratios with it;"
+            " compare rows measured side by side, or run again"
+        )
+    stderr().print(line)

@@ -180,8 +180,8 @@ class MetaPolicy(nn.Module):
     #: runs that reference (it imports torch-geometric), which a test compares it with.
     fused: bool = True
     #: Run each fused layer's attention and its gradient in the numba kernels of
-    #: :func:`~kix_cli.knowledge.gatv2_kernels.compiled_gatv2` (about half the time
-    #: of PPO's update on Task 0); False computes it with torch operations
+    #: :func:`~kix_cli.knowledge.gatv2_kernels.compiled_gatv2` (PPO's update on Task
+    #: 0 a quarter to a third shorter); False computes it with torch operations
     #: (:func:`fused_gatv2`), which agree to float32 rounding (tested).
     compiled: bool = True
 
