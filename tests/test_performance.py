@@ -8,6 +8,7 @@ fixed seeds. Speed itself is ``kix bench``'s business, never asserted here.
 from __future__ import annotations
 
 import os
+import platform
 import subprocess
 import sys
 import types
@@ -117,11 +118,27 @@ def test_compiled_elu_is_numpys_bit_for_bit() -> None:
     assert np.array_equal(elu(x).view(np.int32), expected)
     assert np.array_equal(elu(x.astype(np.float64)), numpy_elu(x.astype(np.float64)), True)
     assert np.array_equal(elu(x[:, ::2]).view(np.int32), numpy_elu(x[:, ::2]).view(np.int32))
+    from numpy._core._multiarray_umath import __cpu_features__
+
+    if platform.libc_ver()[0] == "glibc" and platform.machine() == "x86_64":
+        # numpy calls glibc's expm1f unless it has AVX-512 loops of its own; the
+        # kernel is glibc's algorithm, so here its probe must find no difference
+        assert kernel_agrees() or __cpu_features__.get("AVX512_SKX", False)
     if kernel_agrees():
         out = np.empty_like(x)
         _elu_float32(x.reshape(-1), out.reshape(-1))
         assert np.array_equal(out.view(np.int32), expected)
         assert not np.signbit(out[0, 1])  # -0.0 becomes +0.0, as np.minimum makes it
+        # a stride through all 2**32 bit patterns, and each side of glibc's expm1f
+        # range boundaries (the kernel selects between its ranges' results)
+        sweep = np.arange(0, 2**32, 4093, dtype=np.uint64).astype(np.uint32)
+        bounds = np.array([0x33000000, 0x3EB17218, 0x3F851592, 0x4195B844, 0x42B17218])
+        near = (bounds[:, None] + np.arange(-300, 301)).ravel().astype(np.uint32)
+        values = np.concatenate([sweep, near, near | np.uint32(0x80000000)]).view(np.float32)
+        out = np.empty_like(values)
+        _elu_float32(values, out)
+        with np.errstate(invalid="ignore"):
+            assert np.array_equal(out.view(np.int32), numpy_elu(values).view(np.int32))
 
 
 def test_focus_rows_are_np_add_at_bit_for_bit() -> None:
