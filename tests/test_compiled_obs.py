@@ -27,11 +27,12 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import pytest
+from kix_registry.manager import discover
 from kix_registry.state import InteractionState, ObjectInfo
 from minigrid.core.constants import OBJECT_TO_IDX
 from minigrid.core.world_object import Ball, Box, Door, Key
 
-from kix_cli.envs import compiled_obs
+from kix_cli.envs import compiled_judge, compiled_obs
 from kix_cli.envs.catalog import make_env
 from kix_cli.envs.compiled_obs import SNAPSHOT_FIELDS
 from kix_cli.envs.compiled_step import CompiledGrids
@@ -160,19 +161,23 @@ def _play(ticks: int, seed: int) -> Counter[str]:
             pairs += [(n, target) for target in wanted]
             current[n] = now
         before = [last[n].get(target) for n, target in pairs]
-        got = compiled.interaction_states(
+        rows = compiled.snapshots(
             [n for n, _ in pairs], [t for _, t in pairs], [b[0] if b else None for b in before]
         )
+        got = compiled.states_of(rows)
         last = [{} for _ in refs]
-        for (n, target), state, previous in zip(pairs, got, before):
+        judged: list[_Judged] = []
+        for (n, target), state, previous, row in zip(pairs, got, before, rows):
             obj = compiled.objects(n)[target]
             expected = InteractionState.from_env(refs[n], obj, previous[1] if previous else None)
             assert state == expected, f"{names[n]} env {n} tick {tick} target {target}"
-            last[n][target] = (state, expected)
+            last[n][target] = (state, expected, row)
             if previous is not None:
                 _events(previous[1], expected, seen)
+                judged.append((previous, expected, row, obj))
             seen["target carried"] += state.target_carried
             seen["target in front"] += state.target_in_front
+        _judge_as_the_skills(judged, seen)
         for n, ref in enumerate(refs):
             _, reward, terminated, truncated, _ = steps[n]
             obs = play.end(n, reward, terminated, truncated, result.goal_moved[n], seen)
@@ -185,6 +190,31 @@ def _play(ticks: int, seed: int) -> Counter[str]:
                 last[n], current[n] = {}, []
                 identities[n] = int(compiled.next_identity[n])
     return seen
+
+
+_SKILLS = {name: entry.skill for name, entry in discover().skills.items()}
+
+
+# (the previous (state, expected, row), the expected snapshot, its row, the target)
+_Judged = tuple[tuple[Any, InteractionState, np.ndarray], InteractionState, np.ndarray, Any]
+
+
+def _judge_as_the_skills(judged: list[_Judged], seen: Counter[str]) -> None:
+    """The compiled success tests (and "target gone") equal each built-in skill's own
+    ``succeeded`` (and ``target_gone``) on every pair of consecutive snapshots."""
+    if not judged:
+        return
+    before = np.stack([previous[2] for previous, _, _, _ in judged])
+    after = np.stack([row for _, _, row, _ in judged])
+    for name, skill in _SKILLS.items():
+        kind = CompiledGrids.judge_kind(skill)
+        assert kind != compiled_judge.PYTHON, name  # every built-in skill is compiled
+        succeeded, gone = CompiledGrids.judge([kind] * len(judged), before, after)
+        for q, (previous, expected, _, obj) in enumerate(judged):
+            own = skill.succeeded(previous[1], expected, obj)
+            assert succeeded[q] == own, (name, previous[1], expected)
+            assert gone[q] == expected.target_gone, (name, expected)
+            seen[f"{name} succeeded"] += own
 
 
 _EVENTS = (
@@ -205,6 +235,7 @@ _EVENTS = (
     "truncated",
     "reset",
     "goal moved",
+    *(f"{name} succeeded" for name in _SKILLS),
 )
 
 

@@ -58,7 +58,7 @@ from minigrid.core.world_object import Ball, Box, Door, Floor, Goal, Key, Lava, 
 from minigrid.envs.obstructedmaze import ObstructedMazeEnv
 from minigrid.minigrid_env import MiniGridEnv
 
-from kix_cli.envs import compiled_obs
+from kix_cli.envs import compiled_judge, compiled_obs
 from kix_cli.envs.compiled_view import _observe
 from kix_cli.envs.fast_view import PAD, FastObservationWrapper
 from kix_cli.envs.tasks import MovingGoalTask
@@ -811,6 +811,29 @@ class CompiledGrids:
         """``InteractionState.from_env(env, target, previous)`` for every pair of
         environment and target object id (see :meth:`snapshots`), from the arrays."""
         return compiled_obs.interaction_states(self.snapshots(envs, targets, previous))
+
+    #: The columns of a snapshot row, by name.
+    SNAPSHOT_COLUMNS: dict[str, int] = {f: k for k, f in enumerate(compiled_obs.SNAPSHOT_FIELDS)}
+
+    @staticmethod
+    def states_of(rows: np.ndarray) -> list[InteractionState]:
+        """Snapshot rows (:meth:`snapshots`) as :class:`InteractionState` objects."""
+        return compiled_obs.interaction_states(
+            np.asarray(rows).reshape(-1, len(compiled_obs.SNAPSHOT_FIELDS))
+        )
+
+    @staticmethod
+    def judge_kind(skill: Any) -> int:
+        """The compiled success test of ``skill`` (0: none, its own methods judge)."""
+        return compiled_judge.kind_of(skill)
+
+    @staticmethod
+    def judge(
+        kinds: np.ndarray | Sequence[int], before: np.ndarray, after: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(succeeded, target gone) of each pair of snapshot rows under its skill's
+        compiled test (:func:`~kix_cli.envs.compiled_judge.judge`)."""
+        return compiled_judge.judge(np.asarray(kinds, dtype=np.int64), before, after)
 
     # ------------------------------------------------------------ read back
     def objects(self, n: int) -> list[Any]:

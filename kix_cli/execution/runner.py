@@ -116,6 +116,8 @@ class Attempt:
     steps: int = 0  # steps of the current phase
     total_steps: int = 0
     before: InteractionState | None = None
+    # A compiled runner's snapshot row of the phase's start, in place of ``before``
+    before_row: np.ndarray | None = None
     segment: Segment = field(default_factory=lambda: Segment(""))
 
 
@@ -281,7 +283,18 @@ class KixRunner:
         # snapshots from the same arrays; minigrid only resets. Attempts' targets are
         # then object ids, not minigrid objects.
         self._grids: Any = engine(self.envs) if engine is not None else None
-        self._after: dict[int, InteractionState] = {}
+        # A compiled runner judges each step from the snapshot rows: per executing
+        # environment, its row and (with the skill's compiled test, kind > 0) whether
+        # the skill succeeded and whether the target is gone.
+        self._after: dict[int, tuple[np.ndarray, bool, bool]] = {}
+        self._judge_kinds: dict[str, int] = {}
+        if self._grids is not None:
+            self._judge_kinds = {name: self._grids.judge_kind(s) for name, s in skills.items()}
+            columns = self._grids.SNAPSHOT_COLUMNS
+            self._row_cell = [columns["cell_x"], columns["cell_y"]]
+            self._row_target_x = columns["target_x"]
+            self._row_in_front = columns["target_in_front"]
+            self._row_carried = columns["target_carried"]
         self._episode_return = np.zeros(n)
         self._meta_return = np.zeros(n)
         self._length = np.zeros(n, dtype=np.int64)
@@ -379,10 +392,15 @@ class KixRunner:
         executing = [i for i in indices if self.attempts[i] is not None]
         if executing:
             attempts = [self.attempts[i] for i in executing]
-            states = grids.interaction_states(
-                executing, [a.target for a in attempts], [a.before for a in attempts]
+            before = np.stack([a.before_row for a in attempts])
+            rows = grids.snapshots(
+                executing, [a.target for a in attempts], before[:, self._row_cell]
             )
-            self._after = dict(zip(executing, states))
+            kinds = [self._judge_kinds[a.phases[a.phase]] for a in attempts]
+            succeeded, gone = grids.judge(kinds, before, rows)
+            self._after = dict(
+                zip(executing, zip(rows, succeeded.tolist(), gone.tolist(), strict=True))
+            )
         # Python floats and bools read once per tick (tolist), not per environment.
         rewards = stepped.reward[indices].tolist()
         terminated = stepped.terminated[indices].tolist()
@@ -392,11 +410,12 @@ class KixRunner:
             for obs, reward, done, cut in zip(observations, rewards, terminated, truncated)
         ]
 
-    def _state(self, i: int, target: Any) -> InteractionState:
-        """The interaction snapshot of ``target`` in environment ``i`` now."""
+    def _state(self, i: int, target: Any) -> InteractionState | np.ndarray:
+        """The interaction snapshot of ``target`` in environment ``i`` now: an
+        InteractionState, or a compiled runner's snapshot row."""
         if self._grids is None:
             return InteractionState.from_env(self.envs[i], target)
-        return self._grids.interaction_states([i], [target])[0]
+        return self._grids.snapshots([i], [target])[0]
 
     def _jobs(self, result: TickResult) -> Generator[Steps[None], None, None]:
         """Each environment's share of one tick, in order, as a generator that
@@ -654,18 +673,26 @@ class KixRunner:
         state = None
         if self.variant == "kix-r":
             state = self._state(i, target)
-            if not (state.target_in_front or state.target_carried):
+            if isinstance(state, InteractionState):
+                reached = state.target_in_front or state.target_carried
+            else:
+                reached = state[self._row_in_front] == 1 or state[self._row_carried] == 1
+            if not reached:
                 phases.insert(0, "reach")
         attempt = Attempt(decision=decision, target=target, phases=phases)
         self.attempts[i] = attempt
         self._begin_phase(i, state)
 
-    def _begin_phase(self, i: int, now: InteractionState | None = None) -> None:
+    def _begin_phase(self, i: int, now: InteractionState | np.ndarray | None = None) -> None:
         """Start the attempt's current phase; ``now``: the target's snapshot taken
         at this very moment (no step since), which is what the phase starts from."""
         attempt = self.attempts[i]
         name = attempt.phases[attempt.phase]
-        attempt.before = now if now is not None else self._state(i, attempt.target)
+        state = now if now is not None else self._state(i, attempt.target)
+        if isinstance(state, InteractionState):
+            attempt.before = state
+        else:
+            attempt.before_row = state
         attempt.steps = 0
         attempt.segment = Segment(name, record=self.record_segments(name), env=i)
         self.skill_attempts[name] += 1
@@ -696,6 +723,22 @@ class KixRunner:
             self._end_episode(i, bool(terminated and reward > 0), result)
         return reward, terminated, truncated, info
 
+    def _judged_by_skill(
+        self,
+        skill: Skill,
+        attempt: Attempt,
+        before: InteractionState,
+        after: InteractionState,
+        ended: bool,
+    ) -> tuple[bool, bool]:
+        """(succeeded, failed) of a step by the skill's own methods."""
+        succeeded = skill.succeeded(before, after, attempt.target)
+        name = attempt.phases[attempt.phase]
+        failed = not succeeded and (
+            ended or skill.failed(before, after, attempt.target, attempt.steps, self._budget(name))
+        )
+        return succeeded, failed
+
     def _execute(self, i: int, action: int, result: TickResult) -> Steps[None]:
         attempt = self.attempts[i]
         name = attempt.phases[attempt.phase]
@@ -703,18 +746,22 @@ class KixRunner:
         reward, terminated, truncated, _ = yield from self._step(i, action, result)
         attempt.steps += 1
         attempt.total_steps += 1
+        ended = terminated or truncated
         if self._grids is None:
             after = InteractionState.from_env(self.envs[i], attempt.target, previous=attempt.before)
+            succeeded, failed = self._judged_by_skill(skill, attempt, attempt.before, after, ended)
+            # A snapshot depends on the previous one only through the target's last
+            # known cell, once it has left the grid: with the target in the grid,
+            # ``after`` is the fresh snapshot the next phase starts from.
+            next_before = after if after.target_pos is not None else None
         else:
-            after = self._after.pop(i)
-        succeeded = skill.succeeded(attempt.before, after, attempt.target)
-        ended = terminated or truncated
-        failed = not succeeded and (
-            ended
-            or skill.failed(
-                attempt.before, after, attempt.target, attempt.steps, self._budget(name)
-            )
-        )
+            row, succeeded, gone = self._after.pop(i)
+            if self._judge_kinds[name]:  # Skill.failed's tests, on the compiled ones
+                failed = not succeeded and (ended or gone or attempt.steps >= self._budget(name))
+            else:  # the skill's own methods, on the rows as InteractionState objects
+                before, after = self._grids.states_of(np.stack([attempt.before_row, row]))
+                succeeded, failed = self._judged_by_skill(skill, attempt, before, after, ended)
+            next_before = row if row[self._row_target_x] >= 0 else None
         segment = attempt.segment
         if segment.record:
             segment.rewards.append(1.0 if succeeded else 0.0)
@@ -726,10 +773,7 @@ class KixRunner:
             self.skill_successes[name] += 1
         if succeeded and attempt.phase + 1 < len(attempt.phases) and not ended:
             attempt.phase += 1
-            # A snapshot depends on the previous one only through the target's last
-            # known cell, once it has left the grid: with the target in the grid,
-            # ``after`` is the fresh snapshot the next phase starts from.
-            self._begin_phase(i, after if after.target_pos is not None else None)
+            self._begin_phase(i, next_before)
             return
         # The attempt is over: hand its status to the meta level.
         interaction = attempt.phases[-1]
