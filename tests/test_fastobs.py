@@ -358,3 +358,20 @@ def test_identity_lookup_matches_reference_wrapper() -> None:
         assert (twin.type, twin.color, twin.cur_pos) == (obj.type, obj.color, obj.cur_pos)
         assert ref.identity_of(twin) == identity
     assert fast.object_of(999) is None and ref.object_of(999) is None
+
+
+def test_fast_graphs_reject_an_encoding_with_no_node() -> None:
+    """A visible object cell (or the carried one) whose colour or state no node has
+    is an error naming the cell's encoding, as in the Python passes."""
+    image = np.zeros((7, 7, 3), dtype=np.uint8)
+    ids = np.zeros((7, 7), dtype=np.int64)
+    image[2, 3] = (4, 0, 7)  # a door with state 7
+    ids[2, 3] = 5
+    with pytest.raises(KeyError, match=r"\(4, 0, 7\)"):
+        fast_graphs({"image": image, "object_ids": ids, "carried_id": 0})
+    image[2, 3] = (4, 0, 0)
+    graph, _ = fast_graphs({"image": image, "object_ids": ids, "carried_id": 0})
+    assert graph.ids.tolist() == [0, 5]
+    image[3, 6] = (5, 9, 0)  # the carried key, with colour 9
+    with pytest.raises(KeyError, match=r"\(5, 9, 0\)"):
+        fast_graphs({"image": image, "object_ids": ids, "carried_id": 8})
