@@ -1,5 +1,6 @@
-"""The optimiser settings every learner shares: foreach Adam and gradient clipping give
-the per-tensor loop's numbers, so choosing the faster implementation changes no run."""
+"""The optimiser settings the learners share: foreach Adam and gradient clipping give
+the per-tensor loop's numbers, so choosing the faster implementation changes no run;
+the meta-policy's fused Adam agrees with them to float32 rounding."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import torch
 from kix_registry.nets import KixCNNPolicy
 
 from kix_cli.knowledge.metapolicy import MetaPolicy, MetaPolicyConfig
-from kix_cli.learning.ppo import adam, use_foreach
+from kix_cli.learning.ppo import adam, use_implementation
 
 
 def _networks() -> list[torch.nn.Module]:
@@ -42,14 +43,41 @@ def test_foreach_adam_and_clipping_match_the_per_tensor_loop() -> None:
         assert not all(torch.equal(a, b) for a, b in zip(loop, module.parameters()))
 
 
-def test_a_restored_optimiser_is_switched_to_foreach() -> None:
+def test_a_restored_optimiser_is_switched_to_its_implementation() -> None:
     params = [torch.nn.Parameter(torch.zeros(3))]
-    old = torch.optim.Adam(params, lr=1e-3)  # what older checkpoints saved: foreach None
-    restored = adam(params, lr=1e-3)
-    restored.load_state_dict(old.state_dict())
-    assert restored.param_groups[0]["foreach"] is None
-    use_foreach(restored)
-    assert restored.param_groups[0]["foreach"] is True
+    old = torch.optim.Adam(params, lr=1e-3)  # what older checkpoints saved: no choice
+    for fused in (False, True):
+        restored = adam(params, lr=1e-3, fused=fused)
+        restored.load_state_dict(old.state_dict())
+        assert restored.param_groups[0]["foreach"] is None
+        assert not restored.param_groups[0]["fused"]
+        use_implementation(restored, fused=fused)
+        assert restored.param_groups[0]["foreach"] is (None if fused else True)
+        assert restored.param_groups[0]["fused"] is (True if fused else None)
+        for p in params:
+            p.grad = torch.ones(3)
+        restored.step()  # torch refuses foreach and fused together
+
+
+def test_fused_adam_agrees_with_foreach_to_float32_rounding() -> None:
+    """The meta-policy's fused Adam takes the foreach one's steps, but for the last
+    bits: 30 steps of clipped random gradients stay within a few ulps."""
+    meta = _networks()[0]
+    foreach = _train(meta, True)
+    params = [p.detach().clone().requires_grad_(True) for p in meta.parameters()]
+    optimizer = adam(params, lr=1e-3, fused=True)
+    assert optimizer.param_groups[0]["fused"] is True
+    generator = torch.Generator().manual_seed(1)
+    for step in range(30):
+        for p in params:
+            p.grad = torch.randn(p.shape, generator=generator) * (0.2 + step % 5)
+        torch.nn.utils.clip_grad_norm_(params, 0.5, foreach=True)
+        optimizer.step()
+    with torch.no_grad():
+        moved = [float((a - b).abs().max()) for a, b in zip(foreach, meta.parameters())]
+    assert min(moved) > 1e-3  # the steps moved every tensor
+    for a, b in zip(foreach, params):
+        torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-6)
 
 
 def test_categorical_logprob_entropy_is_torchs_distribution_bit_for_bit() -> None:
