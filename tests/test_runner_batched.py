@@ -9,6 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from kix_registry.state import InteractionState
 
 from kix_cli.agent import KixAgent
 from kix_cli.checkpoint import load_checkpoint
@@ -112,6 +113,31 @@ def test_the_compiled_engine_plays_what_minigrid_plays(name: str, per_episode: b
     reference = _play(agent, batched=False, per_episode=per_episode, ticks=400)
     compiled = _play_compiled(agent, per_episode=per_episode, ticks=400)
     assert reference == compiled
+
+
+def test_a_compiled_runner_judges_a_skill_without_a_compiled_test_by_its_own_methods(
+    monkeypatch,
+) -> None:
+    """Where a skill has no compiled test (``judge_kind`` 0), the compiled runner
+    calls its ``succeeded`` and ``failed`` on the rows made InteractionState objects:
+    the same play as with the compiled tests, and the skills' methods did the judging."""
+    from kix_cli.envs.compiled_step import CompiledGrids
+
+    agent = KixAgent.from_checkpoint(load_checkpoint(resolve_checkpoint("kix-r-task0")))
+    judged = _play_compiled(agent, per_episode=True, ticks=300)
+    calls = []
+    for skill in agent.skills.values():
+        own = skill.succeeded
+
+        def counted(before, after, target, own=own):
+            assert isinstance(before, InteractionState) and isinstance(after, InteractionState)
+            calls.append(1)
+            return own(before, after, target)
+
+        monkeypatch.setattr(skill, "succeeded", counted)
+    monkeypatch.setattr(CompiledGrids, "judge_kind", staticmethod(lambda skill: 0))
+    assert _play_compiled(agent, per_episode=True, ticks=300) == judged
+    assert len(calls) > 300
 
 
 @pytest.mark.parametrize("env", ["task1", "task2", "task3", "1dlhb"])
