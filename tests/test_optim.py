@@ -21,25 +21,28 @@ def _networks() -> list[torch.nn.Module]:
     return [meta, KixCNNPolicy()]
 
 
-def _train(module: torch.nn.Module, foreach: bool) -> list[torch.Tensor]:
+def _train(module: torch.nn.Module, implementation: str) -> list[torch.Tensor]:
+    """30 clipped steps of random gradients with the per-tensor ``loop``, ``foreach``
+    or ``fused`` Adam (the clipping per tensor only with the loop)."""
     params = [p.detach().clone().requires_grad_(True) for p in module.parameters()]
-    if foreach:
-        optimizer = adam(params, lr=1e-3)
-    else:
+    if implementation == "loop":
         optimizer = torch.optim.Adam(params, lr=1e-3, eps=1e-5, foreach=False)
+    else:
+        optimizer = adam(params, lr=1e-3, fused=implementation == "fused")
+        assert optimizer.param_groups[0][implementation] is True
     generator = torch.Generator().manual_seed(1)
     for step in range(30):
         for p in params:
             p.grad = torch.randn(p.shape, generator=generator) * (0.2 + step % 5)
-        torch.nn.utils.clip_grad_norm_(params, 0.5, foreach=foreach)
+        torch.nn.utils.clip_grad_norm_(params, 0.5, foreach=implementation != "loop")
         optimizer.step()
     return params
 
 
 def test_foreach_adam_and_clipping_match_the_per_tensor_loop() -> None:
     for module in _networks():
-        loop, fused = _train(module, False), _train(module, True)
-        assert all(torch.equal(a, b) for a, b in zip(loop, fused))
+        loop, foreach = _train(module, "loop"), _train(module, "foreach")
+        assert all(torch.equal(a, b) for a, b in zip(loop, foreach))
         assert not all(torch.equal(a, b) for a, b in zip(loop, module.parameters()))
 
 
@@ -63,20 +66,11 @@ def test_fused_adam_agrees_with_foreach_to_float32_rounding() -> None:
     """The meta-policy's fused Adam takes the foreach one's steps, but for the last
     bits: 30 steps of clipped random gradients stay within a few ulps."""
     meta = _networks()[0]
-    foreach = _train(meta, True)
-    params = [p.detach().clone().requires_grad_(True) for p in meta.parameters()]
-    optimizer = adam(params, lr=1e-3, fused=True)
-    assert optimizer.param_groups[0]["fused"] is True
-    generator = torch.Generator().manual_seed(1)
-    for step in range(30):
-        for p in params:
-            p.grad = torch.randn(p.shape, generator=generator) * (0.2 + step % 5)
-        torch.nn.utils.clip_grad_norm_(params, 0.5, foreach=True)
-        optimizer.step()
+    foreach, fused = _train(meta, "foreach"), _train(meta, "fused")
     with torch.no_grad():
         moved = [float((a - b).abs().max()) for a, b in zip(foreach, meta.parameters())]
     assert min(moved) > 1e-3  # the steps moved every tensor
-    for a, b in zip(foreach, params):
+    for a, b in zip(foreach, fused):
         torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-6)
 
 
