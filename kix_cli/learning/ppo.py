@@ -161,31 +161,20 @@ def ppo_update(
     return logs
 
 
-def adam(
-    parameters: Iterable[torch.nn.Parameter], lr: float, fused: bool = False
-) -> torch.optim.Adam:
-    """Adam as every learner here uses it: CleanRL's eps of 1e-5, and one of torch's
-    multi-tensor implementations, which torch picks only on GPUs by default.
-
-    - **foreach** (the default): on CPU about half the time of the per-tensor loop on
-      these networks' many small tensors, with the same numbers
-      (``tests/test_optim.py``).
-    - **fused** (``fused=True``, the meta-policy's): one kernel over every tensor,
-      0.26 ms a step against foreach's 0.70 on the meta-policy. It rounds some
-      elements' last bit differently, so a run differs from a foreach one in its last
-      bits.
-    """
-    implementation = {"fused": True} if fused else {"foreach": True}
-    return torch.optim.Adam(parameters, lr=lr, eps=1e-5, **implementation)
+def adam(parameters: Iterable[torch.nn.Parameter], lr: float) -> torch.optim.Adam:
+    """Adam as every learner here uses it: CleanRL's eps of 1e-5, and torch's foreach
+    implementation, which torch picks only on GPUs by default. On CPU it takes about
+    half the time of the per-tensor loop on these networks' many small tensors, with
+    the same numbers (``tests/test_optim.py``)."""
+    return torch.optim.Adam(parameters, lr=lr, eps=1e-5, foreach=True)
 
 
-def use_implementation(optimizer: torch.optim.Optimizer, fused: bool = False) -> None:
-    """Switch a restored optimiser to :func:`adam`'s implementation: a checkpoint
-    brings back the setting it was saved with in ``param_groups`` (no choice in older
-    ones, foreach in the meta-policy's before it was fused)."""
+def use_foreach(optimizer: torch.optim.Optimizer) -> None:
+    """Switch a restored optimiser to the foreach implementation: a checkpoint written
+    before :func:`adam` chose it brings back its own setting in ``param_groups``."""
     for group in optimizer.param_groups:
-        group["fused"] = True if fused else None
-        group["foreach"] = None if fused else True
+        if "foreach" in group:
+            group["foreach"] = True
 
 
 def explained_variance(predicted: torch.Tensor, target: torch.Tensor) -> float:

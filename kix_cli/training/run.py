@@ -32,7 +32,7 @@ from kix_registry.weights import state_mismatch
 from kix_cli.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
 from kix_cli.frames import skill_finetuning, skill_pretraining
 from kix_cli.learning.config import TrainConfig
-from kix_cli.learning.ppo import adam, use_implementation
+from kix_cli.learning.ppo import adam, use_foreach
 from kix_cli.learning.stats import RunStats
 from kix_cli.networks import build_modules
 from kix_cli.training import stages
@@ -250,8 +250,7 @@ class TrainingRun:
         key = module.replace("/", ":")
         if key not in self.optimizers:
             params = self.modules[module].parameters()
-            # fused for the meta-policy, whose update bounds the meta stage
-            self.optimizers[key] = adam(params, lr, fused=module == "meta")
+            self.optimizers[key] = adam(params, lr)
         return self.optimizers[key]
 
     def to_checkpoint(self) -> Checkpoint:
@@ -423,7 +422,7 @@ class TrainingRun:
                 lr = self.config.meta_ppo.lr if module == "meta" else self.config.skill_ppo.lr
                 optimizer = self.optimizer(module, lr)
                 optimizer.load_state_dict(state)
-                use_implementation(optimizer, fused=module == "meta")
+                use_foreach(optimizer)
         self.counters = RunCounters.from_dict(ckpt.counters)
         self.skills_from = ckpt.extra.get("skills_from")
         self.init_from = ckpt.extra.get("init_from")
