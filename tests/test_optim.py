@@ -52,6 +52,20 @@ def test_a_restored_optimiser_is_switched_to_foreach() -> None:
     assert restored.param_groups[0]["foreach"] is True
 
 
+def test_an_optimiser_step_bumps_every_parameters_version() -> None:
+    """The recommender's score cache is emptied when a parameter's version counter
+    moves (``Recommender._cached_scores``), so the step must bump it. torch's fused
+    Adam does not, and with it acting used scores from before the update."""
+    for module in _networks():
+        params = list(module.parameters())
+        optimizer = adam(params, lr=1e-3)
+        for p in params:
+            p.grad = torch.ones_like(p)
+        before = [p._version for p in params]
+        optimizer.step()
+        assert all(p._version > v for p, v in zip(params, before))
+
+
 def test_categorical_logprob_entropy_is_torchs_distribution_bit_for_bit() -> None:
     from kix_cli.learning.ppo import categorical_logprob_entropy
 
