@@ -6,8 +6,8 @@ library's ``expm1f`` for every element (about 15 ns each here) and throws half a
 It was a tenth of an evaluation's acting time.
 
 The kernel carries its own ``expm1f``: glibc's (the fdlibm algorithm, ``sysdeps/
-ieee754/flt-32/s_expm1f.c``, which every x86-64 glibc up to at least 2.36 builds without
-FMA), the same float32 operations in the same order, written without branches, so
+ieee754/flt-32/s_expm1f.c``, built without FMA for x86-64; glibc 2.36 here), the same
+float32 operations in the same order, written without branches, so
 numba vectorises it: every range's result is computed and the element's own is
 selected. The exponent step ``y * 2**k`` is a product of exact powers of two, which
 equals glibc's exponent-field addition wherever the result stays normal (here, always:
