@@ -810,7 +810,7 @@ class CompiledGrids:
     ) -> list[InteractionState]:
         """``InteractionState.from_env(env, target, previous)`` for every pair of
         environment and target object id (see :meth:`snapshots`), from the arrays."""
-        return compiled_obs.interaction_states(self.snapshots(envs, targets, previous))
+        return self.states_of(self.snapshots(envs, targets, previous))
 
     #: The columns of a snapshot row, by name.
     SNAPSHOT_COLUMNS: dict[str, int] = {f: k for k, f in enumerate(compiled_obs.SNAPSHOT_FIELDS)}

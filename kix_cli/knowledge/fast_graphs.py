@@ -41,26 +41,25 @@ _AX, _AY = AGENT_VIEW_POS
 _AGENT_CELL = _AX * VIEW_SIZE + _AY  # flat index of the agent's view cell
 _EYE_RELATIONS = np.eye(len(RELATIONS), dtype=np.float32)  # relation -> edge_attr row
 
-_Cell = tuple[int, int, int]  # minigrid's encoding of one cell: (type, colour, state)
-_Node = tuple[int, int, int, int]  # (node type, colour, state, row of _TYPE_ROWS)
 
-
-def _derive_node_table() -> tuple[dict[_Cell, _Node], np.ndarray]:
+def _derive_node_table() -> tuple[np.ndarray, np.ndarray]:
     """Every encoded object cell -> its node attributes and its row of type features.
 
-    Maps minigrid's (type, colour, state) to (node type, colour, state, row), with the
-    attributes phi gives that cell (through ``graphs``' tables) and ``row`` indexing
-    the returned (rows, TYPE_FEATURES) array, which psi's own ``_type_features``
-    computes for those attributes; row 0 is the agent.
+    A (types, colours, states, 4) int64 array maps minigrid's (type, colour, state)
+    to (node type, colour, state, row), -1 where minigrid's encoding has no node: the
+    attributes phi gives that cell (through ``graphs``' tables), ``row`` indexing the
+    returned (rows, TYPE_FEATURES) array, which psi's own ``_type_features`` computes
+    for those attributes; row 0 is the agent.
     """
-    table: dict[_Cell, _Node] = {}
+    shape = (1 + max(OBJECT_TYPE_IDS), len(COLORS), 1 + max(_MINIGRID_STATE_TO_KIX))
+    table = np.full((*shape, 4), -1, dtype=np.int64)
     attrs = [(0, NO_COLOR, 0)]
     for t in sorted(OBJECT_TYPE_IDS):
         node_type = _TYPE_OF_MINIGRID[t]
         for c in range(len(COLORS)):
             for s in sorted(_MINIGRID_STATE_TO_KIX):
                 state = _MINIGRID_STATE_TO_KIX[s] if node_type == _DOOR else 0
-                table[(t, c, s)] = (node_type, c, state, len(attrs))
+                table[t, c, s] = (node_type, c, state, len(attrs))
                 attrs.append((node_type, c, state))
     types, colors, states = (np.array(a, dtype=np.int64) for a in zip(*attrs))
     n = len(attrs)
@@ -77,27 +76,7 @@ def _derive_node_table() -> tuple[dict[_Cell, _Node], np.ndarray]:
     return table, _type_features(nodes)
 
 
-_NODE_OF, _TYPE_ROWS = _derive_node_table()
-
-
-def _node_of(t: int, c: int, s: int) -> _Node:
-    node = _NODE_OF.get((t, c, s))
-    if node is None:  # an encoding minigrid never produces here; phi would fail too
-        raise KeyError(f"no node attributes for encoded object cell {(t, c, s)}")
-    return node
-
-
-def _dense_node_table() -> np.ndarray:
-    """:data:`_NODE_OF` as a (types, colours, states, 4) int64 array for the kernel,
-    -1 where minigrid's encoding has no node."""
-    shape = [1 + max(k[i] for k in _NODE_OF) for i in range(3)]
-    table = np.full((*shape, 4), -1, dtype=np.int64)
-    for (t, c, s), node in _NODE_OF.items():
-        table[t, c, s] = node
-    return table
-
-
-_NODE_TABLE = _dense_node_table()
+_NODE_TABLE, _TYPE_ROWS = _derive_node_table()
 _CELLS = VIEW_SIZE * VIEW_SIZE
 # the most edges a view can have: a visible edge per cell, the carried one, four
 # adjacencies per placed node
