@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from kix_cli.interaction.draws import ExponentialStream, generator_of
 from kix_cli.interaction.recommender import exponential_noise
 
 
@@ -45,3 +46,50 @@ def test_exponential_noise_samples_as_multinomial_does(shared: bool) -> None:
             for obj, inter, (qk, qp) in zip(objects, interactions, noise)
         ]
         assert batched == reference
+
+
+def test_an_exponential_stream_hands_out_the_calls_numbers() -> None:
+    """Blocks drawn ahead give each caller the numbers its own ``exponential_`` call
+    would have drawn; a draw of another kind (``randint``, float64) through
+    ``synced`` finds the generator where the calls one by one left it."""
+    rng = np.random.default_rng(3)
+    for trial in range(40):
+        stream = ExponentialStream(
+            torch.Generator().manual_seed(trial), block=int(rng.integers(1, 64))
+        )
+        plain = torch.Generator().manual_seed(trial)
+        for _ in range(60):
+            what = rng.random()
+            if what < 0.8:
+                n = int(rng.integers(0, 90))
+                got = stream.take(n)
+                assert got.dtype == np.float32 and not got.flags.writeable
+                assert np.array_equal(got, torch.empty(n).exponential_(1, generator=plain).numpy())
+            elif what < 0.9:
+                assert int(torch.randint(50, (1,), generator=stream.synced())) == int(
+                    torch.randint(50, (1,), generator=plain)
+                )
+            else:
+                ours = torch.empty(5, dtype=torch.float64).exponential_(
+                    1, generator=stream.synced()
+                )
+                theirs = torch.empty(5, dtype=torch.float64).exponential_(1, generator=plain)
+                assert torch.equal(ours, theirs)
+        assert torch.equal(generator_of(stream).get_state(), plain.get_state())
+        stream.manual_seed(trial + 1000)
+        plain.manual_seed(trial + 1000)
+        assert np.array_equal(
+            stream.take(7), torch.empty(7).exponential_(1, generator=plain).numpy()
+        )
+
+
+def test_exponential_noise_from_streams_equals_the_generators() -> None:
+    rng = np.random.default_rng(4)
+    streams = [ExponentialStream(torch.Generator().manual_seed(d), block=32) for d in range(5)]
+    plain = [torch.Generator().manual_seed(d) for d in range(5)]
+    for _ in range(30):
+        sizes = [(int(k), 7) for k in rng.integers(1, 30, size=5)]
+        ours = exponential_noise(sizes, streams)
+        theirs = exponential_noise(sizes, plain)
+        for (a, b), (c, d) in zip(ours, theirs):
+            assert np.array_equal(a, c) and np.array_equal(b, d)

@@ -20,6 +20,7 @@ from kix_registry.manager import discover
 
 from kix_cli.envs.catalog import make_env
 from kix_cli.envs.fast_view import FastObservationWrapper
+from kix_cli.interaction.draws import ExponentialStream, generator_of
 from kix_cli.knowledge.fast_graphs import fast_graphs
 from kix_cli.knowledge.graphs import activation_batch
 from kix_cli.knowledge.metapolicy import MetaPolicy, MetaPolicyConfig
@@ -490,7 +491,7 @@ def _multinomial_actions(runner, groups, logits):
         probs = scores.softmax(-1)
         if runner.per_episode:
             rows = [
-                torch.multinomial(probs[row], 1, generator=runner.generators[i])
+                torch.multinomial(probs[row], 1, generator=generator_of(runner.generators[i]))
                 for row, i in enumerate(indices)
             ]
             out.append(torch.cat(rows).numpy())
@@ -633,26 +634,33 @@ def test_interaction_state_is_the_reference_snapshot_long() -> None:
 @pytest.mark.parametrize("per_episode", [False, True])
 @pytest.mark.parametrize("dtypes", [("float32",), ("float64",), ("float32", "float64")])
 def test_skill_actions_match_multinomial_for_any_logits_dtype(per_episode, dtypes) -> None:
-    """A plugin's torch policy may act in float64: the draws follow its dtype too."""
+    """A plugin's torch policy may act in float64: the draws follow its dtype too. The
+    runner's episode generators are streams drawn a block ahead (as the runner has
+    them); the reference draws from plain generators, tick after tick, across blocks."""
     from kix_cli.execution.runner import KixRunner
 
-    def runner(seed: int):
+    def runner(seed: int, streams: bool):
         state = types.SimpleNamespace(greedy=False, per_episode=per_episode)
         state.generator = torch.Generator().manual_seed(seed)
         state.generators = [torch.Generator().manual_seed(seed + i) for i in range(12)]
+        if streams:
+            state.generators = [ExponentialStream(g) for g in state.generators]
         return state
 
     rng = np.random.default_rng(len(dtypes))
-    for seed in range(100):
-        groups = [[0, 1, 2], [3, 4, 5, 6], [7, 8, 9, 10, 11]][: int(rng.integers(1, 4))]
-        logits = [
-            (rng.standard_normal((len(g), 7)) * rng.uniform(0.1, 20)).astype(
-                dtypes[k % len(dtypes)]
-            )
-            for k, g in enumerate(groups)
-        ]
-        ours, theirs = runner(seed), runner(seed)
-        got = KixRunner._skill_actions(ours, groups, logits)
-        expected = _multinomial_actions(theirs, groups, logits)
-        assert all(np.array_equal(a, b) for a, b in zip(got, expected))
+    for seed in range(30):
+        ours, theirs = runner(seed, streams=True), runner(seed, streams=False)
+        for _ in range(8):  # 8 ticks of up to 84 draws: past a 256-draw block
+            groups = [[0, 1, 2], [3, 4, 5, 6], [7, 8, 9, 10, 11]][: int(rng.integers(1, 4))]
+            logits = [
+                (rng.standard_normal((len(g), 7)) * rng.uniform(0.1, 20)).astype(
+                    dtypes[k % len(dtypes)]
+                )
+                for k, g in enumerate(groups)
+            ]
+            got = KixRunner._skill_actions(ours, groups, logits)
+            expected = _multinomial_actions(theirs, groups, logits)
+            assert all(np.array_equal(a, b) for a, b in zip(got, expected))
         assert torch.equal(ours.generator.get_state(), theirs.generator.get_state())
+        for stream, plain in zip(ours.generators, theirs.generators):
+            assert torch.equal(generator_of(stream).get_state(), plain.get_state())

@@ -74,6 +74,7 @@ from kix_cli.execution.exploration import Exploration, explorer, random_step, re
 from kix_cli.execution.fail_fast import FailFast
 from kix_cli.execution.inference import log_softmax, policy_forward
 from kix_cli.execution.reachability import reachable_mask
+from kix_cli.interaction.draws import ExponentialStream, generator_of
 from kix_cli.interaction.recommender import EXPLORE, Decision, Recommender
 from kix_cli.knowledge.egomap import EgoMap
 from kix_cli.knowledge.fast_graphs import GraphCache
@@ -169,11 +170,17 @@ def reference_graphs(obs: dict[str, Any]) -> tuple[Any, Any]:
 _TORCH_DTYPES = {np.dtype(np.float32): torch.float32, np.dtype(np.float64): torch.float64}
 
 
-def _exponential(n: int, like: np.ndarray, generator: torch.Generator) -> np.ndarray:
+def _exponential(
+    n: int, like: np.ndarray, generator: torch.Generator | ExponentialStream
+) -> np.ndarray:
     """``n`` Exp(1) draws in ``like``'s dtype (``torch.multinomial`` draws in the
-    probabilities' dtype, and the stream depends on it)."""
+    probabilities' dtype, and the stream depends on it): a stream's own float32
+    blocks, any other dtype from its generator."""
+    if isinstance(generator, ExponentialStream) and like.dtype == np.float32:
+        return generator.take(n)
     dtype = _TORCH_DTYPES.get(like.dtype) or torch.from_numpy(like).dtype
-    return torch.empty(n, dtype=dtype).exponential_(1, generator=generator).numpy()
+    source = generator_of(generator)
+    return torch.empty(n, dtype=dtype).exponential_(1, generator=source).numpy()
 
 
 class KixRunner:
@@ -233,7 +240,8 @@ class KixRunner:
         # reseeded from the episode's seed, so an episode plays the same however
         # many environments run beside it (parallel evaluation equals serial).
         self.per_episode = episode_seeds is not None
-        self.generators = [torch.Generator() for _ in envs]
+        # (float32 Exp(1) draws made a block ahead: the same numbers, fewer calls)
+        self.generators = [ExponentialStream() for _ in envs]
         self.rngs = [np.random.default_rng(0) for _ in envs]
         # Φ and Ψ: the memoised fast build by default; reference_graphs for checks.
         self.graphs = graphs or GraphCache()

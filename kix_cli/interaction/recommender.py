@@ -46,6 +46,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from kix_cli.interaction.draws import ExponentialStream, generator_of
 from kix_cli.knowledge.graphs import (
     NODE_TYPES,
     STATES,
@@ -65,6 +66,9 @@ _TABLE_LIMIT = 20_000  # decision tables kept (about 1.5 kB each)
 
 #: The meta level's built-in explore option: one exploration step, no skill.
 EXPLORE = "explore"
+
+#: One generator for all decisions, or one per decision (per-episode randomness).
+Generators = torch.Generator | ExponentialStream | Sequence[torch.Generator | ExponentialStream]
 
 
 @dataclass(frozen=True)
@@ -357,18 +361,19 @@ class Recommender:
     def recommend(
         self,
         graphs: Sequence[tuple[InstanceGraph, TypeGraph]],
-        generator: torch.Generator | Sequence[torch.Generator],
+        generator: Generators,
         greedy: bool = False,
         allowed: Sequence[np.ndarray | None] | None = None,
     ) -> list[Decision | None]:
         """One decision per environment (``None`` where no candidate applies).
 
         ``generator`` may be one generator per environment (per-episode randomness,
-        so a decision does not depend on which other environments are deciding).
+        so a decision does not depend on which other environments are deciding),
+        each a torch generator or an :class:`ExponentialStream` of one.
         ``allowed`` may rule candidates out per environment: a (K,) bool over
         :meth:`candidates` (the runner's affordances from the agent's own map).
         """
-        own = not isinstance(generator, torch.Generator)
+        own = not isinstance(generator, (torch.Generator, ExponentialStream))
         masks = self.masks([g for g, _ in graphs])
         if allowed is not None:
             masks = [m if a is None else m & a[:, None] for m, a in zip(masks, allowed)]
@@ -486,12 +491,12 @@ class Recommender:
         graphs: tuple[InstanceGraph, TypeGraph],
         candidates: np.ndarray,
         mask: np.ndarray,
-        generator: torch.Generator,
+        generator: torch.Generator | ExponentialStream,
     ) -> Decision:
         """One (object, interaction) pair drawn uniformly among those ``mask`` allows."""
         instance, types = graphs
         pairs = np.flatnonzero(mask)
-        pick = int(torch.randint(len(pairs), (1,), generator=generator))
+        pick = int(torch.randint(len(pairs), (1,), generator=generator_of(generator)))
         k, p = divmod(int(pairs[pick]), mask.shape[1])
         node = int(candidates[k])
         return Decision(
@@ -657,7 +662,7 @@ _STATE_LOCKED = STATES.index("locked")
 
 
 def exponential_noise(
-    sizes: Sequence[tuple[int, int]], generator: torch.Generator | Sequence[torch.Generator]
+    sizes: Sequence[tuple[int, int]], generator: Generators
 ) -> list[tuple[np.ndarray, np.ndarray]]:
     """Exp(1) noise for sampling decisions as ``torch.multinomial`` would, in fewer calls.
 
@@ -667,18 +672,24 @@ def exponential_noise(
     total size. So one draw per generator gives every decision's two samples (object
     from K candidates, then interaction from P) exactly as the per-decision calls
     did. ``sizes`` are each decision's (K, P); ``generator`` is one shared generator
-    or one per decision. ``tests/test_interaction.py`` checks the equivalence.
+    or one per decision, each a torch generator or an :class:`ExponentialStream`
+    (whose blocks drawn ahead give the same numbers). ``tests/test_interaction.py``
+    checks the equivalence.
     """
-    if isinstance(generator, torch.Generator):
+    if isinstance(generator, (torch.Generator, ExponentialStream)):
         total = sum(k + p for k, p in sizes)
-        flat = torch.empty(total).exponential_(1, generator=generator).numpy()
+        flat = _draw(total, generator)
         streams = np.split(flat, np.cumsum([k + p for k, p in sizes])[:-1])
     else:
-        streams = [
-            torch.empty(k + p).exponential_(1, generator=g).numpy()
-            for (k, p), g in zip(sizes, generator)
-        ]
+        streams = [_draw(k + p, g) for (k, p), g in zip(sizes, generator)]
     return [(stream[:k], stream[k:]) for (k, _), stream in zip(sizes, streams)]
+
+
+def _draw(n: int, source: torch.Generator | ExponentialStream) -> np.ndarray:
+    """``n`` float32 Exp(1) draws from a generator or a stream of one."""
+    if isinstance(source, ExponentialStream):
+        return source.take(n)
+    return torch.empty(n).exponential_(1, generator=source).numpy()
 
 
 def _holds(graph: InstanceGraph, candidates: np.ndarray, needs: Sequence[str]) -> np.ndarray:
