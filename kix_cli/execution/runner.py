@@ -483,16 +483,18 @@ class KixRunner:
             groups.append((indices, obs4, *self._forwards[name](obs4)))
         sampled = self._skill_actions([g[0] for g in groups], [g[2] for g in groups])
         for (indices, obs4, logits_np, values), actions in zip(groups, sampled):
-            logprobs = log_softmax(logits_np)[np.arange(len(indices)), actions]
-            for row, i in enumerate(indices):
-                attempt = self.attempts[i]
-                segment = attempt.segment
-                if segment.record:
-                    segment.obs.append(obs4[row])
-                    segment.actions.append(int(actions[row]))
-                    segment.logprobs.append(float(logprobs[row]))
-                    segment.values.append(float(values[row]))
-                yield self._execute(i, int(actions[row]), result)
+            recording = [self.attempts[i].segment.record for i in indices]
+            if any(recording):  # an evaluation records none: no log-softmax to take
+                logprobs = log_softmax(logits_np)[np.arange(len(indices)), actions]
+                for row, i in enumerate(indices):
+                    if recording[row]:
+                        segment = self.attempts[i].segment
+                        segment.obs.append(obs4[row])
+                        segment.actions.append(int(actions[row]))
+                        segment.logprobs.append(float(logprobs[row]))
+                        segment.values.append(float(values[row]))
+            for i, action in zip(indices, actions.tolist()):
+                yield self._execute(i, action, result)
 
     def _decide(
         self, i: int, instance: Any, decision: Decision | None, result: TickResult
