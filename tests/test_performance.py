@@ -267,6 +267,18 @@ def test_numpy_meta_policy_is_its_add_at_version_bit_for_bit(
             assert np.array_equal(got, expected)
 
 
+@pytest.mark.parametrize("head_dim", [5, 8, 12, 20, 37])
+def test_the_attention_kernels_sum_as_numpy_for_any_head_width(head_dim: int) -> None:
+    """The attention score's sum over a head is numpy's pairwise sum of the row (one
+    after another below 8 terms, eight lanes up to 128): head widths on each side
+    of the lanes, and ones that leave a remainder after them."""
+    policy = scaled_meta_policy(5, relation_features=True, heads=3, head_dim=head_dim)
+    acting = NumpyMetaPolicy(policy)
+    for args in _tick_batches(("full", "1dlhb"), seed=30, steps=15, rng_seed=11):
+        for got, expected in zip(acting(*args), _reference_forward(acting, *args)):
+            assert np.array_equal(got, expected)
+
+
 @pytest.mark.parametrize("colour_relation", [False, True])
 def test_compiled_and_numpy_layers_agree_bit_for_bit_with_every_readout(
     colour_relation: bool,
