@@ -459,6 +459,36 @@ def test_history_features_are_each_nodes_capped_counts_bit_for_bit() -> None:
         assert np.array_equal(got.x, np.concatenate([graph.x, expected], axis=1))
 
 
+def test_history_rows_by_identity_give_with_historys_features_bit_for_bit() -> None:
+    """The runner's table of history rows, filled decision by decision as the counts
+    grow (identities past the table's end included), gives with_history's graph."""
+    from kix_cli.knowledge.graphs import TypeGraph, history_row, with_history, with_history_rows
+
+    rng = np.random.default_rng(2)
+    for _ in range(40):
+        counts: dict[int, np.ndarray] = {}
+        rows = np.zeros((4, 6), dtype=np.float32)
+        for _ in range(30):
+            identity = int(rng.integers(0, 12))
+            seen = counts.setdefault(identity, np.zeros((2, 3), dtype=np.float32))
+            seen[int(rng.integers(0, 2)), int(rng.integers(0, 3))] += 1
+            if identity >= len(rows):
+                grown = np.zeros((2 * identity + 1, 6), dtype=np.float32)
+                grown[: len(rows)] = rows
+                rows = grown
+            rows[identity] = history_row(seen)
+            n = int(rng.integers(1, 9))
+            graph = TypeGraph(
+                rng.random((n, 5)).astype(np.float32),
+                np.zeros((2, 0), dtype=np.int64),
+                np.zeros((0, 4), dtype=np.float32),
+            )
+            ids = rng.integers(0, 40, n)  # some far past the table's end
+            got = with_history_rows(graph, ids, rows)
+            assert got.x.dtype == np.float32
+            assert np.array_equal(got.x, with_history(graph, ids, counts, interactions=3).x)
+
+
 @pytest.mark.parametrize("history", [False, True])
 def test_failures_on_an_object_show_in_its_node(history: bool) -> None:
     """A locked door and no key: every recommendation fails fast. With history

@@ -78,7 +78,7 @@ from kix_cli.interaction.draws import ExponentialStream, generator_of
 from kix_cli.interaction.recommender import EXPLORE, Decision, Recommender
 from kix_cli.knowledge.egomap import EgoMap
 from kix_cli.knowledge.fast_graphs import GraphCache
-from kix_cli.knowledge.graphs import with_colour_relation, with_history
+from kix_cli.knowledge.graphs import history_row, with_colour_relation, with_history_rows
 from kix_cli.knowledge.memory import ObjectMemory, with_memory
 
 _NOOP = 6  # MiniGrid's "done": changes nothing, costs one step
@@ -313,6 +313,9 @@ class KixRunner:
         self.history_features = recommender.policy.config.history_features
         self.colour_relation = recommender.policy.config.colour_relation
         self._history: list[dict[int, np.ndarray]] = [{} for _ in range(n)]
+        # the same history as with_history's features, a row per identity (row 0: the
+        # agent), so a graph's lookup is one indexing
+        self._history_rows = [self._no_history() for _ in range(n)]
         # Per-skill counters over the whole run: attempts and successes.
         self.skill_attempts: dict[str, int] = {name: 0 for name in policies}
         self.skill_successes: dict[str, int] = {name: 0 for name in policies}
@@ -449,7 +452,7 @@ class KixRunner:
                 graphs = [(g, with_colour_relation(t, g.colors)) for g, t in graphs]
             if self.history_features:
                 graphs = [
-                    (g, with_history(t, g.ids, self._history[i], len(self.interactions)))
+                    (g, with_history_rows(t, g.ids, self._history_rows[i]))
                     for i, (g, t) in zip(deciding, graphs)
                 ]
             generator = (
@@ -659,6 +662,16 @@ class KixRunner:
                 decision.target_id, np.zeros((2, len(self.interactions)), dtype=np.float32)
             )
             counts[int(transition.success), decision.interaction] += 1
+            rows = self._history_rows[i]
+            if decision.target_id >= len(rows):  # a new identity past the table's end
+                grown = np.zeros((2 * decision.target_id + 1, rows.shape[1]), dtype=np.float32)
+                grown[: len(rows)] = rows
+                rows = self._history_rows[i] = grown
+            rows[decision.target_id] = history_row(counts)
+
+    def _no_history(self) -> np.ndarray:
+        """An episode's table of history rows before its first decision ends."""
+        return np.zeros((16, 2 * len(self.interactions)), dtype=np.float32)
 
     def _count_failure(self, interaction: str, steps: int) -> None:
         self.failed_attempts[interaction] = self.failed_attempts.get(interaction, 0) + 1
@@ -845,6 +858,7 @@ class KixRunner:
         self._interactions[i] = 0
         self._succeeded[i].clear()
         self._history[i].clear()
+        self._history_rows[i] = self._no_history()
         self.seed_of[i] = self._next_seed(None)
         if self.seed_of[i] is None and self.stop_after_seeds:
             # Reset all the same, so every per-environment field stays a valid
