@@ -24,6 +24,9 @@ seeded stream of random actions, resetting when an episode ends:
                        process: its low-level steps per second over 64 environments in
                        lockstep (``kix eval``'s default per worker), every episode seeded
                        as ``kix eval`` seeds them; loading the checkpoint is not timed
+``eval_sps_workers``   the same as ``kix eval`` runs by default: one worker process per
+                       core, each on its own seed range, timed over the same window
+                       after all have loaded (their steps per second added up)
 ``workload_fps``       the runs users make, end to end (collection and updates):
                        ``meta_1dlhb`` and ``meta_task0``, the meta stage with the
                        bundled skills and a meta-policy that learns (Task 0 with
@@ -237,48 +240,107 @@ def eval_sps(seconds: float, envs: int = 64, seed: int = EVAL_SEED) -> float:
     The same runner ``kix eval`` plays with: ``envs`` environments in lockstep, episode
     ``i`` seeded ``seed + i`` with its own generators. It runs until at least one
     step is taken (the first tick only decides)."""
-    import itertools
-
     import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)  # as kix eval runs
+    try:
+        return _timed_ticks(_eval_runner(envs, seed), seconds)
+    finally:
+        torch.set_num_threads(before)
+
+
+def _eval_runner(envs: int, seed: int) -> Any:
+    """The bundled KIX-R's evaluation runner on Task 0, as ``kix eval`` builds it,
+    with episodes that never run out."""
+    import itertools
 
     from kix_cli.agent import KixAgent
     from kix_cli.checkpoint import load_checkpoint
     from kix_cli.checkpoints import resolve_checkpoint
     from kix_cli.envs.catalog import make_task_envs, resolve_env
 
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)  # as kix eval runs
+    path = resolve_checkpoint(EVAL_CKPT)
+    env_id = resolve_env(EVAL_ENV)
+    agent = KixAgent.from_checkpoint(
+        load_checkpoint(path, map_optimizers=False), env=env_id, where=str(path)
+    )
+    tasks = make_task_envs(env_id, envs, False)
+    return agent.runner(tasks, seed, episode_seeds=itertools.count(seed), compiled=True)
+
+
+def _timed_ticks(runner: Any, seconds: float) -> float:
+    """Frames per second of ``runner``'s ticks for about ``seconds`` (at least one frame)."""
+    frames = 0
+    start = time.perf_counter()
+    deadline = start + seconds
+    while True:
+        frames += runner.tick().frames
+        now = time.perf_counter()
+        if now >= deadline and frames:
+            return frames / (now - start)
+
+
+#: Seeds between two evaluation workers' first episodes (each plays its own range,
+#: as ``kix eval`` splits the seeds).
+EVAL_WORKER_SEEDS = 100_000
+
+
+def eval_sps_workers(seconds: float, workers: int | None = None, envs: int = 64) -> float:
+    """Low-level steps per second of ``kix eval --ckpt kix-r-task0 --task 0`` as it runs
+    by default: ``workers`` processes (default: one per core), spawned as ``kix eval``
+    spawns them, each playing :func:`eval_sps`'s runner on its own seed range. Every
+    worker loads the checkpoint first; then all of them play the same ``seconds``
+    (a barrier starts their clocks together), and their rates add up."""
+    import multiprocessing
+    import os
+
+    count = workers or os.cpu_count() or 1
+    context = multiprocessing.get_context("spawn")  # no forked torch state
+    barrier = context.Barrier(count)
+    rates = context.SimpleQueue()
+    processes = [
+        context.Process(
+            target=_eval_worker,
+            args=(seconds, envs, EVAL_SEED + k * EVAL_WORKER_SEEDS, barrier, rates, os.getpid()),
+            daemon=True,
+        )
+        for k in range(count)
+    ]
+    for process in processes:
+        process.start()
     try:
-        path = resolve_checkpoint(EVAL_CKPT)
-        env_id = resolve_env(EVAL_ENV)
-        agent = KixAgent.from_checkpoint(
-            load_checkpoint(path, map_optimizers=False), env=env_id, where=str(path)
-        )
-        tasks = make_task_envs(env_id, envs, False)
-        # as kix eval's runner, with episodes that never run out
-        runner = agent.runner(
-            tasks,
-            seed,
-            episode_seeds=itertools.count(seed),
-            compiled=True,
-        )
-        frames = 0
-        start = time.perf_counter()
-        deadline = start + seconds
-        while True:
-            frames += runner.tick().frames
-            now = time.perf_counter()
-            if now >= deadline and frames:
-                return frames / (now - start)
+        for process in processes:
+            process.join()
+        if any(process.exitcode != 0 for process in processes):
+            raise RuntimeError("an evaluation worker of the bench failed (see its error above)")
+        return sum(rates.get() for _ in processes)
     finally:
-        torch.set_num_threads(before)
+        for process in processes:
+            if process.is_alive():
+                process.terminate()
+
+
+def _eval_worker(
+    seconds: float, envs: int, seed: int, barrier: Any, rates: Any, parent: int
+) -> None:
+    """One :func:`eval_sps_workers` process: load, wait for the others, play, report."""
+    import torch
+
+    from kix_cli.evaluate import die_with_parent
+
+    die_with_parent(parent)
+    torch.set_num_threads(1)  # as kix eval's workers run
+    runner = _eval_runner(envs, seed)
+    barrier.wait()
+    rates.put(_timed_ticks(runner, seconds))
 
 
 # run_bench's measurements of one share (raw minigrid, the three env paths, raw
 # minigrid again at the end) and of two (the eight training rows, the workloads and
-# the evaluation).
+# the two evaluations).
 _ONE_SHARE = 5
-_TWO_SHARES = 8 + len(WORKLOADS) + 1
+_TWO_SHARES = 8 + len(WORKLOADS) + 2
 #: How many measurements :func:`run_bench` makes (what ``on_measure`` counts up to).
 MEASUREMENTS = _ONE_SHARE + _TWO_SHARES
 #: How far raw minigrid's rate may move between the run's start and end before
@@ -361,6 +423,9 @@ def run_bench(
     workloads = {name: workloads[name] for name in WORKLOADS}  # the table's order
     workloads["base"] = trained["base"]
     evaluation = measure(f"kix eval {EVAL_CKPT}", lambda: eval_sps(2 * share))
+    evaluation_workers = measure(
+        f"kix eval {EVAL_CKPT}, a worker per core", lambda: eval_sps_workers(2 * share)
+    )
     raw_end = measure("raw minigrid, again", lambda: raw_minigrid_sps(share))
     return {
         "env_id": ENV_ID,
@@ -377,6 +442,7 @@ def run_bench(
         "train_fps_two_threads": two_threads,
         "workload_fps": workloads,
         "eval_sps": evaluation,
+        "eval_sps_workers": evaluation_workers,
         "ratios": {
             "kix_env_vs_raw": kix / raw,
             "kix_env_uncached_vs_raw": uncached / raw,
@@ -392,6 +458,7 @@ def run_bench(
             },
             **{f"workload_{name}_vs_raw": _ratio(fps, raw) for name, fps in workloads.items()},
             "eval_kix-r_task0_vs_raw": evaluation / raw,
+            "eval_kix-r_task0_workers_vs_raw": evaluation_workers / raw,
             "raw_minigrid_end_vs_start": raw_end / raw,
         },
     }
@@ -430,6 +497,7 @@ __all__ = [
     "WIDE_META_EXP_SIZE",
     "WORKLOADS",
     "eval_sps",
+    "eval_sps_workers",
     "kix_env_sps",
     "measure_sps",
     "raw_minigrid_sps",

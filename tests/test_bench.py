@@ -70,12 +70,13 @@ def test_run_bench_reports_every_measurement(bench_run):
         *(f"workload_{name}_vs_raw" for name in bench.WORKLOADS),
         "workload_base_vs_raw",
         "eval_kix-r_task0_vs_raw",
+        "eval_kix-r_task0_workers_vs_raw",
         "raw_minigrid_end_vs_start",
     }
     assert ratios["raw_minigrid_end_vs_start"] == pytest.approx(
         result["raw_minigrid_sps_end"] / result["raw_minigrid_sps"]
     )
-    assert result["eval_sps"] > 0
+    assert result["eval_sps"] > 0 and result["eval_sps_workers"] > 0
     workloads = result["workload_fps"]
     assert set(workloads) == {
         "meta_1dlhb",
@@ -180,6 +181,7 @@ def test_without_ray_the_actor_rows_are_not_measured(monkeypatch):
             "skill_pretraining_overlap": None,
         },
         "eval_sps": 20.0,
+        "eval_sps_workers": 38.0,
     }
 
     def fake_bench(seconds, train_envs, on_measure):
@@ -204,13 +206,20 @@ def test_without_ray_the_actor_rows_are_not_measured(monkeypatch):
     wide = [line for line in shown.stdout.splitlines() if "--envs 64 --set meta_exp_size=2" in line]
     assert len(wide) == 4 and sum("0.02x" in line for line in wide) == 2
     evaluation = [line for line in shown.stdout.splitlines() if "kix eval" in line]
-    assert len(evaluation) == 1 and "0.20x" in evaluation[0]
+    assert len(evaluation) == 2 and "0.20x" in evaluation[0] and "0.38x" in evaluation[1]
 
 
 def test_the_evaluation_row_plays_the_bundled_agent():
     from kix_cli.bench import eval_sps
 
     assert eval_sps(0.0, envs=2) > 0  # at least one step, even past the budget
+
+
+def test_the_evaluation_row_with_workers_adds_their_rates():
+    """Two spawned workers, each on its own seeds, timed together after loading."""
+    from kix_cli.bench import eval_sps_workers
+
+    assert eval_sps_workers(0.0, workers=2, envs=2) > 0
 
 
 def test_the_wide_workloads_gather_as_many_decisions_per_update(monkeypatch):

@@ -90,6 +90,10 @@ def bench_command(
             result["workload_fps"]["skill_pretraining_overlap"],
         ),
         ("kix eval --ckpt kix-r-task0 --task 0 --workers 1 (steps/s)", result["eval_sps"]),
+        (
+            "kix eval --ckpt kix-r-task0 --task 0, a worker per core (steps/s)",
+            result["eval_sps_workers"],
+        ),
     ]
     for name, sps in rows:
         if sps is None:  # a Ray row without the ray extra
