@@ -286,12 +286,16 @@ def _timed_ticks(runner: Any, seconds: float) -> float:
 EVAL_WORKER_SEEDS = 100_000
 
 
-def eval_sps_workers(seconds: float, workers: int | None = None, envs: int = 64) -> float:
+def eval_sps_workers(
+    seconds: float, workers: int | None = None, envs: int = 64, seed: int = EVAL_SEED
+) -> float:
     """Low-level steps per second of ``kix eval --ckpt kix-r-task0 --task 0`` as it runs
     by default: ``workers`` processes (default: one per core), spawned as ``kix eval``
-    spawns them, each playing :func:`eval_sps`'s runner on its own seed range. Every
-    worker loads the checkpoint first; then all of them play the same ``seconds``
-    (a barrier starts their clocks together), and their rates add up."""
+    spawns them, each playing :func:`eval_sps`'s runner on its own seed range (worker
+    ``k`` from ``seed + k * EVAL_WORKER_SEEDS``). Every worker loads the checkpoint
+    first; then all of them play the same ``seconds`` (a barrier starts their clocks
+    together), and their rates add up. A worker that fails ends the others' wait and
+    the measurement with a ``RuntimeError``."""
     import multiprocessing
     import os
 
@@ -302,7 +306,7 @@ def eval_sps_workers(seconds: float, workers: int | None = None, envs: int = 64)
     processes = [
         context.Process(
             target=_eval_worker,
-            args=(seconds, envs, EVAL_SEED + k * EVAL_WORKER_SEEDS, barrier, rates, os.getpid()),
+            args=(seconds, envs, seed + k * EVAL_WORKER_SEEDS, barrier, rates, os.getpid()),
             daemon=True,
         )
         for k in range(count)
@@ -310,6 +314,11 @@ def eval_sps_workers(seconds: float, workers: int | None = None, envs: int = 64)
     for process in processes:
         process.start()
     try:
+        while any(process.is_alive() for process in processes):
+            if any(process.exitcode not in (None, 0) for process in processes):
+                barrier.abort()  # the others would wait for it at the barrier forever
+                break
+            processes[0].join(timeout=0.2)
         for process in processes:
             process.join()
         if any(process.exitcode != 0 for process in processes):

@@ -222,6 +222,15 @@ def test_the_evaluation_row_with_workers_adds_their_rates():
     assert eval_sps_workers(0.0, workers=2, envs=2) > 0
 
 
+def test_a_failing_evaluation_worker_ends_the_measurement():
+    """Worker 0 cannot reset its first episode (a negative seed): the other one stops
+    waiting for it at the barrier, and the row fails instead of hanging."""
+    from kix_cli.bench import EVAL_WORKER_SEEDS, eval_sps_workers
+
+    with pytest.raises(RuntimeError, match="evaluation worker"):
+        eval_sps_workers(0.0, workers=2, envs=1, seed=-EVAL_WORKER_SEEDS)
+
+
 def test_the_wide_workloads_gather_as_many_decisions_per_update(monkeypatch):
     """A wide row runs WIDE times the environments with as many decisions an update
     as the row it widens (the declared preset's, which every bench row trains with)."""
