@@ -122,8 +122,11 @@ def encode_observations(
 ) -> np.ndarray:
     """(B, 4, 7, 7): :func:`encode_observation` of each (image, identities, target),
     stacked, in a few array operations for the batch instead of four per observation."""
+    stacked = np.stack([np.asarray(i) for i in images])  # (B, H, W, C)
+    batch, height, width, channels = stacked.shape
+    # written once into the CHW result: no (B, H, W, C + 1) temporary to transpose
+    out = np.empty((batch, channels + 1, height, width), dtype=np.float32)
+    out[:, :channels] = stacked.transpose(0, 3, 1, 2)
     targets = np.asarray(target_ids, dtype=np.int64)[:, None, None]
-    ids = np.stack([np.asarray(o) for o in object_ids])
-    marked = (ids == targets) & (targets != 0)
-    stacked = np.concatenate([np.stack([np.asarray(i) for i in images]), marked[..., None]], -1)
-    return np.ascontiguousarray(stacked.transpose(0, 3, 1, 2), dtype=np.float32)
+    out[:, channels] = (np.stack([np.asarray(o) for o in object_ids]) == targets) & (targets != 0)
+    return out
