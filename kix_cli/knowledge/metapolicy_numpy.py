@@ -256,6 +256,15 @@ class Segments:
         return _add_in_order(self.index, flat, self.n).reshape((self.n, *trailing))
 
 
+def _segment_sum(index: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
+    """``Segments(index, n).sum(values)`` for (rows, width) float32 ``values``: the
+    kernel alone, without the segment counts and the reshapes (a third of a small
+    forward pass went to them)."""
+    if values.ndim != 2 or values.dtype != np.float32:
+        return Segments(index, n).sum(values)
+    return _add_in_order(index, np.ascontiguousarray(values), n)
+
+
 def _with_self_loops_numpy(
     src: np.ndarray, dst: np.ndarray, attr: np.ndarray, n: int
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, Segments, np.ndarray]:
@@ -379,8 +388,8 @@ class NumpyMetaPolicy:
         src, dst = edge_index[0], edge_index[1]
         attr = edge_attr.astype(np.float32, copy=False)
         if self.config.relation_features:
-            incoming = Segments(dst, n).sum(attr)
-            outgoing = Segments(src, n).sum(attr)
+            incoming = _segment_sum(dst, attr, n)
+            outgoing = _segment_sum(src, attr, n)
             x = np.concatenate([x, incoming, outgoing], axis=1)
         targets: Segments | None = None  # the numpy layer's sums; the kernels need none
         if self.compiled:
@@ -393,7 +402,7 @@ class NumpyMetaPolicy:
         act = elu if self.compiled else numpy_elu
         h = act(self._gat(w, "gat1", x, src, dst, attr, slope1, targets, starts))
         h = act(self._gat(w, "gat2", h, src, dst, attr, slope2, targets, starts))
-        pooled = Segments(batch, num_graphs).sum(h)
+        pooled = _segment_sum(batch, h, num_graphs)
         if self.config.focus_readout:
             focus = self._target_rows(h, edge_index, edge_attr, batch, num_graphs, ACTIVATED)
             joined = np.concatenate([pooled, focus], axis=1)
