@@ -459,24 +459,25 @@ def test_history_features_are_each_nodes_capped_counts_bit_for_bit() -> None:
         assert np.array_equal(got.x, np.concatenate([graph.x, expected], axis=1))
 
 
-def test_history_rows_by_identity_give_with_historys_features_bit_for_bit() -> None:
-    """The runner's table of history rows, filled decision by decision as the counts
-    grow (identities past the table's end included), gives with_history's graph."""
-    from kix_cli.knowledge.graphs import TypeGraph, history_row, with_history, with_history_rows
+def test_a_table_of_history_counts_gives_with_historys_features_bit_for_bit() -> None:
+    """The runner's table of counts by identity, filled decision by decision
+    (identities past the table's end included), gives with_history's graph."""
+    from kix_cli.knowledge.graphs import TypeGraph, with_history, with_history_table
 
     rng = np.random.default_rng(2)
     for _ in range(40):
         counts: dict[int, np.ndarray] = {}
-        rows = np.zeros((4, 6), dtype=np.float32)
+        table = np.zeros((4, 2, 3), dtype=np.float32)
         for _ in range(30):
             identity = int(rng.integers(0, 12))
-            seen = counts.setdefault(identity, np.zeros((2, 3), dtype=np.float32))
-            seen[int(rng.integers(0, 2)), int(rng.integers(0, 3))] += 1
-            if identity >= len(rows):
-                grown = np.zeros((2 * identity + 1, 6), dtype=np.float32)
-                grown[: len(rows)] = rows
-                rows = grown
-            rows[identity] = history_row(seen)
+            outcome, interaction = int(rng.integers(0, 2)), int(rng.integers(0, 3))
+            counts.setdefault(identity, np.zeros((2, 3), dtype=np.float32))
+            counts[identity][outcome, interaction] += 1
+            if identity >= len(table):
+                grown = np.zeros((2 * identity + 1, 2, 3), dtype=np.float32)
+                grown[: len(table)] = table
+                table = grown
+            table[identity, outcome, interaction] += 1
             n = int(rng.integers(1, 9))
             graph = TypeGraph(
                 rng.random((n, 5)).astype(np.float32),
@@ -484,7 +485,7 @@ def test_history_rows_by_identity_give_with_historys_features_bit_for_bit() -> N
                 np.zeros((0, 4), dtype=np.float32),
             )
             ids = rng.integers(0, 40, n)  # some far past the table's end
-            got = with_history_rows(graph, ids, rows)
+            got = with_history_table(graph, ids, table)
             assert got.x.dtype == np.float32
             assert np.array_equal(got.x, with_history(graph, ids, counts, interactions=3).x)
 

@@ -50,6 +50,16 @@ def test_a_restored_optimiser_is_switched_to_foreach() -> None:
     assert restored.param_groups[0]["foreach"] is None
     use_foreach(restored)
     assert restored.param_groups[0]["foreach"] is True
+    # a meta-policy optimiser saved while it was fused: torch refuses fused beside foreach
+    fused = torch.optim.Adam(params, lr=1e-3, fused=True)
+    restored = adam(params, lr=1e-3)
+    restored.load_state_dict(fused.state_dict())
+    use_foreach(restored)
+    assert restored.param_groups[0]["foreach"] is True
+    assert not restored.param_groups[0]["fused"]
+    for p in params:
+        p.grad = torch.ones(3)
+    restored.step()
 
 
 def test_an_optimiser_step_bumps_every_parameters_version() -> None:

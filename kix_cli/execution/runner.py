@@ -74,11 +74,11 @@ from kix_cli.execution.exploration import Exploration, explorer, random_step, re
 from kix_cli.execution.fail_fast import FailFast
 from kix_cli.execution.inference import log_softmax, policy_forward
 from kix_cli.execution.reachability import reachable_mask
-from kix_cli.interaction.draws import ExponentialStream, generator_of
+from kix_cli.interaction.draws import ExponentialStream, exponential, generator_of
 from kix_cli.interaction.recommender import EXPLORE, Decision, Recommender
 from kix_cli.knowledge.egomap import EgoMap
 from kix_cli.knowledge.fast_graphs import GraphCache
-from kix_cli.knowledge.graphs import history_row, with_colour_relation, with_history_rows
+from kix_cli.knowledge.graphs import with_colour_relation, with_history_table
 from kix_cli.knowledge.memory import ObjectMemory, with_memory
 
 _NOOP = 6  # MiniGrid's "done": changes nothing, costs one step
@@ -176,8 +176,8 @@ def _exponential(
     """``n`` Exp(1) draws in ``like``'s dtype (``torch.multinomial`` draws in the
     probabilities' dtype, and the stream depends on it): a stream's own float32
     blocks, any other dtype from its generator."""
-    if isinstance(generator, ExponentialStream) and like.dtype == np.float32:
-        return generator.take(n)
+    if like.dtype == np.float32:
+        return exponential(n, generator)
     dtype = _TORCH_DTYPES.get(like.dtype) or torch.from_numpy(like).dtype
     source = generator_of(generator)
     return torch.empty(n, dtype=dtype).exponential_(1, generator=source).numpy()
@@ -312,10 +312,9 @@ class KixRunner:
         # environment, object identity -> (failures, successes) x interaction counts.
         self.history_features = recommender.policy.config.history_features
         self.colour_relation = recommender.policy.config.colour_relation
-        self._history: list[dict[int, np.ndarray]] = [{} for _ in range(n)]
-        # the same history as with_history's features, a row per identity (row 0: the
-        # agent), so a graph's lookup is one indexing
-        self._history_rows = [self._no_history() for _ in range(n)]
+        # Each episode's decision history: (identities, 2, P) counts of failures and
+        # successes by identity (row 0: the agent), so a graph's lookup is one indexing.
+        self._history = [self._no_history() for _ in range(n)]
         # Per-skill counters over the whole run: attempts and successes.
         self.skill_attempts: dict[str, int] = {name: 0 for name in policies}
         self.skill_successes: dict[str, int] = {name: 0 for name in policies}
@@ -452,7 +451,7 @@ class KixRunner:
                 graphs = [(g, with_colour_relation(t, g.colors)) for g, t in graphs]
             if self.history_features:
                 graphs = [
-                    (g, with_history_rows(t, g.ids, self._history_rows[i]))
+                    (g, with_history_table(t, g.ids, self._history[i]))
                     for i, (g, t) in zip(deciding, graphs)
                 ]
             generator = (
@@ -658,20 +657,16 @@ class KixRunner:
         result.transitions.append((i, transition))
         if self.history_features:
             decision = transition.decision
-            counts = self._history[i].setdefault(
-                decision.target_id, np.zeros((2, len(self.interactions)), dtype=np.float32)
-            )
-            counts[int(transition.success), decision.interaction] += 1
-            rows = self._history_rows[i]
-            if decision.target_id >= len(rows):  # a new identity past the table's end
-                grown = np.zeros((2 * decision.target_id + 1, rows.shape[1]), dtype=np.float32)
-                grown[: len(rows)] = rows
-                rows = self._history_rows[i] = grown
-            rows[decision.target_id] = history_row(counts)
+            counts = self._history[i]
+            if decision.target_id >= len(counts):  # a new identity past the table's end
+                grown = np.zeros((2 * decision.target_id + 1, *counts.shape[1:]), np.float32)
+                grown[: len(counts)] = counts
+                counts = self._history[i] = grown
+            counts[decision.target_id, int(transition.success), decision.interaction] += 1
 
     def _no_history(self) -> np.ndarray:
-        """An episode's table of history rows before its first decision ends."""
-        return np.zeros((16, 2 * len(self.interactions)), dtype=np.float32)
+        """An episode's table of history counts before its first decision ends."""
+        return np.zeros((16, 2, len(self.interactions)), dtype=np.float32)
 
     def _count_failure(self, interaction: str, steps: int) -> None:
         self.failed_attempts[interaction] = self.failed_attempts.get(interaction, 0) + 1
@@ -857,8 +852,7 @@ class KixRunner:
         self._length[i] = 0
         self._interactions[i] = 0
         self._succeeded[i].clear()
-        self._history[i].clear()
-        self._history_rows[i] = self._no_history()
+        self._history[i] = self._no_history()
         self.seed_of[i] = self._next_seed(None)
         if self.seed_of[i] is None and self.stop_after_seeds:
             # Reset all the same, so every per-environment field stays a valid

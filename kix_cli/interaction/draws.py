@@ -78,9 +78,16 @@ class ExponentialStream:
         return self.generator
 
 
+def exponential(n: int, source: torch.Generator | ExponentialStream) -> np.ndarray:
+    """``n`` float32 Exp(1) draws from a torch generator, or from a stream of one."""
+    if isinstance(source, ExponentialStream):
+        return source.take(n)
+    return torch.empty(n).exponential_(1, generator=source).numpy()
+
+
 def generator_of(source: torch.Generator | ExponentialStream) -> torch.Generator:
     """A torch generator to draw from directly, synced if it is a stream's."""
     return source.synced() if isinstance(source, ExponentialStream) else source
 
 
-__all__ = ["BLOCK", "ExponentialStream", "generator_of"]
+__all__ = ["BLOCK", "ExponentialStream", "exponential", "generator_of"]

@@ -46,7 +46,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from kix_cli.interaction.draws import ExponentialStream, generator_of
+from kix_cli.interaction.draws import ExponentialStream, exponential, generator_of
 from kix_cli.knowledge.graphs import (
     NODE_TYPES,
     STATES,
@@ -678,18 +678,11 @@ def exponential_noise(
     """
     if isinstance(generator, (torch.Generator, ExponentialStream)):
         total = sum(k + p for k, p in sizes)
-        flat = _draw(total, generator)
+        flat = exponential(total, generator)
         streams = np.split(flat, np.cumsum([k + p for k, p in sizes])[:-1])
     else:
-        streams = [_draw(k + p, g) for (k, p), g in zip(sizes, generator)]
+        streams = [exponential(k + p, g) for (k, p), g in zip(sizes, generator)]
     return [(stream[:k], stream[k:]) for (k, _), stream in zip(sizes, streams)]
-
-
-def _draw(n: int, source: torch.Generator | ExponentialStream) -> np.ndarray:
-    """``n`` float32 Exp(1) draws from a generator or a stream of one."""
-    if isinstance(source, ExponentialStream):
-        return source.take(n)
-    return torch.empty(n).exponential_(1, generator=source).numpy()
 
 
 def _holds(graph: InstanceGraph, candidates: np.ndarray, needs: Sequence[str]) -> np.ndarray:

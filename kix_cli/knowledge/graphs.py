@@ -206,23 +206,24 @@ def with_history(
     return TypeGraph(np.concatenate([graph.x, extra], axis=1), graph.edge_index, graph.edge_attr)
 
 
-def history_row(counts: np.ndarray) -> np.ndarray:
-    """(2P,) float32 one identity's history features from its (2, P) counts, as
-    :func:`with_history` computes them."""
-    return (np.minimum(counts, HISTORY_CAP) / HISTORY_CAP).reshape(-1).astype(np.float32)
-
-
-def with_history_rows(graph: TypeGraph, ids: np.ndarray, rows: np.ndarray) -> TypeGraph:
-    """:func:`with_history` from a table of :func:`history_row` by identity (``rows[i]``:
-    identity ``i``'s features, zeros where it has none, and past the table's end): one
-    lookup per graph instead of a search of the counts for each node."""
-    if len(ids) and int(ids.max()) < len(rows):
-        extra = rows[ids]
+def with_history_table(graph: TypeGraph, ids: np.ndarray, counts: np.ndarray) -> TypeGraph:
+    """:func:`with_history` from a table of counts by identity: ``counts[i]`` is
+    identity ``i``'s (2, P) counts, zeros where it has none (and past the table's
+    end). One lookup per graph instead of a search of a mapping for each node; the
+    same capped, scaled features."""
+    n = graph.num_nodes
+    if len(ids) and int(ids.max()) < len(counts):
+        seen = counts[ids]
     else:
-        extra = np.zeros((graph.num_nodes, rows.shape[1]), dtype=np.float32)
-        known = ids < len(rows)
-        extra[known] = rows[ids[known]]
-    return TypeGraph(np.concatenate([graph.x, extra], axis=1), graph.edge_index, graph.edge_attr)
+        seen = np.zeros((n, *counts.shape[1:]), dtype=counts.dtype)
+        known = ids < len(counts)
+        seen[known] = counts[ids[known]]
+    extra = np.minimum(seen.reshape(n, -1), HISTORY_CAP) / HISTORY_CAP
+    return TypeGraph(
+        np.concatenate([graph.x, extra.astype(np.float32, copy=False)], axis=1),
+        graph.edge_index,
+        graph.edge_attr,
+    )
 
 
 def _type_features(graph: InstanceGraph) -> np.ndarray:

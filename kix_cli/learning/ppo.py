@@ -170,11 +170,13 @@ def adam(parameters: Iterable[torch.nn.Parameter], lr: float) -> torch.optim.Ada
 
 
 def use_foreach(optimizer: torch.optim.Optimizer) -> None:
-    """Switch a restored optimiser to the foreach implementation: a checkpoint written
-    before :func:`adam` chose it brings back its own setting in ``param_groups``."""
+    """Switch a restored optimiser to the foreach implementation: a checkpoint brings
+    back the setting it was saved with in ``param_groups`` (none in older ones, fused
+    for a meta-policy saved while it was, which torch refuses beside foreach)."""
     for group in optimizer.param_groups:
-        if "foreach" in group:
-            group["foreach"] = True
+        group["foreach"] = True
+        if group.get("fused"):
+            group["fused"] = None
 
 
 def explained_variance(predicted: torch.Tensor, target: torch.Tensor) -> float:
