@@ -38,7 +38,7 @@ from kix_cli.checkpoint import CheckpointNotFoundError, load_checkpoint
 from kix_cli.checkpoints import BUNDLED_DIR
 from kix_cli.envs.catalog import make_task_envs, resolve_env
 from kix_cli.evaluate import PLANNER
-from kix_cli.learning.choices import DEFAULT_PRESET, META_POLICIES
+from kix_cli.learning.choices import DEFAULT_PRESET, EVAL_ENVS, META_POLICIES
 from kix_cli.learning.config import TrainConfig, make_config
 from kix_cli.learning.ranges import MAX_SEED
 
@@ -264,7 +264,7 @@ def evaluate(
     seed: int = 1_000_000,
     *,
     workers: int | None = 1,
-    envs: int = 64,
+    envs: int = EVAL_ENVS,
     reference_obs: bool = False,
     meta_policy: str = "trained",
     deterministic: bool = False,

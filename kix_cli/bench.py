@@ -44,6 +44,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from kix_cli.learning.choices import EVAL_ENVS
+
 ENV_ID = "MiniGrid-ObstructedMaze-Full-v1"
 _CHECK_EVERY = 64  # steps between clock reads
 
@@ -233,7 +235,7 @@ def train_fps(
 EVAL_CKPT, EVAL_ENV, EVAL_SEED = "kix-r-task0", "full", 1_000_000
 
 
-def eval_sps(seconds: float, envs: int = 64, seed: int = EVAL_SEED) -> float:
+def eval_sps(seconds: float, envs: int = EVAL_ENVS, seed: int = EVAL_SEED) -> float:
     """Low-level steps per second of ``kix eval --ckpt kix-r-task0 --task 0`` in one
     process (``--workers 1``), for about ``seconds`` after the checkpoint is loaded.
 
@@ -287,7 +289,7 @@ EVAL_WORKER_SEEDS = 100_000
 
 
 def eval_sps_workers(
-    seconds: float, workers: int | None = None, envs: int = 64, seed: int = EVAL_SEED
+    seconds: float, workers: int | None = None, envs: int = EVAL_ENVS, seed: int = EVAL_SEED
 ) -> float:
     """Low-level steps per second of ``kix eval --ckpt kix-r-task0 --task 0`` as it runs
     by default: ``workers`` processes (default: one per core), spawned as ``kix eval``

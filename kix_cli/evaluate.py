@@ -32,6 +32,7 @@ import torch
 
 from kix_cli.agent import AgentError, check_observations, load_state
 from kix_cli.checkpoint import Checkpoint, load_checkpoint
+from kix_cli.learning.choices import EVAL_ENVS
 
 
 @dataclass(frozen=True)
@@ -156,7 +157,7 @@ class EpisodePlan:
     env: str | None = None
     episodes: int = 200
     seed: int = 1_000_000
-    envs: int = 64
+    envs: int = EVAL_ENVS
     reference_obs: bool = False
     meta_policy: str = "trained"
     deterministic: bool = False
@@ -171,7 +172,7 @@ def evaluate_checkpoint(
     env: str | None = None,
     episodes: int = 200,
     seed: int = 1_000_000,
-    envs: int = 64,
+    envs: int = EVAL_ENVS,
     reference_obs: bool = False,
     workers: int = 1,
     on_episode: OnEpisode | None = None,

@@ -277,6 +277,28 @@ def test_load_goes_on_with_a_wrappers_numbering(wrapper: type[gym.Wrapper]) -> N
     assert int(compiled.next_identity[0]) > at_load  # new identities followed the wrapper's
 
 
+def test_snapshots_refuse_pairs_that_name_no_object() -> None:
+    """An environment index out of range, or a target that is no object id of its
+    environment (0, or past its last), is one clear error, not a row read from
+    another environment's memory."""
+    refs = [FastObservationWrapper(make_env(name)) for name in ("full", "task2")]
+    for seed, ref in enumerate(refs):
+        ref.reset(seed=seed)
+    compiled = CompiledGrids([ref.env for ref in refs])
+    last = [len(compiled.objects(n)) - 1 for n in range(2)]
+    rows = compiled.snapshots([0, 1], last)  # each environment's last object: fine
+    assert rows.shape == (2, len(SNAPSHOT_FIELDS))
+    with pytest.raises(ValueError, match="out of range"):
+        compiled.snapshots([0, 2], [1, 1])
+    with pytest.raises(ValueError, match="out of range"):
+        compiled.snapshots([-1], [1])
+    with pytest.raises(ValueError, match="object ids"):
+        compiled.snapshots([1, 0], [1, 0])
+    with pytest.raises(ValueError, match="object ids"):
+        compiled.snapshots([0], [last[0] + 1])
+    assert compiled.snapshots([], []).shape == (0, len(SNAPSHOT_FIELDS))
+
+
 def test_numbering_without_observations() -> None:
     """Steps taken without asking for observations number objects as the wrapper,
     which observes every state, does: each state is observed before the next step."""

@@ -332,7 +332,12 @@ def test_numpy_acting_matches_the_torch_network(batch: int) -> None:
     import numpy as np
     from kix_registry.nets import KixCNNPolicy
 
-    from kix_cli.execution.inference import _NumpyKixCNN, log_softmax, policy_forward
+    from kix_cli.execution.inference import (
+        _NumpyKixCNN,
+        acting_logits,
+        log_softmax,
+        policy_forward,
+    )
 
     torch.manual_seed(batch)
     for channels, view in ((4, 7), (3, 9)):  # 9: a 2x2 map before the flatten
@@ -342,6 +347,8 @@ def test_numpy_acting_matches_the_torch_network(batch: int) -> None:
         shape = (batch, channels, view, view)
         obs = np.random.default_rng(batch).integers(0, 11, shape).astype(np.float32)
         logits, values = forward(obs)
+        # acting without the critic: the same logits, bit for bit
+        np.testing.assert_array_equal(acting_logits(forward)(obs), logits)
         with torch.no_grad():
             expected_logits, expected_values = module(torch.from_numpy(obs))
         np.testing.assert_allclose(logits, expected_logits.numpy(), rtol=1e-5, atol=1e-5)
@@ -354,11 +361,15 @@ def test_numpy_acting_matches_the_torch_network(batch: int) -> None:
 
 
 def test_other_networks_act_in_torch() -> None:
+    import numpy as np
     from kix_registry.nets import KixCNNPolicy
 
-    from kix_cli.execution.inference import _NumpyKixCNN, policy_forward
+    from kix_cli.execution.inference import _NumpyKixCNN, acting_logits, policy_forward
 
     relu = KixCNNPolicy(in_channels=4)
     relu.conv[1] = torch.nn.ReLU()
-    assert not isinstance(policy_forward(relu), _NumpyKixCNN)
+    forward = policy_forward(relu)
+    assert not isinstance(forward, _NumpyKixCNN)
     assert not isinstance(policy_forward(KixCNNPolicy(), use_numpy=False), _NumpyKixCNN)
+    obs = np.random.default_rng(0).integers(0, 11, (3, 4, 7, 7)).astype(np.float32)
+    np.testing.assert_array_equal(acting_logits(forward)(obs), forward(obs)[0])

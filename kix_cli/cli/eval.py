@@ -21,7 +21,7 @@ from kix_cli.cli.options import (
     task_env,
 )
 from kix_cli.envs.catalog import resolve_env, short_name
-from kix_cli.learning.choices import META_POLICIES
+from kix_cli.learning.choices import EVAL_ENVS, META_POLICIES
 
 
 def eval_command(
@@ -57,7 +57,7 @@ def eval_command(
             help="Environments in lockstep per worker (results do not depend on it; "
             "more amortise each batched forward pass).",
         ),
-    ] = 64,
+    ] = EVAL_ENVS,
     workers: Annotated[
         int | None,
         typer.Option("--workers", min=1, help="Processes (default: all cores)."),

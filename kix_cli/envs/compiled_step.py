@@ -454,6 +454,20 @@ def _read(env: gym.Env) -> _Loaded:
     )
 
 
+@numba.njit(cache=True, nogil=True)
+def _pairs_problem(envs, targets, object_counts) -> int:
+    """0 when every pair names an environment and one of its object ids; 1: an
+    environment index out of range; 2: a target that is no object of its environment
+    (id 0 is no object). One compiled pass, where five numpy checks cost more than the
+    snapshot itself."""
+    for q in range(envs.shape[0]):
+        if envs[q] < 0 or envs[q] >= object_counts.shape[0]:
+            return 1
+        if targets[q] < 1 or targets[q] >= object_counts[envs[q]]:
+            return 2
+    return 0
+
+
 class CompiledGrids:
     """A batch of minigrid environments as arrays, stepped by one compiled call.
 
@@ -774,9 +788,10 @@ class CompiledGrids:
         count = len(envs)
         if envs.shape != (count,) or targets.shape != (count,):
             raise ValueError("envs and targets must be one-dimensional and of one length")
-        if count and (envs.min() < 0 or envs.max() >= len(self)):
+        problem = _pairs_problem(envs, targets, self.object_counts)
+        if problem == 1:
             raise ValueError(f"environment index out of range among {envs.tolist()}")
-        if count and (targets.min() < 1 or np.any(targets >= self.object_counts[envs])):
+        if problem == 2:
             # Id 0 is no object: from_env would take an empty cell for the target.
             raise ValueError(f"targets must be object ids of their environment: {targets}")
         if previous is None:

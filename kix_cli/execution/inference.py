@@ -23,6 +23,7 @@ from torch import nn
 from kix_cli.knowledge.numeric import elu
 
 Forward = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
+Logits = Callable[[np.ndarray], np.ndarray]
 
 _HEADS = {nn.Tanh: np.tanh, nn.ReLU: lambda x: np.maximum(x, 0.0)}
 
@@ -65,15 +66,26 @@ class _NumpyKixCNN:
             self._ptrs = ptrs
         return self._arrays
 
-    def __call__(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        c1, b1, c2, b2, c3, b3, a1, ab1, a2, ab2, v1, vb1, v2, vb2 = self._weights()
+    def _actor(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
+        """The features and the actor's logits (and the weights they were read from)."""
+        weights = self._weights()
+        c1, b1, c2, b2, c3, b3, a1, ab1, a2, ab2 = weights[:10]
         x = np.ascontiguousarray(obs, dtype=np.float32).transpose(0, 2, 3, 1)
         y = _pool2x2(elu(_conv2x2(x, c1, b1)))
         y = elu(_conv2x2(elu(_conv2x2(y, c2, b2)), c3, b3))
         features = y.transpose(0, 3, 1, 2).reshape(y.shape[0], -1)  # torch's flatten order
         logits = self.actor_act(features @ a1.T + ab1) @ a2.T + ab2
+        return features, logits, weights
+
+    def __call__(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        features, logits, weights = self._actor(obs)
+        v1, vb1, v2, vb2 = weights[10:]
         values = (self.critic_act(features @ v1.T + vb1) @ v2.T + vb2)[:, 0]
         return logits, values
+
+    def logits(self, obs: np.ndarray) -> np.ndarray:
+        """The logits of ``__call__`` alone, without the critic (acting, not learning)."""
+        return self._actor(obs)[1]
 
 
 def _numpy_compatible(module: nn.Module) -> bool:
@@ -105,6 +117,12 @@ def _torch_forward(module: nn.Module) -> Forward:
     return forward
 
 
+def acting_logits(forward: Forward) -> Logits:
+    """``obs -> logits`` of ``forward``, without its critic where it can skip it."""
+    logits = getattr(forward, "logits", None)
+    return logits if logits is not None else lambda obs: forward(obs)[0]
+
+
 def policy_forward(module: nn.Module, use_numpy: bool = True) -> Forward:
     """``obs (B, C, H, W) float32 -> (logits (B, A), values (B,))`` for acting."""
     if use_numpy and _numpy_compatible(module):
@@ -117,4 +135,4 @@ def log_softmax(logits: np.ndarray) -> np.ndarray:
     return shifted - np.log(np.exp(shifted).sum(axis=-1, keepdims=True))
 
 
-__all__ = ["Forward", "log_softmax", "policy_forward"]
+__all__ = ["Forward", "Logits", "acting_logits", "log_softmax", "policy_forward"]

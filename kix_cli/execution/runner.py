@@ -72,7 +72,7 @@ from kix_registry.policy import encode_observations
 
 from kix_cli.execution.exploration import Exploration, explorer, random_step, recall
 from kix_cli.execution.fail_fast import FailFast
-from kix_cli.execution.inference import log_softmax, policy_forward
+from kix_cli.execution.inference import acting_logits, log_softmax, policy_forward
 from kix_cli.execution.reachability import reachable_mask
 from kix_cli.interaction.draws import ExponentialStream, exponential, generator_of
 from kix_cli.interaction.recommender import EXPLORE, Decision, Recommender
@@ -222,6 +222,7 @@ class KixRunner:
         self.policies = policies
         # Acting runs the paper's CNN in numpy (small batches; see execution.inference).
         self._forwards = {name: policy_forward(module) for name, module in policies.items()}
+        self._logits = {name: acting_logits(f) for name, f in self._forwards.items()}
         self.variant = variant
         self.interactions = recommender.policy.config.interactions
         self.interaction_reward = interaction_reward
@@ -482,11 +483,15 @@ class KixRunner:
         groups = []
         for name, indices in by_skill.items():
             obs4 = self._skill_obs_batch(indices)
-            groups.append((indices, obs4, *self._forwards[name](obs4)))
-        sampled = self._skill_actions([g[0] for g in groups], [g[2] for g in groups])
-        for (indices, obs4, logits_np, values), actions in zip(groups, sampled):
             recording = [self.attempts[i].segment.record for i in indices]
-            if any(recording):  # an evaluation records none: no log-softmax to take
+            if any(recording):
+                logits_np, values = self._forwards[name](obs4)
+            else:  # an evaluation records none: no critic to run, no log-softmax to take
+                logits_np, values = self._logits[name](obs4), None
+            groups.append((indices, obs4, logits_np, values, recording))
+        sampled = self._skill_actions([g[0] for g in groups], [g[2] for g in groups])
+        for (indices, obs4, logits_np, values, recording), actions in zip(groups, sampled):
+            if values is not None:
                 logprobs = log_softmax(logits_np)[np.arange(len(indices)), actions]
                 for row, i in enumerate(indices):
                     if recording[row]:

@@ -1,5 +1,6 @@
-"""The fixed choices of a run's text settings, in a module that imports nothing, so
-the command line can list them in ``--help`` without importing torch."""
+"""The fixed choices of a run's text settings, and the defaults the command line
+shows, in a module that imports nothing, so ``--help`` lists them without importing
+torch."""
 
 from __future__ import annotations
 
@@ -16,6 +17,11 @@ EXPLORE_MODES: tuple[str, ...] = ("step", "frontier", "revisit", "directed")
 #: What decides at the meta level when acting: the trained network, or the uniform
 #: control (every decision uniform among the pairs the masks allow).
 META_POLICIES: tuple[str, ...] = ("trained", "uniform")
+#: Environments in lockstep per evaluation process (``kix eval --envs``). A tick's
+#: work is a few batched calls whose fixed cost the environments share: 128 took 0.93x
+#: the CPU of 64 for the same 1,200 Task 0 episodes, and 256 no less than 128
+#: (docs/performance.md).
+EVAL_ENVS = 128
 
 #: The settings that take one of a few names, and those names.
 CHOICES: dict[str, tuple[str, ...]] = {
