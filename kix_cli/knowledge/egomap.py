@@ -86,10 +86,9 @@ class EgoMap:
     def __init__(self, radius: int) -> None:
         self.size = 2 * int(radius) + 1
         self.cells = np.zeros((self.size, self.size, 3), dtype=np.uint8)
-        # Scratch grids (the frontier plan's targets; the reference searches' free cells),
-        # one cell of border (always False) around the map.
+        # Scratch grid (the reference searches' free cells), one cell of border (always
+        # False) around the map.
         self._walkable = np.zeros((self.size + 2, self.size + 2), dtype=bool)
-        self._unseen = np.zeros((self.size + 2, self.size + 2), dtype=bool)
         # When each cell was last in view (observations since the episode began; 0:
         # never), for the revisiting walk.
         self.seen_at = np.zeros((self.size, self.size), dtype=np.int64)
@@ -180,18 +179,16 @@ class EgoMap:
             kernels.WALKABLE_KIND,
         ).tolist()  # fmt: skip
 
-    def _unseen_grid(self) -> np.ndarray:
-        inner = slice(1, self.size + 1)
-        self._unseen[inner, inner] = self.cells[:, :, 0] == _UNSEEN
-        return self._unseen
-
     def plan_frontier(self, max_actions: int = 64) -> list[int]:
         """The fewest actions that end facing an unseen cell, over known free cells.
 
         Empty when no frontier is in reach within ``max_actions`` (everything
         reachable is known, e.g. behind closed doors).
         """
-        return self._plan_to_face(self._unseen_grid(), max_actions)
+        return kernels.plan_frontier(
+            self.cells, self.x, self.y, self.dir, max_actions, kernels.HEADINGS,
+            kernels.WALKABLE_KIND, _UNSEEN,
+        ).tolist()  # fmt: skip
 
     def plan_revisit(self, max_actions: int = 64) -> list[int]:
         """The fewest actions that end on the known free cell seen longest ago.
@@ -210,12 +207,11 @@ class EgoMap:
         """The fewest actions, over known free cells, that end facing a cell of the map
         encoded ``cell`` (type, colour, state); empty if none is in reach or the agent
         already faces one."""
-        wanted = np.all(self.cells == np.array(cell, dtype=np.uint8), axis=-1)
-        if not wanted.any():
-            return []
-        padded = np.zeros((self.size + 2, self.size + 2), dtype=bool)
-        padded[1:-1, 1:-1] = wanted
-        return self._plan_to_face(padded, max_actions)
+        kind, colour, state = (int(v) for v in cell)
+        return kernels.plan_to_face_encoded(
+            self.cells, self.x, self.y, self.dir, kind, colour, state, max_actions,
+            kernels.HEADINGS, kernels.WALKABLE_KIND,
+        ).tolist()  # fmt: skip
 
     def plan_to_face_cell(self, x: int, y: int, max_actions: int = 256) -> list[int]:
         """The fewest actions, over known free cells, that end facing map cell (x, y)
@@ -230,7 +226,7 @@ class EgoMap:
         """With a key in hand (the agent's own cell of its view shows what it carries),
         the walk to face a locked door of the key's colour that the map holds; empty
         when it carries no key, knows no such door, or already faces it."""
-        kind, colour, _ = (int(v) for v in image[AGENT_VIEW_POS[0], AGENT_VIEW_POS[1]])
+        kind, colour, _ = image[AGENT_VIEW_POS[0], AGENT_VIEW_POS[1]].tolist()
         if kind != _KEY:
             return []
         return self.plan_to_face((_DOOR, colour, _LOCKED))
@@ -310,6 +306,19 @@ class ReferenceEgoMap(EgoMap):
                 if nxt not in parents:
                     parents[nxt] = (state, action)
                     queue.append((nxt, depth + 1))
+
+    def plan_frontier(self, max_actions: int = 64) -> list[int]:
+        unseen = np.zeros((self.size + 2, self.size + 2), dtype=bool)
+        unseen[1:-1, 1:-1] = self.cells[:, :, 0] == _UNSEEN
+        return self._plan_to_face(unseen, max_actions)
+
+    def plan_to_face(self, cell: tuple[int, int, int], max_actions: int = 256) -> list[int]:
+        wanted = np.all(self.cells == np.array(cell, dtype=np.uint8), axis=-1)
+        if not wanted.any():
+            return []
+        padded = np.zeros((self.size + 2, self.size + 2), dtype=bool)
+        padded[1:-1, 1:-1] = wanted
+        return self._plan_to_face(padded, max_actions)
 
     def _plan_to_face(self, wanted: np.ndarray, max_actions: int) -> list[int]:
         marked = wanted.tolist()

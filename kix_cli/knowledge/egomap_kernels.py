@@ -248,6 +248,38 @@ def plan_to_face(cells, x, y, heading, wanted, max_actions, headings, walkable_k
 
 
 @numba.njit(cache=True, nogil=True)
+def plan_frontier(cells, x, y, heading, max_actions, headings, walkable_kind, unseen):
+    """:func:`plan_to_face` of the cells whose kind is ``unseen``, marked here rather
+    than on a grid built in numpy for every plan."""
+    size = cells.shape[0]
+    wanted = np.zeros((size + 2, size + 2), dtype=np.bool_)
+    for gx in range(size):
+        for gy in range(size):
+            wanted[gx + 1, gy + 1] = cells[gx, gy, 0] == unseen
+    return plan_to_face(cells, x, y, heading, wanted, max_actions, headings, walkable_kind)
+
+
+@numba.njit(cache=True, nogil=True)
+def plan_to_face_encoded(
+    cells, x, y, heading, kind, colour, state, max_actions, headings, walkable_kind
+):
+    """:func:`plan_to_face` of the cells encoded (``kind``, ``colour``, ``state``);
+    empty, without a search, when the map holds none."""
+    size = cells.shape[0]
+    wanted = np.zeros((size + 2, size + 2), dtype=np.bool_)
+    any_wanted = False
+    for gx in range(size):
+        for gy in range(size):
+            match = cells[gx, gy, 0] == kind and cells[gx, gy, 1] == colour
+            match = match and cells[gx, gy, 2] == state
+            wanted[gx + 1, gy + 1] = match
+            any_wanted = any_wanted or match
+    if not any_wanted:
+        return np.empty(0, dtype=np.int64)
+    return plan_to_face(cells, x, y, heading, wanted, max_actions, headings, walkable_kind)
+
+
+@numba.njit(cache=True, nogil=True)
 def plan_revisit(cells, x, y, heading, seen_at, max_actions, headings, walkable_kind):
     """The fewest actions that end on the reachable cell with the oldest ``seen_at``
     (the first such pose found breaks ties); empty if that is where the agent stands."""
