@@ -54,8 +54,9 @@ def eval_command(
         typer.Option(
             "--envs",
             min=1,
-            help="Environments in lockstep per worker (results do not depend on it; "
-            "more amortise each batched forward pass).",
+            help="Environments in lockstep per worker (more amortise each batched "
+            "forward pass; over thousands of episodes another value can round a "
+            "near-tie the other way).",
         ),
     ] = EVAL_ENVS,
     workers: Annotated[
