@@ -21,7 +21,7 @@ seeded stream of random actions, resetting when an episode ends:
                        starts once, before the rows, and each row's clock starts
                        when its actors are ready: start-up is not in the frames/s.
 ``eval_sps``           ``kix eval`` of the bundled KIX-R (``kix-r-task0``) on Task 0, in this
-                       process: its low-level steps per second over 64 environments in
+                       process: its low-level steps per second over 128 environments in
                        lockstep (``kix eval``'s default per worker), every episode seeded
                        as ``kix eval`` seeds them; loading the checkpoint is not timed
 ``eval_sps_workers``   the same as ``kix eval`` runs by default: one worker process per
