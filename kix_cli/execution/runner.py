@@ -613,10 +613,7 @@ class KixRunner:
 
     def _continue_exploration(self, i: int, result: TickResult) -> Steps[None]:
         walk = self.explorations[i]
-        action = walk.next_action()
-        before = self.obs[i]  # _advance's step, inline as in _execute
-        outcome = yield (i, action)
-        reward, terminated, truncated, _ = self._stepped(i, action, before, outcome, result)
+        reward, terminated, truncated, _ = yield from self._advance(i, walk.next_action(), result)
         self.explore_steps += 1
         ended = bool(terminated or truncated)
         goal = bool(terminated and reward > 0)
@@ -730,19 +727,7 @@ class KixRunner:
         """One low-level step (``envs[i].step(action)``, taken by whoever drives
         :meth:`steps`) and its bookkeeping; the caller ends the episode."""
         before = self.obs[i]
-        return self._stepped(i, action, before, (yield (i, action)), result)
-
-    def _stepped(
-        self,
-        i: int,
-        action: int,
-        before: dict[str, Any],
-        outcome: StepOutcome,
-        result: TickResult,
-    ) -> tuple[float, bool, bool, dict[str, Any]]:
-        """:meth:`_advance`'s bookkeeping once the step is taken: the agent's map, the
-        observation, the counters."""
-        obs, reward, terminated, truncated, info = outcome
+        obs, reward, terminated, truncated, info = yield (i, action)
         if self.maps[i] is not None:
             self.maps[i].step(before["image"], action, obs["image"])
         self.obs[i] = obs
@@ -781,12 +766,7 @@ class KixRunner:
         attempt = self.attempts[i]
         name = attempt.phases[attempt.phase]
         skill = self.skills[name]
-        # _advance's step inline, with no generator below this one: most of a tick's
-        # steps are skills' or walks', and each nested generator costs. (Inside an
-        # attempt _step would end no episode, so the step is _advance's alone.)
-        before = self.obs[i]
-        outcome = yield (i, action)
-        reward, terminated, truncated, _ = self._stepped(i, action, before, outcome, result)
+        reward, terminated, truncated, _ = yield from self._step(i, action, result)
         attempt.steps += 1
         attempt.total_steps += 1
         ended = terminated or truncated
