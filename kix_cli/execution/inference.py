@@ -66,26 +66,29 @@ class _NumpyKixCNN:
             self._ptrs = ptrs
         return self._arrays
 
-    def _actor(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
-        """The features and the actor's logits (and the weights they were read from)."""
-        weights = self._weights()
-        c1, b1, c2, b2, c3, b3, a1, ab1, a2, ab2 = weights[:10]
+    @staticmethod
+    def _features(obs: np.ndarray, w: list[np.ndarray]) -> np.ndarray:
+        c1, b1, c2, b2, c3, b3 = w[:6]
         x = np.ascontiguousarray(obs, dtype=np.float32).transpose(0, 2, 3, 1)
         y = _pool2x2(elu(_conv2x2(x, c1, b1)))
         y = elu(_conv2x2(elu(_conv2x2(y, c2, b2)), c3, b3))
-        features = y.transpose(0, 3, 1, 2).reshape(y.shape[0], -1)  # torch's flatten order
-        logits = self.actor_act(features @ a1.T + ab1) @ a2.T + ab2
-        return features, logits, weights
+        return y.transpose(0, 3, 1, 2).reshape(y.shape[0], -1)  # torch's flatten order
+
+    def _logits(self, features: np.ndarray, w: list[np.ndarray]) -> np.ndarray:
+        a1, ab1, a2, ab2 = w[6:10]
+        return self.actor_act(features @ a1.T + ab1) @ a2.T + ab2
 
     def __call__(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        features, logits, weights = self._actor(obs)
-        v1, vb1, v2, vb2 = weights[10:]
+        w = self._weights()
+        features = self._features(obs, w)
+        v1, vb1, v2, vb2 = w[10:]
         values = (self.critic_act(features @ v1.T + vb1) @ v2.T + vb2)[:, 0]
-        return logits, values
+        return self._logits(features, w), values
 
     def logits(self, obs: np.ndarray) -> np.ndarray:
         """The logits of ``__call__`` alone, without the critic (acting, not learning)."""
-        return self._actor(obs)[1]
+        w = self._weights()
+        return self._logits(self._features(obs, w), w)
 
 
 def _numpy_compatible(module: nn.Module) -> bool:
