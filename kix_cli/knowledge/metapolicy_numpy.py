@@ -93,43 +93,47 @@ def _shifted_scores(
     the (E, H, D) temporaries. ``starts``: each target's first edge (edges sorted by
     target, one run each).
 
-    The sum over a head's ``dim`` values is numpy's pairwise sum of a contiguous
-    float32 row: below 8 terms one after another; up to 128, eight running sums (term
-    i into sum i % 8) joined as ((0+1)+(2+3))+((4+5)+(6+7)), then the rest. The eight
-    sums are a loop over eight lanes with no dependence between them, which LLVM
-    turns into one vector operation (1.4x the scalar sums' speed)."""
+    An edge's products ``m * att`` are made for all heads in one loop over their
+    ``H * D`` contiguous values (which LLVM vectorises), then each head's row is summed
+    as numpy sums a contiguous float32 row, pairwise: below 8 terms one after
+    another; up to 128, eight running sums (term i into sum i % 8) joined as
+    ((0+1)+(2+3))+((4+5)+(6+7)), then the rest. The eight sums are eight local
+    values, kept in registers."""
     edges, heads, dim = edge.shape
+    width = heads * dim
+    h_rows = h.reshape((h.shape[0], width))
+    edge_rows = edge.reshape((edges, width))
+    weights = att.reshape(width)
     score = np.empty((edges, heads), dtype=np.float32)
-    lanes = np.empty(8, dtype=np.float32)
+    products = np.empty(width, dtype=np.float32)
     full = dim - (dim % 8)
     for e in range(edges):
-        s, d = src[e], dst[e]
+        hs, hd, he = h_rows[src[e]], h_rows[dst[e]], edge_rows[e]
+        for i in range(width):
+            v = (hs[i] + hd[i]) + he[i]
+            v = v if v > 0 else slope * v
+            products[i] = v * weights[i]
         for k in range(heads):
-            hs, hd, he, a = h[s, k], h[d, k], edge[e, k], att[k]
+            o = k * dim  # this head's products start here (indexed: a view costs 1.25x)
             if dim < 8:
                 total = np.float32(-0.0)
-                for i in range(dim):
-                    v = (hs[i] + hd[i]) + he[i]
-                    v = v if v > 0 else slope * v
-                    total += v * a[i]
+                for i in range(o, o + dim):
+                    total += products[i]
             else:
-                for lane in range(8):
-                    v = (hs[lane] + hd[lane]) + he[lane]
-                    v = v if v > 0 else slope * v
-                    lanes[lane] = v * a[lane]
-                for block in range(8, full, 8):
-                    for lane in range(8):
-                        i = block + lane
-                        v = (hs[i] + hd[i]) + he[i]
-                        v = v if v > 0 else slope * v
-                        lanes[lane] += v * a[i]
-                total = ((lanes[0] + lanes[1]) + (lanes[2] + lanes[3])) + (
-                    (lanes[4] + lanes[5]) + (lanes[6] + lanes[7])
-                )
-                for i in range(full, dim):
-                    v = (hs[i] + hd[i]) + he[i]
-                    v = v if v > 0 else slope * v
-                    total += v * a[i]
+                s0, s1, s2, s3 = products[o], products[o + 1], products[o + 2], products[o + 3]
+                s4, s5, s6, s7 = products[o + 4], products[o + 5], products[o + 6], products[o + 7]
+                for b in range(o + 8, o + full, 8):
+                    s0, s1, s2, s3 = (
+                        s0 + products[b], s1 + products[b + 1],
+                        s2 + products[b + 2], s3 + products[b + 3],
+                    )  # fmt: skip
+                    s4, s5, s6, s7 = (
+                        s4 + products[b + 4], s5 + products[b + 5],
+                        s6 + products[b + 6], s7 + products[b + 7],
+                    )  # fmt: skip
+                total = ((s0 + s1) + (s2 + s3)) + ((s4 + s5) + (s6 + s7))
+                for i in range(o + full, o + dim):
+                    total += products[i]
             score[e, k] = total
     nodes = starts.shape[0]
     for t in range(nodes):
@@ -150,9 +154,9 @@ def _attend(
     weight: np.ndarray, h: np.ndarray, src: np.ndarray, dst: np.ndarray, bias: np.ndarray
 ) -> np.ndarray:
     """(N, H * D) the numpy layer's softmax and aggregation: ``total`` summed per
-    target in edge order, ``alpha = weight / (total[dst] + 1e-16)``, then
-    ``h[src] * alpha`` summed per target in edge order, plus the bias. The rows are
-    taken as views (one per edge and head), so the loop over ``dim`` vectorises."""
+    target in edge order, ``alpha = weight / (total[dst] + 1e-16)`` (all edges' first,
+    in one loop), then ``h[src] * alpha`` summed per target in edge order, plus the
+    bias."""
     edges, heads = weight.shape
     nodes, _, dim = h.shape
     total = np.zeros((nodes, heads), dtype=np.float32)
@@ -160,14 +164,18 @@ def _attend(
         for k in range(heads):
             total[dst[e], k] += weight[e, k]
     tiny = np.float32(1e-16)
+    alpha = np.empty((edges, heads), dtype=np.float32)
+    for e in range(edges):
+        d = dst[e]
+        for k in range(heads):
+            alpha[e, k] = weight[e, k] / (total[d, k] + tiny)
     out = np.zeros((nodes, heads, dim), dtype=np.float32)
     for e in range(edges):
         s, d = src[e], dst[e]
         for k in range(heads):
-            alpha = weight[e, k] / (total[d, k] + tiny)
-            into, rows = out[d, k], h[s, k]
+            a = alpha[e, k]
             for j in range(dim):
-                into[j] += rows[j] * alpha
+                out[d, k, j] += h[s, k, j] * a
     flat = out.reshape((nodes, heads * dim))
     for i in range(nodes):
         for c in range(heads * dim):
