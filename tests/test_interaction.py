@@ -6,7 +6,12 @@ import numpy as np
 import pytest
 import torch
 
-from kix_cli.interaction.draws import ExponentialStream, generator_of
+from kix_cli.interaction.draws import (
+    ExponentialStream,
+    exponential_each,
+    exponential_rows,
+    generator_of,
+)
 from kix_cli.interaction.recommender import exponential_noise
 
 
@@ -81,6 +86,32 @@ def test_an_exponential_stream_hands_out_the_calls_numbers() -> None:
         assert np.array_equal(
             stream.take(7), torch.empty(7).exponential_(1, generator=plain).numpy()
         )
+
+
+def test_rows_and_lists_of_draws_are_each_sources_own_draws() -> None:
+    """``exponential_rows`` and ``exponential_each`` give every source the numbers
+    its own ``exponential_`` call would have drawn, across block ends, for streams
+    and plain generators mixed (a plugin's generator beside the runner's streams)."""
+    rng = np.random.default_rng(5)
+    ours: list[torch.Generator | ExponentialStream] = [
+        ExponentialStream(torch.Generator().manual_seed(d), block=int(rng.integers(1, 40)))
+        for d in range(6)
+    ]
+    ours[2] = torch.Generator().manual_seed(2)
+    plain = [torch.Generator().manual_seed(d) for d in range(6)]
+    for _ in range(50):
+        rows = sorted(rng.choice(6, size=int(rng.integers(1, 7)), replace=False).tolist())
+        n = int(rng.integers(1, 12))
+        got = exponential_rows(n, [ours[r] for r in rows])
+        assert got.shape == (len(rows), n) and got.dtype == np.float32
+        for line, r in zip(got, rows):
+            assert np.array_equal(line, torch.empty(n).exponential_(1, generator=plain[r]).numpy())
+        counts = rng.integers(0, 30, size=len(rows)).tolist()
+        for r, n, draws in zip(rows, counts, exponential_each(counts, [ours[r] for r in rows])):
+            expected = torch.empty(n).exponential_(1, generator=plain[r]).numpy()
+            assert np.array_equal(draws, expected)
+    for mine, theirs in zip(ours, plain):
+        assert torch.equal(generator_of(mine).get_state(), theirs.get_state())
 
 
 def test_exponential_noise_from_streams_equals_the_generators() -> None:

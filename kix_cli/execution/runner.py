@@ -74,7 +74,12 @@ from kix_cli.execution.exploration import Exploration, explorer, random_step, re
 from kix_cli.execution.fail_fast import FailFast
 from kix_cli.execution.inference import acting_logits, log_softmax, policy_forward
 from kix_cli.execution.reachability import reachable_mask
-from kix_cli.interaction.draws import ExponentialStream, exponential, generator_of
+from kix_cli.interaction.draws import (
+    ExponentialStream,
+    exponential,
+    exponential_rows,
+    generator_of,
+)
 from kix_cli.interaction.recommender import EXPLORE, Decision, Recommender
 from kix_cli.knowledge.egomap import EgoMap
 from kix_cli.knowledge.fast_graphs import GraphCache
@@ -536,7 +541,9 @@ class KixRunner:
         probs = [torch.from_numpy(group).softmax(-1).numpy() for group in logits]
         if self.per_episode:
             noise = [
-                np.stack([_exponential(p.shape[1], p, self.generators[i]) for i in indices])
+                exponential_rows(p.shape[1], [self.generators[i] for i in indices])
+                if p.dtype == np.float32
+                else np.stack([_exponential(p.shape[1], p, self.generators[i]) for i in indices])
                 for indices, p in zip(groups, probs)
             ]
         elif len({p.dtype for p in probs}) == 1:

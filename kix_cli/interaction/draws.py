@@ -18,6 +18,8 @@ start, then past the draws already handed out.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 import torch
 
@@ -85,9 +87,50 @@ def exponential(n: int, source: torch.Generator | ExponentialStream) -> np.ndarr
     return torch.empty(n).exponential_(1, generator=source).numpy()
 
 
+def exponential_rows(n: int, sources: Sequence[torch.Generator | ExponentialStream]) -> np.ndarray:
+    """(len(sources), n) float32: row ``r`` is ``exponential(n, sources[r])``, the rows
+    drawn in order. A stream's draws within its block are copied straight in, without
+    the calls and the stack that one array per row cost (most of a skill step's
+    sampling, one row per environment)."""
+    out = np.empty((len(sources), n), dtype=np.float32)
+    for row, source in enumerate(sources):
+        if type(source) is ExponentialStream:
+            buffer, used = source._buffer, source._used
+            if buffer is not None and used + n <= len(buffer):
+                out[row] = buffer[used : used + n]
+                source._used = used + n
+                continue
+        out[row] = exponential(n, source)
+    return out
+
+
+def exponential_each(
+    counts: Sequence[int], sources: Sequence[torch.Generator | ExponentialStream]
+) -> list[np.ndarray]:
+    """``[exponential(n, source) for n, source in zip(counts, sources)]``, a stream's
+    draws within its block taken without the two calls (one decision each)."""
+    out = []
+    for n, source in zip(counts, sources):
+        if type(source) is ExponentialStream:
+            buffer, used = source._buffer, source._used
+            if buffer is not None and used + n <= len(buffer):
+                source._used = used + n
+                out.append(buffer[used : used + n])
+                continue
+        out.append(exponential(n, source))
+    return out
+
+
 def generator_of(source: torch.Generator | ExponentialStream) -> torch.Generator:
     """A torch generator to draw from directly, synced if it is a stream's."""
     return source.synced() if isinstance(source, ExponentialStream) else source
 
 
-__all__ = ["BLOCK", "ExponentialStream", "exponential", "generator_of"]
+__all__ = [
+    "BLOCK",
+    "ExponentialStream",
+    "exponential",
+    "exponential_each",
+    "exponential_rows",
+    "generator_of",
+]

@@ -46,7 +46,12 @@ from typing import Any
 import numpy as np
 import torch
 
-from kix_cli.interaction.draws import ExponentialStream, exponential, generator_of
+from kix_cli.interaction.draws import (
+    ExponentialStream,
+    exponential,
+    exponential_each,
+    generator_of,
+)
 from kix_cli.knowledge.graphs import (
     NODE_TYPES,
     STATES,
@@ -681,7 +686,7 @@ def exponential_noise(
         flat = exponential(total, generator)
         streams = np.split(flat, np.cumsum([k + p for k, p in sizes])[:-1])
     else:
-        streams = [exponential(k + p, g) for (k, p), g in zip(sizes, generator)]
+        streams = exponential_each([k + p for k, p in sizes], generator)
     return [(stream[:k], stream[k:]) for (k, _), stream in zip(sizes, streams)]
 
 
