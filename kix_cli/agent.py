@@ -220,6 +220,7 @@ class KixAgent:
         record_segments: Callable[[str], bool] | None = None,
         greedy: bool = False,
         compiled: bool = False,
+        decision_values: bool = True,
     ) -> KixRunner:
         """A runner that plays ``envs`` with this agent, as the config says.
 
@@ -232,7 +233,8 @@ class KixAgent:
         fine-tuning; ``greedy`` takes the most likely object, interaction and action
         instead of sampling them (``kix eval --deterministic``); ``compiled`` steps
         them with the compiled engine where it applies
-        (:meth:`compiled_engine_applies`), else on minigrid."""
+        (:meth:`compiled_engine_applies`), else on minigrid; ``decision_values=False``
+        leaves the decisions' state values (PPO's bootstrap) uncomputed (evaluation)."""
         from kix_cli.execution.runner import KixRunner, reference_graphs
 
         engine: Callable[[list[Any]], Any] | None = None
@@ -256,6 +258,7 @@ class KixAgent:
             graphs=reference_graphs if self.config.reference_obs else None,
             greedy=greedy,
             engine=engine,
+            decision_values=decision_values,
         )
 
     def compiled_engine_applies(self) -> bool:

@@ -268,7 +268,9 @@ def _eval_runner(envs: int, seed: int) -> Any:
         load_checkpoint(path, map_optimizers=False), env=env_id, where=str(path)
     )
     tasks = make_task_envs(env_id, envs, False)
-    return agent.runner(tasks, seed, episode_seeds=itertools.count(seed), compiled=True)
+    return agent.runner(
+        tasks, seed, episode_seeds=itertools.count(seed), compiled=True, decision_values=False
+    )
 
 
 def _timed_ticks(runner: Any, seconds: float) -> float:

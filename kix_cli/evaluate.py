@@ -457,6 +457,7 @@ def evaluation_runner(
         stop_after_seeds=True,
         greedy=greedy,
         compiled=True,
+        decision_values=False,  # nothing learns from them
     )
 
 

@@ -159,6 +159,31 @@ def test_recommendation_logprob_is_reproduced_by_evaluate() -> None:
         assert float(entropy[row].detach()) == pytest.approx(brute, abs=1e-4)
 
 
+def test_decisions_without_values_are_the_same_decisions() -> None:
+    """``values=False`` (an evaluation) samples exactly what the default samples,
+    from the same draws, and leaves only the state value uncomputed; a value asked
+    for afterwards, from the cached tables, is the one computed at once."""
+    from kix_cli.envs.catalog import make_env
+
+    graphs = []
+    for seed in range(6):
+        env = FastObservationWrapper(make_env("full"))
+        obs, _ = env.reset(seed=seed)
+        graphs.append(fast_graphs(obs))
+    cached = _recommender(temperature=0.5)
+    without = cached.recommend(graphs, torch.Generator().manual_seed(1), values=False)
+    again = cached.recommend(graphs, torch.Generator().manual_seed(1))  # the cached tables
+    fresh = _recommender(temperature=0.5).recommend(graphs, torch.Generator().manual_seed(1))
+    assert any(d is not None for d in fresh)
+    for a, b, c in zip(without, again, fresh):
+        assert (a is None) == (b is None) == (c is None)
+        if c is None:
+            continue
+        assert (a.choice, a.interaction, a.logprob) == (c.choice, c.interaction, c.logprob)
+        assert np.isnan(a.value) and np.isfinite(c.value)
+        assert b.value == c.value
+
+
 def test_evaluate_shares_one_pass_between_repeated_graphs() -> None:
     """Decisions on the same activated graphs (keys equal) are scored once: the
     outputs and the gradients equal those of scoring each decision on its own."""

@@ -215,6 +215,7 @@ class KixRunner:
         feasibility_fail_fast: float = 0.0,
         object_memory: bool = False,
         engine: Callable[[list[Any]], Any] | None = None,
+        decision_values: bool = True,
     ) -> None:
         if variant not in ("kix-a", "kix-r"):
             raise ValueError(f"unknown KIX variant {variant!r}")
@@ -236,6 +237,8 @@ class KixRunner:
         self.failure_cost = failure_cost
         self.record_segments = record_segments
         self.greedy = greedy
+        # Each decision's state value, for the meta level's PPO (an evaluation: off).
+        self.decision_values = decision_values
         self.explore_mode = explore_mode
         self.failing = FailFast(fail_fast, fail_fast_preconditions, feasibility_fail_fast)
         self.object_memory = object_memory
@@ -469,7 +472,7 @@ class KixRunner:
                 else None
             )
             decisions = self.recommender.recommend(
-                graphs, generator, greedy=self.greedy, allowed=allowed
+                graphs, generator, greedy=self.greedy, allowed=allowed, values=self.decision_values
             )
             for i, (instance, _), decision in zip(deciding, graphs, decisions):
                 yield self._decide(i, instance, decision, result)

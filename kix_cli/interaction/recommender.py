@@ -108,7 +108,9 @@ class _DecisionTable:
         "log_object",
         "log_interaction",
         "object_probs",
-        "value",
+        "_probs",
+        "_values",
+        "_value",
         "_rows",
         "_log_object",
         "_log_interaction",
@@ -119,14 +121,23 @@ class _DecisionTable:
     ) -> None:
         self.log_object = log_object
         self.log_interaction = log_interaction
-        probs = log_object.exp()
-        self.object_probs = probs.numpy()
-        self.value = float((probs * values).sum())
+        self._probs = log_object.exp()
+        self.object_probs = self._probs.numpy()
+        self._values = values
+        self._value: float | None = None
         self._rows: dict[int, np.ndarray] = {}
         # numpy views for logprob: a float32 sum of two numpy scalars rounds as the
         # torch one does, without two tensor indexings and a tensor add
         self._log_object = log_object.numpy()
         self._log_interaction = log_interaction.numpy()
+
+    @property
+    def value(self) -> float:
+        """The expected activation value sum_k p(k) V_k (on first use: an evaluation
+        never asks)."""
+        if self._value is None:
+            self._value = float((self._probs * self._values).sum())
+        return self._value
 
     def interaction_probs(self, k: int) -> np.ndarray:
         """(P,) p(interaction | candidate k)."""
@@ -369,6 +380,7 @@ class Recommender:
         generator: Generators,
         greedy: bool = False,
         allowed: Sequence[np.ndarray | None] | None = None,
+        values: bool = True,
     ) -> list[Decision | None]:
         """One decision per environment (``None`` where no candidate applies).
 
@@ -377,6 +389,8 @@ class Recommender:
         each a torch generator or an :class:`ExponentialStream` of one.
         ``allowed`` may rule candidates out per environment: a (K,) bool over
         :meth:`candidates` (the runner's affordances from the agent's own map).
+        ``values=False`` leaves each decision's state value (what PPO bootstraps
+        from) uncomputed, ``nan``: for an evaluation, which learns nothing from it.
         """
         own = not isinstance(generator, (torch.Generator, ExponentialStream))
         masks = self.masks([g for g, _ in graphs])
@@ -423,7 +437,7 @@ class Recommender:
                 choice=k,
                 interaction=p,
                 logprob=table.logprob(k, p),
-                value=table.value,
+                value=table.value if values else np.nan,
                 target_node=node,
                 target_id=int(instance.ids[node]),
                 feasibility=feasible,
