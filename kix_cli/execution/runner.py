@@ -63,7 +63,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Generator, Iterator, Sequence
 from dataclasses import dataclass, field
-from typing import Any, TypeVar
+from typing import Any, NamedTuple, TypeVar
 
 import numpy as np
 import torch
@@ -94,6 +94,16 @@ _T = TypeVar("_T")
 #: A generator that yields ``(environment index, action)`` before each low-level step,
 #: is sent that step's :data:`StepOutcome` and returns ``T`` (see :meth:`KixRunner.steps`).
 Steps = Generator[tuple[int, int], StepOutcome, _T]
+
+
+class _PlainStep(NamedTuple):
+    """A job that is one step and a plain method to carry on after it,
+    ``then(i, action, outcome, result)``: an executing skill's step, the busiest
+    kind of job, without three generators' frames to make and resume."""
+
+    i: int
+    action: int
+    then: Callable[[int, int, StepOutcome, TickResult], None]
 
 
 @dataclass
@@ -361,7 +371,11 @@ class KixRunner:
             raise RuntimeError("a compiled runner steps its environments itself: call tick()")
         result = TickResult()
         for job in self._jobs(result):
-            yield from job
+            if type(job) is _PlainStep:
+                outcome = yield job.i, job.action
+                job.then(job.i, job.action, outcome, result)
+            else:
+                yield from job
         return result
 
     def tick_batched(
@@ -377,8 +391,11 @@ class KixRunner:
         the result, in the same order (``tests/test_runner_batched.py``). A compiled
         engine can take all of a tick's steps in one call here."""
         result = TickResult()
-        pending: list[tuple[Steps[None], int, int]] = []
+        pending: list[tuple[Steps[None] | _PlainStep, int, int]] = []
         for job in self._jobs(result):
+            if type(job) is _PlainStep:
+                pending.append((job, job.i, job.action))
+                continue
             try:
                 i, action = next(job)
             except StopIteration:
@@ -387,7 +404,10 @@ class KixRunner:
         outcomes = step_all([(i, action) for _, i, action in pending])
         if len(outcomes) != len(pending):
             raise ValueError(f"{len(pending)} steps taken, {len(outcomes)} outcomes given")
-        for (job, i, _), outcome in zip(pending, outcomes):
+        for (job, i, action), outcome in zip(pending, outcomes):
+            if type(job) is _PlainStep:
+                job.then(i, action, outcome, result)
+                continue
             try:
                 job.send(outcome)
             except StopIteration:
@@ -398,7 +418,7 @@ class KixRunner:
     def _compiled_steps(self, pairs: list[tuple[int, int]]) -> list[StepOutcome]:
         """A tick's steps in one compiled call, with the stepped environments'
         observations, and the snapshots that executing ones' skills judge, each in one
-        call too (kept for :meth:`_execute`)."""
+        call too (kept for :meth:`_executed`)."""
         grids = self._grids
         assert grids is not None
         if not pairs:  # every environment just decided on an interaction
@@ -436,11 +456,11 @@ class KixRunner:
             return InteractionState.from_env(self.envs[i], target)
         return self._grids.snapshots([i], [target])[0]
 
-    def _jobs(self, result: TickResult) -> Generator[Steps[None], None, None]:
+    def _jobs(self, result: TickResult) -> Generator[Steps[None] | _PlainStep, None, None]:
         """Each environment's share of one tick, in order, as a generator that
-        yields its one step (or none). A job is finished before the next is taken
-        when :meth:`steps` drives them; :meth:`tick_batched` takes each to its step
-        first."""
+        yields its one step (or none), or as a :class:`_PlainStep`. A job is
+        finished before the next is taken when :meth:`steps` drives them;
+        :meth:`tick_batched` takes each to its step first."""
         stopped = self.stopped
         walking = [i for i, e in enumerate(self.explorations) if e is not None and not stopped[i]]
         for i in walking:
@@ -509,7 +529,7 @@ class KixRunner:
                         segment.logprobs.append(float(logprobs[row]))
                         segment.values.append(float(values[row]))
             for i, action in zip(indices, actions.tolist()):
-                yield self._execute(i, action, result)
+                yield _PlainStep(i, action, self._executed)
 
     def _decide(
         self, i: int, instance: Any, decision: Decision | None, result: TickResult
@@ -736,10 +756,18 @@ class KixRunner:
     ) -> Steps[tuple[float, bool, bool, dict[str, Any]]]:
         """One low-level step (``envs[i].step(action)``, taken by whoever drives
         :meth:`steps`) and its bookkeeping; the caller ends the episode."""
-        before = self.obs[i]
-        obs, reward, terminated, truncated, info = yield (i, action)
+        outcome = yield (i, action)
+        return self._stepped(i, action, outcome, result)
+
+    def _stepped(
+        self, i: int, action: int, outcome: StepOutcome, result: TickResult
+    ) -> tuple[float, bool, bool, dict[str, Any]]:
+        """:meth:`_advance`'s bookkeeping once its step is taken. ``obs[i]`` is still
+        the observation the step started from: each environment has one job a tick,
+        and only its own job changes it."""
+        obs, reward, terminated, truncated, info = outcome
         if self.maps[i] is not None:
-            self.maps[i].step(before["image"], action, obs["image"])
+            self.maps[i].step(self.obs[i]["image"], action, obs["image"])
         self.obs[i] = obs
         self._remember(i)
         self._episode_return[i] += reward
@@ -772,11 +800,14 @@ class KixRunner:
         )
         return succeeded, failed
 
-    def _execute(self, i: int, action: int, result: TickResult) -> Steps[None]:
+    def _executed(self, i: int, action: int, outcome: StepOutcome, result: TickResult) -> None:
+        """An executing skill's step, once taken (a :class:`_PlainStep`): judge it, and
+        end the phase, the attempt or the episode."""
         attempt = self.attempts[i]
         name = attempt.phases[attempt.phase]
         skill = self.skills[name]
-        reward, terminated, truncated, _ = yield from self._step(i, action, result)
+        # (:meth:`_step` closes an episode that ends outside an attempt: this is in one)
+        reward, terminated, truncated, _ = self._stepped(i, action, outcome, result)
         attempt.steps += 1
         attempt.total_steps += 1
         ended = terminated or truncated
