@@ -98,8 +98,8 @@ Steps = Generator[tuple[int, int], StepOutcome, _T]
 
 class _PlainStep(NamedTuple):
     """A job that is one step and a plain method to carry on after it,
-    ``then(i, action, outcome, result)``: an executing skill's step, the busiest
-    kind of job, without three generators' frames to make and resume."""
+    ``then(i, action, outcome, result)``: a skill's or a walk's step, the busiest
+    kinds of job, without nested generators' frames to make and resume."""
 
     i: int
     action: int
@@ -464,7 +464,7 @@ class KixRunner:
         stopped = self.stopped
         walking = [i for i, e in enumerate(self.explorations) if e is not None and not stopped[i]]
         for i in walking:
-            yield self._continue_exploration(i, result)
+            yield _PlainStep(i, self.explorations[i].next_action(), self._walked)
         busy = set(walking)
         deciding = [
             i for i, a in enumerate(self.attempts) if a is None and i not in busy and not stopped[i]
@@ -642,8 +642,16 @@ class KixRunner:
         )
 
     def _continue_exploration(self, i: int, result: TickResult) -> Steps[None]:
+        """The walk's next step, then :meth:`_walked` (a walk begun within a job;
+        one under way is a :class:`_PlainStep`)."""
+        action = self.explorations[i].next_action()
+        outcome = yield (i, action)
+        self._walked(i, action, outcome, result)
+
+    def _walked(self, i: int, action: int, outcome: StepOutcome, result: TickResult) -> None:
+        """A walk's step, once taken: end the walk when what it was for is done."""
         walk = self.explorations[i]
-        reward, terminated, truncated, _ = yield from self._advance(i, walk.next_action(), result)
+        reward, terminated, truncated, _ = self._stepped(i, action, outcome, result)
         self.explore_steps += 1
         ended = bool(terminated or truncated)
         goal = bool(terminated and reward > 0)
