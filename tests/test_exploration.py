@@ -461,7 +461,9 @@ def test_history_features_are_each_nodes_capped_counts_bit_for_bit() -> None:
 
 def test_a_table_of_history_counts_gives_with_historys_features_bit_for_bit() -> None:
     """The runner's table of counts by identity, filled decision by decision
-    (identities past the table's end included), gives with_history's graph."""
+    (identities past the table's end included), gives with_history's graph, and
+    its compiled twin the same bits."""
+    from kix_cli.knowledge.fast_graphs import fast_with_history_table
     from kix_cli.knowledge.graphs import TypeGraph, with_history, with_history_table
 
     rng = np.random.default_rng(2)
@@ -488,6 +490,9 @@ def test_a_table_of_history_counts_gives_with_historys_features_bit_for_bit() ->
             got = with_history_table(graph, ids, table)
             assert got.x.dtype == np.float32
             assert np.array_equal(got.x, with_history(graph, ids, counts, interactions=3).x)
+            fast = fast_with_history_table(graph, ids, table)  # the runner's, compiled
+            assert fast.x.dtype == np.float32
+            assert np.array_equal(fast.x.view(np.int32), got.x.view(np.int32))
 
 
 @pytest.mark.parametrize("history", [False, True])

@@ -82,8 +82,8 @@ from kix_cli.interaction.draws import (
 )
 from kix_cli.interaction.recommender import EXPLORE, Decision, Recommender
 from kix_cli.knowledge.egomap import EgoMap
-from kix_cli.knowledge.fast_graphs import GraphCache
-from kix_cli.knowledge.graphs import with_colour_relation, with_history_table
+from kix_cli.knowledge.fast_graphs import GraphCache, fast_with_history_table
+from kix_cli.knowledge.graphs import with_colour_relation
 from kix_cli.knowledge.memory import ObjectMemory, with_memory
 
 _NOOP = 6  # MiniGrid's "done": changes nothing, costs one step
@@ -480,7 +480,7 @@ class KixRunner:
                 graphs = [(g, with_colour_relation(t, g.colors)) for g, t in graphs]
             if self.history_features:
                 graphs = [
-                    (g, with_history_table(t, g.ids, self._history[i]))
+                    (g, fast_with_history_table(t, g.ids, self._history[i]))
                     for i, (g, t) in zip(deciding, graphs)
                 ]
             generator = (

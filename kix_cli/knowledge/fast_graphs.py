@@ -26,12 +26,14 @@ from kix_cli.knowledge.graphs import (
     ADJACENT,
     CARRYING,
     COLORS,
+    HISTORY_CAP,
     NO_COLOR,
     RELATIONS,
     VISIBLE,
     InstanceGraph,
     TypeGraph,
     _type_features,
+    with_history_table,
 )
 from kix_cli.knowledge.view import AGENT_VIEW_POS, OBJECT_TYPE_IDS, VIEW_SIZE
 
@@ -211,6 +213,41 @@ def fast_graphs(obs: Mapping[str, Any]) -> tuple[InstanceGraph, TypeGraph]:
     return graph, types
 
 
+@numba.njit(cache=True, nogil=True)
+def _history_columns(x: np.ndarray, ids: np.ndarray, counts: np.ndarray, cap: np.float32):
+    """``x`` with each node's row of ``counts`` (by identity; zeros past the table's
+    end) capped at ``cap`` and divided by it appended: ``with_history_table``'s float32
+    minimum and division, element by element."""
+    n, width = x.shape
+    per = counts.shape[1] * counts.shape[2]
+    flat = counts.reshape((counts.shape[0], per))
+    out = np.empty((n, width + per), dtype=np.float32)
+    for i in range(n):
+        for c in range(width):
+            out[i, c] = x[i, c]
+        row = ids[i]
+        for c in range(per):
+            v = flat[row, c] if row < flat.shape[0] else np.float32(0.0)
+            v = cap if v > cap else v  # np.minimum (a NaN stays NaN)
+            out[i, width + c] = v / cap
+    return out
+
+
+def fast_with_history_table(graph: TypeGraph, ids: np.ndarray, counts: np.ndarray) -> TypeGraph:
+    """:func:`~kix_cli.knowledge.graphs.with_history_table`, bit for bit, in one
+    compiled pass (float32 features and counts; anything else takes the reference)."""
+    x = graph.x
+    if x.dtype != np.float32 or counts.dtype != np.float32 or x.ndim != 2 or ids.ndim != 1:
+        return with_history_table(graph, ids, counts)
+    extra = _history_columns(
+        np.ascontiguousarray(x),
+        np.ascontiguousarray(ids, dtype=np.int64),
+        np.ascontiguousarray(counts),
+        np.float32(HISTORY_CAP),
+    )
+    return TypeGraph(extra, graph.edge_index, graph.edge_attr)
+
+
 class GraphCache:
     """:func:`fast_graphs` memoised on the observation's content.
 
@@ -259,4 +296,4 @@ class GraphCache:
         return graph, types
 
 
-__all__ = ["GraphCache", "fast_graphs", "fast_phi", "fast_psi"]
+__all__ = ["GraphCache", "fast_graphs", "fast_phi", "fast_psi", "fast_with_history_table"]
