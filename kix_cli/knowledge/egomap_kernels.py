@@ -86,23 +86,13 @@ def step(
 
 
 @numba.njit(cache=True, nogil=True)
-def walkable_grid(cells, walkable_kind):
-    """(size + 2, size + 2) bool: the cells a plan may walk onto, with a border of
-    False around the map, so that cell (x, y) is ``[x + 1, y + 1]``."""
-    size = cells.shape[0]
-    grid = np.zeros((size + 2, size + 2), dtype=np.bool_)
-    for x in range(size):
-        for y in range(size):
-            kind = cells[x, y, 0]
-            grid[x + 1, y + 1] = walkable_kind[kind] or (kind == _DOOR and cells[x, y, 2] == _OPEN)
-    return grid
-
-
-@numba.njit(cache=True, nogil=True)
 def reachable(cells, x, y, walkable_kind):
     """(n, 2): the cells reachable from (x, y) over walkable cells, its own first, in
-    the order a breadth-first search finds them."""
-    walkable = walkable_grid(cells, walkable_kind)
+    the order a breadth-first search finds them. A cell is tested as the search
+    reaches it, not the whole map first: a search finds some 40 cells of a 33 x 33
+    map (1.0 us, against 3.2 with the map's grid built first; 200 saved Task 0 maps).
+    The test is written out here and in :func:`_search_poses`: as a function, even
+    inlined, it took 2.3 us."""
     size = cells.shape[0]
     found = np.zeros((size, size), dtype=np.bool_)
     order = np.empty((size * size, 2), dtype=np.int64)
@@ -116,10 +106,12 @@ def reachable(cells, x, y, walkable_kind):
             # East, west, south, north: the order of the Python search.
             nx = cx + (1 if k == 0 else -1 if k == 1 else 0)
             ny = cy + (1 if k == 2 else -1 if k == 3 else 0)
-            if walkable[nx + 1, ny + 1] and not found[nx, ny]:
-                found[nx, ny] = True
-                order[tail, 0], order[tail, 1] = nx, ny
-                tail += 1
+            if 0 <= nx < size and 0 <= ny < size and not found[nx, ny]:
+                kind = cells[nx, ny, 0]  # walkable: a walkable kind, or an open door
+                if walkable_kind[kind] or (kind == _DOOR and cells[nx, ny, 2] == _OPEN):
+                    found[nx, ny] = True
+                    order[tail, 0], order[tail, 1] = nx, ny
+                    tail += 1
     return order[:tail]
 
 
@@ -173,20 +165,24 @@ def approachable(cells, x, y, walkable_kind, targets):
 
 
 @numba.njit(cache=True, nogil=True)
-def _search_poses(walkable, x, y, heading, max_actions, headings, wanted):
+def _search_poses(cells, walkable_kind, x, y, heading, max_actions, headings, wanted):
     """Breadth first over poses reachable by turning and walking over walkable cells,
     up to ``max_actions`` actions, stopping at the first pose taken from the queue
-    that faces a cell ``wanted`` marks (padded as :func:`walkable_grid`). Returns the
+    that faces a cell ``wanted`` marks (a (size + 2, size + 2) grid with a border of
+    False around the map, so that cell (x, y) is ``[x + 1, y + 1]``). Returns the
     poses taken from the queue, in order (the stopping pose last), whether it
-    stopped, and each pose's parent (-1: the start; -2: not reached) and action."""
-    size = walkable.shape[0] - 2
+    stopped, and each pose's parent (-1: the start; -2: not reached) and action.
+    A pose's action and depth are written when it is reached, the only time they
+    are read."""
+    size = cells.shape[0]
     count = size * size * 4
     parent = np.full(count, -2, dtype=np.int64)
-    action = np.zeros(count, dtype=np.int64)
-    depth = np.zeros(count, dtype=np.int64)
+    action = np.empty(count, dtype=np.int64)
+    depth = np.empty(count, dtype=np.int64)
     queue = np.empty(count, dtype=np.int64)
     start = (x * size + y) * 4 + heading
     parent[start] = -1
+    depth[start] = 0
     queue[0] = start
     head, tail = 0, 1
     while head < tail:
@@ -206,7 +202,10 @@ def _search_poses(walkable, x, y, heading, max_actions, headings, wanted):
             elif move == _RIGHT:
                 nxt = cell * 4 + (d + 1) % 4
             else:
-                if not walkable[fx + 1, fy + 1]:
+                if not (0 <= fx < size and 0 <= fy < size):
+                    continue
+                kind = cells[fx, fy, 0]  # walkable: a walkable kind, or an open door
+                if not (walkable_kind[kind] or (kind == _DOOR and cells[fx, fy, 2] == _OPEN)):
                     continue
                 nxt = (fx * size + fy) * 4 + d
             if parent[nxt] == -2:
@@ -237,10 +236,9 @@ def _actions_to(pose, parent, action):
 @numba.njit(cache=True, nogil=True)
 def plan_to_face(cells, x, y, heading, wanted, max_actions, headings, walkable_kind):
     """The fewest actions that end facing a cell ``wanted`` marks (padded as
-    :func:`walkable_grid`), nearest pose first; empty if none is in reach."""
-    walkable = walkable_grid(cells, walkable_kind)
+    :func:`_search_poses`), nearest pose first; empty if none is in reach."""
     poses, found, parent, action = _search_poses(
-        walkable, x, y, heading, max_actions, headings, wanted
+        cells, walkable_kind, x, y, heading, max_actions, headings, wanted
     )
     if not found:
         return np.empty(0, dtype=np.int64)
@@ -283,11 +281,10 @@ def plan_to_face_encoded(
 def plan_revisit(cells, x, y, heading, seen_at, max_actions, headings, walkable_kind):
     """The fewest actions that end on the reachable cell with the oldest ``seen_at``
     (the first such pose found breaks ties); empty if that is where the agent stands."""
-    walkable = walkable_grid(cells, walkable_kind)
-    nothing = np.zeros_like(walkable)  # no pose ends the search early
     size = cells.shape[0]
+    nothing = np.zeros((size + 2, size + 2), dtype=np.bool_)  # no pose ends the search early
     poses, _, parent, action = _search_poses(
-        walkable, x, y, heading, max_actions, headings, nothing
+        cells, walkable_kind, x, y, heading, max_actions, headings, nothing
     )
     best = -1
     oldest = seen_at[x, y]
