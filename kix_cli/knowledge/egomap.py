@@ -110,17 +110,14 @@ class EgoMap:
     def observe(self, image: np.ndarray) -> None:
         """Write the visible cells of one 7x7x3 observation at the current pose."""
         self.clock += 1
-        kernels.observe(
-            self.cells, self.seen_at, image, self.x, self.y, self.dir, self.clock,
-            kernels.VIEW_OFFSETS,
-        )  # fmt: skip
+        kernels.observe(self.cells, self.seen_at, image, self.x, self.y, self.dir, self.clock)
 
     def step(self, image_before: np.ndarray, action: int, image_after: np.ndarray) -> None:
         """Dead-reckon one low-level action, then observe its result."""
         self.clock += 1
         self.x, self.y, self.dir = kernels.step(
             self.cells, self.seen_at, image_before, int(action), image_after, self.x, self.y,
-            self.dir, self.clock, kernels.VIEW_OFFSETS, kernels.HEADINGS, kernels.ENTERABLE_KIND,
+            self.dir, self.clock,
         )  # fmt: skip
 
     def walkable(self, x: int, y: int) -> bool:
@@ -144,7 +141,7 @@ class EgoMap:
 
     def reachable(self) -> set[tuple[int, int]]:
         """Cells the agent can walk to over cells it knows to be free (its own too)."""
-        order = kernels.reachable(self.cells, self.x, self.y, kernels.WALKABLE_KIND)
+        order = kernels.reachable(self.cells, self.x, self.y)
         # Inserted in the search's order, as the Python search does: the same set,
         # iteration order included.
         return set(zip(order[:, 0].tolist(), order[:, 1].tolist()))
@@ -163,9 +160,8 @@ class EgoMap:
         """(K,) bool: each of the current view's ``nodes`` (``positions``: every node's
         (right, forward), as an instance graph holds them) is the agent (node 0), the
         ``carried`` node, in front, or :meth:`approachable`, from one search."""
-        fx, fy = _HEADINGS[self.dir]
         return kernels.within_reach(
-            self.cells, self.x, self.y, fx, fy, kernels.WALKABLE_KIND,
+            self.cells, self.x, self.y, self.dir,
             np.ascontiguousarray(positions, dtype=np.int64),
             np.ascontiguousarray(nodes, dtype=np.int64), int(carried),
         )  # fmt: skip
@@ -175,9 +171,8 @@ class EgoMap:
     def _plan_to_face(self, wanted: np.ndarray, max_actions: int) -> list[int]:
         """The fewest actions that end facing a cell ``wanted`` marks (padded grid)."""
         return kernels.plan_to_face(
-            self.cells, self.x, self.y, self.dir, wanted, max_actions, kernels.HEADINGS,
-            kernels.WALKABLE_KIND,
-        ).tolist()  # fmt: skip
+            self.cells, self.x, self.y, self.dir, wanted, max_actions
+        ).tolist()
 
     def plan_frontier(self, max_actions: int = 64) -> list[int]:
         """The fewest actions that end facing an unseen cell, over known free cells.
@@ -185,10 +180,7 @@ class EgoMap:
         Empty when no frontier is in reach within ``max_actions`` (everything
         reachable is known, e.g. behind closed doors).
         """
-        return kernels.plan_frontier(
-            self.cells, self.x, self.y, self.dir, max_actions, kernels.HEADINGS,
-            kernels.WALKABLE_KIND, _UNSEEN,
-        ).tolist()  # fmt: skip
+        return kernels.plan_frontier(self.cells, self.x, self.y, self.dir, max_actions).tolist()
 
     def plan_revisit(self, max_actions: int = 64) -> list[int]:
         """The fewest actions that end on the known free cell seen longest ago.
@@ -199,9 +191,8 @@ class EgoMap:
         the nearest; empty when the agent already stands on the stalest cell.
         """
         return kernels.plan_revisit(
-            self.cells, self.x, self.y, self.dir, self.seen_at, max_actions, kernels.HEADINGS,
-            kernels.WALKABLE_KIND,
-        ).tolist()  # fmt: skip
+            self.cells, self.x, self.y, self.dir, self.seen_at, max_actions
+        ).tolist()
 
     def plan_to_face(self, cell: tuple[int, int, int], max_actions: int = 256) -> list[int]:
         """The fewest actions, over known free cells, that end facing a cell of the map
@@ -209,9 +200,8 @@ class EgoMap:
         already faces one."""
         kind, colour, state = (int(v) for v in cell)
         return kernels.plan_to_face_encoded(
-            self.cells, self.x, self.y, self.dir, kind, colour, state, max_actions,
-            kernels.HEADINGS, kernels.WALKABLE_KIND,
-        ).tolist()  # fmt: skip
+            self.cells, self.x, self.y, self.dir, kind, colour, state, max_actions
+        ).tolist()
 
     def plan_to_face_cell(self, x: int, y: int, max_actions: int = 256) -> list[int]:
         """The fewest actions, over known free cells, that end facing map cell (x, y)

@@ -18,7 +18,8 @@ from minigrid.core.constants import DIR_TO_VEC, OBJECT_TO_IDX, STATE_TO_IDX
 
 from kix_cli.knowledge.view import AGENT_VIEW_POS, VIEW_SIZE, view_to_world
 
-# Integer globals are frozen into the compiled code; the tables below are passed in.
+# Globals are frozen into the compiled code, the tables below too (numba compiles a
+# global array as a constant): passing them cost some 0.2 us an argument a call.
 _LEFT, _RIGHT, _FORWARD = 0, 1, 2
 _UNSEEN = OBJECT_TO_IDX["unseen"]
 _EMPTY = OBJECT_TO_IDX["empty"]
@@ -40,10 +41,12 @@ ENTERABLE_KIND = np.zeros(256, dtype=np.bool_)
 ENTERABLE_KIND[[OBJECT_TO_IDX[t] for t in ("empty", "floor", "goal", "lava")]] = True
 WALKABLE_KIND = np.zeros(256, dtype=np.bool_)
 WALKABLE_KIND[[OBJECT_TO_IDX[t] for t in ("empty", "floor", "goal")]] = True
+for _table in (HEADINGS, VIEW_OFFSETS, ENTERABLE_KIND, WALKABLE_KIND):
+    _table.flags.writeable = False  # constants of the compiled code: never to change
 
 
 @numba.njit(cache=True, nogil=True)
-def observe(cells, seen_at, image, x, y, heading, clock, offsets) -> None:
+def observe(cells, seen_at, image, x, y, heading, clock) -> None:
     """Write the visible cells of ``image`` at pose (x, y, heading), stamped ``clock``;
     the agent's own cell (which shows what it carries) is written as empty."""
     size = cells.shape[0]
@@ -51,8 +54,8 @@ def observe(cells, seen_at, image, x, y, heading, clock, offsets) -> None:
         for j in range(image.shape[1]):
             if (i == _AGENT_I and j == _AGENT_J) or image[i, j, 0] == _UNSEEN:
                 continue
-            cx = x + offsets[heading, i, j, 0]
-            cy = y + offsets[heading, i, j, 1]
+            cx = x + VIEW_OFFSETS[heading, i, j, 0]
+            cy = y + VIEW_OFFSETS[heading, i, j, 1]
             if 0 <= cx < size and 0 <= cy < size:
                 cells[cx, cy, 0] = image[i, j, 0]
                 cells[cx, cy, 1] = image[i, j, 1]
@@ -65,10 +68,7 @@ def observe(cells, seen_at, image, x, y, heading, clock, offsets) -> None:
 
 
 @numba.njit(cache=True, nogil=True)
-def step(
-    cells, seen_at, image_before, action, image_after, x, y, heading, clock, offsets,
-    headings, enterable_kind,
-):  # fmt: skip
+def step(cells, seen_at, image_before, action, image_after, x, y, heading, clock):
     """Dead-reckon ``action`` from pose (x, y, heading), observe ``image_after`` there
     stamped ``clock``; the new pose."""
     if action == _LEFT:
@@ -77,16 +77,16 @@ def step(
         heading = (heading + 1) % 4
     elif action == _FORWARD:
         kind = image_before[_FRONT_I, _FRONT_J, 0]
-        if enterable_kind[kind] or (kind == _DOOR and image_before[_FRONT_I, _FRONT_J, 2] == _OPEN):
+        if ENTERABLE_KIND[kind] or (kind == _DOOR and image_before[_FRONT_I, _FRONT_J, 2] == _OPEN):
             last = cells.shape[0] - 1
-            x = min(max(x + headings[heading, 0], 0), last)
-            y = min(max(y + headings[heading, 1], 0), last)
-    observe(cells, seen_at, image_after, x, y, heading, clock, offsets)
+            x = min(max(x + HEADINGS[heading, 0], 0), last)
+            y = min(max(y + HEADINGS[heading, 1], 0), last)
+    observe(cells, seen_at, image_after, x, y, heading, clock)
     return x, y, heading
 
 
 @numba.njit(cache=True, nogil=True)
-def reachable(cells, x, y, walkable_kind):
+def reachable(cells, x, y):
     """(n, 2): the cells reachable from (x, y) over walkable cells, its own first, in
     the order a breadth-first search finds them. A cell is tested as the search
     reaches it, not the whole map first: a search finds some 40 cells of a 33 x 33
@@ -108,7 +108,7 @@ def reachable(cells, x, y, walkable_kind):
             ny = cy + (1 if k == 2 else -1 if k == 3 else 0)
             if 0 <= nx < size and 0 <= ny < size and not found[nx, ny]:
                 kind = cells[nx, ny, 0]  # walkable: a walkable kind, or an open door
-                if walkable_kind[kind] or (kind == _DOOR and cells[nx, ny, 2] == _OPEN):
+                if WALKABLE_KIND[kind] or (kind == _DOOR and cells[nx, ny, 2] == _OPEN):
                     found[nx, ny] = True
                     order[tail, 0], order[tail, 1] = nx, ny
                     tail += 1
@@ -116,11 +116,12 @@ def reachable(cells, x, y, walkable_kind):
 
 
 @numba.njit(cache=True, nogil=True)
-def within_reach(cells, x, y, fx, fy, walkable_kind, positions, nodes, carried):
+def within_reach(cells, x, y, heading, positions, nodes, carried):
     """(K,) bool: each of the view's ``nodes`` (rows of ``positions``: right, forward)
     is the agent (node 0), ``carried``, in front, or has a cell beside it that
-    :func:`reachable` finds; (fx, fy) is the heading's vector. The search runs only
+    :func:`reachable` finds, the agent at (x, y) facing ``heading``. The search runs only
     when some node needs it."""
+    fx, fy = HEADINGS[heading, 0], HEADINGS[heading, 1]
     out = np.zeros(nodes.shape[0], dtype=np.bool_)
     targets = np.empty((nodes.shape[0], 2), dtype=np.int64)
     rows = np.empty(nodes.shape[0], dtype=np.int64)
@@ -136,18 +137,18 @@ def within_reach(cells, x, y, fx, fy, walkable_kind, positions, nodes, carried):
             rows[wanted] = k
             wanted += 1
     if wanted:
-        found = approachable(cells, x, y, walkable_kind, targets[:wanted])
+        found = approachable(cells, x, y, targets[:wanted])
         for j in range(wanted):
             out[rows[j]] = found[j]
     return out
 
 
 @numba.njit(cache=True, nogil=True)
-def approachable(cells, x, y, walkable_kind, targets):
+def approachable(cells, x, y, targets):
     """(T,) bool: for each target cell (a row of ``targets``, map coordinates), is a
     cell beside it among those :func:`reachable` finds from (x, y)? (Cells off the
     map are never reachable.)"""
-    order = reachable(cells, x, y, walkable_kind)
+    order = reachable(cells, x, y)
     size = cells.shape[0]
     found = np.zeros((size, size), dtype=np.bool_)
     for k in range(order.shape[0]):
@@ -165,7 +166,7 @@ def approachable(cells, x, y, walkable_kind, targets):
 
 
 @numba.njit(cache=True, nogil=True)
-def _search_poses(cells, walkable_kind, x, y, heading, max_actions, headings, wanted):
+def _search_poses(cells, x, y, heading, max_actions, wanted):
     """Breadth first over poses reachable by turning and walking over walkable cells,
     up to ``max_actions`` actions, stopping at the first pose taken from the queue
     that faces a cell ``wanted`` marks (a (size + 2, size + 2) grid with a border of
@@ -191,7 +192,7 @@ def _search_poses(cells, walkable_kind, x, y, heading, max_actions, headings, wa
         d = pose % 4
         cell = pose // 4
         px, py = cell // size, cell % size
-        fx, fy = px + headings[d, 0], py + headings[d, 1]
+        fx, fy = px + HEADINGS[d, 0], py + HEADINGS[d, 1]
         if wanted[fx + 1, fy + 1]:
             return queue[:head], True, parent, action
         if depth[pose] >= max_actions:
@@ -205,7 +206,7 @@ def _search_poses(cells, walkable_kind, x, y, heading, max_actions, headings, wa
                 if not (0 <= fx < size and 0 <= fy < size):
                     continue
                 kind = cells[fx, fy, 0]  # walkable: a walkable kind, or an open door
-                if not (walkable_kind[kind] or (kind == _DOOR and cells[fx, fy, 2] == _OPEN)):
+                if not (WALKABLE_KIND[kind] or (kind == _DOOR and cells[fx, fy, 2] == _OPEN)):
                     continue
                 nxt = (fx * size + fy) * 4 + d
             if parent[nxt] == -2:
@@ -234,33 +235,29 @@ def _actions_to(pose, parent, action):
 
 
 @numba.njit(cache=True, nogil=True)
-def plan_to_face(cells, x, y, heading, wanted, max_actions, headings, walkable_kind):
+def plan_to_face(cells, x, y, heading, wanted, max_actions):
     """The fewest actions that end facing a cell ``wanted`` marks (padded as
     :func:`_search_poses`), nearest pose first; empty if none is in reach."""
-    poses, found, parent, action = _search_poses(
-        cells, walkable_kind, x, y, heading, max_actions, headings, wanted
-    )
+    poses, found, parent, action = _search_poses(cells, x, y, heading, max_actions, wanted)
     if not found:
         return np.empty(0, dtype=np.int64)
     return _actions_to(poses[-1], parent, action)
 
 
 @numba.njit(cache=True, nogil=True)
-def plan_frontier(cells, x, y, heading, max_actions, headings, walkable_kind, unseen):
-    """:func:`plan_to_face` of the cells whose kind is ``unseen``, marked here rather
+def plan_frontier(cells, x, y, heading, max_actions):
+    """:func:`plan_to_face` of the cells not yet seen, marked here rather
     than on a grid built in numpy for every plan."""
     size = cells.shape[0]
     wanted = np.zeros((size + 2, size + 2), dtype=np.bool_)
     for gx in range(size):
         for gy in range(size):
-            wanted[gx + 1, gy + 1] = cells[gx, gy, 0] == unseen
-    return plan_to_face(cells, x, y, heading, wanted, max_actions, headings, walkable_kind)
+            wanted[gx + 1, gy + 1] = cells[gx, gy, 0] == _UNSEEN
+    return plan_to_face(cells, x, y, heading, wanted, max_actions)
 
 
 @numba.njit(cache=True, nogil=True)
-def plan_to_face_encoded(
-    cells, x, y, heading, kind, colour, state, max_actions, headings, walkable_kind
-):
+def plan_to_face_encoded(cells, x, y, heading, kind, colour, state, max_actions):
     """:func:`plan_to_face` of the cells encoded (``kind``, ``colour``, ``state``);
     empty, without a search, when the map holds none."""
     size = cells.shape[0]
@@ -274,18 +271,16 @@ def plan_to_face_encoded(
             any_wanted = any_wanted or match
     if not any_wanted:
         return np.empty(0, dtype=np.int64)
-    return plan_to_face(cells, x, y, heading, wanted, max_actions, headings, walkable_kind)
+    return plan_to_face(cells, x, y, heading, wanted, max_actions)
 
 
 @numba.njit(cache=True, nogil=True)
-def plan_revisit(cells, x, y, heading, seen_at, max_actions, headings, walkable_kind):
+def plan_revisit(cells, x, y, heading, seen_at, max_actions):
     """The fewest actions that end on the reachable cell with the oldest ``seen_at``
     (the first such pose found breaks ties); empty if that is where the agent stands."""
     size = cells.shape[0]
     nothing = np.zeros((size + 2, size + 2), dtype=np.bool_)  # no pose ends the search early
-    poses, _, parent, action = _search_poses(
-        cells, walkable_kind, x, y, heading, max_actions, headings, nothing
-    )
+    poses, _, parent, action = _search_poses(cells, x, y, heading, max_actions, nothing)
     best = -1
     oldest = seen_at[x, y]
     for pose in poses:
