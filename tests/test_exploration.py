@@ -542,6 +542,7 @@ def test_a_walk_ends_when_an_identity_not_known_at_its_start_comes_into_view() -
         walk = Exploration.start([2] * 5, None, start, interruptible=trial % 7 != 0)
         view = rng.integers(0, 15, (7, 7)) * (rng.random((7, 7)) < rng.random())
         known = list(walk.known_ids)
+        assert walk.known_ids == frozenset(np.unique(start).tolist())
         new = bool(np.any((view != 0) & ~np.isin(view, known)))
         expected = (walk.interruptible and new) or len(walk.actions) == 0
         assert walk.stepped(view) == expected
@@ -551,3 +552,7 @@ def test_a_walk_ends_when_an_identity_not_known_at_its_start_comes_into_view() -
     walk.actions.append(2)
     assert not walk.stepped(np.zeros((7, 7), dtype=np.int64))
     assert walk.stepped(np.full((7, 7), 3))
+    # a view of no identities (negative values) takes the general test
+    walk = Exploration.start([2, 2], None, np.full((7, 7), -2), interruptible=True)
+    assert walk.known_ids == frozenset({-2}) and not walk.stepped(np.full((7, 7), -2))
+    assert walk.stepped(np.full((7, 7), -3))

@@ -24,6 +24,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
+import numba
 import numpy as np
 
 from kix_cli.knowledge.egomap import EgoMap
@@ -45,12 +46,11 @@ class Exploration:
     # object): objects coming into view on the way do not end it.
     interruptible: bool = True
     # known_ids as a lookup table over identities 0..max (0, no object, counts as
-    # known): one gather per step instead of np.isin against a list
-    _known: np.ndarray | None = field(init=False, repr=False, compare=False)
+    # known): one compiled pass per step instead of np.isin against a list
+    _known: np.ndarray | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        self._known = None
-        if min(self.known_ids, default=0) >= 0:
+        if self._known is None and min(self.known_ids, default=0) >= 0:
             known = np.zeros(max(self.known_ids, default=0) + 1, dtype=bool)
             known[0] = True
             known[list(self.known_ids)] = True
@@ -61,8 +61,14 @@ class Exploration:
         cls, actions: list[int], decision: Any, object_ids: np.ndarray, interruptible: bool
     ) -> Exploration:
         """A walk of ``actions`` from a view whose visible identities are ``object_ids``."""
-        known = frozenset(int(v) for v in np.unique(object_ids))
-        return cls(actions, decision, known, interruptible=interruptible)
+        ids = np.asarray(object_ids)
+        table = _shown_table(ids) if ids.ndim == 2 and ids.size else None
+        if table is None or not len(table):  # not identities: the general test
+            known = frozenset(int(v) for v in np.unique(ids))
+            return cls(actions, decision, known, interruptible=interruptible)
+        known = frozenset(np.flatnonzero(table).tolist())  # np.unique's, from the table
+        table[0] = True
+        return cls(actions, decision, known, interruptible=interruptible, _known=table)
 
     def next_action(self) -> int:
         return self.actions.pop(0)
@@ -77,11 +83,46 @@ class Exploration:
     def _new_object(self, object_ids: np.ndarray) -> bool:
         """Does the view show an identity not known at the walk's start?"""
         known = self._known
-        if known is None or object_ids.min() < 0:  # not identities: the general test
+        shown = -1 if known is None or object_ids.ndim != 2 else _unknown_shown(known, object_ids)
+        if shown < 0:  # not identities: the general test
             return bool(np.any((object_ids != 0) & ~np.isin(object_ids, list(self.known_ids))))
-        if int(object_ids.max()) >= len(known):
-            return True
-        return not bool(known[object_ids].all())
+        return bool(shown)
+
+
+@numba.njit(cache=True, nogil=True)
+def _shown_table(object_ids: np.ndarray) -> np.ndarray:
+    """(max + 1,) bool: which identities the (H, W) view ``object_ids`` shows; empty
+    if some value is negative (not identities)."""
+    rows, cols = object_ids.shape
+    top = 0
+    for i in range(rows):
+        for j in range(cols):
+            v = object_ids[i, j]
+            if v < 0:
+                return np.zeros(0, dtype=np.bool_)
+            top = max(top, v)
+    table = np.zeros(top + 1, dtype=np.bool_)
+    for i in range(rows):
+        for j in range(cols):
+            table[object_ids[i, j]] = True
+    return table
+
+
+@numba.njit(cache=True, nogil=True)
+def _unknown_shown(known: np.ndarray, object_ids: np.ndarray) -> int:
+    """1 if the (H, W) ``object_ids`` show an identity ``known`` does not mark (past
+    its end included), 0 if not, -1 if some value is negative (not identities)."""
+    rows, cols = object_ids.shape
+    for i in range(rows):
+        for j in range(cols):
+            if object_ids[i, j] < 0:
+                return -1
+    for i in range(rows):
+        for j in range(cols):
+            v = object_ids[i, j]
+            if v >= known.shape[0] or not known[v]:
+                return 1
+    return 0
 
 
 @dataclass(frozen=True)
