@@ -63,7 +63,8 @@ from __future__ import annotations
 
 from collections.abc import Callable, Generator, Iterator, Sequence
 from dataclasses import dataclass, field
-from typing import Any, NamedTuple, TypeVar
+from types import GeneratorType
+from typing import Any, TypeVar
 
 import numpy as np
 import torch
@@ -96,14 +97,12 @@ _T = TypeVar("_T")
 Steps = Generator[tuple[int, int], StepOutcome, _T]
 
 
-class _PlainStep(NamedTuple):
-    """A job that is one step and a plain method to carry on after it,
-    ``then(i, action, outcome, result)``: a skill's or a walk's step, the busiest
-    kinds of job, without nested generators' frames to make and resume."""
-
-    i: int
-    action: int
-    then: Callable[[int, int, StepOutcome, TickResult], None]
+#: What carries on after a plain step: ``then(i, action, outcome, result)``.
+After = Callable[[int, int, StepOutcome, "TickResult"], None]
+#: Jobs that are one step each and a plain method after it, ``(i, action, then)``:
+#: the skills' and the walks' steps, the busiest kinds of job, yielded a group at a
+#: time without a generator each to make and resume.
+PlainSteps = list[tuple[int, int, After]]
 
 
 @dataclass
@@ -371,9 +370,10 @@ class KixRunner:
             raise RuntimeError("a compiled runner steps its environments itself: call tick()")
         result = TickResult()
         for job in self._jobs(result):
-            if type(job) is _PlainStep:
-                outcome = yield job.i, job.action
-                job.then(job.i, job.action, outcome, result)
+            if type(job) is list:
+                for i, action, then in job:
+                    outcome = yield i, action
+                    then(i, action, outcome, result)
             else:
                 yield from job
         return result
@@ -391,10 +391,10 @@ class KixRunner:
         the result, in the same order (``tests/test_runner_batched.py``). A compiled
         engine can take all of a tick's steps in one call here."""
         result = TickResult()
-        pending: list[tuple[Steps[None] | _PlainStep, int, int]] = []
+        pending: list[tuple[Steps[None] | After, int, int]] = []
         for job in self._jobs(result):
-            if type(job) is _PlainStep:
-                pending.append((job, job.i, job.action))
+            if type(job) is list:  # plain steps: their method after each step
+                pending.extend([(then, i, action) for i, action, then in job])
                 continue
             try:
                 i, action = next(job)
@@ -405,8 +405,8 @@ class KixRunner:
         if len(outcomes) != len(pending):
             raise ValueError(f"{len(pending)} steps taken, {len(outcomes)} outcomes given")
         for (job, i, action), outcome in zip(pending, outcomes):
-            if type(job) is _PlainStep:
-                job.then(i, action, outcome, result)
+            if type(job) is not GeneratorType:
+                job(i, action, outcome, result)  # a plain step's method
                 continue
             try:
                 job.send(outcome)
@@ -456,15 +456,16 @@ class KixRunner:
             return InteractionState.from_env(self.envs[i], target)
         return self._grids.snapshots([i], [target])[0]
 
-    def _jobs(self, result: TickResult) -> Generator[Steps[None] | _PlainStep, None, None]:
+    def _jobs(self, result: TickResult) -> Generator[Steps[None] | PlainSteps, None, None]:
         """Each environment's share of one tick, in order, as a generator that
-        yields its one step (or none), or as a :class:`_PlainStep`. A job is
+        yields its one step (or none), or among :data:`PlainSteps`. A job is
         finished before the next is taken when :meth:`steps` drives them;
         :meth:`tick_batched` takes each to its step first."""
         stopped = self.stopped
         walking = [i for i, e in enumerate(self.explorations) if e is not None and not stopped[i]]
-        for i in walking:
-            yield _PlainStep(i, self.explorations[i].next_action(), self._walked)
+        if walking:
+            walked = self._walked
+            yield [(i, self.explorations[i].next_action(), walked) for i in walking]
         busy = set(walking)
         deciding = [
             i for i, a in enumerate(self.attempts) if a is None and i not in busy and not stopped[i]
@@ -528,8 +529,8 @@ class KixRunner:
                         segment.actions.append(int(actions[row]))
                         segment.logprobs.append(float(logprobs[row]))
                         segment.values.append(float(values[row]))
-            for i, action in zip(indices, actions.tolist()):
-                yield _PlainStep(i, action, self._executed)
+            executed = self._executed
+            yield [(i, action, executed) for i, action in zip(indices, actions.tolist())]
 
     def _decide(
         self, i: int, instance: Any, decision: Decision | None, result: TickResult
@@ -643,7 +644,7 @@ class KixRunner:
 
     def _continue_exploration(self, i: int, result: TickResult) -> Steps[None]:
         """The walk's next step, then :meth:`_walked` (a walk begun within a job;
-        one under way is a :class:`_PlainStep`)."""
+        one under way is among :data:`PlainSteps`)."""
         action = self.explorations[i].next_action()
         outcome = yield (i, action)
         self._walked(i, action, outcome, result)
@@ -809,7 +810,7 @@ class KixRunner:
         return succeeded, failed
 
     def _executed(self, i: int, action: int, outcome: StepOutcome, result: TickResult) -> None:
-        """An executing skill's step, once taken (a :class:`_PlainStep`): judge it, and
+        """An executing skill's step, once taken (:data:`PlainSteps`): judge it, and
         end the phase, the attempt or the episode."""
         attempt = self.attempts[i]
         name = attempt.phases[attempt.phase]
