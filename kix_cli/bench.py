@@ -350,9 +350,9 @@ def _eval_worker(
 
 
 # run_bench's measurements of one share (raw minigrid, the three env paths, raw
-# minigrid again at the end) and of two (the eight training rows, the workloads and
-# the two evaluations).
-_ONE_SHARE = 5
+# minigrid before the evaluations and again at the end) and of two (the eight
+# training rows, the workloads and the two evaluations).
+_ONE_SHARE = 6
 _TWO_SHARES = 8 + len(WORKLOADS) + 2
 #: How many measurements :func:`run_bench` makes (what ``on_measure`` counts up to).
 MEASUREMENTS = _ONE_SHARE + _TWO_SHARES
@@ -383,7 +383,11 @@ def run_bench(
     Raw minigrid is measured first, and every ratio divides by that; it is measured
     again last (``raw_minigrid_sps_end``, one share), so a run says when the
     machine's own speed moved while it ran (``raw_minigrid_end_vs_start``), which
-    changes every ratio measured since by as much.
+    changes every ratio measured since by as much. It is also measured right before
+    the two evaluations (``raw_minigrid_sps_before_eval``), which come last: their
+    ``..._vs_raw_around`` ratios divide by the mean of that and the end's rate, the
+    raw speed of the minutes they ran in (this machine's drifted by a third over one
+    bench).
     """
     if seconds <= 0:
         raise ValueError("seconds must be positive")
@@ -435,16 +439,19 @@ def run_bench(
     workloads.update((name, workload(name)) for name in WORKLOADS if name not in on_ray)
     workloads = {name: workloads[name] for name in WORKLOADS}  # the table's order
     workloads["base"] = trained["base"]
+    raw_eval = measure("raw minigrid, before the evaluation", lambda: raw_minigrid_sps(share))
     evaluation = measure(f"kix eval {EVAL_CKPT}", lambda: eval_sps(2 * share))
     evaluation_workers = measure(
         f"kix eval {EVAL_CKPT}, a worker per core", lambda: eval_sps_workers(2 * share)
     )
     raw_end = measure("raw minigrid, again", lambda: raw_minigrid_sps(share))
+    raw_around = (raw_eval + raw_end) / 2
     return {
         "env_id": ENV_ID,
         "seconds": seconds,
         "raw_minigrid_sps": raw,
         "raw_minigrid_sps_end": raw_end,
+        "raw_minigrid_sps_before_eval": raw_eval,
         "kix_env_sps": kix,
         "kix_env_uncached_sps": uncached,
         "reference_env_sps": reference,
@@ -472,6 +479,8 @@ def run_bench(
             **{f"workload_{name}_vs_raw": _ratio(fps, raw) for name, fps in workloads.items()},
             "eval_kix-r_task0_vs_raw": evaluation / raw,
             "eval_kix-r_task0_workers_vs_raw": evaluation_workers / raw,
+            "eval_kix-r_task0_vs_raw_around": evaluation / raw_around,
+            "eval_kix-r_task0_workers_vs_raw_around": evaluation_workers / raw_around,
             "raw_minigrid_end_vs_start": raw_end / raw,
         },
     }

@@ -48,6 +48,7 @@ def test_run_bench_reports_every_measurement(bench_run):
     for key in (
         "raw_minigrid_sps",
         "raw_minigrid_sps_end",
+        "raw_minigrid_sps_before_eval",
         "kix_env_sps",
         "kix_env_uncached_sps",
         "reference_env_sps",
@@ -71,12 +72,16 @@ def test_run_bench_reports_every_measurement(bench_run):
         "workload_base_vs_raw",
         "eval_kix-r_task0_vs_raw",
         "eval_kix-r_task0_workers_vs_raw",
+        "eval_kix-r_task0_vs_raw_around",
+        "eval_kix-r_task0_workers_vs_raw_around",
         "raw_minigrid_end_vs_start",
     }
     assert ratios["raw_minigrid_end_vs_start"] == pytest.approx(
         result["raw_minigrid_sps_end"] / result["raw_minigrid_sps"]
     )
     assert result["eval_sps"] > 0 and result["eval_sps_workers"] > 0
+    around = (result["raw_minigrid_sps_before_eval"] + result["raw_minigrid_sps_end"]) / 2
+    assert ratios["eval_kix-r_task0_vs_raw_around"] == pytest.approx(result["eval_sps"] / around)
     workloads = result["workload_fps"]
     assert set(workloads) == {
         "meta_1dlhb",
@@ -162,6 +167,7 @@ def test_without_ray_the_actor_rows_are_not_measured(monkeypatch):
         "env_id": ENV_ID,
         "raw_minigrid_sps": 100.0,
         "raw_minigrid_sps_end": 80.0,
+        "raw_minigrid_sps_before_eval": 120.0,
         "kix_env_sps": 50.0,
         "kix_env_uncached_sps": 40.0,
         "reference_env_sps": 10.0,
@@ -207,6 +213,9 @@ def test_without_ray_the_actor_rows_are_not_measured(monkeypatch):
     assert len(wide) == 4 and sum("0.02x" in line for line in wide) == 2
     evaluation = [line for line in shown.stdout.splitlines() if "kix eval" in line]
     assert len(evaluation) == 2 and "0.20x" in evaluation[0] and "0.38x" in evaluation[1]
+    # and against raw minigrid measured around them, (120 + 80) / 2
+    around = "against raw minigrid around them (100 steps/s): 0.20x in one process, 0.38x"
+    assert around in shown.stderr
 
 
 def test_the_evaluation_row_plays_the_bundled_agent():

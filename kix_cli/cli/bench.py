@@ -111,3 +111,9 @@ def bench_command(
             " compare rows measured side by side, or run again"
         )
     stderr().print(line)
+    around = (result["raw_minigrid_sps_before_eval"] + end) / 2
+    stderr().print(
+        f"the evaluation rows against raw minigrid around them ({around:,.0f} steps/s):"
+        f" {result['eval_sps'] / around:.2f}x in one process,"
+        f" {result['eval_sps_workers'] / around:.2f}x a worker per core"
+    )
