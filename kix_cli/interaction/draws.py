@@ -89,18 +89,12 @@ def exponential(n: int, source: torch.Generator | ExponentialStream) -> np.ndarr
 
 def exponential_rows(n: int, sources: Sequence[torch.Generator | ExponentialStream]) -> np.ndarray:
     """(len(sources), n) float32: row ``r`` is ``exponential(n, sources[r])``, the rows
-    drawn in order. A stream's draws within its block are copied straight in, without
-    the calls and the stack that one array per row cost (most of a skill step's
-    sampling, one row per environment)."""
+    drawn in order into one array (a stream's ``take`` called directly), without the
+    list and the stack of one array per row (a skill step's sampling, a row per
+    environment)."""
     out = np.empty((len(sources), n), dtype=np.float32)
     for row, source in enumerate(sources):
-        if type(source) is ExponentialStream:
-            buffer, used = source._buffer, source._used
-            if buffer is not None and used + n <= len(buffer):
-                out[row] = buffer[used : used + n]
-                source._used = used + n
-                continue
-        out[row] = exponential(n, source)
+        out[row] = source.take(n) if type(source) is ExponentialStream else exponential(n, source)
     return out
 
 
@@ -108,17 +102,11 @@ def exponential_each(
     counts: Sequence[int], sources: Sequence[torch.Generator | ExponentialStream]
 ) -> list[np.ndarray]:
     """``[exponential(n, source) for n, source in zip(counts, sources)]``, a stream's
-    draws within its block taken without the two calls (one decision each)."""
-    out = []
-    for n, source in zip(counts, sources):
-        if type(source) is ExponentialStream:
-            buffer, used = source._buffer, source._used
-            if buffer is not None and used + n <= len(buffer):
-                source._used = used + n
-                out.append(buffer[used : used + n])
-                continue
-        out.append(exponential(n, source))
-    return out
+    ``take`` called directly (a decision each)."""
+    return [
+        source.take(n) if type(source) is ExponentialStream else exponential(n, source)
+        for n, source in zip(counts, sources)
+    ]
 
 
 def generator_of(source: torch.Generator | ExponentialStream) -> torch.Generator:
