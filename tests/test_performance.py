@@ -105,41 +105,77 @@ def test_segment_sums_are_np_add_at_bit_for_bit(trailing: tuple[int, ...]) -> No
         assert not np.signbit(got[got == 0]).any()  # no -0.0 where np.add.at has +0.0
 
 
-def test_compiled_elu_is_numpys_bit_for_bit() -> None:
-    """The acting paths' ELU against ``np.where(x > 0, x, np.expm1(np.minimum(x, 0)))``
-    on every scale, signed zeros, NaN and the infinities; the kernel itself too,
-    wherever its probe found it agrees (it does on this project's machines)."""
-    from kix_cli.knowledge.numeric import _elu_float32, elu, kernel_agrees, numpy_elu
-
+def _elu_test_values() -> np.ndarray:
+    """Every scale, signed zeros, NaN and the infinities, a stride through all 2**32
+    float32 bit patterns, and each side of glibc's ``expm1f`` range boundaries (the
+    kernel selects between its ranges' results)."""
     rng = np.random.default_rng(11)
     scale = 10.0 ** rng.uniform(-40, 2, (3000, 1))
-    x = (rng.standard_normal((3000, 16)) * scale).astype(np.float32)
-    x[0, :6] = [0.0, -0.0, np.nan, np.inf, -np.inf, -1e-45]
-    expected = numpy_elu(x).view(np.int32)
-    assert np.array_equal(elu(x).view(np.int32), expected)
-    assert np.array_equal(elu(x.astype(np.float64)), numpy_elu(x.astype(np.float64)), True)
-    assert np.array_equal(elu(x[:, ::2]).view(np.int32), numpy_elu(x[:, ::2]).view(np.int32))
+    spread = (rng.standard_normal((3000, 16)) * scale).astype(np.float32).ravel()
+    edges = np.array([0.0, -0.0, np.nan, np.inf, -np.inf, -1e-45], dtype=np.float32)
+    sweep = np.arange(0, 2**32, 4093, dtype=np.uint64).astype(np.uint32)
+    bounds = np.array([0x33000000, 0x3EB17218, 0x3F851592, 0x4195B844, 0x42B17218])
+    near = (bounds[:, None] + np.arange(-300, 301)).ravel().astype(np.uint32)
+    patterns = np.concatenate([sweep, near, near | np.uint32(0x80000000)]).view(np.float32)
+    return np.concatenate([edges, spread, patterns])
+
+
+def _same_bits(got: np.ndarray, expected: np.ndarray) -> bool:
+    """Equal bit for bit, any NaN matching any NaN (glibc's and numpy's NaN payloads
+    are both ``x + x``, but the test need not depend on it)."""
+    nan = np.isnan(expected)
+    return bool(
+        np.array_equal(np.isnan(got), nan)
+        and np.array_equal(got[~nan].view(np.int32), expected[~nan].view(np.int32))
+    )
+
+
+@pytest.mark.skipif(
+    platform.libc_ver()[0] != "glibc" or platform.machine() != "x86_64",
+    reason="the kernel is glibc's x86-64 expm1f (built without FMA)",
+)
+def test_compiled_elu_is_glibcs_expm1f_bit_for_bit() -> None:
+    """The acting paths' ELU against the C library's own ``expm1f`` (called through
+    ctypes) on each negative value, on every machine: numpy's ``np.expm1`` is not the
+    reference, since its AVX-512 loops round differently."""
+    import ctypes
+    import ctypes.util
+
+    from kix_cli.knowledge.numeric import _elu_float32, elu
+
+    libm = ctypes.CDLL(ctypes.util.find_library("m") or "libm.so.6")
+    expm1f = libm.expm1f
+    expm1f.restype, expm1f.argtypes = ctypes.c_float, [ctypes.c_float]
+    x = _elu_test_values()
+    negative = np.minimum(x, 0.0)  # -0.0 becomes +0.0, NaN stays NaN
+    expected = x.copy()
+    todo = ~(x > 0)
+    expected[todo] = np.array([expm1f(float(v)) for v in negative[todo]], dtype=np.float32)
+    assert _same_bits(elu(x), expected)
+    assert not np.signbit(elu(np.array([-0.0], dtype=np.float32))[0])
+    out = np.empty_like(x)
+    _elu_float32(x, out)
+    assert _same_bits(out, expected)
+
+
+def test_elu_is_numpys_wherever_numpy_calls_the_c_library() -> None:
+    """The float32 kernel against ``np.where(x > 0, x, np.expm1(np.minimum(x, 0)))``
+    where numpy's ``expm1`` is the C library's (no AVX-512 loops of its own); other
+    dtypes go through numpy, and strided arrays give their contiguous copy's bits."""
     from numpy._core._multiarray_umath import __cpu_features__
 
-    if platform.libc_ver()[0] == "glibc" and platform.machine() == "x86_64":
-        # numpy calls glibc's expm1f unless it has AVX-512 loops of its own; the
-        # kernel is glibc's algorithm, so here its probe must find no difference
-        assert kernel_agrees() or __cpu_features__.get("AVX512_SKX", False)
-    if kernel_agrees():
-        out = np.empty_like(x)
-        _elu_float32(x.reshape(-1), out.reshape(-1))
-        assert np.array_equal(out.view(np.int32), expected)
-        assert not np.signbit(out[0, 1])  # -0.0 becomes +0.0, as np.minimum makes it
-        # a stride through all 2**32 bit patterns, and each side of glibc's expm1f
-        # range boundaries (the kernel selects between its ranges' results)
-        sweep = np.arange(0, 2**32, 4093, dtype=np.uint64).astype(np.uint32)
-        bounds = np.array([0x33000000, 0x3EB17218, 0x3F851592, 0x4195B844, 0x42B17218])
-        near = (bounds[:, None] + np.arange(-300, 301)).ravel().astype(np.uint32)
-        values = np.concatenate([sweep, near, near | np.uint32(0x80000000)]).view(np.float32)
-        out = np.empty_like(values)
-        _elu_float32(values, out)
-        with np.errstate(invalid="ignore"):
-            assert np.array_equal(out.view(np.int32), numpy_elu(values).view(np.int32))
+    from kix_cli.knowledge.numeric import elu, numpy_elu
+
+    x = _elu_test_values()
+    wide = x[: 3000 * 16].reshape(3000, 16)
+    assert np.array_equal(elu(wide.astype(np.float64)), numpy_elu(wide.astype(np.float64)), True)
+    assert np.array_equal(
+        elu(wide[:, ::2]).view(np.int32), elu(np.ascontiguousarray(wide[:, ::2])).view(np.int32)
+    )
+    if platform.libc_ver()[0] != "glibc" or __cpu_features__.get("AVX512_SKX", False):
+        pytest.skip("numpy's expm1 here is not glibc's expm1f")
+    with np.errstate(invalid="ignore"):
+        assert _same_bits(elu(x), numpy_elu(x))
 
 
 def test_focus_rows_are_np_add_at_bit_for_bit() -> None:
@@ -207,8 +243,7 @@ def _reference_forward(acting: NumpyMetaPolicy, x, edge_index, edge_attr, batch,
         np.add.at(out, dst, h[src] * alpha[:, :, None])
         return out.reshape(n, heads * dim) + w[f"{name}.bias"]
 
-    def elu(v):
-        return np.where(v > 0, v, np.expm1(np.minimum(v, 0.0)))
+    from kix_cli.knowledge.numeric import elu  # glibc's expm1f, tested on its own
 
     module = acting.module
     h = elu(gat("gat1", x.astype(np.float32, copy=False), float(module.gat1.negative_slope)))

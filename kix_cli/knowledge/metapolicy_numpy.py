@@ -20,7 +20,9 @@ differently. Between its two matmuls (numpy's, BLAS) each GATv2 layer runs as nu
 kernels (``compiled``, the default) that make the numpy operations' float32
 additions and products in the same order, numpy's pairwise sum of a row included;
 the exponentials stay numpy's. ``compiled = False`` runs the numpy operations
-(:class:`Segments` sums), and the tests hold the two to the same bits.
+(:class:`Segments` sums), and the tests hold the two to the same bits. Both take the
+ELU of :func:`~kix_cli.knowledge.numeric.elu`, which gives the same bits on every
+machine.
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ import numpy as np
 from torch import nn
 
 from kix_cli.knowledge.graphs import ACTIVATED, CARRYING
-from kix_cli.knowledge.numeric import elu, numpy_elu
+from kix_cli.knowledge.numeric import elu
 
 
 def compatible(module: Any) -> bool:
@@ -407,9 +409,8 @@ class NumpyMetaPolicy:
         slope1 = float(self.module.gat1.negative_slope)
         slope2 = float(self.module.gat2.negative_slope)
         x = x.astype(np.float32, copy=False)
-        act = elu if self.compiled else numpy_elu
-        h = act(self._gat(w, "gat1", x, src, dst, attr, slope1, targets, starts))
-        h = act(self._gat(w, "gat2", h, src, dst, attr, slope2, targets, starts))
+        h = elu(self._gat(w, "gat1", x, src, dst, attr, slope1, targets, starts))
+        h = elu(self._gat(w, "gat2", h, src, dst, attr, slope2, targets, starts))
         pooled = _segment_sum(batch, h, num_graphs)
         if self.config.focus_readout:
             focus = self._target_rows(h, edge_index, edge_attr, batch, num_graphs, ACTIVATED)

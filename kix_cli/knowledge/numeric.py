@@ -1,9 +1,10 @@
 """Elementwise kernels the numpy acting paths share (the skills' CNN, the numpy GATv2).
 
-:func:`elu` is ``np.where(x > 0, x, np.expm1(np.minimum(x, 0.0)))`` bit for bit, in one
-compiled pass. ``expm1`` is the costly part of an ELU: numpy's float32 loop calls the C
-library's ``expm1f`` for every element (about 15 ns each here) and throws half away.
-It was a tenth of an evaluation's acting time.
+:func:`elu` is ``np.where(x > 0, x, np.expm1(np.minimum(x, 0.0)))`` with glibc's
+``expm1f``, in one compiled pass, and gives the same bits on every machine. ``expm1``
+is the costly part of an ELU: numpy's float32 loop calls the C library's ``expm1f``
+for every element (about 15 ns each) and throws half away. It was a tenth of an
+evaluation's acting time.
 
 The kernel carries its own ``expm1f``: glibc's (the fdlibm algorithm, ``sysdeps/
 ieee754/flt-32/s_expm1f.c``, built without FMA for x86-64; glibc 2.36 here), the same
@@ -11,14 +12,16 @@ float32 operations in the same order, written without branches, so
 numba vectorises it: every range's result is computed and the element's own is
 selected. The exponent step ``y * 2**k`` is a product of exact powers of two, which
 equals glibc's exponent-field addition wherever the result stays normal (here, always:
-``k >= -27``). Against numpy it agrees on all 2**32 float32 bit patterns on this
-project's machines, at about 2.6 ns an element where calling ``expm1f`` took 11.
+``k >= -27``). It gives glibc's ``expm1f`` on all 2**32 float32 bit patterns, at about
+2.6 ns an element where calling ``expm1f`` took 11.
 
-Another C library, or numpy's own vectorised ``expm1`` (some AVX-512 builds), may round
-differently, so the first call compares the kernel with numpy on probe values (the
-edges of the float32 range and of each of the algorithm's ranges, signed zeros, NaN, the
-infinities and a spread of ordinary values) and keeps numpy's ELU if any bit differs.
-``tests/test_performance.py`` checks the kernel against numpy.
+numpy's own ``np.expm1`` is not the same everywhere: on a CPU with AVX-512 it runs
+vectorised loops of its own (SVML), which round about a quarter of negative inputs
+differently from glibc. Before, the ELU kept numpy's where the two differed, so the
+same checkpoint and seeds played differently on such a machine (a 12,000-episode
+evaluation gave other mean steps). Every float32 ELU now takes the kernel; other
+dtypes take :func:`numpy_elu`. ``tests/test_performance.py`` holds the kernel to the C
+library's ``expm1f`` itself (glibc on x86-64) and to numpy's where numpy calls it.
 """
 
 from __future__ import annotations
@@ -28,7 +31,8 @@ import numpy as np
 
 
 def numpy_elu(x: np.ndarray) -> np.ndarray:
-    """The reference ELU (alpha 1), in numpy operations."""
+    """The ELU (alpha 1) in numpy operations: :func:`elu`'s bits wherever numpy's
+    ``expm1`` is the C library's (not in numpy's AVX-512 loops)."""
     return np.where(x > 0, x, np.expm1(np.minimum(x, 0.0)))
 
 
@@ -86,40 +90,12 @@ def _elu_float32(flat: np.ndarray, out: np.ndarray) -> None:
         out[i] = zero if v == zero else result  # np.minimum(-0.0, 0.0) is +0.0
 
 
-def _probe_values() -> np.ndarray:
-    rng = np.random.default_rng(0)
-    spread = rng.standard_normal(4096).astype(np.float32) * np.float32(4.0)
-    tiny = np.array([1e-38, 1e-40, 1e-45, 1e-8, 1e-4], dtype=np.float32)
-    edges = np.array(
-        [0.0, -0.0, np.nan, np.inf, -np.inf, -88.0, -87.3, -104.0, -1e30, 88.0, 1.0, -1.0],
-        dtype=np.float32,
-    )
-    steps = -np.logspace(-30, 2, 2048, dtype=np.float64).astype(np.float32)
-    # each side of each of glibc's range boundaries (2**-25, 0.5 ln2, 1.5 ln2, 27 ln2)
-    bounds = np.array([0x33000000, 0x3EB17218, 0x3F851592, 0x4195B844], dtype=np.int64)
-    near = (bounds[:, None] + np.arange(-64, 65)[None, :]).ravel().astype(np.uint32)
-    boundaries = -near.view(np.float32)
-    return np.concatenate([spread, tiny, -tiny, edges, steps, boundaries])
-
-
-_kernel_agrees: bool | None = None
-
-
-def kernel_agrees() -> bool:
-    """Does the compiled ELU give numpy's bits here? (Checked once, on probe values.)"""
-    global _kernel_agrees
-    if _kernel_agrees is None:
-        probe = _probe_values()
-        out = np.empty_like(probe)
-        _elu_float32(probe, out)
-        _kernel_agrees = bool(np.array_equal(out.view(np.int32), numpy_elu(probe).view(np.int32)))
-    return _kernel_agrees
-
-
 def elu(x: np.ndarray) -> np.ndarray:
-    """ELU (alpha 1) of ``x``, bit for bit :func:`numpy_elu`, compiled where it can be."""
-    if x.dtype != np.float32 or not x.flags.c_contiguous or not kernel_agrees():
+    """ELU (alpha 1) of ``x``: float32 through the compiled kernel (glibc's ``expm1f``,
+    the same bits on every machine), other dtypes through :func:`numpy_elu`."""
+    if x.dtype != np.float32:
         return numpy_elu(x)
+    x = np.ascontiguousarray(x)
     out = np.empty_like(x)
     _elu_float32(x.reshape(-1), out.reshape(-1))
     return out
