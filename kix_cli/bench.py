@@ -33,6 +33,10 @@ seeded stream of random actions, resetting when an episode ends:
                        ``--meta-discount decision``, as in docs/results.md's recipe);
                        ``skill_pretraining``, PPO on the first skill's scenes; ``base``,
                        the BASE line of ``train_fps`` (one measurement, two names)
+
+``ratios`` divides each row by raw minigrid at the start; ``ratios_around`` divides it
+by raw minigrid measured just before and just after it, which a machine whose speed
+drifts during the bench leaves as they were (see :func:`run_bench`).
 """
 
 from __future__ import annotations
@@ -349,11 +353,15 @@ def _eval_worker(
     rates.put(_timed_ticks(runner, seconds))
 
 
-# run_bench's measurements of one share (raw minigrid, the three env paths, raw
-# minigrid before the evaluations and again at the end) and of two (the eight
-# training rows, the workloads and the two evaluations).
-_ONE_SHARE = 6
+# run_bench's measurements of one share (raw minigrid at the start, the three env
+# paths) and of two (the eight training rows, the workloads and the two evaluations).
+_ONE_SHARE = 4
 _TWO_SHARES = 8 + len(WORKLOADS) + 2
+#: Raw minigrid is measured again after every row but the first (the rows after the
+#: env paths), for half a share each: a row's ``ratios_around`` divides by the mean of
+#: the raw rates just before and just after it.
+_BRACKETS = 3 + _TWO_SHARES - 1  # the BASE workload is the BASE training row
+_BRACKET_SHARE = 0.5
 #: How many measurements :func:`run_bench` makes (what ``on_measure`` counts up to).
 MEASUREMENTS = _ONE_SHARE + _TWO_SHARES
 #: How far raw minigrid's rate may move between the run's start and end before
@@ -380,44 +388,62 @@ def run_bench(
     workloads with ``overlap`` among them) collect in Ray actors; a Ray this process
     has not already joined is started for them and shut down after them.
 
-    Raw minigrid is measured first, and every ratio divides by that; it is measured
-    again last (``raw_minigrid_sps_end``, one share), so a run says when the
-    machine's own speed moved while it ran (``raw_minigrid_end_vs_start``), which
-    changes every ratio measured since by as much. It is also measured right before
-    the two evaluations (``raw_minigrid_sps_before_eval``), which come last: their
-    ``..._vs_raw_around`` ratios divide by the mean of that and the end's rate, the
-    raw speed of the minutes they ran in (this machine's drifted by a third over one
-    bench).
+    Raw minigrid is measured first, and the ``ratios`` divide by that. It is then
+    measured again after every row, for half a share (within that row's measurement,
+    as ``on_measure`` counts), and each row's ``ratios_around`` divides by the mean
+    of the raw rates just before and just after it: this machine's raw rate moved
+    by up to 1.7x within one bench, which moves every ratio against the start's by
+    as much. ``raw_minigrid_trace`` holds those rates in order, from the start;
+    ``raw_minigrid_sps_end`` is the last, ``raw_minigrid_sps_before_eval`` the one
+    just before the evaluations, and ``raw_minigrid_end_vs_start`` says how far the
+    machine moved over the run.
     """
     if seconds <= 0:
         raise ValueError("seconds must be positive")
-    share = seconds / (_ONE_SHARE + 2 * _TWO_SHARES)
+    share = seconds / (_ONE_SHARE + 2 * _TWO_SHARES + _BRACKET_SHARE * _BRACKETS)
+    trace: list[float] = []  # raw minigrid's rate at the start and after every row
+    around: dict[str, float] = {}  # a row's ratio key: the raw rate around it
 
-    def measure(name: str, run: Callable[[], Any]) -> Any:
+    def measure(name: str, run: Callable[[], Any], key: str | None = None) -> Any:
+        """Run one measurement; a row (``key``) is followed by raw minigrid again."""
         if on_measure is not None:
             on_measure(name)
-        return run()
+        value = run()
+        if key is not None and value is not None:
+            trace.append(raw_minigrid_sps(_BRACKET_SHARE * share))
+            around[key] = (trace[-2] + trace[-1]) / 2
+        return value
 
     raw = measure("raw minigrid", lambda: raw_minigrid_sps(share))
-    kix, hit_rate = measure("kix env path, cached", lambda: kix_env_sps(share))
-    uncached, _ = measure("kix env path, uncached", lambda: kix_env_sps(share, cached=False))
-    reference = measure("reference env path", lambda: reference_env_sps(share))
+    trace.append(raw)
+    kix, hit_rate = measure("kix env path, cached", lambda: kix_env_sps(share), "kix_env_vs_raw")
+    uncached, _ = measure(
+        "kix env path, uncached",
+        lambda: kix_env_sps(share, cached=False),
+        "kix_env_uncached_vs_raw",
+    )
+    reference = measure(
+        "reference env path", lambda: reference_env_sps(share), "reference_env_vs_raw"
+    )
     agents = ("base", "kix-r")
 
-    def rows(label: str, **options: Any) -> dict[str, float | None]:
+    def rows(label: str, key: str, **options: Any) -> dict[str, float | None]:
         return {
             agent: measure(
                 f"train {agent}{label}",
                 lambda a=agent: train_fps(a, 2 * share, train_envs, **options),
+                f"train_{agent}{key}_vs_raw",
             )
             for agent in agents
         }
 
     def workload(name: str) -> float:
-        return measure(name, lambda: workload_fps(name, 2 * share, train_envs))
+        return measure(
+            name, lambda: workload_fps(name, 2 * share, train_envs), f"workload_{name}_vs_raw"
+        )
 
     on_ray = [name for name, spec in WORKLOADS.items() if spec.get("overlap")]
-    trained = rows("")
+    trained = rows("", "")
     workloads: dict[str, float | None] = {}
     ray = _start_ray()
     try:
@@ -429,29 +455,50 @@ def run_bench(
             for name in on_ray:
                 workloads[name] = measure(f"{name}: needs the ray extra", lambda: None)
         else:
-            two_workers = rows(", 2 rollout workers", workers=2)
-            overlap = rows(", overlapped rollouts", overlap=True)
+            two_workers = rows(", 2 rollout workers", "_two_workers", workers=2)
+            overlap = rows(", overlapped rollouts", "_overlap", overlap=True)
             workloads.update((name, workload(name)) for name in on_ray)
     finally:
         if ray is not None and ray.started_here:
             ray.module.shutdown()
-    two_threads = rows(", 2 threads", threads=2)
+    two_threads = rows(", 2 threads", "_two_threads", threads=2)
     workloads.update((name, workload(name)) for name in WORKLOADS if name not in on_ray)
     workloads = {name: workloads[name] for name in WORKLOADS}  # the table's order
     workloads["base"] = trained["base"]
-    raw_eval = measure("raw minigrid, before the evaluation", lambda: raw_minigrid_sps(share))
-    evaluation = measure(f"kix eval {EVAL_CKPT}", lambda: eval_sps(2 * share))
-    evaluation_workers = measure(
-        f"kix eval {EVAL_CKPT}, a worker per core", lambda: eval_sps_workers(2 * share)
+    around["workload_base_vs_raw"] = around["train_base_vs_raw"]
+    raw_eval = trace[-1]
+    evaluation = measure(
+        f"kix eval {EVAL_CKPT}", lambda: eval_sps(2 * share), "eval_kix-r_task0_vs_raw"
     )
-    raw_end = measure("raw minigrid, again", lambda: raw_minigrid_sps(share))
-    raw_around = (raw_eval + raw_end) / 2
+    evaluation_workers = measure(
+        f"kix eval {EVAL_CKPT}, a worker per core",
+        lambda: eval_sps_workers(2 * share),
+        "eval_kix-r_task0_workers_vs_raw",
+    )
+    raw_end = trace[-1]
+    # every row's rate under its ratio's key (None: a Ray row without the ray extra)
+    rates: dict[str, float | None] = {
+        "kix_env_vs_raw": kix,
+        "kix_env_uncached_vs_raw": uncached,
+        "reference_env_vs_raw": reference,
+        **{f"train_{agent}_vs_raw": fps for agent, fps in trained.items()},
+        **{f"train_{agent}_two_workers_vs_raw": fps for agent, fps in two_workers.items()},
+        **{f"train_{agent}_overlap_vs_raw": fps for agent, fps in overlap.items()},
+        **{f"train_{agent}_two_threads_vs_raw": fps for agent, fps in two_threads.items()},
+        **{f"workload_{name}_vs_raw": fps for name, fps in workloads.items()},
+        "eval_kix-r_task0_vs_raw": evaluation,
+        "eval_kix-r_task0_workers_vs_raw": evaluation_workers,
+    }
+    ratios = {key: _ratio(fps, raw) for key, fps in rates.items()}
+    ratios_around = {key: None if fps is None else fps / around[key] for key, fps in rates.items()}
+    ratios["raw_minigrid_end_vs_start"] = raw_end / raw
     return {
         "env_id": ENV_ID,
         "seconds": seconds,
         "raw_minigrid_sps": raw,
         "raw_minigrid_sps_end": raw_end,
         "raw_minigrid_sps_before_eval": raw_eval,
+        "raw_minigrid_trace": trace,
         "kix_env_sps": kix,
         "kix_env_uncached_sps": uncached,
         "reference_env_sps": reference,
@@ -463,26 +510,8 @@ def run_bench(
         "workload_fps": workloads,
         "eval_sps": evaluation,
         "eval_sps_workers": evaluation_workers,
-        "ratios": {
-            "kix_env_vs_raw": kix / raw,
-            "kix_env_uncached_vs_raw": uncached / raw,
-            "reference_env_vs_raw": reference / raw,
-            **{f"train_{agent}_vs_raw": fps / raw for agent, fps in trained.items()},
-            **{
-                f"train_{agent}_two_workers_vs_raw": _ratio(fps, raw)
-                for agent, fps in two_workers.items()
-            },
-            **{f"train_{agent}_overlap_vs_raw": _ratio(fps, raw) for agent, fps in overlap.items()},
-            **{
-                f"train_{agent}_two_threads_vs_raw": fps / raw for agent, fps in two_threads.items()
-            },
-            **{f"workload_{name}_vs_raw": _ratio(fps, raw) for name, fps in workloads.items()},
-            "eval_kix-r_task0_vs_raw": evaluation / raw,
-            "eval_kix-r_task0_workers_vs_raw": evaluation_workers / raw,
-            "eval_kix-r_task0_vs_raw_around": evaluation / raw_around,
-            "eval_kix-r_task0_workers_vs_raw_around": evaluation_workers / raw_around,
-            "raw_minigrid_end_vs_start": raw_end / raw,
-        },
+        "ratios": ratios,
+        "ratios_around": ratios_around,
     }
 
 

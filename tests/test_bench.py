@@ -72,16 +72,32 @@ def test_run_bench_reports_every_measurement(bench_run):
         "workload_base_vs_raw",
         "eval_kix-r_task0_vs_raw",
         "eval_kix-r_task0_workers_vs_raw",
-        "eval_kix-r_task0_vs_raw_around",
-        "eval_kix-r_task0_workers_vs_raw_around",
         "raw_minigrid_end_vs_start",
     }
     assert ratios["raw_minigrid_end_vs_start"] == pytest.approx(
         result["raw_minigrid_sps_end"] / result["raw_minigrid_sps"]
     )
     assert result["eval_sps"] > 0 and result["eval_sps_workers"] > 0
-    around = (result["raw_minigrid_sps_before_eval"] + result["raw_minigrid_sps_end"]) / 2
-    assert ratios["eval_kix-r_task0_vs_raw_around"] == pytest.approx(result["eval_sps"] / around)
+    # raw minigrid at the start and after each row: 3 env paths, 8 training rows, the
+    # workloads but BASE (the BASE training row), the two evaluations
+    trace = result["raw_minigrid_trace"]
+    assert len(trace) == 1 + 3 + 8 + len(bench.WORKLOADS) + 2
+    assert all(math.isfinite(rate) and rate > 0 for rate in trace)
+    assert trace[0] == result["raw_minigrid_sps"] and trace[-1] == result["raw_minigrid_sps_end"]
+    assert trace[-3] == result["raw_minigrid_sps_before_eval"]
+    around = result["ratios_around"]
+    assert set(around) == set(ratios) - {"raw_minigrid_end_vs_start"}
+    assert around["kix_env_vs_raw"] == pytest.approx(
+        result["kix_env_sps"] / (trace[0] + trace[1]) * 2
+    )
+    assert around["eval_kix-r_task0_vs_raw"] == pytest.approx(
+        result["eval_sps"] / (trace[-3] + trace[-2]) * 2
+    )
+    assert around["eval_kix-r_task0_workers_vs_raw"] == pytest.approx(
+        result["eval_sps_workers"] / (trace[-2] + trace[-1]) * 2
+    )
+    assert around["workload_base_vs_raw"] == around["train_base_vs_raw"]
+    assert all(ratio > 0 for ratio in around.values())
     workloads = result["workload_fps"]
     assert set(workloads) == {
         "meta_1dlhb",
@@ -188,6 +204,24 @@ def test_without_ray_the_actor_rows_are_not_measured(monkeypatch):
         },
         "eval_sps": 20.0,
         "eval_sps_workers": 38.0,
+        "raw_minigrid_trace": [100.0, 90.0, 120.0, 60.0, 80.0],
+    }
+    result["ratios_around"] = {
+        "kix_env_vs_raw": 0.5,
+        "kix_env_uncached_vs_raw": 0.4,
+        "reference_env_vs_raw": 0.1,
+        "train_base_vs_raw": 0.8,
+        "train_kix-r_vs_raw": 0.6,
+        "train_base_two_workers_vs_raw": None,
+        "train_kix-r_two_workers_vs_raw": None,
+        "train_base_overlap_vs_raw": None,
+        "train_kix-r_overlap_vs_raw": None,
+        "train_base_two_threads_vs_raw": 0.7,
+        "train_kix-r_two_threads_vs_raw": 0.5,
+        **{f"workload_{name}_vs_raw": 0.01 for name in bench.WORKLOADS},
+        "workload_base_vs_raw": 0.8,
+        "eval_kix-r_task0_vs_raw": 0.25,
+        "eval_kix-r_task0_workers_vs_raw": 0.45,
     }
 
     def fake_bench(seconds, train_envs, on_measure):
@@ -213,9 +247,9 @@ def test_without_ray_the_actor_rows_are_not_measured(monkeypatch):
     assert len(wide) == 4 and sum("0.02x" in line for line in wide) == 2
     evaluation = [line for line in shown.stdout.splitlines() if "kix eval" in line]
     assert len(evaluation) == 2 and "0.20x" in evaluation[0] and "0.38x" in evaluation[1]
-    # and against raw minigrid measured around them, (120 + 80) / 2
-    around = "against raw minigrid around them (100 steps/s): 0.20x in one process, 0.38x"
-    assert around in shown.stderr
+    # and beside it, against raw minigrid measured around each row
+    assert "0.25x" in evaluation[0] and "0.45x" in evaluation[1]
+    assert "raw minigrid between the rows: 60 to 120 steps/s" in shown.stderr
 
 
 def test_the_evaluation_row_plays_the_bundled_agent():

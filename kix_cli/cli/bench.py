@@ -55,25 +55,41 @@ def bench_command(
     # Four times the environments, a quarter of the decisions each: updates as large.
     wide = f", --envs {WIDE * envs} --set meta_exp_size={WIDE_META_EXP_SIZE}"
     table = Table(title=f"kix bench on {result['env_id']}, one process unless a row says")
-    for column in ("path", "steps/s", "vs raw minigrid"):
+    for column in ("path", "steps/s", "vs raw minigrid", "vs raw around it"):
         table.add_column(column, justify="left" if column == "path" else "right")
-    rows = [
-        ("raw minigrid step (reference)", raw),
-        ("kix env path: fast obs + cached Φ/Ψ", result["kix_env_sps"]),
-        ("kix env path: fast obs + uncached Φ/Ψ", result["kix_env_uncached_sps"]),
-        ("minigrid obs + ObjectViewWrapper + Φ/Ψ", result["reference_env_sps"]),
+    rows: list[tuple[str, float | None, str | None]] = [
+        ("raw minigrid step (reference)", raw, None),
+        ("kix env path: fast obs + cached Φ/Ψ", result["kix_env_sps"], "kix_env_vs_raw"),
+        (
+            "kix env path: fast obs + uncached Φ/Ψ",
+            result["kix_env_uncached_sps"],
+            "kix_env_uncached_vs_raw",
+        ),
+        (
+            "minigrid obs + ObjectViewWrapper + Φ/Ψ",
+            result["reference_env_sps"],
+            "reference_env_vs_raw",
+        ),
         *(
-            (f"kix train --agent {agent}{flags}", result[key][agent])
-            for key, flags in (
-                ("train_fps", " (frames/s)"),
-                ("train_fps_two_workers", " --rollout-workers 2 (+1 Ray actor)"),
-                ("train_fps_overlap", " --overlap-rollouts (1 Ray actor)"),
-                ("train_fps_two_threads", " --threads 2"),
+            (
+                f"kix train --agent {agent}{flags}",
+                result[key][agent],
+                f"train_{agent}{suffix}_vs_raw",
+            )
+            for key, suffix, flags in (
+                ("train_fps", "", " (frames/s)"),
+                ("train_fps_two_workers", "_two_workers", " --rollout-workers 2 (+1 Ray actor)"),
+                ("train_fps_overlap", "_overlap", " --overlap-rollouts (1 Ray actor)"),
+                ("train_fps_two_threads", "_two_threads", " --threads 2"),
             )
             for agent in ("base", "kix-r")
         ),
         *(
-            (f"meta stage, bundled skills: {label}{how}", result["workload_fps"][name + suffix])
+            (
+                f"meta stage, bundled skills: {label}{how}",
+                result["workload_fps"][name + suffix],
+                f"workload_{name}{suffix}_vs_raw",
+            )
             for suffix, how in (
                 ("", ""),
                 ("_wide", wide),
@@ -84,22 +100,34 @@ def bench_command(
                 ("meta_task0", "full, --meta-discount decision"),
             )
         ),
-        ("skill pretraining (kix-r, first skill)", result["workload_fps"]["skill_pretraining"]),
+        (
+            "skill pretraining (kix-r, first skill)",
+            result["workload_fps"]["skill_pretraining"],
+            "workload_skill_pretraining_vs_raw",
+        ),
         (
             "skill pretraining (kix-r, first skill), --overlap-rollouts (1 Ray actor)",
             result["workload_fps"]["skill_pretraining_overlap"],
+            "workload_skill_pretraining_overlap_vs_raw",
         ),
-        ("kix eval --ckpt kix-r-task0 --task 0 --workers 1 (steps/s)", result["eval_sps"]),
+        (
+            "kix eval --ckpt kix-r-task0 --task 0 --workers 1 (steps/s)",
+            result["eval_sps"],
+            "eval_kix-r_task0_vs_raw",
+        ),
         (
             "kix eval --ckpt kix-r-task0 --task 0, a worker per core (steps/s)",
             result["eval_sps_workers"],
+            "eval_kix-r_task0_workers_vs_raw",
         ),
     ]
-    for name, sps in rows:
+    around = result["ratios_around"]
+    for name, sps, key in rows:
         if sps is None:  # a Ray row without the ray extra
-            table.add_row(name, "needs the ray extra", "")
+            table.add_row(name, "needs the ray extra", "", "")
         else:
-            table.add_row(name, f"{sps:,.0f}", f"{sps / raw:.2f}x")
+            beside = "" if key is None else f"{around[key]:.2f}x"
+            table.add_row(name, f"{sps:,.0f}", f"{sps / raw:.2f}x", beside)
     Console().print(table)
     stderr().print(f"graph cache hit rate {result['graph_cache_hit_rate']:.0%}")
     end = result["raw_minigrid_sps_end"]
@@ -111,9 +139,8 @@ def bench_command(
             " compare rows measured side by side, or run again"
         )
     stderr().print(line)
-    around = (result["raw_minigrid_sps_before_eval"] + end) / 2
+    trace = result["raw_minigrid_trace"]
     stderr().print(
-        f"the evaluation rows against raw minigrid around them ({around:,.0f} steps/s):"
-        f" {result['eval_sps'] / around:.2f}x in one process,"
-        f" {result['eval_sps_workers'] / around:.2f}x a worker per core"
+        f"raw minigrid between the rows: {min(trace):,.0f} to {max(trace):,.0f} steps/s;"
+        " 'vs raw around it' divides each row by the raw rate just before and after it"
     )
