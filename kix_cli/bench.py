@@ -35,8 +35,8 @@ seeded stream of random actions, resetting when an episode ends:
                        the BASE line of ``train_fps`` (one measurement, two names)
 
 ``ratios`` divides each row by raw minigrid at the start; ``ratios_around`` divides it
-by raw minigrid measured just before and just after it, which a machine whose speed
-drifts during the bench leaves as they were (see :func:`run_bench`).
+by raw minigrid measured just before and just after it, which still holds when the
+machine's speed drifts during the bench (see :func:`run_bench`).
 """
 
 from __future__ import annotations
@@ -357,10 +357,10 @@ def _eval_worker(
 # paths) and of two (the eight training rows, the workloads and the two evaluations).
 _ONE_SHARE = 4
 _TWO_SHARES = 8 + len(WORKLOADS) + 2
-#: Raw minigrid is measured again after every row but the first (the rows after the
-#: env paths), for half a share each: a row's ``ratios_around`` divides by the mean of
-#: the raw rates just before and just after it.
-_BRACKETS = 3 + _TWO_SHARES - 1  # the BASE workload is the BASE training row
+#: Raw minigrid is measured again after every row (the three env paths and the rows
+#: of two shares), for half a share each: a row's ``ratios_around`` divides by the
+#: mean of the raw rates just before and just after it.
+_BRACKETS = 3 + _TWO_SHARES
 _BRACKET_SHARE = 0.5
 #: How many measurements :func:`run_bench` makes (what ``on_measure`` counts up to).
 MEASUREMENTS = _ONE_SHARE + _TWO_SHARES
