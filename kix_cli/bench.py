@@ -48,6 +48,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from kix_cli.gc_tuning import fewer_collections
 from kix_cli.learning.choices import EVAL_ENVS
 
 ENV_ID = "MiniGrid-ObstructedMaze-Full-v1"
@@ -278,15 +279,17 @@ def _eval_runner(envs: int, seed: int) -> Any:
 
 
 def _timed_ticks(runner: Any, seconds: float) -> float:
-    """Frames per second of ``runner``'s ticks for about ``seconds`` (at least one frame)."""
+    """Frames per second of ``runner``'s ticks for about ``seconds`` (at least one frame),
+    with the garbage collector as ``kix eval`` sets it."""
     frames = 0
-    start = time.perf_counter()
-    deadline = start + seconds
-    while True:
-        frames += runner.tick().frames
-        now = time.perf_counter()
-        if now >= deadline and frames:
-            return frames / (now - start)
+    with fewer_collections():
+        start = time.perf_counter()
+        deadline = start + seconds
+        while True:
+            frames += runner.tick().frames
+            now = time.perf_counter()
+            if now >= deadline and frames:
+                return frames / (now - start)
 
 
 #: Seeds between two evaluation workers' first episodes (each plays its own range,

@@ -32,6 +32,7 @@ import torch
 
 from kix_cli.agent import AgentError, check_observations, load_state
 from kix_cli.checkpoint import Checkpoint, load_checkpoint
+from kix_cli.gc_tuning import fewer_collections
 from kix_cli.learning.choices import EVAL_ENVS
 
 
@@ -226,9 +227,11 @@ def _evaluate_here(path: str | Path, plan: EpisodePlan, on_episode: OnEpisode | 
     if ckpt.agent == "base":
         if plan.meta_policy != "trained":
             raise AgentError(f"{where} holds a BASE agent, which has no meta-policy to replace")
-        _evaluate_base(ckpt, tasks, plan, result, where, on_episode)
+        with fewer_collections():
+            _evaluate_base(ckpt, tasks, plan, result, where, on_episode)
     else:
-        _evaluate_kix(ckpt, config, tasks, plan, result, where, on_episode)
+        with fewer_collections():
+            _evaluate_kix(ckpt, config, tasks, plan, result, where, on_episode)
     return merge_evaluations([result])  # episodes in seed order
 
 

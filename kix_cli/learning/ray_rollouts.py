@@ -50,6 +50,7 @@ from typing import Any
 import torch
 from kix_registry.errors import UserError
 
+from kix_cli.gc_tuning import fewer_collections
 from kix_cli.learning.rollouts import CollectorError, Share
 
 INSTALL_HINT = 'pip install -e ".[ray]" (or: pip install ray)'
@@ -225,7 +226,8 @@ class _ShareActor:
 
     def collect(self, blob: bytes) -> Share:
         load_weights_blob(self._modules, blob)
-        return self._collect_share()
+        with fewer_collections():
+            return self._collect_share()
 
     def pid(self) -> int:
         return os.getpid()

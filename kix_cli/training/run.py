@@ -31,6 +31,7 @@ from kix_registry.weights import state_mismatch
 
 from kix_cli.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
 from kix_cli.frames import skill_finetuning, skill_pretraining
+from kix_cli.gc_tuning import fewer_collections
 from kix_cli.learning.config import TrainConfig
 from kix_cli.learning.ppo import adam, use_foreach
 from kix_cli.learning.stats import RunStats
@@ -461,25 +462,30 @@ class TrainingRun:
         torch.set_num_threads(self.threads)
         updates = int(self.counters.updates)
         try:
-            if config.agent == "base":
-                stages.run_base(self)
-            else:
-                if config.stage in ("all", "skills"):
-                    only = config.pretrain_only
-                    for name in self.skill_objects:
-                        if only and name not in only:
-                            continue
-                        stages.pretrain_skill(self, name)
-                        if self.timed_out:
-                            break
-                if config.stage in ("all", "meta") and not self.timed_out:
-                    stages.run_meta(self)
+            with fewer_collections():
+                self._run_stages()
         finally:
             # A run that failed before its first update writes nothing, so the same
             # command can simply be run again.
             if self.counters.updates > updates or self._saves:
                 self.save()
         return self.summary()
+
+    def _run_stages(self) -> None:
+        config = self.config
+        if config.agent == "base":
+            stages.run_base(self)
+            return
+        if config.stage in ("all", "skills"):
+            only = config.pretrain_only
+            for name in self.skill_objects:
+                if only and name not in only:
+                    continue
+                stages.pretrain_skill(self, name)
+                if self.timed_out:
+                    break
+        if config.stage in ("all", "meta") and not self.timed_out:
+            stages.run_meta(self)
 
     def summary(self) -> dict[str, Any]:
         stats = self.last_stats
