@@ -48,7 +48,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from kix_cli.gc_tuning import fewer_collections
+from kix_cli.execution.gc_tuning import fewer_collections
 from kix_cli.learning.choices import EVAL_ENVS
 
 ENV_ID = "MiniGrid-ObstructedMaze-Full-v1"

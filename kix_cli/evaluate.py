@@ -32,7 +32,7 @@ import torch
 
 from kix_cli.agent import AgentError, check_observations, load_state
 from kix_cli.checkpoint import Checkpoint, load_checkpoint
-from kix_cli.gc_tuning import fewer_collections
+from kix_cli.execution.gc_tuning import fewer_collections
 from kix_cli.learning.choices import EVAL_ENVS
 
 

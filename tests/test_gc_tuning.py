@@ -7,7 +7,7 @@ import gc
 
 import pytest
 
-from kix_cli.gc_tuning import YOUNG_THRESHOLD, fewer_collections
+from kix_cli.execution.gc_tuning import YOUNG_THRESHOLD, fewer_collections
 
 
 def test_fewer_collections_raises_the_young_threshold_and_restores_it() -> None:

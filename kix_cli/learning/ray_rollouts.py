@@ -50,7 +50,7 @@ from typing import Any
 import torch
 from kix_registry.errors import UserError
 
-from kix_cli.gc_tuning import fewer_collections
+from kix_cli.execution.gc_tuning import fewer_collections
 from kix_cli.learning.rollouts import CollectorError, Share
 
 INSTALL_HINT = 'pip install -e ".[ray]" (or: pip install ray)'

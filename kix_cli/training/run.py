@@ -30,8 +30,8 @@ from kix_registry.policy import PolicySpec
 from kix_registry.weights import state_mismatch
 
 from kix_cli.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
+from kix_cli.execution.gc_tuning import fewer_collections
 from kix_cli.frames import skill_finetuning, skill_pretraining
-from kix_cli.gc_tuning import fewer_collections
 from kix_cli.learning.config import TrainConfig
 from kix_cli.learning.ppo import adam, use_foreach
 from kix_cli.learning.stats import RunStats
