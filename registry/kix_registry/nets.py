@@ -10,6 +10,7 @@ layer each. Orthogonal initialisation as in CleanRL (gain sqrt(2) for hidden lay
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import torch
 from torch import nn
@@ -69,5 +70,61 @@ class KixCNNPolicy(nn.Module):
         )
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        features = self.conv(obs)
+        features = conv_features(self.conv, obs)
         return self.actor(features), self.critic(features).squeeze(-1)
+
+
+class _MaxPool2x2(torch.autograd.Function):
+    """``nn.MaxPool2d(2)`` of an NCHW CPU tensor, pooled in channels-last layout.
+
+    torch's CPU kernel for NCHW walks one plane's windows at a time: 0.75 ms for the
+    (256, 16, 6, 6) activations of a PPO minibatch, against 0.18 ms for its
+    channels-last kernel, which runs along the channels. Both keep the first maximum
+    of each window, so the values and the indices are the same; the backward is the
+    NCHW one, given those indices, so the gradients are the same bit for bit
+    (``tests/test_nets.py``).
+    """
+
+    @staticmethod
+    def forward(ctx: Any, x: torch.Tensor) -> torch.Tensor:
+        values, indices = torch.ops.aten.max_pool2d_with_indices(
+            x.contiguous(memory_format=torch.channels_last), [2, 2], [2, 2]
+        )
+        indices = indices.contiguous()
+        ctx.save_for_backward(x, indices)
+        return values.contiguous()
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> torch.Tensor:
+        x, indices = ctx.saved_tensors
+        return torch.ops.aten.max_pool2d_with_indices_backward(
+            grad.contiguous(), x, [2, 2], [2, 2], [0, 0], [1, 1], False, indices
+        )
+
+
+def _pools_2x2(layer: nn.Module) -> bool:
+    """Whether ``layer`` is exactly ``nn.MaxPool2d(2)`` (and nothing hooks it)."""
+    return (
+        type(layer) is nn.MaxPool2d
+        and layer.kernel_size in (2, (2, 2))
+        and layer.stride in (2, (2, 2))
+        and layer.padding in (0, (0, 0))
+        and layer.dilation in (1, (1, 1))
+        and not layer.ceil_mode
+        and not layer.return_indices
+        and not layer._forward_hooks
+        and not layer._forward_pre_hooks
+    )
+
+
+def conv_features(conv: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+    """``conv(x)``, with each ``nn.MaxPool2d(2)`` of a 4-D CPU tensor pooled by
+    :class:`_MaxPool2x2` (the same values and gradients, four times faster)."""
+    if conv._forward_hooks or conv._forward_pre_hooks:
+        return conv(x)
+    for layer in conv:
+        if x.dim() == 4 and x.device.type == "cpu" and _pools_2x2(layer):
+            x = _MaxPool2x2.apply(x)
+        else:
+            x = layer(x)
+    return x
