@@ -338,3 +338,43 @@ def test_compiled_sight_check_is_minigrids(name: str) -> None:
             checked += 1
             seen += verdict
     assert checked > 1000 and 0 < seen < checked  # both answers occur
+
+
+def _walkable_to(scene: SkillScene, target: tuple[int, int]) -> set[tuple[int, int]]:
+    """Cells from which the agent can walk next to ``target``, by a search in Python."""
+
+    def passable(pos: tuple[int, int]) -> bool:
+        inside = 0 <= pos[0] < scene.grid.width and 0 <= pos[1] < scene.grid.height
+        cell = scene.grid.get(*pos) if inside else None
+        return inside and (cell is None or (cell.type == "door" and cell.is_open))
+
+    def around(pos: tuple[int, int]) -> list[tuple[int, int]]:
+        return [(pos[0] + int(dx), pos[1] + int(dy)) for dx, dy in DIR_TO_VEC]
+
+    seen = {p for p in around(target) if passable(p)}
+    queue = deque(seen)
+    while queue:
+        for nxt in around(queue.popleft()):
+            if nxt not in seen and passable(nxt):
+                seen.add(nxt)
+                queue.append(nxt)
+    return seen
+
+
+@pytest.mark.parametrize("name", ["reach", "open", "drop"])
+def test_compiled_reachability_is_a_breadth_first_search(name: str) -> None:
+    """``cells_reaching`` (one compiled search) finds the cells a search in Python
+    finds, in scenes with open, closed and locked doors."""
+    from kix_cli.envs.compiled_view import cells_reaching
+
+    sizes = set()
+    for seed in range(20):
+        scene = SkillScene(name, "kix-a")
+        scene.reset(seed=seed)
+        for pos in [tuple(int(v) for v in scene.target.cur_pos), (1, 1), (0, 0)]:
+            passable, _ = scene._grid_masks()
+            found = cells_reaching(passable, pos)
+            expected = _walkable_to(scene, pos)
+            assert set(zip(*np.nonzero(found))) == expected, (seed, pos)
+            sizes.add(len(expected))
+    assert len(sizes) > 5 and 0 in sizes  # varied scenes, and a walled-in corner

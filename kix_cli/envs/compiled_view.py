@@ -143,6 +143,39 @@ def sees_cell(opaque: np.ndarray, poses: np.ndarray, cell: tuple[int, int]) -> n
     return out
 
 
+@numba.njit(cache=True, nogil=True)
+def _reaching(passable, tx, ty, dirs, out) -> None:
+    """Breadth-first from the passable neighbours of (tx, ty) through passable cells."""
+    width, height = passable.shape
+    queue = np.empty(width * height, dtype=np.int64)
+    head = tail = 0
+    for d in range(4):
+        x, y = tx + dirs[d, 0], ty + dirs[d, 1]
+        if 0 <= x < width and 0 <= y < height and passable[x, y] and not out[x, y]:
+            out[x, y] = True
+            queue[tail] = x * height + y
+            tail += 1
+    while head < tail:
+        x, y = queue[head] // height, queue[head] % height
+        head += 1
+        for d in range(4):
+            nx, ny = x + dirs[d, 0], y + dirs[d, 1]
+            if 0 <= nx < width and 0 <= ny < height and passable[nx, ny] and not out[nx, ny]:
+                out[nx, ny] = True
+                queue[tail] = nx * height + ny
+                tail += 1
+
+
+def cells_reaching(passable: np.ndarray, cell: tuple[int, int]) -> np.ndarray:
+    """(width, height) bool: the cells from which an agent can walk next to ``cell``
+    (turns are free), on a grid whose (width, height) ``passable`` says where it can
+    stand. One compiled search (in Python it was two fifths of placing a reach
+    scene's agent)."""
+    out = np.zeros(passable.shape, dtype=np.bool_)
+    _reaching(np.ascontiguousarray(passable, dtype=np.bool_), cell[0], cell[1], _DIRS, out)
+    return out
+
+
 class CompiledViews:
     """The images of a fixed set of :class:`FastObservationWrapper` environments,
     one compiled call for all of them (:meth:`images`)."""

@@ -21,7 +21,6 @@ env whose reward is the paper's interaction reward, judged by the skill's own
 
 from __future__ import annotations
 
-from collections import deque
 from collections.abc import Sequence
 from typing import Any
 
@@ -34,7 +33,7 @@ from minigrid.core.mission import MissionSpace
 from minigrid.core.roomgrid import Room, RoomGrid
 from minigrid.core.world_object import Ball, Box, Door, Key, Wall, WorldObj
 
-from kix_cli.envs.compiled_view import sees_cell
+from kix_cli.envs.compiled_view import cells_reaching, sees_cell
 from kix_cli.envs.fast_view import FastObservationWrapper
 
 #: Skills with a dedicated scene builder; any other name gets a generic scene.
@@ -45,6 +44,7 @@ VIEW_SIZE = 7
 N_ACTIONS = 7  # MiniGrid's actions, "done" included
 _MAX_ATTEMPTS = 200
 _DOOR_STATES = ("open", "closed", "locked")
+_DIRECTIONS = np.asarray(DIR_TO_VEC, dtype=np.int64)  # (4, 2), as minigrid numbers them
 
 
 class _Retry(Exception):
@@ -370,17 +370,17 @@ class SkillScene(RoomGrid):
             rooms = rooms + [
                 r for door, beyond in neighbours if door.is_open for r in beyond if r not in rooms
             ]
-        reachable = self._cells_reaching(target_pos)
-        tried = [(pos, d) for pos in self._free_cells(rooms) if pos in reachable for d in range(4)]
+        passable, opaque = self._grid_masks()
+        reachable = cells_reaching(passable, target_pos)
+        cells = [pos for pos in self._free_cells(rooms) if reachable[pos]]
         # Every pose's view in one compiled call (a Python view per pose was a fifth
         # of reach's pretraining time).
-        views = np.array([(*pos, d) for pos, d in tried]).reshape(-1, 3)
-        seen = sees_cell(self._opaque_grid(), views, target_pos)
-        poses = [
-            (pos, d)
-            for (pos, d), sees in zip(tried, seen.tolist())
-            if sees and (allow_in_front or self._front(pos, d) != target_pos)
-        ]
+        views = np.array([(*pos, d) for pos in cells for d in range(4)], np.int64).reshape(-1, 3)
+        fits = sees_cell(opaque, views, target_pos)
+        if not allow_in_front:
+            ahead = views[:, :2] + _DIRECTIONS[views[:, 2]]
+            fits &= (ahead != np.array(target_pos)).any(axis=1)
+        poses = [(cells[k // 4], k % 4) for k in np.flatnonzero(fits).tolist()]
         if not poses:
             raise _Retry
         pos, d = self._rand_elem(poses)
@@ -451,32 +451,25 @@ class SkillScene(RoomGrid):
             if self._in_grid(front := self._front(pos, d)) and self.grid.get(*front) is None
         ]
 
-    def _cells_reaching(self, target_pos: tuple[int, int]) -> set[tuple[int, int]]:
-        """Cells from which the agent can walk next to the target (turns are free)."""
-        start = [
-            p
-            for d in range(4)
-            if self._in_grid(p := self._front(target_pos, d)) and _passable(self.grid.get(*p))
-        ]
-        seen = set(start)
-        queue = deque(start)
-        while queue:
-            pos = queue.popleft()
-            for d in range(4):
-                nxt = self._front(pos, d)
-                if nxt not in seen and self._in_grid(nxt) and _passable(self.grid.get(*nxt)):
-                    seen.add(nxt)
-                    queue.append(nxt)
-        return seen
+    def _grid_masks(self) -> tuple[np.ndarray, np.ndarray]:
+        """(width, height) bool each, from one pass over the grid: the cells the agent
+        can stand on (empty, or an open door) and those that block sight (walls,
+        closed doors, boxes...)."""
+        w, h = self.grid.width, self.grid.height
+        passable = np.zeros((w, h), dtype=bool)
+        opaque = np.zeros((w, h), dtype=bool)
+        for index, cell in enumerate(self.grid.grid):
+            x, y = index % w, index // w
+            if cell is None:
+                passable[x, y] = True
+            else:
+                passable[x, y] = cell.type == "door" and cell.is_open
+                opaque[x, y] = not cell.see_behind()
+        return passable, opaque
 
     def _opaque_grid(self) -> np.ndarray:
         """(width, height) bool: cells that block sight (walls, closed doors, boxes...)."""
-        w, h = self.grid.width, self.grid.height
-        opaque = np.zeros((w, h), dtype=bool)
-        for index, cell in enumerate(self.grid.grid):
-            if cell is not None and not cell.see_behind():
-                opaque[index % w, index // w] = True
-        return opaque
+        return self._grid_masks()[1]
 
 
 class SkillSceneEnv(gym.Env):
