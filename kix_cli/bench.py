@@ -36,13 +36,15 @@ seeded stream of random actions, resetting when an episode ends:
 
 ``ratios`` divides each row by raw minigrid at the start; ``ratios_around`` divides it
 by raw minigrid measured just before and just after it, which still holds when the
-machine's speed drifts during the bench (see :func:`run_bench`).
+machine's speed drifts during the bench (see :func:`run_bench`). ``kix bench --rounds
+N`` runs the whole bench N times and reports each row's median (``combine_rounds``).
 """
 
 from __future__ import annotations
 
+import statistics
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import gymnasium as gym
@@ -518,6 +520,40 @@ def run_bench(
     }
 
 
+def combine_rounds(rounds: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Several :func:`run_bench` reports, one after the other, as one: each row's
+    ratio to raw minigrid around it, as the median of the rounds and the least and
+    greatest of them (``None`` for a row a round did not measure), and every round's
+    report in order under ``rounds``.
+
+    One bench's ratios move with this machine's speed, which swung by up to 1.9x
+    between rows of one run; the median of rounds run at different times is what a
+    target is judged on when the rows are close to it."""
+    if not rounds:
+        raise ValueError("combine_rounds needs at least one round")
+
+    def per_row(pick: Callable[[list[float]], float]) -> dict[str, float | None]:
+        combined: dict[str, float | None] = {}
+        for key in rounds[0]["ratios_around"]:
+            values = [report["ratios_around"][key] for report in rounds]
+            known = [v for v in values if v is not None]
+            combined[key] = pick(known) if len(known) == len(values) else None
+        return combined
+
+    trace = [rate for report in rounds for rate in report["raw_minigrid_trace"]]
+    return {
+        "env_id": rounds[0]["env_id"],
+        "seconds": rounds[0]["seconds"],
+        "round_count": len(rounds),
+        "ratios_around_median": per_row(statistics.median),
+        "ratios_around_min": per_row(min),
+        "ratios_around_max": per_row(max),
+        "raw_minigrid_min": min(trace),
+        "raw_minigrid_max": max(trace),
+        "rounds": list(rounds),
+    }
+
+
 class _Ray:
     """Ray as the bench started (or found) it."""
 
@@ -550,6 +586,7 @@ __all__ = [
     "WIDE",
     "WIDE_META_EXP_SIZE",
     "WORKLOADS",
+    "combine_rounds",
     "eval_sps",
     "eval_sps_workers",
     "kix_env_sps",

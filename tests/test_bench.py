@@ -168,19 +168,11 @@ def test_a_timed_pretraining_stops_without_evaluating_or_moving_on(tmp_path):
     assert run.counters.stage_frames["meta"] == 0
 
 
-def test_without_ray_the_actor_rows_are_not_measured(monkeypatch):
-    """The two Ray rows need the ray extra: without it they are None in the JSON and
-    say so in the table, and everything else is measured as usual."""
-    import sys
-
-    from typer.testing import CliRunner
-
-    from kix_cli.cli import build_app
-
-    monkeypatch.setitem(sys.modules, "ray", None)  # import ray now raises ImportError
-    assert bench._start_ray() is None
-    result = {
+def _table_result() -> dict[str, Any]:
+    """A bench's report without the ray extra, for the table's tests."""
+    result: dict[str, Any] = {
         "env_id": ENV_ID,
+        "seconds": 1.0,
         "raw_minigrid_sps": 100.0,
         "raw_minigrid_sps_end": 80.0,
         "raw_minigrid_sps_before_eval": 120.0,
@@ -223,6 +215,21 @@ def test_without_ray_the_actor_rows_are_not_measured(monkeypatch):
         "eval_kix-r_task0_vs_raw": 0.25,
         "eval_kix-r_task0_workers_vs_raw": 0.45,
     }
+    return result
+
+
+def test_without_ray_the_actor_rows_are_not_measured(monkeypatch):
+    """The two Ray rows need the ray extra: without it they are None in the JSON and
+    say so in the table, and everything else is measured as usual."""
+    import sys
+
+    from typer.testing import CliRunner
+
+    from kix_cli.cli import build_app
+
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray now raises ImportError
+    assert bench._start_ray() is None
+    result = _table_result()
 
     def fake_bench(seconds, train_envs, on_measure):
         for number in range(bench.MEASUREMENTS):
@@ -250,6 +257,79 @@ def test_without_ray_the_actor_rows_are_not_measured(monkeypatch):
     # and beside it, against raw minigrid measured around each row
     assert "0.25x" in evaluation[0] and "0.45x" in evaluation[1]
     assert "raw minigrid between the rows: 60 to 120 steps/s" in shown.stderr
+
+
+def _scaled(result: dict[str, Any], by: float, trace: list[float]) -> dict[str, Any]:
+    """``result`` with every rate and every ratio around a row times ``by``."""
+    scaled = json.loads(json.dumps(result))
+    for key in ("kix_env_sps", "kix_env_uncached_sps", "reference_env_sps", "eval_sps"):
+        scaled[key] *= by
+    scaled["ratios_around"] = {
+        key: None if v is None else v * by for key, v in result["ratios_around"].items()
+    }
+    scaled["raw_minigrid_trace"] = trace
+    return scaled
+
+
+def test_combine_rounds_takes_each_rows_median_and_range():
+    reports = [
+        _scaled(_table_result(), by, trace)
+        for by, trace in ((1.0, [100.0, 90.0]), (3.0, [70.0, 130.0]), (2.0, [95.0]))
+    ]
+    reports[1]["ratios_around"]["kix_env_vs_raw"] = None  # one round did not measure it
+    combined = bench.combine_rounds(reports)
+    assert combined["round_count"] == 3 and combined["rounds"] == reports
+    assert combined["ratios_around_median"]["eval_kix-r_task0_vs_raw"] == pytest.approx(0.5)
+    assert combined["ratios_around_min"]["eval_kix-r_task0_vs_raw"] == pytest.approx(0.25)
+    assert combined["ratios_around_max"]["eval_kix-r_task0_vs_raw"] == pytest.approx(0.75)
+    for spread in ("median", "min", "max"):
+        assert combined[f"ratios_around_{spread}"]["kix_env_vs_raw"] is None
+        assert combined[f"ratios_around_{spread}"]["train_base_overlap_vs_raw"] is None
+    assert (combined["raw_minigrid_min"], combined["raw_minigrid_max"]) == (70.0, 130.0)
+    with pytest.raises(ValueError, match="at least one round"):
+        bench.combine_rounds([])
+
+
+def test_bench_rounds_show_each_rows_median_and_range(monkeypatch):
+    """``kix bench --rounds 3`` runs three benches and shows each row's median ratio
+    around it and the least and most of the rounds; ``--json`` prints them combined."""
+    import sys
+
+    from typer.testing import CliRunner
+
+    from kix_cli.cli import build_app
+
+    monkeypatch.setitem(sys.modules, "ray", None)
+    reports = [
+        _scaled(_table_result(), by, [100.0 * by, 90.0]) for by in (1.0, 3.0, 2.0, 1.0, 3.0, 2.0)
+    ]
+    calls: list[float] = []
+
+    def fake_bench(seconds, train_envs, on_measure):
+        for number in range(bench.MEASUREMENTS):
+            on_measure(f"measurement {number}")
+        calls.append(seconds)
+        return reports[len(calls) - 1]
+
+    monkeypatch.setattr(bench, "run_bench", fake_bench)
+    env = {"COLUMNS": "220", "KIX_PROGRESS_INTERVAL": "0"}
+    shown = CliRunner().invoke(build_app(), ["bench", "--seconds", "5", "--rounds", "3"], env=env)
+    assert shown.exit_code == 0, shown.output
+    assert calls == [5.0, 5.0, 5.0]  # --seconds is each round's
+    total = 3 * bench.MEASUREMENTS
+    assert f"{total}/{total} measurements" in shown.stderr
+    assert "round 3/3: measurement 0" in shown.stderr
+    (evaluation, _) = [line for line in shown.stdout.splitlines() if "kix eval" in line]
+    # rates 20, 60, 40 and ratios 0.25, 0.75, 0.5: the medians, and the range
+    assert "40" in evaluation and "0.50x" in evaluation and "0.25x - 0.75x" in evaluation
+    rows = [line for line in shown.stdout.splitlines() if "Ray actor" in line]
+    assert len(rows) == 7 and all("needs the ray extra" in row for row in rows)
+    assert "raw minigrid between the rows: 90 to 300 steps/s" in shown.stderr
+    shown = CliRunner().invoke(
+        build_app(), ["bench", "--seconds", "5", "--rounds", "3", "--json"], env=env
+    )
+    assert shown.exit_code == 0, shown.output
+    assert json.loads(shown.stdout) == bench.combine_rounds(reports[3:])
 
 
 def test_the_evaluation_row_plays_the_bundled_agent():

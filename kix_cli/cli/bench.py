@@ -7,7 +7,8 @@ started once, before them); without the ray extra they say so instead of a numbe
 from __future__ import annotations
 
 import json
-from typing import Annotated
+import statistics
+from typing import Annotated, Any
 
 import typer
 
@@ -22,42 +23,54 @@ def bench_command(
         int,
         typer.Option("--envs", min=1, help="Environments of each training measurement."),
     ] = 16,
+    rounds: Annotated[
+        int,
+        typer.Option(
+            "--rounds",
+            min=1,
+            help="Run the whole bench this many times and report each row's median"
+            " (and range) against raw minigrid around it; --seconds is per round.",
+        ),
+    ] = 1,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON on stdout.")] = False,
 ) -> None:
     """Measure environment and training throughput against raw minigrid, in one run."""
-    from kix_cli.bench import (
-        MEASUREMENTS,
-        RAW_DRIFT_WARNING,
-        WIDE,
-        WIDE_META_EXP_SIZE,
-        run_bench,
-    )
+    from kix_cli.bench import MEASUREMENTS, combine_rounds, run_bench
     from kix_cli.cli.display import progress
 
+    reports: list[dict[str, Any]] = []
     # Progress like every long command: a live bar on a terminal, plain lines otherwise.
     with progress(stderr(), unit="measurements") as bars:
-        task = bars.add_task(f"kix bench, about {seconds:.0f} s", total=MEASUREMENTS)
+        total = MEASUREMENTS * rounds
+        about = f"about {seconds:.0f} s" + (f" x {rounds} rounds" if rounds > 1 else "")
+        task = bars.add_task(f"kix bench, {about}", total=total)
         started = [False]
 
         def on_measure(name: str) -> None:
-            bars.update(task, advance=1 if started[0] else 0, info=name)
+            round_name = f"round {len(reports) + 1}/{rounds}: " if rounds > 1 else ""
+            bars.update(task, advance=1 if started[0] else 0, info=round_name + name)
             started[0] = True
 
-        result = run_bench(seconds, train_envs=envs, on_measure=on_measure)
-        bars.update(task, completed=MEASUREMENTS, info="done")
+        for _ in range(rounds):
+            reports.append(run_bench(seconds, train_envs=envs, on_measure=on_measure))
+        bars.update(task, completed=total, info="done")
+    result = reports[0] if rounds == 1 else combine_rounds(reports)
     if as_json:
         print(json.dumps(result, indent=2))
-        return
-    from rich.console import Console
-    from rich.table import Table
+    elif rounds == 1:
+        _print_one(result, envs)
+    else:
+        _print_rounds(result, envs)
+
+
+def _rows(result: dict[str, Any], envs: int) -> list[tuple[str, float | None, str | None]]:
+    """The table's rows of one bench: (what was measured, its rate, its ratio key)."""
+    from kix_cli.bench import WIDE, WIDE_META_EXP_SIZE
 
     raw = result["raw_minigrid_sps"]
     # Four times the environments, a quarter of the decisions each: updates as large.
     wide = f", --envs {WIDE * envs} --set meta_exp_size={WIDE_META_EXP_SIZE}"
-    table = Table(title=f"kix bench on {result['env_id']}, one process unless a row says")
-    for column in ("path", "steps/s", "vs raw minigrid", "vs raw around it"):
-        table.add_column(column, justify="left" if column == "path" else "right")
-    rows: list[tuple[str, float | None, str | None]] = [
+    return [
         ("raw minigrid step (reference)", raw, None),
         ("kix env path: fast obs + cached Φ/Ψ", result["kix_env_sps"], "kix_env_vs_raw"),
         (
@@ -121,8 +134,20 @@ def bench_command(
             "eval_kix-r_task0_workers_vs_raw",
         ),
     ]
+
+
+def _print_one(result: dict[str, Any], envs: int) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    from kix_cli.bench import RAW_DRIFT_WARNING
+
+    raw = result["raw_minigrid_sps"]
+    table = Table(title=f"kix bench on {result['env_id']}, one process unless a row says")
+    for column in ("path", "steps/s", "vs raw minigrid", "vs raw around it"):
+        table.add_column(column, justify="left" if column == "path" else "right")
     around = result["ratios_around"]
-    for name, sps, key in rows:
+    for name, sps, key in _rows(result, envs):
         if sps is None:  # a Ray row without the ray extra
             table.add_row(name, "needs the ray extra", "", "")
         else:
@@ -143,4 +168,40 @@ def bench_command(
     stderr().print(
         f"raw minigrid between the rows: {min(trace):,.0f} to {max(trace):,.0f} steps/s;"
         " 'vs raw around it' divides each row by the raw rate just before and after it"
+    )
+
+
+def _print_rounds(result: dict[str, Any], envs: int) -> None:
+    """Each row's median over the rounds, against raw minigrid around it, and its range."""
+    from rich.console import Console
+    from rich.table import Table
+
+    reports = result["rounds"]
+    count = result["round_count"]
+    title = f"kix bench on {result['env_id']}, {count} rounds, one process unless a row says"
+    table = Table(title=title)
+    columns = ("path", "steps/s, median", "vs raw around it, median", "least - most")
+    for column in columns:
+        table.add_column(column, justify="left" if column == "path" else "right")
+    median, least, most = (
+        result["ratios_around_median"],
+        result["ratios_around_min"],
+        result["ratios_around_max"],
+    )
+    per_round = [_rows(report, envs) for report in reports]
+    for rows in zip(*per_round):
+        name, _, key = rows[0]
+        rates = [sps for _, sps, _ in rows]
+        if any(sps is None for sps in rates):  # a Ray row without the ray extra
+            table.add_row(name, "needs the ray extra", "", "")
+        elif key is None:  # raw minigrid itself
+            table.add_row(name, f"{statistics.median(rates):,.0f}", "", "")
+        else:
+            spread = f"{least[key]:.2f}x - {most[key]:.2f}x"
+            table.add_row(name, f"{statistics.median(rates):,.0f}", f"{median[key]:.2f}x", spread)
+    Console().print(table)
+    stderr().print(
+        f"{count} rounds of about {result['seconds']:.0f} s; raw minigrid between the rows:"
+        f" {result['raw_minigrid_min']:,.0f} to {result['raw_minigrid_max']:,.0f} steps/s;"
+        " each round divides a row by the raw rate just before and after it"
     )
