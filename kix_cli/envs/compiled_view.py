@@ -145,16 +145,12 @@ def sees_cell(opaque: np.ndarray, poses: np.ndarray, cell: tuple[int, int]) -> n
 
 @numba.njit(cache=True, nogil=True)
 def _reaching(passable, tx, ty, dirs, out) -> None:
-    """Breadth-first from the passable neighbours of (tx, ty) through passable cells."""
+    """Breadth-first from (tx, ty) through passable cells, marking each cell reached
+    (the start itself only if it is passable and reached back from a neighbour)."""
     width, height = passable.shape
-    queue = np.empty(width * height, dtype=np.int64)
-    head = tail = 0
-    for d in range(4):
-        x, y = tx + dirs[d, 0], ty + dirs[d, 1]
-        if 0 <= x < width and 0 <= y < height and passable[x, y] and not out[x, y]:
-            out[x, y] = True
-            queue[tail] = x * height + y
-            tail += 1
+    queue = np.empty(width * height + 1, dtype=np.int64)
+    queue[0] = tx * height + ty
+    head, tail = 0, 1
     while head < tail:
         x, y = queue[head] // height, queue[head] % height
         head += 1
@@ -169,8 +165,8 @@ def _reaching(passable, tx, ty, dirs, out) -> None:
 def cells_reaching(passable: np.ndarray, cell: tuple[int, int]) -> np.ndarray:
     """(width, height) bool: the cells from which an agent can walk next to ``cell``
     (turns are free), on a grid whose (width, height) ``passable`` says where it can
-    stand. One compiled search (in Python it was two fifths of placing a reach
-    scene's agent)."""
+    stand; ``cell`` must lie inside the grid. One compiled search (in Python it was
+    two fifths of placing a reach scene's agent)."""
     out = np.zeros(passable.shape, dtype=np.bool_)
     _reaching(np.ascontiguousarray(passable, dtype=np.bool_), cell[0], cell[1], _DIRS, out)
     return out
