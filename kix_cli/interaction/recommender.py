@@ -599,8 +599,9 @@ class Recommender:
 
         Vectorised over all candidates of all decisions: per-decision softmaxes are
         segment operations over the candidates' decision index. ``batches`` may give
-        each decision's :func:`activation_batch` (PPO builds them once per update, not
-        once per epoch). ``keys`` (:func:`score_key` of each decision) lets decisions
+        each decision's :func:`activation_batch` when the caller has them (without,
+        the copies come from one compiled pass, which PPO's minibatches take).
+        ``keys`` (:func:`score_key` of each decision) lets decisions
         on the same activated graphs share one forward pass: a third to a half of a
         batch repeats a graph on 1Dlhb and Task 0.
         """
