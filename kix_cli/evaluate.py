@@ -224,13 +224,12 @@ def _evaluate_here(path: str | Path, plan: EpisodePlan, on_episode: OnEpisode | 
         ckpt=where, agent=ckpt.agent, env=env_id, meta_policy=plan.meta_policy if kix else None
     )
     tasks = make_task_envs(env_id, n, plan.reference_obs)
-    if ckpt.agent == "base":
-        if plan.meta_policy != "trained":
-            raise AgentError(f"{where} holds a BASE agent, which has no meta-policy to replace")
-        with fewer_collections():
+    if ckpt.agent == "base" and plan.meta_policy != "trained":
+        raise AgentError(f"{where} holds a BASE agent, which has no meta-policy to replace")
+    with fewer_collections():
+        if ckpt.agent == "base":
             _evaluate_base(ckpt, tasks, plan, result, where, on_episode)
-    else:
-        with fewer_collections():
+        else:
             _evaluate_kix(ckpt, config, tasks, plan, result, where, on_episode)
     return merge_evaluations([result])  # episodes in seed order
 

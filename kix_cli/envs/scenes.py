@@ -460,11 +460,8 @@ class SkillScene(RoomGrid):
         opaque = np.zeros((w, h), dtype=bool)
         for index, cell in enumerate(self.grid.grid):
             x, y = index % w, index // w
-            if cell is None:
-                passable[x, y] = True
-            else:
-                passable[x, y] = cell.type == "door" and cell.is_open
-                opaque[x, y] = not cell.see_behind()
+            passable[x, y] = _passable(cell)
+            opaque[x, y] = cell is not None and not cell.see_behind()
         return passable, opaque
 
     def _opaque_grid(self) -> np.ndarray:
