@@ -1,17 +1,22 @@
-"""BASE's collection on the compiled engine against minigrid's own steps."""
+"""BASE's and skill pretraining's collection on the compiled engine against
+minigrid's own steps."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 import torch
+from kix_registry.manager import discover
 from kix_registry.nets import KixCNNPolicy
+from kix_registry.skill import Skill
 
 from kix_cli.envs.catalog import make_task_envs
+from kix_cli.envs.compiled_flat import SceneGrids, scene_engine_applies
+from kix_cli.envs.scenes import SkillSceneEnv
 from kix_cli.learning.config import TrainConfig
 from kix_cli.learning.flat import FlatCollector, ImageObservation, stream_generator
 from kix_cli.learning.ppo import PPOConfig
-from kix_cli.training.stages import base_engine
+from kix_cli.training.stages import base_engine, scene_engine
 
 
 def _collector(env: str, compiled: bool, count: int) -> FlatCollector:
@@ -31,7 +36,7 @@ def test_compiled_flat_collection_is_minigrids_bit_for_bit(env: str, rollouts: i
     the same finished episodes, rollout after rollout (on 1Dlhb every environment
     reaches its 288-step limit and resets on the way)."""
     plain, compiled = _collector(env, False, 6), _collector(env, True, 6)
-    assert compiled._grids is not None and plain._grids is None
+    assert compiled._engine is not None and plain._engine is None
     ended = 0
     for _ in range(rollouts):
         (expected, expected_events, frames), (got, got_events, got_frames) = (
@@ -46,3 +51,72 @@ def test_compiled_flat_collection_is_minigrids_bit_for_bit(env: str, rollouts: i
         ended += len(expected_events)
     if env == "1dlhb":
         assert ended >= 6
+
+
+def _scene_collector(skill: Skill, variant: str, shaped: bool, compiled: bool) -> FlatCollector:
+    torch.manual_seed(0)
+    policy = KixCNNPolicy(in_channels=4)
+    envs = [SkillSceneEnv(skill, variant, shaped=shaped) for _ in range(5)]
+    engine = scene_engine(envs) if compiled else None
+    assert not compiled or engine is not None
+    return FlatCollector(
+        envs, policy, PPOConfig(), 40, seed=5, generator=stream_generator(5, 0), engine=engine
+    )
+
+
+def _built_in(name: str) -> Skill:
+    return discover().get(name).skill
+
+
+@pytest.mark.parametrize(
+    ("name", "variant", "shaped"),
+    [
+        ("reach", "kix-r", False),
+        ("open", "kix-r", True),
+        ("open-with-key", "kix-r", False),
+        ("reveal", "kix-r", False),
+        ("pickup", "kix-a", False),
+        ("drop", "kix-a", True),
+    ],
+)
+def test_compiled_scene_collection_is_minigrids_bit_for_bit(
+    name: str, variant: str, shaped: bool
+) -> None:
+    """A skill's pretraining rollouts on the compiled scenes: the same 4-channel
+    observations, actions, log-probabilities, advantages and returns, and the same
+    finished attempts (successes, failures, budgets run out), as on minigrid."""
+    skill = _built_in(name)
+    plain = _scene_collector(skill, variant, shaped, False)
+    compiled = _scene_collector(skill, variant, shaped, True)
+    assert isinstance(compiled._engine, SceneGrids) and plain._engine is None
+    events = []
+    for _ in range(3):
+        (expected, expected_events, frames), (got, got_events, got_frames) = (
+            plain.collect_share(),
+            compiled.collect_share(),
+        )
+        assert got_frames == frames
+        for key in expected:
+            assert np.array_equal(got[key], expected[key]), key
+        assert got_events == expected_events
+        events += expected_events
+    assert len(events) >= 5  # attempts ended and scenes were reloaded on the way
+
+
+def test_scene_engine_leaves_plugin_skills_on_minigrid() -> None:
+    """A skill without a compiled test (here a subclass overriding ``succeeded``) has
+    no scene engine; SceneGrids refuses it with a clear error."""
+    reach = _built_in("reach")
+
+    class Stricter(type(reach)):  # type: ignore[misc]
+        def succeeded(self, before, after, target):  # type: ignore[no-untyped-def]
+            return False
+
+    envs = [SkillSceneEnv(Stricter(), "kix-r") for _ in range(2)]
+    for i, env in enumerate(envs):
+        env.reset(seed=i)
+    assert not scene_engine_applies(envs) and scene_engine(envs) is None
+    with pytest.raises(ValueError, match="built-in skill"):
+        SceneGrids(envs)
+    mixed = [SkillSceneEnv(reach, "kix-r"), SkillSceneEnv(reach, "kix-r", shaped=True)]
+    assert not scene_engine_applies(mixed)

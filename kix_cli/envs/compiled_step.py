@@ -6,9 +6,10 @@ The second kernel of the compiled collection engine (docs/performance.md).
 (``cache=True, nogil=True``): ``MiniGridEnv.step`` (turns, forward through what
 ``can_overlap``, goal and lava, pickup of what ``can_pickup`` into empty hands, drop
 onto an empty cell, toggle of doors and boxes), ``ObstructedMazeEnv.step`` (success
-on picking up ``env.obj``), Task 3's moving goal (``MovingGoalTask.step``) and the
-``TimeLimit`` wrapper's truncation, with reward, terminated and truncated as minigrid
-computes them. Tasks 1 and 2 only change the layout, so they step as Task 0.
+on picking up ``env.obj``), Task 3's moving goal (``MovingGoalTask.step``), skill
+pretraining's scenes (``SkillScene.step``: minigrid's, without reward or termination)
+and the ``TimeLimit`` wrapper's truncation, with reward, terminated and truncated as
+minigrid computes them. Tasks 1 and 2 only change the layout, so they step as Task 0.
 
 State, per environment, in the wall-padded layout of
 :class:`~kix_cli.envs.fast_view.FastObservationWrapper` (cell ``(x, y)`` at flat index
@@ -61,6 +62,7 @@ from minigrid.minigrid_env import MiniGridEnv
 from kix_cli.envs import compiled_judge, compiled_obs
 from kix_cli.envs.compiled_view import _observe
 from kix_cli.envs.fast_view import PAD, FastObservationWrapper
+from kix_cli.envs.scenes import SkillScene
 from kix_cli.envs.tasks import MovingGoalTask
 from kix_cli.knowledge.view import VIEW_SIZE, ObjectViewWrapper
 
@@ -77,7 +79,7 @@ _LAVA = OBJECT_TO_IDX["lava"]
 _OPEN, _CLOSED, _LOCKED = 0, 1, 2  # a door's state byte, as Door.encode gives it
 _WALL_ENCODING = Wall().encode()
 # Exactly these classes: a subclass could change what can_overlap/toggle/... do.
-_KNOWN_OBJECTS = (Wall, Floor, Door, Key, Ball, Box, Goal, Lava)
+_KNOWN_OBJECTS = frozenset((Wall, Floor, Door, Key, Ball, Box, Goal, Lava))
 _MOVE_TRIES = 1001  # place_obj(max_tries=1000) draws up to 1,001 cells, then raises
 _ERRORS = {
     1: "the goal is not on the grid when it must move (minigrid asserts)",
@@ -274,6 +276,7 @@ class _Loaded(NamedTuple):
     limit: int
     target: int
     moving: bool
+    silent: bool  # SkillScene's step: no reward, no termination
     goal_room: np.ndarray  # (padded cells,) bool
     draws: np.ndarray  # (_MOVE_TRIES, 2) int64
     room_choices: int  # how many rooms the move chose from
@@ -312,45 +315,52 @@ def _base(env: gym.Env) -> tuple[MiniGridEnv, int | None]:
     return layer, limit
 
 
-def _rules(base: MiniGridEnv) -> tuple[bool, bool]:
-    """(wins on picking up env.obj, has Task 3's moving goal), or refused."""
+def _rules(base: MiniGridEnv) -> tuple[bool, bool, bool]:
+    """(wins on picking up env.obj, has Task 3's moving goal, never rewards nor
+    terminates), or refused."""
     step = type(base).step
     if step is MiniGridEnv.step:
-        return False, False
+        return False, False, False
     if step is ObstructedMazeEnv.step:
-        return True, False
+        return True, False, False
     if step is MovingGoalTask.step:
-        return True, True
+        return True, True, False
+    if step is SkillScene.step:  # minigrid's step, its reward and termination dropped
+        return False, False, True
     raise ValueError(
         f"{type(base).__name__} has its own step rules; the compiled step reproduces "
-        "MiniGridEnv's, ObstructedMazeEnv's and MovingGoalTask's"
+        "MiniGridEnv's, ObstructedMazeEnv's, MovingGoalTask's and SkillScene's"
     )
 
 
-def _identities(env: gym.Env, objects: list[Any]) -> tuple[np.ndarray, int]:
-    """The identities an observation wrapper in ``env`` has given ``objects`` this
-    episode (-1 for none) and the next one it would give; none given without one."""
+def _identities(
+    env: gym.Env, objects: list[Any], numbers: dict[int, int]
+) -> tuple[np.ndarray, int]:
+    """The identities an observation wrapper in ``env`` has given ``objects`` (ids by
+    ``numbers``, from ``id()``) this episode (-1 for none) and the next one it would
+    give; none given without one."""
     given = np.full(len(objects), -1, dtype=np.int32)
     given[0] = 0
     layer: Any = env
     while isinstance(layer, gym.Wrapper):
         if isinstance(layer, FastObservationWrapper):
-            next_identity = layer._next_identity
-            break
+            # Its own few numbered objects, not every wall: identity_of of each
+            for number, obj in enumerate(layer._objects[1:], start=1):
+                found = numbers.get(id(obj))
+                if found is not None:
+                    given[found] = max(int(layer._ident[number]), 0) or -1
+            return given, layer._next_identity
         if isinstance(layer, ObjectViewWrapper):
-            next_identity = len(layer.identities._ids) + 1
-            break
+            for i, obj in enumerate(objects[1:], start=1):
+                given[i] = layer.identity_of(obj) or -1
+            return given, len(layer.identities._ids) + 1
         layer = layer.env
-    else:
-        return given, 1
-    for i, obj in enumerate(objects[1:], start=1):
-        given[i] = layer.identity_of(obj) or -1
-    return given, next_identity
+    return given, 1
 
 
 def _read(env: gym.Env) -> _Loaded:
     base, time_limit = _base(env)
-    wins, moves = _rules(base)
+    wins, moves, silent = _rules(base)
     grid = base.grid
     w, h = grid.width, grid.height
     hp = h + 2 * PAD
@@ -361,20 +371,23 @@ def _read(env: gym.Env) -> _Loaded:
     def number(obj: Any) -> int:
         if obj is None:
             return 0
-        if type(obj) not in _KNOWN_OBJECTS:
-            raise ValueError(f"the compiled step does not know {type(obj).__name__} objects")
-        if id(obj) in numbers:
+        kind = type(obj)
+        if kind not in _KNOWN_OBJECTS:
+            raise ValueError(f"the compiled step does not know {kind.__name__} objects")
+        key = id(obj)
+        if key in numbers:
             raise ValueError(f"one {obj.type} object is in two places")
-        if isinstance(obj, Door) and obj.is_open and obj.is_locked:
+        if kind is Door and obj.is_open and obj.is_locked:
             raise ValueError("a door both open and locked has no state byte of its own")
-        numbers[id(obj)] = len(objects)
+        numbers[key] = found = len(objects)
         objects.append(obj)
-        return numbers[id(obj)]
+        return found
 
     cells = np.zeros(size, dtype=np.int32)
-    for y in range(h):
-        for x in range(w):
-            cells[(x + PAD) * hp + y + PAD] = number(grid.get(x, y))
+    # minigrid's cells row by row (y, then x), the order the ids are given in, written
+    # into the padded layout at once: cell (x, y) at (x + PAD) * hp + y + PAD
+    ids = np.array([number(cell) for cell in grid.grid], dtype=np.int32).reshape(h, w)
+    cells.reshape(w + 2 * PAD, hp)[PAD : PAD + w, PAD : PAD + h] = ids.T
     carrying = number(base.carrying)
     contains = [0] * len(objects)
     # Box contents (and theirs) last: they are numbered as the boxes are met.
@@ -386,12 +399,13 @@ def _read(env: gym.Env) -> _Loaded:
             contains.extend([0] * (len(objects) - len(contains)))
         i += 1
     obj_enc = np.zeros((len(objects), 3), dtype=np.uint8)
-    for i, obj in enumerate(objects[1:], start=1):
-        obj_enc[i] = obj.encode()
-        if compiled_obs.nesting(contains, i) > compiled_obs.MAX_NESTING:
+    if len(objects) > 1:
+        obj_enc[1:] = [obj.encode() for obj in objects[1:]]
+    for i in range(1, len(objects)):
+        if contains[i] and compiled_obs.nesting(contains, i) > compiled_obs.MAX_NESTING:
             deep = compiled_obs.MAX_NESTING
             raise ValueError(f"boxes nested more than {deep} deep have no description code")
-    identities, next_identity = _identities(env, objects)
+    identities, next_identity = _identities(env, objects, numbers)
     max_steps = int(base.max_steps)
     limit = max_steps if time_limit is None else min(max_steps, int(time_limit))
     target = 0
@@ -441,6 +455,7 @@ def _read(env: gym.Env) -> _Loaded:
         limit=limit,
         target=target,
         moving=moving,
+        silent=silent,
         goal_room=goal_room,
         draws=draws,
         room_choices=choices,
@@ -535,6 +550,7 @@ class CompiledGrids:
             self.limit = np.ones(n, dtype=np.int64)
             self.target = np.zeros(n, dtype=np.int32)
             self.moving = np.zeros(n, dtype=np.bool_)
+            self.silent = np.zeros(n, dtype=np.bool_)
             self.moved = np.zeros(n, dtype=np.bool_)
             self.draws = np.zeros((n, _MOVE_TRIES, 2), dtype=np.int64)
             self.see_through = np.zeros(n, dtype=np.bool_)
@@ -565,17 +581,16 @@ class CompiledGrids:
         self.observed[n] = False
         self.object_counts[n] = objects
         self.missions[n] = loaded.mission
-        hp = loaded.height + 2 * PAD
-        for x in range(loaded.width):
-            k = (x + PAD) * hp + PAD
-            ids = loaded.cells[k : k + loaded.height]
-            self.enc[n, k : k + loaded.height] = loaded.obj_enc[ids]
-            types = loaded.obj_enc[ids, 0]
-            nothing = ids == 0
-            self.enc[n, k : k + loaded.height][nothing] = (_EMPTY, 0, 0)
-            self.opaque[n, k : k + loaded.height] = (types == _WALL) | (
-                (types == _DOOR) & (loaded.obj_enc[ids, 2] != _OPEN)
-            )
+        w, hp = loaded.width, loaded.height + 2 * PAD
+        inner = (slice(PAD, PAD + w), slice(PAD, PAD + loaded.height))
+        ids = loaded.cells.reshape(w + 2 * PAD, hp)[inner]
+        codes = loaded.obj_enc[ids]
+        codes[ids == 0] = (_EMPTY, 0, 0)
+        self.enc[n, :size].reshape(w + 2 * PAD, hp, 3)[inner] = codes
+        types = codes[..., 0]
+        self.opaque[n, :size].reshape(w + 2 * PAD, hp)[inner] = (types == _WALL) | (
+            (types == _DOOR) & (codes[..., 2] != _OPEN)
+        )
         self.goal_room[n] = False
         self.goal_room[n, :size] = loaded.goal_room
         self.widths[n] = loaded.width
@@ -589,6 +604,7 @@ class CompiledGrids:
         self.limit[n] = loaded.limit
         self.target[n] = loaded.target
         self.moving[n] = loaded.moving
+        self.silent[n] = loaded.silent
         self.moved[n] = isinstance(env.unwrapped, MovingGoalTask) and not loaded.moving
         self.draws[n] = loaded.draws
         self.see_through[n] = loaded.see_through
@@ -648,6 +664,9 @@ class CompiledGrids:
             status,
         )
         self.observed[actions >= 0] = False
+        if self.silent.any():  # SkillScene's step keeps only minigrid's truncation
+            result.reward[self.silent] = 0.0
+            result.terminated[self.silent] = False
         if status.any():
             i = int(np.flatnonzero(status)[0])
             raise RuntimeError(f"environment {i}: {_ERRORS[int(status[i])]}")

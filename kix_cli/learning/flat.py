@@ -61,11 +61,11 @@ class FlatCollector:
         # Environment i resets with seed + i however the environments are shared out.
         obs = [env.reset(seed=seed + first_env + i)[0] for i, env in enumerate(self.envs)]
         self._obs = np.stack(obs)
-        # A compiled engine (``engine(envs)`` after the resets: the stage hands in a
-        # CompiledGrids, from envs/) steps every environment in one call, minigrid
-        # still resetting them, for image observations of task environments (BASE):
-        # the same observations, rewards and ends as their own steps.
-        self._grids: Any = engine(self.envs) if engine is not None else None
+        # A compiled engine (``engine(envs)`` after the resets: the stage hands in
+        # one of envs/compiled_flat's) steps every environment in one call, minigrid
+        # still resetting them: the same observations, rewards and ends as their own
+        # steps, for BASE's tasks and built-in skills' scenes.
+        self._engine: Any = engine(self.envs) if engine is not None else None
         self._episode_return = np.zeros(len(self.envs), dtype=np.float64)
         self._episode_length = np.zeros(len(self.envs), dtype=np.int64)
 
@@ -76,34 +76,16 @@ class FlatCollector:
 
     def _step(self, actions: np.ndarray) -> list[tuple[Any, float, bool, bool, dict]]:
         """Every environment's step by its action: minigrid's, or one compiled call."""
-        if self._grids is None:
+        if self._engine is None:
             return [env.step(int(a)) for env, a in zip(self.envs, actions)]
-        stepped = self._grids.step(actions)
-        # ImageObservation's (3, 7, 7) float32 of every environment's view
-        images = np.ascontiguousarray(self._grids.images().transpose(0, 3, 1, 2), np.float32)
-        return [
-            (
-                images[i],
-                float(stepped.reward[i]),
-                bool(stepped.terminated[i]),
-                bool(stepped.truncated[i]),
-                {},
-            )
-            for i in range(len(self.envs))
-        ]
+        return self._engine.step(actions)
 
     def _reset(self, i: int) -> tuple[np.ndarray, dict]:
-        """Environment ``i``'s next episode, on minigrid (and reloaded into the
-        compiled grids, after giving minigrid's generator the draws they made)."""
-        env = self.envs[i]
-        if self._grids is None:
-            return env.reset()
-        state = self._grids.rng_state(i)
-        if state is not None:  # Task 3's move of the goal draws from it
-            env.unwrapped.np_random.bit_generator.state = state
-        reset = env.reset()
-        self._grids.load(i, env)
-        return reset
+        """Environment ``i``'s next episode (on minigrid, and with an engine reloaded
+        into its compiled grids)."""
+        if self._engine is None:
+            return self.envs[i].reset()
+        return self._engine.reset(i)
 
     def collect_share(self) -> Share:
         """One rollout of this collector's environments: (arrays, statistics events,

@@ -16,7 +16,6 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from functools import partial
 from typing import Any, Protocol
 
 import numpy as np
@@ -111,6 +110,7 @@ def pretrain_skill(run: StageHost, name: str) -> None:
         config.exp_size,
         seed,
         optimizer=run.optimizer(f"skill/{name}", config.skill_ppo.lr),
+        engine=scene_engine(envs),
         **_ray_flat_rollouts(run, f"skill/{name}", seed),
     )
     try:
@@ -321,7 +321,7 @@ def ray_flat_share(
         seed,
         stream_generator(seed, stream),
         first_env=first_env,
-        engine=base_engine(run_config) if module == "base" else None,
+        engine=base_engine(run_config) if module == "base" else scene_engine(envs),
     )
     return share.collect_share, {module: policy}
 
@@ -511,15 +511,27 @@ def _meta_loop(run: StageHost, trainer: Any, stage: str, done: int, total: int) 
 def base_engine(config: Any) -> Callable[[list[Any]], Any] | None:
     """The compiled engine BASE collects on: on the fast observations (not
     ``reference_obs``) unless ``KIX_ENGINE=minigrid``; None for minigrid's steps. The
-    same steps either way (``tests/test_compiled_flat.py``). Skill pretraining's
-    scenes stay on minigrid."""
+    same steps either way (``tests/test_compiled_flat.py``)."""
     from kix_cli.agent import compiled_engine_enabled
 
     if not compiled_engine_enabled() or config.reference_obs:
         return None
-    from kix_cli.envs.compiled_step import CompiledGrids  # numba: only when used
+    from kix_cli.envs.compiled_flat import ImageGrids  # numba: only when used
 
-    return partial(CompiledGrids, observe_every_state=False)
+    return ImageGrids
+
+
+def scene_engine(envs: list[Any]) -> Callable[[list[Any]], Any] | None:
+    """The compiled engine a skill's pretraining scenes collect on: for the built-in
+    skills (a plugin's steps on minigrid) unless ``KIX_ENGINE=minigrid``. The same
+    steps either way (``tests/test_compiled_flat.py``)."""
+    from kix_cli.agent import compiled_engine_enabled
+
+    if not compiled_engine_enabled():
+        return None
+    from kix_cli.envs.compiled_flat import SceneGrids, scene_engine_applies
+
+    return SceneGrids if scene_engine_applies(envs) else None
 
 
 def run_base(run: StageHost) -> None:

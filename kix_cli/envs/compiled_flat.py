@@ -1,0 +1,169 @@
+"""The compiled engine for PPO on plain observations: BASE's task steps, and skill
+pretraining's scenes.
+
+:class:`~kix_cli.learning.flat.FlatCollector` steps its environments through an
+engine when the stage hands it one (``engine(envs)``, after the first resets): one
+compiled call a tick instead of one minigrid step per environment. An engine has
+two methods, ``step(actions)``, every environment's ``(observation, reward,
+terminated, truncated, info)``, and ``reset(i)``, environment ``i``'s next episode.
+minigrid stays the reference: it still resets every environment, which is then
+loaded into the compiled grids, and ``tests/test_compiled_flat.py`` holds each
+engine's rollouts to minigrid's own, bit for bit.
+
+* :class:`ImageGrids`: BASE on a task, ``ImageObservation``'s (3, 7, 7) images.
+* :class:`SceneGrids`: a built-in skill's pretraining scenes
+  (:class:`~kix_cli.envs.scenes.SkillSceneEnv`): the 4-channel observation, and the
+  skill's success and failure judged on the compiled snapshot rows
+  (:mod:`~kix_cli.envs.compiled_judge`). A skill without a compiled test (a
+  plugin, or a subclass of a built-in one) has no engine: its scenes step on
+  minigrid, as before (:func:`scene_engine_applies`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from kix_cli.envs.compiled_judge import PYTHON
+from kix_cli.envs.compiled_obs import SNAPSHOT_FIELDS
+from kix_cli.envs.compiled_step import CompiledGrids
+from kix_cli.envs.scenes import SkillSceneEnv
+
+Outcome = tuple[Any, float, bool, bool, dict[str, Any]]
+
+_CELL = [SNAPSHOT_FIELDS.index("cell_x"), SNAPSHOT_FIELDS.index("cell_y")]
+
+
+class ImageGrids:
+    """BASE's engine: task environments under ``ImageObservation``, their steps in
+    one compiled call, each observation the (3, 7, 7) float32 image."""
+
+    def __init__(self, envs: Sequence[gym.Env]) -> None:
+        self.envs = list(envs)
+        self.grids = CompiledGrids(self.envs, observe_every_state=False)
+
+    def step(self, actions: np.ndarray) -> list[Outcome]:
+        stepped = self.grids.step(actions)
+        images = np.ascontiguousarray(self.grids.images().transpose(0, 3, 1, 2), np.float32)
+        return [
+            (
+                images[i],
+                float(stepped.reward[i]),
+                bool(stepped.terminated[i]),
+                bool(stepped.truncated[i]),
+                {},
+            )
+            for i in range(len(self.envs))
+        ]
+
+    def reset(self, i: int) -> tuple[Any, dict[str, Any]]:
+        """Environment ``i``'s next episode on minigrid, reloaded into the grids, after
+        giving minigrid's generator the draws the compiled steps made."""
+        env = self.envs[i]
+        state = self.grids.rng_state(i)
+        if state is not None:  # Task 3's move of the goal draws from it
+            env.unwrapped.np_random.bit_generator.state = state
+        reset = env.reset()
+        self.grids.load(i, env)
+        return reset
+
+
+def scene_engine_applies(envs: Sequence[gym.Env]) -> bool:
+    """Can :class:`SceneGrids` step ``envs``: scenes of one skill, variant and reward,
+    the skill one of the built-in ones with its own compiled test?"""
+    if not envs or not all(type(env) is SkillSceneEnv for env in envs):
+        return False
+    first = envs[0]
+    same = all(
+        env.skill is first.skill and env.variant == first.variant and env.shaped == first.shaped
+        for env in envs
+    )
+    return same and CompiledGrids.judge_kind(first.skill) != PYTHON
+
+
+class SceneGrids:
+    """Skill pretraining's engine: :class:`SkillSceneEnv` scenes of one built-in skill.
+
+    A step is the grids' step, every observation and every (scene, target) snapshot
+    in one compiled call each, and the skill's test on the snapshot rows: what
+    ``SkillSceneEnv.step`` computes from minigrid, its ``InteractionState`` objects and
+    the skill's ``succeeded`` and ``failed``, for every scene at once.
+    """
+
+    def __init__(self, envs: Sequence[gym.Env]) -> None:
+        if not scene_engine_applies(envs):
+            raise ValueError(
+                "SceneGrids steps scenes of one built-in skill (one variant, one reward); "
+                "step others on minigrid"
+            )
+        self.envs: list[SkillSceneEnv] = list(envs)  # type: ignore[arg-type]
+        first = self.envs[0]
+        self.kind = CompiledGrids.judge_kind(first.skill)
+        self.budget = first.budget
+        self.shaped = first.shaped
+        count = len(self.envs)
+        # The grids step each scene's FastObservationWrapper state: the identities it
+        # gave in the reset's view go on from there.
+        self.grids = CompiledGrids([env.wrapper for env in self.envs], observe_every_state=False)
+        self.targets = np.zeros(count, dtype=np.int32)  # each attempt's target id
+        self.before = np.zeros((count, len(SNAPSHOT_FIELDS)), dtype=np.int64)
+        self.steps = np.zeros(count, dtype=np.int64)
+        for i in range(count):
+            self._start(i)
+
+    def _start(self, i: int) -> None:
+        """Attempt ``i`` begins (its scene just loaded): its target's id, and the
+        snapshot at reset that ``SkillSceneEnv`` keeps as ``before``."""
+        target = self.envs[i].target
+        ids = [k for k, obj in enumerate(self.grids.objects(i)) if obj is target]
+        if not ids:
+            raise ValueError(f"scene {i}'s target is not among its loaded objects")
+        self.targets[i] = ids[0]
+        self.before[i] = self.grids.snapshots([i], [ids[0]])[0]
+        self.steps[i] = 0
+
+    def step(self, actions: np.ndarray) -> list[Outcome]:
+        grids = self.grids
+        stepped = grids.step(actions)
+        image, _, object_ids, _, _ = grids.observations()
+        count = len(self.envs)
+        every = np.arange(count)
+        # encode_observation's four channels: the image, then where the target is seen
+        identities = np.maximum(grids.ident[every, self.targets], 0)[:, None, None]
+        obs = np.empty((count, 4, *image.shape[1:3]), dtype=np.float32)
+        obs[:, :3] = image.transpose(0, 3, 1, 2)
+        obs[:, 3] = (object_ids == identities) & (identities != 0)
+        # SkillSceneEnv's after: from_env(previous=before), the reset's cell kept
+        after = grids.snapshots(every, self.targets, self.before[:, _CELL])
+        succeeded, gone = grids.judge(np.full(count, self.kind), self.before, after)
+        self.steps += 1
+        outcomes: list[Outcome] = []
+        for i in range(count):
+            steps = int(self.steps[i])
+            reward, terminated, truncated = 0.0, False, False
+            if succeeded[i]:
+                reward = 1.0 - 0.9 * steps / self.budget if self.shaped else 1.0
+                terminated = True
+            elif gone[i] or steps >= self.budget:  # Skill.failed
+                terminated = bool(gone[i])
+                truncated = not terminated
+            truncated = truncated or (bool(stepped.truncated[i]) and not terminated)
+            info: dict[str, Any] = {}
+            if terminated or truncated:
+                info = {"success": reward > 0.0, "steps": steps}
+            outcomes.append((obs[i], reward, terminated, truncated, info))
+        return outcomes
+
+    def reset(self, i: int) -> tuple[Any, dict[str, Any]]:
+        """Scene ``i``'s next attempt: generated by minigrid, then loaded."""
+        env = self.envs[i]
+        reset = env.reset()
+        self.grids.load(i, env.wrapper)
+        self._start(i)
+        return reset
+
+
+__all__ = ["ImageGrids", "SceneGrids", "scene_engine_applies"]
