@@ -252,6 +252,27 @@ def test_same_seed_same_scene(skills: dict[str, Skill]) -> None:
     assert len(scenes) > 5, "different seeds should give different scenes"
 
 
+def test_unobserved_reset_generates_the_same_scene(skills: dict[str, Skill]) -> None:
+    """reset_unobserved (for a compiled engine) leaves the scene reset() would, seeds
+    and the constructor's seed alike; a step after it observes the grid afresh."""
+    for name in ("reach", "open-with-key", "drop"):
+        plain = SkillSceneEnv(skills[name], "kix-r", seed=9)
+        unobserved = SkillSceneEnv(skills[name], "kix-r", seed=9)
+        for _ in range(3):  # the constructor's seed, then the generator's next scenes
+            plain.reset()
+            unobserved.reset_unobserved()
+            assert unobserved.before is None and unobserved.steps == 0
+            a, b = plain.scene, unobserved.scene
+            assert np.array_equal(a.grid.encode(), b.grid.encode())
+            assert tuple(a.agent_pos) == tuple(b.agent_pos) and a.agent_dir == b.agent_dir
+            assert (a.carrying is None) == (b.carrying is None)
+        obs, *_ = unobserved.wrapper.step(LEFT)
+        plain.wrapper.step(LEFT)
+        assert np.array_equal(obs["image"], plain.scene.gen_obs()["image"])
+        with pytest.raises(RuntimeError, match="reset"):
+            unobserved.step(LEFT)
+
+
 def test_shaped_reward(skills: dict[str, Skill]) -> None:
     env = SkillSceneEnv(skills["pickup"], "kix-r", shaped=True)
     env.reset(seed=2)

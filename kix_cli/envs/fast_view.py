@@ -176,6 +176,20 @@ class FastObservationWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.resync()
         return self.observation(), info
 
+    def reset_unobserved(self, **kwargs: Any) -> None:
+        """minigrid's reset alone, for a caller that observes the new episode itself
+        (a compiled engine): nothing is read or observed here. This wrapper then
+        knows nothing of the episode; a step would re-read the grid and number the
+        objects afresh."""
+        base = self._base
+        base.gen_obs = self._placeholder
+        try:
+            self.env.reset(**kwargs)
+        finally:
+            del base.gen_obs
+        self._forget_objects()
+        self._grid = None
+
     def step(self, action: int) -> tuple[dict[str, Any], float, bool, bool, dict[str, Any]]:
         base = self._base
         # minigrid's step ends with ``obs = self.gen_obs()`` (and MovingGoalTask calls

@@ -531,6 +531,18 @@ class SkillSceneEnv(gym.Env):
         self.steps = 0
         return self._encode(obs), {}
 
+    def reset_unobserved(self, *, seed: int | None = None) -> None:
+        """The next attempt's scene, generated as :meth:`reset` generates it but not
+        observed: for an engine that observes and judges it itself
+        (:class:`~kix_cli.envs.compiled_flat.SceneGrids`). :meth:`step` needs a
+        :meth:`reset` first."""
+        if seed is None and self._seed is not None:
+            seed, self._seed = self._seed, None
+        super().reset(seed=seed)
+        self.wrapper.reset_unobserved(seed=seed)
+        self.before = None
+        self.steps = 0
+
     def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         if self.before is None:
             raise RuntimeError("call reset() before step()")
