@@ -9,6 +9,7 @@ import torch
 from kix_registry.manager import discover
 from kix_registry.nets import KixCNNPolicy
 from kix_registry.skill import Skill
+from safetensors.torch import load_file
 
 from kix_cli.envs.catalog import make_task_envs
 from kix_cli.envs.compiled_flat import SceneGrids, scene_engine_applies
@@ -120,3 +121,38 @@ def test_scene_engine_leaves_plugin_skills_on_minigrid() -> None:
         SceneGrids(envs)
     mixed = [SkillSceneEnv(reach, "kix-r"), SkillSceneEnv(reach, "kix-r", shaped=True)]
     assert not scene_engine_applies(mixed)
+
+
+def test_pretraining_gives_the_same_run_on_either_engine(tmp_path, monkeypatch) -> None:
+    """``kix train --stage skills``: every tensor, optimiser state, counter and metric
+    the same with the scenes on the compiled engine as on minigrid, and the engine
+    built once per skill on the compiled run only."""
+    from tests.conftest import kix_in_process
+    from tests.test_update_threads import _metadata, _metric_rows
+
+    args = ["train", "--agent", "kix-a", "--env", "1dlhb", "--stage", "skills"]
+    args += ["--skill", "pickup", "--pretrain-frames", "1536", "--envs", "4", "--seed", "2"]
+    args += ["--skill-eval-episodes", "4"]
+    built: list[int] = []
+    original = SceneGrids.__init__
+
+    def counted(self, envs) -> None:  # type: ignore[no-untyped-def]
+        built.append(len(envs))
+        original(self, envs)
+
+    monkeypatch.setattr(SceneGrids, "__init__", counted)
+    runs = []
+    for engine in ("compiled", "minigrid"):
+        monkeypatch.setenv("KIX_ENGINE", engine)
+        out = tmp_path / f"{engine}.ckpt"
+        result = kix_in_process(*args, "--out", str(out))
+        assert result.returncode == 0, result.stderr
+        runs.append(out)
+        assert built == [4]
+    compiled, reference = (load_file(str(run)) for run in runs)
+    assert compiled.keys() == reference.keys()
+    assert any(key.startswith("optim/skill:pickup") for key in compiled)
+    for key in compiled:
+        assert torch.equal(compiled[key], reference[key]), key
+    assert _metadata(runs[0]) == _metadata(runs[1])
+    assert _metric_rows(runs[0]) == _metric_rows(runs[1])
