@@ -4,8 +4,8 @@ pretraining's scenes.
 :class:`~kix_cli.learning.flat.FlatCollector` steps its environments through an
 engine when the stage hands it one (``engine(envs)``, after the first resets): one
 compiled call a tick instead of one minigrid step per environment. An engine has
-two methods, ``step(actions)``, every environment's ``(observation, reward,
-terminated, truncated, info)``, and ``reset(i)``, environment ``i``'s next episode.
+two methods: ``step(actions)`` gives every environment's step as one
+:class:`FlatSteps` of arrays, and ``reset(i)`` environment ``i``'s next episode.
 minigrid stays the reference: it still resets every environment, which is then
 loaded into the compiled grids, and ``tests/test_compiled_flat.py`` holds each
 engine's rollouts to minigrid's own, bit for bit.
@@ -22,7 +22,7 @@ engine's rollouts to minigrid's own, bit for bit.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 import gymnasium as gym
 import numpy as np
@@ -33,7 +33,16 @@ from kix_cli.envs.compiled_obs import SNAPSHOT_FIELDS
 from kix_cli.envs.compiled_step import CompiledGrids
 from kix_cli.envs.scenes import SkillSceneEnv
 
-Outcome = tuple[Any, float, bool, bool, dict[str, Any]]
+
+class FlatSteps(NamedTuple):
+    """One step of every environment, what an engine's ``step`` returns."""
+
+    obs: np.ndarray  # (N, C, 7, 7) float32
+    reward: np.ndarray  # (N,) float64
+    terminated: np.ndarray  # (N,) bool
+    truncated: np.ndarray  # (N,) bool
+    success: np.ndarray  # (N,) bool: the episodes that ended in success
+
 
 _CELL = [SNAPSHOT_FIELDS.index("cell_x"), SNAPSHOT_FIELDS.index("cell_y")]
 
@@ -46,19 +55,12 @@ class ImageGrids:
         self.envs = list(envs)
         self.grids = CompiledGrids(self.envs, observe_every_state=False)
 
-    def step(self, actions: np.ndarray) -> list[Outcome]:
+    def step(self, actions: np.ndarray) -> FlatSteps:
         stepped = self.grids.step(actions)
         images = np.ascontiguousarray(self.grids.images().transpose(0, 3, 1, 2), np.float32)
-        return [
-            (
-                images[i],
-                float(stepped.reward[i]),
-                bool(stepped.terminated[i]),
-                bool(stepped.truncated[i]),
-                {},
-            )
-            for i in range(len(self.envs))
-        ]
+        # MiniGrid rewards only reaching the goal
+        success = stepped.terminated & (stepped.reward > 0)
+        return FlatSteps(images, stepped.reward, stepped.terminated, stepped.truncated, success)
 
     def reset(self, i: int) -> tuple[Any, dict[str, Any]]:
         """Environment ``i``'s next episode on minigrid, reloaded into the grids, after
@@ -126,7 +128,7 @@ class SceneGrids:
         self.before[i] = self.grids.snapshots([i], [ids[0]])[0]
         self.steps[i] = 0
 
-    def step(self, actions: np.ndarray) -> list[Outcome]:
+    def step(self, actions: np.ndarray) -> FlatSteps:
         grids = self.grids
         stepped = grids.step(actions)
         image, _, object_ids, _, _ = grids.observations()
@@ -141,22 +143,17 @@ class SceneGrids:
         after = grids.snapshots(every, self.targets, self.before[:, _CELL])
         succeeded, gone = grids.judge(np.full(count, self.kind), self.before, after)
         self.steps += 1
-        outcomes: list[Outcome] = []
-        for i in range(count):
-            steps = int(self.steps[i])
-            reward, terminated, truncated = 0.0, False, False
-            if succeeded[i]:
-                reward = 1.0 - 0.9 * steps / self.budget if self.shaped else 1.0
-                terminated = True
-            elif gone[i] or steps >= self.budget:  # Skill.failed
-                terminated = bool(gone[i])
-                truncated = not terminated
-            truncated = truncated or (bool(stepped.truncated[i]) and not terminated)
-            info: dict[str, Any] = {}
-            if terminated or truncated:
-                info = {"success": reward > 0.0, "steps": steps}
-            outcomes.append((obs[i], reward, terminated, truncated, info))
-        return outcomes
+        # SkillSceneEnv.step's rules: success ends it with the reward; else the skill's
+        # failure (Skill.failed: the target gone, or the budget spent) ends it,
+        # terminated if the target is gone; minigrid's own limit truncates.
+        failed = ~succeeded & (gone | (self.steps >= self.budget))
+        terminated = succeeded | (failed & gone)
+        truncated = (failed & ~gone) | (stepped.truncated & ~terminated)
+        reward = np.zeros(count, dtype=np.float64)
+        for i in np.flatnonzero(succeeded).tolist():
+            # Python's float arithmetic, as SkillSceneEnv.step computes it
+            reward[i] = 1.0 - 0.9 * int(self.steps[i]) / self.budget if self.shaped else 1.0
+        return FlatSteps(obs, reward, terminated, truncated, reward > 0.0)
 
     def reset(self, i: int) -> tuple[Any, dict[str, Any]]:
         """Scene ``i``'s next attempt: generated by minigrid, then loaded and observed
@@ -171,4 +168,4 @@ class SceneGrids:
         return encode_observation(obs["image"], obs["object_ids"], target), {}
 
 
-__all__ = ["ImageGrids", "SceneGrids", "scene_engine_applies"]
+__all__ = ["FlatSteps", "ImageGrids", "SceneGrids", "scene_engine_applies"]

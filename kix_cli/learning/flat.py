@@ -74,11 +74,22 @@ class FlatCollector:
             return bool(info["success"])
         return bool(terminated and reward > 0)  # MiniGrid rewards only reaching the goal
 
-    def _step(self, actions: np.ndarray) -> list[tuple[Any, float, bool, bool, dict]]:
-        """Every environment's step by its action: minigrid's, or one compiled call."""
-        if self._engine is None:
-            return [env.step(int(a)) for env, a in zip(self.envs, actions)]
-        return self._engine.step(actions)
+    def _step(self, actions: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Every environment's step by its action, as (observations, rewards,
+        terminated, truncated, successes) arrays: minigrid's steps, or an engine's one
+        compiled call (which gives them so)."""
+        if self._engine is not None:
+            return tuple(self._engine.step(actions))
+        outcomes = [env.step(int(a)) for env, a in zip(self.envs, actions)]
+        obs, reward, terminated, truncated, info = zip(*outcomes)
+        success = [self._success(i, r, t) for i, r, t in zip(info, reward, terminated)]
+        return (
+            np.stack(obs),
+            np.asarray(reward, dtype=np.float64),
+            np.asarray(terminated, dtype=bool),
+            np.asarray(truncated, dtype=bool),
+            np.asarray(success, dtype=bool),
+        )
 
     def _reset(self, i: int) -> tuple[np.ndarray, dict]:
         """Environment ``i``'s next episode (on minigrid, and with an engine reloaded
@@ -102,24 +113,21 @@ class FlatCollector:
             logits, values[t] = self._forward(self._obs)
             actions[t] = _sample(torch.from_numpy(logits), self.generator).numpy()
             logprobs[t] = log_softmax(logits)[np.arange(n), actions[t]]
-            outcomes = self._step(actions[t])
-            for i, (obs, reward, terminated, truncated, info) in enumerate(outcomes):
-                rewards[t, i] = reward
-                self._episode_return[i] += reward
-                self._episode_length[i] += 1
-                if terminated or truncated:
-                    self._share_stats.add_episode(
-                        self._episode_return[i],
-                        self._success(info, reward, terminated),
-                        int(self._episode_length[i]),
-                    )
-                    self._episode_return[i] = 0.0
-                    self._episode_length[i] = 0
-                    obs, _ = self._reset(i)
-                    # Truncation is treated as an end too: the time limit is part of
-                    # the task (an interaction's budget, an episode's max_steps).
-                    dones[t, i] = 1.0
-                self._obs[i] = obs
+            obs, reward, terminated, truncated, success = self._step(actions[t])
+            rewards[t] = reward
+            self._episode_return += reward
+            self._episode_length += 1
+            self._obs[:] = obs
+            for i in np.flatnonzero(terminated | truncated).tolist():
+                self._share_stats.add_episode(
+                    self._episode_return[i], bool(success[i]), int(self._episode_length[i])
+                )
+                self._episode_return[i] = 0.0
+                self._episode_length[i] = 0
+                self._obs[i] = self._reset(i)[0]
+                # Truncation is treated as an end too: the time limit is part of the
+                # task (an interaction's budget, an episode's max_steps).
+                dones[t, i] = 1.0
         last_values = self._forward(self._obs)[1]
         advantages, returns = compute_gae(
             rewards, values, dones, last_values, self.config.gamma, self.config.gae_lambda
