@@ -139,6 +139,7 @@ class SkillScene(RoomGrid):
         self.carrying = None
         self._carry = None
         self.target = None
+        self._fronts: list[tuple[int, int]] | None = None
         self._build_layout()
         self._add_distractors()
         builders = {
@@ -220,15 +221,17 @@ class SkillScene(RoomGrid):
         return int(pos[0]), int(pos[1])
 
     def _door_fronts(self) -> list[tuple[int, int]]:
-        """The cells on either side of every door."""
-        cells = []
-        for door in self.doors:
-            x, y = door.cur_pos
-            for dx, dy in DIR_TO_VEC:
-                p = (int(x + dx), int(y + dy))
-                if self._in_interior(p):
-                    cells.append(p)
-        return cells
+        """The cells on either side of every door (the doors stay where the layout put
+        them, so an attempt works them out once)."""
+        if self._fronts is None:
+            self._fronts = []
+            for door in self.doors:
+                x, y = door.cur_pos
+                for dx, dy in DIR_TO_VEC:
+                    p = (int(x + dx), int(y + dy))
+                    if self._in_interior(p):
+                        self._fronts.append(p)
+        return list(self._fronts)
 
     def _in_interior(self, pos: tuple[int, int]) -> bool:
         for i, j in self.active:
@@ -456,13 +459,15 @@ class SkillScene(RoomGrid):
         can stand on (empty, or an open door) and those that block sight (walls,
         closed doors, boxes...)."""
         w, h = self.grid.width, self.grid.height
-        passable = np.zeros((w, h), dtype=bool)
-        opaque = np.zeros((w, h), dtype=bool)
-        for index, cell in enumerate(self.grid.grid):
-            x, y = index % w, index // w
-            passable[x, y] = _passable(cell)
-            opaque[x, y] = cell is not None and not cell.see_behind()
-        return passable, opaque
+        cells = self.grid.grid  # row by row: cell (x, y) at y * w + x
+        passable = np.fromiter(map(_passable, cells), dtype=bool, count=w * h)
+        opaque = np.fromiter(
+            (cell is not None and not cell.see_behind() for cell in cells), dtype=bool, count=w * h
+        )
+        return (
+            np.ascontiguousarray(passable.reshape(h, w).T),
+            np.ascontiguousarray(opaque.reshape(h, w).T),
+        )
 
     def _opaque_grid(self) -> np.ndarray:
         """(width, height) bool: cells that block sight (walls, closed doors, boxes...)."""
