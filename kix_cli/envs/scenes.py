@@ -455,9 +455,9 @@ class SkillScene(RoomGrid):
         ]
 
     def _grid_masks(self) -> tuple[np.ndarray, np.ndarray]:
-        """(width, height) bool each, from one pass over the grid: the cells the agent
+        """(width, height) bool each, read from the grid's cells: the cells the agent
         can stand on (empty, or an open door) and those that block sight (walls,
-        closed doors, boxes...)."""
+        closed doors: what see_behind() says)."""
         w, h = self.grid.width, self.grid.height
         cells = self.grid.grid  # row by row: cell (x, y) at y * w + x
         passable = np.fromiter(map(_passable, cells), dtype=bool, count=w * h)
@@ -470,7 +470,7 @@ class SkillScene(RoomGrid):
         )
 
     def _opaque_grid(self) -> np.ndarray:
-        """(width, height) bool: cells that block sight (walls, closed doors, boxes...)."""
+        """(width, height) bool: cells that block sight (walls and closed doors)."""
         return self._grid_masks()[1]
 
 
