@@ -112,6 +112,31 @@ def kix_in_process(*args: str, env: dict | None = None) -> subprocess.CompletedP
     return subprocess.CompletedProcess(["kix", *args], code, out.getvalue(), err.getvalue())
 
 
+def train_on_each_engine(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, args: list[str], engine: type
+) -> tuple[list[Path], list[list[int]]]:
+    """``kix ARGS`` (a ``train`` command) in this process, once on the compiled engine
+    and once on minigrid (``KIX_ENGINE``): the two checkpoints, and after each run the
+    sizes of every ``engine`` (a class) built so far."""
+    built: list[int] = []
+    original = engine.__init__
+
+    def counted(self, envs, **kwargs) -> None:  # type: ignore[no-untyped-def]
+        built.append(len(envs))
+        original(self, envs, **kwargs)
+
+    monkeypatch.setattr(engine, "__init__", counted)
+    runs, builds = [], []
+    for name in ("compiled", "minigrid"):
+        monkeypatch.setenv("KIX_ENGINE", name)
+        out = tmp_path / f"{name}.ckpt"
+        result = kix_in_process(*args, "--out", str(out))
+        assert result.returncode == 0, result.stderr
+        runs.append(out)
+        builds.append(list(built))
+    return runs, builds
+
+
 def _print_warning(message, category, filename, lineno, file=None, line=None) -> None:
     import warnings
 

@@ -127,28 +127,14 @@ def test_pretraining_gives_the_same_run_on_either_engine(tmp_path, monkeypatch) 
     """``kix train --stage skills``: every tensor, optimiser state, counter and metric
     the same with the scenes on the compiled engine as on minigrid, and the engine
     built once per skill on the compiled run only."""
-    from tests.conftest import kix_in_process
+    from tests.conftest import train_on_each_engine
     from tests.test_update_threads import _metadata, _metric_rows
 
     args = ["train", "--agent", "kix-a", "--env", "1dlhb", "--stage", "skills"]
     args += ["--skill", "pickup", "--pretrain-frames", "1536", "--envs", "4", "--seed", "2"]
     args += ["--skill-eval-episodes", "4"]
-    built: list[int] = []
-    original = SceneGrids.__init__
-
-    def counted(self, envs) -> None:  # type: ignore[no-untyped-def]
-        built.append(len(envs))
-        original(self, envs)
-
-    monkeypatch.setattr(SceneGrids, "__init__", counted)
-    runs = []
-    for engine in ("compiled", "minigrid"):
-        monkeypatch.setenv("KIX_ENGINE", engine)
-        out = tmp_path / f"{engine}.ckpt"
-        result = kix_in_process(*args, "--out", str(out))
-        assert result.returncode == 0, result.stderr
-        runs.append(out)
-        assert built == [4]
+    runs, builds = train_on_each_engine(tmp_path, monkeypatch, args, SceneGrids)
+    assert builds == [[4], [4]]  # the compiled run's scenes only
     compiled, reference = (load_file(str(run)) for run in runs)
     assert compiled.keys() == reference.keys()
     assert any(key.startswith("optim/skill:pickup") for key in compiled)

@@ -16,7 +16,6 @@ from kix_cli.checkpoint import load_checkpoint
 from kix_cli.checkpoints import resolve_checkpoint
 from kix_cli.envs.catalog import make_task_envs
 from tests.compiled_play import tick_stepwise
-from tests.conftest import kix_in_process
 
 LEARNED = Path(__file__).parent.parent / "experiments" / "learned-task0"
 
@@ -192,24 +191,11 @@ def test_training_gives_the_same_run_on_either_engine(tmp_path, monkeypatch) -> 
     args += ["--set", "feasibility_fail_fast=0.1", "--set", "colour_relation=true"]
     args += [*TINY, "--save-every", "600"]
     from kix_cli.envs.compiled_step import CompiledGrids
+    from tests.conftest import train_on_each_engine
 
-    built: list[int] = []
-    original = CompiledGrids.__init__
-
-    def counted(self, envs, **kwargs) -> None:
-        built.append(len(envs))
-        original(self, envs, **kwargs)
-
-    monkeypatch.setattr(CompiledGrids, "__init__", counted)
-    runs = []
-    for engine in ("compiled", "minigrid"):
-        monkeypatch.setenv("KIX_ENGINE", engine)
-        out = tmp_path / f"{engine}.ckpt"
-        result = kix_in_process(*args, "--out", str(out))
-        assert result.returncode == 0, result.stderr
-        runs.append(out)
-        # One engine per curriculum phase on the compiled run, none on minigrid's.
-        assert built == [2, 2]
+    runs, builds = train_on_each_engine(tmp_path, monkeypatch, args, CompiledGrids)
+    # One engine per curriculum phase on the compiled run, none on minigrid's.
+    assert builds == [[2, 2], [2, 2]]
     _assert_same_run(*runs)
 
 
