@@ -26,7 +26,7 @@ from typing import Any, NamedTuple
 
 import gymnasium as gym
 import numpy as np
-from kix_registry.policy import encode_observation
+from kix_registry.policy import encode_observation, encode_observations
 
 from kix_cli.envs.compiled_judge import PYTHON
 from kix_cli.envs.compiled_obs import SNAPSHOT_FIELDS
@@ -106,7 +106,6 @@ class SceneGrids:
         first = self.envs[0]
         self.kind = CompiledGrids.judge_kind(first.skill)
         self.budget = first.budget
-        self.shaped = first.shaped
         count = len(self.envs)
         # The grids step each scene's FastObservationWrapper state: the identities it
         # gave in the reset's view go on from there.
@@ -134,11 +133,10 @@ class SceneGrids:
         image, _, object_ids, _, _ = grids.observations()
         count = len(self.envs)
         every = np.arange(count)
-        # encode_observation's four channels: the image, then where the target is seen
-        identities = np.maximum(grids.ident[every, self.targets], 0)[:, None, None]
-        obs = np.empty((count, 4, *image.shape[1:3]), dtype=np.float32)
-        obs[:, :3] = image.transpose(0, 3, 1, 2)
-        obs[:, 3] = (object_ids == identities) & (identities != 0)
+        # the target's identity in each scene, 0 while it has not been seen
+        obs = encode_observations(
+            image, object_ids, np.maximum(grids.ident[every, self.targets], 0)
+        )
         # SkillSceneEnv's after: from_env(previous=before), the reset's cell kept
         after = grids.snapshots(every, self.targets, self.before[:, _CELL])
         succeeded, gone = grids.judge(np.full(count, self.kind), self.before, after)
@@ -151,8 +149,7 @@ class SceneGrids:
         truncated = (failed & ~gone) | (stepped.truncated & ~terminated)
         reward = np.zeros(count, dtype=np.float64)
         for i in np.flatnonzero(succeeded).tolist():
-            # Python's float arithmetic, as SkillSceneEnv.step computes it
-            reward[i] = 1.0 - 0.9 * int(self.steps[i]) / self.budget if self.shaped else 1.0
+            reward[i] = self.envs[i].success_reward(int(self.steps[i]))
         return FlatSteps(obs, reward, terminated, truncated, reward > 0.0)
 
     def reset(self, i: int) -> tuple[Any, dict[str, Any]]:

@@ -166,13 +166,7 @@ class FastObservationWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     # ---------------------------------------------------------------- gym API
     def reset(self, **kwargs: Any) -> tuple[dict[str, Any], dict[str, Any]]:
-        base = self._base
-        base.gen_obs = self._placeholder  # see step()
-        try:
-            _, info = self.env.reset(**kwargs)
-        finally:
-            del base.gen_obs
-        self._forget_objects()
+        info = self._reset_inner(**kwargs)
         self.resync()
         return self.observation(), info
 
@@ -181,14 +175,20 @@ class FastObservationWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         (a compiled engine): nothing is read or observed here. This wrapper then
         knows nothing of the episode; a step would re-read the grid and number the
         objects afresh."""
+        self._reset_inner(**kwargs)
+        self._grid = None
+
+    def _reset_inner(self, **kwargs: Any) -> dict[str, Any]:
+        """The inner environment's reset, its observation left out (see step()); a
+        new episode's identities start from 1."""
         base = self._base
         base.gen_obs = self._placeholder
         try:
-            self.env.reset(**kwargs)
+            _, info = self.env.reset(**kwargs)
         finally:
             del base.gen_obs
         self._forget_objects()
-        self._grid = None
+        return info
 
     def step(self, action: int) -> tuple[dict[str, Any], float, bool, bool, dict[str, Any]]:
         base = self._base

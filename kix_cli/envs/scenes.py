@@ -548,6 +548,10 @@ class SkillSceneEnv(gym.Env):
         self.before = None
         self.steps = 0
 
+    def success_reward(self, steps: int) -> float:
+        """The reward of an attempt that succeeds at its ``steps``-th step."""
+        return 1.0 - 0.9 * steps / self.budget if self.shaped else 1.0
+
     def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         if self.before is None:
             raise RuntimeError("call reset() before step()")
@@ -557,7 +561,7 @@ class SkillSceneEnv(gym.Env):
         after = InteractionState.from_env(self.scene, target, previous=before)
         reward, terminated, truncated = 0.0, False, False
         if self.skill.succeeded(before, after, target):
-            reward = 1.0 - 0.9 * self.steps / self.budget if self.shaped else 1.0
+            reward = self.success_reward(self.steps)
             terminated = True
         elif self.skill.failed(before, after, target, self.steps, self.budget):
             terminated = after.target_gone

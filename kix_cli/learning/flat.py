@@ -79,7 +79,7 @@ class FlatCollector:
         terminated, truncated, successes) arrays: minigrid's steps, or an engine's one
         compiled call (which gives them so)."""
         if self._engine is not None:
-            return tuple(self._engine.step(actions))
+            return self._engine.step(actions)
         outcomes = [env.step(int(a)) for env, a in zip(self.envs, actions)]
         obs, reward, terminated, truncated, info = zip(*outcomes)
         success = [self._success(i, r, t) for i, r, t in zip(info, reward, terminated)]

@@ -117,16 +117,24 @@ def encode_observation(image: np.ndarray, object_ids: np.ndarray, target_id: int
     return np.ascontiguousarray(stacked.transpose(2, 0, 1), dtype=np.float32)
 
 
+def _stacked(rows: Sequence[np.ndarray] | np.ndarray) -> np.ndarray:
+    """A batch of arrays as one array (a batch array as it is)."""
+    return rows if isinstance(rows, np.ndarray) else np.stack([np.asarray(r) for r in rows])
+
+
 def encode_observations(
-    images: Sequence[np.ndarray], object_ids: Sequence[np.ndarray], target_ids: Sequence[int]
+    images: Sequence[np.ndarray] | np.ndarray,
+    object_ids: Sequence[np.ndarray] | np.ndarray,
+    target_ids: Sequence[int] | np.ndarray,
 ) -> np.ndarray:
     """(B, 4, 7, 7): :func:`encode_observation` of each (image, identities, target),
-    stacked, in a few array operations for the batch instead of four per observation."""
-    stacked = np.stack([np.asarray(i) for i in images])  # (B, H, W, C)
+    stacked, in a few array operations for the batch instead of four per observation.
+    ``images`` and ``object_ids`` may be lists of arrays or (B, ...) batch arrays."""
+    stacked = _stacked(images)  # (B, H, W, C)
     batch, height, width, channels = stacked.shape
     # written once into the CHW result: no (B, H, W, C + 1) temporary to transpose
     out = np.empty((batch, channels + 1, height, width), dtype=np.float32)
     out[:, :channels] = stacked.transpose(0, 3, 1, 2)
     targets = np.asarray(target_ids, dtype=np.int64)[:, None, None]
-    out[:, channels] = (np.stack([np.asarray(o) for o in object_ids]) == targets) & (targets != 0)
+    out[:, channels] = (_stacked(object_ids) == targets) & (targets != 0)
     return out
