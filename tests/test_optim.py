@@ -1,5 +1,6 @@
 """The optimiser settings every learner shares: foreach Adam and gradient clipping give
-the per-tensor loop's numbers, so choosing the faster implementation changes no run."""
+the per-tensor loop's numbers, and the packed step gives foreach's, so choosing the
+faster implementation changes no run."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ import torch
 from kix_registry.nets import KixCNNPolicy
 
 from kix_cli.knowledge.metapolicy import MetaPolicy, MetaPolicyConfig
+from kix_cli.learning.packed_adam import PackedAdam, clip_and_step
 from kix_cli.learning.ppo import adam, use_foreach
 
 
@@ -91,3 +93,100 @@ def test_categorical_logprob_entropy_is_torchs_distribution_bit_for_bit() -> Non
     (logprobs * 0.3 + entropy).sum().backward()
     (expected_logprobs * 0.3 + expected_entropy).sum().backward()
     assert torch.equal(mine.grad, reference.grad)
+
+
+def _torch_and_packed(
+    module: torch.nn.Module, steps: int, left_out: int = 0
+) -> tuple[list[torch.Tensor], list[torch.Tensor], torch.optim.Adam, PackedAdam]:
+    """The same gradients through torch's foreach clipping and Adam and through
+    ``clip_and_step`` on a PackedAdam; from step 5, every 7th step leaves the first
+    ``left_out`` tensors without a gradient (their counters fall behind). Halfway, the
+    packed optimiser is saved and restored into a new one."""
+    reference = [p.detach().clone().requires_grad_(True) for p in module.parameters()]
+    packed = [p.detach().clone().requires_grad_(True) for p in module.parameters()]
+    torch_adam = torch.optim.Adam(reference, lr=1e-3, eps=1e-5, foreach=True)
+    packed_adam = PackedAdam(packed, lr=1e-3)
+    generator = torch.Generator().manual_seed(2)
+    for step in range(steps):
+        skip = left_out if step >= 5 and step % 7 == 5 else 0
+        for index, (p, q) in enumerate(zip(reference, packed)):
+            grad = torch.randn(p.shape, generator=generator) * (0.05 + step % 4)
+            p.grad = None if index < skip else grad.clone()
+            q.grad = None if index < skip else grad.clone()
+        torch.nn.utils.clip_grad_norm_(reference, 0.5, foreach=True)
+        torch_adam.step()
+        clip_and_step(packed_adam, packed, 0.5)
+        if step == steps // 2:
+            saved = packed_adam.state_dict()
+            packed_adam = PackedAdam(packed, lr=1e-3)
+            packed_adam.load_state_dict(saved)
+    return reference, packed, torch_adam, packed_adam
+
+
+def _same_state(a: torch.optim.Adam, b: torch.optim.Adam) -> bool:
+    return all(
+        torch.equal(a.state[p][key], b.state[q][key])
+        for p, q in zip(a.param_groups[0]["params"], b.param_groups[0]["params"])
+        for key in ("step", "exp_avg", "exp_avg_sq")
+    )
+
+
+def test_the_packed_step_is_torchs_foreach_clipping_and_adam_bit_for_bit() -> None:
+    for module in _networks():
+        reference, packed, torch_adam, packed_adam = _torch_and_packed(module, 60)
+        assert all(torch.equal(a, b) for a, b in zip(reference, packed))
+        assert _same_state(torch_adam, packed_adam)
+        # It ran packed: the state is views of one buffer per moment.
+        packing = packed_adam.packing()
+        assert packing is not None
+        first = packed_adam.state[packed[0]]["exp_avg"]
+        assert first.untyped_storage().data_ptr() == packing.exp_avg.untyped_storage().data_ptr()
+
+
+def test_steps_that_leave_parameters_out_keep_torchs_numbers() -> None:
+    """A parameter without a gradient takes torch's step (its counter stays), and the
+    packed steps after it apply each tensor's own bias corrections."""
+    for module in _networks():
+        reference, packed, torch_adam, packed_adam = _torch_and_packed(module, 40, left_out=3)
+        counts = {float(packed_adam.state[p]["step"]) for p in packed}
+        assert len(counts) == 2  # the counters did part
+        assert all(torch.equal(a, b) for a, b in zip(reference, packed))
+        assert _same_state(torch_adam, packed_adam)
+
+
+def test_a_packed_optimiser_loads_torchs_state_and_torch_loads_its() -> None:
+    module = KixCNNPolicy()
+    reference, packed, torch_adam, packed_adam = _torch_and_packed(module, 12)
+    into_packed = PackedAdam(reference, lr=1e-3)
+    into_packed.load_state_dict(torch_adam.state_dict())
+    into_torch = torch.optim.Adam(packed, lr=1e-3, eps=1e-5, foreach=True)
+    into_torch.load_state_dict(packed_adam.state_dict())
+    generator = torch.Generator().manual_seed(5)
+    for _ in range(5):
+        for p, q in zip(reference, packed):
+            p.grad = torch.randn(p.shape, generator=generator)
+            q.grad = p.grad.clone()
+        clip_and_step(into_packed, reference, 0.5)
+        torch.nn.utils.clip_grad_norm_(packed, 0.5, foreach=True)
+        into_torch.step()
+    assert all(torch.equal(a, b) for a, b in zip(reference, packed))
+
+
+def test_the_packed_step_falls_back_to_torchs_where_it_cannot_pack() -> None:
+    params = [torch.nn.Parameter(torch.randn(4, 3)), torch.nn.Parameter(torch.randn(5))]
+    optimizer = PackedAdam(params, lr=1e-3)
+    optimizer.add_param_group({"params": [torch.nn.Parameter(torch.randn(2))]})
+    for group in optimizer.param_groups:
+        for p in group["params"]:
+            p.grad = torch.ones_like(p)
+    assert optimizer.packing() is None  # two groups
+    optimizer.step()
+    assert all(float(optimizer.state[p]["step"]) == 1.0 for p in params)
+    # A step hook is honoured: clip_and_step goes through torch's step.
+    single = [torch.nn.Parameter(torch.randn(3))]
+    hooked = PackedAdam(single, lr=1e-3)
+    calls = []
+    hooked.register_step_post_hook(lambda *_: calls.append(1))
+    single[0].grad = torch.ones(3)
+    clip_and_step(hooked, single, 0.5)
+    assert calls == [1]

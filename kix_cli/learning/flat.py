@@ -19,7 +19,7 @@ import torch
 from torch import nn
 
 from kix_cli.execution.inference import log_softmax, policy_forward
-from kix_cli.learning.ppo import PPOConfig, categorical_evaluate, compute_gae, ppo_update
+from kix_cli.learning.ppo import PPOConfig, adam, categorical_evaluate, compute_gae, ppo_update
 from kix_cli.learning.rollouts import LocalRollouts, Rollouts, Share
 from kix_cli.learning.stats import RunStats
 
@@ -178,7 +178,7 @@ class FlatPPO:
             raise ValueError("a FlatPPO collects with its environments or its rollouts, not both")
         self.policy = policy
         self.config = config
-        self.optimizer = optimizer or torch.optim.Adam(policy.parameters(), lr=config.lr, eps=1e-5)
+        self.optimizer = optimizer or adam(policy.parameters(), config.lr)
         # One generator for this process's action draws and the update's shuffles, in
         # the order they happen (a seed reproduces the run).
         self.generator = stream_generator(seed, stream)

@@ -30,8 +30,10 @@ import torch
 
 from kix_cli.execution.runner import KixRunner, MetaTransition, Segment
 from kix_cli.interaction.recommender import EXPLORE, Decision, Recommender, score_key
+from kix_cli.learning.packed_adam import clip_and_step
 from kix_cli.learning.ppo import (
     PPOConfig,
+    adam,
     categorical_evaluate,
     compute_gae,
     ppo_update,
@@ -65,7 +67,7 @@ class MetaLearner:
         self.config = config
         self.batch_decisions = batch_decisions
         params = recommender.policy.parameters()
-        self.optimizer = optimizer or torch.optim.Adam(params, lr=config.lr, eps=1e-5)
+        self.optimizer = optimizer or adam(params, config.lr)
         self.generator = torch.Generator().manual_seed(seed)
         self.sequences: list[list[MetaTransition]] = [[] for _ in range(n_envs)]
         self.updates = 0
@@ -170,8 +172,7 @@ class MetaLearner:
                 loss = torch.nn.functional.binary_cross_entropy_with_logits(predicted, target)
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
-                torch.nn.utils.clip_grad_norm_(parameters, self.config.max_grad_norm, foreach=True)
-                self.optimizer.step()
+                clip_and_step(self.optimizer, parameters, self.config.max_grad_norm)
                 losses += float(loss.detach())
                 if epoch == self.config.epochs - 1:
                     correct += float(((predicted.detach() > 0).float() == target).sum())
@@ -199,7 +200,7 @@ class SkillLearner:
         self.policy = policy
         self.config = config
         self.batch_steps = batch_steps
-        self.optimizer = optimizer or torch.optim.Adam(policy.parameters(), lr=config.lr, eps=1e-5)
+        self.optimizer = optimizer or adam(policy.parameters(), config.lr)
         self.generator = torch.Generator().manual_seed(seed)
         self.segments: list[Segment] = []
         self.updates = 0

@@ -17,6 +17,7 @@ from collections.abc import Callable, Iterable
 import numpy as np
 import torch
 
+from kix_cli.learning.packed_adam import PackedAdam, clip_and_step
 from kix_cli.learning.ppo_config import PPOConfig
 
 
@@ -142,10 +143,9 @@ def ppo_update(
             loss = surrogate + config.value_coef * value_loss - config.entropy_coef * entropy_mean
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
-            # foreach: one fused pass over the gradients instead of a Python loop over
-            # them (torch picks it only on GPUs by default); the same numbers (tested).
-            torch.nn.utils.clip_grad_norm_(parameters, config.max_grad_norm, foreach=True)
-            optimizer.step()
+            # torch's foreach clipping and step, on one packed buffer where the
+            # optimiser is adam()'s: the same numbers (tests/test_optim.py).
+            clip_and_step(optimizer, parameters, config.max_grad_norm)
             with torch.no_grad():
                 sums["policy_loss"] += float(surrogate)
                 sums["value_loss"] += float(value_loss)
@@ -163,10 +163,12 @@ def ppo_update(
 
 def adam(parameters: Iterable[torch.nn.Parameter], lr: float) -> torch.optim.Adam:
     """Adam as every learner here uses it: CleanRL's eps of 1e-5, and torch's foreach
-    implementation, which torch picks only on GPUs by default. On CPU it takes about
-    half the time of the per-tensor loop on these networks' many small tensors, with
-    the same numbers (``tests/test_optim.py``)."""
-    return torch.optim.Adam(parameters, lr=lr, eps=1e-5, foreach=True)
+    implementation (which torch picks only on GPUs by default) run on packed buffers
+    (:class:`~kix_cli.learning.packed_adam.PackedAdam`). On CPU the foreach step took
+    about half the time of the per-tensor loop on these networks' many small tensors,
+    and the packed one about half of foreach's with clipping, all with the same
+    numbers (``tests/test_optim.py``)."""
+    return PackedAdam(parameters, lr=lr, eps=1e-5)
 
 
 def use_foreach(optimizer: torch.optim.Optimizer) -> None:
