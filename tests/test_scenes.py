@@ -399,3 +399,40 @@ def test_compiled_reachability_is_a_breadth_first_search(name: str) -> None:
             assert set(zip(*np.nonzero(found))) == expected, (seed, pos)
             sizes.add(len(expected))
     assert len(sizes) > 5 and 0 in sizes  # varied scenes, and a walled-in corner
+
+
+def test_the_room_grid_is_minigrids() -> None:
+    """``SkillScene._room_grid`` builds RoomGrid's rooms, walls and door positions from
+    the same draws, leaving the generator where minigrid's leaves it."""
+    from minigrid.core.roomgrid import RoomGrid
+
+    for seed in range(30):
+        ours, theirs = SkillScene("reach"), SkillScene("reach")
+        ours.reset(seed=seed)
+        theirs.reset(seed=seed)
+        ours._room_grid(ours.width, ours.height)
+        RoomGrid._gen_grid(theirs, theirs.width, theirs.height)
+        assert np.array_equal(ours.grid.encode(), theirs.grid.encode())
+        for row_a, row_b in zip(ours.room_grid, theirs.room_grid):
+            for a, b in zip(row_a, row_b):
+                assert (a.top, a.size, a.door_pos) == (b.top, b.size, b.door_pos)
+                assert [n and n.top for n in a.neighbors] == [n and n.top for n in b.neighbors]
+        assert ours.np_random.bit_generator.state == theirs.np_random.bit_generator.state
+
+
+def test_grid_masks_read_every_cell_as_minigrid_says() -> None:
+    """The masks compare most cells by identity (empty, the shared wall); any other
+    object, a wall of its own included, is asked."""
+    from minigrid.core.world_object import Wall
+
+    scene = SkillScene("reach")
+    for seed in range(20):
+        scene.reset(seed=seed)
+        scene.grid.set(1, 1, Wall())  # a wall that is not the scenes' shared one
+        passable, opaque = scene._grid_masks()
+        for y in range(scene.height):
+            for x in range(scene.width):
+                cell = scene.grid.get(x, y)
+                open_door = cell is not None and cell.type == "door" and cell.is_open
+                assert passable[x, y] == (cell is None or open_door)
+                assert opaque[x, y] == (cell is not None and not cell.see_behind())

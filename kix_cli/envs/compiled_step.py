@@ -374,6 +374,11 @@ def _read(env: gym.Env) -> _Loaded:
         kind = type(obj)
         if kind not in _KNOWN_OBJECTS:
             raise ValueError(f"the compiled step does not know {kind.__name__} objects")
+        if kind is Wall:
+            # Stateless, so one wall object may fill many cells (the skill scenes'
+            # walls do); each cell still gets a number of its own.
+            objects.append(obj)
+            return len(objects) - 1
         key = id(obj)
         if key in numbers:
             raise ValueError(f"one {obj.type} object is in two places")

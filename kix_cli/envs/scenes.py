@@ -29,6 +29,7 @@ import numpy as np
 from kix_registry import OBJECT_TYPES, VARIANTS, InteractionState, Skill, encode_observation
 from kix_registry.policy import OBS_CHANNELS
 from minigrid.core.constants import COLOR_NAMES, DIR_TO_VEC
+from minigrid.core.grid import Grid
 from minigrid.core.mission import MissionSpace
 from minigrid.core.roomgrid import Room, RoomGrid
 from minigrid.core.world_object import Ball, Box, Door, Key, Wall, WorldObj
@@ -53,6 +54,29 @@ class _Retry(Exception):
 
 def _passable(cell: WorldObj | None) -> bool:
     return cell is None or (cell.type == "door" and cell.is_open)
+
+
+#: The one wall object every wall cell of a scene holds. A wall has no state that
+#: changes (minigrid sets positions only on the objects it places, and never on
+#: walls), no identity is given to walls, and creating a hundred of them per scene
+#: was a fifth of its generation.
+_WALL = Wall()
+_ROOM_WALLS: dict[tuple[int, int, int, int, int], list[WorldObj | None]] = {}
+
+
+def _room_walls(
+    width: int, height: int, room_size: int, rows: int, cols: int
+) -> list[WorldObj | None]:
+    """The cells of RoomGrid's walled rooms (minigrid's ``wall_rect`` per room), with
+    :data:`_WALL` in every wall cell, worked out once per layout."""
+    key = (width, height, room_size, rows, cols)
+    if key not in _ROOM_WALLS:
+        grid = Grid(width, height)
+        for j in range(rows):
+            for i in range(cols):
+                grid.wall_rect(i * (room_size - 1), j * (room_size - 1), room_size, room_size)
+        _ROOM_WALLS[key] = [None if cell is None else _WALL for cell in grid.grid]
+    return _ROOM_WALLS[key]
 
 
 def _make_object(kind: str, color: str) -> WorldObj:
@@ -133,7 +157,7 @@ class SkillScene(RoomGrid):
         raise RuntimeError(f"could not generate a {self.skill_name!r} scene")
 
     def _attempt(self, width: int, height: int) -> None:
-        super()._gen_grid(width, height)
+        self._room_grid(width, height)
         self.agent_pos = np.array((-1, -1))  # nothing is rejected for the agent yet
         self.agent_dir = 0
         self.carrying = None
@@ -156,6 +180,40 @@ class SkillScene(RoomGrid):
         self.target = target
         self.mission = f"{self.skill_name} the {target.color} {target.type}"
 
+    def _room_grid(self, width: int, height: int) -> None:
+        """``RoomGrid._gen_grid``: the same rooms, walls and door positions from the
+        same draws, with the walls copied from :func:`_room_walls`."""
+        self.grid = Grid(width, height)
+        self.grid.grid = list(
+            _room_walls(width, height, self.room_size, self.num_rows, self.num_cols)
+        )
+        step = self.room_size - 1
+        self.room_grid = [
+            [
+                Room((i * step, j * step), (self.room_size, self.room_size))
+                for i in range(self.num_cols)
+            ]
+            for j in range(self.num_rows)
+        ]
+        for j in range(self.num_rows):
+            for i in range(self.num_cols):
+                room = self.room_grid[j][i]
+                x_l, y_l = room.top[0] + 1, room.top[1] + 1
+                x_m, y_m = room.top[0] + room.size[0] - 1, room.top[1] + room.size[1] - 1
+                # Door positions, in minigrid's order: right, down, left, up.
+                if i < self.num_cols - 1:
+                    room.neighbors[0] = self.room_grid[j][i + 1]
+                    room.door_pos[0] = (x_m, self._rand_int(y_l, y_m))
+                if j < self.num_rows - 1:
+                    room.neighbors[1] = self.room_grid[j + 1][i]
+                    room.door_pos[1] = (self._rand_int(x_l, x_m), y_m)
+                if i > 0:
+                    room.neighbors[2] = self.room_grid[j][i - 1]
+                    room.door_pos[2] = room.neighbors[2].door_pos[0]
+                if j > 0:
+                    room.neighbors[3] = self.room_grid[j - 1][i]
+                    room.door_pos[3] = room.neighbors[3].door_pos[1]
+
     def _build_layout(self) -> None:
         """Pick the rooms in play, wall off the others, and put doors between them."""
         shape = self._rand_elem(["row", "column", "corner", "full"])
@@ -174,7 +232,7 @@ class SkillScene(RoomGrid):
             room = self.get_room(i, j)
             for x in range(room.top[0] + 1, room.top[0] + ROOM_SIZE - 1):
                 for y in range(room.top[1] + 1, room.top[1] + ROOM_SIZE - 1):
-                    self.grid.set(x, y, Wall())
+                    self.grid.set(x, y, _WALL)
         links = [
             (i, j, index)
             for i, j in active
@@ -459,11 +517,16 @@ class SkillScene(RoomGrid):
         can stand on (empty, or an open door) and those that block sight (walls,
         closed doors: what see_behind() says)."""
         w, h = self.grid.width, self.grid.height
-        cells = self.grid.grid  # row by row: cell (x, y) at y * w + x
-        passable = np.fromiter(map(_passable, cells), dtype=bool, count=w * h)
-        opaque = np.fromiter(
-            (cell is not None and not cell.see_behind() for cell in cells), dtype=bool, count=w * h
-        )
+        cells = np.empty(w * h, dtype=object)  # row by row: cell (x, y) at y * w + x
+        cells[:] = self.grid.grid
+        # Most cells are empty or the shared wall (objects compare by identity); the
+        # few others are asked one by one.
+        passable = np.equal(cells, None)
+        opaque = np.equal(cells, _WALL)
+        for k in np.flatnonzero(~(passable | opaque)).tolist():
+            cell = cells[k]
+            passable[k] = _passable(cell)
+            opaque[k] = not cell.see_behind()
         return (
             np.ascontiguousarray(passable.reshape(h, w).T),
             np.ascontiguousarray(opaque.reshape(h, w).T),
