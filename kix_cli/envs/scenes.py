@@ -46,6 +46,7 @@ N_ACTIONS = 7  # MiniGrid's actions, "done" included
 _MAX_ATTEMPTS = 200
 _DOOR_STATES = ("open", "closed", "locked")
 _DIRECTIONS = np.asarray(DIR_TO_VEC, dtype=np.int64)  # (4, 2), as minigrid numbers them
+_STEPS = tuple((int(dx), int(dy)) for dx, dy in DIR_TO_VEC)  # the same, as Python ints
 
 
 class _Retry(Exception):
@@ -459,7 +460,7 @@ class SkillScene(RoomGrid):
 
     @staticmethod
     def _front(pos: tuple[int, int], d: int) -> tuple[int, int]:
-        dx, dy = DIR_TO_VEC[d]
+        dx, dy = _STEPS[d]  # Python ints: numpy's scalars made drop's scenes slow
         return int(pos[0] + dx), int(pos[1] + dy)
 
     def _rooms_of(self, pos: tuple[int, int]) -> list[tuple[int, int]]:
