@@ -108,7 +108,7 @@ def clip_and_step(
     assert packing is not None
     with torch.no_grad():
         # torch's _get_total_norm and _clip_grads_with_norm_, on the same values.
-        norms = torch._foreach_norm(packing.split(grads), 2.0)
+        norms = torch._foreach_norm(packing.grad_pieces, 2.0)
         total = torch.linalg.vector_norm(torch.stack(norms), 2.0)
         grads.mul_(torch.clamp(float(max_norm) / (total + 1e-6), max=1.0))
         packing.adam_step(optimizer.param_groups[0], grads)
@@ -137,6 +137,8 @@ class _Packing:
         self._denominator = torch.empty_like(self.exp_avg)
         self._update = torch.empty_like(self.exp_avg)
         self._update_views = [u.view_as(p) for u, p in zip(self.split(self._update), params)]
+        self._grads = torch.empty_like(self.exp_avg)
+        self.grad_pieces = self.split(self._grads)  # each gradient's part, flat
 
     @classmethod
     def build(
@@ -198,12 +200,13 @@ class _Packing:
         return list(packed.split(self.sizes))
 
     def gather_grads(self) -> torch.Tensor | None:
-        """Every gradient, in one new buffer; None unless all are dense float32."""
+        """Every gradient, in the packing's gradient buffer (overwritten by every
+        gather); None unless all are dense float32."""
         grads = [p.grad for p in self.params]
         for grad in grads:
             if grad is None or grad.layout is not torch.strided or grad.dtype != torch.float32:
                 return None
-        return torch.cat([grad.reshape(-1) for grad in grads])  # type: ignore[union-attr]
+        return torch.cat([grad.reshape(-1) for grad in grads], out=self._grads)  # type: ignore[union-attr]
 
     def adam_step(self, group: dict[str, Any], grads: torch.Tensor) -> None:
         """torch's ``_multi_tensor_adam`` (no amsgrad, weight decay or maximize, not
