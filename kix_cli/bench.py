@@ -554,6 +554,72 @@ def combine_rounds(rounds: Sequence[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
+#: The rows ``kix bench --only`` measures by name: every workload, BASE (the
+#: ``base`` workload, ``kix train --agent base``), the evaluation in one process and
+#: with a worker per core.
+NAMED_ROWS: tuple[str, ...] = (*WORKLOADS, "base", "eval", "eval_workers")
+
+
+def measure_rows(
+    names: Sequence[str],
+    seconds: float,
+    train_envs: int = 16,
+    rounds: int = 1,
+    on_measure: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """Only the rows ``names`` (of :data:`NAMED_ROWS`), each for about ``seconds``,
+    ``rounds`` times in turn, each between two measurements of raw minigrid (half as
+    long each) as :func:`run_bench` brackets its rows.
+
+    For each row: its rate and the raw rate around it in every round, their ratios,
+    and the ratios' median, least and greatest (``None`` throughout for a Ray row
+    without the ray extra). ``on_measure(name)`` is called as each row starts."""
+    unknown = [name for name in names if name not in NAMED_ROWS]
+    if unknown or not names:
+        raise ValueError(f"unknown bench row {unknown[0]!r}" if unknown else "no bench row named")
+    if seconds <= 0 or rounds < 1:
+        raise ValueError("seconds must be positive and rounds at least 1")
+
+    def rate(name: str) -> float | None:
+        if name == "eval":
+            return eval_sps(seconds)
+        if name == "eval_workers":
+            return eval_sps_workers(seconds)
+        if name == "base":
+            return train_fps("base", seconds, train_envs)
+        if WORKLOADS[name].get("overlap") and ray is None:
+            return None
+        return workload_fps(name, seconds, train_envs)
+
+    needs_ray = any(WORKLOADS.get(name, {}).get("overlap") for name in names)
+    ray = _start_ray() if needs_ray else None
+    rows: dict[str, dict[str, Any]] = {
+        name: {"rates": [], "raw_around": [], "ratios": []} for name in names
+    }
+    try:
+        raw = raw_minigrid_sps(_BRACKET_SHARE * seconds)
+        for round_number in range(rounds):
+            for name in names:
+                if on_measure is not None:
+                    on_measure(f"round {round_number + 1}/{rounds}: {name}")
+                fps = rate(name)
+                after = raw_minigrid_sps(_BRACKET_SHARE * seconds)
+                around = (raw + after) / 2
+                raw = after
+                rows[name]["rates"].append(fps)
+                rows[name]["raw_around"].append(around)
+                rows[name]["ratios"].append(None if fps is None else fps / around)
+    finally:
+        if ray is not None and ray.started_here:
+            ray.module.shutdown()
+    for row in rows.values():
+        known = [r for r in row["ratios"] if r is not None]
+        complete = len(known) == len(row["ratios"])
+        for key, pick in (("median", statistics.median), ("min", min), ("max", max)):
+            row[f"ratio_{key}"] = pick(known) if complete else None
+    return {"env_id": ENV_ID, "seconds": seconds, "round_count": rounds, "rows": rows}
+
+
 class _Ray:
     """Ray as the bench started (or found) it."""
 
@@ -585,11 +651,13 @@ __all__ = [
     "RAW_DRIFT_WARNING",
     "WIDE",
     "WIDE_META_EXP_SIZE",
+    "NAMED_ROWS",
     "WORKLOADS",
     "combine_rounds",
     "eval_sps",
     "eval_sps_workers",
     "kix_env_sps",
+    "measure_rows",
     "measure_sps",
     "raw_minigrid_sps",
     "reference_env_sps",

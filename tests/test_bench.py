@@ -370,3 +370,89 @@ def test_the_wide_workloads_gather_as_many_decisions_per_update(monkeypatch):
     assert wide["envs"] * wide["meta_exp_size"] == 16 * per_env
     assert overlapped["overlap"] and overlapped["env"] == "full"
     assert overlapped["envs"] * overlapped["meta_exp_size"] == 16 * per_env
+
+
+def test_only_the_named_rows_each_between_two_raw_measurements(monkeypatch):
+    """``kix bench --only``: each named row in turn, every round, with raw minigrid
+    measured before the first and after every row; each ratio divides by the mean of
+    the two around it; an overlapped row without the ray extra reports None."""
+    calls: list[tuple[str, float]] = []
+    raw_rates = iter([100.0, 300.0, 200.0, 100.0, 100.0])
+
+    def raw(seconds: float) -> float:
+        calls.append(("raw", seconds))
+        return next(raw_rates)
+
+    def workload(name: str, seconds: float, envs: int) -> float:
+        calls.append((name, seconds))
+        return 200.0
+
+    monkeypatch.setattr(bench, "raw_minigrid_sps", raw)
+    monkeypatch.setattr(bench, "workload_fps", workload)
+    monkeypatch.setattr(bench, "eval_sps", lambda seconds: calls.append(("eval", seconds)) or 50.0)
+    monkeypatch.setattr(bench, "_start_ray", lambda: None)
+    announced: list[str] = []
+    names = ["skill_pretraining", "eval"]
+    result = bench.measure_rows(names, 4.0, rounds=2, on_measure=announced.append)
+    assert [name for name, _ in calls] == [
+        "raw", "skill_pretraining", "raw", "eval", "raw", "skill_pretraining", "raw",
+        "eval", "raw",
+    ]  # fmt: skip
+    assert all(seconds == 2.0 for name, seconds in calls if name == "raw")
+    assert announced == [
+        "round 1/2: skill_pretraining", "round 1/2: eval",
+        "round 2/2: skill_pretraining", "round 2/2: eval",
+    ]  # fmt: skip
+    pretraining, evaluation = result["rows"]["skill_pretraining"], result["rows"]["eval"]
+    assert pretraining["raw_around"] == [200.0, 150.0]
+    assert pretraining["ratios"] == [1.0, pytest.approx(200 / 150)]
+    assert evaluation["ratios"] == [0.2, 0.5]
+    assert (evaluation["ratio_median"], evaluation["ratio_min"]) == (0.35, 0.2)
+    assert evaluation["ratio_max"] == 0.5
+    raw_rates = iter([100.0, 100.0])
+    overlapped = bench.measure_rows(["skill_pretraining_overlap"], 1.0)
+    assert overlapped["rows"]["skill_pretraining_overlap"]["ratio_median"] is None
+    with pytest.raises(ValueError, match="unknown bench row 'nope'"):
+        bench.measure_rows(["nope"], 1.0)
+
+
+def test_bench_only_refuses_an_unknown_row_and_prints_the_named_ones(monkeypatch):
+    from typer.testing import CliRunner
+
+    from kix_cli.cli import build_app
+
+    refused = kix_in_process("bench", "--only", "nope")
+    assert refused.returncode == 2
+    (line,) = refused.stderr.strip().splitlines()  # one line, no traceback
+    assert "unknown bench row 'nope'" in line and "skill_pretraining" in line
+    result = {
+        "env_id": ENV_ID,
+        "seconds": 3.0,
+        "round_count": 1,
+        "rows": {
+            "base": {
+                "rates": [1500.0],
+                "raw_around": [1000.0],
+                "ratios": [1.5],
+                "ratio_median": 1.5,
+                "ratio_min": 1.5,
+                "ratio_max": 1.5,
+            }
+        },
+    }
+    asked: list[tuple[Any, ...]] = []
+
+    def fake(names, seconds, train_envs, rounds, on_measure):
+        asked.append((list(names), seconds, train_envs, rounds))
+        on_measure("round 1/1: base")
+        return result
+
+    monkeypatch.setattr(bench, "measure_rows", fake)
+    env = {"COLUMNS": "200", "KIX_PROGRESS_INTERVAL": "0"}
+    shown = CliRunner().invoke(build_app(), ["bench", "--only", "base", "--seconds", "3"], env=env)
+    assert shown.exit_code == 0, shown.output
+    assert asked == [(["base"], 3.0, 16, 1)]
+    (row,) = [line for line in shown.stdout.splitlines() if "base" in line and "1,500" in line]
+    assert "1.50x" in row
+    shown = CliRunner().invoke(build_app(), ["bench", "--only", "base", "--json"], env=env)
+    assert json.loads(shown.stdout) == result

@@ -33,10 +33,24 @@ def bench_command(
         ),
     ] = 1,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON on stdout.")] = False,
+    only: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--only",
+            metavar="ROW",
+            help="Measure only this row (repeatable), --seconds each, between two"
+            " measurements of raw minigrid: a workload (skill_pretraining, meta_1dlhb_wide,"
+            " ...), base, eval or eval_workers.",
+        ),
+    ] = None,
 ) -> None:
     """Measure environment and training throughput against raw minigrid, in one run."""
     from kix_cli.bench import MEASUREMENTS, combine_rounds, run_bench
     from kix_cli.cli.display import progress
+
+    if only:
+        _bench_only(only, seconds, envs, rounds, as_json)
+        return
 
     reports: list[dict[str, Any]] = []
     # Progress like every long command: a live bar on a terminal, plain lines otherwise.
@@ -61,6 +75,47 @@ def bench_command(
         _print_one(result, envs)
     else:
         _print_rounds(result, envs)
+
+
+def _bench_only(names: list[str], seconds: float, envs: int, rounds: int, as_json: bool) -> None:
+    """``kix bench --only``: the named rows, each ``seconds``, ``rounds`` times."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from kix_cli.bench import NAMED_ROWS, measure_rows
+    from kix_cli.cli.display import progress
+    from kix_cli.cli.errors import fail
+
+    unknown = [name for name in names if name not in NAMED_ROWS]
+    if unknown:
+        raise fail(f"unknown bench row {unknown[0]!r} (known: {', '.join(NAMED_ROWS)})", usage=True)
+    with progress(stderr(), unit="rows") as bars:
+        total = len(names) * rounds
+        task = bars.add_task(
+            f"kix bench --only, {total} rows of about {seconds:.0f} s", total=total
+        )
+        started = [False]
+
+        def on_measure(name: str) -> None:
+            bars.update(task, advance=1 if started[0] else 0, info=name)
+            started[0] = True
+
+        result = measure_rows(names, seconds, envs, rounds, on_measure)
+        bars.update(task, completed=total, info="done")
+    if as_json:
+        print(json.dumps(result, indent=2))
+        return
+    table = Table(title=f"kix bench on {result['env_id']}, {rounds} round(s) of the named rows")
+    for column in ("row", "rate, median", "vs raw around it, median", "least - most"):
+        table.add_column(column, justify="left" if column == "row" else "right")
+    for name, row in result["rows"].items():
+        if row["ratio_median"] is None:
+            table.add_row(name, "needs the ray extra", "", "")
+            continue
+        spread = f"{row['ratio_min']:.2f}x - {row['ratio_max']:.2f}x"
+        rate = statistics.median(row["rates"])
+        table.add_row(name, f"{rate:,.0f}", f"{row['ratio_median']:.2f}x", spread)
+    Console().print(table)
 
 
 def _rows(result: dict[str, Any], envs: int) -> list[tuple[str, float | None, str | None]]:
