@@ -77,13 +77,27 @@ class PackedAdam(torch.optim.Adam):
         packing.adam_step(self.param_groups[0], grads)
         return None
 
+    def zero_grad(self, set_to_none: bool = True) -> None:
+        """torch's ``zero_grad``; with ``set_to_none`` (every learner's) a plain loop,
+        without the profiler range and compiler guard torch wraps it in (1.2 against
+        9.8 µs a call on the skills' CNN)."""
+        if not set_to_none:
+            super().zero_grad(set_to_none=False)
+            return
+        for group in self.param_groups:
+            for p in group["params"]:
+                p.grad = None
+
     def has_step_hooks(self) -> bool:
-        return bool(
-            self._optimizer_step_pre_hooks
-            or self._optimizer_step_post_hooks
-            or torch_optimizer._global_optimizer_pre_hooks
-            or torch_optimizer._global_optimizer_post_hooks
+        """Whether a step hook (this optimiser's or a global one) is registered:
+        ``clip_and_step`` then goes through torch's step, which runs them."""
+        hooks = (
+            getattr(self, "_optimizer_step_pre_hooks", None),
+            getattr(self, "_optimizer_step_post_hooks", None),
+            getattr(torch_optimizer, "_global_optimizer_pre_hooks", None),
+            getattr(torch_optimizer, "_global_optimizer_post_hooks", None),
         )
+        return any(hooks)
 
 
 def clip_and_step(
