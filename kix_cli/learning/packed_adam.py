@@ -146,8 +146,8 @@ class _Packing:
         self.exp_avg, self.exp_avg_sq = moments
         self.steps = steps
         self._sizes_tensor = torch.tensor(self.sizes)
-        # Work buffers, overwritten by every step: the update's views are what the
-        # weights are added, one per parameter, made once.
+        # Work buffers, overwritten by every step; the update's views (one per
+        # parameter, made once) are what is added to the weights.
         self._denominator = torch.empty_like(self.exp_avg)
         self._update = torch.empty_like(self.exp_avg)
         self._update_views = [u.view_as(p) for u, p in zip(self.split(self._update), params)]
