@@ -183,6 +183,43 @@ def test_uninterrupted_and_resumed_runs_agree(tmp_path):
     assert all(torch.equal(p, q) for p, q in zip(a.parameters(), b.parameters()))
 
 
+def test_a_packed_optimiser_saved_and_resumed_steps_as_if_uninterrupted(tmp_path):
+    """Every learner's optimiser (PackedAdam, whose state is views of packed buffers)
+    goes through a checkpoint file and on with the same bits as the one that never
+    stopped."""
+    from kix_cli.learning.packed_adam import clip_and_step
+    from kix_cli.learning.ppo import adam
+
+    def step(model: torch.nn.Module, optimizer: torch.optim.Optimizer) -> None:
+        x = torch.linspace(-1, 1, 12).reshape(3, 4)
+        optimizer.zero_grad(set_to_none=True)
+        (model(x) ** 2).sum().backward()
+        clip_and_step(optimizer, list(model.parameters()), 0.5)
+
+    torch.manual_seed(4)
+    a, b = torch.nn.Linear(4, 3), torch.nn.Linear(4, 3)
+    b.load_state_dict(a.state_dict())
+    opt_a = adam(a.parameters(), 1e-2)
+    for _ in range(5):
+        step(a, opt_a)
+    ckpt = Checkpoint(
+        agent="base",
+        env="e",
+        modules={"base": a.state_dict()},
+        optimizers={"adam": opt_a.state_dict()},
+    )
+    save_checkpoint(tmp_path / "p.ckpt", ckpt)
+    loaded = load_checkpoint(tmp_path / "p.ckpt")
+    b.load_state_dict(loaded.modules["base"])
+    opt_b = adam(b.parameters(), 1e-2)
+    opt_b.load_state_dict(loaded.optimizers["adam"])
+    for _ in range(3):
+        step(a, opt_a)
+        step(b, opt_b)
+    assert all(torch.equal(p, q) for p, q in zip(a.parameters(), b.parameters()))
+    assert float(opt_b.state[b.weight]["step"]) == float(opt_a.state[a.weight]["step"]) == 8.0
+
+
 def test_shared_and_strided_tensors_are_saved(tmp_path):
     weight = torch.arange(12.0).reshape(3, 4)
     ckpt = Checkpoint(
