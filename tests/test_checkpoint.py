@@ -158,26 +158,36 @@ def test_resumed_adam_step_is_bit_identical(tmp_path):
     assert resumed_optimizer.param_groups[0]["lr"] == 1e-2
 
 
+def _resumed(
+    path, model: torch.nn.Module, optimizer: torch.optim.Optimizer, make_optimizer
+) -> tuple[torch.nn.Linear, torch.optim.Optimizer]:
+    """``model`` and ``optimizer`` saved to ``path`` and loaded into a fresh copy
+    (``make_optimizer(parameters)`` builds its optimiser), as a resumed run is."""
+    ckpt = Checkpoint(
+        agent="base",
+        env="e",
+        modules={"base": model.state_dict()},
+        optimizers={"adam": optimizer.state_dict()},
+    )
+    save_checkpoint(path, ckpt)
+    loaded = load_checkpoint(path)
+    resumed = torch.nn.Linear(4, 3)
+    resumed.load_state_dict(loaded.modules["base"])
+    resumed_optimizer = make_optimizer(resumed.parameters())
+    resumed_optimizer.load_state_dict(loaded.optimizers["adam"])
+    return resumed, resumed_optimizer
+
+
 def test_uninterrupted_and_resumed_runs_agree(tmp_path):
     """Save after k steps, load into a fresh optimizer, one more step on both."""
     torch.manual_seed(3)
     a = torch.nn.Linear(4, 3)
-    b = torch.nn.Linear(4, 3)
-    b.load_state_dict(a.state_dict())
     opt_a = torch.optim.Adam(a.parameters(), lr=1e-3)
     for _ in range(4):
         _step(a, opt_a)
-    ckpt = Checkpoint(
-        agent="base",
-        env="e",
-        modules={"base": a.state_dict()},
-        optimizers={"adam": opt_a.state_dict()},
+    b, opt_b = _resumed(
+        tmp_path / "b.ckpt", a, opt_a, lambda params: torch.optim.Adam(params, lr=1e-3)
     )
-    save_checkpoint(tmp_path / "b.ckpt", ckpt)
-    loaded = load_checkpoint(tmp_path / "b.ckpt")
-    b.load_state_dict(loaded.modules["base"])
-    opt_b = torch.optim.Adam(b.parameters(), lr=1e-3)
-    opt_b.load_state_dict(loaded.optimizers["adam"])
     _step(a, opt_a)
     _step(b, opt_b)
     assert all(torch.equal(p, q) for p, q in zip(a.parameters(), b.parameters()))
@@ -197,22 +207,11 @@ def test_a_packed_optimiser_saved_and_resumed_steps_as_if_uninterrupted(tmp_path
         clip_and_step(optimizer, list(model.parameters()), 0.5)
 
     torch.manual_seed(4)
-    a, b = torch.nn.Linear(4, 3), torch.nn.Linear(4, 3)
-    b.load_state_dict(a.state_dict())
+    a = torch.nn.Linear(4, 3)
     opt_a = adam(a.parameters(), 1e-2)
     for _ in range(5):
         step(a, opt_a)
-    ckpt = Checkpoint(
-        agent="base",
-        env="e",
-        modules={"base": a.state_dict()},
-        optimizers={"adam": opt_a.state_dict()},
-    )
-    save_checkpoint(tmp_path / "p.ckpt", ckpt)
-    loaded = load_checkpoint(tmp_path / "p.ckpt")
-    b.load_state_dict(loaded.modules["base"])
-    opt_b = adam(b.parameters(), 1e-2)
-    opt_b.load_state_dict(loaded.optimizers["adam"])
+    b, opt_b = _resumed(tmp_path / "p.ckpt", a, opt_a, lambda params: adam(params, 1e-2))
     for _ in range(3):
         step(a, opt_a)
         step(b, opt_b)
